@@ -1,0 +1,63 @@
+"""The ``sacclf`` command line: ``sacclf simulate | train | evaluate | study | bench``.
+
+Each subcommand lives in its own module under :mod:`sacclf_core.commands` with two functions,
+``register(subparsers)`` and ``run(args) -> int``; heavy imports (torch, stable-baselines3)
+happen inside ``run`` so that ``sacclf --help`` stays fast. Errors of the package
+(:class:`~sacclf_core.errors.SacClfError`) are printed as one line and exit with status 2.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import logging
+import sys
+from collections.abc import Sequence
+
+from sacclf_core.errors import SacClfError
+
+#: subcommand name -> module; the order is the order of ``sacclf --help``.
+COMMANDS = {
+    "simulate": "sacclf_core.commands.simulate",
+    "train": "sacclf_core.commands.train",
+    "evaluate": "sacclf_core.commands.evaluate",
+    "study": "sacclf_core.commands.study",
+    "bench": "sacclf_core.commands.bench",
+}
+
+
+class _Parser(argparse.ArgumentParser):
+    """argparse exits with status 2 on bad options already; keep its message short."""
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = _Parser(prog="sacclf", description="SAC-CLF: safe reinforcement learning with a CLF-QP filter.")
+    parser.add_argument("-v", "--verbose", action="store_true", help="log at DEBUG level")
+    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+    for name, module in COMMANDS.items():
+        try:
+            mod = importlib.import_module(module)
+        except ModuleNotFoundError as e:
+            if e.name == module:
+                continue  # a subcommand not built yet
+            raise
+        mod.register(sub)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    logging.basicConfig(level=logging.DEBUG if args.verbose else logging.INFO, format="%(levelname)s %(name)s: %(message)s")
+    try:
+        return int(args.run(args) or 0)
+    except SacClfError as e:
+        print(f"sacclf {args.command}: error: {e}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print(f"sacclf {args.command}: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

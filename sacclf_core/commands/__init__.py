@@ -1,0 +1,1 @@
+"""Subcommands of the ``sacclf`` CLI; see :mod:`sacclf_core.cli`."""

@@ -1,0 +1,197 @@
+"""Gymnasium environments on the control-affine systems.
+
+``sacclf/NCT-v0`` and ``sacclf/Satellite-v0`` (registered on ``import sacclf_core``) integrate the
+true plant (nominal model plus the chosen bias) with RK4 under a zero-order hold of length
+``dt``. The running cost is integrated with the state over each step, so that the reward is
+
+.. math::  r_k = -\\int_{t_k}^{t_k + \\Delta t} \\bigl(r_e(x) + u^\\top R u\\bigr)\\,dt,
+
+and the sum of ``-reward`` over an episode is the cost J of the sampled-data closed loop.
+
+* actions: ``[-1, 1]^m``, scaled affinely to the actuator box (float64 actions are honoured
+  exactly; the safety wrapper uses this to apply the filtered command without rounding);
+* observations: the extended state ``x_e = [x, e]`` as float32;
+* ``dt``: 0.05 s on both systems; horizon 200 steps (10 s) for NCT and 400 steps (20 s) for
+  the satellite; termination when the state diverges or stops being finite;
+* ``reset(seed=..., options={"x0": x0})`` starts from ``x0`` instead of a random state;
+* ``info``: ``x`` (physical state), ``e``, ``u`` (physical command), ``state_cost``,
+  ``control_cost``, ``cost`` (this step's integrals) and ``t``.
+
+Example:
+    >>> import gymnasium, sacclf_core
+    >>> env = gymnasium.make("sacclf/NCT-v0")
+    >>> obs, info = env.reset(seed=0)
+    >>> obs.shape
+    (4,)
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+from gymnasium import spaces
+
+from sacclf_core.errors import ConfigError
+from sacclf_core.systems import ControlAffineSystem, make_system
+from sacclf_core.validation import check_int, check_real, check_vector
+
+OBS_LIMIT = 100.0
+
+
+def scale_action(a: np.ndarray, low: np.ndarray, high: np.ndarray) -> np.ndarray:
+    """Map a normalised action in [-1, 1]^m to physical units (float64)."""
+    return low + (np.asarray(a, dtype=np.float64) + 1.0) * 0.5 * (high - low)
+
+
+def unscale_action(u: np.ndarray, low: np.ndarray, high: np.ndarray) -> np.ndarray:
+    """Map a physical command to [-1, 1]^m (float64, clipped)."""
+    return np.clip(2.0 * (np.asarray(u, dtype=np.float64) - low) / (high - low) - 1.0, -1.0, 1.0)
+
+
+class ControlEnv(gym.Env):
+    """A gymnasium environment on a :class:`ControlAffineSystem`.
+
+    Args:
+        system: a system instance, or its registry name.
+        bias: bias preset when ``system`` is a name (default ``"none"``).
+        dt: control period in s; default the system's (0.05 s).
+        horizon: steps before truncation; default the system's.
+        substeps: RK4 substeps per period.
+        system_kwargs: further overrides for :func:`make_system`.
+    """
+
+    metadata = {"render_modes": []}
+
+    def __init__(
+        self,
+        system: ControlAffineSystem | str = "nct",
+        *,
+        bias: str = "none",
+        dt: float | None = None,
+        horizon: int | None = None,
+        substeps: int = 1,
+        system_kwargs: dict[str, Any] | None = None,
+    ) -> None:
+        super().__init__()
+        if isinstance(system, str):
+            system = make_system(system, bias=bias, **(system_kwargs or {}))
+        elif not isinstance(system, ControlAffineSystem):
+            raise ConfigError(f"system must be a name or a ControlAffineSystem, got {type(system).__name__}")
+        self.system = system
+        self.dt = check_real("dt", system.default_dt if dt is None else dt, low=0.0, high=1.0, low_open=True)
+        self.horizon = check_int("horizon", system.default_horizon if horizon is None else horizon, low=1)
+        self.substeps = check_int("substeps", substeps, low=1, high=100)
+        m, n, k = system.m, system.n, system.k
+        self.action_space = spaces.Box(-1.0, 1.0, shape=(m,), dtype=np.float32)
+        self.observation_space = spaces.Box(-OBS_LIMIT, OBS_LIMIT, shape=(n + k,), dtype=np.float32)
+        self._low = np.asarray(system.action_low, dtype=np.float64)
+        self._high = np.asarray(system.action_high, dtype=np.float64)
+        self._R = np.asarray(system.cost_R, dtype=np.float64)
+        self.state = system.x_desired
+        self.steps = 0
+
+    # ------------------------------------------------------------------ gym API
+    def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
+        super().reset(seed=seed)
+        options = options or {}
+        unknown = set(options) - {"x0"}
+        if unknown:
+            raise ConfigError(f"unknown reset option(s) {sorted(unknown)}; allowed: ['x0']")
+        if "x0" in options and options["x0"] is not None:
+            x0 = check_vector("options['x0']", options["x0"], self.system.n)
+            x0 = self.system.normalize_state(x0)
+        else:
+            x0 = self.system.sample_initial_state(self.np_random)
+        self.state = x0
+        self.steps = 0
+        return self._obs(), {"x": x0.copy(), "e": self.system.error(x0), "t": 0.0}
+
+    def step(self, action: np.ndarray):
+        u = scale_action(np.clip(np.asarray(action, dtype=np.float64), -1.0, 1.0), self._low, self._high)
+        return self.step_physical(u)
+
+    def step_physical(self, u: np.ndarray):
+        """Step with a command in physical units (clipped to the actuator box)."""
+        u = np.clip(np.asarray(u, dtype=np.float64), self._low, self._high)
+        x_next, state_cost = self._integrate(self.state, u)
+        control_cost = float(u @ self._R @ u) * self.dt
+        self.state = x_next
+        self.steps += 1
+        terminated = self.system.is_diverged(x_next)
+        truncated = self.steps >= self.horizon
+        cost = state_cost + control_cost
+        info = {
+            "x": x_next.copy(),
+            "e": self.system.error(x_next) if not terminated else np.full(self.system.k, np.nan),
+            "u": u,
+            "state_cost": state_cost,
+            "control_cost": control_cost,
+            "cost": cost,
+            "t": self.steps * self.dt,
+        }
+        reward = -cost if np.isfinite(cost) else -1e6
+        return self._obs(), float(reward), bool(terminated), bool(truncated), info
+
+    # ------------------------------------------------------------------ internals
+    def _integrate(self, x: np.ndarray, u: np.ndarray) -> tuple[np.ndarray, float]:
+        """RK4 on the state augmented with the state-cost integral."""
+        sys = self.system
+        h = self.dt / self.substeps
+        c = 0.0
+        for _ in range(self.substeps):
+            k1 = sys.true_dynamics(x, u)
+            r1 = sys.state_cost(x)
+            x2 = x + 0.5 * h * k1
+            k2 = sys.true_dynamics(x2, u)
+            r2 = sys.state_cost(x2)
+            x3 = x + 0.5 * h * k2
+            k3 = sys.true_dynamics(x3, u)
+            r3 = sys.state_cost(x3)
+            x4 = x + h * k3
+            k4 = sys.true_dynamics(x4, u)
+            r4 = sys.state_cost(x4)
+            x = x + (h / 6.0) * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
+            c += (h / 6.0) * (r1 + 2.0 * r2 + 2.0 * r3 + r4)
+            x = sys.normalize_state(x)
+        return x, float(c)
+
+    def _obs(self) -> np.ndarray:
+        x = self.state
+        e = self.system.error(x) if np.all(np.isfinite(x)) else np.zeros(self.system.k)
+        obs = np.concatenate([x, e])
+        return np.clip(np.nan_to_num(obs, nan=0.0), -OBS_LIMIT, OBS_LIMIT).astype(np.float32)
+
+    def physical_action(self, action: np.ndarray) -> np.ndarray:
+        """Physical command of a normalised action."""
+        return scale_action(action, self._low, self._high)
+
+    def normalized_action(self, u: np.ndarray) -> np.ndarray:
+        """Normalised action of a physical command."""
+        return unscale_action(u, self._low, self._high)
+
+
+class NCTEnv(ControlEnv):
+    """``sacclf/NCT-v0``: the NCT system, u in [-10, 10]."""
+
+    def __init__(self, **kwargs: Any) -> None:
+        super().__init__("nct", **kwargs)
+
+
+class SatelliteEnv(ControlEnv):
+    """``sacclf/Satellite-v0``: satellite attitude, torques in [-0.5, 0.5]^3 N m."""
+
+    def __init__(self, **kwargs: Any) -> None:
+        super().__init__("satellite", **kwargs)
+
+
+ENV_IDS = {"nct": "sacclf/NCT-v0", "satellite": "sacclf/Satellite-v0"}
+
+
+def register_envs() -> None:
+    """Register the environments with gymnasium (idempotent)."""
+    for env_id, entry in (("sacclf/NCT-v0", "sacclf_core.envs:NCTEnv"),
+                          ("sacclf/Satellite-v0", "sacclf_core.envs:SatelliteEnv")):
+        if env_id not in gym.registry:
+            gym.register(id=env_id, entry_point=entry, disable_env_checker=False)

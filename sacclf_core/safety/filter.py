@@ -1,0 +1,264 @@
+"""The CLF-QP safety filter: CLF + QP + eta(t) adaptation + vibration dampening.
+
+Example:
+    >>> import numpy as np
+    >>> from sacclf_core import make_system, design_clf, CLFQPFilter, FilterParams
+    >>> sys = make_system("nct")
+    >>> flt = CLFQPFilter(sys, design_clf(sys), FilterParams(eta0=0.1))
+    >>> res = flt.filter(np.array([1.0, -0.5]), np.array([10.0]))
+    >>> bool(res.vdot_pred <= -res.eta * res.V + 1e-9)
+    True
+"""
+
+from __future__ import annotations
+
+import math
+import threading
+from dataclasses import dataclass
+
+import numpy as np
+
+from sacclf_core.clf import QuadraticCLF
+from sacclf_core.config import FilterParams
+from sacclf_core.errors import FilterError
+from sacclf_core.safety.adaptive import adapt_k_eta, eta_of
+from sacclf_core.safety.qp import SOLVERS
+from sacclf_core.systems.base import ControlAffineSystem
+
+#: Tolerances of the measured CLF-violation test (ARCHITECTURE decision 7): a step violates
+#: when V(e_{k+1}) > V(e_k) exp(-eta dt) + VIOLATION_RTOL V(e_k) + VIOLATION_ATOL.
+VIOLATION_RTOL = 1e-3
+VIOLATION_ATOL = 1e-8
+
+
+@dataclass(frozen=True)
+class FilterResult:
+    """What one call of :meth:`CLFQPFilter.filter` decided.
+
+    Attributes:
+        u: (m,) applied command, physical units, inside the actuator box.
+        u_rl: (m,) proposed command, physical units.
+        slack: CLF slack epsilon >= 0.
+        eta: the decay rate eta(t) the constraint used, 1/s.
+        k_eta: the adaptation gain at this step.
+        V: V(e(x)).
+        vdot_pred: predicted Vdot = L_fV + L_gV u at the applied command.
+        vdot_rl: predicted Vdot at the proposed command.
+        intervened: the CLF constraint was active (the QP moved the command beyond smoothing).
+        multiplier: the CLF constraint's multiplier lambda.
+        backend: the QP solver used.
+        solve_time: QP wall time in s.
+    """
+
+    u: np.ndarray
+    u_rl: np.ndarray
+    slack: float
+    eta: float
+    k_eta: float
+    V: float
+    vdot_pred: float
+    vdot_rl: float
+    intervened: bool
+    multiplier: float
+    backend: str
+    solve_time: float
+
+
+@dataclass(frozen=True)
+class ObserveResult:
+    """What :meth:`CLFQPFilter.observe` measured over the step just taken.
+
+    Attributes:
+        V: V at the start of the step.
+        V_next: V measured at the new state.
+        V_pred: V at the nominal model's prediction of the new state.
+        mismatch: (V_next - V_pred) / dt.
+        violated: the measured V broke the discrete rate (see ``VIOLATION_RTOL``).
+        rose: V_next > V.
+        k_eta: the gain after the update.
+        eta: eta0 (1 + k_eta) after the update.
+    """
+
+    V: float
+    V_next: float
+    V_pred: float
+    mismatch: float
+    violated: bool
+    rose: bool
+    k_eta: float
+    eta: float
+
+
+class CLFQPFilter:
+    """Minimally modify a proposed command so that the CLF decreases at rate eta(t).
+
+    Args:
+        system: the nominal model (f, g, error state, actuator box).
+        clf: a quadratic CLF on the system's error state.
+        params: filter parameters; replace :attr:`params` at any time, from any thread.
+        dt: control period in s, used by the adaptation law and the violation test.
+
+    The filter is used once per control step: :meth:`filter` with the state and the proposed
+    command, then :meth:`observe` with the state the plant reached. :meth:`reset` starts an
+    episode (``u_prev`` and ``k_eta`` back to zero).
+    """
+
+    def __init__(
+        self,
+        system: ControlAffineSystem,
+        clf: QuadraticCLF,
+        params: FilterParams | None = None,
+        *,
+        dt: float | None = None,
+    ) -> None:
+        if clf.P.shape != (system.k, system.k):
+            raise FilterError(f"clf.P must have shape ({system.k}, {system.k}) for {system.name}, got {clf.P.shape}")
+        self.system = system
+        self.clf = clf
+        self.dt = float(system.default_dt if dt is None else dt)
+        if not (self.dt > 0 and math.isfinite(self.dt)):
+            raise FilterError(f"dt must be in (0, inf) s, got {dt!r}")
+        self._lock = threading.Lock()
+        self._params = FilterParams() if params is None else self._check_params(params)
+        self._P2 = 2.0 * clf.P
+        self._lo = np.asarray(system.action_low, dtype=np.float64)
+        self._hi = np.asarray(system.action_high, dtype=np.float64)
+        self.k_eta = 0.0
+        self.u_prev = np.clip(np.zeros(system.m), self._lo, self._hi)
+        self._last: tuple[np.ndarray, np.ndarray, float, float] | None = None
+
+    # ----------------------------------------------------------------- parameters
+    @property
+    def params(self) -> FilterParams:
+        """The parameters the next :meth:`filter` call will use."""
+        return self._params
+
+    @params.setter
+    def params(self, value: FilterParams) -> None:
+        value = self._check_params(value)
+        with self._lock:
+            self._params = value
+
+    @staticmethod
+    def _check_params(value: object) -> FilterParams:
+        if not isinstance(value, FilterParams):
+            raise FilterError(f"params must be a FilterParams, got {type(value).__name__}")
+        return value
+
+    # ----------------------------------------------------------------- episode state
+    def reset(self) -> None:
+        """Start a new episode: u_prev = 0 (clipped into the box), k_eta = 0."""
+        with self._lock:
+            self.k_eta = 0.0
+            self.u_prev = np.clip(np.zeros(self.system.m), self._lo, self._hi)
+            self._last = None
+
+    def state_dict(self) -> dict[str, object]:
+        """The filter's episode state, for checkpoints."""
+        return {"k_eta": self.k_eta, "u_prev": self.u_prev.tolist(), "params": self._params.to_dict()}
+
+    def load_state_dict(self, state: dict[str, object]) -> None:
+        """Restore what :meth:`state_dict` saved."""
+        u_prev = np.asarray(state["u_prev"], dtype=np.float64)
+        if u_prev.shape != (self.system.m,) or not np.all(np.isfinite(u_prev)):
+            raise FilterError(f"u_prev must be a finite vector of shape ({self.system.m},), got {u_prev.tolist()}")
+        k_eta = float(state["k_eta"])  # type: ignore[arg-type]
+        if not math.isfinite(k_eta):
+            raise FilterError(f"k_eta must be finite, got {k_eta}")
+        params = FilterParams.from_dict(state["params"]) if "params" in state else self._params  # type: ignore[arg-type]
+        with self._lock:
+            self.k_eta = k_eta
+            self.u_prev = np.clip(u_prev, self._lo, self._hi)
+            self._params = params
+            self._last = None
+
+    # ----------------------------------------------------------------- the step
+    def value(self, x: np.ndarray) -> float:
+        """V(e(x))."""
+        e = self.system.error(np.asarray(x, dtype=np.float64))
+        return float(e @ self.clf.P @ e)
+
+    def lie_derivatives(self, x: np.ndarray) -> tuple[float, float, np.ndarray]:
+        """(V, L_fV, L_gV) at x; L_gV is (m,)."""
+        sys = self.system
+        e = sys.error(x)
+        grad_e = self._P2 @ e
+        V = 0.5 * float(grad_e @ e)
+        grad_x = grad_e @ sys.error_jacobian(x)
+        return V, float(grad_x @ sys.f(x)), grad_x @ sys.g(x)
+
+    def filter(self, x: np.ndarray, u_rl: np.ndarray) -> FilterResult:
+        """Filter the proposed command ``u_rl`` at state ``x`` (both physical units).
+
+        Raises:
+            FilterError: ``x`` or ``u_rl`` has the wrong shape or is not finite.
+        """
+        p = self._params
+        x = self._vector("x", x, self.system.n)
+        u_rl = self._vector("u_rl", u_rl, self.system.m)
+        V, Lf, Lg = self.lie_derivatives(x)
+        if not (math.isfinite(V) and math.isfinite(Lf) and np.all(np.isfinite(Lg))):
+            raise FilterError(f"the CLF Lie derivatives are not finite at x={x.tolist()}")
+        k_eta = self.k_eta
+        eta = eta_of(k_eta, p.eta0)
+        weight = 1.0 + p.beta
+        u_bar = (u_rl + p.beta * self.u_prev) / weight if p.beta > 0.0 else u_rl
+        sol = SOLVERS[p.backend](u_bar, Lg, Lf + eta * V, self._lo, self._hi, weight=weight, k_eps=p.k_eps)
+        u = sol.u
+        with self._lock:
+            self.u_prev = u
+            self._last = (x, u, V, eta)
+        return FilterResult(
+            u=u,
+            u_rl=u_rl,
+            slack=sol.slack,
+            eta=eta,
+            k_eta=k_eta,
+            V=V,
+            vdot_pred=Lf + float(Lg @ u),
+            vdot_rl=Lf + float(Lg @ u_rl),
+            intervened=sol.multiplier > 0.0,
+            multiplier=sol.multiplier,
+            backend=sol.backend,
+            solve_time=sol.solve_time,
+        )
+
+    def observe(self, x_next: np.ndarray) -> ObserveResult:
+        """Feed the state the plant reached after the last :meth:`filter`; updates k_eta.
+
+        Raises:
+            FilterError: no :meth:`filter` call since the last reset, or ``x_next`` not finite.
+        """
+        if self._last is None:
+            raise FilterError("observe() needs a filter() call first in this episode")
+        x_next = self._vector("x_next", x_next, self.system.n)
+        x, u, V, eta = self._last
+        p = self._params
+        x_pred = self.system.step(x, u, self.dt, nominal=True)
+        V_next = self.value(x_next)
+        V_pred = self.value(x_pred)
+        mismatch = (V_next - V_pred) / self.dt
+        k_new = adapt_k_eta(
+            self.k_eta, mismatch, V, eta0=p.eta0, omega_eta=p.omega_eta, eps=p.eps, dt=self.dt,
+            k_min=p.k_eta_min, k_max=p.k_eta_max,
+        )
+        with self._lock:
+            self.k_eta = k_new
+            self._last = None
+        bound = V * math.exp(-eta * self.dt) + VIOLATION_RTOL * V + VIOLATION_ATOL
+        return ObserveResult(
+            V=V, V_next=V_next, V_pred=V_pred, mismatch=mismatch, violated=V_next > bound,
+            rose=V_next > V, k_eta=k_new, eta=eta_of(k_new, p.eta0),
+        )
+
+    @staticmethod
+    def _vector(name: str, value: np.ndarray, size: int) -> np.ndarray:
+        try:
+            arr = np.asarray(value, dtype=np.float64)
+        except (TypeError, ValueError) as e:
+            raise FilterError(f"{name} must be a real vector of shape ({size},), got {value!r}") from e
+        if arr.shape != (size,):
+            raise FilterError(f"{name} must have shape ({size},), got shape {arr.shape}")
+        if not math.isfinite(float(arr.sum())) and not np.all(np.isfinite(arr)):
+            raise FilterError(f"{name} must be finite (no NaN or inf), got {arr.tolist()}")
+        return arr

@@ -1,0 +1,178 @@
+"""Control-affine systems: the one source of truth for the physics.
+
+A system describes the nominal model the controller knows,
+
+.. math::  \\dot x = f(x) + g(x) u,
+
+and the true plant the environment integrates,
+
+.. math::  \\dot x = f(x) + g(x) u + d(x, u),
+
+where the bias :math:`d` is unknown to the filter (zero unless a bias preset is switched on).
+The controller works on an error state :math:`e(x)` of dimension ``k`` (``k = n`` for NCT; the
+vector part of the quaternion and the rates for the satellite), with Jacobian
+:math:`\\partial e / \\partial x` used for the Lie derivatives of the CLF.
+"""
+
+from __future__ import annotations
+
+import math
+from abc import ABC, abstractmethod
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import numpy as np
+
+from sacclf_core.errors import ConfigError
+
+
+@dataclass(frozen=True)
+class Linearization:
+    """The linear error dynamics :math:`\\dot e = A e + B u` at the desired state.
+
+    Attributes:
+        A: (k, k) state matrix in error coordinates.
+        B: (k, m) input matrix in error coordinates.
+    """
+
+    A: np.ndarray
+    B: np.ndarray
+
+
+class ControlAffineSystem(ABC):
+    """A control-affine system with a known nominal model and an optional true-model bias.
+
+    Subclasses set the class attributes and implement :meth:`f`, :meth:`g`, :meth:`error`,
+    :meth:`error_jacobian`, :meth:`bias` and :meth:`sample_initial_state`.
+
+    Attributes:
+        name: registry name (``"nct"``, ``"satellite"``).
+        n, m, k: state, input and error dimensions.
+        action_low, action_high: (m,) actuator limits in physical units.
+        x_desired: (n,) the state to stabilise.
+        bias_presets: names accepted by ``bias=``; ``"none"`` is always one.
+        lqr_Q, lqr_R: the paper's LQR weights for this system.
+        cost_R: (m, m) control weight of the running cost r = r_e(x) + u' R u.
+    """
+
+    name: str
+    n: int
+    m: int
+    k: int
+    bias_presets: tuple[str, ...]
+    default_dt: float
+    default_horizon: int
+
+    def __init__(self, *, bias: str = "none") -> None:
+        if bias not in self.bias_presets:
+            raise ConfigError(
+                f"bias must be one of {', '.join(map(repr, self.bias_presets))} for {self.name}, got {bias!r}"
+            )
+        self.bias_name = bias
+
+    # ----------------------------------------------------------------- nominal model
+    @abstractmethod
+    def f(self, x: np.ndarray) -> np.ndarray:
+        """Drift of the nominal model, (n,)."""
+
+    @abstractmethod
+    def g(self, x: np.ndarray) -> np.ndarray:
+        """Input matrix of the nominal model, (n, m)."""
+
+    @abstractmethod
+    def bias(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
+        """True-model bias d(x, u), (n,): what the plant does beyond the nominal model."""
+
+    def nominal_dynamics(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
+        """:math:`f(x) + g(x) u`, (n,)."""
+        return self.f(x) + self.g(x) @ u
+
+    def true_dynamics(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
+        """:math:`f(x) + g(x) u + d(x, u)`, (n,): what the environment integrates."""
+        xdot = self.nominal_dynamics(x, u)
+        if self.bias_name != "none":
+            xdot = xdot + self.bias(x, u)
+        return xdot
+
+    # ----------------------------------------------------------------- error state
+    @abstractmethod
+    def error(self, x: np.ndarray) -> np.ndarray:
+        """Error state e(x), (k,); zero at the desired state."""
+
+    @abstractmethod
+    def error_jacobian(self, x: np.ndarray) -> np.ndarray:
+        """:math:`\\partial e / \\partial x`, (k, n)."""
+
+    def normalize_state(self, x: np.ndarray) -> np.ndarray:
+        """Project a state back onto the state manifold (identity unless overridden)."""
+        return x
+
+    def linearize(self, *, h: float = 1e-6) -> Linearization:
+        """Linearise the nominal error dynamics at the desired state by central differences.
+
+        The error dynamics are :math:`\\dot e = (\\partial e/\\partial x)(f + g u)`; ``A`` is
+        their derivative with respect to ``e`` (taken through :meth:`state_from_error`) and
+        :math:`B = (\\partial e/\\partial x)\\, g(x_d)`.
+        """
+        xd = self.x_desired
+        k = self.k
+        A = np.zeros((k, k))
+        for j in range(k):
+            de = np.zeros(k)
+            de[j] = h
+            xp, xm = self.state_from_error(de), self.state_from_error(-de)
+            edot_p = self.error_jacobian(xp) @ self.f(xp)
+            edot_m = self.error_jacobian(xm) @ self.f(xm)
+            A[:, j] = (edot_p - edot_m) / (2 * h)
+        B = self.error_jacobian(xd) @ self.g(xd)
+        return Linearization(A=A, B=B)
+
+    @abstractmethod
+    def state_from_error(self, e: np.ndarray) -> np.ndarray:
+        """A state whose error is ``e`` (the inverse of :meth:`error` near the desired state)."""
+
+    # ----------------------------------------------------------------- task
+    @property
+    @abstractmethod
+    def x_desired(self) -> np.ndarray:
+        """The desired state, (n,)."""
+
+    @abstractmethod
+    def state_cost(self, x: np.ndarray) -> float:
+        """The paper's cost integrand r_e(x) (without the control term)."""
+
+    @abstractmethod
+    def sample_initial_state(self, rng: np.random.Generator) -> np.ndarray:
+        """A random initial state for an episode, (n,)."""
+
+    @abstractmethod
+    def is_diverged(self, x: np.ndarray) -> bool:
+        """Whether the state has left the region the environment simulates."""
+
+    def step(self, x: np.ndarray, u: np.ndarray, dt: float, *, substeps: int = 1, nominal: bool = False) -> np.ndarray:
+        """Integrate one zero-order-hold period with RK4 and project onto the state manifold."""
+        dyn = self.nominal_dynamics if nominal else self.true_dynamics
+        return self.normalize_state(rk4(dyn, x, u, dt, substeps))
+
+
+def rk4(
+    fun: Callable[[np.ndarray, np.ndarray], np.ndarray],
+    x: np.ndarray,
+    u: np.ndarray,
+    dt: float,
+    substeps: int = 1,
+) -> np.ndarray:
+    """Classical fourth-order Runge-Kutta over ``dt`` with ``u`` held, in ``substeps`` steps."""
+    h = dt / substeps
+    for _ in range(substeps):
+        k1 = fun(x, u)
+        k2 = fun(x + 0.5 * h * k1, u)
+        k3 = fun(x + 0.5 * h * k2, u)
+        k4 = fun(x + h * k3, u)
+        x = x + (h / 6.0) * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
+    return x
+
+
+def finite(x: np.ndarray) -> bool:
+    """True when every entry is finite (fast path for small vectors)."""
+    return math.isfinite(float(np.sum(x)))

@@ -1,0 +1,46 @@
+"""CLF design: the paper's presets and the Riccati residual."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from sacclf_core import ClfDesignError, design_clf, make_system
+
+
+def test_nct_preset_gives_paper_P() -> None:
+    clf = design_clf(make_system("nct"))
+    np.testing.assert_allclose(clf.P, np.diag([0.5, 1.0]), atol=1e-10)
+
+
+def test_satellite_preset_gives_paper_P_to_three_digits() -> None:
+    clf = design_clf(make_system("satellite"))
+    paper = {(0, 0): 1.657, (1, 1): 1.109, (2, 2): 1.611, (3, 3): 1.444, (4, 4): 0.128, (5, 5): 1.284,
+             (0, 3): 0.872, (1, 4): 0.115, (2, 5): 0.797}
+    for (i, j), v in paper.items():
+        assert clf.P[i, j] == pytest.approx(v, abs=1.5e-3), (i, j)
+
+
+def test_P_solves_the_riccati_equation(system) -> None:
+    clf = design_clf(system)
+    assert clf.riccati_residual() < 1e-8
+    np.testing.assert_allclose(clf.P, clf.P.T)
+    assert np.linalg.eigvalsh(clf.P).min() > 0
+
+
+def test_unit_design_is_identity(system) -> None:
+    np.testing.assert_array_equal(design_clf(system, "unit").P, np.eye(system.k))
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "match"),
+    [
+        ({"Q": -np.eye(2)}, "Q must be positive semi-definite"),
+        ({"R": 0.0}, "R must be positive definite"),
+        ({"Q": np.eye(3)}, r"Q must be a scalar or have shape \(2, 2\), got shape \(3, 3\)"),
+        ({"method": "cholesky"}, "method must be 'lqr' or 'unit'"),
+    ],
+)
+def test_bad_weights_are_refused(kwargs, match) -> None:
+    with pytest.raises(ClfDesignError, match=match):
+        design_clf(make_system("nct"), **kwargs)
