@@ -9,6 +9,8 @@ unknown keys so that a typo in a config file is an error, not a silently ignored
 from __future__ import annotations
 
 import dataclasses
+import json
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import Any, TypeVar
 
@@ -151,8 +153,211 @@ class ClfConfig(_Config):
             _set(self, "r_scale", check_real("clf.r_scale", self.r_scale, low=0.0, low_open=True))
 
 
+STORE_ACTIONS = ("applied", "proposed")
+
+
+@dataclass(frozen=True)
+class SacConfig(_Config):
+    """Hyper-parameters of SAC (stable-baselines3) and of the torch it runs on.
+
+    Attributes:
+        learning_rate: Adam step size of actor, critics and entropy coefficient. (0, 1].
+        buffer_size: replay buffer capacity in transitions. [1, 10_000_000].
+        learning_starts: uniformly random warm-up steps before gradient updates begin. [0, inf).
+        batch_size: minibatch size of each gradient step. [1, 100_000].
+        tau: soft target-update coefficient. (0, 1].
+        gamma: discount factor per step. (0, 1).
+        train_freq: environment steps between updates. [1, 100_000].
+        gradient_steps: gradient steps per update. [1, 1000].
+        ent_coef: entropy coefficient alpha; ``"auto"`` learns it (SB3's default), a number fixes it.
+        target_entropy: ``"auto"`` (-m) or a number.
+        net_arch: hidden layer widths of actor and critics, e.g. ``(64, 64)``.
+        torch_threads: ``torch.set_num_threads`` for the run (process-wide). [1, 64].
+        device: torch device, ``"cpu"`` or ``"cuda"``/``"auto"``.
+    """
+
+    learning_rate: float = 3e-4
+    buffer_size: int = 200_000
+    learning_starts: int = 1000
+    batch_size: int = 256
+    tau: float = 0.005
+    gamma: float = 0.99
+    train_freq: int = 1
+    gradient_steps: int = 1
+    ent_coef: str | float = "auto"
+    target_entropy: str | float = "auto"
+    net_arch: tuple[int, ...] = (64, 64)
+    torch_threads: int = 1
+    device: str = "cpu"
+
+    def __post_init__(self) -> None:
+        _set(self, "learning_rate", check_real("sac.learning_rate", self.learning_rate, low=0.0, high=1.0,
+                                               low_open=True))
+        _set(self, "buffer_size", check_int("sac.buffer_size", self.buffer_size, low=1, high=10_000_000))
+        _set(self, "learning_starts", check_int("sac.learning_starts", self.learning_starts, low=0))
+        _set(self, "batch_size", check_int("sac.batch_size", self.batch_size, low=1, high=100_000))
+        _set(self, "tau", check_real("sac.tau", self.tau, low=0.0, high=1.0, low_open=True))
+        _set(self, "gamma", check_real("sac.gamma", self.gamma, low=0.0, high=1.0, low_open=True, high_open=True))
+        _set(self, "train_freq", check_int("sac.train_freq", self.train_freq, low=1, high=100_000))
+        _set(self, "gradient_steps", check_int("sac.gradient_steps", self.gradient_steps, low=1, high=1000))
+        for name in ("ent_coef", "target_entropy"):
+            v = getattr(self, name)
+            if isinstance(v, str):
+                ok = v == "auto" or (name == "ent_coef" and v.startswith("auto_") and _is_positive(v[5:]))
+                if not ok:
+                    raise ConfigError(f"sac.{name} must be 'auto' or a number, got {v!r}")
+            elif name == "ent_coef":
+                _set(self, name, check_real(f"sac.{name}", v, low=0.0, low_open=True))
+            else:
+                _set(self, name, check_real(f"sac.{name}", v))
+        arch = self.net_arch
+        if isinstance(arch, (list, tuple)) and arch:
+            arch = tuple(check_int(f"sac.net_arch[{i}]", w, low=1, high=4096) for i, w in enumerate(arch))
+        else:
+            raise ConfigError(f"sac.net_arch must be a non-empty list of layer widths in [1, 4096], got {arch!r}")
+        _set(self, "net_arch", arch)
+        _set(self, "torch_threads", check_int("sac.torch_threads", self.torch_threads, low=1, high=64))
+        if not isinstance(self.device, str) or not self.device:
+            raise ConfigError(f"sac.device must be a torch device name such as 'cpu', got {self.device!r}")
+
+
+def _is_positive(text: str) -> bool:
+    try:
+        return float(text) > 0
+    except ValueError:
+        return False
+
+
+@dataclass(frozen=True)
+class RunConfig(_Config):
+    """Everything that defines one training run; ``config.json`` of a run directory.
+
+    Attributes:
+        env: the environment (system, bias, dt, horizon).
+        clf: the CLF design.
+        filter: initial CLF-QP filter parameters (they may be changed during the run).
+        sac: SAC hyper-parameters.
+        use_filter: train through the CLF-QP filter (SAC-CLF); ``False`` is plain SAC.
+        store_action: what the replay buffer holds, ``"applied"`` (the filter's output, the
+            paper's Algorithm 1) or ``"proposed"`` (the policy's sample, SB3's default).
+        seed: seed of torch, numpy and the environment. [0, 2**31 - 1].
+        total_steps: environment steps of the run. [1, 10**10].
+        eval_interval: environment steps between evaluations during training; 0 turns them off.
+        eval_episodes: episodes per evaluation (also the final evaluation). [1, 10_000].
+        checkpoint_interval: environment steps between checkpoints; 0 checkpoints only at the end.
+        telemetry_decimate: keep every n-th step in the telemetry stream. [1, 1_000_000].
+        trace_decimate: write every n-th step to ``steps.jsonl``. [1, 1_000_000].
+        save_replay_buffer: put the replay buffer in checkpoints (exact resume; large files).
+        final_eval: evaluate the policy (with and without the filter) and LQR at the end.
+    """
+
+    env: EnvConfig = field(default_factory=EnvConfig)
+    clf: ClfConfig = field(default_factory=ClfConfig)
+    filter: FilterParams = field(default_factory=FilterParams)
+    sac: SacConfig = field(default_factory=SacConfig)
+    use_filter: bool = True
+    store_action: str = "applied"
+    seed: int = 0
+    total_steps: int = 20_000
+    eval_interval: int = 0
+    eval_episodes: int = 5
+    checkpoint_interval: int = 10_000
+    telemetry_decimate: int = 1
+    trace_decimate: int = 10
+    save_replay_buffer: bool = True
+    final_eval: bool = True
+
+    def __post_init__(self) -> None:
+        for name, cls in (("env", EnvConfig), ("clf", ClfConfig), ("filter", FilterParams), ("sac", SacConfig)):
+            if not isinstance(getattr(self, name), cls):
+                raise ConfigError(f"{name} must be a {cls.__name__}, got {type(getattr(self, name)).__name__}")
+        for name in ("use_filter", "save_replay_buffer", "final_eval"):
+            if not isinstance(getattr(self, name), bool):
+                raise ConfigError(f"{name} must be true or false, got {getattr(self, name)!r}")
+        check_choice("store_action", self.store_action, STORE_ACTIONS)
+        _set(self, "seed", check_int("seed", self.seed, low=0, high=2**31 - 1))
+        _set(self, "total_steps", check_int("total_steps", self.total_steps, low=1, high=10**10))
+        _set(self, "eval_interval", check_int("eval_interval", self.eval_interval, low=0))
+        _set(self, "eval_episodes", check_int("eval_episodes", self.eval_episodes, low=1, high=10_000))
+        _set(self, "checkpoint_interval", check_int("checkpoint_interval", self.checkpoint_interval, low=0))
+        _set(self, "telemetry_decimate", check_int("telemetry_decimate", self.telemetry_decimate, low=1,
+                                                   high=1_000_000))
+        _set(self, "trace_decimate", check_int("trace_decimate", self.trace_decimate, low=1, high=1_000_000))
+
+    @classmethod
+    def for_env(cls, name: str, **changes: Any) -> RunConfig:
+        """A default run on ``name`` with the system's own horizon (200 NCT, 400 satellite steps)."""
+        from sacclf_core.systems import SYSTEMS
+
+        check_choice("env.name", name, ENV_NAMES)
+        env = EnvConfig(name=name, horizon=SYSTEMS[name].default_horizon, dt=SYSTEMS[name].default_dt)
+        return cls(env=env, **changes)
+
+    def with_overrides(self, assignments: Sequence[str]) -> RunConfig:
+        """A copy with dotted ``key=value`` assignments applied and validated.
+
+        Values are read as JSON where they parse (``0.3``, ``true``, ``[64, 64]``, ``null``), a
+        comma list of numbers as a list (``64,64``), and as a plain string otherwise (``nct``).
+
+        Example:
+            >>> RunConfig().with_overrides(["filter.eta0=0.3", "sac.net_arch=32,32"]).filter.eta0
+            0.3
+
+        Raises:
+            ConfigError: malformed assignment, unknown key, or a value outside its range.
+        """
+        data = self.to_dict()
+        for item in assignments:
+            if not isinstance(item, str) or "=" not in item:
+                raise ConfigError(f"override must look like key=value (e.g. filter.eta0=0.3), got {item!r}")
+            key, _, text = item.partition("=")
+            key = key.strip()
+            node = data
+            parts = key.split(".")
+            for depth, part in enumerate(parts):
+                if not isinstance(node, dict) or part not in node:
+                    where = ".".join(parts[:depth])
+                    allowed = ", ".join((f"{where}." if where else "") + k for k in node) if isinstance(node, dict) \
+                        else "(none: it is a value)"
+                    raise ConfigError(f"unknown config key {key!r}; allowed at this level: {allowed}")
+                if depth < len(parts) - 1:
+                    node = node[part]
+            if isinstance(node[parts[-1]], dict):
+                raise ConfigError(f"config key {key!r} is a section; set one of its fields, e.g. {key}.<name>=...")
+            node[parts[-1]] = _parse_value(text.strip())
+            try:
+                type(self).from_dict(data)
+            except ConfigError as e:
+                raise ConfigError(f"{item}: {e}") from None
+        return type(self).from_dict(data)
+
+
+def _parse_value(text: str) -> Any:
+    try:
+        return json.loads(text)
+    except json.JSONDecodeError:
+        pass
+    if "," in text:
+        try:
+            return [json.loads(p) for p in text.split(",")]
+        except json.JSONDecodeError:
+            pass
+    return text
+
+
 def _set(obj: object, name: str, value: Any) -> None:
     object.__setattr__(obj, name, value)
 
 
-__all__ = ["BACKENDS", "CLF_METHODS", "ENV_NAMES", "ClfConfig", "EnvConfig", "FilterParams", "field"]
+__all__ = [
+    "BACKENDS",
+    "CLF_METHODS",
+    "ENV_NAMES",
+    "STORE_ACTIONS",
+    "ClfConfig",
+    "EnvConfig",
+    "FilterParams",
+    "RunConfig",
+    "SacConfig",
+    "field",
+]
