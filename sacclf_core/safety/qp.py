@@ -184,4 +184,244 @@ def solve_proxsuite(
     return QPSolution(u, slack, lam, "proxsuite", time.perf_counter() - t0)
 
 
+# --------------------------------------------------------------------------- sampled condition
+@dataclass(frozen=True)
+class QuadraticConstraint:
+    r"""The sampled-data CLF condition as a convex quadratic in u: q(u) = u'Hu + 2h'u + c <= eps.
+
+    Attributes:
+        H: (m, m) symmetric positive semidefinite.
+        h: (m,).
+        c: the constant term.
+    """
+
+    H: np.ndarray
+    h: np.ndarray
+    c: float
+
+    def value(self, u: np.ndarray) -> float:
+        """q(u)."""
+        return float(u @ self.H @ u + 2.0 * self.h @ u + self.c)
+
+
+def _is_diagonal(H: np.ndarray) -> bool:
+    return not np.any(H - np.diag(np.diag(H)))
+
+
+def box_qp(
+    Q: np.ndarray,
+    r: np.ndarray,
+    lo: np.ndarray,
+    hi: np.ndarray,
+    u_start: np.ndarray,
+    *,
+    max_iter: int = 100,
+) -> np.ndarray:
+    """Exact minimiser of u'Qu - 2r'u over the box, Q symmetric positive definite.
+
+    A primal active-set method (bounds only) started from the feasible point ``u_start``; it
+    ends after finitely many steps for a strictly convex objective (at most a few for m <= 3).
+
+    Args:
+        Q: (m, m) symmetric positive definite.
+        r: (m,).
+        lo, hi: (m,) box.
+        u_start: (m,) a point inside the box (a good guess saves iterations).
+
+    Returns:
+        (m,) the minimiser.
+    """
+    m = r.shape[0]
+    u = np.clip(u_start, lo, hi)
+    # Working set: -1 at the lower bound, +1 at the upper bound, 0 free.
+    ws = np.zeros(m, dtype=np.int8)
+    ws[u <= lo] = -1
+    ws[u >= hi] = 1
+    ws[lo >= hi] = -1
+    for _ in range(max_iter):
+        grad = Q @ u - r  # half the gradient
+        free = ws == 0
+        if np.any(free):
+            p = np.zeros(m)
+            p[free] = -np.linalg.solve(Q[np.ix_(free, free)], grad[free])
+        else:
+            p = np.zeros(m)
+        scale = 1.0 + float(np.max(np.abs(u)))
+        if float(np.max(np.abs(p))) <= 1e-15 * scale:
+            # Stationary on the working set: check the bound multipliers.
+            mult = np.where(ws == -1, grad, np.where(ws == 1, -grad, 0.0))
+            mult[lo >= hi] = 0.0
+            j = int(np.argmin(mult))
+            if mult[j] >= 0.0:
+                return u
+            ws[j] = 0
+            continue
+        alpha, block = 1.0, -1
+        for i in np.flatnonzero(free):
+            if p[i] < 0.0 and u[i] + p[i] < lo[i]:
+                t = (lo[i] - u[i]) / p[i]
+                if t < alpha:
+                    alpha, block = t, i
+            elif p[i] > 0.0 and u[i] + p[i] > hi[i]:
+                t = (hi[i] - u[i]) / p[i]
+                if t < alpha:
+                    alpha, block = t, i
+        u = np.clip(u + alpha * p, lo, hi)
+        if block >= 0:
+            ws[block] = -1 if p[block] < 0.0 else 1
+            u[block] = lo[block] if p[block] < 0.0 else hi[block]
+    raise SolverError(f"box QP active-set method did not finish in {max_iter} iterations")
+
+
+class _Inner:
+    """u(lambda) = argmin over the box of w ||u - u_bar||^2 + lambda (u'Hu + 2h'u)."""
+
+    def __init__(self, u_bar: np.ndarray, con: QuadraticConstraint, lo: np.ndarray, hi: np.ndarray, w: float):
+        self.u_bar, self.con, self.lo, self.hi, self.w = u_bar, con, lo, hi, w
+        self.diag = np.diag(con.H).copy() if _is_diagonal(con.H) else None
+        self.wI = w * np.eye(u_bar.shape[0])
+        self.last = np.clip(u_bar, lo, hi)
+        self.calls = 0
+
+    def __call__(self, lam: float) -> np.ndarray:
+        self.calls += 1
+        w, con = self.w, self.con
+        r = w * self.u_bar - lam * con.h
+        if self.diag is not None:
+            u = np.clip(r / (w + lam * self.diag), self.lo, self.hi)
+        else:
+            u = box_qp(self.wI + lam * con.H, r, self.lo, self.hi, self.last)
+        self.last = u
+        return u
+
+    def q(self, lam: float) -> float:
+        return self.con.value(self(lam))
+
+
+def solve_sampled_exact(
+    u_bar: np.ndarray,
+    con: QuadraticConstraint,
+    lo: np.ndarray,
+    hi: np.ndarray,
+    *,
+    weight: float = 1.0,
+    k_eps: float = 1e8,
+) -> QPSolution:
+    r"""Exact solution of min weight ||u - u_bar||^2 + k_eps max(0, q(u)) on the box.
+
+    One-dimensional dual: :math:`u(\lambda)` minimises the Lagrangian over the box (a
+    per-coordinate clip when H is diagonal, else :func:`box_qp`), :math:`q(u(\lambda))` is
+    continuous and non-increasing in :math:`\lambda`, and Brent's method finds its root in
+    :math:`(0, K_\varepsilon]`; if :math:`q(u(K_\varepsilon)) > 0` the multiplier is
+    :math:`K_\varepsilon` and that value is the slack.
+
+    Args:
+        u_bar: (m,) the point to stay near, ``(u_rl + beta u_prev) / (1 + beta)``.
+        con: the quadratic constraint q(u) <= eps.
+        lo, hi: (m,) box.
+        weight: ``1 + beta``.
+        k_eps: slack penalty.
+
+    Returns:
+        The solution; ``u`` is finite and inside the box.
+
+    Raises:
+        SolverError: the constraint data are not finite.
+    """
+    from scipy.optimize import brentq
+
+    t0 = time.perf_counter()
+    if not (np.all(np.isfinite(con.H)) and np.all(np.isfinite(con.h)) and math.isfinite(con.c)):
+        raise SolverError("the sampled CLF constraint has non-finite data")
+    inner = _Inner(np.asarray(u_bar, dtype=np.float64), con, lo, hi, weight)
+    u0 = inner(0.0)
+    q0 = con.value(u0)
+    if q0 <= 0.0:
+        return QPSolution(u0, 0.0, 0.0, "exact", time.perf_counter() - t0)
+    # Bracket the root: q(0) > 0; grow lambda by decades up to k_eps.
+    lam_lo, lam_hi = 0.0, min(1.0, k_eps)
+    q_hi = inner.q(lam_hi)
+    while q_hi > 0.0 and lam_hi < k_eps:
+        lam_lo, lam_hi = lam_hi, min(10.0 * lam_hi, k_eps)
+        q_hi = inner.q(lam_hi)
+    if q_hi > 0.0:
+        u = inner(k_eps)
+        return QPSolution(u, max(0.0, con.value(u)), k_eps, "exact", time.perf_counter() - t0)
+    if q_hi == 0.0:
+        lam = lam_hi
+    else:
+        lam = brentq(inner.q, lam_lo, lam_hi, xtol=1e-300, rtol=4.0 * np.finfo(float).eps, maxiter=200)
+    u = inner(lam)
+    if con.value(u) > 0.0:
+        # Brent returns a bracket end within rtol; step to the feasible side of the root.
+        u = inner(lam * (1.0 + 8.0 * np.finfo(float).eps) + 1e-300)
+    return QPSolution(u, 0.0, float(lam), "exact", time.perf_counter() - t0)
+
+
+def solve_sampled_qpsolvers(
+    u_bar: np.ndarray,
+    con: QuadraticConstraint,
+    lo: np.ndarray,
+    hi: np.ndarray,
+    *,
+    weight: float = 1.0,
+    k_eps: float = 1e8,
+    solver: str = "proxqp",
+    tol: float = 1e-12,
+) -> QPSolution:
+    r"""Cross-check of :func:`solve_sampled_exact`: the same dual, solved another way.
+
+    Each Lagrangian minimisation over the box is a QP handed to ``solver`` through qpsolvers
+    (``"proxqp"`` or ``"clarabel"``), and the root of :math:`q(u(\lambda))` is found by plain
+    bisection (on a logarithmic then a linear scale), sharing no code with the exact solver.
+
+    Raises:
+        SolverError: the QP solver returned no solution.
+    """
+    import qpsolvers
+
+    t0 = time.perf_counter()
+    m = u_bar.shape[0]
+    lo_f = np.asarray(lo, dtype=np.float64)
+    hi_f = np.asarray(hi, dtype=np.float64)
+    opts = {"eps_abs": tol, "eps_rel": 0.0, "max_iter": 10_000} if solver == "proxqp" else {
+        "tol_gap_abs": tol, "tol_gap_rel": tol, "tol_feas": tol, "max_iter": 200}
+
+    def u_of(lam: float) -> np.ndarray:
+        # The Lagrangian divided by (weight + lam), so that large multipliers stay well scaled.
+        a, b = weight / (weight + lam), lam / (weight + lam)
+        P = 2.0 * (a * np.eye(m) + b * con.H)
+        q = -2.0 * (a * u_bar - b * con.h)
+        try:
+            sol = qpsolvers.solve_problem(qpsolvers.Problem(P, q, None, None, None, None, lo_f, hi_f),
+                                          solver=solver, **opts)
+        except Exception as e:  # the backends raise several types
+            raise SolverError(f"{solver} failed: {e}") from e
+        if not sol.found or sol.x is None or not np.all(np.isfinite(sol.x)):
+            raise SolverError(f"{solver} returned no solution")
+        return np.clip(sol.x, lo_f, hi_f)
+
+    backend = "proxsuite" if solver == "proxqp" else solver
+    u = u_of(0.0)
+    if con.value(u) <= 0.0:
+        return QPSolution(u, 0.0, 0.0, backend, time.perf_counter() - t0)
+    u_k = u_of(k_eps)
+    if con.value(u_k) > 0.0:
+        return QPSolution(u_k, con.value(u_k), k_eps, backend, time.perf_counter() - t0)
+    a, b = 0.0, k_eps
+    while b > 1e-3 and con.value(u_of(b * 1e-3)) <= 0.0:
+        b *= 1e-3
+    a = b * 1e-3 if b > 1e-3 else 0.0
+    for _ in range(200):
+        mid = 0.5 * (a + b)
+        if not a < mid < b or (b - a) <= 1e-13 * b:
+            break
+        if con.value(u_of(mid)) > 0.0:
+            a = mid
+        else:
+            b = mid
+    return QPSolution(u_of(b), 0.0, b, backend, time.perf_counter() - t0)
+
+
 SOLVERS = {"exact": solve_exact, "proxsuite": solve_proxsuite}
+SAMPLED_SOLVERS = {"exact": solve_sampled_exact, "proxsuite": solve_sampled_qpsolvers}
