@@ -20,6 +20,8 @@ from sacclf_core.validation import check_choice, check_int, check_real
 T = TypeVar("T")
 
 BACKENDS = ("exact", "proxsuite")
+CONDITIONS = ("continuous", "sampled")
+PREDICTORS = ("rk4", "euler")
 ENV_NAMES = ("nct", "satellite")
 CLF_METHODS = ("lqr", "unit")
 
@@ -82,6 +84,13 @@ class FilterParams(_Config):
         k_eta_min: lower clamp of k_eta, so eta >= eta0 (1 + k_eta_min) > 0. (-1, 0].
         k_eta_max: upper clamp of k_eta, so eta <= eta0 (1 + k_eta_max). [0, 1000].
         backend: QP solver, ``"exact"`` (closed form) or ``"proxsuite"`` (through qpsolvers).
+        condition: the CLF condition the QP enforces. ``"continuous"`` is the paper's
+            Vdot <= -eta V at the start of the step; ``"sampled"`` requires the decrease over the
+            held step, V(e(x_pred(u))) <= exp(-eta dt) V(e(x)) (see :mod:`sacclf_core.safety.filter`
+            for the measurements behind the default).
+        predictor: the sampled condition's one-step prediction x_pred(u): ``"rk4"`` (the nominal
+            RK4 step, linearised in u and re-linearised at the solution) or ``"euler"``
+            (x + dt (f + g u), one solve). Ignored by the continuous condition.
     """
 
     eta0: float = 0.1
@@ -92,6 +101,8 @@ class FilterParams(_Config):
     k_eta_min: float = -0.9
     k_eta_max: float = 10.0
     backend: str = "exact"
+    condition: str = "continuous"
+    predictor: str = "rk4"
 
     def __post_init__(self) -> None:
         _set(self, "eta0", check_real("eta0", self.eta0, low=0.0, high=100.0, low_open=True))
@@ -102,6 +113,8 @@ class FilterParams(_Config):
         _set(self, "k_eta_min", check_real("k_eta_min", self.k_eta_min, low=-1.0, high=0.0, low_open=True))
         _set(self, "k_eta_max", check_real("k_eta_max", self.k_eta_max, low=0.0, high=1000.0))
         check_choice("backend", self.backend, BACKENDS)
+        check_choice("condition", self.condition, CONDITIONS)
+        check_choice("predictor", self.predictor, PREDICTORS)
 
 
 @dataclass(frozen=True)
@@ -352,7 +365,9 @@ def _set(obj: object, name: str, value: Any) -> None:
 __all__ = [
     "BACKENDS",
     "CLF_METHODS",
+    "CONDITIONS",
     "ENV_NAMES",
+    "PREDICTORS",
     "STORE_ACTIONS",
     "ClfConfig",
     "EnvConfig",
