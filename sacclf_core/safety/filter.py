@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import math
 import threading
+import time
 from dataclasses import dataclass
 
 import numpy as np
@@ -22,13 +23,19 @@ from sacclf_core.clf import QuadraticCLF
 from sacclf_core.config import FilterParams
 from sacclf_core.errors import FilterError
 from sacclf_core.safety.adaptive import adapt_k_eta, eta_of
-from sacclf_core.safety.qp import SOLVERS
+from sacclf_core.safety.qp import SAMPLED_SOLVERS, SOLVERS, QPSolution, QuadraticConstraint
 from sacclf_core.systems.base import ControlAffineSystem
 
 #: Tolerances of the measured CLF-violation test (ARCHITECTURE decision 7): a step violates
 #: when V(e_{k+1}) > V(e_k) exp(-eta dt) + VIOLATION_RTOL V(e_k) + VIOLATION_ATOL.
 VIOLATION_RTOL = 1e-3
 VIOLATION_ATOL = 1e-8
+
+#: The sampled condition with the ``"rk4"`` predictor re-linearises the nominal step at the last
+#: solution until the command moves by less than SAMPLED_UTOL times the box width, at most
+#: SAMPLED_MAX_ITER times.
+SAMPLED_MAX_ITER = 8
+SAMPLED_UTOL = 1e-9
 
 
 @dataclass(frozen=True)
@@ -47,7 +54,11 @@ class FilterResult:
         intervened: the CLF constraint was active (the QP moved the command beyond smoothing).
         multiplier: the CLF constraint's multiplier lambda.
         backend: the QP solver used.
-        solve_time: QP wall time in s.
+        solve_time: QP wall time in s (for the sampled condition: all linearisations and solves).
+        condition: ``"continuous"`` or ``"sampled"``, the CLF condition the QP enforced.
+        v_next_pred: V at the nominal RK4 prediction of the next state under ``u`` (sampled
+            condition; NaN for the continuous one, which does not predict over the step).
+        iterations: QP solves this step took (re-linearisations of the sampled condition).
     """
 
     u: np.ndarray
@@ -62,6 +73,9 @@ class FilterResult:
     multiplier: float
     backend: str
     solve_time: float
+    condition: str = "continuous"
+    v_next_pred: float = math.nan
+    iterations: int = 1
 
 
 @dataclass(frozen=True)
@@ -203,7 +217,11 @@ class CLFQPFilter:
         eta = eta_of(k_eta, p.eta0)
         weight = 1.0 + p.beta
         u_bar = (u_rl + p.beta * self.u_prev) / weight if p.beta > 0.0 else u_rl
-        sol = SOLVERS[p.backend](u_bar, Lg, Lf + eta * V, self._lo, self._hi, weight=weight, k_eps=p.k_eps)
+        v_next_pred, iterations = math.nan, 1
+        if p.condition == "sampled":
+            sol, v_next_pred, iterations = self._solve_sampled(x, V, eta, u_bar, weight, p)
+        else:
+            sol = SOLVERS[p.backend](u_bar, Lg, Lf + eta * V, self._lo, self._hi, weight=weight, k_eps=p.k_eps)
         u = sol.u
         with self._lock:
             self.u_prev = u
@@ -221,7 +239,84 @@ class CLFQPFilter:
             multiplier=sol.multiplier,
             backend=sol.backend,
             solve_time=sol.solve_time,
+            condition=p.condition,
+            v_next_pred=v_next_pred,
+            iterations=iterations,
         )
+
+    # ----------------------------------------------------------------- sampled condition
+    def error_near(self, x: np.ndarray, x_new: np.ndarray) -> np.ndarray:
+        """e(x_new) on the branch of x: e(x) + (de/dx)(x) (x_new - x), (k,).
+
+        Exact for both systems, whose error is affine in x on each branch (the satellite's sign
+        s = sign(q3) is taken from ``x``), so that the prediction stays smooth in u.
+        """
+        return self.system.error(x) + self.system.error_jacobian(x) @ (x_new - x)
+
+    def sampled_constraint(
+        self, e0: np.ndarray, G: np.ndarray, V: float, eta: float
+    ) -> QuadraticConstraint:
+        r"""The sampled condition for the affine prediction e_pred(u) = e0 + G u.
+
+        .. math::  q(u) = \frac{(e_0 + G u)^\top P (e_0 + G u) - e^{-\eta \Delta t} V}{\Delta t}
+
+        Args:
+            e0: (k,) the prediction's offset.
+            G: (k, m) its sensitivity to u.
+            V: V(e(x)) now.
+            eta: the decay rate in 1/s.
+        """
+        P, dt = self.clf.P, self.dt
+        PG = P @ G
+        return QuadraticConstraint(
+            H=(G.T @ PG) / dt,
+            h=(e0 @ PG) / dt,
+            c=(float(e0 @ P @ e0) - math.exp(-eta * dt) * V) / dt,
+        )
+
+    def _predict_jacobian(self, x: np.ndarray, u: np.ndarray, e_u: np.ndarray) -> np.ndarray:
+        """d e_pred / d u of the nominal RK4 step at u by forward differences, (k, m)."""
+        G = np.empty((self.system.k, self.system.m))
+        width = self._hi - self._lo
+        for j in range(self.system.m):
+            du = np.zeros(self.system.m)
+            du[j] = 1e-7 * max(float(width[j]), 1e-12)
+            x_j = self.system.step(x, u + du, self.dt, nominal=True)
+            G[:, j] = (self.error_near(x, x_j) - e_u) / du[j]
+        return G
+
+    def _solve_sampled(
+        self, x: np.ndarray, V: float, eta: float, u_bar: np.ndarray, weight: float, p: FilterParams
+    ) -> tuple[QPSolution, float, int]:
+        """Solve the sampled condition; returns (solution, V at the RK4 prediction, solves)."""
+        t0 = time.perf_counter()
+        solve = SAMPLED_SOLVERS[p.backend]
+        sys, dt = self.system, self.dt
+        if p.predictor == "euler":
+            Je = sys.error_jacobian(x)
+            G = dt * (Je @ sys.g(x))
+            sol = solve(u_bar, self.sampled_constraint(sys.error(x) + dt * (Je @ sys.f(x)), G, V, eta),
+                        self._lo, self._hi, weight=weight, k_eps=p.k_eps)
+            iterations = 1
+        else:
+            u_ref = np.clip(u_bar, self._lo, self._hi)
+            tol = SAMPLED_UTOL * float(np.max(self._hi - self._lo))
+            e_ref = self.error_near(x, sys.step(x, u_ref, dt, nominal=True))
+            G = self._predict_jacobian(x, u_ref, e_ref)
+            for iterations in range(1, SAMPLED_MAX_ITER + 1):  # noqa: B007 (reported)
+                sol = solve(u_bar, self.sampled_constraint(e_ref - G @ u_ref, G, V, eta),
+                            self._lo, self._hi, weight=weight, k_eps=p.k_eps)
+                if float(np.max(np.abs(sol.u - u_ref))) <= tol:
+                    break
+                # Chord step: new offset at the new command, same sensitivity G. At a fixed point
+                # the prediction is exact at u, whatever the error in G.
+                u_ref = sol.u
+                e_ref = self.error_near(x, sys.step(x, u_ref, dt, nominal=True))
+        x_pred = sys.step(x, sol.u, dt, nominal=True)
+        e_pred = self.error_near(x, x_pred)
+        v_next_pred = float(e_pred @ self.clf.P @ e_pred)
+        sol = QPSolution(sol.u, sol.slack, sol.multiplier, sol.backend, time.perf_counter() - t0)
+        return sol, v_next_pred, iterations
 
     def observe(self, x_next: np.ndarray) -> ObserveResult:
         """Feed the state the plant reached after the last :meth:`filter`; updates k_eta.
