@@ -1,0 +1,108 @@
+"""Environments of a run: the plant, wrapped by the CLF-QP filter (SAC-CLF) or by a monitor (plain SAC).
+
+Both wrappers report the same ``info["filter"]`` keys (see
+:class:`~sacclf_core.safety.wrapper.CLFFilterWrapper`), so that SAC-CLF and plain SAC go through
+the same training, telemetry and metrics code. :class:`CLFMonitorWrapper` applies the proposed
+action unchanged and only measures what the CLF says about it: ``slack`` is then the amount by
+which the applied command misses the CLF condition, ``max(0, L_fV + L_gV u + eta V)``, i.e. the
+slack the QP would have had to grant it.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+
+from sacclf_core.clf import QuadraticCLF, design_clf
+from sacclf_core.config import ClfConfig, EnvConfig, FilterParams
+from sacclf_core.envs import ControlEnv
+from sacclf_core.safety.adaptive import eta_of
+from sacclf_core.safety.filter import VIOLATION_ATOL, VIOLATION_RTOL, CLFQPFilter
+from sacclf_core.safety.wrapper import CLFFilterWrapper
+from sacclf_core.systems import ControlAffineSystem, make_system
+
+
+class CLFMonitorWrapper(gym.Wrapper):
+    """Apply the proposed action unchanged and report the CLF quantities of the step.
+
+    Args:
+        env: an environment whose ``unwrapped`` is a :class:`ControlEnv`.
+        filter: the filter whose CLF, parameters (eta0) and Lie derivatives are used; it never
+            changes an action here.
+    """
+
+    def __init__(self, env: gym.Env, filter: CLFQPFilter) -> None:
+        super().__init__(env)
+        base = env.unwrapped
+        if not isinstance(base, ControlEnv):
+            raise TypeError(f"CLFMonitorWrapper requires a ControlEnv underneath, got {type(base).__name__}")
+        self.base: ControlEnv = base
+        self.filter = filter
+
+    def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
+        self.filter.reset()
+        return self.env.reset(seed=seed, options=options)
+
+    def step(self, action: np.ndarray):
+        a = np.clip(np.asarray(action, dtype=np.float64), -1.0, 1.0)
+        x = self.base.state
+        u = self.base.physical_action(a)
+        V, Lf, Lg = self.filter.lie_derivatives(x)
+        eta = eta_of(self.filter.k_eta, self.filter.params.eta0)
+        vdot = Lf + float(Lg @ u)
+        obs, reward, terminated, truncated, info = self.env.step(a)
+        if terminated:
+            V_next, violated = math.nan, True
+        else:
+            V_next = self.filter.value(info["x"])
+            violated = V_next > V * math.exp(-eta * self.base.dt) + VIOLATION_RTOL * V + VIOLATION_ATOL
+        info["filter"] = {
+            "action_proposed": a.astype(np.float32),
+            "action_applied": a.astype(np.float32),
+            "u_rl": u,
+            "u": u,
+            "slack": max(0.0, vdot + eta * V),
+            "eta": eta,
+            "k_eta": self.filter.k_eta,
+            "V": V,
+            "V_next": V_next,
+            "vdot_pred": vdot,
+            "intervened": False,
+            "violated": bool(violated),
+            "rose": bool(not V_next <= V),
+            "solve_time": 0.0,
+        }
+        return obs, reward, terminated, truncated, info
+
+
+def build_system(env: EnvConfig) -> ControlAffineSystem:
+    """The true plant of ``env`` (nominal model plus the chosen bias)."""
+    return make_system(env.name, bias=env.bias)
+
+
+def build_clf(system: ControlAffineSystem, clf: ClfConfig) -> QuadraticCLF:
+    """The CLF of ``clf`` designed on the system's nominal model."""
+    return design_clf(system, clf.method, Q=clf.q_scale, R=clf.r_scale)
+
+
+def build_env(
+    system: ControlAffineSystem,
+    clf: QuadraticCLF,
+    env: EnvConfig,
+    params: FilterParams,
+    *,
+    use_filter: bool,
+) -> CLFFilterWrapper | CLFMonitorWrapper:
+    """The environment a run trains or evaluates on: plant plus filter (or plus monitor).
+
+    The returned wrapper's ``filter`` attribute is the live :class:`CLFQPFilter`.
+    """
+    base = ControlEnv(system, dt=env.dt, horizon=env.horizon, substeps=env.substeps)
+    flt = CLFQPFilter(system, clf, params, dt=env.dt)
+    return CLFFilterWrapper(base, flt) if use_filter else CLFMonitorWrapper(base, flt)
+
+
+__all__ = ["CLFMonitorWrapper", "build_clf", "build_env", "build_system"]

@@ -1,0 +1,210 @@
+"""The run directory: config, per-episode metrics, decimated step traces, events, checkpoints.
+
+Layout of a run directory::
+
+    config.json           the resolved RunConfig
+    episodes.csv          one EpisodeRecord per training episode
+    steps.jsonl           every ``trace_decimate``-th StepRecord
+    events.jsonl          start, parameter changes (step, old, new), pauses, resumes, checkpoints, errors
+    evaluations.jsonl     periodic evaluations during training
+    tb/part<N>/           TensorBoard scalars and progress.csv of each (resumed) segment
+    checkpoints/step_<S>/ model.zip (SB3), filter.json (k_eta, u_prev, params), runner.json, replay_buffer.pkl
+    checkpoints/latest.json   which checkpoint is the newest complete one
+    summary.json          final evaluation and counters
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import logging
+import math
+import os
+import shutil
+import threading
+import time
+from pathlib import Path
+from typing import Any
+
+from sacclf_core.errors import ConfigError
+from sacclf_core.telemetry import EpisodeRecord, StepRecord
+
+log = logging.getLogger(__name__)
+
+KEEP_CHECKPOINTS = 3
+
+
+def write_json_atomic(path: Path, data: Any) -> None:
+    """Write JSON to ``path`` through a temporary file and a rename (never half-written)."""
+    tmp = path.with_name(path.name + ".tmp")
+    with open(tmp, "w") as f:
+        json.dump(data, f, indent=2, default=_default)
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(tmp, path)
+
+
+def _default(o: Any) -> Any:
+    if hasattr(o, "tolist"):
+        return o.tolist()
+    if hasattr(o, "to_dict"):
+        return o.to_dict()
+    raise TypeError(f"not JSON serialisable: {type(o).__name__}")
+
+
+def _clean(v: Any) -> Any:
+    if isinstance(v, float) and not math.isfinite(v):
+        return None
+    if isinstance(v, dict):
+        return {k: _clean(x) for k, x in v.items()}
+    if isinstance(v, (list, tuple)):
+        return [_clean(x) for x in v]
+    return v
+
+
+def prepare_run_dir(out_dir: Path, *, resume: bool, overwrite: bool) -> None:
+    """Check and create ``out_dir``.
+
+    Raises:
+        ConfigError: the directory holds files and neither ``resume`` nor ``overwrite`` is set;
+            ``resume`` without a checkpoint there; both flags at once.
+    """
+    if resume and overwrite:
+        raise ConfigError("resume and overwrite exclude each other; choose one")
+    exists = out_dir.exists() and any(out_dir.iterdir()) if out_dir.is_dir() else out_dir.exists()
+    if out_dir.exists() and not out_dir.is_dir():
+        raise ConfigError(f"run directory {out_dir} exists and is not a directory")
+    if resume:
+        if latest_checkpoint(out_dir) is None:
+            raise ConfigError(f"cannot resume {out_dir}: it holds no complete checkpoint "
+                              f"(checkpoints/latest.json missing)")
+        return
+    if exists and not overwrite:
+        raise ConfigError(f"run directory {out_dir} already exists; pass overwrite (--overwrite) to replace it "
+                          f"or resume (--resume {out_dir}) to continue it")
+    if exists and overwrite:
+        shutil.rmtree(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+
+
+def latest_checkpoint(out_dir: Path) -> Path | None:
+    """The newest complete checkpoint directory of a run, or ``None``."""
+    pointer = out_dir / "checkpoints" / "latest.json"
+    if not pointer.is_file():
+        return None
+    try:
+        name = json.loads(pointer.read_text())["dir"]
+    except (json.JSONDecodeError, KeyError, TypeError):
+        return None
+    path = out_dir / "checkpoints" / name
+    return path if (path / "model.zip").is_file() else None
+
+
+def load_config_dict(out_dir: Path) -> dict[str, Any]:
+    """The ``config.json`` of a run directory."""
+    path = out_dir / "config.json"
+    if not path.is_file():
+        raise ConfigError(f"{out_dir} is not a run directory: config.json missing")
+    try:
+        return json.loads(path.read_text())
+    except json.JSONDecodeError as e:
+        raise ConfigError(f"{path} is not valid JSON: {e}") from e
+
+
+class RunRecord:
+    """Appends to the files of one run directory; safe to call from several threads."""
+
+    def __init__(self, out_dir: Path, *, trace_decimate: int) -> None:
+        self.out_dir = out_dir
+        self.trace_decimate = trace_decimate
+        self._lock = threading.Lock()
+        new_csv = not (out_dir / "episodes.csv").exists()
+        self._episodes = open(out_dir / "episodes.csv", "a", newline="")  # noqa: SIM115 (closed in close())
+        self._episodes_csv = csv.writer(self._episodes)
+        if new_csv:
+            self._episodes_csv.writerow(EpisodeRecord.fields())
+        self._steps = open(out_dir / "steps.jsonl", "a")  # noqa: SIM115
+        self._events = open(out_dir / "events.jsonl", "a")  # noqa: SIM115
+        self._evals = open(out_dir / "evaluations.jsonl", "a")  # noqa: SIM115
+        self._last_flush = time.monotonic()
+
+    def event(self, kind: str, step: int, **data: Any) -> dict[str, Any]:
+        """Append one event (flushed at once) and return it."""
+        rec = {"event": kind, "step": int(step), "time": time.time(), **data}
+        line = json.dumps(_clean(rec), default=_default)
+        with self._lock:
+            self._events.write(line + "\n")
+            self._events.flush()
+        return rec
+
+    def step(self, record: StepRecord) -> None:
+        line = json.dumps(record.to_dict())
+        with self._lock:
+            self._steps.write(line + "\n")
+            self._maybe_flush()
+
+    def episode(self, record: EpisodeRecord) -> None:
+        row = ["" if v is None else v for v in record.to_dict().values()]
+        with self._lock:
+            self._episodes_csv.writerow(row)
+            self._episodes.flush()
+            self._maybe_flush()
+
+    def evaluation(self, step: int, results: dict[str, Any]) -> None:
+        line = json.dumps(_clean({"step": int(step), **results}), default=_default)
+        with self._lock:
+            self._evals.write(line + "\n")
+            self._evals.flush()
+
+    def flush(self) -> None:
+        with self._lock:
+            for f in (self._episodes, self._steps, self._events, self._evals):
+                f.flush()
+
+    def _maybe_flush(self) -> None:
+        now = time.monotonic()
+        if now - self._last_flush > 2.0:
+            self._steps.flush()
+            self._last_flush = now
+
+    def close(self) -> None:
+        with self._lock:
+            for f in (self._episodes, self._steps, self._events, self._evals):
+                if not f.closed:
+                    f.close()
+
+
+def read_episodes_csv(path: Path) -> list[EpisodeRecord]:
+    """Parse ``episodes.csv`` back into records (for resume and for the dashboard)."""
+    if not path.is_file():
+        return []
+    out: list[EpisodeRecord] = []
+    types = {f: (int if f in ("episode", "step", "length") else bool if f == "terminated" else float)
+             for f in EpisodeRecord.fields()}
+    with open(path, newline="") as f:
+        for row in csv.DictReader(f):
+            try:
+                vals: dict[str, Any] = {}
+                for k, t in types.items():
+                    v = row.get(k, "")
+                    if t is bool:
+                        vals[k] = v == "True"
+                    elif v in ("", None):
+                        vals[k] = math.nan if t is float else 0
+                    else:
+                        vals[k] = t(float(v)) if t is int else t(v)
+                out.append(EpisodeRecord(**vals))
+            except (TypeError, ValueError):
+                log.warning("skipping unreadable row in %s: %s", path, row)
+    return out
+
+
+def prune_checkpoints(ckpt_root: Path, keep_dir: Path) -> None:
+    """Keep the newest ``KEEP_CHECKPOINTS`` checkpoints; only ``keep_dir`` keeps its replay buffer."""
+    dirs = sorted(p for p in ckpt_root.glob("step_*") if p.is_dir())
+    for p in dirs[:-KEEP_CHECKPOINTS]:
+        if p != keep_dir:
+            shutil.rmtree(p, ignore_errors=True)
+    for p in dirs:
+        if p != keep_dir:
+            (p / "replay_buffer.pkl").unlink(missing_ok=True)

@@ -1,0 +1,625 @@
+"""The runner: one training run built from a :class:`~sacclf_core.config.RunConfig`.
+
+Headless (``run()`` in the caller's thread) and under the dashboard (``start()`` in a background
+thread) go through exactly the same code; the dashboard only reads telemetry and calls
+``pause``/``resume``/``stop``/``set_filter_params``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import logging
+import math
+import shutil
+import threading
+import time
+from collections import deque
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from stable_baselines3.common.callbacks import BaseCallback
+from stable_baselines3.common.logger import configure
+from stable_baselines3.common.vec_env import DummyVecEnv
+
+from sacclf_core.config import FilterParams, RunConfig
+from sacclf_core.errors import ConfigError, SacClfError
+from sacclf_core.telemetry import EpisodeAccumulator, EpisodeRecord, StepRecord, Telemetry
+from sacclf_core.training.envs import build_clf, build_env, build_system
+from sacclf_core.training.record import (
+    RunRecord,
+    latest_checkpoint,
+    load_config_dict,
+    prepare_run_dir,
+    prune_checkpoints,
+    read_episodes_csv,
+    write_json_atomic,
+)
+from sacclf_core.training.sacclf import SACCLF
+
+log = logging.getLogger(__name__)
+
+STATES = ("created", "running", "paused", "stopping", "finished", "failed")
+
+
+@dataclass(frozen=True)
+class RunStatus:
+    """A snapshot of a run, safe to read from any thread.
+
+    Attributes:
+        state: one of ``"created"``, ``"running"``, ``"paused"``, ``"stopping"``, ``"finished"``,
+            ``"failed"``.
+        step: environment steps done (over all resumed segments).
+        total_steps: steps the run is configured for.
+        episodes: training episodes finished.
+        steps_per_s: recent training speed, env steps per second (0 when not running).
+        last_cost: cost J of the last finished episode (NaN before the first).
+        violation_rate: fraction of training steps so far whose measured V broke the decay rate.
+        params: the filter parameters the next step uses.
+        error: message of the failure when ``state == "failed"``.
+        out_dir: the run directory.
+        slack_rate: fraction of training steps so far that needed CLF slack.
+        elapsed: wall time of this segment, s.
+        use_filter: SAC-CLF (True) or plain SAC (False).
+    """
+
+    state: str
+    step: int
+    total_steps: int
+    episodes: int
+    steps_per_s: float
+    last_cost: float
+    violation_rate: float
+    params: FilterParams
+    error: str | None
+    out_dir: Path
+    slack_rate: float = 0.0
+    elapsed: float = 0.0
+    use_filter: bool = True
+
+    @property
+    def eta_s(self) -> float:
+        """Estimated seconds left (inf when the speed is unknown)."""
+        left = max(self.total_steps - self.step, 0)
+        return left / self.steps_per_s if self.steps_per_s > 0 else (0.0 if left == 0 else math.inf)
+
+
+@dataclass(frozen=True)
+class RunSummary:
+    """What a finished (or stopped) run reports; also written to ``summary.json``.
+
+    Attributes:
+        out_dir: the run directory.
+        state: final state (``"finished"`` or ``"failed"``).
+        stopped: the run was stopped before ``total_steps``.
+        steps, episodes: counters at the end.
+        wall_time: wall time of this segment, s.
+        steps_per_s: mean env steps per second of this segment.
+        violation_rate, slack_rate: over all training steps.
+        checkpoint: the last checkpoint written.
+        evaluation: controller name -> mean metrics (see :func:`sacclf_core.evaluation.summarize`),
+            empty when the final evaluation was skipped.
+    """
+
+    out_dir: Path
+    state: str
+    stopped: bool
+    steps: int
+    episodes: int
+    wall_time: float
+    steps_per_s: float
+    violation_rate: float
+    slack_rate: float
+    checkpoint: Path | None
+    evaluation: dict[str, dict[str, float]] = field(default_factory=dict)
+
+    def to_dict(self) -> dict[str, Any]:
+        d = dataclasses.asdict(self)
+        d["out_dir"] = str(self.out_dir)
+        d["checkpoint"] = None if self.checkpoint is None else str(self.checkpoint)
+        return d
+
+
+class _RunnerCallback(BaseCallback):
+    """Per-step work of the runner inside SB3's loop: telemetry, metrics, pause/stop, checkpoints."""
+
+    def __init__(self, runner: Runner) -> None:
+        super().__init__(verbose=0)
+        self.runner = runner
+
+    def _on_training_start(self) -> None:
+        self.runner._on_training_start()
+
+    def _on_step(self) -> bool:
+        return self.runner._on_env_step(self.locals)
+
+
+class Runner:
+    """Build, run, pause, steer and checkpoint one SAC-CLF (or plain SAC) training run.
+
+    Args:
+        config: the run; with ``resume=True`` it may be ``None`` (the run directory's
+            ``config.json`` is used).
+        out_dir: the run directory (see :mod:`sacclf_core.training.record`).
+        telemetry: a stream to push into; a new one (``config.telemetry_decimate``) otherwise.
+        resume: continue the run in ``out_dir`` from its latest checkpoint.
+        overwrite: replace an existing ``out_dir``.
+
+    Raises:
+        ConfigError: ``out_dir`` exists without ``resume``/``overwrite``, or ``resume`` finds no
+            checkpoint.
+
+    Example:
+        >>> from sacclf_core.config import RunConfig
+        >>> runner = Runner(RunConfig.for_env("nct", total_steps=400), "runs/demo")  # doctest: +SKIP
+        >>> summary = runner.run()                                                  # doctest: +SKIP
+    """
+
+    def __init__(
+        self,
+        config: RunConfig | None,
+        out_dir: str | Path,
+        *,
+        telemetry: Telemetry | None = None,
+        resume: bool = False,
+        overwrite: bool = False,
+    ) -> None:
+        self.out_dir = Path(out_dir)
+        prepare_run_dir(self.out_dir, resume=resume, overwrite=overwrite)
+        stored = RunConfig.from_dict(load_config_dict(self.out_dir)) if resume else None
+        if config is None:
+            if stored is None:
+                raise ConfigError("config is required unless resume=True")
+            config = stored
+        if not isinstance(config, RunConfig):
+            raise ConfigError(f"config must be a RunConfig, got {type(config).__name__}")
+        self.config = config
+        self._resumed_from = latest_checkpoint(self.out_dir) if resume else None
+        self.telemetry = telemetry if telemetry is not None else Telemetry(decimate=config.telemetry_decimate)
+
+        torch.set_num_threads(config.sac.torch_threads)
+        self.system = build_system(config.env)
+        self.clf = build_clf(self.system, config.clf)
+        self.env = build_env(self.system, self.clf, config.env, config.filter, use_filter=config.use_filter)
+        self.filter = self.env.filter
+        self.vec_env = DummyVecEnv([lambda: self.env])
+
+        self._lock = threading.Lock()
+        self._run_event = threading.Event()
+        self._run_event.set()
+        self._stop = threading.Event()
+        self._pending: FilterParams | None = None
+        self._state = "created"
+        self._error: str | None = None
+        self._thread: threading.Thread | None = None
+        self._summary: RunSummary | None = None
+        self._step = 0
+        self._episodes = 0
+        self._violations = 0
+        self._slack_steps = 0
+        self._last_cost = math.nan
+        self._rate: deque[tuple[float, int]] = deque(maxlen=20)
+        self._t_start = time.monotonic()
+        self._step_at_start = 0
+        self._acc = EpisodeAccumulator()
+        self._ep_time = 0.0
+        self._restore: dict[str, Any] | None = None
+        self._last_checkpoint: Path | None = None
+        self._ckpt_request: threading.Event | None = None
+        self._train_ident: int | None = None
+
+        write_json_atomic(self.out_dir / "config.json", config.to_dict())
+        self.record = RunRecord(self.out_dir, trace_decimate=config.trace_decimate)
+        self.model = self._load_model() if resume else self._new_model()
+        self._segment = len(list((self.out_dir / "tb").glob("part*"))) if (self.out_dir / "tb").exists() else 0
+        self.model.set_logger(configure(str(self.out_dir / "tb" / f"part{self._segment}"), ["tensorboard", "csv"]))
+        if resume:
+            self.telemetry.extend_episodes(read_episodes_csv(self.out_dir / "episodes.csv")[-1000:])
+
+    # ------------------------------------------------------------------ construction
+    def _sac_kwargs(self) -> dict[str, Any]:
+        s = self.config.sac
+        return dict(
+            learning_rate=s.learning_rate, buffer_size=s.buffer_size, learning_starts=s.learning_starts,
+            batch_size=s.batch_size, tau=s.tau, gamma=s.gamma, train_freq=s.train_freq,
+            gradient_steps=s.gradient_steps, ent_coef=s.ent_coef, target_entropy=s.target_entropy,
+            policy_kwargs={"net_arch": list(s.net_arch)}, device=s.device,
+        )
+
+    def _new_model(self) -> SACCLF:
+        return SACCLF("MlpPolicy", self.vec_env, store_action=self.config.store_action, seed=self.config.seed,
+                      verbose=0, **self._sac_kwargs())
+
+    def _load_model(self) -> SACCLF:
+        ckpt = self._resumed_from
+        assert ckpt is not None  # checked by prepare_run_dir
+        model = SACCLF.load(ckpt / "model.zip", env=self.vec_env, device=self.config.sac.device)
+        state = json.loads((ckpt / "runner.json").read_text())
+        buffer = ckpt / "replay_buffer.pkl"
+        if buffer.is_file():
+            model.load_replay_buffer(buffer)
+        else:
+            model.learning_starts = state["step"] + self.config.sac.batch_size
+            log.warning("checkpoint %s has no replay buffer; refilling %d steps before updates resume",
+                        ckpt, self.config.sac.batch_size)
+        self._restore = {"runner": state, "filter": json.loads((ckpt / "filter.json").read_text())}
+        self._step = int(state["step"])
+        self._episodes = int(state["episodes"])
+        self._violations = int(state["violations"])
+        self._slack_steps = int(state["slack_steps"])
+        self._last_cost = float(state["last_cost"]) if state["last_cost"] is not None else math.nan
+        self._step_at_start = self._step
+        return model
+
+    # ------------------------------------------------------------------ control (any thread)
+    def run(self) -> RunSummary:
+        """Train to ``total_steps`` (or until :meth:`stop`) in the caller's thread.
+
+        Raises:
+            SacClfError: the run is already running or has finished; whatever training raised
+                (after recording it as ``failed`` in ``events.jsonl``).
+        """
+        with self._lock:
+            if self._state != "created":
+                raise SacClfError(f"run() needs a new runner, this one is {self._state!r}")
+            self._state = "running"
+        return self._run()
+
+    def start(self) -> threading.Thread:
+        """Run :meth:`run` in a daemon thread and return it; see :meth:`join`."""
+        with self._lock:
+            if self._state != "created":
+                raise SacClfError(f"start() needs a new runner, this one is {self._state!r}")
+            self._state = "running"
+        self._thread = threading.Thread(target=self._run_quietly, name="sacclf-runner", daemon=True)
+        self._thread.start()
+        with self._lock:
+            self._train_ident = self._train_ident or self._thread.ident
+        return self._thread
+
+    def join(self, timeout: float | None = None) -> bool:
+        """Wait for a :meth:`start`-ed run; True once it has ended."""
+        if self._thread is None:
+            return self._state in ("finished", "failed")
+        self._thread.join(timeout)
+        return not self._thread.is_alive()
+
+    def pause(self) -> None:
+        """Hold the training loop before its next environment step."""
+        with self._lock:
+            if self._state == "running":
+                self._state = "paused"
+                self._run_event.clear()
+
+    def resume(self) -> None:
+        """Release a :meth:`pause`."""
+        with self._lock:
+            if self._state == "paused":
+                self._state = "running"
+            self._run_event.set()
+
+    def stop(self) -> None:
+        """End the run after the current environment step, with a checkpoint; returns at once."""
+        with self._lock:
+            if self._state in ("running", "paused"):
+                self._state = "stopping"
+            self._stop.set()
+            self._run_event.set()
+
+    def set_filter_params(self, **changes: Any) -> FilterParams:
+        """Change filter parameters; they take effect on the next environment step.
+
+        Args:
+            **changes: fields of :class:`~sacclf_core.config.FilterParams` (``eta0=0.3``, ...).
+
+        Returns:
+            The full parameter set the next step uses.
+
+        Raises:
+            ConfigError: unknown field or value out of range; the run keeps its old parameters.
+        """
+        allowed = [f.name for f in dataclasses.fields(FilterParams)]
+        unknown = sorted(set(changes) - set(allowed))
+        if unknown:
+            raise ConfigError(f"unknown filter parameter(s) {', '.join(unknown)}; allowed: {', '.join(allowed)}")
+        with self._lock:
+            base = self._pending if self._pending is not None else self.filter.params
+            new = base.replace(**changes)  # validates; raises ConfigError
+            if self._state in ("running", "paused", "stopping"):
+                self._pending = new
+                return new
+            old = self.filter.params
+            self.filter.params = new
+        self._log_params(old, new)
+        return new
+
+    def save_checkpoint(self) -> Path:
+        """Write a checkpoint now and return its directory.
+
+        While a training thread is active (running or paused) the checkpoint is written by that
+        thread between two steps, and this call waits for it; otherwise it is written directly.
+        """
+        with self._lock:
+            active = self._state in ("running", "paused", "stopping") and self._train_ident is not None \
+                and threading.get_ident() != self._train_ident
+            if active:
+                req = self._ckpt_request = threading.Event()
+        if active:
+            if not req.wait(timeout=120.0):
+                raise SacClfError("the training thread did not write the requested checkpoint within 120 s")
+            assert self._last_checkpoint is not None
+            return self._last_checkpoint
+        return self._write_checkpoint()
+
+    def status(self) -> RunStatus:
+        """A snapshot of the run's state and counters."""
+        with self._lock:
+            rate = 0.0
+            if self._state == "running" and len(self._rate) >= 2:
+                (t0, s0), (t1, s1) = self._rate[0], self._rate[-1]
+                rate = (s1 - s0) / (t1 - t0) if t1 > t0 else 0.0
+            n = max(self._step, 1)
+            return RunStatus(
+                state=self._state,
+                step=self._step,
+                total_steps=self.config.total_steps,
+                episodes=self._episodes,
+                steps_per_s=rate,
+                last_cost=self._last_cost,
+                violation_rate=self._violations / n if self._step else 0.0,
+                params=self._pending if self._pending is not None else self.filter.params,
+                error=self._error,
+                out_dir=self.out_dir,
+                slack_rate=self._slack_steps / n if self._step else 0.0,
+                elapsed=time.monotonic() - self._t_start,
+                use_filter=self.config.use_filter,
+            )
+
+    @property
+    def summary(self) -> RunSummary | None:
+        """The summary once the run has ended."""
+        return self._summary
+
+    # ------------------------------------------------------------------ the loop
+    def _run_quietly(self) -> None:
+        try:
+            self._run()
+        except Exception:  # recorded in status() and events.jsonl by _run
+            log.exception("training run in %s failed", self.out_dir)
+
+    def _run(self) -> RunSummary:
+        cfg = self.config
+        self._t_start = time.monotonic()
+        self._train_ident = threading.get_ident()
+        self.record.event("resume_run" if self._resumed_from else "start", self._step,
+                          total_steps=cfg.total_steps, use_filter=cfg.use_filter, store_action=cfg.store_action,
+                          checkpoint=str(self._resumed_from) if self._resumed_from else None)
+        try:
+            remaining = cfg.total_steps - self.model.num_timesteps
+            if remaining > 0 and not self._stop.is_set():
+                self.model.learn(total_timesteps=remaining, callback=_RunnerCallback(self), log_interval=1,
+                                 reset_num_timesteps=False, progress_bar=False)
+            stopped = self._stop.is_set() and self._step < cfg.total_steps
+            if not stopped:
+                self._write_checkpoint()
+            evaluation = {}
+            if cfg.final_eval and not stopped:
+                from sacclf_core.training.evaluate import evaluate_run
+
+                evaluation = evaluate_run(self.model, self.system, self.clf, cfg, episodes=cfg.eval_episodes,
+                                          params=self.filter.params)
+        except BaseException as e:
+            msg = f"{type(e).__name__}: {e}"
+            with self._lock:
+                self._state = "failed"
+                self._error = msg
+            self.record.event("error", self._step, error=msg)
+            self._finish(stopped=True, evaluation={}, state="failed")
+            raise
+        return self._finish(stopped=stopped, evaluation=evaluation, state="finished")
+
+    def _finish(self, *, stopped: bool, evaluation: dict[str, Any], state: str) -> RunSummary:
+        wall = time.monotonic() - self._t_start
+        n = max(self._step, 1)
+        summary = RunSummary(
+            out_dir=self.out_dir, state=state, stopped=stopped, steps=self._step, episodes=self._episodes,
+            wall_time=wall, steps_per_s=(self._step - self._step_at_start) / wall if wall > 0 else 0.0,
+            violation_rate=self._violations / n, slack_rate=self._slack_steps / n,
+            checkpoint=self._last_checkpoint, evaluation=evaluation,
+        )
+        self._summary = summary
+        write_json_atomic(self.out_dir / "summary.json", {"config": self.config.to_dict(), **summary.to_dict()})
+        self.record.event("end", self._step, state=state, stopped=stopped)
+        self.record.flush()
+        self.model.logger.close()
+        self.record.close()
+        with self._lock:
+            self._state = state
+            self._run_event.set()
+        return summary
+
+    def _on_training_start(self) -> None:
+        """Put the plant and the filter back where the checkpoint left them (resume only)."""
+        if self._restore is None:
+            return
+        r, f = self._restore["runner"], self._restore["filter"]
+        base = self.env.base
+        x = np.asarray(r["env_state"], dtype=np.float64)
+        if x.shape == (self.system.n,) and np.all(np.isfinite(x)):
+            base.state = x
+            base.steps = int(r["env_steps"])
+            obs = base._obs()[None, :]
+            self.model._last_obs = obs
+            self.model._last_original_obs = obs
+            self._acc.__dict__.update(_acc_from_dict(r.get("accumulator")))
+        self.filter.load_state_dict(f)
+        self.model._episode_num = self._episodes
+        self._restore = None
+
+    def _on_env_step(self, loc: dict[str, Any]) -> bool:
+        info = loc["infos"][0]
+        done = bool(loc["dones"][0])
+        flt = info["filter"]
+        step = int(self.model.num_timesteps)
+        terminated = done and not info.get("TimeLimit.truncated", False)
+        self._acc.add(state_cost=info["state_cost"], reward=float(loc["rewards"][0]), u=flt["u"],
+                      slack=flt["slack"], intervened=flt["intervened"], violated=flt["violated"], eta=flt["eta"],
+                      solve_time=flt["solve_time"], V_next=flt["V_next"])
+        tel, cfg = self.telemetry, self.config
+        want_tel, want_trace = tel.wants(step), step % cfg.trace_decimate == 0
+        if want_tel or want_trace:
+            rec = StepRecord(
+                step=step, episode=self._episodes, t=float(info["t"]), x=info["x"],
+                e=info["e"], V=float(flt["V"]), eta=float(flt["eta"]), k_eta=float(flt["k_eta"]),
+                u_rl=np.asarray(flt["u_rl"]), u=np.asarray(flt["u"]), slack=float(flt["slack"]),
+                intervened=bool(flt["intervened"]), violated=bool(flt["violated"]),
+                reward=float(loc["rewards"][0]), V_next=float(flt["V_next"]),
+            )
+            if want_tel:
+                tel.push_step(rec)
+            if want_trace:
+                self.record.step(rec)
+        ep: EpisodeRecord | None = None
+        if done:
+            ep = self._acc.finish(episode=self._episodes, step=step, terminated=terminated)
+            self._acc.reset()
+            tel.push_episode(ep)
+            self.record.episode(ep)
+            self._log_episode(ep)
+        with self._lock:
+            self._step = step
+            self._violations += bool(flt["violated"])
+            self._slack_steps += bool(flt["slack"] > 0.0)
+            if ep is not None:
+                self._episodes += 1
+                self._last_cost = ep.cost_J
+            if step % 32 == 0 or len(self._rate) < 2:
+                self._rate.append((time.monotonic(), step))
+        self._apply_pending()
+        if cfg.eval_interval and step % cfg.eval_interval == 0:
+            self._periodic_eval(step)
+        req = self._ckpt_request
+        if (cfg.checkpoint_interval and step % cfg.checkpoint_interval == 0) or req is not None:
+            self._write_checkpoint()
+            if req is not None:
+                self._ckpt_request = None
+                req.set()
+        if not self._run_event.is_set() and not self._stop.is_set():
+            self._hold(step)
+        if self._stop.is_set():
+            if step < cfg.total_steps:
+                self._write_checkpoint()
+                self.record.event("stop", step)
+            return False
+        return True
+
+    def _hold(self, step: int) -> None:
+        self.record.event("pause", step)
+        log.info("paused at step %d", step)
+        while not self._run_event.wait(0.05):
+            self._apply_pending()
+            req = self._ckpt_request
+            if req is not None:
+                self._write_checkpoint()
+                self._ckpt_request = None
+                req.set()
+        self._rate.clear()
+        if not self._stop.is_set():
+            self.record.event("resume", step)
+            log.info("resumed at step %d", step)
+
+    def _apply_pending(self) -> None:
+        with self._lock:
+            new, self._pending = self._pending, None
+            if new is None:
+                return
+            old = self.filter.params
+            self.filter.params = new
+        self._log_params(old, new)
+
+    def _log_params(self, old: FilterParams, new: FilterParams) -> None:
+        o, n = old.to_dict(), new.to_dict()
+        changed = {k: [o[k], n[k]] for k in n if o[k] != n[k]}
+        self.record.event("set_filter_params", self._step, old=o, new=n, changed=changed)
+        log.info("filter parameters changed after step %d: %s", self._step, changed)
+
+    def _log_episode(self, ep: EpisodeRecord) -> None:
+        lg = self.model.logger
+        lg.record("rollout/cost_J", ep.cost_J)
+        lg.record("rollout/return", ep.return_)
+        lg.record("rollout/ep_len", ep.length)
+        lg.record("clf/violation_rate", ep.violation_rate)
+        lg.record("clf/slack_sum", ep.slack_sum)
+        lg.record("clf/slack_rate", ep.slack_rate)
+        lg.record("clf/intervention_rate", ep.intervention_rate)
+        lg.record("clf/eta_min", ep.eta_min)
+        lg.record("clf/eta_max", ep.eta_max)
+        lg.record("clf/solve_time_mean", ep.solve_time_mean)
+        lg.record("control/smoothness", ep.smoothness)
+        lg.record("control/total_variation", ep.total_variation)
+
+    def _periodic_eval(self, step: int) -> None:
+        from sacclf_core.training.evaluate import evaluate_policy, summarize
+
+        recs = evaluate_policy(self.model, self.system, self.clf, self.config, episodes=self.config.eval_episodes,
+                               use_filter=self.config.use_filter, params=self.filter.params)
+        mean = summarize(recs)
+        self.record.evaluation(step, {"use_filter": self.config.use_filter, **mean})
+        for k in ("cost_J", "return_", "violation_rate", "slack_rate"):
+            self.model.logger.record(f"eval/{k}", mean[k])
+
+    # ------------------------------------------------------------------ checkpoints
+    def _write_checkpoint(self) -> Path:
+        root = self.out_dir / "checkpoints"
+        root.mkdir(exist_ok=True)
+        step = int(self.model.num_timesteps)
+        final = root / f"step_{step:010d}"
+        tmp = root / f".tmp_step_{step:010d}"
+        shutil.rmtree(tmp, ignore_errors=True)
+        tmp.mkdir()
+        self.model.save(tmp / "model.zip")
+        if self.config.save_replay_buffer:
+            self.model.save_replay_buffer(tmp / "replay_buffer.pkl")
+        write_json_atomic(tmp / "filter.json", self.filter.state_dict())
+        with self._lock:
+            state = {
+                "step": step, "episodes": self._episodes, "violations": self._violations,
+                "slack_steps": self._slack_steps,
+                "last_cost": None if math.isnan(self._last_cost) else self._last_cost,
+                "env_state": self.env.base.state.tolist(), "env_steps": int(self.env.base.steps),
+                "accumulator": _acc_to_dict(self._acc),
+            }
+        write_json_atomic(tmp / "runner.json", state)
+        shutil.rmtree(final, ignore_errors=True)
+        tmp.rename(final)
+        write_json_atomic(root / "latest.json", {"dir": final.name, "step": step})
+        prune_checkpoints(root, final)
+        self._last_checkpoint = final
+        self.record.event("checkpoint", step, path=str(final.relative_to(self.out_dir)))
+        return final
+
+
+def _acc_to_dict(acc: EpisodeAccumulator) -> dict[str, Any]:
+    d = {k: v for k, v in acc.__dict__.items() if k != "_u_prev"}
+    d["_u_prev"] = None if acc._u_prev is None else acc._u_prev.tolist()
+    return {k: (None if isinstance(v, float) and not math.isfinite(v) else v) for k, v in d.items()} | {
+        "eta_min": acc.eta_min if math.isfinite(acc.eta_min) else None,
+        "eta_max": acc.eta_max if math.isfinite(acc.eta_max) else None,
+    }
+
+
+def _acc_from_dict(d: dict[str, Any] | None) -> dict[str, Any]:
+    if not d:
+        return {}
+    out = dict(d)
+    out["_u_prev"] = None if d.get("_u_prev") is None else np.asarray(d["_u_prev"], dtype=np.float64)
+    out["eta_min"] = math.inf if d.get("eta_min") is None else d["eta_min"]
+    out["eta_max"] = -math.inf if d.get("eta_max") is None else d["eta_max"]
+    out["final_V"] = math.nan if d.get("final_V") is None else d["final_V"]
+    return out
+
+
+__all__ = ["STATES", "RunStatus", "RunSummary", "Runner"]
