@@ -274,28 +274,40 @@ def box_qp(
 
 
 class _Inner:
-    """u(lambda) = argmin over the box of w ||u - u_bar||^2 + lambda (u'Hu + 2h'u)."""
+    """u(lambda) = argmin over the box of w ||u - u_bar||^2 + lambda (u'Hu + 2h'u), q and dq/dlambda."""
 
     def __init__(self, u_bar: np.ndarray, con: QuadraticConstraint, lo: np.ndarray, hi: np.ndarray, w: float):
         self.u_bar, self.con, self.lo, self.hi, self.w = u_bar, con, lo, hi, w
         self.diag = np.diag(con.H).copy() if _is_diagonal(con.H) else None
         self.wI = w * np.eye(u_bar.shape[0])
         self.last = np.clip(u_bar, lo, hi)
-        self.calls = 0
 
-    def __call__(self, lam: float) -> np.ndarray:
-        self.calls += 1
+    def __call__(self, lam: float) -> tuple[np.ndarray, float, float]:
+        """(u(lambda), q(u(lambda)), dq/dlambda <= 0)."""
         w, con = self.w, self.con
         r = w * self.u_bar - lam * con.h
         if self.diag is not None:
-            u = np.clip(r / (w + lam * self.diag), self.lo, self.hi)
+            den = w + lam * self.diag
+            u_free = r / den
+            u = np.clip(u_free, self.lo, self.hi)
+            free = (u_free > self.lo) & (u_free < self.hi)
+            grad = self.diag * u + con.h  # half the gradient of q
+            dq = -2.0 * float(np.sum(grad[free] ** 2 / den[free]))
         else:
-            u = box_qp(self.wI + lam * con.H, r, self.lo, self.hi, self.last)
+            M = self.wI + lam * con.H
+            u = box_qp(M, r, self.lo, self.hi, self.last)
+            free = (u > self.lo) & (u < self.hi)
+            grad = con.H @ u + con.h
+            dq = -2.0 * float(grad[free] @ np.linalg.solve(M[np.ix_(free, free)], grad[free])) if np.any(free) else 0.0
         self.last = u
-        return u
+        return u, con.value(u), dq
 
-    def q(self, lam: float) -> float:
-        return self.con.value(self(lam))
+
+def _q_tolerance(con: QuadraticConstraint, lo: np.ndarray, hi: np.ndarray) -> float:
+    """Accept |q| below this as the root: 1e-13 of the size of q's terms on the box."""
+    span = float(np.max(np.maximum(np.abs(lo), np.abs(hi))))
+    return 1e-13 * (abs(con.c) + 2.0 * float(np.sum(np.abs(con.h))) * span
+                    + float(np.sum(np.abs(con.H))) * span * span + 1e-300)
 
 
 def solve_sampled_exact(
@@ -310,10 +322,13 @@ def solve_sampled_exact(
     r"""Exact solution of min weight ||u - u_bar||^2 + k_eps max(0, q(u)) on the box.
 
     One-dimensional dual: :math:`u(\lambda)` minimises the Lagrangian over the box (a
-    per-coordinate clip when H is diagonal, else :func:`box_qp`), :math:`q(u(\lambda))` is
-    continuous and non-increasing in :math:`\lambda`, and Brent's method finds its root in
-    :math:`(0, K_\varepsilon]`; if :math:`q(u(K_\varepsilon)) > 0` the multiplier is
-    :math:`K_\varepsilon` and that value is the slack.
+    per-coordinate clip when H is diagonal, else :func:`box_qp`); :math:`\phi(\lambda) =
+    q(u(\lambda))` is continuous and non-increasing, with derivative
+    :math:`-2 g_F^\top M_{FF}^{-1} g_F` (g = Hu + h, M = weight I + lambda H, F the coordinates
+    off the bounds). A safeguarded Newton iteration (bisection inside the bracket when a step
+    leaves it) finds the root in :math:`(0, K_\varepsilon]`, ending on the feasible side; if
+    :math:`\phi(K_\varepsilon) > 0` the multiplier is :math:`K_\varepsilon` and that value is the
+    slack.
 
     Args:
         u_bar: (m,) the point to stay near, ``(u_rl + beta u_prev) / (1 + beta)``.
@@ -328,34 +343,44 @@ def solve_sampled_exact(
     Raises:
         SolverError: the constraint data are not finite.
     """
-    from scipy.optimize import brentq
-
     t0 = time.perf_counter()
     if not (np.all(np.isfinite(con.H)) and np.all(np.isfinite(con.h)) and math.isfinite(con.c)):
         raise SolverError("the sampled CLF constraint has non-finite data")
     inner = _Inner(np.asarray(u_bar, dtype=np.float64), con, lo, hi, weight)
-    u0 = inner(0.0)
-    q0 = con.value(u0)
-    if q0 <= 0.0:
-        return QPSolution(u0, 0.0, 0.0, "exact", time.perf_counter() - t0)
-    # Bracket the root: q(0) > 0; grow lambda by decades up to k_eps.
-    lam_lo, lam_hi = 0.0, min(1.0, k_eps)
-    q_hi = inner.q(lam_hi)
-    while q_hi > 0.0 and lam_hi < k_eps:
-        lam_lo, lam_hi = lam_hi, min(10.0 * lam_hi, k_eps)
-        q_hi = inner.q(lam_hi)
-    if q_hi > 0.0:
-        u = inner(k_eps)
-        return QPSolution(u, max(0.0, con.value(u)), k_eps, "exact", time.perf_counter() - t0)
-    if q_hi == 0.0:
-        lam = lam_hi
-    else:
-        lam = brentq(inner.q, lam_lo, lam_hi, xtol=1e-300, rtol=4.0 * np.finfo(float).eps, maxiter=200)
-    u = inner(lam)
-    if con.value(u) > 0.0:
-        # Brent returns a bracket end within rtol; step to the feasible side of the root.
-        u = inner(lam * (1.0 + 8.0 * np.finfo(float).eps) + 1e-300)
-    return QPSolution(u, 0.0, float(lam), "exact", time.perf_counter() - t0)
+    u, q, dq = inner(0.0)
+    if q <= 0.0:
+        return QPSolution(u, 0.0, 0.0, "exact", time.perf_counter() - t0)
+    tol = _q_tolerance(con, lo, hi)
+    a, b = 0.0, math.inf  # phi(a) > 0 >= phi(b)
+    lam, u_b, lam_b = 0.0, None, math.inf
+    for _ in range(200):
+        if q > 0.0:
+            a = lam
+        else:
+            b, u_b, lam_b = lam, u, lam
+            if q >= -tol:
+                break
+        if math.isfinite(b) and b - a <= 4.0 * np.finfo(float).eps * b:
+            break
+        # Newton step; from the infeasible side aim a little past the root once close.
+        cand = lam - (2.0 if 0.0 < q <= tol else 1.0) * q / dq if dq < 0.0 else math.nan
+        if not a < cand < b:
+            if math.isinf(b):
+                cand = max(10.0 * a, 1.0)
+            else:
+                cand = math.sqrt(a * b) if a > 0.0 and b > 4.0 * a else 0.5 * (a + b)
+        if cand >= k_eps:
+            if a >= k_eps:
+                break
+            cand = k_eps
+        lam = cand
+        u, q, dq = inner(lam)
+        if lam >= k_eps and q > 0.0:
+            return QPSolution(u, q, k_eps, "exact", time.perf_counter() - t0)
+    if u_b is None:
+        u, q, _ = inner(k_eps)
+        return QPSolution(u, max(0.0, q), k_eps, "exact", time.perf_counter() - t0)
+    return QPSolution(u_b, 0.0, float(lam_b), "exact", time.perf_counter() - t0)
 
 
 def solve_sampled_qpsolvers(
@@ -384,8 +409,12 @@ def solve_sampled_qpsolvers(
     m = u_bar.shape[0]
     lo_f = np.asarray(lo, dtype=np.float64)
     hi_f = np.asarray(hi, dtype=np.float64)
-    opts = {"eps_abs": tol, "eps_rel": 0.0, "max_iter": 10_000} if solver == "proxqp" else {
-        "tol_gap_abs": tol, "tol_gap_rel": tol, "tol_feas": tol, "max_iter": 200}
+    if solver == "proxqp":
+        # Without the duality-gap test ProxQP stops with u off by ~1e-6 at active bounds.
+        opts = {"eps_abs": tol, "eps_rel": 0.0, "max_iter": 10_000, "check_duality_gap": True,
+                "eps_duality_gap_abs": tol, "eps_duality_gap_rel": 0.0}
+    else:
+        opts = {"tol_gap_abs": tol, "tol_gap_rel": tol, "tol_feas": tol, "max_iter": 200}
 
     def u_of(lam: float) -> np.ndarray:
         # The Lagrangian divided by (weight + lam), so that large multipliers stay well scaled.
