@@ -30,7 +30,8 @@ class CLFFilterWrapper(gym.Wrapper):
     command is applied exactly (as a float64 normalised action). ``info["filter"]`` reports:
     ``action_proposed`` / ``action_applied`` (normalised, float32), ``u_rl`` / ``u`` (physical),
     ``slack``, ``eta``, ``k_eta``, ``V``, ``V_next``, ``vdot_pred``, ``intervened``,
-    ``violated`` (measured, ARCHITECTURE decision 7), ``rose``, ``solve_time``.
+    ``violated`` (measured, ARCHITECTURE decision 7), ``rose``, ``solve_time``, ``condition``
+    (``"continuous"`` or ``"sampled"``, the CLF condition the filter enforced).
 
     Args:
         env: an environment whose ``unwrapped`` is a :class:`ControlEnv`.
@@ -84,5 +85,6 @@ class CLFFilterWrapper(gym.Wrapper):
             "violated": bool(obs_res.violated) if obs_res else True,
             "rose": bool(obs_res.rose) if obs_res else True,
             "solve_time": res.solve_time,
+            "condition": res.condition,
         }
         return obs, reward, terminated, truncated, info
