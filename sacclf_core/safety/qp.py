@@ -27,8 +27,9 @@ least. It costs O(m log m) and never fails.
 **proxsuite solver** (through qpsolvers), posed so that it converges: the large linear penalty
 is never handed to the solver. Feasibility of the CLF inequality on the box is decided in closed
 form (the minimum of :math:`a^\top u` over a box is at a corner); the solver then projects
-:math:`\bar u` onto ``{box, a'u + b <= eps*}`` with ``eps* = 0`` if feasible and the least
-violation otherwise. It agrees with the exact solver whenever the penalty is exact
+:math:`\bar u` onto ``{box, a'u + b <= 0}`` if that set is not empty, and otherwise onto the face
+of the box where the violation is least (see :func:`solve_proxsuite` for the details of the
+pose). It agrees with the exact solver whenever the penalty is exact
 (:math:`\lambda^\star \le K_\varepsilon`, which at :math:`10^8` fails only for
 :math:`|a_i| \lesssim 10^{-7}`).
 """
@@ -123,10 +124,7 @@ def solve_exact(
             break
         lam_prev, c_prev = t, c_t
     u = [min(max(ub[i] - lam * al[i] / s, lol[i]), hil[i]) for i in range(m)]
-    if found:
-        slack = 0.0
-    else:
-        slack = max(0.0, b + sum(al[i] * u[i] for i in range(m)))
+    slack = 0.0 if found else max(0.0, b + sum(al[i] * u[i] for i in range(m)))
     return QPSolution(np.array(u), slack, lam, "exact", time.perf_counter() - t0)
 
 
@@ -144,43 +142,75 @@ def solve_proxsuite(
     *,
     weight: float = 1.0,
     k_eps: float = 1e8,
-    tol: float = 1e-10,
+    tol: float = 1e-12,
 ) -> QPSolution:
     """The same QP solved by proxsuite through qpsolvers, posed so that it converges.
+
+    The pose (each choice fixes a failure seen on random instances):
+
+    * the CLF row is scaled to unit infinity norm (with |a| ~ 1e-3 ProxQP does not close the
+      duality gap within ``max_iter``);
+    * the duality gap is part of the stopping test (primal and dual residuals alone stop with u
+      off by up to 1e-3 when ``u_bar`` lies outside the box);
+    * the solver is warm-started at the box corner that minimises a'u, a point every pose below
+      admits (from ProxQP's own initial guess it reports some feasible instances as infeasible);
+    * when no box point satisfies the CLF inequality, the set of least violation is a face of the
+      box (a_i != 0 at the minimising bound): it is passed as equal bounds rather than as the
+      degenerate inequality a'u + b <= min_violation.
 
     Raises:
         SolverError: proxsuite returned no solution.
     """
-    import qpsolvers  # local: the exact path must not pay for the import
+    import proxsuite  # local: the exact path must not pay for the imports
+    import qpsolvers
 
     t0 = time.perf_counter()
     m = u_bar.shape[0]
-    P = 2.0 * weight * np.eye(m)
-    q = -2.0 * weight * u_bar
-    lo_f = np.asarray(lo, dtype=np.float64)
-    hi_f = np.asarray(hi, dtype=np.float64)
-    c_min = min_violation(a, b, lo_f, hi_f)
-    eps_star = max(0.0, c_min)
-    h = np.array([eps_star - b + (1e-12 if eps_star > 0 else 0.0)])
+    P = np.eye(m)  # the objective divided by 2 weight: same minimiser, multipliers / (2 weight)
+    q = -np.asarray(u_bar, dtype=np.float64)
+    lo_f = np.array(lo, dtype=np.float64)
+    hi_f = np.array(hi, dtype=np.float64)
+    corner = np.where(a > 0, lo_f, np.where(a < 0, hi_f, np.clip(u_bar, lo_f, hi_f)))
+    infeasible = float(a @ corner + b) > 0.0
+    a_scale = float(np.max(np.abs(a))) or 1.0
+    if infeasible or not np.any(a):  # a = 0: the CLF row is void (0 <= -b), ProxQP stalls on it
+        G = h = None
+        pin = a != 0.0
+        lo_f[pin] = hi_f[pin] = corner[pin]
+    else:
+        G, h = (a / a_scale).reshape(1, m), np.array([-b / a_scale])
     try:
         sol = qpsolvers.solve_problem(
-            qpsolvers.Problem(P, q, a.reshape(1, m), h, None, None, lo_f, hi_f),
+            qpsolvers.Problem(P, q, G, h, None, None, lo_f, hi_f),
             solver="proxqp",
+            initvals=corner,
+            initial_guess=proxsuite.proxqp.InitialGuess.WARM_START,
             eps_abs=tol,
             eps_rel=0.0,
             max_iter=1000,
+            check_duality_gap=True,
+            eps_duality_gap_abs=tol,
+            eps_duality_gap_rel=tol,
+            primal_infeasibility_solving=True,
         )
     except Exception as e:  # proxsuite and qpsolvers raise several types
         raise SolverError(f"proxsuite failed: {e}") from e
-    if not sol.found or sol.x is None or not np.all(np.isfinite(sol.x)):
-        raise SolverError("proxsuite returned no solution")
-    u = np.clip(sol.x, lo_f, hi_f)
-    slack = max(0.0, float(a @ u + b)) if eps_star > 0 else 0.0
-    lam = float(sol.z[0]) if sol.z is not None and sol.z.size else float("nan")
-    if eps_star > 0:
-        lam = k_eps
-    if not math.isfinite(lam):
-        lam = 0.0
+    # The problem handed over is feasible by construction, so ProxQP's "closest primal feasible"
+    # answer (given when its infeasibility test misfires) is the solution once its point checks out.
+    status = sol.extras["info"].status
+    out = proxsuite.proxqp.QPSolverOutput
+    ok = status in (out.PROXQP_SOLVED, out.PROXQP_SOLVED_CLOSEST_PRIMAL_FEASIBLE)
+    if not ok or sol.x is None or not np.all(np.isfinite(sol.x)):
+        raise SolverError(f"proxsuite returned no solution (status {status})")
+    if G is not None and float(G[0] @ sol.x - h[0]) > 1e-8:
+        gap = float(G[0] @ sol.x - h[0])
+        raise SolverError(f"proxsuite's point violates the CLF row by {gap:.3g} (status {status})")
+    u = np.clip(sol.x, lo, hi)
+    if infeasible:
+        slack, lam = max(0.0, float(a @ u + b)), k_eps
+    else:
+        lam = 2.0 * weight * float(sol.z[0]) / a_scale if sol.z is not None and sol.z.size else 0.0
+        slack, lam = 0.0, (max(0.0, lam) if math.isfinite(lam) else 0.0)
     return QPSolution(u, slack, lam, "proxsuite", time.perf_counter() - t0)
 
 
