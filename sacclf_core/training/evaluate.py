@@ -6,16 +6,20 @@ compare episode by episode.
 
 from __future__ import annotations
 
+import json
 from collections.abc import Callable
+from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 from sacclf_core.clf import QuadraticCLF
 from sacclf_core.config import EnvConfig, FilterParams, RunConfig
+from sacclf_core.errors import ConfigError
 from sacclf_core.systems import ControlAffineSystem
 from sacclf_core.telemetry import EpisodeAccumulator, EpisodeRecord
 from sacclf_core.training.envs import build_env
+from sacclf_core.validation import check_int
 
 #: Offset of evaluation seeds from the run seed (keeps them apart from training episodes).
 EVAL_SEED_OFFSET = 1_000_000
@@ -139,5 +143,41 @@ def evaluate_run(
     }
 
 
-__all__ = ["EVAL_SEED_OFFSET", "evaluate_policy", "evaluate_run", "lqr_controller", "policy_controller",
-           "rollout_episodes", "summarize"]
+
+
+def evaluate_run_dir(run_dir: str | Path, *, episodes: int, checkpoint: str | Path | None = None) -> dict[str, Any]:
+    """Load a run directory's latest (or the given) checkpoint and run :func:`evaluate_run` on it.
+
+    Returns:
+        ``{"run_dir", "checkpoint", "step", "episodes", "results": {controller: metrics}}``.
+
+    Raises:
+        ConfigError: not a run directory, or no checkpoint.
+    """
+    from sacclf_core.training.envs import build_clf, build_system
+    from sacclf_core.training.record import latest_checkpoint, load_config_dict
+    from sacclf_core.training.sacclf import SACCLF
+
+    run_dir = Path(run_dir)
+    config = RunConfig.from_dict(load_config_dict(run_dir))
+    ckpt = Path(checkpoint) if checkpoint is not None else latest_checkpoint(run_dir)
+    if ckpt is None or not (ckpt / "model.zip").is_file():
+        where = ckpt or "checkpoints/latest.json"
+        raise ConfigError(f"no checkpoint with a model.zip in {run_dir} (looked for {where})")
+    check_int("episodes", episodes, low=1, high=100_000)
+    model = SACCLF.load(ckpt / "model.zip", device=config.sac.device)
+    system = build_system(config.env)
+    clf = build_clf(system, config.clf)
+    params = config.filter
+    fstate = ckpt / "filter.json"
+    if fstate.is_file():
+        stored = json.loads(fstate.read_text()).get("params")
+        if stored:
+            params = FilterParams.from_dict(stored)
+    results = evaluate_run(model, system, clf, config, episodes=episodes, params=params)
+    return {"run_dir": str(run_dir), "checkpoint": str(ckpt), "step": int(model.num_timesteps),
+            "episodes": episodes, "params": params.to_dict(), "results": results}
+
+
+__all__ = ["EVAL_SEED_OFFSET", "evaluate_policy", "evaluate_run", "evaluate_run_dir", "lqr_controller",
+           "policy_controller", "rollout_episodes", "summarize"]

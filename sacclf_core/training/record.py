@@ -199,6 +199,46 @@ def read_episodes_csv(path: Path) -> list[EpisodeRecord]:
     return out
 
 
+def truncate_after(out_dir: Path, step: int) -> None:
+    """Drop trace lines and episode rows past ``step`` (written after the checkpoint a resume starts from)."""
+    steps = out_dir / "steps.jsonl"
+    if steps.is_file():
+        keep = []
+        with open(steps) as f:
+            for line in f:
+                try:
+                    if json.loads(line)["step"] <= step:
+                        keep.append(line if line.endswith("\n") else line + "\n")
+                except (json.JSONDecodeError, KeyError, TypeError):
+                    continue  # a line cut short by a kill
+        _rewrite(steps, "".join(keep))
+    episodes = out_dir / "episodes.csv"
+    if episodes.is_file():
+        with open(episodes, newline="") as f:
+            rows = list(csv.reader(f))
+        if rows:
+            header, body = rows[0], rows[1:]
+            col = header.index("step") if "step" in header else None
+            kept = [r for r in body if col is not None and len(r) == len(header) and _as_int(r[col]) <= step]
+            tmp = episodes.with_name(episodes.name + ".tmp")
+            with open(tmp, "w", newline="") as f:
+                csv.writer(f).writerows([header, *kept])
+            os.replace(tmp, episodes)
+
+
+def _as_int(text: str) -> float:
+    try:
+        return int(text)
+    except ValueError:
+        return math.inf
+
+
+def _rewrite(path: Path, text: str) -> None:
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(text)
+    os.replace(tmp, path)
+
+
 def prune_checkpoints(ckpt_root: Path, keep_dir: Path) -> None:
     """Keep the newest ``KEEP_CHECKPOINTS`` checkpoints; only ``keep_dir`` keeps its replay buffer."""
     dirs = sorted(p for p in ckpt_root.glob("step_*") if p.is_dir())

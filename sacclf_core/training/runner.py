@@ -36,6 +36,7 @@ from sacclf_core.training.record import (
     prepare_run_dir,
     prune_checkpoints,
     read_episodes_csv,
+    truncate_after,
     write_json_atomic,
 )
 from sacclf_core.training.sacclf import SACCLF
@@ -212,6 +213,9 @@ class Runner:
         self._train_ident: int | None = None
 
         write_json_atomic(self.out_dir / "config.json", config.to_dict())
+        if self._resumed_from is not None:
+            step = json.loads((self._resumed_from / "runner.json").read_text())["step"]
+            truncate_after(self.out_dir, int(step))
         self.record = RunRecord(self.out_dir, trace_decimate=config.trace_decimate)
         self.model = self._load_model() if resume else self._new_model()
         self._segment = len(list((self.out_dir / "tb").glob("part*"))) if (self.out_dir / "tb").exists() else 0

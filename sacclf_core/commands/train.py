@@ -1,0 +1,181 @@
+"""``sacclf train``: one SAC-CLF (or plain SAC) training run into a run directory.
+
+Examples::
+
+    sacclf train --env nct --steps 20000 --out runs/nct
+    sacclf train --env satellite --steps 50000 --out runs/sat --set env.bias=both --set filter.omega_eta=1
+    sacclf train --env nct --steps 20000 --out runs/nct-sac --no-filter
+    sacclf train --resume runs/nct --steps 40000          # continue from the last checkpoint
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+from pathlib import Path
+from typing import Any
+
+from sacclf_core.errors import ConfigError
+
+
+def _positive_int(text: str) -> int:
+    try:
+        v = int(text.replace("_", ""))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"must be a positive integer, got {text!r}") from None
+    if v < 1:
+        raise argparse.ArgumentTypeError(f"must be a positive integer, got {v}")
+    return v
+
+
+def _seed(text: str) -> int:
+    try:
+        v = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"must be an integer in [0, 2147483647], got {text!r}") from None
+    if not 0 <= v <= 2**31 - 1:
+        raise argparse.ArgumentTypeError(f"must be an integer in [0, 2147483647], got {v}")
+    return v
+
+
+def register(subparsers: Any) -> None:
+    p = subparsers.add_parser(
+        "train", help="train SAC-CLF (or plain SAC) into a run directory",
+        description="Train SAC-CLF (SAC through the CLF-QP safety filter) or plain SAC, writing a run directory "
+                    "(config.json, episodes.csv, steps.jsonl, events.jsonl, TensorBoard, checkpoints, summary.json).",
+    )
+    p.add_argument("--env", choices=["nct", "satellite"], help="environment (required unless --config/--resume)")
+    p.add_argument("--steps", type=_positive_int, help="total environment steps of the run")
+    p.add_argument("--out", type=Path, help="run directory to create")
+    p.add_argument("--config", type=Path, help="RunConfig JSON file (e.g. a run's config.json)")
+    p.add_argument("--seed", type=_seed, help="seed of torch, numpy and the environment")
+    p.add_argument("--no-filter", action="store_true", help="plain SAC: no CLF-QP filter")
+    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
+                   help="override a config value, e.g. filter.eta0=0.3 or sac.net_arch=64,64 (repeatable)")
+    p.add_argument("--resume", type=Path, metavar="RUN_DIR", help="continue RUN_DIR from its last checkpoint")
+    p.add_argument("--overwrite", action="store_true", help="replace --out if it exists")
+    p.add_argument("--quiet", action="store_true", help="no progress bar, only the final summary line")
+    p.set_defaults(run=run)
+
+
+def resolve_config(args: argparse.Namespace) -> Any:
+    """The RunConfig of ``sacclf train`` from its options (without --resume)."""
+    from sacclf_core.config import RunConfig
+
+    if args.config is not None:
+        try:
+            data = json.loads(Path(args.config).read_text())
+        except OSError as e:
+            raise ConfigError(f"--config: cannot read {args.config}: {e.strerror}") from None
+        except json.JSONDecodeError as e:
+            raise ConfigError(f"--config: {args.config} is not valid JSON: {e}") from None
+        cfg = RunConfig.from_dict(data)
+        if args.env is not None and args.env != cfg.env.name:
+            raise ConfigError(f"--env {args.env} disagrees with env.name={cfg.env.name!r} in {args.config}; "
+                              f"drop --env or edit the file")
+    elif args.env is not None:
+        cfg = RunConfig.for_env(args.env)
+    else:
+        raise ConfigError("--env is required (nct or satellite) unless --config or --resume is given")
+    sets: list[str] = []
+    if args.steps is not None:
+        sets.append(f"total_steps={args.steps}")
+    if args.seed is not None:
+        sets.append(f"seed={args.seed}")
+    if args.no_filter:
+        sets.append("use_filter=false")
+    return cfg.with_overrides([*sets, *args.overrides])
+
+
+def run(args: argparse.Namespace) -> int:
+    from sacclf_core.training import Runner
+
+    if args.resume is not None:
+        if args.config or args.env or args.overrides or args.no_filter or args.seed is not None:
+            raise ConfigError("--resume continues the run's stored config; only --steps and --quiet may be added")
+        if args.out is not None and Path(args.out) != Path(args.resume):
+            raise ConfigError("--resume writes into RUN_DIR itself; leave out --out (or give the same directory)")
+        from sacclf_core.config import RunConfig
+        from sacclf_core.training.record import load_config_dict
+
+        cfg = RunConfig.from_dict(load_config_dict(Path(args.resume)))
+        if args.steps is not None:
+            cfg = cfg.with_overrides([f"total_steps={args.steps}"])
+        runner = Runner(cfg, args.resume, resume=True)
+    else:
+        if args.out is None:
+            raise ConfigError("--out DIR is required (the run directory to create)")
+        runner = Runner(resolve_config(args), args.out, overwrite=args.overwrite)
+    return _drive(runner, quiet=args.quiet)
+
+
+def _drive(runner: Any, *, quiet: bool) -> int:
+    """Run in a background thread; show progress; Ctrl-C stops with a checkpoint."""
+    runner.start()
+    bar = None
+    if not quiet:
+        from tqdm import tqdm
+
+        st = runner.status()
+        bar = tqdm(total=st.total_steps, initial=st.step, unit="step", dynamic_ncols=True, file=sys.stderr,
+                   desc="SAC-CLF" if st.use_filter else "SAC")
+    try:
+        while not runner.join(timeout=0.5):
+            if bar is not None:
+                _update(bar, runner.status())
+    except KeyboardInterrupt:
+        print("\nstopping: writing a checkpoint ...", file=sys.stderr)
+        runner.stop()
+        runner.join()
+    finally:
+        if bar is not None:
+            _update(bar, runner.status())
+            bar.close()
+    st = runner.status()
+    if st.state == "failed":
+        print(f"sacclf train: error: {st.error} (see {st.out_dir / 'events.jsonl'})", file=sys.stderr)
+        return 1
+    summary = runner.summary
+    if summary is not None and summary.stopped:
+        print(f"stopped at step {summary.steps}; continue with: sacclf train --resume {st.out_dir}")
+        return 130
+    _print_summary(runner)
+    return 0
+
+
+def _update(bar: Any, st: Any) -> None:
+    bar.n = st.step
+    cost = "-" if math.isnan(st.last_cost) else f"{st.last_cost:.3g}"
+    bar.set_postfix_str(f"last cost {cost}, CLF violations {st.violation_rate:.1%}, slack {st.slack_rate:.1%}",
+                        refresh=False)
+    bar.refresh()
+
+
+def _print_summary(runner: Any) -> None:
+    s = runner.summary
+    if s is None:
+        return
+    print(f"run {s.out_dir}: {s.steps} steps, {s.episodes} episodes in {s.wall_time:.0f} s "
+          f"({s.steps_per_s:.0f} steps/s); training violation rate {s.violation_rate:.2%}, "
+          f"slack rate {s.slack_rate:.2%}")
+    print_evaluation(s.evaluation)
+
+
+def print_evaluation(results: dict[str, dict[str, float]]) -> None:
+    """A small table of the evaluation metrics, one row per controller."""
+    if not results:
+        return
+    cols = [("cost_J", "{:.4g}"), ("return_", "{:.4g}"), ("violation_rate", "{:.2%}"), ("slack_rate", "{:.2%}"),
+            ("intervention_rate", "{:.2%}"), ("smoothness", "{:.3g}"), ("length", "{:.0f}")]
+    print(f"{'controller':<18}" + "".join(f"{c:>18}" for c, _ in cols))
+    for name, m in results.items():
+        cells = []
+        for c, fmt in cols:
+            v = m.get(c, float("nan"))
+            cells.append(f"{'nan' if v is None or (isinstance(v, float) and math.isnan(v)) else fmt.format(v):>18}")
+        print(f"{name:<18}" + "".join(cells))
+
+
+__all__ = ["print_evaluation", "register", "resolve_config", "run"]
