@@ -120,3 +120,12 @@ def test_same_seed_gives_the_same_first_losses_and_actions(tmp_path: Path) -> No
     assert l1 == l2
     np.testing.assert_array_equal(a1, a2)
     assert not np.array_equal(a1, a3) and l1 != l3
+
+
+def test_sac_clf_keeps_the_clf_condition_from_the_first_step_and_plain_sac_does_not(tmp_path: Path) -> None:
+    rates = {}
+    for use_filter in (True, False):
+        cfg = tiny_config("nct", 300, f"use_filter={str(use_filter).lower()}", "env.horizon=200")
+        rates[use_filter] = Runner(cfg, tmp_path / str(use_filter)).run().slack_rate
+    assert rates[True] <= 0.01       # zero slack on at least 99% of steps, warm-up included
+    assert rates[False] >= 0.2       # the same proposals unfiltered break the condition often

@@ -530,6 +530,7 @@ class Runner:
                 self._write_checkpoint()
                 self._ckpt_request = None
                 req.set()
+        self._apply_pending()
         self._rate.clear()
         if not self._stop.is_set():
             self.record.event("resume", step)

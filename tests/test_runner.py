@@ -1,0 +1,168 @@
+"""The runner: run directories, live filter parameters, pause/resume/stop, checkpoint-kill-resume, CLI."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+pytest.importorskip("stable_baselines3")
+
+from sacclf_core.cli import main as cli_main
+from sacclf_core.config import RunConfig
+from sacclf_core.errors import ConfigError
+from sacclf_core.training import Runner
+from sacclf_core.training.record import latest_checkpoint
+from sacclf_core.training.sacclf import SACCLF
+
+TINY = ["sac.learning_starts=40", "sac.batch_size=32", "sac.net_arch=8,8", "sac.buffer_size=5000"]
+
+
+def tiny_config(steps: int, *extra: str) -> RunConfig:
+    return RunConfig.for_env("nct").with_overrides(
+        [f"total_steps={steps}", "final_eval=false", "checkpoint_interval=0", "trace_decimate=1", *TINY, *extra])
+
+
+def _events(run: Path) -> list[dict]:
+    return [json.loads(line) for line in (run / "events.jsonl").read_text().splitlines()]
+
+
+def _steps(run: Path) -> list[dict]:
+    return [json.loads(line) for line in (run / "steps.jsonl").read_text().splitlines()]
+
+
+def _wait(cond, timeout: float = 60.0) -> None:
+    t0 = time.monotonic()
+    while not cond():
+        if time.monotonic() - t0 > timeout:
+            raise AssertionError("timed out waiting")
+        time.sleep(0.01)
+
+
+def test_existing_run_dir_is_refused_unless_overwrite_or_resume(tmp_path: Path) -> None:
+    run = tmp_path / "run"
+    run.mkdir()
+    (run / "something").write_text("x")
+    with pytest.raises(ConfigError, match="already exists; pass overwrite"):
+        Runner(tiny_config(10), run)
+    with pytest.raises(ConfigError, match="holds no complete checkpoint"):
+        Runner(None, run, resume=True)
+    Runner(tiny_config(10), run, overwrite=True)
+    assert not (run / "something").exists() and (run / "config.json").is_file()
+
+
+def test_live_filter_params_take_effect_on_the_next_step_and_are_logged(tmp_path: Path) -> None:
+    run = tmp_path / "run"
+    runner = Runner(tiny_config(400), run)
+    assert runner.status().state == "created"
+    runner.start()
+    _wait(lambda: runner.status().step >= 60)
+    runner.set_filter_params(eta0=0.7)                     # while running
+    _wait(lambda: runner.status().step >= 150)
+    runner.pause()
+    _wait(lambda: any(e["event"] == "pause" for e in _events(run)))
+    held = runner.status()
+    time.sleep(0.3)
+    assert runner.status().step == held.step and runner.status().state == "paused"   # really held
+    with pytest.raises(ConfigError, match=r"eta0 must be in \(0, 100\], got -1"):
+        runner.set_filter_params(eta0=-1.0)
+    with pytest.raises(ConfigError, match=r"unknown filter parameter.*etaa0.*allowed: eta0"):
+        runner.set_filter_params(etaa0=0.2)
+    assert runner.status().params.eta0 == 0.7             # old values kept
+    new = runner.set_filter_params(eta0=0.2, beta=0.5)    # while paused
+    assert (new.eta0, new.beta) == (0.2, 0.5)
+    runner.resume()
+    assert runner.join(60)
+    assert runner.status().state == "finished" and runner.status().step == 400
+
+    changes = [e for e in _events(run) if e["event"] == "set_filter_params"]
+    assert [c["changed"] for c in changes] == [{"eta0": [0.1, 0.7]}, {"eta0": [0.7, 0.2], "beta": [0.0, 0.5]}]
+    s1, s2 = changes[0]["step"], changes[1]["step"]
+    assert 60 <= s1 < 150 and s2 == held.step
+    assert changes[0]["old"]["eta0"] == 0.1 and changes[0]["new"]["eta0"] == 0.7
+    eta = {r["step"]: r["eta"] for r in _steps(run)}   # omega_eta = 0: eta == eta0 on every step
+    assert eta[s1] == pytest.approx(0.1) and eta[s1 + 1] == pytest.approx(0.7)
+    assert eta[s2] == pytest.approx(0.7) and eta[s2 + 1] == pytest.approx(0.2)
+    kinds = [e["event"] for e in _events(run)]
+    assert kinds.index("pause") < kinds.index("resume") and kinds[-1] == "end"
+
+
+def test_stop_ends_at_the_next_step_with_a_checkpoint(tmp_path: Path) -> None:
+    run = tmp_path / "run"
+    runner = Runner(tiny_config(100_000), run)
+    runner.start()
+    _wait(lambda: runner.status().step >= 80)
+    runner.stop()
+    assert runner.join(60)
+    st, summary = runner.status(), runner.summary
+    assert st.state == "finished" and summary is not None and summary.stopped
+    ckpt = latest_checkpoint(run)
+    assert ckpt is not None and json.loads((ckpt / "runner.json").read_text())["step"] == st.step
+    assert 80 <= st.step < 100_000
+    assert json.loads((run / "summary.json").read_text())["stopped"] is True
+
+
+def test_checkpoint_kill_and_resume_continue_counter_k_eta_and_model(tmp_path: Path) -> None:
+    run = tmp_path / "run"
+    cmd = [sys.executable, "-m", "sacclf_core.cli", "train", "--env", "nct", "--steps", "100000", "--out", str(run),
+           "--quiet", "--set", "env.bias=both", "--set", "filter.omega_eta=2", "--set", "checkpoint_interval=150",
+           "--set", "trace_decimate=1", "--set", "final_eval=false", *[a for t in TINY for a in ("--set", t)]]
+    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
+                            env={**os.environ, "OMP_NUM_THREADS": "1"})
+    try:
+        _wait(lambda: (latest_checkpoint(run) is not None
+                       and json.loads((run / "checkpoints" / "latest.json").read_text())["step"] >= 450)
+              or proc.poll() is not None, timeout=120)
+        assert proc.poll() is None, proc.stderr.read().decode()
+    finally:
+        proc.send_signal(signal.SIGKILL)
+        proc.wait(10)
+    ckpt = latest_checkpoint(run)
+    state = json.loads((ckpt / "runner.json").read_text())
+    k_eta = json.loads((ckpt / "filter.json").read_text())["k_eta"]
+    step = state["step"]
+    assert step >= 450 and step % 150 == 0
+    assert k_eta != 0.0                          # the biased plant moved the adaptation
+    saved = SACCLF.load(ckpt / "model.zip", device="cpu")
+
+    runner = Runner(None, run, resume=True)      # what `sacclf train --resume RUN_DIR` builds
+    obs = np.random.default_rng(0).uniform(-1, 1, size=(16, 4)).astype(np.float32)
+    np.testing.assert_array_equal(runner.model.predict(obs, deterministic=True)[0],
+                                  saved.predict(obs, deterministic=True)[0])
+    assert runner.model.num_timesteps == step and runner.status().step == step
+    runner.record.close()
+    runner.model.logger.close()
+
+    assert cli_main(["train", "--resume", str(run), "--steps", str(step + 60), "--quiet"]) == 0
+    trace = _steps(run)
+    steps = [r["step"] for r in trace]
+    assert steps == sorted(set(steps))           # no duplicates from the killed segment
+    after = [r for r in trace if r["step"] > step]
+    assert after[0]["step"] == step + 1 and after[-1]["step"] == step + 60
+    assert after[0]["k_eta"] == pytest.approx(k_eta, abs=1e-12)   # k_eta continued
+    ev = [e for e in _events(run) if e["event"] == "resume_run"]
+    assert ev[-1]["step"] == step
+    assert json.loads((run / "summary.json").read_text())["steps"] == step + 60
+    assert (run / "tb" / "part1").is_dir()
+
+
+def test_cli_reports_bad_options_without_traceback(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    assert cli_main(["train", "--env", "nct", "--steps", "10", "--out", str(tmp_path / "a"),
+                     "--set", "filter.eta0=7000"]) == 2
+    err = capsys.readouterr().err
+    assert "filter.eta0=7000: eta0 must be in (0, 100], got 7000" in err and "Traceback" not in err
+    assert cli_main(["train", "--env", "nct", "--steps", "10", "--out", str(tmp_path / "b"),
+                     "--set", "sac.nope=1"]) == 2
+    assert "unknown config key 'sac.nope'" in capsys.readouterr().err
+    with pytest.raises(SystemExit) as e:
+        cli_main(["train", "--env", "nct", "--steps", "zero", "--out", str(tmp_path / "c")])
+    assert e.value.code == 2
+    assert cli_main(["evaluate", str(tmp_path / "missing")]) == 2
+    assert "not a run directory" in capsys.readouterr().err
