@@ -35,7 +35,7 @@ VIOLATION_ATOL = 1e-8
 #: solution until the command moves by less than SAMPLED_UTOL times the box width, at most
 #: SAMPLED_MAX_ITER times.
 SAMPLED_MAX_ITER = 8
-SAMPLED_UTOL = 1e-9
+SAMPLED_UTOL = 1e-6
 
 
 @dataclass(frozen=True)
@@ -303,11 +303,14 @@ class CLFQPFilter:
             tol = SAMPLED_UTOL * float(np.max(self._hi - self._lo))
             e_ref = self.error_near(x, sys.step(x, u_ref, dt, nominal=True))
             G = self._predict_jacobian(x, u_ref, e_ref)
+            hint: dict[str, float] = {}
             for iterations in range(1, SAMPLED_MAX_ITER + 1):  # noqa: B007 (reported)
                 sol = solve(u_bar, self.sampled_constraint(e_ref - G @ u_ref, G, V, eta),
-                            self._lo, self._hi, weight=weight, k_eps=p.k_eps)
+                            self._lo, self._hi, weight=weight, k_eps=p.k_eps, **hint)
                 if float(np.max(np.abs(sol.u - u_ref))) <= tol:
                     break
+                if p.backend == "exact" and sol.multiplier > 0.0:
+                    hint = {"lam0": sol.multiplier}  # the next problem's multiplier is close
                 # Chord step: new offset at the new command, same sensitivity G. At a fixed point
                 # the prediction is exact at u, whatever the error in G.
                 u_ref = sol.u

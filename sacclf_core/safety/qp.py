@@ -348,6 +348,7 @@ def solve_sampled_exact(
     *,
     weight: float = 1.0,
     k_eps: float = 1e8,
+    lam0: float | None = None,
 ) -> QPSolution:
     r"""Exact solution of min weight ||u - u_bar||^2 + k_eps max(0, q(u)) on the box.
 
@@ -356,9 +357,10 @@ def solve_sampled_exact(
     q(u(\lambda))` is continuous and non-increasing, with derivative
     :math:`-2 g_F^\top M_{FF}^{-1} g_F` (g = Hu + h, M = weight I + lambda H, F the coordinates
     off the bounds). A safeguarded Newton iteration (bisection inside the bracket when a step
-    leaves it) finds the root in :math:`(0, K_\varepsilon]`, ending on the feasible side; if
-    :math:`\phi(K_\varepsilon) > 0` the multiplier is :math:`K_\varepsilon` and that value is the
-    slack.
+    leaves it) finds the root in :math:`(0, K_\varepsilon]` to :math:`|\phi| \le` 1e-13 of the
+    size of q's terms on the box (or ends on the feasible side of a bracket one ulp wide). If
+    :math:`\phi(K_\varepsilon) > 0` (checked first) the multiplier is :math:`K_\varepsilon` and
+    that value is the slack.
 
     Args:
         u_bar: (m,) the point to stay near, ``(u_rl + beta u_prev) / (1 + beta)``.
@@ -366,6 +368,7 @@ def solve_sampled_exact(
         lo, hi: (m,) box.
         weight: ``1 + beta``.
         k_eps: slack penalty.
+        lam0: a guess of the multiplier (e.g. from a nearby problem) to start the search at.
 
     Returns:
         The solution; ``u`` is finite and inside the box.
@@ -380,36 +383,32 @@ def solve_sampled_exact(
     u, q, dq = inner(0.0)
     if q <= 0.0:
         return QPSolution(u, 0.0, 0.0, "exact", time.perf_counter() - t0)
+    lam = 0.0
+    if lam0 is not None and 0.0 < lam0 < k_eps:
+        lam = float(lam0)
+        u, q, dq = inner(lam)
+    if q > 0.0:
+        u_k, q_k, _ = inner(k_eps)
+        if q_k > 0.0:  # no box point meets the condition (at this penalty): least violation
+            return QPSolution(u_k, q_k, k_eps, "exact", time.perf_counter() - t0)
+        a, b, u_b, lam_b = lam, k_eps, u_k, k_eps  # phi(a) > 0 >= phi(b)
+    else:
+        a, b, u_b, lam_b = 0.0, lam, u, lam
     tol = _q_tolerance(con, lo, hi)
-    a, b = 0.0, math.inf  # phi(a) > 0 >= phi(b)
-    lam, u_b, lam_b = 0.0, None, math.inf
     for _ in range(200):
+        if abs(q) <= tol:
+            return QPSolution(u, 0.0, float(lam), "exact", time.perf_counter() - t0)
         if q > 0.0:
             a = lam
         else:
             b, u_b, lam_b = lam, u, lam
-            if q >= -tol:
-                break
-        if math.isfinite(b) and b - a <= 4.0 * np.finfo(float).eps * b:
+        if b - a <= 4.0 * np.finfo(float).eps * b:
             break
-        # Newton step; from the infeasible side aim a little past the root once close.
-        cand = lam - (2.0 if 0.0 < q <= tol else 1.0) * q / dq if dq < 0.0 else math.nan
-        if not a < cand < b:
-            if math.isinf(b):
-                cand = max(10.0 * a, 1.0)
-            else:
-                cand = math.sqrt(a * b) if a > 0.0 and b > 4.0 * a else 0.5 * (a + b)
-        if cand >= k_eps:
-            if a >= k_eps:
-                break
-            cand = k_eps
+        cand = lam - q / dq if dq < 0.0 else math.nan  # Newton, safeguarded by the bracket
+        if not a < cand < b:  # bisection, geometric while the bracket spans decades
+            cand = math.sqrt(max(a, 1e-9 * b) * b) if b > 4.0 * a else 0.5 * (a + b)
         lam = cand
         u, q, dq = inner(lam)
-        if lam >= k_eps and q > 0.0:
-            return QPSolution(u, q, k_eps, "exact", time.perf_counter() - t0)
-    if u_b is None:
-        u, q, _ = inner(k_eps)
-        return QPSolution(u, max(0.0, q), k_eps, "exact", time.perf_counter() - t0)
     return QPSolution(u_b, 0.0, float(lam_b), "exact", time.perf_counter() - t0)
 
 
