@@ -150,10 +150,9 @@ def test_nct_optimal_control_accumulates_the_optimal_value(x0) -> None:
     """
     env = ControlEnv("nct", dt=0.01, horizon=2000)
     env.reset(options={"x0": np.array(x0)})
-    J = 0.0
+    cost = 0.0
     for _ in range(2000):
         *_, info = env.step_physical(NCT.optimal_control(env.state))
-        J += info["cost"]
-    V0 = NCT.optimal_value(np.array(x0))
-    assert J == pytest.approx(V0, rel=0.01)
+        cost += info["cost"]
+    assert cost == pytest.approx(NCT.optimal_value(np.array(x0)), rel=0.01)
     assert np.linalg.norm(env.state) < 1e-6

@@ -1,0 +1,182 @@
+"""Closed-loop rollouts of a controller on an environment, and their cost.
+
+:func:`rollout` drives a :class:`~sacclf_core.envs.ControlEnv` with any
+:class:`~sacclf_core.baselines.Controller` (physical units in and out) for a fixed time and
+returns a :class:`Rollout` with the whole trajectory: states, error states, commands, V(e), and,
+where a CLF-QP filter is in the loop, its proposals, eta(t) and slack. The cost J is the sum of
+the environment's per-step integrals (RK4 over each held step), so it is the cost a learning
+agent is rewarded with.
+
+Example:
+    >>> from sacclf_core import make_system, design_clf
+    >>> from sacclf_core.baselines import LQRController
+    >>> from sacclf_core.evaluation import rollout
+    >>> sys = make_system("nct")
+    >>> ro = rollout("nct", LQRController(sys, design_clf(sys)), seconds=5.0, seed=0)
+    >>> ro.u.shape, bool(ro.V[-1] < ro.V[0])
+    ((100, 1), True)
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import gymnasium as gym
+import numpy as np
+
+from sacclf_core.baselines import Controller, FilteredController
+from sacclf_core.clf import QuadraticCLF, design_clf
+from sacclf_core.envs import ControlEnv
+from sacclf_core.errors import ConfigError
+from sacclf_core.safety.filter import CLFQPFilter
+from sacclf_core.validation import check_int, check_real
+
+
+@dataclass(frozen=True)
+class Rollout:
+    """One closed-loop trajectory of N steps.
+
+    Attributes:
+        env: the system's name.
+        controller: the controller's name.
+        dt: control period in s.
+        t: (N+1,) times in s.
+        x: (N+1, n) physical states.
+        e: (N+1, k) error states.
+        u: (N, m) applied commands, physical units.
+        u_rl: (N, m) proposed commands (equal to ``u`` without a filter).
+        V: (N+1,) V(e) of the CLF.
+        eta: (N,) the filter's decay rate eta(t) in 1/s (NaN without a filter).
+        slack: (N,) the filter's CLF slack (NaN without a filter).
+        state_cost: (N,) integral of r_e(x) over each step.
+        control_cost: (N,) u'Ru dt of each step.
+        terminated: the plant diverged before the end.
+        eta0: the filter's eta0 (NaN without a filter), for the decay reference V0 exp(-eta0 t).
+    """
+
+    env: str
+    controller: str
+    dt: float
+    t: np.ndarray
+    x: np.ndarray
+    e: np.ndarray
+    u: np.ndarray
+    u_rl: np.ndarray
+    V: np.ndarray
+    eta: np.ndarray
+    slack: np.ndarray
+    state_cost: np.ndarray
+    control_cost: np.ndarray
+    terminated: bool
+    eta0: float = math.nan
+
+    @property
+    def J_state(self) -> float:
+        """Accumulated state cost, integral of r_e(x) dt."""
+        return float(np.sum(self.state_cost))
+
+    @property
+    def J(self) -> float:
+        """Accumulated total cost, integral of r_e(x) + u'Ru dt."""
+        return float(np.sum(self.state_cost) + np.sum(self.control_cost))
+
+    @property
+    def steps(self) -> int:
+        return int(self.u.shape[0])
+
+
+def rollout(
+    env: str | gym.Env,
+    controller: Controller,
+    *,
+    seconds: float | None = None,
+    seed: int | None = 0,
+    filter: CLFQPFilter | None = None,
+    clf: QuadraticCLF | None = None,
+    x0: np.ndarray | None = None,
+    bias: str = "none",
+) -> Rollout:
+    """Run ``controller`` in closed loop for ``seconds`` (the env's horizon is not a limit here).
+
+    Args:
+        env: ``"nct"`` / ``"satellite"`` (built with ``bias``) or an env whose ``unwrapped`` is a
+            :class:`ControlEnv`.
+        controller: maps the physical state to a physical command.
+        seconds: simulated time; default the env's horizon times dt.
+        seed: seed of the initial state (ignored when ``x0`` is given).
+        filter: if given, the controller's command is the proposal this filter corrects.
+        clf: the CLF whose V is recorded; default the filter's, else the LQR design.
+        x0: initial physical state, (n,).
+        bias: bias preset when ``env`` is a name.
+
+    Raises:
+        ConfigError: unknown env, bad ``seconds``, or a filter whose dt differs from the env's.
+    """
+    base = _control_env(env, bias)
+    sys = base.system
+    if filter is not None:
+        if not math.isclose(filter.dt, base.dt):
+            raise ConfigError(f"filter.dt must equal the env's dt = {base.dt} s, got {filter.dt}")
+        controller = FilteredController(controller, filter, name=f"{controller.name}-filtered")
+    if clf is None:
+        clf = controller.filter.clf if isinstance(controller, FilteredController) else design_clf(sys)
+    total = base.horizon * base.dt if seconds is None else check_real("seconds", seconds, low=0.0, low_open=True)
+    steps = check_int("steps", max(1, round(total / base.dt)), low=1, high=10_000_000)
+
+    controller.reset()
+    options = None if x0 is None else {"x0": np.asarray(x0, dtype=np.float64)}
+    base.reset(seed=seed, options=options)
+    n, m, k = sys.n, sys.m, sys.k
+    xs, es = np.full((steps + 1, n), np.nan), np.full((steps + 1, k), np.nan)
+    us, urls = np.full((steps, m), np.nan), np.full((steps, m), np.nan)
+    eta, slack = np.full(steps, np.nan), np.full(steps, np.nan)
+    sc, cc = np.zeros(steps), np.zeros(steps)
+    xs[0], es[0] = base.state, sys.error(base.state)
+    terminated, done = False, steps
+    for i in range(steps):
+        x = base.state
+        u = controller(x)
+        last = getattr(controller, "last", None)
+        _, _, terminated, _, info = base.step_physical(u)
+        us[i], sc[i], cc[i] = info["u"], info["state_cost"], info["control_cost"]
+        urls[i] = last.u_rl if last is not None else info["u"]
+        if last is not None:
+            eta[i], slack[i] = last.eta, last.slack
+        if terminated:
+            done = i + 1
+            break
+        xs[i + 1], es[i + 1] = info["x"], info["e"]
+        if isinstance(controller, FilteredController):
+            controller.observe(info["x"])
+    V = np.array([float(ei @ clf.P @ ei) if np.all(np.isfinite(ei)) else np.nan for ei in es[: done + 1]])
+    flt = controller.filter if isinstance(controller, FilteredController) else None
+    return Rollout(
+        env=sys.name,
+        controller=controller.name,
+        dt=base.dt,
+        t=base.dt * np.arange(done + 1),
+        x=xs[: done + 1],
+        e=es[: done + 1],
+        u=us[:done],
+        u_rl=urls[:done],
+        V=V,
+        eta=eta[:done],
+        slack=slack[:done],
+        state_cost=sc[:done],
+        control_cost=cc[:done],
+        terminated=bool(terminated),
+        eta0=flt.params.eta0 if flt is not None else math.nan,
+    )
+
+
+def _control_env(env: str | gym.Env, bias: str) -> ControlEnv:
+    if isinstance(env, str):
+        return ControlEnv(env, bias=bias)
+    base = getattr(env, "unwrapped", env)
+    if not isinstance(base, ControlEnv):
+        raise ConfigError(f"env must be 'nct', 'satellite' or wrap a ControlEnv, got {type(base).__name__}")
+    return base
+
+
+__all__ = ["Rollout", "rollout"]
