@@ -20,7 +20,9 @@ Example:
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
+from typing import Any
 
 import gymnasium as gym
 import numpy as np
@@ -30,6 +32,7 @@ from sacclf_core.clf import QuadraticCLF, design_clf
 from sacclf_core.envs import ControlEnv
 from sacclf_core.errors import ConfigError
 from sacclf_core.safety.filter import CLFQPFilter
+from sacclf_core.telemetry import EpisodeAccumulator, EpisodeRecord
 from sacclf_core.validation import check_int, check_real
 
 
@@ -179,4 +182,82 @@ def _control_env(env: str | gym.Env, bias: str) -> ControlEnv:
     return base
 
 
-__all__ = ["Rollout", "rollout"]
+# ---------------------------------------------------------------------------------------------
+# Episode metrics on the filter wrapper's reports (the same numbers training logs per episode)
+# ---------------------------------------------------------------------------------------------
+
+#: ``action = controller(obs, env)``: a normalised action in [-1, 1]^m from the observation; ``env``
+#: is the wrapper (``env.unwrapped.state`` is the physical state) for state-feedback baselines.
+EnvController = Callable[[np.ndarray, gym.Env], np.ndarray]
+
+
+def rollout_episodes(controller: EnvController, env: gym.Env, *, episodes: int, seed: int) -> list[EpisodeRecord]:
+    """Run ``episodes`` episodes of ``controller`` on ``env`` and return their metrics.
+
+    Args:
+        controller: see :data:`EnvController`.
+        env: an environment reporting ``info["filter"]`` every step, i.e.
+            :class:`~sacclf_core.safety.wrapper.CLFFilterWrapper` (filtered) or
+            ``sacclf_core.training.envs.CLFMonitorWrapper`` (unfiltered, measured only).
+        episodes: number of episodes. [1, 1_000_000].
+        seed: episode i starts from ``env.reset(seed=seed + i)``, so controllers evaluated with the
+            same seed see the same initial states.
+
+    Returns:
+        One :class:`~sacclf_core.telemetry.EpisodeRecord` per episode (``step`` counts steps over
+        the whole evaluation).
+    """
+    check_int("episodes", episodes, low=1, high=1_000_000)
+    acc = EpisodeAccumulator()
+    out: list[EpisodeRecord] = []
+    step = 0
+    for i in range(episodes):
+        obs, _ = env.reset(seed=seed + i)
+        acc.reset()
+        terminated = truncated = False
+        while not (terminated or truncated):
+            obs, reward, terminated, truncated, info = env.step(controller(obs, env))
+            f = info.get("filter")
+            if f is None:
+                raise ConfigError("rollout_episodes needs an env that reports info['filter'] "
+                                  "(CLFFilterWrapper or CLFMonitorWrapper)")
+            step += 1
+            acc.add(state_cost=info["state_cost"], reward=reward, u=f["u"], slack=f["slack"],
+                    intervened=f["intervened"], violated=f["violated"], eta=f["eta"], solve_time=f["solve_time"],
+                    V_next=f["V_next"])
+        out.append(acc.finish(episode=i, step=step, terminated=terminated))
+    return out
+
+
+def policy_controller(model: Any) -> EnvController:
+    """The deterministic action of a policy with an SB3-style ``predict(obs, deterministic=True)``."""
+    def act(obs: np.ndarray, env: gym.Env) -> np.ndarray:
+        action, _ = model.predict(obs, deterministic=True)
+        return np.asarray(action, dtype=np.float64)
+    return act
+
+
+def state_feedback_controller(controller: Controller) -> EnvController:
+    """A physical state-feedback :class:`~sacclf_core.baselines.Controller` (e.g. LQR) as an env controller."""
+    def act(obs: np.ndarray, env: gym.Env) -> np.ndarray:
+        base = env.unwrapped
+        return base.normalized_action(controller(base.state))
+    return act
+
+
+def summarize(records: list[EpisodeRecord]) -> dict[str, float]:
+    """Mean of every metric over ``records`` (NaN-aware), plus ``episodes`` and ``cost_J_std``."""
+    if not records:
+        return {"episodes": 0}
+    out: dict[str, float] = {"episodes": len(records)}
+    for name in EpisodeRecord.fields():
+        if name in ("episode", "step"):
+            continue
+        vals = np.array([float(getattr(r, name)) for r in records])
+        out[name] = float(np.nanmean(vals)) if np.any(np.isfinite(vals)) else math.nan
+    out["cost_J_std"] = float(np.std([r.cost_J for r in records]))
+    return out
+
+
+__all__ = ["EnvController", "Rollout", "policy_controller", "rollout", "rollout_episodes", "state_feedback_controller",
+           "summarize"]

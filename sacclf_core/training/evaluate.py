@@ -1,4 +1,7 @@
-"""Evaluation rollouts of a learned policy (deterministic), with and without the filter, and of LQR.
+"""Evaluation of a run: its deterministic policy with and without the filter, and LQR.
+
+The rollouts and metrics are :func:`sacclf_core.evaluation.rollout_episodes` and
+:func:`sacclf_core.evaluation.summarize` (the same per-episode metrics training logs).
 
 Every controller sees the same initial states (``reset(seed=base_seed + i)``), so their metrics
 compare episode by episode.
@@ -7,28 +10,26 @@ compare episode by episode.
 from __future__ import annotations
 
 import json
-from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
-import numpy as np
-
+from sacclf_core.baselines import LQRController
 from sacclf_core.clf import QuadraticCLF
 from sacclf_core.config import EnvConfig, FilterParams, RunConfig
 from sacclf_core.errors import ConfigError
+from sacclf_core.evaluation import EnvController, policy_controller, state_feedback_controller, summarize
+from sacclf_core.evaluation import rollout_episodes as _rollout_env
 from sacclf_core.systems import ControlAffineSystem
-from sacclf_core.telemetry import EpisodeAccumulator, EpisodeRecord
+from sacclf_core.telemetry import EpisodeRecord
 from sacclf_core.training.envs import build_env
 from sacclf_core.validation import check_int
 
 #: Offset of evaluation seeds from the run seed (keeps them apart from training episodes).
 EVAL_SEED_OFFSET = 1_000_000
 
-Controller = Callable[[np.ndarray, Any], np.ndarray]
-
 
 def rollout_episodes(
-    controller: Controller,
+    controller: EnvController,
     system: ControlAffineSystem,
     clf: QuadraticCLF,
     env_cfg: EnvConfig,
@@ -38,67 +39,25 @@ def rollout_episodes(
     episodes: int,
     seed: int,
 ) -> list[EpisodeRecord]:
-    """Run ``episodes`` episodes of ``controller`` and return their metrics.
+    """Build the run's environment (filtered or monitored) and roll ``controller`` out on it.
 
-    Args:
-        controller: ``controller(obs, env) -> action`` in [-1, 1]^m (normalised); ``env`` is the
-            wrapper, whose ``base.state`` is the physical state.
-        system, clf, env_cfg, params: the plant, CLF, environment and filter settings.
-        use_filter: pass each action through the CLF-QP filter.
-        episodes: number of episodes.
-        seed: episode i starts from ``reset(seed=seed + i)``.
+    See :func:`sacclf_core.evaluation.rollout_episodes` for ``controller`` and the records.
     """
     env = build_env(system, clf, env_cfg, params, use_filter=use_filter)
-    acc = EpisodeAccumulator()
-    out: list[EpisodeRecord] = []
-    step = 0
-    for i in range(episodes):
-        obs, _ = env.reset(seed=seed + i)
-        acc.reset()
-        terminated = truncated = False
-        while not (terminated or truncated):
-            action = controller(obs, env)
-            obs, reward, terminated, truncated, info = env.step(action)
-            f = info["filter"]
-            step += 1
-            acc.add(state_cost=info["state_cost"], reward=reward, u=f["u"], slack=f["slack"],
-                    intervened=f["intervened"], violated=f["violated"], eta=f["eta"], solve_time=f["solve_time"],
-                    V_next=f["V_next"])
-        out.append(acc.finish(episode=i, step=step, terminated=terminated))
-    return out
+    return _rollout_env(controller, env, episodes=episodes, seed=seed)
 
 
-def policy_controller(model: Any) -> Controller:
-    """The deterministic action of an SB3 model as a controller."""
-    def act(obs: np.ndarray, env: Any) -> np.ndarray:
-        action, _ = model.predict(obs, deterministic=True)
-        return np.asarray(action, dtype=np.float64)
+def lqr_controller(clf: QuadraticCLF) -> EnvController:
+    """u = sat(-K e(x)) of the CLF design, as a normalised-action controller on the env's state."""
+    cache: dict[int, LQRController] = {}
+
+    def act(obs: Any, env: Any) -> Any:
+        base = env.unwrapped
+        ctrl = cache.get(id(base.system))
+        if ctrl is None:
+            ctrl = cache[id(base.system)] = LQRController(base.system, clf)
+        return base.normalized_action(ctrl(base.state))
     return act
-
-
-def lqr_controller(clf: QuadraticCLF) -> Controller:
-    """u = -K e(x), clipped to the actuator box, as a normalised action."""
-    K = np.asarray(clf.K, dtype=np.float64)
-
-    def act(obs: np.ndarray, env: Any) -> np.ndarray:
-        base = env.base
-        u = -K @ base.system.error(base.state)
-        return base.normalized_action(u)
-    return act
-
-
-def summarize(records: list[EpisodeRecord]) -> dict[str, float]:
-    """Mean of every numeric metric over ``records``, plus ``episodes`` and ``cost_J_std``."""
-    if not records:
-        return {"episodes": 0}
-    out: dict[str, float] = {"episodes": len(records)}
-    for name in EpisodeRecord.fields():
-        if name in ("episode", "step"):
-            continue
-        vals = np.array([float(getattr(r, name)) for r in records])
-        out[name] = float(np.nanmean(vals)) if np.any(np.isfinite(vals)) else float("nan")
-    out["cost_J_std"] = float(np.std([r.cost_J for r in records]))
-    return out
 
 
 def evaluate_policy(
@@ -111,7 +70,7 @@ def evaluate_policy(
     use_filter: bool,
     params: FilterParams | None = None,
 ) -> list[EpisodeRecord]:
-    """Deterministic rollouts of ``model`` on the run's environment."""
+    """Deterministic rollouts of ``model`` on the run's environment, with or without the filter."""
     return rollout_episodes(policy_controller(model), system, clf, config.env, params or config.filter,
                             use_filter=use_filter, episodes=episodes, seed=config.seed + EVAL_SEED_OFFSET)
 
@@ -138,11 +97,9 @@ def evaluate_run(
                                                      use_filter=True, params=params)),
         "policy_unfiltered": summarize(evaluate_policy(model, system, clf, config, episodes=episodes,
                                                        use_filter=False, params=params)),
-        "lqr": summarize(rollout_episodes(lqr_controller(clf), system, clf, config.env, params,
-                                          use_filter=False, episodes=episodes, seed=seed)),
+        "lqr": summarize(rollout_episodes(state_feedback_controller(LQRController(system, clf)), system, clf,
+                                          config.env, params, use_filter=False, episodes=episodes, seed=seed)),
     }
-
-
 
 
 def evaluate_run_dir(run_dir: str | Path, *, episodes: int, checkpoint: str | Path | None = None) -> dict[str, Any]:
