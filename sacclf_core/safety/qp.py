@@ -268,38 +268,38 @@ def box_qp(
     ws[u <= lo] = -1
     ws[u >= hi] = 1
     ws[lo >= hi] = -1
+    gscale = 1e-13 * (1.0 + float(np.max(np.abs(r))) + float(np.max(np.abs(Q))) * float(np.max(np.abs(u))))
     for _ in range(max_iter):
-        grad = Q @ u - r  # half the gradient
         free = ws == 0
         if np.any(free):
+            # Minimise over the free coordinates with the others held at their bounds.
+            target = np.linalg.solve(Q[np.ix_(free, free)], r[free] - Q[np.ix_(free, ~free)] @ u[~free])
             p = np.zeros(m)
-            p[free] = -np.linalg.solve(Q[np.ix_(free, free)], grad[free])
-        else:
-            p = np.zeros(m)
-        scale = 1.0 + float(np.max(np.abs(u)))
-        if float(np.max(np.abs(p))) <= 1e-15 * scale:
-            # Stationary on the working set: check the bound multipliers.
-            mult = np.where(ws == -1, grad, np.where(ws == 1, -grad, 0.0))
-            mult[lo >= hi] = 0.0
-            j = int(np.argmin(mult))
-            if mult[j] >= 0.0:
-                return u
-            ws[j] = 0
-            continue
-        alpha, block = 1.0, -1
-        for i in np.flatnonzero(free):
-            if p[i] < 0.0 and u[i] + p[i] < lo[i]:
-                t = (lo[i] - u[i]) / p[i]
-                if t < alpha:
-                    alpha, block = t, i
-            elif p[i] > 0.0 and u[i] + p[i] > hi[i]:
-                t = (hi[i] - u[i]) / p[i]
-                if t < alpha:
-                    alpha, block = t, i
-        u = np.clip(u + alpha * p, lo, hi)
-        if block >= 0:
-            ws[block] = -1 if p[block] < 0.0 else 1
-            u[block] = lo[block] if p[block] < 0.0 else hi[block]
+            p[free] = target - u[free]
+            alpha, block = 1.0, -1
+            for i in np.flatnonzero(free):
+                if p[i] < 0.0 and u[i] + p[i] < lo[i]:
+                    t = (lo[i] - u[i]) / p[i]
+                    if t < alpha:
+                        alpha, block = t, i
+                elif p[i] > 0.0 and u[i] + p[i] > hi[i]:
+                    t = (hi[i] - u[i]) / p[i]
+                    if t < alpha:
+                        alpha, block = t, i
+            if block >= 0:
+                u = np.clip(u + alpha * p, lo, hi)
+                ws[block] = -1 if p[block] < 0.0 else 1
+                u[block] = lo[block] if p[block] < 0.0 else hi[block]
+                continue
+            u = np.clip(u + p, lo, hi)
+        # u minimises over the working set's face: check the bound multipliers.
+        grad = Q @ u - r  # half the gradient
+        mult = np.where(ws == -1, grad, np.where(ws == 1, -grad, 0.0))
+        mult[lo >= hi] = 0.0
+        j = int(np.argmin(mult))
+        if mult[j] >= -gscale:
+            return u
+        ws[j] = 0
     raise SolverError(f"box QP active-set method did not finish in {max_iter} iterations")
 
 
