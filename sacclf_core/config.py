@@ -84,10 +84,11 @@ class FilterParams(_Config):
         k_eta_min: lower clamp of k_eta, so eta >= eta0 (1 + k_eta_min) > 0. (-1, 0].
         k_eta_max: upper clamp of k_eta, so eta <= eta0 (1 + k_eta_max). [0, 1000].
         backend: QP solver, ``"exact"`` (closed form) or ``"proxsuite"`` (through qpsolvers).
-        condition: the CLF condition the QP enforces. ``"continuous"`` is the paper's
-            Vdot <= -eta V at the start of the step; ``"sampled"`` requires the decrease over the
-            held step, V(e(x_pred(u))) <= exp(-eta dt) V(e(x)) (see :mod:`sacclf_core.safety.filter`
-            for the measurements behind the default).
+        condition: the CLF condition the QP enforces. ``"sampled"`` (default) requires the
+            decrease over the held step, V(e(x_pred(u))) <= exp(-eta dt) V(e(x)); ``"continuous"``
+            is the paper's Vdot <= -eta V at the start of the step, which the measured V breaks on
+            a third or more of the steps with random proposals (see
+            :mod:`sacclf_core.safety.filter` for the measurements behind the default).
         predictor: the sampled condition's one-step prediction x_pred(u): ``"rk4"`` (the nominal
             RK4 step, linearised in u and re-linearised at the solution) or ``"euler"``
             (x + dt (f + g u), one solve). Ignored by the continuous condition.
@@ -101,7 +102,7 @@ class FilterParams(_Config):
     k_eta_min: float = -0.9
     k_eta_max: float = 10.0
     backend: str = "exact"
-    condition: str = "continuous"
+    condition: str = "sampled"
     predictor: str = "rk4"
 
     def __post_init__(self) -> None:

@@ -12,7 +12,7 @@ from sacclf_core import CLFQPFilter, ConfigError, FilterError, FilterParams, des
 
 @pytest.fixture
 def flt(system, clf) -> CLFQPFilter:
-    return CLFQPFilter(system, clf, FilterParams(eta0=0.5))
+    return CLFQPFilter(system, clf, FilterParams(eta0=0.5, condition="continuous"))
 
 
 def _random_proposal(system, rng) -> np.ndarray:
@@ -53,7 +53,7 @@ def test_safe_proposal_passes_unchanged(flt, system, clf) -> None:
 
 def test_beta_smooths_towards_the_previous_command_and_reset_forgets_it() -> None:
     sys = make_system("nct")
-    flt = CLFQPFilter(sys, design_clf(sys), FilterParams(eta0=0.1, beta=3.0))
+    flt = CLFQPFilter(sys, design_clf(sys), FilterParams(eta0=0.1, beta=3.0, condition="continuous"))
     x = np.array([0.0, 0.0])  # V = 0, a = 0: every command is safe
     assert flt.filter(x, np.array([8.0])).u == pytest.approx(2.0)  # (8 + 3 * 0) / 4
     assert flt.filter(x, np.array([8.0])).u == pytest.approx(3.5)  # (8 + 3 * 2) / 4
@@ -64,8 +64,8 @@ def test_beta_smooths_towards_the_previous_command_and_reset_forgets_it() -> Non
 
 
 def test_backends_agree_through_the_filter(system, clf, rng) -> None:
-    exact = CLFQPFilter(system, clf, FilterParams(eta0=0.5, beta=0.5))
-    prox = CLFQPFilter(system, clf, FilterParams(eta0=0.5, beta=0.5, backend="proxsuite"))
+    exact = CLFQPFilter(system, clf, FilterParams(eta0=0.5, beta=0.5, condition="continuous"))
+    prox = CLFQPFilter(system, clf, FilterParams(eta0=0.5, beta=0.5, backend="proxsuite", condition="continuous"))
     for _ in range(50):
         x = system.sample_initial_state(rng)
         u_rl = _random_proposal(system, rng)

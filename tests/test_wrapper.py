@@ -12,7 +12,8 @@ from sacclf_core import CLFFilterWrapper, ControlEnv, FilterParams
 
 def _episode(name: str, *, bias: str = "none", omega_eta: float = 0.0, seed: int = 1) -> list[dict]:
     """One full episode of uniformly random proposals through the filter (eta0 = 0.1)."""
-    env = CLFFilterWrapper(ControlEnv(name, bias=bias), params=FilterParams(eta0=0.1, omega_eta=omega_eta))
+    params = FilterParams(eta0=0.1, omega_eta=omega_eta, condition="continuous")
+    env = CLFFilterWrapper(ControlEnv(name, bias=bias), params=params)
     env.action_space.seed(seed)
     env.reset(seed=seed)
     records = []

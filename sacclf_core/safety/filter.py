@@ -1,12 +1,60 @@
-"""The CLF-QP safety filter: CLF + QP + eta(t) adaptation + vibration dampening.
+r"""The CLF-QP safety filter: CLF + QP + eta(t) adaptation + vibration dampening.
+
+Two CLF conditions (``FilterParams.condition``); slack, actuator box, beta smoothing and the
+eta(t) adaptation are the same for both.
+
+``"continuous"`` (the paper's QP) constrains the derivative at the start of the step,
+
+.. math::  L_f V(x) + L_g V(x)\, u + \eta V(e(x)) \le \varepsilon .
+
+``"sampled"`` (the default) constrains what the held command does over the step,
+
+.. math::  q(u) = \frac{V(e(\hat x_{k+1}(u))) - e^{-\eta \Delta t} V(e(x_k))}{\Delta t} \le \varepsilon ,
+
+divided by :math:`\Delta t` so that the slack keeps the units (V/s) and the meaning of
+:math:`K_\varepsilon`, and so that :math:`q \to L_fV + L_gV u + \eta V` as
+:math:`\Delta t \to 0`. With an affine prediction :math:`e(\hat x_{k+1}) = e_0 + G u`,
+:math:`q` is the convex quadratic :math:`u^\top H u + 2 h^\top u + c` with
+:math:`H = G^\top P G / \Delta t \succeq 0`, solved exactly on its one-dimensional dual by
+:func:`~sacclf_core.safety.qp.solve_sampled_exact`. The error on the predicted state is taken
+on the current state's branch (:meth:`CLFQPFilter.error_near`; for the satellite the sign of
+q3 now), so that the prediction stays smooth in u.
+
+Which prediction. ``predictor="euler"``, :math:`\hat x = x + \Delta t (f + g u)`, makes e
+affine in u at once, but it misses the O(dt^2) effect of u on the states u does not drive
+directly (x1 of NCT, the satellite's quaternion), and that is exactly where the continuous
+condition leaks. Measured at dt = 0.05 s with random proposals on the nominal plants (5
+episodes, ``benchmarks/results/sampled.md`` has the full table): the measured V broke the
+discrete rate on 39% (NCT) and 64% (satellite) of feasible steps under the continuous
+condition, 49% and 53% under the Euler prediction, and on none under ``predictor="rk4"``. The
+RK4 predictor is the nominal one-step RK4 map the adaptation law and the violation test use:
+it is linearised in u at the clipped proposal (finite differences, ``G``), the quadratic is
+solved, and the offset is re-evaluated at the solution with the same ``G`` until the command
+moves by less than ``SAMPLED_UTOL`` of the box width (2-3 solves a step on average, at most
+``SAMPLED_MAX_ITER``). At that fixed point the prediction is exact at u whatever the error in
+``G``, so the constraint holds for the model the plant is measured against; a model bias
+remains the adaptation law's job, as for the continuous condition. No extra margin is needed
+on the nominal plants: the remaining gap is the re-linearisation tolerance, far below the
+violation test's ``VIOLATION_RTOL``.
+
+Why the default is ``"sampled"``: the product promises that V decreases during learning, and
+only the sampled condition keeps that promise for the measured V at the envs' control period
+(0 violations where the continuous one breaks it on a third to two thirds of the steps with
+random proposals). The price is solve time: about 1-2 ms a step in pure Python against ~10
+us for the continuous closed form (ratios in the benchmark); the cost J of the filtered
+policies is not worse. ``condition="continuous"`` reproduces the paper.
 
 Example:
     >>> import numpy as np
     >>> from sacclf_core import make_system, design_clf, CLFQPFilter, FilterParams
     >>> sys = make_system("nct")
-    >>> flt = CLFQPFilter(sys, design_clf(sys), FilterParams(eta0=0.1))
+    >>> flt = CLFQPFilter(sys, design_clf(sys), FilterParams(eta0=0.1, condition="continuous"))
     >>> res = flt.filter(np.array([1.0, -0.5]), np.array([10.0]))
     >>> bool(res.vdot_pred <= -res.eta * res.V + 1e-9)
+    True
+    >>> flt.params = FilterParams(eta0=0.1, condition="sampled")
+    >>> res = flt.filter(np.array([1.0, -0.5]), np.array([10.0]))
+    >>> bool(res.v_next_pred <= np.exp(-res.eta * flt.dt) * res.V + 1e-9)
     True
 """
 
