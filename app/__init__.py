@@ -1,0 +1,7 @@
+"""The SAC-CLF live dashboard: a viser server over a background training worker.
+
+Run it with ``sacclf-dashboard`` (or ``python -m app``); see :mod:`app.__main__` for the options.
+Modules: :mod:`app.worker` (thread or process running the training runner), :mod:`app.scene`
+(3-D satellite / NCT phase plane), :mod:`app.plots` (uPlot charts), :mod:`app.controls` (GUI
+widgets and status text), :mod:`app.server` (the controller every browser tab shares).
+"""

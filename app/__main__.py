@@ -1,0 +1,131 @@
+"""``sacclf-dashboard``: start the dashboard server and SAC-CLF training on the satellite.
+
+Example::
+
+    sacclf-dashboard                        # http://127.0.0.1:8080, satellite, default run
+    sacclf-dashboard --env nct --port 9000
+    sacclf-dashboard --host 0.0.0.0         # listen beyond loopback (as the Docker image does)
+
+SIGINT (Ctrl-C) and SIGTERM stop the run, which writes a checkpoint into its run directory, and
+the server exits with status 0. viser installs no signal handlers, so this module does.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import signal
+import sys
+import threading
+from collections.abc import Sequence
+from pathlib import Path
+from typing import TYPE_CHECKING
+
+from sacclf_core.errors import SacClfError
+
+if TYPE_CHECKING:
+    from sacclf_core.config import RunConfig
+
+DEFAULT_STEPS = 200_000
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="sacclf-dashboard",
+                                description="Live SAC-CLF training dashboard (viser) over a background worker.")
+    p.add_argument("--host", default="127.0.0.1",
+                   help="address to listen on (default 127.0.0.1: this machine only; 0.0.0.0 for everyone)")
+    p.add_argument("--port", type=int, default=8080,
+                   help="port to listen on; if taken, the next free one is used and printed (default 8080)")
+    p.add_argument("--env", choices=("satellite", "nct"), default=None,
+                   help="environment of the first run (default satellite, or the config file's)")
+    p.add_argument("--config", type=Path, default=None, help="RunConfig JSON file (e.g. a run's config.json)")
+    p.add_argument("--runs-dir", type=Path, default=Path("runs"), help="where run directories go (default runs/)")
+    p.add_argument("--steps", type=int, default=None,
+                   help=f"training steps per run (default {DEFAULT_STEPS:,}, or the config file's)")
+    p.add_argument("--worker", choices=("process", "thread"), default=None,
+                   help="run training in a child process or a thread (default: the faster one measured, see "
+                        "benchmarks/results/dashboard.md)")
+    p.add_argument("--no-start", action="store_true", help="serve the dashboard without starting a run")
+    p.add_argument("-v", "--verbose", action="store_true", help="log at DEBUG level")
+    return p
+
+
+def load_config(path: Path | None, env: str | None, steps: int | None) -> RunConfig:
+    """The first run's config: the file's (if any) with ``--env`` and ``--steps`` applied."""
+    from app.server import apply_settings, run_settings
+    from sacclf_core.config import RunConfig
+    from sacclf_core.errors import ConfigError
+
+    if path is None:
+        config = RunConfig.for_env(env or "satellite", total_steps=steps or DEFAULT_STEPS)
+    else:
+        try:
+            data = json.loads(path.read_text())
+        except (OSError, json.JSONDecodeError) as e:
+            raise ConfigError(f"--config {path}: cannot read a JSON RunConfig: {e}") from e
+        config = RunConfig.from_dict(data)
+        if env is not None:
+            settings = run_settings(config) | {"env": env}
+            config = apply_settings(config, params=config.filter, **settings)
+        if steps is not None:
+            config = config.replace(total_steps=steps)
+    return config
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Entry point of ``sacclf-dashboard`` and ``python -m app``; returns the exit status."""
+    args = build_parser().parse_args(argv)
+    logging.basicConfig(level=logging.DEBUG if args.verbose else logging.INFO,
+                        format="%(levelname)s %(name)s: %(message)s")
+    try:
+        config = load_config(args.config, args.env, args.steps)
+        return serve(config, host=args.host, port=args.port, runs_dir=args.runs_dir, worker_kind=args.worker,
+                     start_training=not args.no_start)
+    except SacClfError as e:
+        print(f"sacclf-dashboard: error: {e}", file=sys.stderr)
+        return 2
+
+
+def serve(config: RunConfig, *, host: str, port: int, runs_dir: Path, worker_kind: str | None,
+          start_training: bool = True) -> int:
+    """Run the dashboard until SIGINT or SIGTERM; checkpoint the run and return 0."""
+    import viser
+
+    from app.server import Dashboard
+    from app.worker import DEFAULT_WORKER, make_worker
+
+    stop = threading.Event()
+    received: list[int] = []
+
+    def on_signal(signum: int, _frame: object) -> None:
+        received.append(signum)
+        stop.set()
+
+    previous = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
+    worker = make_worker(worker_kind or DEFAULT_WORKER)
+    server = viser.ViserServer(host=host, port=port, label="SAC-CLF dashboard", verbose=False)
+    try:
+        dashboard = Dashboard(server, worker, config, runs_dir)
+        bound = server.get_port()
+        shown = "127.0.0.1" if host in ("0.0.0.0", "::", "") else host
+        print(f"SAC-CLF dashboard: http://{shown}:{bound}  (listening on {host}:{bound}; Ctrl-C to stop)",
+              flush=True)
+        dashboard.start(start_training=start_training)
+        while not stop.wait(0.5):
+            pass
+        name = signal.Signals(received[0]).name if received else "stop"
+        print(f"sacclf-dashboard: {name}: stopping the run and writing a checkpoint…", flush=True)
+        checkpoint = dashboard.shutdown()
+        if checkpoint is not None:
+            print(f"sacclf-dashboard: checkpoint written to {checkpoint}", flush=True)
+    finally:
+        server.stop()
+        worker.close()
+        for s, handler in previous.items():
+            signal.signal(s, handler)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

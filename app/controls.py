@@ -1,0 +1,195 @@
+"""The dashboard's GUI controls, status panel and list of parameter changes.
+
+Every control is created on the server-wide GUI (``server.gui``), so every browser tab sees the
+same widgets with the same values. Callbacks do nothing but hand the event to the
+:class:`~app.server.Dashboard` controller, which validates on the server, holds the lock and
+decides; this module only builds widgets and renders text.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Any, Protocol
+
+import viser
+
+from app.scene import static_path
+
+
+@dataclass(frozen=True)
+class SliderSpec:
+    """A live filter parameter and its slider.
+
+    Attributes:
+        name: the ``FilterParams`` field.
+        label: text on the slider (kept equal to ``name`` so it is easy to find).
+        low, high, step: slider range and step; ``FilterParams`` validation still decides.
+        hint: tooltip text.
+    """
+
+    name: str
+    label: str
+    low: float
+    high: float
+    step: float
+    hint: str
+
+
+SLIDERS = (
+    SliderSpec("eta0", "eta0", 0.0, 2.0, 0.01,
+               "Baseline CLF decay rate η0 [1/s]: the filter enforces dV/dt ≤ −η(t)·V. Must be > 0."),
+    SliderSpec("omega_eta", "omega_eta", 0.0, 10.0, 0.1,
+               "Adaptation speed ω_η [1/s] of η(t) = η0(1 + k_η); 0 keeps η = η0."),
+    SliderSpec("beta", "beta", 0.0, 10.0, 0.1,
+               "Vibration damping β: weight on ‖u − u_prev‖² in the QP; 0 turns it off."),
+)
+
+ENV_OPTIONS = ("satellite", "nct")
+CLF_OPTIONS = ("lqr", "unit")
+
+
+class Controller(Protocol):
+    """What the controls call (implemented by :class:`app.server.Dashboard`)."""
+
+    def on_param(self, name: str, value: float, client: viser.ClientHandle | None) -> None: ...
+    def on_setting(self, name: str, value: Any, client: viser.ClientHandle | None) -> None: ...
+    def on_command(self, name: str, client: viser.ClientHandle | None) -> None: ...
+
+
+class Controls:
+    """Builds the control panel.
+
+    Args:
+        server: the viser server.
+        controller: receives every user action.
+        params: the initial ``FilterParams``.
+        env, clf_method, bias: the initial run settings.
+    """
+
+    def __init__(self, server: viser.ViserServer, controller: Controller, params: Any, *, env: str,
+                 clf_method: str, bias: bool) -> None:
+        self.server = server
+        gui = server.gui
+        self.error_banner = gui.add_markdown("", visible=False)
+        gui.add_markdown(
+            "**SAC-CLF live training.** Soft Actor-Critic learns to control the plant; every command it "
+            "proposes passes a CLF-QP safety filter before it is applied. The sliders change the "
+            "running filter at once."
+        )
+        with gui.add_folder("Run"):
+            self.env = gui.add_dropdown("environment", ENV_OPTIONS, initial_value=env,
+                                        hint="Switching starts a new run (the current one is checkpointed).")
+            self.clf = gui.add_dropdown("CLF design", CLF_OPTIONS, initial_value=clf_method,
+                                        hint="lqr: P from the Riccati equation; unit: P = I. Starts a new run.")
+            self.bias = gui.add_checkbox("model bias", initial_value=bias,
+                                         hint="The true plant differs from the filter's model (preset 'both': "
+                                              "satellite inertia error + disturbance torque; NCT weak actuator + "
+                                              "drift). Starts a new run.")
+            self.buttons = {
+                "start": gui.add_button("Start", hint="Start a new run with the settings above."),
+                "pause": gui.add_button("Pause"),
+                "resume": gui.add_button("Resume"),
+                "reset": gui.add_button("Reset", hint="Checkpoint and end this run, then start a fresh one."),
+                "save": gui.add_button("Save checkpoint"),
+            }
+        with gui.add_folder("Safety filter (live)"):
+            self.sliders: dict[str, Any] = {}
+            for spec in SLIDERS:
+                value = min(max(float(getattr(params, spec.name)), spec.low), spec.high)
+                self.sliders[spec.name] = gui.add_slider(spec.label, spec.low, spec.high, spec.step, value,
+                                                         hint=spec.hint)
+            self.param_message = gui.add_markdown("")
+        with gui.add_folder("Status"):
+            self.status = gui.add_markdown("starting…")
+        with gui.add_folder("Parameter changes this run"):
+            self.changes = gui.add_markdown("none yet")
+        with gui.add_folder("Help", expand_by_default=False):
+            gui.add_markdown(static_path("help.md").read_text())
+
+        for name, handle in self.sliders.items():
+            handle.on_update(lambda event, name=name: controller.on_param(name, float(event.target.value),
+                                                                          event.client))
+        self.env.on_update(lambda event: controller.on_setting("env", event.target.value, event.client))
+        self.clf.on_update(lambda event: controller.on_setting("clf", event.target.value, event.client))
+        self.bias.on_update(lambda event: controller.on_setting("bias", bool(event.target.value), event.client))
+        for name, button in self.buttons.items():
+            button.on_click(lambda event, name=name: controller.on_command(name, event.client))
+        self._last_status = ""
+        self._last_changes = ""
+
+    # ------------------------------------------------------------------ rendering
+    def show_buttons(self, state: str | None) -> None:
+        """Enable the buttons that make sense in run state ``state``."""
+        active = state in ("created", "starting", "running", "paused")
+        enabled = {
+            "start": not active,
+            "pause": state == "running",
+            "resume": state == "paused",
+            "reset": True,
+            "save": active,
+        }
+        for name, button in self.buttons.items():
+            if button.disabled == enabled[name]:
+                button.disabled = not enabled[name]
+
+    def show_status(self, text: str) -> None:
+        if text != self._last_status:
+            self._last_status = text
+            self.status.content = text
+
+    def show_changes(self, text: str) -> None:
+        if text != self._last_changes:
+            self._last_changes = text
+            self.changes.content = text
+
+    def show_error(self, message: str | None) -> None:
+        if message:
+            content = f"**Training stopped with an error:** `{message}`  \nPress **Start** to begin a new run."
+            if self.error_banner.content != content:
+                self.error_banner.content = content
+            self.error_banner.visible = True
+        elif self.error_banner.visible:
+            self.error_banner.visible = False
+
+
+def format_status(status: Any, *, worker: str, scene_hz: float) -> str:
+    """Markdown table of a ``RunStatus`` (or a placeholder when there is no run)."""
+    if status is None:
+        return "no run yet"
+    p = status.params
+
+    def num(v: Any, fmt: str) -> str:
+        try:
+            f = float(v)
+        except (TypeError, ValueError):
+            return "–"
+        return format(f, fmt) if math.isfinite(f) else "–"
+
+    rows = [
+        ("state", f"**{status.state}**"),
+        ("steps", f"{status.step:,} / {status.total_steps:,}"),
+        ("steps/s", num(status.steps_per_s, ".1f")),
+        ("episodes", f"{status.episodes:,}"),
+        ("last episode cost J", num(status.last_cost, ".3g")),
+        ("CLF violation rate", num(status.violation_rate, ".2%")),
+        ("eta0 [1/s]", num(p.eta0, ".4g")),
+        ("omega_eta [1/s]", num(p.omega_eta, ".4g")),
+        ("beta", num(p.beta, ".4g")),
+        ("K_eps, QP", f"{num(p.k_eps, '.0e')}, {p.backend}"),
+        ("worker, scene rate", f"{worker}, {scene_hz:.0f} Hz"),
+        ("run directory", f"`{status.out_dir}`"),
+    ]
+    return "| | |\n|---|---|\n" + "\n".join(f"| {k} | {v} |" for k, v in rows)
+
+
+def format_changes(changes: list[tuple[int, str, float, float, str]], limit: int = 12) -> str:
+    """Markdown list of (step, name, old, new, who) changes, newest first."""
+    if not changes:
+        return "none yet"
+    lines = [f"- step {step:,}: **{name}** {old:.4g} → {new:.4g} ({who})"
+             for step, name, old, new, who in reversed(changes[-limit:])]
+    more = len(changes) - limit
+    if more > 0:
+        lines.append(f"- … {more} earlier change(s) in the run's events.jsonl")
+    return "\n".join(lines)

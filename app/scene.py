@@ -1,0 +1,178 @@
+"""The 3-D scene: the satellite at the training environment's attitude, or the NCT phase plane.
+
+Satellite view: the bus, two solar panels on booms and the body axes (x red, y green, z blue),
+rotated by the attitude quaternion of the latest training step; the target attitude is drawn as
+a faint fixed frame. The geometry comes from ``static/satellite.json``.
+
+NCT view: the phase plane (x1, x2) with the current episode's trajectory, the current state, and
+the CLF level set V(e) = V0 (the ellipse e' P e = V0 through the episode's first state, the
+"safe energy ball" the CLF constraint keeps the state inside).
+
+Quaternions: the systems store them scalar last ``[q0, q1, q2, q3]``; viser wants
+``wxyz`` (scalar first), converted by :func:`to_wxyz`.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import viser
+
+#: where ``satellite.json`` and ``help.md`` live; ``SACCLF_STATIC_DIR`` overrides (the Docker image sets it).
+STATIC_DIR = Path(os.environ.get("SACCLF_STATIC_DIR", Path(__file__).resolve().parent.parent / "static"))
+
+SATELLITE_NODE = "/satellite"
+TRAJECTORY_NODE = "/phase/trajectory"
+_PHASE_SCALE = 1.0  # scene units per state unit on the phase plane
+
+
+def static_path(name: str) -> Path:
+    """Path of a dashboard asset; raises ``FileNotFoundError`` naming the directory searched."""
+    path = STATIC_DIR / name
+    if not path.is_file():
+        raise FileNotFoundError(f"dashboard asset {name!r} not found in {STATIC_DIR} (set SACCLF_STATIC_DIR)")
+    return path
+
+
+def to_wxyz(q_scalar_last: np.ndarray) -> np.ndarray:
+    """``[q0, q1, q2, q3]`` (scalar last) -> ``[w, x, y, z]``, normalised; identity if not finite."""
+    q = np.asarray(q_scalar_last, dtype=np.float64)
+    wxyz = np.array([q[3], q[0], q[1], q[2]])
+    norm = float(np.linalg.norm(wxyz))
+    if not math.isfinite(norm) or norm == 0.0:
+        return np.array([1.0, 0.0, 0.0, 0.0])
+    return wxyz / norm
+
+
+def ellipse_points(P: np.ndarray, level: float, n: int = 128) -> np.ndarray:
+    """Points of the ellipse ``e' P e = level`` for a (2, 2) SPD ``P``; returns (n, 2)."""
+    w, vecs = np.linalg.eigh(np.asarray(P, dtype=np.float64))
+    theta = np.linspace(0.0, 2.0 * math.pi, n)
+    circle = np.stack([np.cos(theta), np.sin(theta)], axis=1)
+    radii = np.sqrt(max(level, 0.0) / w)
+    return (circle * radii) @ vecs.T
+
+
+def polyline_segments(points: np.ndarray, z: float = 0.0) -> np.ndarray:
+    """(N, 2) plane points -> (N - 1, 2, 3) line segments at height ``z``; (1, 2, 3) if N < 2."""
+    pts = np.asarray(points, dtype=np.float32).reshape(-1, 2)
+    if len(pts) < 2:
+        pts = np.zeros((2, 2), dtype=np.float32) if len(pts) == 0 else np.repeat(pts, 2, axis=0)
+    xyz = np.concatenate([pts, np.full((len(pts), 1), z, dtype=np.float32)], axis=1)
+    return np.stack([xyz[:-1], xyz[1:]], axis=1)
+
+
+@dataclass(frozen=True)
+class Geometry:
+    """Satellite drawing parameters read from ``static/satellite.json``."""
+
+    parts: tuple[tuple[str, tuple[float, float, float], tuple[float, float, float], tuple[int, int, int]], ...]
+    body_axes_length: float
+    target_axes_length: float
+
+    @classmethod
+    def load(cls, path: Path | None = None) -> Geometry:
+        data: dict[str, Any] = json.loads((path or static_path("satellite.json")).read_text())
+        parts: list[tuple[str, tuple[float, float, float], tuple[float, float, float], tuple[int, int, int]]] = []
+        bus = data["bus"]
+        parts.append(("bus", (0.0, 0.0, 0.0), tuple(bus["size"]), tuple(bus["color"])))
+        for i, boom in enumerate(data.get("booms", [])):
+            parts.append((f"boom{i}", tuple(boom["center"]), tuple(boom["size"]), tuple(boom["color"])))
+        for i, panel in enumerate(data["panels"]):
+            parts.append((f"panel{i}", tuple(panel["center"]), tuple(panel["size"]), tuple(panel["color"])))
+        return cls(tuple(parts), float(data["body_axes_length"]), float(data["target_axes_length"]))  # type: ignore[arg-type]
+
+
+class Scene:
+    """Owns the scene nodes; :meth:`show_env` picks the view, :meth:`update` moves it.
+
+    Args:
+        server: the viser server whose (shared) scene is drawn.
+        geometry: satellite drawing parameters; default ``static/satellite.json``.
+    """
+
+    def __init__(self, server: viser.ViserServer, geometry: Geometry | None = None) -> None:
+        self.server = server
+        self.geometry = geometry or Geometry.load()
+        self.env: str | None = None
+        self._P = np.eye(2)
+        self._v0 = float("nan")
+        scene = server.scene
+        scene.set_up_direction("+z")
+        self._build_satellite(scene)
+        self._build_phase_plane(scene)
+
+    # ------------------------------------------------------------------ construction
+    def _build_satellite(self, scene: viser.SceneApi) -> None:
+        g = self.geometry
+        L = g.target_axes_length
+        target = np.array([[[0, 0, 0], [L, 0, 0]], [[0, 0, 0], [0, L, 0]], [[0, 0, 0], [0, 0, L]]], dtype=np.float32)
+        faint = np.array([[[250, 190, 190]] * 2, [[190, 240, 190]] * 2, [[190, 200, 250]] * 2], dtype=np.uint8)
+        self.target = scene.add_line_segments("/target", target, faint, thickness=0.012)
+        self.target_label = scene.add_label("/target/label", "target attitude (faint)", position=(0.0, 0.0, L + 0.1),
+                                            font_screen_scale=0.8)
+        self.satellite = scene.add_frame(SATELLITE_NODE, show_axes=False)
+        for name, center, size, color in g.parts:
+            # No shadows: a shadow-map pass doubles the cost of every frame in a software-rendered browser.
+            scene.add_box(f"{SATELLITE_NODE}/{name}", color=color, dimensions=size, position=center,
+                          cast_shadow=False, receive_shadow=False)
+        scene.add_frame(f"{SATELLITE_NODE}/body_axes", axes_length=g.body_axes_length, axes_radius=0.02)
+        self.satellite_label = scene.add_label(f"{SATELLITE_NODE}/label", "satellite body axes",
+                                               position=(g.body_axes_length, 0.0, 0.0), font_screen_scale=0.8)
+        self.grid = scene.add_grid("/grid", width=6.0, height=6.0, position=(0.0, 0.0, -1.5), cell_size=0.5,
+                                   shadow_opacity=0.0)
+
+    def _build_phase_plane(self, scene: viser.SceneApi) -> None:
+        self.phase = scene.add_frame("/phase", show_axes=False, visible=False)
+        axes = np.array([[[-3, 0, 0], [3, 0, 0]], [[0, -3, 0], [0, 3, 0]]], dtype=np.float32) * _PHASE_SCALE
+        scene.add_line_segments("/phase/axes", axes, (150, 150, 150), thickness=0.01)
+        scene.add_label("/phase/x1", "x1", position=(3.1 * _PHASE_SCALE, 0.0, 0.0))
+        scene.add_label("/phase/x2", "x2", position=(0.0, 3.1 * _PHASE_SCALE, 0.0))
+        self.level_set = scene.add_line_segments("/phase/level_set", polyline_segments(ellipse_points(np.eye(2), 1.0)),
+                                                 (230, 120, 30), thickness=0.02)
+        self.level_label = scene.add_label("/phase/level_label", "V(e) = V0", position=(1.0, 0.0, 0.0))
+        self.trajectory = scene.add_line_segments(TRAJECTORY_NODE, polyline_segments(np.zeros((2, 2))),
+                                                  (30, 90, 200), thickness=0.025)
+        self.state_marker = scene.add_icosphere("/phase/state", radius=0.06, color=(200, 30, 30))
+
+    # ------------------------------------------------------------------ updates
+    def show_env(self, env: str, P: np.ndarray | None = None) -> None:
+        """Show the view of ``env`` (``"satellite"`` or ``"nct"``); ``P`` is the NCT CLF matrix (2, 2)."""
+        self.env = env
+        sat = env == "satellite"
+        for node in (self.satellite, self.target, self.grid):
+            node.visible = sat
+        self.phase.visible = not sat
+        if not sat and P is not None:
+            self._P = np.asarray(P, dtype=np.float64)
+        self._v0 = float("nan")
+        if sat:
+            self.server.scene.set_up_direction("+z")
+
+    def update(self, x_latest: np.ndarray | None, episode_x: np.ndarray | None, v0: float | None) -> None:
+        """Move the scene to the latest state.
+
+        Args:
+            x_latest: (n,) the newest training state (satellite: quaternion scalar last, rates).
+            episode_x: (T, n) the current episode's states so far (NCT trajectory).
+            v0: V at the episode's first state (the NCT level set's level).
+        """
+        if x_latest is None:
+            return
+        if self.env == "satellite":
+            self.satellite.wxyz = to_wxyz(x_latest[:4])
+            return
+        if episode_x is not None and len(episode_x) > 0:
+            self.trajectory.points = polyline_segments(episode_x[:, :2] * _PHASE_SCALE, z=0.01)
+        self.state_marker.position = (float(x_latest[0]) * _PHASE_SCALE, float(x_latest[1]) * _PHASE_SCALE, 0.02)
+        if v0 is not None and math.isfinite(v0) and v0 != self._v0:
+            self._v0 = v0
+            pts = ellipse_points(self._P, v0) * _PHASE_SCALE
+            self.level_set.points = polyline_segments(pts)
+            self.level_label.position = (float(pts[0, 0]) + 0.1, float(pts[0, 1]), 0.0)
