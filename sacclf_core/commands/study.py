@@ -1,0 +1,74 @@
+"""``sacclf study``: reproduce the paper's studies (figures, tables, per-run summaries).
+
+Examples::
+
+    sacclf study clf-design --profile quick --out results/quick
+    sacclf study all --profile paper --seeds 3 --workers 2 --out docs/results/paper
+    sacclf study all --profile paper --out docs/results/paper --render-only   # redraw from summaries
+
+Runs that share a configuration are run once; a stopped study resumes where it stopped (runs
+with a summary in ``OUT/summaries`` are skipped).
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+from typing import Any
+
+STUDY_CHOICES = ("clf-design", "adaptive", "smoothing", "safety", "all")
+
+
+def _int_in(low: int, high: int) -> Any:
+    def parse(text: str) -> int:
+        try:
+            v = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"must be an integer in [{low}, {high}], got {text!r}") from None
+        if not low <= v <= high:
+            raise argparse.ArgumentTypeError(f"must be an integer in [{low}, {high}], got {v}")
+        return v
+    return parse
+
+
+def register(subparsers: Any) -> None:
+    p = subparsers.add_parser(
+        "study", help="run the paper's studies and write figures and tables",
+        description="Run one of the paper's studies (or all): training runs in parallel worker processes, "
+                    "once per configuration, resumable; then PNG figures, CSV and Markdown tables.",
+    )
+    p.add_argument("name", choices=STUDY_CHOICES, help="which study")
+    p.add_argument("--profile", choices=("quick", "paper"), default="quick",
+                   help="quick: minutes, tiny nets; paper: the sizes docs/RESULTS.md reports (default quick)")
+    p.add_argument("--seeds", type=_int_in(1, 100), help="seeds per configuration (default: the profile's)")
+    p.add_argument("--workers", type=_int_in(1, 64), default=1, help="worker processes (default 1)")
+    p.add_argument("--out", type=Path, help="output directory (default results/studies/<profile>)")
+    p.add_argument("--render-only", action="store_true",
+                   help="run nothing; redraw figures and tables from the summaries in --out")
+    p.set_defaults(run=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    from sacclf_core.studies import run_studies
+
+    out = args.out or Path("results") / "studies" / args.profile
+
+    def progress(done: int, total: int, task: Any, outcome: Any) -> None:
+        mark = "FAILED" if outcome.status == "failed" else f"{outcome.wall_time:6.1f} s"
+        print(f"[{done}/{total}] {task.name:<40} {mark}", flush=True)
+
+    results = run_studies([args.name], args.profile, out_dir=out, seeds=args.seeds, workers=args.workers,
+                          run=not args.render_only, progress=progress)
+    missing = 0
+    for name, res in results.items():
+        missing += res.missing
+        print(f"{name}: {len(res.rows)} table rows, {len(res.figures)} figures"
+              + (f", {res.missing} run(s) missing" if res.missing else ""))
+        for p in [*res.figures, *res.tables]:
+            print(f"  {p}")
+    if missing:
+        print(f"sacclf study: {missing} run(s) have no summary (failed or not run); see the log above",
+              file=sys.stderr)
+        return 1
+    return 0

@@ -1,0 +1,227 @@
+"""The paper's studies, headless: run once per configuration, in parallel, resumable; figures and tables.
+
+Studies (see :mod:`sacclf_core.studies.spec` for the exact settings):
+
+``clf-design``  LQR-designed CLF vs the unit-matrix CLF (paper Table 1).
+``adaptive``    strict/slight x constant/adaptive constraint rate under model bias (Table 2).
+``smoothing``   with vs without the vibration-dampening term (Table 3), with command traces.
+``safety``      SAC-CLF vs plain SAC vs LQR and CLF-QP on a zero reference: CLF violations and
+                cost from the first training step; on NCT the optimality gap J / J*.
+
+Example:
+    >>> from pathlib import Path
+    >>> from sacclf_core.studies import run_studies
+    >>> results = run_studies(["clf-design"], "quick", out_dir=Path("out"), workers=2)  # doctest: +SKIP
+    >>> results["clf-design"].figures                                                 # doctest: +SKIP
+
+Output directory::
+
+    manifest.json                 profile, seeds, studies, machine, wall time of the invocation
+    summaries/<key>.json          one compact summary per run (what the figures and tables use)
+    runs/<key>/                   full run records (large; not meant to be committed)
+    <study>/<study>_curves.png    learning curves (mean line, std band)
+    <study>/<study>_table.csv     every number of the table
+    <study>/<study>_table.md      the readable table
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import os
+import platform
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from sacclf_core.errors import ConfigError
+from sacclf_core.studies.executor import Outcome, Task, execute, load_summary
+from sacclf_core.studies.spec import (
+    PROFILES,
+    STUDY_NAMES,
+    Profile,
+    Study,
+    build_study,
+    check_study_name,
+    config_key,
+    get_profile,
+    resolve,
+)
+
+log = logging.getLogger(__name__)
+
+
+@dataclass
+class StudyResult:
+    """Where a study's outputs went and what its table says."""
+
+    name: str
+    figures: list[Path] = field(default_factory=list)
+    tables: list[Path] = field(default_factory=list)
+    rows: list[dict[str, Any]] = field(default_factory=list)
+    missing: int = 0  # runs without a summary (failed or not run)
+
+
+def study_tasks(study: Study, profile: Profile) -> tuple[list[Task], dict[tuple[str, str], list[str]]]:
+    """The tasks of ``study`` and, per (env, variant), the keys of its runs."""
+    tasks: list[Task] = []
+    keys: dict[tuple[str, str], list[str]] = {}
+    for spec in study.runs:
+        cfg = resolve(spec, profile).to_dict()
+        key = config_key({"config": cfg, "final_eval_episodes": profile.final_eval_episodes, "kind": "train"})
+        tasks.append(Task(key=key, kind="train", config=cfg, eval_episodes=profile.final_eval_episodes,
+                          name=f"{spec.env}/{spec.variant}/seed{spec.seed}"))
+        keys.setdefault((spec.env, spec.variant), []).append(key)
+    for b in study.baselines:
+        from sacclf_core.studies.spec import RunSpec
+
+        cfg = resolve(RunSpec(study.name, b.env, b.variant, 0, b.overrides), profile).to_dict()
+        key = config_key({"config": cfg["env"], "clf": cfg["clf"], "filter": cfg["filter"],
+                          "controller": b.controller, "final_eval_episodes": profile.final_eval_episodes})
+        tasks.append(Task(key=key, kind="baseline", config=cfg, controller=b.controller,
+                          eval_episodes=profile.final_eval_episodes, name=f"{b.env}/{b.variant}"))
+        keys.setdefault((b.env, b.variant), []).append(key)
+    return tasks, keys
+
+
+def run_studies(
+    names: Sequence[str],
+    profile: str | Profile,
+    *,
+    out_dir: Path,
+    seeds: int | None = None,
+    workers: int = 1,
+    run: bool = True,
+    progress: Callable[[int, int, Task, Outcome], None] | None = None,
+) -> dict[str, StudyResult]:
+    """Run the named studies (``"all"`` for every one) and write their figures and tables.
+
+    Args:
+        names: study names, or ``["all"]``.
+        profile: ``"quick"``, ``"paper"`` or a :class:`Profile`.
+        out_dir: output directory (created); finished runs found there are not run again.
+        seeds: seeds per variant; default the profile's.
+        workers: worker processes.
+        run: ``False`` only redraws figures and tables from the summaries already there.
+        progress: called after each task (see :func:`~sacclf_core.studies.executor.execute`).
+
+    Raises:
+        ConfigError: unknown study or profile, bad seeds or workers.
+    """
+    chosen: list[str] = []
+    for n in names:
+        chosen += [s for s in check_study_name(n) if s not in chosen]
+    prof = profile if isinstance(profile, Profile) else get_profile(profile)
+    n_seeds = prof.seeds if seeds is None else seeds
+    if not isinstance(workers, int) or isinstance(workers, bool) or not 1 <= workers <= 64:
+        raise ConfigError(f"workers must be an integer in [1, 64], got {workers!r}")
+    out_dir = Path(out_dir)
+    studies = {n: build_study(n, n_seeds) for n in chosen}
+    all_tasks: list[Task] = []
+    keys: dict[str, dict[tuple[str, str], list[str]]] = {}
+    for n, st in studies.items():
+        t, k = study_tasks(st, prof)
+        all_tasks += t
+        keys[n] = k
+    t0 = time.perf_counter()
+    outcomes: list[Outcome] = []
+    if run:
+        os.environ.setdefault("OMP_NUM_THREADS", "1")
+        os.environ.setdefault("MKL_NUM_THREADS", "1")
+        outcomes = execute(all_tasks, out_dir, workers=workers, progress=progress)
+    wall = time.perf_counter() - t0
+    results = {n: render_study(st, keys[n], out_dir) for n, st in studies.items()}
+    _write_manifest(out_dir, prof, n_seeds, chosen, workers, wall, outcomes, run)
+    return results
+
+
+def _group(study: Study, keys: dict[tuple[str, str], list[str]], out_dir: Path) -> tuple[dict, dict, int]:
+    trained: dict[str, dict[str, list[dict[str, Any]]]] = {}
+    base: dict[str, dict[str, list[dict[str, Any]]]] = {}
+    missing = 0
+    baseline_labels = {(b.env, b.variant) for b in study.baselines}
+    for env, labels in study.variants.items():
+        for label in labels:
+            sums = []
+            for k in keys.get((env, label), []):
+                s = load_summary(out_dir, k)
+                if s is None:
+                    missing += 1
+                else:
+                    sums.append(s)
+            if sums:
+                target = base if (env, label) in baseline_labels else trained
+                target.setdefault(env, {})[label] = sums
+    return trained, base, missing
+
+
+def render_study(study: Study, keys: dict[tuple[str, str], list[str]], out_dir: Path) -> StudyResult:
+    """Figures and tables of one study from the summaries in ``out_dir``."""
+    from sacclf_core.studies import figures, report
+    from sacclf_core.studies.analysis import table_row
+
+    res = StudyResult(study.name)
+    trained, base, res.missing = _group(study, keys, out_dir)
+    if res.missing:
+        log.warning("study %s: %d run(s) have no summary yet; tables and figures show the rest",
+                    study.name, res.missing)
+    d = out_dir / study.name
+    for env, labels in study.variants.items():
+        for label in labels:
+            runs = trained.get(env, {}).get(label) or base.get(env, {}).get(label)
+            if runs:
+                res.rows.append(table_row(env, label, runs))
+    if not trained:
+        return res
+    safety = study.name == "safety"
+    rows = ("cost", "eval", "viol", "cumviol") if safety else ("cost", "eval", "viol", "eta") \
+        if study.name == "adaptive" else ("cost", "eval", "viol")
+    res.figures.append(figures.learning_curves(trained, d / f"{study.name}_curves.png", title=study.title,
+                                               rows=rows, baselines=base if safety else None))
+    if study.name == "smoothing":
+        res.figures.append(figures.command_traces(trained, d / "smoothing_traces.png",
+                                                  title="Applied commands of the final policies (first evaluation "
+                                                        "episode)"))
+    if safety:
+        if any(r["env"] == "nct" and r["J_ratio_mean"] == r["J_ratio_mean"] for r in res.rows):
+            res.figures.append(figures.ratio_bars(res.rows, d / "safety_optimality_gap.png",
+                                                  title="NCT: cost relative to the known optimum V*(x0)"))
+        res.figures.append(figures.command_traces({**{e: {**trained.get(e, {}), **base.get(e, {})}
+                                                      for e in study.variants}},
+                                                  d / "safety_traces.png",
+                                                  title="Applied commands (first evaluation episode)"))
+    res.tables.append(report.write_csv(res.rows, d / f"{study.name}_table.csv"))
+    res.tables.append(report.write_markdown(res.rows, d / f"{study.name}_table.md", title=study.title,
+                                            with_ratio=safety, with_early=safety))
+    return res
+
+
+def _write_manifest(out_dir: Path, prof: Profile, seeds: int, names: list[str], workers: int, wall: float,
+                    outcomes: list[Outcome], ran: bool) -> None:
+    path = out_dir / "manifest.json"
+    old: dict[str, Any] = {}
+    if path.is_file():
+        try:
+            old = json.loads(path.read_text())
+        except json.JSONDecodeError:
+            old = {}
+    history = old.get("invocations", [])
+    history.append({
+        "time_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+        "studies": names, "seeds": seeds, "workers": workers, "ran": ran, "wall_time_s": round(wall, 1),
+        "done": sum(o.status == "done" for o in outcomes), "skipped": sum(o.status == "skipped" for o in outcomes),
+        "failed": sum(o.status == "failed" for o in outcomes),
+    })
+    data = {
+        "profile": {k: (list(v) if isinstance(v, tuple) else v) for k, v in prof.__dict__.items()},
+        "machine": {"platform": platform.platform(), "python": platform.python_version(),
+                    "cpus": os.cpu_count(), "processor": platform.processor() or platform.machine()},
+        "invocations": history,
+    }
+    out_dir.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps(data, indent=1))
+
+
+__all__ = ["PROFILES", "STUDY_NAMES", "StudyResult", "render_study", "run_studies", "study_tasks"]

@@ -1,0 +1,215 @@
+"""Run one study task and reduce its record to a compact, self-describing summary (a dict).
+
+A summary holds what the tables and figures need, so that they can be drawn again from the
+committed ``summaries/*.json`` alone:
+
+* ``config``: the resolved RunConfig;
+* ``train``: per-episode training metrics as columns (``step`` at each episode's end, ``cost_J``,
+  ``violation_rate``, ``slack_sum``, ``slack_rate``, ``intervention_rate``, ``smoothness``,
+  ``total_variation``, ``eta_min``, ``eta_max``, ``length``, ``terminated``);
+* ``evals``: the periodic evaluations during training (``step``, ``cost_J``, ``violation_rate``);
+* ``counts``: exact step counts of measured CLF violations and of slack over the first
+  :data:`EARLY_STEPS` training steps and over the whole run (from ``steps.jsonl``, every step),
+  and the cumulative violation count along training;
+* ``final``: the final deterministic evaluation from start states shared by every run and
+  baseline of the same system (:func:`eval_start_states`): per-episode state cost ``J``, total
+  cost ``J_total`` (state + control, the reward's integral), the known optimum ``J_star`` =
+  V*(x0) on NCT, and the mean metrics;
+* ``trace``: the command trace (``t``, ``u_rl``, ``u``, ``V``, ``eta``) of the first final episode.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from sacclf_core.telemetry import EpisodeAccumulator, EpisodeRecord
+
+#: The "first steps of learning" window of the safety study.
+EARLY_STEPS = 1000
+#: Seed of the final-evaluation start states (episode i starts from reset(seed=EVAL_SEED + i)).
+EVAL_SEED = 7_000_000
+#: Spacing in steps of the cumulative violation count after the first EARLY_STEPS (every 10 before).
+CUMULATIVE_EVERY = 100
+
+_TRAIN_COLUMNS = ("step", "length", "cost_J", "return_", "violation_rate", "slack_sum", "slack_rate",
+                  "intervention_rate", "smoothness", "total_variation", "eta_min", "eta_max", "terminated")
+
+
+def _num(v: Any) -> float | None:
+    try:
+        f = float(v)
+    except (TypeError, ValueError):
+        return None
+    return f if math.isfinite(f) else None
+
+
+# --------------------------------------------------------------------------- rollouts
+def traced_rollouts(controller: Any, config: Any, *, episodes: int, use_filter: bool) -> dict[str, Any]:
+    """Deterministic episodes of ``controller`` from the shared start states, with metrics and a trace.
+
+    Args:
+        controller: ``controller(obs, env) -> action`` in [-1, 1]^m, as in
+            :mod:`sacclf_core.training.evaluate`.
+        config: the RunConfig (plant, CLF, filter).
+        episodes: number of episodes.
+        use_filter: pass each action through the CLF-QP filter (else only measure the CLF).
+
+    Returns:
+        ``{"per_episode": {...columns...}, "mean": {...}, "trace": {...}}``.
+    """
+    from sacclf_core.systems.nct import NCT
+    from sacclf_core.training.envs import build_clf, build_env, build_system
+
+    system = build_system(config.env)
+    clf = build_clf(system, config.clf)
+    env = build_env(system, clf, config.env, config.filter, use_filter=use_filter)
+    acc = EpisodeAccumulator()
+    rows: list[dict[str, Any]] = []
+    trace: dict[str, list[Any]] = {"t": [], "u_rl": [], "u": [], "V": [], "eta": []}
+    for i in range(episodes):
+        obs, info = env.reset(seed=EVAL_SEED + i)
+        x0 = np.asarray(info["x"], dtype=np.float64)
+        acc.reset()
+        j_total = 0.0
+        terminated = truncated = False
+        while not (terminated or truncated):
+            obs, reward, terminated, truncated, info = env.step(controller(obs, env))
+            f = info["filter"]
+            acc.add(state_cost=info["state_cost"], reward=reward, u=f["u"], slack=f["slack"],
+                    intervened=f["intervened"], violated=f["violated"], eta=f["eta"],
+                    solve_time=f["solve_time"], V_next=f["V_next"])
+            j_total += float(info["cost"])
+            if i == 0:
+                trace["t"].append(round(float(info["t"]), 6))
+                trace["u_rl"].append(np.round(np.asarray(f["u_rl"], dtype=np.float64), 6).tolist())
+                trace["u"].append(np.round(np.asarray(f["u"], dtype=np.float64), 6).tolist())
+                trace["V"].append(_num(f["V"]))
+                trace["eta"].append(_num(f["eta"]))
+        rec = acc.finish(episode=i, step=0, terminated=terminated)
+        row = _episode_row(rec)
+        row["J_total"] = _num(j_total)
+        row["J_star"] = NCT.optimal_value(x0) if config.env.name == "nct" else None
+        row["x0"] = x0.tolist()
+        rows.append(row)
+    per = {k: [r[k] for r in rows] for k in rows[0]}
+    return {"per_episode": per, "mean": _means(per), "trace": trace}
+
+
+def _episode_row(rec: EpisodeRecord) -> dict[str, Any]:
+    d = rec.to_dict()
+    return {k: (bool(d[k]) if k == "terminated" else _num(d[k])) for k in _TRAIN_COLUMNS if k != "step"}
+
+
+def _means(per: dict[str, list[Any]]) -> dict[str, float | None]:
+    out: dict[str, float | None] = {}
+    for k, vals in per.items():
+        if k == "x0":
+            continue
+        arr = np.array([np.nan if v is None else float(v) for v in vals])
+        out[k] = float(np.nanmean(arr)) if np.any(np.isfinite(arr)) else None
+    return out
+
+
+# --------------------------------------------------------------------------- run records
+def read_run_record(run_dir: Path) -> dict[str, Any]:
+    """Training columns, evaluations and exact violation counts from a run directory."""
+    from sacclf_core.training.record import read_episodes_csv
+
+    eps = read_episodes_csv(run_dir / "episodes.csv")
+    train = {k: [(bool(getattr(e, k)) if k == "terminated" else _num(getattr(e, k))) for e in eps]
+             for k in _TRAIN_COLUMNS}
+    evals: dict[str, list[Any]] = {"step": [], "cost_J": [], "violation_rate": [], "slack_rate": []}
+    path = run_dir / "evaluations.jsonl"
+    if path.is_file():
+        for line in path.read_text().splitlines():
+            if line.strip():
+                d = json.loads(line)
+                for k in evals:
+                    evals[k].append(_num(d.get(k)))
+    return {"train": train, "evals": evals, "counts": step_counts(run_dir / "steps.jsonl")}
+
+
+def step_counts(steps_jsonl: Path, early: int = EARLY_STEPS) -> dict[str, Any]:
+    """Exact counts of violating and slack steps, over the first ``early`` steps and in total.
+
+    ``steps.jsonl`` must hold every step (``trace_decimate=1``, as study runs use); if it is
+    decimated the counts are of the recorded steps only and ``decimated`` says so.
+    """
+    n = n_early = viol = viol_early = slack = slack_early = 0
+    last = 0
+    decimated = False
+    cum_step: list[int] = []
+    cum_viol: list[int] = []
+    with open(steps_jsonl) as f:
+        for line in f:
+            if not line.strip():
+                continue
+            d = json.loads(line)
+            step = int(d["step"])
+            decimated = decimated or step != last + 1
+            last = step
+            v = bool(d["violated"])
+            s = (d.get("slack") or 0.0) > 0.0
+            n += 1
+            viol += v
+            slack += s
+            if step <= early:
+                n_early += 1
+                viol_early += v
+                slack_early += s
+            if step % (10 if step <= early else CUMULATIVE_EVERY) == 0:
+                cum_step.append(step)
+                cum_viol.append(viol)
+    return {"steps": n, "violations": viol, "slack_steps": slack, "early_window": early, "early_steps": n_early,
+            "early_violations": viol_early, "early_slack_steps": slack_early, "decimated": decimated,
+            "cumulative": {"step": cum_step, "violations": cum_viol}}
+
+
+# --------------------------------------------------------------------------- tasks
+def train_and_summarize(task: Any, run_dir: Path) -> dict[str, Any]:
+    """Train the task's run in ``run_dir``, evaluate it, and return its summary."""
+    from sacclf_core.config import RunConfig
+    from sacclf_core.evaluation import policy_controller
+    from sacclf_core.training import Runner
+
+    config = RunConfig.from_dict(task.config)
+    runner = Runner(config, run_dir, overwrite=True)
+    result = runner.run()
+    if result.state != "finished" or result.stopped:
+        raise RuntimeError(f"training run ended as {result.state!r} (stopped={result.stopped})")
+    out = read_run_record(run_dir)
+    final = traced_rollouts(policy_controller(runner.model), config, episodes=task.eval_episodes,
+                            use_filter=config.use_filter)
+    out.update(config=config.to_dict(), wall_time_s=result.wall_time, steps_per_s=result.steps_per_s,
+               final=final, trace=final.pop("trace"))
+    return out
+
+
+def baseline_summary(task: Any) -> dict[str, Any]:
+    """Evaluate an untrained baseline of :mod:`sacclf_core.baselines` from the shared start states.
+
+    ``"lqr"`` runs u = sat(-K e) unfiltered (the CLF only measured); ``"clf-qp"`` proposes u = 0
+    and lets the run's CLF-QP filter (same parameters as the trained runs) decide the command.
+    """
+    from sacclf_core.baselines import LQRController, ZeroController
+    from sacclf_core.config import RunConfig
+    from sacclf_core.evaluation import state_feedback_controller
+    from sacclf_core.training.envs import build_clf, build_system
+
+    config = RunConfig.from_dict(task.config)
+    system = build_system(config.env)
+    if task.controller == "lqr":
+        ctrl = state_feedback_controller(LQRController(system, build_clf(system, config.clf)))
+        final = traced_rollouts(ctrl, config, episodes=task.eval_episodes, use_filter=False)
+    elif task.controller == "clf-qp":
+        ctrl = state_feedback_controller(ZeroController(system))
+        final = traced_rollouts(ctrl, config, episodes=task.eval_episodes, use_filter=True)
+    else:
+        raise ValueError(f"controller must be 'lqr' or 'clf-qp', got {task.controller!r}")
+    return {"config": config.to_dict(), "controller": task.controller, "final": final, "trace": final.pop("trace"),
+            "wall_time_s": 0.0}
