@@ -9,17 +9,16 @@ A task whose summary exists is finished and is skipped; a task whose run directo
 without a summary was interrupted and is run again from the start (a run is deterministic for
 its seed, so the result is the same as if it had not been stopped).
 
-Tasks go to a :class:`concurrent.futures.ProcessPoolExecutor` with the ``spawn`` start method;
-each worker limits torch (and the BLAS libraries) to one thread, so ``workers`` is the number of
+Tasks go to a run backend (:mod:`sacclf_core.studies.backends`): by default a
+:class:`concurrent.futures.ProcessPoolExecutor` with the ``spawn`` start method, or Ray; each
+worker limits torch (and the BLAS libraries) to one thread, so ``workers`` is the number of
 cores the study uses.
 """
 
 from __future__ import annotations
 
-import concurrent.futures as cf
 import json
 import logging
-import multiprocessing
 import os
 import shutil
 import time
@@ -27,7 +26,10 @@ import traceback
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
+
+if TYPE_CHECKING:
+    from sacclf_core.studies.backends import RunBackend
 
 log = logging.getLogger(__name__)
 
@@ -64,6 +66,7 @@ class Outcome:
     status: str  # "done" | "skipped" | "failed"
     wall_time: float = 0.0
     error: str = ""
+    attempts: int = 1  # runs of the task in this invocation (retries + 1 when it failed every time)
 
 
 def summary_path(out_dir: Path, key: str) -> Path:
@@ -152,6 +155,8 @@ def execute(
     *,
     workers: int = 1,
     progress: Callable[[int, int, Task, Outcome], None] | None = None,
+    backend: RunBackend | None = None,
+    retries: int = 0,
 ) -> list[Outcome]:
     """Run every task that has no summary yet in ``out_dir``.
 
@@ -160,6 +165,9 @@ def execute(
         out_dir: the study output directory.
         workers: worker processes; 1 runs the tasks in this process.
         progress: called as ``progress(done, total, task, outcome)`` after each task.
+        backend: where the tasks run; default a ``LocalBackend(workers)`` (see
+            :mod:`sacclf_core.studies.backends`).
+        retries: extra attempts of a failed task before it is reported as failed.
 
     Returns:
         One outcome per unique task, in completion order (finished ones first as ``skipped``).
@@ -180,32 +188,9 @@ def execute(
     log.info("%d task(s) to run, %d already finished, %d worker(s)", total, len(outcomes), workers)
     # Longest first keeps the pool busy to the end.
     todo.sort(key=lambda t: -int(t.config.get("total_steps", 0)) if t.kind == "train" else 0)
-    done = 0
-    if workers <= 1:
-        _init_worker_env_only()
-        for t in todo:
-            o = run_task(t, str(out_dir))
-            done += 1
-            outcomes.append(o)
-            _report(o, t, done, total, progress)
-        return outcomes
-    ctx = multiprocessing.get_context("spawn")
-    with cf.ProcessPoolExecutor(max_workers=workers, mp_context=ctx, initializer=_init_worker) as pool:
-        futures = {pool.submit(run_task, t, str(out_dir)): t for t in todo}
-        try:
-            for fut in cf.as_completed(futures):
-                t = futures[fut]
-                try:
-                    o = fut.result()
-                except Exception as e:
-                    o = Outcome(t.key, "failed", 0.0, f"worker failed: {type(e).__name__}: {e}")
-                done += 1
-                outcomes.append(o)
-                _report(o, t, done, total, progress)
-        except KeyboardInterrupt:
-            for f in futures:
-                f.cancel()
-            raise
+    from sacclf_core.studies.backends import LocalBackend, run_all
+
+    outcomes += run_all(backend or LocalBackend(workers), todo, out_dir, retries=retries, progress=progress)
     return outcomes
 
 

@@ -1,0 +1,433 @@
+"""Where the runs of a study or a sweep execute: a local process pool (the default) or Ray.
+
+A backend takes :class:`~sacclf_core.studies.executor.Task` objects with :meth:`RunBackend.submit`
+and hands back one :class:`~sacclf_core.studies.executor.Outcome` per submission from
+:meth:`RunBackend.next_completed`, in completion order. What to run (finished runs are skipped),
+bounded retries of failed runs and progress reports are the same for every backend and live in
+:func:`run_all`, which :func:`~sacclf_core.studies.executor.execute` calls.
+
+Both backends run the same function, :func:`~sacclf_core.studies.executor.run_task`, in a fresh
+worker process limited to one torch/BLAS thread, so a configuration and seed give the same
+per-run summary on either (only the measured wall times differ).
+
+``LocalBackend(workers)``
+    ``workers`` spawned processes on this machine (:class:`concurrent.futures.ProcessPoolExecutor`);
+    ``workers=1`` runs the tasks in this process.
+``RayBackend(address, workers)``
+    Ray core tasks (``@ray.remote``, one CPU each) on a local Ray instance or a running cluster.
+    The worker runs the task in a temporary directory of its own node and returns the summary and
+    the gzipped run record; the driver writes both under the output directory. So a cluster needs
+    no shared file system, only the same ``sacclf`` installed on every node. ``workers`` bounds
+    the tasks in flight (default: the cluster's CPUs).
+
+Ray core tasks rather than Ray Tune: the runs of a sweep are independent and deterministic, the
+points are known before the first run starts, and the studies already have their resume files
+(``summaries/<key>.json``), tables and figures. Tune would add its own trial directories,
+experiment state and restore logic beside ours, a reporting call inside the training loop, and
+``ray[tune]`` (pandas, pyarrow); what it adds in return, adaptive search and early stopping of
+trials, is not used by a grid or random sweep. Ray is imported only inside :class:`RayBackend`.
+
+Example:
+    >>> from pathlib import Path
+    >>> from sacclf_core.studies.backends import LocalBackend
+    >>> from sacclf_core.studies.executor import execute
+    >>> execute(tasks, Path("out"), backend=LocalBackend(2), retries=1)  # doctest: +SKIP
+"""
+
+from __future__ import annotations
+
+import collections
+import concurrent.futures as cf
+import io
+import json
+import logging
+import multiprocessing
+import os
+import shutil
+import tarfile
+import tempfile
+import time
+from abc import ABC, abstractmethod
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+from sacclf_core.errors import ConfigError, SacClfError
+from sacclf_core.studies.executor import (
+    Outcome,
+    Task,
+    _init_worker,
+    _init_worker_env_only,
+    _report,
+    run_task,
+    summary_path,
+    write_summary,
+)
+
+log = logging.getLogger(__name__)
+
+BACKEND_NAMES = ("local", "ray")
+#: Retries of a failed run allowed by :func:`run_all` (so at most ``MAX_RETRIES + 1`` attempts).
+MAX_RETRIES = 10
+RAY_INSTALL_HINT = "the Ray backend needs Ray, an optional extra: pip install '.[ray]' (or: pip install 'ray>=2.9')"
+
+
+class BackendError(SacClfError):
+    """A backend could not start (Ray missing, cluster unreachable)."""
+
+
+class RunBackend(ABC):
+    """Runs tasks somewhere and reports their outcomes as they complete.
+
+    Use it as a context manager: entering starts the workers, leaving stops them (pending tasks
+    are cancelled).
+    """
+
+    name: str = ""
+
+    @abstractmethod
+    def start(self) -> None:
+        """Start the workers (idempotent)."""
+
+    @abstractmethod
+    def close(self) -> None:
+        """Stop the workers; tasks not finished are cancelled."""
+
+    @abstractmethod
+    def submit(self, task: Task, out_dir: Path) -> None:
+        """Queue ``task``; its summary and run record go under ``out_dir``."""
+
+    @abstractmethod
+    def next_completed(self) -> tuple[Task, Outcome]:
+        """Block until a submitted task completes and return it with its outcome.
+
+        A failure of the worker itself (a crash, a lost node) is returned as a ``"failed"``
+        outcome, never raised.
+
+        Raises:
+            RuntimeError: nothing is pending.
+        """
+
+    @property
+    @abstractmethod
+    def pending(self) -> int:
+        """Tasks submitted and not yet returned by :meth:`next_completed`."""
+
+    @property
+    @abstractmethod
+    def workers(self) -> int:
+        """How many tasks run at once."""
+
+    def describe(self) -> dict[str, Any]:
+        """Backend name and worker count, for manifests."""
+        return {"backend": self.name, "workers": self.workers}
+
+    def __enter__(self) -> RunBackend:
+        self.start()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+def _check_workers(workers: int, name: str = "workers") -> int:
+    if not isinstance(workers, int) or isinstance(workers, bool) or not 1 <= workers <= 1024:
+        raise ConfigError(f"{name} must be an integer in [1, 1024], got {workers!r}")
+    return workers
+
+
+# ----------------------------------------------------------------------------- local pool
+class LocalBackend(RunBackend):
+    """``workers`` spawned processes on this machine; ``workers=1`` runs tasks in this process.
+
+    A worker process that dies (killed, out of memory) breaks a process pool for every task in
+    it; those tasks come back ``"failed"`` and the pool is built anew for the next submission,
+    so retries run.
+    """
+
+    name = "local"
+
+    def __init__(self, workers: int = 1) -> None:
+        self._workers = _check_workers(workers)
+        self._pool: cf.ProcessPoolExecutor | None = None
+        self._futures: dict[cf.Future[Outcome], Task] = {}
+        self._serial: collections.deque[tuple[Task, Path]] = collections.deque()
+
+    @property
+    def workers(self) -> int:
+        return self._workers
+
+    @property
+    def pending(self) -> int:
+        return len(self._futures) + len(self._serial)
+
+    def _new_pool(self) -> cf.ProcessPoolExecutor:
+        ctx = multiprocessing.get_context("spawn")
+        return cf.ProcessPoolExecutor(max_workers=self._workers, mp_context=ctx, initializer=_init_worker)
+
+    def start(self) -> None:
+        if self._workers == 1:
+            _init_worker_env_only()
+        elif self._pool is None:
+            self._pool = self._new_pool()
+
+    def close(self) -> None:
+        self._serial.clear()
+        if self._pool is not None:
+            for f in self._futures:
+                f.cancel()
+            self._pool.shutdown(wait=True, cancel_futures=True)
+            self._pool = None
+        self._futures.clear()
+
+    def submit(self, task: Task, out_dir: Path) -> None:
+        if self._workers == 1:
+            self._serial.append((task, out_dir))
+            return
+        self.start()
+        assert self._pool is not None
+        try:
+            fut = self._pool.submit(run_task, task, str(out_dir))
+        except cf.process.BrokenProcessPool:
+            log.warning("the process pool broke (a worker died); starting a new one")
+            self._pool.shutdown(wait=False, cancel_futures=True)
+            self._pool = self._new_pool()
+            fut = self._pool.submit(run_task, task, str(out_dir))
+        self._futures[fut] = task
+
+    def next_completed(self) -> tuple[Task, Outcome]:
+        if self._serial:
+            task, out_dir = self._serial.popleft()
+            return task, run_task(task, str(out_dir))
+        if not self._futures:
+            raise RuntimeError("next_completed() with no task pending")
+        done, _ = cf.wait(self._futures, return_when=cf.FIRST_COMPLETED)
+        fut = next(iter(done))
+        task = self._futures.pop(fut)
+        try:
+            return task, fut.result()
+        except Exception as e:  # the worker process died, or the task could not be sent
+            return task, Outcome(task.key, "failed", 0.0, f"worker failed: {type(e).__name__}: {e}")
+
+
+# ----------------------------------------------------------------------------- Ray
+def _pack_dir(path: Path) -> bytes:
+    buf = io.BytesIO()
+    with tarfile.open(fileobj=buf, mode="w:gz") as tar:
+        tar.add(path, arcname=".")
+    return buf.getvalue()
+
+
+def _unpack_dir(blob: bytes, path: Path) -> None:
+    if path.exists():
+        shutil.rmtree(path)
+    path.mkdir(parents=True)
+    with tarfile.open(fileobj=io.BytesIO(blob), mode="r:gz") as tar:
+        if hasattr(tarfile, "data_filter"):  # Python >= 3.11.4
+            tar.extractall(path, filter="data")
+        else:
+            tar.extractall(path)  # our own archive, written by ray_worker_task
+
+
+def ray_worker_task(task: Task) -> tuple[Outcome, dict[str, Any] | None, bytes | None]:
+    """What a Ray worker runs: :func:`run_task` in a scratch directory of its node.
+
+    Returns:
+        The outcome, the summary (``None`` if the run failed) and the run record directory as
+        gzipped tar bytes (``None`` for baselines, which have none).
+    """
+    _init_worker()
+    with tempfile.TemporaryDirectory(prefix="sacclf-ray-") as tmp:
+        outcome = run_task(task, tmp)
+        if outcome.status != "done":
+            return outcome, None, None
+        summary = json.loads(summary_path(Path(tmp), task.key).read_text())
+        run_dir = Path(tmp) / "runs" / task.key
+        return outcome, summary, _pack_dir(run_dir) if run_dir.is_dir() else None
+
+
+class RayBackend(RunBackend):
+    """Ray core tasks on a local Ray instance or an existing cluster.
+
+    Args:
+        address: ``None`` uses a Ray already initialised in this process, else starts a local
+            instance with ``workers`` CPUs (no dashboard); ``"auto"`` joins the cluster started on
+            this machine by ``ray start --head``; ``"HOST:PORT"`` joins the cluster whose head
+            listens there (port 6379 by default).
+        workers: tasks in flight at once; default the cluster's CPUs.
+
+    Raises:
+        BackendError: (on :meth:`start`) Ray is not installed, or the cluster cannot be reached.
+    """
+
+    name = "ray"
+
+    def __init__(self, address: str | None = None, workers: int | None = None) -> None:
+        if address is not None and (not isinstance(address, str) or not address.strip()):
+            raise ConfigError(f"address must be 'auto' or HOST:PORT, got {address!r}")
+        self.address = address
+        self._workers = None if workers is None else _check_workers(workers)
+        self._ray: Any = None
+        self._remote: Any = None
+        self._owned = False
+        self._queue: collections.deque[tuple[Task, Path]] = collections.deque()
+        self._inflight: dict[Any, tuple[Task, Path, float]] = {}
+
+    @property
+    def workers(self) -> int:
+        if self._workers is None:
+            raise RuntimeError("the Ray backend's worker count is known once it has started")
+        return self._workers
+
+    @property
+    def pending(self) -> int:
+        return len(self._queue) + len(self._inflight)
+
+    def start(self) -> None:
+        if self._ray is not None:
+            return
+        try:
+            import ray
+        except ImportError as e:
+            raise BackendError(RAY_INSTALL_HINT) from e
+        if not ray.is_initialized():
+            try:
+                if self.address is None:
+                    ray.init(num_cpus=self._workers or os.cpu_count() or 1, include_dashboard=False,
+                             logging_level=logging.WARNING)
+                else:
+                    ray.init(address=self.address, logging_level=logging.WARNING)
+            except (ConnectionError, RuntimeError, ValueError) as e:
+                raise BackendError(f"could not connect to the Ray cluster at address {self.address!r}: {e}") from e
+            self._owned = True
+        self._ray = ray
+        if self._workers is None:
+            self._workers = max(1, int(ray.cluster_resources().get("CPU", 1)))
+        self._remote = ray.remote(num_cpus=1, max_retries=0)(ray_worker_task)
+        log.info("Ray backend: %d task(s) in flight, cluster resources %s", self._workers, ray.cluster_resources())
+
+    def close(self) -> None:
+        if self._ray is None:
+            return
+        for ref in self._inflight:
+            self._ray.cancel(ref, force=True)
+        self._inflight.clear()
+        self._queue.clear()
+        if self._owned:
+            self._ray.shutdown()
+        self._ray = self._remote = None
+        self._owned = False
+
+    def describe(self) -> dict[str, Any]:
+        out = {"backend": self.name, "workers": self._workers, "address": self.address}
+        if self._ray is not None:
+            out["cluster_cpus"] = self._ray.cluster_resources().get("CPU")
+            out["nodes"] = sum(1 for n in self._ray.nodes() if n.get("Alive"))
+        return out
+
+    def submit(self, task: Task, out_dir: Path) -> None:
+        self.start()
+        self._queue.append((task, out_dir))
+        self._fill()
+
+    def _fill(self) -> None:
+        while self._queue and len(self._inflight) < self.workers:
+            task, out_dir = self._queue.popleft()
+            self._inflight[self._remote.remote(task)] = (task, out_dir, time.perf_counter())
+
+    def next_completed(self) -> tuple[Task, Outcome]:
+        if not self._inflight:
+            raise RuntimeError("next_completed() with no task pending")
+        ready, _ = self._ray.wait(list(self._inflight), num_returns=1)
+        ref = ready[0]
+        task, out_dir, t0 = self._inflight.pop(ref)
+        try:
+            outcome, summary, record = self._ray.get(ref)
+        except Exception as e:  # worker crashed, node lost, task could not be unpickled
+            outcome = Outcome(task.key, "failed", time.perf_counter() - t0,
+                              f"worker failed: {type(e).__name__}: {e}")
+            summary = record = None
+        if outcome.status == "done" and summary is not None:
+            if record is not None:
+                _unpack_dir(record, out_dir / "runs" / task.key)
+            write_summary(out_dir, task.key, summary)  # last: a summary marks the run finished
+        self._fill()
+        return task, outcome
+
+
+# ----------------------------------------------------------------------------- selection
+def make_backend(name: str, *, workers: int | None = None, address: str | None = None) -> RunBackend:
+    """The backend called ``name`` (``"local"`` or ``"ray"``).
+
+    Args:
+        name: ``"local"`` (process pool) or ``"ray"``.
+        workers: local: processes (default 1); Ray: tasks in flight (default the cluster's CPUs).
+        address: Ray only (see :class:`RayBackend`).
+
+    Raises:
+        ConfigError: unknown name, bad workers, or an address given to the local backend.
+    """
+    if name not in BACKEND_NAMES:
+        raise ConfigError(f"backend must be one of {', '.join(map(repr, BACKEND_NAMES))}, got {name!r}")
+    if name == "local":
+        if address is not None:
+            raise ConfigError(f"address is for the Ray backend only (--backend ray), got {address!r} with local")
+        return LocalBackend(1 if workers is None else workers)
+    return RayBackend(address=address, workers=workers)
+
+
+def run_all(
+    backend: RunBackend,
+    todo: list[Task],
+    out_dir: Path,
+    *,
+    retries: int = 0,
+    progress: Callable[[int, int, Task, Outcome], None] | None = None,
+) -> list[Outcome]:
+    """Run ``todo`` on ``backend``, retrying each failed task up to ``retries`` times.
+
+    A task that still fails is reported (logged, and ``"failed"`` in the result with its last
+    error and ``attempts``); the other tasks go on.
+
+    Args:
+        backend: where to run (started and stopped here).
+        todo: tasks without a summary.
+        out_dir: the output directory.
+        retries: extra attempts of a failed task, in [0, :data:`MAX_RETRIES`].
+        progress: called as ``progress(done, total, task, outcome)`` once per task, after its
+            last attempt.
+
+    Returns:
+        One outcome per task, in completion order.
+    """
+    if not isinstance(retries, int) or isinstance(retries, bool) or not 0 <= retries <= MAX_RETRIES:
+        raise ConfigError(f"retries must be an integer in [0, {MAX_RETRIES}], got {retries!r}")
+    attempts: dict[str, int] = {}
+    outcomes: list[Outcome] = []
+    total = len(todo)
+    with backend:
+        for t in todo:
+            attempts[t.key] = 1
+            backend.submit(t, out_dir)
+        while backend.pending:
+            task, o = backend.next_completed()
+            n = attempts[task.key]
+            if o.status == "failed" and n <= retries:
+                log.warning("task %s (%s) failed on attempt %d of %d, retrying: %s", task.key, task.name, n,
+                            retries + 1, o.error.splitlines()[0] if o.error else "")
+                attempts[task.key] = n + 1
+                stale = out_dir / "runs" / task.key
+                if stale.exists():
+                    shutil.rmtree(stale)
+                backend.submit(task, out_dir)
+                continue
+            o = Outcome(o.key, o.status, o.wall_time, o.error, attempts=n)
+            outcomes.append(o)
+            if o.status == "failed" and n > 1:
+                log.error("task %s (%s): %d attempts failed; giving up on it", task.key, task.name, n)
+            _report(o, task, len(outcomes), total, progress)
+    return outcomes
+
+
+__all__ = ["BACKEND_NAMES", "RAY_INSTALL_HINT", "BackendError", "LocalBackend", "RayBackend", "RunBackend",
+           "make_backend", "ray_worker_task", "run_all"]
