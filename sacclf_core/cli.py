@@ -1,4 +1,4 @@
-"""The ``sacclf`` command line: ``sacclf simulate | train | evaluate | study | bench``.
+"""The ``sacclf`` command line: ``sacclf simulate | train | evaluate | study | sweep | bench``.
 
 Each subcommand lives in its own module under :mod:`sacclf_core.commands` with two functions,
 ``register(subparsers)`` and ``run(args) -> int``; heavy imports (torch, stable-baselines3)
@@ -22,6 +22,7 @@ COMMANDS = {
     "train": "sacclf_core.commands.train",
     "evaluate": "sacclf_core.commands.evaluate",
     "study": "sacclf_core.commands.study",
+    "sweep": "sacclf_core.commands.sweep",
     "bench": "sacclf_core.commands.bench",
 }
 

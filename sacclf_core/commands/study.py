@@ -4,6 +4,7 @@ Examples::
 
     sacclf study clf-design --profile quick --out results/quick
     sacclf study all --profile paper --seeds 3 --workers 2 --out docs/results/paper
+    sacclf study adaptive --profile paper --backend ray --address auto        # on a Ray cluster
     sacclf study all --profile paper --out docs/results/paper --render-only   # redraw from summaries
 
 Runs that share a configuration are run once; a stopped study resumes where it stopped (runs
@@ -42,7 +43,16 @@ def register(subparsers: Any) -> None:
     p.add_argument("--profile", choices=("quick", "paper"), default="quick",
                    help="quick: minutes, tiny nets; paper: the sizes docs/RESULTS.md reports (default quick)")
     p.add_argument("--seeds", type=_int_in(1, 100), help="seeds per configuration (default: the profile's)")
-    p.add_argument("--workers", type=_int_in(1, 64), default=1, help="worker processes (default 1)")
+    p.add_argument("--workers", type=_int_in(1, 64),
+                   help="runs at once: worker processes (default 1), or Ray tasks in flight "
+                        "(default: the cluster's CPUs)")
+    p.add_argument("--backend", choices=("local", "ray"), default="local",
+                   help="local: a process pool on this machine (default); ray: Ray tasks (pip install '.[ray]')")
+    p.add_argument("--address", metavar="auto|HOST:PORT",
+                   help="Ray only: join a running cluster ('auto' = the one `ray start --head` started on this "
+                        "machine); without it a local Ray instance is started")
+    p.add_argument("--retries", type=_int_in(0, 10), default=1,
+                   help="extra attempts of a failed run before it is reported (default 1)")
     p.add_argument("--out", type=Path, help="output directory (default results/studies/<profile>)")
     p.add_argument("--render-only", action="store_true",
                    help="run nothing; redraw figures and tables from the summaries in --out")
@@ -51,6 +61,7 @@ def register(subparsers: Any) -> None:
 
 def run(args: argparse.Namespace) -> int:
     from sacclf_core.studies import run_studies
+    from sacclf_core.studies.backends import make_backend
 
     out = args.out or Path("results") / "studies" / args.profile
 
@@ -58,8 +69,9 @@ def run(args: argparse.Namespace) -> int:
         mark = "FAILED" if outcome.status == "failed" else f"{outcome.wall_time:6.1f} s"
         print(f"[{done}/{total}] {task.name:<40} {mark}", flush=True)
 
-    results = run_studies([args.name], args.profile, out_dir=out, seeds=args.seeds, workers=args.workers,
-                          run=not args.render_only, progress=progress)
+    backend = make_backend(args.backend, workers=args.workers, address=args.address)
+    results = run_studies([args.name], args.profile, out_dir=out, seeds=args.seeds, workers=args.workers or 1,
+                          run=not args.render_only, progress=progress, backend=backend, retries=args.retries)
     missing = 0
     for name, res in results.items():
         missing += res.missing

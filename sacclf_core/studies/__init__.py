@@ -34,7 +34,7 @@ import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from sacclf_core.errors import ConfigError
 from sacclf_core.studies.executor import Outcome, Task, execute, load_summary
@@ -49,6 +49,9 @@ from sacclf_core.studies.spec import (
     get_profile,
     resolve,
 )
+
+if TYPE_CHECKING:
+    from sacclf_core.studies.backends import RunBackend
 
 log = logging.getLogger(__name__)
 
@@ -95,6 +98,8 @@ def run_studies(
     workers: int = 1,
     run: bool = True,
     progress: Callable[[int, int, Task, Outcome], None] | None = None,
+    backend: RunBackend | None = None,
+    retries: int = 0,
 ) -> dict[str, StudyResult]:
     """Run the named studies (``"all"`` for every one) and write their figures and tables.
 
@@ -106,6 +111,9 @@ def run_studies(
         workers: worker processes.
         run: ``False`` only redraws figures and tables from the summaries already there.
         progress: called after each task (see :func:`~sacclf_core.studies.executor.execute`).
+        backend: where the runs execute (:mod:`sacclf_core.studies.backends`); default a local
+            process pool with ``workers`` processes.
+        retries: extra attempts of a failed run before it is reported as failed.
 
     Raises:
         ConfigError: unknown study or profile, bad seeds or workers.
@@ -130,7 +138,8 @@ def run_studies(
     if run:
         os.environ.setdefault("OMP_NUM_THREADS", "1")
         os.environ.setdefault("MKL_NUM_THREADS", "1")
-        outcomes = execute(all_tasks, out_dir, workers=workers, progress=progress)
+        outcomes = execute(all_tasks, out_dir, workers=workers, progress=progress, backend=backend,
+                           retries=retries)
     wall = time.perf_counter() - t0
     results = {n: render_study(st, keys[n], out_dir) for n, st in studies.items()}
     _write_manifest(out_dir, prof, n_seeds, chosen, workers, wall, outcomes, run)

@@ -38,6 +38,7 @@ from __future__ import annotations
 
 import collections
 import concurrent.futures as cf
+import importlib.util
 import io
 import json
 import logging
@@ -366,6 +367,7 @@ def make_backend(name: str, *, workers: int | None = None, address: str | None =
 
     Raises:
         ConfigError: unknown name, bad workers, or an address given to the local backend.
+        BackendError: ``"ray"`` without Ray installed (the message says how to install it).
     """
     if name not in BACKEND_NAMES:
         raise ConfigError(f"backend must be one of {', '.join(map(repr, BACKEND_NAMES))}, got {name!r}")
@@ -373,6 +375,8 @@ def make_backend(name: str, *, workers: int | None = None, address: str | None =
         if address is not None:
             raise ConfigError(f"address is for the Ray backend only (--backend ray), got {address!r} with local")
         return LocalBackend(1 if workers is None else workers)
+    if importlib.util.find_spec("ray") is None:
+        raise BackendError(RAY_INSTALL_HINT)
     return RayBackend(address=address, workers=workers)
 
 
