@@ -1,4 +1,8 @@
-"""CLFQPFilter: the constraint it enforces, its episode state, live parameters and input checks."""
+"""CLFQPFilter: the constraint it enforces, its episode state, live parameters and input checks.
+
+These tests pin the paper's QP, ``condition="continuous"`` (Vdot <= -eta V at the start of the
+step); the sampled condition, the default, has its own tests.
+"""
 
 from __future__ import annotations
 
@@ -75,7 +79,7 @@ def test_backends_agree_through_the_filter(system, clf, rng) -> None:
 
 
 def test_params_can_be_replaced_from_another_thread(flt, system, rng) -> None:
-    choices = [FilterParams(eta0=0.1), FilterParams(eta0=2.0, beta=1.0)]
+    choices = [FilterParams(eta0=0.1, condition="continuous"), FilterParams(eta0=2.0, beta=1.0)]
     stop = threading.Event()
 
     def flip() -> None:

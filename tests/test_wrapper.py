@@ -10,9 +10,10 @@ import sacclf_core  # noqa: F401  (registers the environments)
 from sacclf_core import CLFFilterWrapper, ControlEnv, FilterParams
 
 
-def _episode(name: str, *, bias: str = "none", omega_eta: float = 0.0, seed: int = 1) -> list[dict]:
+def _episode(name: str, *, bias: str = "none", omega_eta: float = 0.0, seed: int = 1,
+             condition: str = "continuous") -> list[dict]:
     """One full episode of uniformly random proposals through the filter (eta0 = 0.1)."""
-    params = FilterParams(eta0=0.1, omega_eta=omega_eta, condition="continuous")
+    params = FilterParams(eta0=0.1, omega_eta=omega_eta, condition=condition)
     env = CLFFilterWrapper(ControlEnv(name, bias=bias), params=params)
     env.action_space.seed(seed)
     env.reset(seed=seed)
@@ -27,6 +28,7 @@ def _episode(name: str, *, bias: str = "none", omega_eta: float = 0.0, seed: int
 @pytest.mark.parametrize("name", ["nct", "satellite"])
 @pytest.mark.parametrize("seed", [1, 2])
 def test_random_proposals_keep_the_predicted_decrease_and_V_falls(name, seed) -> None:
+    """The paper's QP (condition="continuous"): Vdot_pred <= -eta V wherever no slack was needed."""
     recs = _episode(name, seed=seed)
     assert not recs[-1]["terminated"] and len(recs) == ControlEnv(name).horizon
     feasible = [r for r in recs if r["slack"] == 0.0]
@@ -38,6 +40,17 @@ def test_random_proposals_keep_the_predicted_decrease_and_V_falls(name, seed) ->
     # Over the episode V goes down, although single steps may see it rise: on NCT V rises on about
     # a third of the steps and spikes above V[0] on some seeds (ARCHITECTURE decision 7: the
     # constraint holds at the start of each step only), so the claim is about the level V settles at.
+    assert V[-1] < 0.5 * V[0]
+    assert np.median(V[len(V) // 2 :]) < 0.5 * V[0]
+
+
+@pytest.mark.parametrize("name", ["nct", "satellite"])
+def test_sampled_condition_also_brings_V_down(name) -> None:
+    """The default condition="sampled" through the same loop: V settles lower, no slack needed."""
+    recs = _episode(name, seed=1, condition="sampled")
+    assert all(r["condition"] == "sampled" for r in recs)
+    assert sum(r["slack"] == 0.0 for r in recs) >= 0.9 * len(recs)
+    V = np.array([r["V"] for r in recs] + [recs[-1]["V_next"]])
     assert V[-1] < 0.5 * V[0]
     assert np.median(V[len(V) // 2 :]) < 0.5 * V[0]
 
