@@ -75,7 +75,7 @@ def study_tasks(study: Study, profile: Profile) -> tuple[list[Task], dict[tuple[
         cfg = resolve(spec, profile).to_dict()
         key = config_key({"config": cfg, "final_eval_episodes": profile.final_eval_episodes, "kind": "train"})
         tasks.append(Task(key=key, kind="train", config=cfg, eval_episodes=profile.final_eval_episodes,
-                          name=f"{spec.env}/{spec.variant}/seed{spec.seed}"))
+                          name=f"{spec.env}/{spec.variant}/seed{spec.seed}", order=(spec.seed,)))
         keys.setdefault((spec.env, spec.variant), []).append(key)
     for b in study.baselines:
         from sacclf_core.studies.spec import RunSpec
@@ -84,7 +84,7 @@ def study_tasks(study: Study, profile: Profile) -> tuple[list[Task], dict[tuple[
         key = config_key({"config": cfg["env"], "clf": cfg["clf"], "filter": cfg["filter"],
                           "controller": b.controller, "final_eval_episodes": profile.final_eval_episodes})
         tasks.append(Task(key=key, kind="baseline", config=cfg, controller=b.controller,
-                          eval_episodes=profile.final_eval_episodes, name=f"{b.env}/{b.variant}"))
+                          eval_episodes=profile.final_eval_episodes, name=f"{b.env}/{b.variant}", order=(-1,)))
         keys.setdefault((b.env, b.variant), []).append(key)
     return tasks, keys
 

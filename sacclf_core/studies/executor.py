@@ -24,7 +24,7 @@ import shutil
 import time
 import traceback
 from collections.abc import Callable, Iterable
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -47,6 +47,8 @@ class Task:
         controller: for baselines, ``"lqr"`` or ``"clf-qp"``.
         eval_episodes: episodes of the final evaluation (fixed start states of the system).
         name: a readable name for logs.
+        order: tasks run in increasing ``order`` (seed first, so that an interrupted study has
+            whole seeds rather than whole studies).
     """
 
     key: str
@@ -55,7 +57,7 @@ class Task:
     controller: str | None = None
     eval_episodes: int = 5
     name: str = ""
-    extra: dict[str, Any] = field(default_factory=dict)
+    order: tuple[int, ...] = ()
 
 
 @dataclass(frozen=True)
@@ -186,8 +188,7 @@ def execute(
             todo.append(t)
     total = len(todo)
     log.info("%d task(s) to run, %d already finished, %d worker(s)", total, len(outcomes), workers)
-    # Longest first keeps the pool busy to the end.
-    todo.sort(key=lambda t: -int(t.config.get("total_steps", 0)) if t.kind == "train" else 0)
+    todo.sort(key=lambda t: t.order)  # stable: equal orders keep the caller's order
     from sacclf_core.studies.backends import LocalBackend, run_all
 
     outcomes += run_all(backend or LocalBackend(workers), todo, out_dir, retries=retries, progress=progress)

@@ -86,7 +86,7 @@ def learning_curves(groups: Grouped, path: Path, *, title: str, rows: Sequence[s
             if row in ("cost", "eval"):
                 ax.set_yscale("log")
             if row == "cumviol":
-                ax.set_xscale("symlog", linthresh=1000)
+                ax.set_xscale("log")
             ax.set_ylabel(labels[row])
             ax.grid(alpha=0.3)
             if r == 0:

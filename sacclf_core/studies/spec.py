@@ -109,11 +109,11 @@ PROFILES: dict[str, Profile] = {
     # learning curves that chose these numbers.
     "paper": Profile(
         name="paper",
-        total_steps={"nct": 12_000, "satellite": 12_000},
+        total_steps={"nct": 10_000, "satellite": 5_000},
         horizon={"nct": None, "satellite": None},
         net_arch=(64, 64),
         learning_starts=500,
-        eval_interval={"nct": 2_000, "satellite": 2_000},
+        eval_interval={"nct": 1_000, "satellite": 1_000},
         eval_episodes=2,
         final_eval_episodes=5,
         seeds=3,

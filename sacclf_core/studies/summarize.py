@@ -15,13 +15,16 @@ committed ``summaries/*.json`` alone:
   baseline of the same system (:func:`eval_start_states`): per-episode state cost ``J``, total
   cost ``J_total`` (state + control, the reward's integral), the known optimum ``J_star`` =
   V*(x0) on NCT, and the mean metrics;
-* ``trace``: the command trace (``t``, ``u_rl``, ``u``, ``V``, ``eta``) of the first final episode.
+* ``final_unfiltered`` (filtered runs): the same evaluation of the learned policy without the filter;
+* ``trace``: the command trace (``t``, ``u_rl``, ``u``, ``V``, ``eta``) of the first final episode;
+* ``loadavg``: the machine's load average when the run started and ended.
 """
 
 from __future__ import annotations
 
 import json
 import math
+import os
 from pathlib import Path
 from typing import Any
 
@@ -178,6 +181,7 @@ def train_and_summarize(task: Any, run_dir: Path) -> dict[str, Any]:
     from sacclf_core.training import Runner
 
     config = RunConfig.from_dict(task.config)
+    load_before = _loadavg()
     runner = Runner(config, run_dir, overwrite=True)
     result = runner.run()
     if result.state != "finished" or result.stopped:
@@ -186,8 +190,21 @@ def train_and_summarize(task: Any, run_dir: Path) -> dict[str, Any]:
     final = traced_rollouts(policy_controller(runner.model), config, episodes=task.eval_episodes,
                             use_filter=config.use_filter)
     out.update(config=config.to_dict(), wall_time_s=result.wall_time, steps_per_s=result.steps_per_s,
-               final=final, trace=final.pop("trace"))
+               final=final, trace=final.pop("trace"), loadavg={"start": load_before, "end": _loadavg()})
+    if config.use_filter:  # the learned policy on its own: is the filter still doing work at the end?
+        alone = traced_rollouts(policy_controller(runner.model), config, episodes=task.eval_episodes,
+                                use_filter=False)
+        alone.pop("trace")
+        out["final_unfiltered"] = alone
     return out
+
+
+def _loadavg() -> float | None:
+    """The machine's 1-minute load average (shared machines: explains wall times), if known."""
+    try:
+        return round(os.getloadavg()[0], 2)
+    except (AttributeError, OSError):
+        return None
 
 
 def baseline_summary(task: Any) -> dict[str, Any]:
