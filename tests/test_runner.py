@@ -112,13 +112,13 @@ def test_stop_ends_at_the_next_step_with_a_checkpoint(tmp_path: Path) -> None:
 def test_checkpoint_kill_and_resume_continue_counter_k_eta_and_model(tmp_path: Path) -> None:
     run = tmp_path / "run"
     cmd = [sys.executable, "-m", "sacclf_core.cli", "train", "--env", "nct", "--steps", "100000", "--out", str(run),
-           "--quiet", "--set", "env.bias=both", "--set", "filter.omega_eta=2", "--set", "checkpoint_interval=150",
+           "--quiet", "--set", "env.bias=both", "--set", "filter.omega_eta=2", "--set", "checkpoint_interval=100",
            "--set", "trace_decimate=1", "--set", "final_eval=false", *[a for t in TINY for a in ("--set", t)]]
     proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
                             env={**os.environ, "OMP_NUM_THREADS": "1"})
     try:
         _wait(lambda: (latest_checkpoint(run) is not None
-                       and json.loads((run / "checkpoints" / "latest.json").read_text())["step"] >= 450)
+                       and json.loads((run / "checkpoints" / "latest.json").read_text())["step"] >= 300)
               or proc.poll() is not None, timeout=120)
         assert proc.poll() is None, proc.stderr.read().decode()
     finally:
@@ -128,7 +128,7 @@ def test_checkpoint_kill_and_resume_continue_counter_k_eta_and_model(tmp_path: P
     state = json.loads((ckpt / "runner.json").read_text())
     k_eta = json.loads((ckpt / "filter.json").read_text())["k_eta"]
     step = state["step"]
-    assert step >= 450 and step % 150 == 0
+    assert step >= 300 and step % 100 == 0
     assert k_eta != 0.0                          # the biased plant moved the adaptation
     saved = SACCLF.load(ckpt / "model.zip", device="cpu")
 

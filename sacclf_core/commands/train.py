@@ -71,6 +71,12 @@ def resolve_config(args: argparse.Namespace) -> Any:
             raise ConfigError(f"--config: cannot read {args.config}: {e.strerror}") from None
         except json.JSONDecodeError as e:
             raise ConfigError(f"--config: {args.config} is not valid JSON: {e}") from None
+        if isinstance(data, dict) and isinstance(data.get("env", {}), dict) and "horizon" not in data.get("env", {}):
+            from sacclf_core.systems import SYSTEMS
+
+            name = data.get("env", {}).get("name", "nct")
+            if name in SYSTEMS:  # the system's own horizon, as --env gives (an unknown name fails below)
+                data = {**data, "env": {**data.get("env", {}), "horizon": SYSTEMS[name].default_horizon}}
         cfg = RunConfig.from_dict(data)
         if args.env is not None and args.env != cfg.env.name:
             raise ConfigError(f"--env {args.env} disagrees with env.name={cfg.env.name!r} in {args.config}; "

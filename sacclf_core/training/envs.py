@@ -4,8 +4,10 @@ Both wrappers report the same ``info["filter"]`` keys (see
 :class:`~sacclf_core.safety.wrapper.CLFFilterWrapper`), so that SAC-CLF and plain SAC go through
 the same training, telemetry and metrics code. :class:`CLFMonitorWrapper` applies the proposed
 action unchanged and only measures what the CLF says about it: ``slack`` is then the amount by
-which the applied command misses the CLF condition, ``max(0, L_fV + L_gV u + eta V)``, i.e. the
-slack the QP would have had to grant it.
+which the applied command misses the CLF condition the filter's parameters select, i.e. the slack
+the QP would have had to grant it: ``max(0, L_fV + L_gV u + eta V)`` for
+``condition="continuous"``, ``max(0, (V(e(x_pred(u))) - exp(-eta dt) V) / dt)`` with the nominal
+one-step prediction for ``condition="sampled"``.
 """
 
 from __future__ import annotations
@@ -51,8 +53,13 @@ class CLFMonitorWrapper(gym.Wrapper):
         x = self.base.state
         u = self.base.physical_action(a)
         V, Lf, Lg = self.filter.lie_derivatives(x)
-        eta = eta_of(self.filter.k_eta, self.filter.params.eta0)
+        params = self.filter.params
+        eta = eta_of(self.filter.k_eta, params.eta0)
         vdot = Lf + float(Lg @ u)
+        if params.condition == "sampled":
+            q, v_next_pred = self._sampled_q(x, u, V, eta, params.predictor)
+        else:
+            q, v_next_pred = vdot + eta * V, math.nan
         obs, reward, terminated, truncated, info = self.env.step(a)
         if terminated:
             V_next, violated = math.nan, True
@@ -64,7 +71,7 @@ class CLFMonitorWrapper(gym.Wrapper):
             "action_applied": a.astype(np.float32),
             "u_rl": u,
             "u": u,
-            "slack": max(0.0, vdot + eta * V),
+            "slack": max(0.0, q),
             "eta": eta,
             "k_eta": self.filter.k_eta,
             "V": V,
@@ -74,8 +81,19 @@ class CLFMonitorWrapper(gym.Wrapper):
             "violated": bool(violated),
             "rose": bool(not V_next <= V),
             "solve_time": 0.0,
+            "condition": params.condition,
+            "v_next_pred": v_next_pred,
         }
         return obs, reward, terminated, truncated, info
+
+    def _sampled_q(self, x: np.ndarray, u: np.ndarray, V: float, eta: float, predictor: str) -> tuple[float, float]:
+        """The sampled condition's q(u) = (V(e(x_pred(u))) - exp(-eta dt) V) / dt, and V(e(x_pred))."""
+        sys, dt = self.filter.system, self.base.dt
+        euler = predictor == "euler"
+        x_pred = x + dt * sys.nominal_dynamics(x, u) if euler else sys.step(x, u, dt, nominal=True)
+        e = self.filter.error_near(x, x_pred)
+        v_pred = float(e @ self.filter.clf.P @ e)
+        return (v_pred - math.exp(-eta * dt) * V) / dt, v_pred
 
 
 def build_system(env: EnvConfig) -> ControlAffineSystem:
