@@ -47,6 +47,10 @@ def build_parser() -> argparse.ArgumentParser:
                    help="run training in a child process or a thread (default: the faster one measured, see "
                         "benchmarks/results/dashboard.md)")
     p.add_argument("--no-start", action="store_true", help="serve the dashboard without starting a run")
+    p.add_argument("--passcode", default=None, metavar="CODE",
+                   help="operator passcode: only browser tabs that enter it may change the run (prefer the "
+                        "SACCLF_PASSCODE environment variable, a flag shows in ps). Without one, a dashboard "
+                        "listening beyond loopback is read-only")
     p.add_argument("-v", "--verbose", action="store_true", help="log at DEBUG level")
     return p
 
@@ -80,19 +84,29 @@ def main(argv: Sequence[str] | None = None) -> int:
                         format="%(levelname)s %(name)s: %(message)s")
     try:
         config = load_config(args.config, args.env, args.steps)
+        passcode = _passcode(args.passcode)
         return serve(config, host=args.host, port=args.port, runs_dir=args.runs_dir, worker_kind=args.worker,
-                     start_training=not args.no_start)
+                     start_training=not args.no_start, passcode=passcode)
     except SacClfError as e:
         print(f"sacclf-dashboard: error: {e}", file=sys.stderr)
         return 2
 
 
-def serve(config: RunConfig, *, host: str, port: int, runs_dir: Path, worker_kind: str | None,
-          start_training: bool = True) -> int:
-    """Run the dashboard until SIGINT or SIGTERM; checkpoint the run and return 0."""
-    import viser
+def _passcode(flag: str | None) -> str | None:
+    """The operator passcode from ``--passcode`` or, failing that, ``SACCLF_PASSCODE`` (validated)."""
+    import os
 
-    from app.server import Dashboard
+    from app.auth import PASSCODE_ENV, check_passcode
+
+    if flag is not None:
+        return check_passcode(flag, "--passcode")
+    return check_passcode(os.environ.get(PASSCODE_ENV) or None, PASSCODE_ENV)
+
+
+def serve(config: RunConfig, *, host: str, port: int, runs_dir: Path, worker_kind: str | None,
+          start_training: bool = True, passcode: str | None = None) -> int:
+    """Run the dashboard until SIGINT or SIGTERM; checkpoint the run and return 0."""
+    from app.server import Dashboard, make_server
     from app.worker import DEFAULT_WORKER, make_worker
 
     stop = threading.Event()
@@ -104,9 +118,15 @@ def serve(config: RunConfig, *, host: str, port: int, runs_dir: Path, worker_kin
 
     previous = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
     worker = make_worker(worker_kind or DEFAULT_WORKER)
-    server = viser.ViserServer(host=host, port=port, label="SAC-CLF dashboard", verbose=False)
+    server = make_server(host, port)
     try:
         dashboard = Dashboard(server, worker, config, runs_dir)
+        from app.auth import AccessPolicy, OperatorGate
+
+        policy = AccessPolicy(host=host, passcode=passcode)
+        OperatorGate(dashboard, policy)
+        print(f"sacclf-dashboard: controls {policy.mode}"
+              + (" (no passcode configured)" if policy.read_only else ""), flush=True)
         bound = server.get_port()
         shown = "127.0.0.1" if host in ("0.0.0.0", "::", "") else host
         print(f"SAC-CLF dashboard: http://{shown}:{bound}  (listening on {host}:{bound}; Ctrl-C to stop)",

@@ -100,10 +100,10 @@ class Controls:
                 self.sliders[spec.name] = gui.add_slider(spec.label, spec.low, spec.high, spec.step, value,
                                                          hint=spec.hint)
             self.param_message = gui.add_markdown("")
-        with gui.add_folder("Status"):
-            self.status = gui.add_markdown("starting…")
         with gui.add_folder("Parameter changes this run"):
             self.changes = gui.add_markdown("none yet")
+        with gui.add_folder("Status"):
+            self.status = gui.add_markdown("starting…")
         with gui.add_folder("Help", expand_by_default=False):
             gui.add_markdown(static_path("help.md").read_text())
 
@@ -117,6 +117,8 @@ class Controls:
             button.on_click(lambda event, name=name: controller.on_command(name, event.client))
         self._last_status = ""
         self._last_changes = ""
+        #: set by :class:`app.auth.OperatorGate` on a read-only dashboard: every button stays disabled.
+        self.read_only = False
 
     # ------------------------------------------------------------------ rendering
     def show_buttons(self, state: str | None) -> None:
@@ -129,6 +131,8 @@ class Controls:
             "reset": True,
             "save": active,
         }
+        if self.read_only:
+            enabled = dict.fromkeys(enabled, False)
         for name, button in self.buttons.items():
             if button.disabled == enabled[name]:
                 button.disabled = not enabled[name]
@@ -171,14 +175,15 @@ def format_status(status: Any, *, worker: str, scene_hz: float) -> str:
         ("steps", f"{status.step:,} / {status.total_steps:,}"),
         ("steps/s", num(status.steps_per_s, ".1f")),
         ("episodes", f"{status.episodes:,}"),
-        ("last episode cost J", num(status.last_cost, ".3g")),
-        ("CLF violation rate", num(status.violation_rate, ".2%")),
-        ("eta0 [1/s]", num(p.eta0, ".4g")),
-        ("omega_eta [1/s]", num(p.omega_eta, ".4g")),
+        ("last cost J", num(status.last_cost, ".3g")),
+        ("violation rate", num(status.violation_rate, ".2%")),
+        ("eta0", num(p.eta0, ".4g") + " 1/s"),
+        ("omega_eta", num(p.omega_eta, ".4g") + " 1/s"),
         ("beta", num(p.beta, ".4g")),
         ("K_eps, QP", f"{num(p.k_eps, '.0e')}, {p.backend}"),
-        ("worker, scene rate", f"{worker}, {scene_hz:.0f} Hz"),
-        ("run directory", f"`{status.out_dir}`"),
+        ("worker", worker),
+        ("scene", f"{scene_hz:.0f} new states/s"),
+        ("run dir", f"`{status.out_dir}`"),
     ]
     return "| | |\n|---|---|\n" + "\n".join(f"| {k} | {v} |" for k, v in rows)
 

@@ -25,7 +25,6 @@ import viser
 import viser.uplot as uplot
 
 AXIS_COLORS = ("#d62728", "#2ca02c", "#1f77b4")  # x, y, z (satellite); the NCT input uses the first
-_NOLOG_FLOOR = 1e-12
 
 
 class EpisodeTrace:
@@ -165,16 +164,16 @@ class LivePlots:
         self._m, self._u_unit = m, u_unit
         gui = self.server.gui
         empty2 = (np.zeros(1), np.full(1, np.nan))
-        common = {"height": 165}
+        common = {"height": 130}
         x_t = {"x": {"time": False}}
         with container:
             self.handles["V"] = gui.add_uplot(
                 (np.zeros(1), np.ones(1), np.ones(1)),
                 (_series("t [s]", "#000"), _series("V(e)", "#1f77b4", width=2),
                  _series("V0·exp(−∫η dt) bound", "#ff7f0e", dash=[6, 4])),
-                title="CLF value V(e) this episode (log scale)",
-                scales={**x_t, "y": {"distr": 3}},
-                axes=(_axis("time in episode [s]"), _axis("V(e) = eᵀPe")), **common,
+                title="CLF value V(e) this episode",
+                scales=x_t,
+                axes=(_axis("time in episode [s]"), _axis("V(e)")), **common,
             )
             self.handles["eta"] = gui.add_uplot(
                 (np.zeros(1), np.full(1, np.nan), np.full(1, np.nan)),
@@ -192,7 +191,7 @@ class LivePlots:
             self.handles["u"] = gui.add_uplot(
                 tuple([np.zeros(1)] + [np.full(1, np.nan)] * (2 * m)), tuple(series),
                 title="Commands: proposed by SAC (dashed) vs applied after the filter (solid)",
-                scales=x_t, axes=(_axis("time in episode [s]"), _axis(f"command [{u_unit}]")), **common,
+                scales=x_t, axes=(_axis("time in episode [s]"), _axis(f"u [{u_unit}]")), **common,
             )
             self.handles["cost"] = gui.add_uplot(
                 (*empty2, np.full(1, np.nan)),
@@ -201,7 +200,7 @@ class LivePlots:
                 title="Episode cost J over episodes (lower is better)",
                 scales={**x_t, "rate": {"range": (0.0, 1.0)}},
                 axes=(_axis("episode"), _axis("cost J"),
-                      _axis("violation rate", side=1, scale="rate", grid={"show": False})), **common,
+                      _axis("viol. rate", side=1, scale="rate", grid={"show": False}, size=40)), **common,
             )
             self.handles["filter"] = gui.add_uplot(
                 (np.zeros(1), np.full(1, np.nan), np.full(1, np.nan), np.full(1, np.nan)),
@@ -210,8 +209,8 @@ class LivePlots:
                  _series("slack ε", "#bcbd22", width=2, scale="slack")),
                 title="Safety filter activity this episode",
                 scales={**x_t, "y": {"range": (-0.05, 1.05)}},
-                axes=(_axis("time in episode [s]"), _axis("intervened / violated"),
-                      _axis("slack ε", side=1, scale="slack", grid={"show": False})), **common,
+                axes=(_axis("time in episode [s]"), _axis("0 / 1"),
+                      _axis("slack", side=1, scale="slack", grid={"show": False}, size=40)), **common,
             )
 
     def update(self, trace: EpisodeTrace, history: EpisodeHistory) -> None:
@@ -220,9 +219,7 @@ class LivePlots:
             self._sent["trace"] = trace.version
             a = trace.arrays()
             t = a["t"]
-            V = np.maximum(a["V"], _NOLOG_FLOOR)
-            ref = np.maximum(decay_reference(t, a["V"], a["eta"]), _NOLOG_FLOOR)
-            self.handles["V"].data = (t, V, ref)
+            self.handles["V"].data = (t, a["V"], decay_reference(t, a["V"], a["eta"]))
             eta0 = a["eta"] / (1.0 + a["k_eta"])  # eta = eta0 (1 + k_eta): the eta0 each step used
             self.handles["eta"].data = (t, a["eta"], eta0)
             cols: list[np.ndarray] = [t]

@@ -105,6 +105,8 @@ class Scene:
         self._v0 = float("nan")
         scene = server.scene
         scene.set_up_direction("+z")
+        server.initial_camera.position = (3.2, -4.2, 2.6)  # panels seen from above and the side
+        server.initial_camera.look_at = (0.0, 0.0, 0.0)
         self._build_satellite(scene)
         self._build_phase_plane(scene)
 

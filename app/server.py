@@ -61,6 +61,11 @@ def apply_settings(config: RunConfig, *, env: str, clf: str, bias: bool, params:
     return dataclasses.replace(config, env=env_cfg, clf=dataclasses.replace(config.clf, method=clf), filter=params)
 
 
+def make_server(host: str = "127.0.0.1", port: int = 8080) -> viser.ViserServer:
+    """The viser server of a dashboard; if ``port`` is taken viser takes the next free one (see ``get_port()``)."""
+    return viser.ViserServer(host=host, port=port, label="SAC-CLF dashboard", verbose=False)
+
+
 class Dashboard:
     """Controller of one dashboard server.
 
@@ -102,6 +107,7 @@ class Dashboard:
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
         self._snap_tokens: dict[str, int] = {}
+        self._timers: list[threading.Timer] = []
         self._run_seen = -1
         self._shown_env: str | None = None
         self._start_error: str | None = None
@@ -113,10 +119,13 @@ class Dashboard:
         self.scene_updates = 0
         self.plot_updates = 0
         self._tick_times: list[float] = []
+        #: who may change the run; set by :class:`app.auth.OperatorGate` (None: everyone).
+        self.gate: Any = None
 
         server.gui.configure_theme(control_width="large", show_share_button=False, show_logo=False,
                                    brand_color=(40, 80, 170))
         server.gui.main_panel.dock_left()
+        server.gui.main_panel.set_width(380)
         self.scene = Scene(server)
         self.controls = Controls(server, self, self.params, **{"env": self.settings["env"],
                                                                "clf_method": self.settings["clf"],
@@ -139,6 +148,8 @@ class Dashboard:
     def shutdown(self, timeout: float = 120.0) -> Path | None:
         """Stop the update loop and the run (which checkpoints it); returns the checkpoint path."""
         self._stop.set()
+        for timer in self._timers:
+            timer.cancel()
         if self._thread is not None:
             self._thread.join(5.0)
         with self._run_lock:
@@ -191,6 +202,8 @@ class Dashboard:
     # ------------------------------------------------------------------ user actions (thread pool)
     def on_param(self, name: str, value: float, client: viser.ClientHandle | None) -> None:
         """A slider moved: validate on the server, apply to the running filter or refuse."""
+        if self.gate is not None and not self.gate.allow("param", name, client):
+            return
         with self._run_lock:
             old = float(getattr(self.params, name))
             if value == old:
@@ -213,7 +226,8 @@ class Dashboard:
             who = "server" if client is None else f"tab {client.client_id}"
             with self._data_lock:
                 self.changes.append((step, name, old, float(getattr(new, name)), who))
-            self.controls.param_message.content = f"✓ {name} = {value:g} sent to the running filter (step {step:,})"
+            self.controls.param_message.content = (
+                f"✓ {name} = {value:g} sent to the running filter (after step {step:,})")
 
     def _refuse(self, name: str, value: float, reason: str, client: viser.ClientHandle | None) -> None:
         current = float(getattr(self.params, name))
@@ -224,16 +238,19 @@ class Dashboard:
         token = self._snap_tokens[name]
         timer = threading.Timer(self.snap_back_s, self._snap_back, args=(name, token))
         timer.daemon = True
+        self._timers = [t for t in self._timers if t.is_alive()] + [timer]
         timer.start()
 
     def _snap_back(self, name: str, token: int) -> None:
         with self._run_lock:
-            if self._snap_tokens.get(name) != token:
+            if self._stop.is_set() or self._snap_tokens.get(name) != token:
                 return  # a newer value arrived meanwhile
             self.controls.sliders[name].value = float(getattr(self.params, name))
 
     def on_setting(self, name: str, value: Any, client: viser.ClientHandle | None) -> None:
         """Environment, CLF design or model bias changed: start a new run with it."""
+        if self.gate is not None and not self.gate.allow("setting", name, client):
+            return
         with self._run_lock:
             if self.settings.get(name) == value:
                 return
@@ -245,6 +262,8 @@ class Dashboard:
 
     def on_command(self, name: str, client: viser.ClientHandle | None) -> None:
         """A button: start, pause, resume, reset, save."""
+        if self.gate is not None and not self.gate.allow("command", name, client):
+            return
         with self._run_lock:
             try:
                 if name == "start":
@@ -337,4 +356,4 @@ class Dashboard:
         self.controls.show_error(error)
 
 
-__all__ = ["BIAS_ON", "Dashboard", "apply_settings", "run_settings"]
+__all__ = ["BIAS_ON", "Dashboard", "apply_settings", "make_server", "run_settings"]

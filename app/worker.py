@@ -290,8 +290,9 @@ class ProcessWorker(Worker):
             except (EOFError, OSError):
                 break
             with self._data_lock:
-                if run_id != self._run_id:
+                if run_id < self._run_id:
                     continue  # the tail of a previous run
+                self._adopt(run_id)
                 self._steps.extend(steps)
                 self._episodes.extend(episodes)
                 self._status = status
@@ -322,11 +323,18 @@ class ProcessWorker(Worker):
     def start_run(self, config: Any, out_dir: Path, *, resume: bool = False, overwrite: bool = False) -> None:
         self._ensure_child()
         with self._data_lock:
-            self._run_id += 1
-            run_id = self._run_id
+            run_id = self._run_id + 1
+        self._call("start", run_id, config, str(out_dir), resume, overwrite)  # raises if refused
+        status = self._call("status")
+        with self._data_lock:
+            self._adopt(run_id)
+            self._status = status
+
+    def _adopt(self, run_id: int) -> None:
+        """Switch to a newer run's telemetry (call with ``_data_lock`` held)."""
+        if run_id > self._run_id:
+            self._run_id = run_id
             self._steps, self._episodes, self._status = [], [], None
-        self._call("start", run_id, config, str(out_dir), resume, overwrite)
-        self._status = self._call("status")
 
     def pause(self) -> None:
         self._call("pause")

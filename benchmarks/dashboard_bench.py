@@ -148,13 +148,12 @@ def _idle_chromium() -> str:
 
 
 def run_dashboard(kind: str, cfg, out: Path, warmup: int, settle: float, window: float, rnd: int) -> Measurement:
-    import viser
 
-    from app.server import Dashboard
+    from app.server import Dashboard, make_server
     from app.worker import make_worker
 
     worker = make_worker(kind)
-    server = viser.ViserServer(host="127.0.0.1", port=_free_port(), verbose=False)
+    server = make_server("127.0.0.1", _free_port())
     dash = Dashboard(server, worker, cfg, out)
     try:
         dash.start()
