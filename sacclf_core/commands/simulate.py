@@ -44,6 +44,9 @@ def register(subparsers: Any) -> None:
     p.add_argument("--beta", type=_float, default=0.0, help="vibration-dampening weight (default 0)")
     p.add_argument("--k-eps", type=_float, default=1e8, help="slack penalty K_eps (default 1e8)")
     p.add_argument("--backend", choices=["exact", "proxsuite"], default="exact", help="QP solver (default exact)")
+    p.add_argument("--condition", choices=["continuous", "sampled"], default=None,
+                   help="CLF condition: continuous (the paper's Vdot <= -eta V) or sampled (decrease over the held "
+                        "step); default the FilterParams default")
     p.add_argument("--plot", type=Path, metavar="PNG", help="save the figure here")
     p.set_defaults(run=run)
 
@@ -57,8 +60,9 @@ def run(args: argparse.Namespace) -> int:
     from sacclf_core.envs import ControlEnv
     from sacclf_core.evaluation import rollout
 
+    extra = {} if args.condition is None else {"condition": args.condition}
     params = FilterParams(eta0=args.eta0, omega_eta=args.omega_eta, beta=args.beta, k_eps=args.k_eps,
-                          backend=args.backend)
+                          backend=args.backend, **extra)
     env = ControlEnv(args.env, bias=args.bias)
     system = env.system
     clf = design_clf(system, args.clf)
@@ -77,9 +81,9 @@ def run(args: argparse.Namespace) -> int:
         print(f"  eta: {np.min(ro.eta):.4g} .. {np.max(ro.eta):.4g} 1/s;   steps with slack > 0: "
               f"{int(np.sum(ro.slack > 0))} of {ro.steps}")
     if args.plot is not None:
-        save_plot(ro, args.plot, title=f"{args.env}: {args.controller}, bias {args.bias}, "
-                                       f"eta0 = {args.eta0:g} 1/s, omega_eta = {args.omega_eta:g} 1/s, "
-                                       f"beta = {args.beta:g}")
+        filt = (f", {params.condition} CLF condition, eta0 = {args.eta0:g} 1/s, omega_eta = {args.omega_eta:g} 1/s, "
+                f"beta = {args.beta:g}") if filtered else ""
+        save_plot(ro, args.plot, title=f"{args.env}: {args.controller}, bias {args.bias}{filt}")
         print(f"  figure: {args.plot}")
     return 0
 
@@ -115,7 +119,7 @@ def save_plot(ro: Any, path: Path, *, title: str) -> None:
         twin.set_ylabel("body rate [rad/s] (dashed)")
         h1, l1 = ax.get_legend_handles_labels()
         h2, l2 = twin.get_legend_handles_labels()
-        ax.legend(h1 + h2, l1 + l2, loc="upper left", bbox_to_anchor=(1.08, 1.0), fontsize=8, borderaxespad=0.0)
+        ax.legend(h1 + h2, l1 + l2, loc="upper left", bbox_to_anchor=(1.13, 1.0), fontsize=8, borderaxespad=0.0)
         ax.set_title("attitude error (scalar part q3 = sqrt(1 - |q_v|^2) not shown) and body rates")
     else:
         for i in range(2):

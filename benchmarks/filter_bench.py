@@ -1,0 +1,328 @@
+"""CLF-QP solvers side by side: latency, failures and distance from the exact solution.
+
+All solvers get the same random instances of the filter's QP (see ``sacclf_core.safety.qp``)
+
+    min_{u in box, eps >= 0}  w ||u - u_bar||^2 + K_eps eps   s.t.  a'u + b <= eps,   K_eps = 1e8,
+
+with 3 inputs (satellite-like box [-0.5, 0.5]^3 scaled per axis) and 1 input (NCT-like
+[-10, 10]), weight w = 1 + beta with beta = 0 ("beta off") or beta in [0.1, 20] ("beta on"), and
+b chosen so that some box point satisfies the CLF inequality ("feasible") or none does
+("infeasible"). The solvers:
+
+* ``exact``: :func:`sacclf_core.safety.qp.solve_exact` (closed form);
+* ``proxsuite posed``: :func:`sacclf_core.safety.qp.solve_proxsuite` (projection posed to converge);
+* ``proxsuite@1e8``, ``osqp@1e8``, ``clarabel@1e8``: the QP above handed to the solver as it
+  stands (variables [u, eps], linear penalty 1e8 on eps) through ``qpsolvers.solve_problem``, at
+  tolerances 1e-8 (proxsuite eps_abs; OSQP eps_abs/eps_rel; Clarabel its defaults, which are
+  1e-8) and otherwise the solvers' defaults. ProxQP at its default max_iter (10,000) can spend ~20 s
+  on one instance, so that row covers only ``--slow-instances`` instances per case; a second row,
+  ``proxsuite@1e8, max_iter 1000``, covers all of them.
+
+A call fails when the solver raises, reports no solution or returns non-finite values. Latency is
+wall time around the call (including qpsolvers' overhead), so every number is a side-by-side
+measurement from one run on one machine; the ratios are what carries over to other machines.
+A last table times a whole ``CLFQPFilter.filter()`` call (Lie derivatives, QP, result) on random
+states and proposals of the satellite and NCT.
+
+Usage::
+
+    python benchmarks/filter_bench.py                   # ~1-2 min on 2 cores
+    python benchmarks/filter_bench.py --instances 25    # quicker
+    sacclf bench filter
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import platform
+import sys
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import scipy.sparse as sp
+
+DEFAULT_OUT = Path(__file__).resolve().parent / "results" / "filter.md"
+K_EPS = 1e8
+
+
+@dataclass
+class Instance:
+    u_bar: np.ndarray
+    a: np.ndarray
+    b: float
+    lo: np.ndarray
+    hi: np.ndarray
+    weight: float
+    group: str
+
+
+@dataclass
+class Stats:
+    name: str
+    times: list[float] = field(default_factory=list)
+    failures: int = 0
+    calls: int = 0
+    max_diff: float = 0.0
+    off: int = 0  # solutions farther than 1e-6 from the exact one
+
+    def median(self) -> float:
+        return float(np.median(self.times)) if self.times else math.nan
+
+    def p95(self) -> float:
+        return float(np.percentile(self.times, 95)) if self.times else math.nan
+
+
+def make_instances(rng: np.random.Generator, per_group: int) -> list[Instance]:
+    out = []
+    for m in (3, 1):
+        for beta_on in (False, True):
+            for feasible in (True, False):
+                group = f"m={m}, beta {'on' if beta_on else 'off'}, {'feasible' if feasible else 'infeasible'}"
+                for _ in range(per_group):
+                    u_max = 0.5 if m == 3 else 10.0
+                    hi = u_max * rng.uniform(0.5, 1.5, size=m)
+                    lo = -u_max * rng.uniform(0.5, 1.5, size=m)
+                    u_bar = rng.uniform(lo, hi)  # proposals and u_prev lie in the box
+                    a = rng.normal(size=m) * 10.0 ** rng.uniform(-2, 2)
+                    a_min = float(np.sum(np.minimum(a * lo, a * hi)))
+                    scale = float(np.abs(a) @ np.maximum(hi, -lo))
+                    margin = -(rng.uniform(0, 1) ** 2) * 2 * scale if feasible else rng.uniform(1e-3, 1.0) * scale
+                    weight = 1.0 + (rng.uniform(0.1, 20.0) if beta_on else 0.0)
+                    out.append(Instance(u_bar, a, -a_min + margin, lo, hi, weight, group))
+    return out
+
+
+def naive_solver(solver: str, **extra: float) -> Callable[[Instance], np.ndarray | None]:
+    """The QP as it stands, variables [u, eps], penalty K_eps = 1e8 on eps."""
+    import qpsolvers
+
+    opts = {
+        "proxqp": {"eps_abs": 1e-8, "eps_rel": 0.0},
+        "osqp": {"eps_abs": 1e-8, "eps_rel": 1e-8},
+        "clarabel": {},
+    }[solver] | extra
+    sparse = solver != "proxqp"
+
+    def solve(inst: Instance) -> np.ndarray | None:
+        m = inst.a.size
+        P = np.zeros((m + 1, m + 1))
+        P[:m, :m] = 2.0 * inst.weight * np.eye(m)
+        q = np.concatenate([-2.0 * inst.weight * inst.u_bar, [K_EPS]])
+        G = np.concatenate([inst.a, [-1.0]])[None, :]
+        h = np.array([-inst.b])
+        lb = np.concatenate([inst.lo, [0.0]])
+        ub = np.concatenate([inst.hi, [np.inf]])
+        if sparse:
+            P, G = sp.csc_matrix(P), sp.csc_matrix(G)
+        sol = qpsolvers.solve_problem(qpsolvers.Problem(P, q, G, h, None, None, lb, ub), solver=solver, **opts)
+        if not sol.found or sol.x is None or not np.all(np.isfinite(sol.x)):
+            return None
+        return np.asarray(sol.x[:m])
+
+    return solve
+
+
+def bench_solvers(
+    instances: list[Instance], exact_repeats: int, slow_instances: int
+) -> tuple[dict[str, Stats], dict[str, dict[str, Stats]]]:
+    from sacclf_core.errors import SolverError
+    from sacclf_core.safety.qp import solve_exact, solve_proxsuite
+
+    def exact(inst: Instance) -> np.ndarray:
+        return solve_exact(inst.u_bar, inst.a, inst.b, inst.lo, inst.hi, weight=inst.weight, k_eps=K_EPS).u
+
+    def posed(inst: Instance) -> np.ndarray | None:
+        try:
+            return solve_proxsuite(inst.u_bar, inst.a, inst.b, inst.lo, inst.hi, weight=inst.weight, k_eps=K_EPS).u
+        except SolverError:
+            return None
+
+    # name -> (solve, timed calls per instance, instances per case or None for all). ProxQP at its
+    # default max_iter = 10,000 spends ~20 s on some infeasible 3-input instances, so it runs on the
+    # first ``slow_instances`` of each case; the max_iter = 1000 row runs on all of them.
+    solvers: dict[str, tuple[Callable[[Instance], np.ndarray | None], int, int | None]] = {
+        "exact": (exact, exact_repeats, None),
+        "proxsuite posed": (posed, 3, None),
+        "proxsuite@1e8": (naive_solver("proxqp"), 1, slow_instances),
+        "proxsuite@1e8, max_iter 1000": (naive_solver("proxqp", max_iter=1000), 1, None),
+        "osqp@1e8": (naive_solver("osqp"), 1, None),
+        "clarabel@1e8": (naive_solver("clarabel"), 1, None),
+    }
+    reference = [exact(inst) for inst in instances]
+    total = {name: Stats(name) for name in solvers}
+    groups: dict[str, dict[str, Stats]] = {}
+    clock = time.perf_counter
+    # Interleave solvers instance by instance so that load changes on the machine hit all of them.
+    seen: dict[str, int] = {}
+    for inst, u_ref in zip(instances, reference, strict=True):
+        per = groups.setdefault(inst.group, {name: Stats(name) for name in solvers})
+        index = seen[inst.group] = seen.get(inst.group, -1) + 1
+        for name, (fn, repeats, limit) in solvers.items():
+            if limit is not None and index >= limit:
+                continue
+            for _ in range(repeats):
+                t0 = clock()
+                try:
+                    u = fn(inst)
+                except Exception:  # a failing third-party solver counts as a failure
+                    u = None
+                dt = clock() - t0
+                for st in (total[name], per[name]):
+                    st.times.append(dt)
+                    st.calls += 1
+                    if u is None:
+                        st.failures += 1
+                    else:
+                        d = float(np.max(np.abs(u - u_ref)))
+                        st.max_diff = max(st.max_diff, d)
+                        st.off += d > 1e-6
+    return total, groups
+
+
+def bench_filter(name: str, condition: str, calls: int, rng: np.random.Generator) -> Stats:
+    from sacclf_core import CLFQPFilter, FilterParams, design_clf, make_system
+
+    sys_ = make_system(name)
+    flt = CLFQPFilter(sys_, design_clf(sys_), FilterParams(eta0=0.1, condition=condition))
+    xs = [sys_.sample_initial_state(rng) for _ in range(calls)]
+    us = [rng.uniform(sys_.action_low, sys_.action_high) for _ in range(calls)]
+    st = Stats(f"{name}, {condition}")
+    for x, u in zip(xs[:50], us[:50], strict=True):  # warm-up
+        flt.filter(x, u)
+    clock = time.perf_counter
+    for x, u in zip(xs, us, strict=True):
+        t0 = clock()
+        flt.filter(x, u)
+        st.times.append(clock() - t0)
+        st.calls += 1
+    return st
+
+
+def _us(t: float) -> str:
+    if math.isnan(t):
+        return "-"
+    us = t * 1e6
+    return f"{us:.1f}" if us < 1000 else f"{us:,.0f}"
+
+
+def machine() -> str:
+    cpu = platform.processor() or "unknown CPU"
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                cpu = line.split(":", 1)[1].strip()
+                break
+    except OSError:
+        pass
+    import os
+
+    import clarabel
+    import osqp
+    import proxsuite
+    import qpsolvers
+
+    versions = (f"numpy {np.__version__}, qpsolvers {qpsolvers.__version__}, proxsuite {proxsuite.__version__}, "
+                f"osqp {getattr(osqp, '__version__', '?')}, clarabel {getattr(clarabel, '__version__', '?')}")
+    return (f"{cpu}, {os.cpu_count()} logical cores, {platform.system()} {platform.release()}; "
+            f"Python {platform.python_version()}; {versions}")
+
+
+def report(total: dict[str, Stats], groups: dict[str, dict[str, Stats]], filt: list[Stats], args: argparse.Namespace,
+           n_instances: int, wall: float) -> str:
+    exact_med = total["exact"].median()
+    lines = [
+        "# CLF-QP filter benchmark",
+        "",
+        f"Command: `sacclf bench filter --instances {args.instances} --exact-repeats {args.exact_repeats} "
+        f"--slow-instances {args.slow_instances} "
+        f"--filter-calls {args.filter_calls} --seed {args.seed}` (equivalently `python benchmarks/filter_bench.py`); "
+        f"{n_instances} instances, {wall:.0f} s wall.",
+        "",
+        f"Machine: {machine()}. The machine was shared with other jobs while this ran; the ratios, measured "
+        "side by side with the solvers interleaved instance by instance, are what carries over.",
+        "",
+        "K_eps = 1e8 throughout. *@1e8* = the QP handed to the solver as it stands (variables [u, eps], linear "
+        "penalty 1e8 on eps) through `qpsolvers.solve_problem`; *proxsuite posed* = `solve_proxsuite`, the "
+        "projection posed so that it converges. Failure = the solver raised, found no solution or returned "
+        "non-finite values. Max diff = largest |u - u_exact| (inf-norm) over the instances it solved.",
+        "",
+        "## All instances",
+        "",
+        "| solver | calls | median [us] | p95 [us] | median / exact | failures | off by > 1e-6 | max diff |",
+        "| --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: |",
+    ]
+    for st in total.values():
+        solved = st.calls - st.failures
+        lines.append(
+            f"| {st.name} | {st.calls} | {_us(st.median())} | {_us(st.p95())} | {st.median() / exact_med:,.0f}x | "
+            f"{st.failures} ({100 * st.failures / st.calls:.1f} %) | {st.off} of {solved} | {st.max_diff:.2g} |"
+        )
+    lines += ["", "## By case (median [us], failures, max diff)", ""]
+    names = list(total)
+    lines.append("| case | " + " | ".join(names) + " |")
+    lines.append("| --- |" + " ---: |" * len(names))
+    for group, per in groups.items():
+        cells = [f"{_us(per[n].median())}; {per[n].failures} fail; {per[n].max_diff:.1g}" for n in names]
+        lines.append(f"| {group} | " + " | ".join(cells) + " |")
+    lines += ["", "## A whole `CLFQPFilter.filter()` call (eta0 = 0.1, beta = 0, exact backend)", "",
+              "Random states (`sample_initial_state`) and uniform proposals. *continuous* is the paper's QP "
+              "(Vdot <= -eta V, the one the solvers above solve); *sampled* (the current `FilterParams` default) "
+              "linearises the RK4 step and solves a quadratic constraint, 2-3 times a step.", "",
+              "| system, condition | calls | median [us] | p95 [us] |", "| --- | ---: | ---: | ---: |"]
+    for st in filt:
+        lines.append(f"| {st.name} | {st.calls} | {_us(st.median())} | {_us(st.p95())} |")
+    sat3 = {g: per for g, per in groups.items() if g.startswith("m=3")}
+    ex3 = float(np.median([t for per in sat3.values() for t in per["exact"].times]))
+    fail3 = sum(per["exact"].failures for per in sat3.values())
+
+    def vs(name: str) -> str:
+        times = [t for per in sat3.values() for t in per[name].times]
+        fails = sum(per[name].failures for per in sat3.values())
+        return (f"{float(np.median(times)) / ex3:,.0f}x faster than {name} (which failed on {fails} of "
+                f"{len(times)} 3-input instances)")
+    lines += [
+        "",
+        "## Against the targets (3 torques)",
+        "",
+        f"- exact solve median: {_us(ex3)} us (target <= 20 us);",
+        f"- whole filter() median on the satellite, continuous condition: {_us(filt[0].median())} us "
+        f"(target <= 50 us; the sampled condition: {_us(filt[1].median())} us);",
+        f"- exact: {vs('proxsuite@1e8')}, {vs('proxsuite@1e8, max_iter 1000')} (target >= 1000x); "
+        f"exact failures: {fail3}.",
+        "",
+    ]
+    return "\n".join(lines)
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--instances", type=int, default=50, help="instances per case; 8 cases (default 50)")
+    ap.add_argument("--exact-repeats", type=int, default=20, help="timed calls of the exact solver per instance")
+    ap.add_argument("--slow-instances", type=int, default=3,
+                    help="instances per case for ProxQP at its default max_iter (default 3; up to ~20 s a call)")
+    ap.add_argument("--filter-calls", type=int, default=3000, help="timed filter() calls per system")
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--out", type=Path, default=DEFAULT_OUT, help=f"markdown report (default {DEFAULT_OUT})")
+    args = ap.parse_args(argv)
+    if args.instances < 1 or args.exact_repeats < 1 or args.filter_calls < 1:
+        ap.error("--instances, --exact-repeats and --filter-calls must be >= 1")
+    rng = np.random.default_rng(args.seed)
+    t0 = time.perf_counter()
+    instances = make_instances(rng, args.instances)
+    total, groups = bench_solvers(instances, args.exact_repeats, min(args.slow_instances, args.instances))
+    calls = {"continuous": args.filter_calls, "sampled": max(1, args.filter_calls // 10)}  # sampled: ~100x slower
+    filt = [bench_filter(name, cond, calls[cond], rng) for name in ("satellite", "nct") for cond in calls]
+    text = report(total, groups, filt, args, len(instances), time.perf_counter() - t0)
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    args.out.write_text(text)
+    print(text)
+    print(f"written to {args.out}", file=sys.stderr)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

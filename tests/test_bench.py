@@ -1,0 +1,39 @@
+"""``sacclf bench``: dispatch to the benchmark scripts; the filter benchmark runs end to end."""
+
+from __future__ import annotations
+
+import pytest
+
+from sacclf_core.cli import main
+from sacclf_core.commands import bench
+
+
+def test_every_listed_benchmark_names_a_script_in_benchmarks_dir() -> None:
+    assert bench.benchmarks_dir().name == "benchmarks"
+    assert (bench.benchmarks_dir() / bench.BENCHMARKS["filter"]).is_file()
+
+
+def test_missing_benchmarks_dir_is_a_clear_error(tmp_path, monkeypatch, capsys) -> None:
+    monkeypatch.setattr(bench, "benchmarks_dir", lambda: tmp_path / "benchmarks")
+    assert main(["bench", "filter"]) == 2
+    err = capsys.readouterr().err
+    assert "benchmark 'filter' needs" in err and "filter_bench.py, which does not exist" in err
+
+
+def test_filter_benchmark_writes_its_table(tmp_path, capsys) -> None:
+    out = tmp_path / "filter.md"
+    rc = main(["bench", "filter", "--instances", "1", "--exact-repeats", "1", "--filter-calls", "10",
+               "--out", str(out)])
+    assert rc == 0
+    text = out.read_text()
+    for solver in ("exact", "proxsuite posed", "proxsuite@1e8", "osqp@1e8", "clarabel@1e8"):
+        assert f"| {solver} | " in text
+    assert "| exact | 8 | " in text and "0 (0.0 %) | 0 of 8 | 0 |" in text  # exact: no failures, its own reference
+    assert "| satellite, continuous | 10 | " in text
+
+
+def test_unknown_benchmark_is_refused(capsys) -> None:
+    with pytest.raises(SystemExit) as e:
+        main(["bench", "speed"])
+    assert e.value.code == 2
+    assert "invalid choice: 'speed'" in capsys.readouterr().err
