@@ -75,7 +75,7 @@ def _satellite_pose(page: sync_api.Page) -> list[float] | None:
 @pytest.fixture
 def dashboard(tmp_path: Path):
     config = RunConfig.for_env("satellite").with_overrides(
-        ["total_steps=1000000", "final_eval=false", "checkpoint_interval=0", "save_replay_buffer=false",
+        ["total_steps=1000000", "env.horizon=200", "final_eval=false", "checkpoint_interval=0", "save_replay_buffer=false",
          "sac.learning_starts=100", "sac.batch_size=64", "sac.net_arch=32,32"])
     server = make_server("127.0.0.1", _free_port())
     worker = make_worker(DEFAULT_WORKER)
@@ -144,7 +144,7 @@ def test_dashboard_in_chromium(dashboard: tuple[Dashboard, str]) -> None:
 
 def _screenshot(page: sync_api.Page, dash: Dashboard) -> None:
     """docs/dashboard.png, once episodes have finished and the current one is half through."""
-    wait_for(lambda: dash.worker.status().episodes >= 2 and len(dash.trace) >= 200, 120)
+    wait_for(lambda: dash.worker.status().episodes >= 2 and len(dash.trace) >= 120, 120)
     for button in page.locator(".mantine-Notification-closeButton").all():
         if button.is_visible():
             button.click()
