@@ -271,6 +271,7 @@ class RayBackend(RunBackend):
         self._ray: Any = None
         self._remote: Any = None
         self._owned = False
+        self._cluster: dict[str, Any] = {}  # CPUs and live nodes, as seen when the backend started
         self._queue: collections.deque[tuple[Task, Path]] = collections.deque()
         self._inflight: dict[Any, tuple[Task, Path, float]] = {}
 
@@ -305,7 +306,9 @@ class RayBackend(RunBackend):
         if self._workers is None:
             self._workers = max(1, int(ray.cluster_resources().get("CPU", 1)))
         self._remote = ray.remote(num_cpus=1, max_retries=0)(ray_worker_task)
-        log.info("Ray backend: %d task(s) in flight, cluster resources %s", self._workers, ray.cluster_resources())
+        self._cluster = {"cluster_cpus": ray.cluster_resources().get("CPU"),
+                         "nodes": sum(1 for n in ray.nodes() if n.get("Alive"))}
+        log.info("Ray backend: %d task(s) in flight on %s", self._workers, self._cluster)
 
     def close(self) -> None:
         if self._ray is None:
@@ -320,11 +323,8 @@ class RayBackend(RunBackend):
         self._owned = False
 
     def describe(self) -> dict[str, Any]:
-        out = {"backend": self.name, "workers": self._workers, "address": self.address}
-        if self._ray is not None:
-            out["cluster_cpus"] = self._ray.cluster_resources().get("CPU")
-            out["nodes"] = sum(1 for n in self._ray.nodes() if n.get("Alive"))
-        return out
+        """Name, tasks in flight, address, and the cluster's CPUs and nodes when it started."""
+        return {"backend": self.name, "workers": self._workers, "address": self.address, **self._cluster}
 
     def submit(self, task: Task, out_dir: Path) -> None:
         self.start()
