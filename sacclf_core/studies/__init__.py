@@ -67,6 +67,12 @@ class StudyResult:
     missing: int = 0  # runs without a summary (failed or not run)
 
 
+#: Which studies run first when several are asked for (lower first): the safety claim and the
+#: CLF design share their main run; the smoothing study adds one run per system; the adaptive
+#: study eight.
+TIERS = {"safety": 0, "clf-design": 0, "smoothing": 1, "adaptive": 2}
+
+
 def study_tasks(study: Study, profile: Profile) -> tuple[list[Task], dict[tuple[str, str], list[str]]]:
     """The tasks of ``study`` and, per (env, variant), the keys of its runs."""
     tasks: list[Task] = []
@@ -75,7 +81,8 @@ def study_tasks(study: Study, profile: Profile) -> tuple[list[Task], dict[tuple[
         cfg = resolve(spec, profile).to_dict()
         key = config_key({"config": cfg, "final_eval_episodes": profile.final_eval_episodes, "kind": "train"})
         tasks.append(Task(key=key, kind="train", config=cfg, eval_episodes=profile.final_eval_episodes,
-                          name=f"{spec.env}/{spec.variant}/seed{spec.seed}", order=(spec.seed,)))
+                          name=f"{spec.env}/{spec.variant}/seed{spec.seed}",
+                          order=(TIERS[study.name], spec.seed)))
         keys.setdefault((spec.env, spec.variant), []).append(key)
     for b in study.baselines:
         from sacclf_core.studies.spec import RunSpec
@@ -84,7 +91,7 @@ def study_tasks(study: Study, profile: Profile) -> tuple[list[Task], dict[tuple[
         key = config_key({"config": cfg["env"], "clf": cfg["clf"], "filter": cfg["filter"],
                           "controller": b.controller, "final_eval_episodes": profile.final_eval_episodes})
         tasks.append(Task(key=key, kind="baseline", config=cfg, controller=b.controller,
-                          eval_episodes=profile.final_eval_episodes, name=f"{b.env}/{b.variant}", order=(-1,)))
+                          eval_episodes=profile.final_eval_episodes, name=f"{b.env}/{b.variant}", order=(-1, 0)))
         keys.setdefault((b.env, b.variant), []).append(key)
     return tasks, keys
 

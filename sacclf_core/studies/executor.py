@@ -47,8 +47,8 @@ class Task:
         controller: for baselines, ``"lqr"`` or ``"clf-qp"``.
         eval_episodes: episodes of the final evaluation (fixed start states of the system).
         name: a readable name for logs.
-        order: tasks run in increasing ``order`` (seed first, so that an interrupted study has
-            whole seeds rather than whole studies).
+        order: tasks run in increasing ``order``: (study tier, seed), so that an interrupted
+            run of several studies has the most important ones with whole seeds.
     """
 
     key: str
@@ -105,10 +105,11 @@ def _jsonable(o: Any) -> Any:
 
 
 def unique_tasks(tasks: Iterable[Task]) -> list[Task]:
-    """Tasks with duplicate keys removed, first occurrence kept."""
+    """Tasks with duplicate keys removed; of duplicates, the one with the smallest ``order`` is kept."""
     seen: dict[str, Task] = {}
     for t in tasks:
-        seen.setdefault(t.key, t)
+        if t.key not in seen or t.order < seen[t.key].order:
+            seen[t.key] = t
     return list(seen.values())
 
 

@@ -109,7 +109,7 @@ PROFILES: dict[str, Profile] = {
     # learning curves that chose these numbers.
     "paper": Profile(
         name="paper",
-        total_steps={"nct": 10_000, "satellite": 5_000},
+        total_steps={"nct": 8_000, "satellite": 4_000},
         horizon={"nct": None, "satellite": None},
         net_arch=(64, 64),
         learning_starts=500,
