@@ -1,17 +1,18 @@
 """Training speed: env steps per second of SAC-CLF versus plain SAC, side by side in one run.
 
-For each environment (nominal NCT and satellite) the benchmark trains the two variants with the
+For each environment (nominal NCT and satellite) the benchmark trains three variants with the
 same network, seed and SAC settings through the project's runner
 (:class:`sacclf_core.training.Runner`, the code path ``sacclf train`` uses, run record and
-telemetry included), alternating their order over ``--repeats`` rounds so that a slow spell on
-the shared machine hits both. It reports the median steps/s of each and their ratio (the median
-of the per-round ratios). A second table times the environment alone (random actions, no
-learning): the CLF-QP filter wrapper against the monitoring wrapper plain SAC runs with, to show
-what the filter itself costs per step.
+telemetry included): plain SAC, SAC-CLF with the default (sampled-data) CLF condition, and
+SAC-CLF with the paper's continuous condition. Their order rotates over ``--repeats`` rounds so
+that a slow spell on the shared machine hits all of them. It reports the median steps/s of each
+and the ratios to plain SAC (median of the per-round ratios). A second table times the
+environment alone (random actions, no learning): each filter wrapper against the monitoring
+wrapper plain SAC runs with, to show what the filter itself costs per step.
 
 Usage::
 
-    python benchmarks/train_bench.py                 # ~6 min on 2 cores
+    python benchmarks/train_bench.py                 # ~5 min on 2 idle cores
     python benchmarks/train_bench.py --quick         # smoke run
     sacclf bench train
 """
@@ -33,7 +34,20 @@ import numpy as np
 DEFAULT_OUT = Path(__file__).resolve().parent / "results" / "train.md"
 
 
-def train_speed(env: str, use_filter: bool, *, steps: int, learning_starts: int, seed: int, root: Path,
+#: variant name -> (use_filter, filter.condition)
+VARIANTS: dict[str, tuple[bool, str | None]] = {
+    "SAC": (False, None),
+    "SAC-CLF sampled": (True, "sampled"),
+    "SAC-CLF continuous": (True, "continuous"),
+}
+
+
+def _overrides(variant: str) -> list[str]:
+    use_filter, condition = VARIANTS[variant]
+    return [f"use_filter={str(use_filter).lower()}"] + ([f"filter.condition={condition}"] if condition else [])
+
+
+def train_speed(env: str, variant: str, *, steps: int, learning_starts: int, seed: int, root: Path,
                 tag: str) -> float:
     """Env steps per second of one short training run through the Runner."""
     from sacclf_core.config import RunConfig
@@ -41,7 +55,7 @@ def train_speed(env: str, use_filter: bool, *, steps: int, learning_starts: int,
 
     cfg = RunConfig.for_env(env).with_overrides([
         f"total_steps={steps}", f"sac.learning_starts={learning_starts}", f"seed={seed}",
-        f"use_filter={str(use_filter).lower()}", "final_eval=false", "checkpoint_interval=0",
+        "final_eval=false", "checkpoint_interval=0", *_overrides(variant),
     ])
     runner = Runner(cfg, root / tag)
     t0 = time.perf_counter()
@@ -51,14 +65,14 @@ def train_speed(env: str, use_filter: bool, *, steps: int, learning_starts: int,
     return steps / wall
 
 
-def env_speed(env: str, use_filter: bool, *, steps: int, seed: int) -> float:
+def env_speed(env: str, variant: str, *, steps: int, seed: int) -> float:
     """Env steps per second of the wrapped environment alone, random actions, no learning."""
     from sacclf_core.config import RunConfig
     from sacclf_core.training import build_clf, build_env, build_system
 
-    cfg = RunConfig.for_env(env)
+    cfg = RunConfig.for_env(env).with_overrides(_overrides(variant))
     system = build_system(cfg.env)
-    wrapped = build_env(system, build_clf(system, cfg.clf), cfg.env, cfg.filter, use_filter=use_filter)
+    wrapped = build_env(system, build_clf(system, cfg.clf), cfg.env, cfg.filter, use_filter=cfg.use_filter)
     rng = np.random.default_rng(seed)
     actions = rng.uniform(-1, 1, size=(steps, system.m)).astype(np.float32)
     wrapped.reset(seed=seed)
@@ -72,10 +86,10 @@ def env_speed(env: str, use_filter: bool, *, steps: int, seed: int) -> float:
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--steps", type=int, default=3000, help="training steps per run (default 3000)")
-    ap.add_argument("--learning-starts", type=int, default=500, help="warm-up steps before updates (default 500)")
-    ap.add_argument("--repeats", type=int, default=3, help="rounds per env, order alternated (default 3)")
-    ap.add_argument("--env-steps", type=int, default=20_000, help="steps of the env-only timing (default 20000)")
+    ap.add_argument("--steps", type=int, default=1500, help="training steps per run (default 1500)")
+    ap.add_argument("--learning-starts", type=int, default=200, help="warm-up steps before updates (default 200)")
+    ap.add_argument("--repeats", type=int, default=2, help="rounds per env, order rotated (default 2)")
+    ap.add_argument("--env-steps", type=int, default=2000, help="steps of the env-only timing (default 2000)")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--quick", action="store_true", help="smoke run: 400 steps, 1 round")
     ap.add_argument("--out", type=Path, default=DEFAULT_OUT)
@@ -93,27 +107,25 @@ def main(argv: list[str] | None = None) -> int:
     env_rows: list[dict[str, Any]] = []
     with tempfile.TemporaryDirectory(prefix="sacclf-train-bench-") as tmp:
         root = Path(tmp)
+        names = list(VARIANTS)
         for env in ("nct", "satellite"):
-            speeds: dict[bool, list[float]] = {True: [], False: []}
-            ratios = []
+            speeds: dict[str, list[float]] = {v: [] for v in names}
+            ratios: dict[str, list[float]] = {v: [] for v in names}
             for r in range(args.repeats):
-                order = (True, False) if r % 2 == 0 else (False, True)
-                got = {}
-                for uf in order:
-                    got[uf] = train_speed(env, uf, steps=args.steps, learning_starts=args.learning_starts,
-                                          seed=args.seed, root=root, tag=f"{env}-{r}-{uf}")
-                    speeds[uf].append(got[uf])
-                ratios.append(got[True] / got[False])
-                print(f"{env} round {r}: SAC-CLF {got[True]:.0f} steps/s, SAC {got[False]:.0f} steps/s, "
-                      f"ratio {ratios[-1]:.3f}", file=sys.stderr)
-            train_rows.append({"env": env, "clf": statistics.median(speeds[True]),
-                               "sac": statistics.median(speeds[False]), "ratio": statistics.median(ratios),
-                               "ratios": ratios})
-            e = {uf: [] for uf in (True, False)}
+                order = names[r % len(names):] + names[:r % len(names)]
+                got = {v: train_speed(env, v, steps=args.steps, learning_starts=args.learning_starts,
+                                      seed=args.seed, root=root, tag=f"{env}-{r}-{i}") for i, v in enumerate(order)}
+                for v in names:
+                    speeds[v].append(got[v])
+                    ratios[v].append(got[v] / got["SAC"])
+                print(f"{env} round {r}: " + ", ".join(f"{v} {got[v]:.1f} steps/s" for v in names), file=sys.stderr)
+            train_rows.append({"env": env, "speed": {v: statistics.median(speeds[v]) for v in names},
+                               "ratio": {v: statistics.median(ratios[v]) for v in names}, "ratios": ratios})
+            e: dict[str, list[float]] = {v: [] for v in names}
             for r in range(max(args.repeats, 2)):
-                for uf in ((True, False) if r % 2 == 0 else (False, True)):
-                    e[uf].append(env_speed(env, uf, steps=args.env_steps, seed=args.seed))
-            env_rows.append({"env": env, "clf": statistics.median(e[True]), "sac": statistics.median(e[False])})
+                for v in names[r % len(names):] + names[:r % len(names)]:
+                    e[v].append(env_speed(env, v, steps=args.env_steps, seed=args.seed))
+            env_rows.append({"env": env, "speed": {v: statistics.median(e[v]) for v in names}})
     elapsed = time.perf_counter() - t_start
     sac = SacConfig()
     lines = [
@@ -126,26 +138,34 @@ def main(argv: list[str] | None = None) -> int:
         f"Python {platform.python_version()}, torch {torch.__version__}. Wall time {elapsed:.0f} s.",
         f"Each run: {args.steps} env steps through `Runner` (run record and telemetry on), "
         f"learning_starts={args.learning_starts}, net {list(sac.net_arch)}, batch {sac.batch_size}, "
-        f"seed {args.seed}; {args.repeats} round(s) per env with the order alternated; medians.",
+        f"seed {args.seed}; {args.repeats} round(s) per env with the order rotated; medians.",
         "",
-        "| env | SAC-CLF steps/s | plain SAC steps/s | SAC-CLF / SAC | per-round ratios |",
-        "| --- | ---: | ---: | ---: | --- |",
+        "| env | plain SAC steps/s | SAC-CLF sampled steps/s | SAC-CLF continuous steps/s | "
+        "sampled / SAC | continuous / SAC | per-round ratios (sampled; continuous) |",
+        "| --- | ---: | ---: | ---: | ---: | ---: | --- |",
     ]
     for row in train_rows:
-        lines.append(f"| {row['env']} | {row['clf']:.0f} | {row['sac']:.0f} | {row['ratio']:.3f} | "
-                     + ", ".join(f"{x:.3f}" for x in row["ratios"]) + " |")
+        sp, ra = row["speed"], row["ratio"]
+        per = "; ".join(", ".join(f"{x:.3f}" for x in row["ratios"][v]) for v in ("SAC-CLF sampled",
+                                                                                  "SAC-CLF continuous"))
+        lines.append(f"| {row['env']} | {sp['SAC']:.1f} | {sp['SAC-CLF sampled']:.1f} | "
+                     f"{sp['SAC-CLF continuous']:.1f} | {ra['SAC-CLF sampled']:.3f} | "
+                     f"{ra['SAC-CLF continuous']:.3f} | {per} |")
     lines += [
         "",
-        f"Environment alone ({args.env_steps} random-action steps, no learning): the CLF-QP filter wrapper "
-        "against the monitoring wrapper plain SAC trains with (it computes V and the CLF condition but "
-        "changes nothing).",
+        f"Environment alone ({args.env_steps} random-action steps, no learning): each filter wrapper against "
+        "the monitoring wrapper plain SAC trains with (it computes V and the CLF condition but changes nothing).",
         "",
-        "| env | with filter steps/s | monitor only steps/s | filter cost per step (us) |",
-        "| --- | ---: | ---: | ---: |",
+        "| env | monitor only steps/s | sampled filter steps/s | continuous filter steps/s | "
+        "sampled cost per step (ms) | continuous cost per step (ms) |",
+        "| --- | ---: | ---: | ---: | ---: | ---: |",
     ]
     for row in env_rows:
-        cost = (1 / row["clf"] - 1 / row["sac"]) * 1e6
-        lines.append(f"| {row['env']} | {row['clf']:.0f} | {row['sac']:.0f} | {cost:.1f} |")
+        sp = row["speed"]
+        c_s = (1 / sp["SAC-CLF sampled"] - 1 / sp["SAC"]) * 1e3
+        c_c = (1 / sp["SAC-CLF continuous"] - 1 / sp["SAC"]) * 1e3
+        lines.append(f"| {row['env']} | {sp['SAC']:.0f} | {sp['SAC-CLF sampled']:.0f} | "
+                     f"{sp['SAC-CLF continuous']:.0f} | {c_s:.3f} | {c_c:.3f} |")
     lines.append("")
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text("\n".join(lines))

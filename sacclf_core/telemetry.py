@@ -28,6 +28,7 @@ import threading
 from collections import deque
 from collections.abc import Iterable
 from dataclasses import dataclass
+from itertools import islice
 from typing import Any
 
 import numpy as np
@@ -229,9 +230,12 @@ class _Ring:
         start = max(int(cursor), first)
         if start >= self.total:
             return self.total, []
-        items = list(self.buf)[start - first:]
-        if limit is not None and len(items) > limit:
-            items = items[:limit]
+        want = self.total - start
+        if limit is not None and want > limit:
+            items = list(islice(self.buf, start - first, start - first + limit))
+        else:  # the common case, a reader keeping up: walk only the new tail
+            items = list(islice(reversed(self.buf), want))
+            items.reverse()
         return start + len(items), items
 
 

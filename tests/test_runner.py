@@ -54,6 +54,9 @@ def test_existing_run_dir_is_refused_unless_overwrite_or_resume(tmp_path: Path) 
         Runner(tiny_config(10), run)
     with pytest.raises(ConfigError, match="holds no complete checkpoint"):
         Runner(None, run, resume=True)
+    with pytest.raises(ConfigError, match=r"refusing to overwrite .*not a run directory"):
+        Runner(tiny_config(10), run, overwrite=True)
+    (run / "config.json").write_text("{}")
     Runner(tiny_config(10), run, overwrite=True)
     assert not (run / "something").exists() and (run / "config.json").is_file()
 

@@ -83,6 +83,9 @@ def prepare_run_dir(out_dir: Path, *, resume: bool, overwrite: bool) -> None:
         raise ConfigError(f"run directory {out_dir} already exists; pass overwrite (--overwrite) to replace it "
                           f"or resume (--resume {out_dir}) to continue it")
     if exists and overwrite:
+        if not (out_dir / "config.json").is_file():
+            raise ConfigError(f"refusing to overwrite {out_dir}: it holds files but is not a run directory "
+                              f"(no config.json)")
         shutil.rmtree(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
 
