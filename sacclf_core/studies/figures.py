@@ -15,6 +15,7 @@ import matplotlib
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt
 import numpy as np
+from matplotlib import ticker
 
 from sacclf_core.studies.analysis import (
     Curve,
@@ -85,6 +86,9 @@ def learning_curves(groups: Grouped, path: Path, *, title: str, rows: Sequence[s
                     ax.axhline(J, color=color, ls="--", lw=1.2, label=f"{label} (J={J:.3g})")
             if row in ("cost", "eval"):
                 ax.set_yscale("log")
+                ax.yaxis.set_major_locator(ticker.LogLocator(subs=(1.0, 2.0, 5.0)))
+                ax.yaxis.set_major_formatter(ticker.FormatStrFormatter("%g"))
+                ax.yaxis.set_minor_formatter(ticker.NullFormatter())
             if row == "cumviol":
                 ax.set_xscale("log")
             ax.set_ylabel(labels[row])
