@@ -82,7 +82,7 @@ def study_tasks(study: Study, profile: Profile) -> tuple[list[Task], dict[tuple[
         key = config_key({"config": cfg, "final_eval_episodes": profile.final_eval_episodes, "kind": "train"})
         tasks.append(Task(key=key, kind="train", config=cfg, eval_episodes=profile.final_eval_episodes,
                           name=f"{spec.env}/{spec.variant}/seed{spec.seed}",
-                          order=(TIERS[study.name], spec.seed)))
+                          order=(TIERS.get(study.name, 0), spec.seed)))  # a sweep is no paper study
         keys.setdefault((spec.env, spec.variant), []).append(key)
     for b in study.baselines:
         from sacclf_core.studies.spec import RunSpec
