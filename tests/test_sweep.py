@@ -166,7 +166,7 @@ def ray_local(tmp_path_factory: pytest.TempPathFactory) -> Any:
     ray = pytest.importorskip("ray")
     if ray.is_initialized():
         ray.shutdown()
-    ray.init(num_cpus=2, include_dashboard=False, _temp_dir=str(tmp_path_factory.mktemp("ray")),
+    ray.init(address="local", num_cpus=2, include_dashboard=False, _temp_dir=str(tmp_path_factory.mktemp("ray")),
              logging_level=logging.WARNING, log_to_driver=False)
     try:
         yield ray

@@ -251,10 +251,11 @@ class RayBackend(RunBackend):
     """Ray core tasks on a local Ray instance or an existing cluster.
 
     Args:
-        address: ``None`` uses a Ray already initialised in this process, else starts a local
-            instance with ``workers`` CPUs (no dashboard); ``"auto"`` joins the cluster started on
-            this machine by ``ray start --head``; ``"HOST:PORT"`` joins the cluster whose head
-            listens there (port 6379 by default).
+        address: ``None`` uses a Ray already initialised in this process, else starts a new local
+            instance with ``workers`` CPUs (default all cores; no dashboard), even when a cluster
+            runs on this machine; ``"auto"`` joins the cluster started on this machine by
+            ``ray start --head`` (or named by ``RAY_ADDRESS``); ``"HOST:PORT"`` joins the cluster
+            whose head listens there (port 6379 unless ``ray start --port`` said otherwise).
         workers: tasks in flight at once; default the cluster's CPUs.
 
     Raises:
@@ -294,9 +295,9 @@ class RayBackend(RunBackend):
             raise BackendError(RAY_INSTALL_HINT) from e
         if not ray.is_initialized():
             try:
-                if self.address is None:
-                    ray.init(num_cpus=self._workers or os.cpu_count() or 1, include_dashboard=False,
-                             logging_level=logging.WARNING)
+                if self.address is None:  # "local": a new instance even if `ray start` left one running
+                    ray.init(address="local", num_cpus=self._workers or os.cpu_count() or 1,
+                             include_dashboard=False, logging_level=logging.WARNING)
                 else:
                     ray.init(address=self.address, logging_level=logging.WARNING)
             except (ConnectionError, RuntimeError, ValueError) as e:
