@@ -38,6 +38,7 @@ import math
 import platform
 import sys
 import time
+import warnings
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -299,6 +300,8 @@ def report(total: dict[str, Stats], groups: dict[str, dict[str, Stats]], filt: l
 
 
 def main(argv: list[str] | None = None) -> int:
+    # OSQP warns on every inaccurate exit; the table counts those (qpsolvers' "found" decides).
+    warnings.filterwarnings("ignore", message="OSQP exited with status")
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--instances", type=int, default=50, help="instances per case; 8 cases (default 50)")
     ap.add_argument("--exact-repeats", type=int, default=20, help="timed calls of the exact solver per instance")
