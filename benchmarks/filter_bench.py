@@ -14,7 +14,7 @@ b chosen so that some box point satisfies the CLF inequality ("feasible") or non
 * ``proxsuite@1e8``, ``osqp@1e8``, ``clarabel@1e8``: the QP above handed to the solver as it
   stands (variables [u, eps], linear penalty 1e8 on eps) through ``qpsolvers.solve_problem``, at
   tolerances 1e-8 (proxsuite eps_abs; OSQP eps_abs/eps_rel; Clarabel its defaults, which are
-  1e-8) and otherwise the solvers' defaults. ProxQP at its default max_iter (10,000) can spend ~20 s
+  1e-8) and otherwise the solvers' defaults. ProxQP at its default max_iter (10,000) can spend ~50 s
   on one instance, so that row covers only ``--slow-instances`` instances per case; a second row,
   ``proxsuite@1e8, max_iter 1000``, covers all of them.
 
@@ -143,7 +143,7 @@ def bench_solvers(
             return None
 
     # name -> (solve, timed calls per instance, instances per case or None for all). ProxQP at its
-    # default max_iter = 10,000 spends ~20 s on some infeasible 3-input instances, so it runs on the
+    # default max_iter = 10,000 spends up to ~50 s on some infeasible 3-input instances, so it runs on the
     # first ``slow_instances`` of each case; the max_iter = 1000 row runs on all of them.
     solvers: dict[str, tuple[Callable[[Instance], np.ndarray | None], int, int | None]] = {
         "exact": (exact, exact_repeats, None),
@@ -258,6 +258,9 @@ def report(total: dict[str, Stats], groups: dict[str, dict[str, Stats]], filt: l
     ]
     for st in total.values():
         solved = st.calls - st.failures
+        if st.calls == 0:
+            lines.append(f"| {st.name} | 0 | - | - | - | not run | - | - |")
+            continue
         lines.append(
             f"| {st.name} | {st.calls} | {_us(st.median())} | {_us(st.p95())} | {st.median() / exact_med:,.0f}x | "
             f"{st.failures} ({100 * st.failures / st.calls:.1f} %) | {st.off} of {solved} | {st.max_diff:.2g} |"
@@ -267,7 +270,8 @@ def report(total: dict[str, Stats], groups: dict[str, dict[str, Stats]], filt: l
     lines.append("| case | " + " | ".join(names) + " |")
     lines.append("| --- |" + " ---: |" * len(names))
     for group, per in groups.items():
-        cells = [f"{_us(per[n].median())}; {per[n].failures} fail; {per[n].max_diff:.1g}" for n in names]
+        cells = [f"{_us(per[n].median())}; {per[n].failures} fail; {per[n].max_diff:.1g}" if per[n].calls else "-"
+                 for n in names]
         lines.append(f"| {group} | " + " | ".join(cells) + " |")
     lines += ["", "## A whole `CLFQPFilter.filter()` call (eta0 = 0.1, beta = 0, exact backend)", "",
               "Random states (`sample_initial_state`) and uniform proposals. *continuous* is the paper's QP "
@@ -283,6 +287,8 @@ def report(total: dict[str, Stats], groups: dict[str, dict[str, Stats]], filt: l
     def vs(name: str) -> str:
         times = [t for per in sat3.values() for t in per[name].times]
         fails = sum(per[name].failures for per in sat3.values())
+        if not times:
+            return f"{name}: not run"
         return (f"{float(np.median(times)) / ex3:,.0f}x faster than {name} (which failed on {fails} of "
                 f"{len(times)} 3-input instances)")
     lines += [
@@ -306,13 +312,14 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--instances", type=int, default=50, help="instances per case; 8 cases (default 50)")
     ap.add_argument("--exact-repeats", type=int, default=20, help="timed calls of the exact solver per instance")
     ap.add_argument("--slow-instances", type=int, default=3,
-                    help="instances per case for ProxQP at its default max_iter (default 3; up to ~20 s a call)")
+                    help="instances per case for ProxQP at its default max_iter (default 3; up to ~50 s a call; "
+                         "0 skips that row)")
     ap.add_argument("--filter-calls", type=int, default=3000, help="timed filter() calls per system")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--out", type=Path, default=DEFAULT_OUT, help=f"markdown report (default {DEFAULT_OUT})")
     args = ap.parse_args(argv)
-    if args.instances < 1 or args.exact_repeats < 1 or args.filter_calls < 1:
-        ap.error("--instances, --exact-repeats and --filter-calls must be >= 1")
+    if args.instances < 1 or args.exact_repeats < 1 or args.filter_calls < 1 or args.slow_instances < 0:
+        ap.error("--instances, --exact-repeats and --filter-calls must be >= 1, --slow-instances >= 0")
     rng = np.random.default_rng(args.seed)
     t0 = time.perf_counter()
     instances = make_instances(rng, args.instances)

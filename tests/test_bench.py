@@ -22,12 +22,15 @@ def test_missing_benchmarks_dir_is_a_clear_error(tmp_path, monkeypatch, capsys) 
 
 def test_filter_benchmark_writes_its_table(tmp_path, capsys) -> None:
     out = tmp_path / "filter.md"
+    # --slow-instances 0: ProxQP at its default max_iter can take ~50 s on one instance
     rc = main(["bench", "filter", "--instances", "1", "--exact-repeats", "1", "--filter-calls", "10",
-               "--out", str(out)])
+               "--slow-instances", "0", "--out", str(out)])
     assert rc == 0
     text = out.read_text()
-    for solver in ("exact", "proxsuite posed", "proxsuite@1e8", "osqp@1e8", "clarabel@1e8"):
-        assert f"| {solver} | " in text
+    calls = {"exact": 8, "proxsuite posed": 24, "proxsuite@1e8, max_iter 1000": 8, "osqp@1e8": 8, "clarabel@1e8": 8}
+    for solver, n in calls.items():  # 8 cases x 1 instance, times the timed calls per instance
+        assert f"| {solver} | {n} | " in text
+    assert "| proxsuite@1e8 | 0 | - | - | - | not run |" in text
     assert "| exact | 8 | " in text and "0 (0.0 %) | 0 of 8 | 0 |" in text  # exact: no failures, its own reference
     assert "| satellite, continuous | 10 | " in text
 
