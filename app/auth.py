@@ -257,10 +257,10 @@ def resolve_run_path(runs_dir: Path, text: str) -> Path:
 class OperatorGate:
     """Applies an :class:`AccessPolicy` to a :class:`~app.server.Dashboard` and draws its GUI.
 
-    Every tab gets its own *Operator* folder (client-scoped: passcode box, Unlock/Lock) when a
-    passcode is configured; a line under the title says who may change the run; a *Load a run*
-    folder resumes a run directory from inside the runs directory. The dashboard calls
-    :meth:`allow` at the top of each of its event handlers.
+    A line at the top says who may change the run. Every tab gets its own (client-scoped)
+    *Operator* folder when a passcode is configured (passcode box, Unlock / Lock) and its own
+    *Load a run* box, which resumes a run directory from inside the runs directory. The dashboard
+    calls :meth:`allow` at the top of each of its event handlers.
 
     Args:
         dashboard: the controller to guard.
@@ -274,22 +274,15 @@ class OperatorGate:
         server = dashboard.server
         gui = server.gui
         self.banner = gui.add_markdown(policy.describe(), order=-1000.0)
-        with gui.add_folder("Load a run", expand_by_default=False, order=900.0):
-            self.run_path = gui.add_text("run directory", "",
-                                         hint=f"A run directory inside {dashboard.runs_dir} (relative to it), "
-                                              f"e.g. dashboard-nct-20260101-120000-1. It continues from its "
-                                              f"latest checkpoint.")
-            self.load_button = gui.add_button("Resume this run")
-            self.load_message = gui.add_markdown("")
-        self.load_button.on_click(lambda event: self.on_load(self.run_path.value, event.client))
+        #: the last message of a GUI run load (also shown to the tab that asked).
+        self.load_message = gui.add_markdown("", order=901.0)
         if policy.read_only:
             dashboard.controls.read_only = True
             self._disable_shared_controls()
         self._panels: dict[int, dict[str, Any]] = {}
         self._panels_lock = threading.Lock()
-        if policy.mode == "passcode":
-            server.on_client_connect(self._add_panel)
-            server.on_client_disconnect(lambda client: self._drop_panel(client.client_id))
+        server.on_client_connect(self._add_panel)
+        server.on_client_disconnect(lambda client: self._drop_panel(client.client_id))
         dashboard.gate = self
 
     # ------------------------------------------------------------------ the check
@@ -325,8 +318,7 @@ class OperatorGate:
 
     def _disable_shared_controls(self) -> None:
         c = self.dashboard.controls
-        for handle in (*c.sliders.values(), c.env, c.clf, c.bias, *c.buttons.values(), self.run_path,
-                       self.load_button):
+        for handle in (*c.sliders.values(), c.env, c.clf, c.bias, *c.buttons.values()):
             handle.disabled = True
 
     # ------------------------------------------------------------------ loading a run
@@ -347,16 +339,27 @@ class OperatorGate:
 
     # ------------------------------------------------------------------ per-client operator panel
     def _add_panel(self, client: viser.ClientHandle) -> None:
-        with client.gui.add_folder("Operator", order=-999.0):
-            status = client.gui.add_markdown("🔒 locked: changes from this tab are refused.")
-            code = client.gui.add_text("passcode", "", hint="The operator passcode; cleared after each attempt.")
-            unlock = client.gui.add_button("Unlock")
-            lock = client.gui.add_button("Lock", visible=False)
-        panel = {"status": status, "code": code, "unlock": unlock, "lock": lock}
+        """Per-tab widgets: the Operator folder (passcode mode) and the run-loading box."""
+        panel: dict[str, Any] = {}
+        if self.policy.mode == "passcode":
+            with client.gui.add_folder("Operator", order=-999.0):
+                panel["status"] = client.gui.add_markdown("🔒 locked: changes from this tab are refused.")
+                panel["code"] = client.gui.add_text("passcode", "",
+                                                    hint="The operator passcode; cleared after each attempt.")
+                panel["unlock"] = client.gui.add_button("Unlock")
+                panel["lock"] = client.gui.add_button("Lock", visible=False)
+            panel["unlock"].on_click(lambda event: self._on_unlock(client, panel))
+            panel["lock"].on_click(lambda event: self._on_lock(client, panel))
+        read_only = self.policy.read_only
+        with client.gui.add_folder("Load a run", expand_by_default=False, order=900.0):
+            panel["run_path"] = client.gui.add_text(
+                "run directory", "", disabled=read_only,
+                hint=f"A run directory inside {self.dashboard.runs_dir} (relative to it), e.g. "
+                     f"dashboard-nct-20260101-120000-1. It continues from its latest checkpoint.")
+            panel["load"] = client.gui.add_button("Resume this run", disabled=read_only)
+        panel["load"].on_click(lambda event: self.on_load(str(panel["run_path"].value), client))
         with self._panels_lock:
             self._panels[client.client_id] = panel
-        unlock.on_click(lambda event: self._on_unlock(client, panel))
-        lock.on_click(lambda event: self._on_lock(client, panel))
 
     def _on_unlock(self, client: viser.ClientHandle, panel: dict[str, Any]) -> None:
         attempt = str(panel["code"].value)

@@ -14,6 +14,7 @@ from typing import Any, Protocol
 
 import viser
 
+from app.dispatch import OrderedEvents
 from app.scene import static_path
 
 
@@ -107,14 +108,15 @@ class Controls:
         with gui.add_folder("Help", expand_by_default=False):
             gui.add_markdown(static_path("help.md").read_text())
 
+        # Browser events are handled one at a time in arrival order, each with its own value (see app.dispatch).
+        self.events = OrderedEvents()
         for name, handle in self.sliders.items():
-            handle.on_update(lambda event, name=name: controller.on_param(name, float(event.target.value),
-                                                                          event.client))
-        self.env.on_update(lambda event: controller.on_setting("env", event.target.value, event.client))
-        self.clf.on_update(lambda event: controller.on_setting("clf", event.target.value, event.client))
-        self.bias.on_update(lambda event: controller.on_setting("bias", bool(event.target.value), event.client))
+            self.events.connect(handle, lambda v, client, name=name: controller.on_param(name, float(v), client))
+        self.events.connect(self.env, lambda v, client: controller.on_setting("env", v, client))
+        self.events.connect(self.clf, lambda v, client: controller.on_setting("clf", v, client))
+        self.events.connect(self.bias, lambda v, client: controller.on_setting("bias", bool(v), client))
         for name, button in self.buttons.items():
-            button.on_click(lambda event, name=name: controller.on_command(name, event.client))
+            self.events.connect(button, lambda _v, client, name=name: controller.on_command(name, client), button=True)
         self._last_status = ""
         self._last_changes = ""
         #: set by :class:`app.auth.OperatorGate` on a read-only dashboard: every button stays disabled.

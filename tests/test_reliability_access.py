@@ -265,6 +265,7 @@ def test_loading_a_run_from_the_gui_accepts_only_runs_inside_the_runs_directory(
     (dash.runs_dir / "sneaky").symlink_to(outside)
     tab = _tab(url)
     try:
+        assert tab.wait_for(lambda: tab.find("Resume this run") is not None, 10)  # each tab has its own box
         box, button = tab.find("run directory"), tab.find("Resume this run")
         first = dash.worker.status().out_dir
         for bad in ("../outside", str(outside), "sneaky"):
