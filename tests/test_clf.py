@@ -44,3 +44,22 @@ def test_unit_design_is_identity(system) -> None:
 def test_bad_weights_are_refused(kwargs, match) -> None:
     with pytest.raises(ClfDesignError, match=match):
         design_clf(make_system("nct"), **kwargs)
+
+
+def test_lqr_gain_stabilises_the_linearisation(system) -> None:
+    clf = design_clf(system)
+    assert clf.K.shape == (system.m, system.k)
+    assert np.linalg.eigvals(clf.A - clf.B @ clf.K).real.max() < 0
+    # K = R^-1 B' P: the gain and P come from the same Riccati solution
+    np.testing.assert_allclose(clf.K, np.linalg.solve(clf.R, clf.B.T @ clf.P), atol=1e-9)
+
+
+def test_unstabilisable_system_is_refused() -> None:
+    from sacclf_core.systems.nct import NCT
+
+    class Unactuated(NCT):
+        def g(self, x):
+            return np.zeros((2, 1))
+
+    with pytest.raises(ClfDesignError, match=r"\(A, B\) is not stabilisable: the mode at eigenvalue 3.8\d* is not"):
+        design_clf(Unactuated())
