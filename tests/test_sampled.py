@@ -300,15 +300,17 @@ def test_euler_predictor_does_not_hold_the_rate_on_nct() -> None:
 def test_sampled_smoothing_and_box_are_as_for_continuous() -> None:
     system = make_system("nct")
     clf = design_clf(system)
-    x = np.array([0.01, 0.0])  # V tiny: the condition is met with room to spare
+    x = np.array([0.0, 1.0])  # negative commands lower V under both conditions
     for cond in ("continuous", "sampled"):
-        flt = CLFQPFilter(system, clf, FilterParams(condition=cond, beta=3.0, eta0=0.01))
+        flt = CLFQPFilter(system, clf, FilterParams(condition=cond, beta=3.0))
         flt.u_prev = np.array([-4.0])
         res = flt.filter(x, np.array([0.0]))
-        # inactive constraint: u = (u_rl + beta u_prev) / (1 + beta)
-        assert res.u[0] == pytest.approx(-3.0, abs=1e-3) or res.multiplier > 0.0
-        res = flt.filter(x, np.array([50.0]))
-        assert res.u[0] <= system.action_high[0]
+        # constraint inactive: u = (u_rl + beta u_prev) / (1 + beta), exactly as for the continuous QP
+        assert res.multiplier == 0.0 and res.slack == 0.0
+        assert res.u[0] == pytest.approx(-3.0, abs=1e-12)
+        flt.u_prev = np.array([-10.0])
+        res = flt.filter(x, np.array([-50.0]))  # smoothed proposal outside the box: clipped
+        assert res.u[0] == system.action_low[0]
 
 
 def test_sampled_uses_the_same_eta_adaptation() -> None:
