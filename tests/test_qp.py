@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+import scipy.sparse as sp
 from conftest import QPInstance, random_instance
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
@@ -124,7 +125,8 @@ def test_exact_is_exact_for_small_finite_k_eps() -> None:
         h = np.array([-inst.b])
         lb = np.concatenate([inst.lo, [0.0]])
         ub = np.concatenate([inst.hi, [np.inf]])
-        ref = qpsolvers.solve_qp(P, q, G, h, lb=lb, ub=ub, solver="clarabel", tol_gap_abs=1e-12, tol_gap_rel=1e-12,
+        ref = qpsolvers.solve_qp(sp.csc_matrix(P), q, sp.csc_matrix(G), h, lb=lb, ub=ub, solver="clarabel",
+                                 tol_gap_abs=1e-12, tol_gap_rel=1e-12,
                                  tol_feas=1e-12)
         assert ref is not None
         np.testing.assert_allclose(ex.u, ref[:m], atol=1e-6)
