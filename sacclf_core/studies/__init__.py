@@ -67,10 +67,12 @@ class StudyResult:
     missing: int = 0  # runs without a summary (failed or not run)
 
 
-#: Which studies run first when several are asked for (lower first): the safety claim and the
-#: CLF design share their main run; the smoothing study adds one run per system; the adaptive
-#: study eight.
-TIERS = {"safety": 0, "clf-design": 0, "smoothing": 1, "adaptive": 2}
+#: Scheduling offsets when several studies run together: a run of seed s of study S starts in
+#: the order of s + TIERS[S]. The safety claim and the CLF design (which share their main run)
+#: lead, the smoothing study (one more run per system) follows half a seed behind, the adaptive
+#: study (eight more) a seed behind; so a study cut short by the clock has every study, and the
+#: headline ones with the most seeds. A study not listed (a sweep) counts as 0.
+TIERS = {"safety": 0.0, "clf-design": 0.0, "smoothing": 0.5, "adaptive": 1.0}
 
 
 def study_tasks(study: Study, profile: Profile) -> tuple[list[Task], dict[tuple[str, str], list[str]]]:
@@ -82,7 +84,7 @@ def study_tasks(study: Study, profile: Profile) -> tuple[list[Task], dict[tuple[
         key = config_key({"config": cfg, "final_eval_episodes": profile.final_eval_episodes, "kind": "train"})
         tasks.append(Task(key=key, kind="train", config=cfg, eval_episodes=profile.final_eval_episodes,
                           name=f"{spec.env}/{spec.variant}/seed{spec.seed}",
-                          order=(TIERS.get(study.name, 0), spec.seed)))  # a sweep is no paper study
+                          order=(spec.seed + TIERS.get(study.name, 0.0), TIERS.get(study.name, 0.0))))
         keys.setdefault((spec.env, spec.variant), []).append(key)
     for b in study.baselines:
         from sacclf_core.studies.spec import RunSpec
@@ -91,7 +93,7 @@ def study_tasks(study: Study, profile: Profile) -> tuple[list[Task], dict[tuple[
         key = config_key({"config": cfg["env"], "clf": cfg["clf"], "filter": cfg["filter"],
                           "controller": b.controller, "final_eval_episodes": profile.final_eval_episodes})
         tasks.append(Task(key=key, kind="baseline", config=cfg, controller=b.controller,
-                          eval_episodes=profile.final_eval_episodes, name=f"{b.env}/{b.variant}", order=(-1, 0)))
+                          eval_episodes=profile.final_eval_episodes, name=f"{b.env}/{b.variant}", order=(-1.0, 0.0)))
         keys.setdefault((b.env, b.variant), []).append(key)
     return tasks, keys
 

@@ -47,8 +47,8 @@ class Task:
         controller: for baselines, ``"lqr"`` or ``"clf-qp"``.
         eval_episodes: episodes of the final evaluation (fixed start states of the system).
         name: a readable name for logs.
-        order: tasks run in increasing ``order``: (study tier, seed), so that an interrupted
-            run of several studies has the most important ones with whole seeds.
+        order: tasks run in increasing ``order`` (see ``sacclf_core.studies.TIERS``), so that an
+            interrupted run of several studies has the most important ones with whole seeds.
     """
 
     key: str
@@ -57,7 +57,7 @@ class Task:
     controller: str | None = None
     eval_episodes: int = 5
     name: str = ""
-    order: tuple[int, ...] = ()
+    order: tuple[float, ...] = ()
 
 
 @dataclass(frozen=True)
