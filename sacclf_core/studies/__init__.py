@@ -68,11 +68,11 @@ class StudyResult:
 
 
 #: Scheduling offsets when several studies run together: a run of seed s of study S starts in
-#: the order of s + TIERS[S]. The safety claim and the CLF design (which share their main run)
-#: lead, the smoothing study (one more run per system) follows half a seed behind, the adaptive
-#: study (eight more) a seed behind; so a study cut short by the clock has every study, and the
-#: headline ones with the most seeds. A study not listed (a sweep) counts as 0.
-TIERS = {"safety": 0.0, "clf-design": 0.0, "smoothing": 0.5, "adaptive": 1.0}
+#: the order of s + TIERS[S]. Seed by seed, the safety claim and the CLF design (which share
+#: their main run) lead, then the smoothing study (one more run per system), then the adaptive
+#: study (eight more); so a study cut short by the clock has every study with whole seeds.
+#: A study not listed (a sweep) counts as 0.
+TIERS = {"safety": 0.0, "clf-design": 0.0, "smoothing": 0.25, "adaptive": 0.5}
 
 
 def study_tasks(study: Study, profile: Profile) -> tuple[list[Task], dict[tuple[str, str], list[str]]]:
