@@ -94,10 +94,12 @@ def test_step_counts_are_exact_for_the_first_1000_steps(tmp_path: Path) -> None:
     path = tmp_path / "steps.jsonl"
     with open(path, "w") as f:
         for s in range(1, 1501):
-            f.write(json.dumps({"step": s, "violated": s % 4 == 0 or s > 1000, "slack": 0.5 if s == 3 else 0.0}) + "\n")
+            f.write(json.dumps({"step": s, "violated": s % 4 == 0 or s > 1000, "slack": 0.5 if s == 3 else 0.0,
+                                "V": 1.0, "V_next": 1.1 if s % 5 == 0 else 0.9}) + "\n")
     c = step_counts(path)
     assert (c["early_steps"], c["early_violations"], c["early_slack_steps"]) == (1000, 250, 1)
     assert (c["steps"], c["violations"]) == (1500, 750)
+    assert (c["early_rose"], c["rose"]) == (200, 300)
     assert not c["decimated"]
     assert c["cumulative"]["step"][-1] == 1500 and c["cumulative"]["violations"][-1] == 750
 

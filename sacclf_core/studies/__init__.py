@@ -168,11 +168,25 @@ def _group(study: Study, keys: dict[tuple[str, str], list[str]], out_dir: Path) 
                 if s is None:
                     missing += 1
                 else:
-                    sums.append(s)
+                    sums.append(_refresh_counts(out_dir, s))
             if sums:
                 target = base if (env, label) in baseline_labels else trained
                 target.setdefault(env, {})[label] = sums
     return trained, base, missing
+
+
+def _refresh_counts(out_dir: Path, summary: dict[str, Any]) -> dict[str, Any]:
+    """Recount a training summary's step counts from its run record when they predate a field."""
+    counts = summary.get("counts")
+    steps = out_dir / "runs" / str(summary.get("key")) / "steps.jsonl"
+    if counts is None or "rose" in counts or not steps.is_file():
+        return summary
+    from sacclf_core.studies.executor import write_summary
+    from sacclf_core.studies.summarize import step_counts
+
+    summary["counts"] = step_counts(steps)
+    write_summary(out_dir, summary["key"], summary)
+    return summary
 
 
 def render_study(study: Study, keys: dict[tuple[str, str], list[str]], out_dir: Path) -> StudyResult:

@@ -46,7 +46,7 @@ def _mean_std(stack: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     return mean, np.sqrt(var), n
 
 
-def binned_curve(summaries: Sequence[dict[str, Any]], metric: str, total_steps: int, bins: int = 40) -> Curve:
+def binned_curve(summaries: Sequence[dict[str, Any]], metric: str, total_steps: int, bins: int = 20) -> Curve:
     """Training-episode ``metric`` averaged in step bins per seed, then mean and std over seeds.
 
     An episode falls in the bin containing the step at which it ended. Empty bins are left NaN
@@ -118,6 +118,8 @@ TABLE_COLUMNS = {
     "viol_first_1000": "fraction of the first 1,000 training steps whose measured V broke the decay rate",
     "viol_train": "the same over the whole run",
     "viol_final": "the same in the final evaluation",
+    "rose_first_1000": "fraction of the first 1,000 training steps where V rose at all (V_next > V)",
+    "rose_train": "the same over the whole run",
     "slack_rate_train": "fraction of training steps where the QP needed slack (CLF condition infeasible)",
     "slack_sum_final": "sum of slack per final-evaluation episode",
     "smoothness": "final evaluation: mean |u_t - u_(t-1)| per input, physical units",
@@ -152,6 +154,8 @@ def table_row(env: str, variant: str, summaries: Sequence[dict[str, Any]]) -> di
         "viol_first_1000": math.nan,
         "viol_train": math.nan,
         "viol_final": _ms([f["mean"]["violation_rate"] for f in finals])[0],
+        "rose_first_1000": math.nan,
+        "rose_train": math.nan,
         "slack_rate_train": math.nan,
         "slack_sum_final": _ms([f["mean"]["slack_sum"] for f in finals])[0],
         "smoothness": _ms([f["mean"]["smoothness"] for f in finals])[0],
@@ -165,6 +169,9 @@ def table_row(env: str, variant: str, summaries: Sequence[dict[str, Any]]) -> di
         row["viol_first_1000"] = sum(x["early_violations"] for x in c) / max(sum(x["early_steps"] for x in c), 1)
         row["viol_train"] = sum(x["violations"] for x in c) / max(sum(x["steps"] for x in c), 1)
         row["slack_rate_train"] = sum(x["slack_steps"] for x in c) / max(sum(x["steps"] for x in c), 1)
+        if all("rose" in x for x in c):
+            row["rose_first_1000"] = sum(x["early_rose"] for x in c) / max(sum(x["early_steps"] for x in c), 1)
+            row["rose_train"] = sum(x["rose"] for x in c) / max(sum(x["steps"] for x in c), 1)
         emin = [v for s in trained for v in s["train"]["eta_min"] if v is not None]
         emax = [v for s in trained for v in s["train"]["eta_max"] if v is not None]
         row["eta_min"] = min(emin) if emin else math.nan

@@ -47,7 +47,7 @@ def write_markdown(rows: Sequence[dict[str, Any]], path: Path, *, title: str, wi
     if with_ratio:
         head.append("J/J* (NCT)")
     if with_early:
-        head.append("violations, first 1,000 steps")
+        head += ["violations, first 1,000 steps", "V rose, first 1,000 steps", "V rose, training"]
     head += ["violations, training", "violations, final eval", "slack steps, training", "slack/episode, final",
              "smoothness mean abs du", "eta range [1/s]", "wall s/run"]
     lines = [f"**{title}**", "", "| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
@@ -58,7 +58,8 @@ def write_markdown(rows: Sequence[dict[str, Any]], path: Path, *, title: str, wi
             cells.append(f"{_fmt(r['J_ratio_mean'], 4)} ± {_fmt(r['J_ratio_std'], 2)}"
                          if math.isfinite(r["J_ratio_mean"]) else "–")
         if with_early:
-            cells.append(_pct(r["viol_first_1000"]) or "–")
+            cells += [_pct(r["viol_first_1000"]) or "–", _pct(r["rose_first_1000"]) or "–",
+                      _pct(r["rose_train"]) or "–"]
         eta = (f"{_fmt(r['eta_min'])} – {_fmt(r['eta_max'])}"
                if math.isfinite(r["eta_min"]) and math.isfinite(r["eta_max"]) else "–")
         cells += [_pct(r["viol_train"]) or "–", _pct(r["viol_final"]), _pct(r["slack_rate_train"]) or "–",

@@ -8,7 +8,8 @@ committed ``summaries/*.json`` alone:
   ``violation_rate``, ``slack_sum``, ``slack_rate``, ``intervention_rate``, ``smoothness``,
   ``total_variation``, ``eta_min``, ``eta_max``, ``length``, ``terminated``);
 * ``evals``: the periodic evaluations during training (``step``, ``cost_J``, ``violation_rate``);
-* ``counts``: exact step counts of measured CLF violations and of slack over the first
+* ``counts``: exact step counts of measured CLF violations, of steps where V rose at all
+  (``rose``), and of slack over the first
   :data:`EARLY_STEPS` training steps and over the whole run (from ``steps.jsonl``, every step),
   and the cumulative violation count along training;
 * ``final``: the final deterministic evaluation from start states shared by every run and
@@ -143,7 +144,7 @@ def step_counts(steps_jsonl: Path, early: int = EARLY_STEPS) -> dict[str, Any]:
     ``steps.jsonl`` must hold every step (``trace_decimate=1``, as study runs use); if it is
     decimated the counts are of the recorded steps only and ``decimated`` says so.
     """
-    n = n_early = viol = viol_early = slack = slack_early = 0
+    n = n_early = viol = viol_early = slack = slack_early = rose = rose_early = 0
     last = 0
     decimated = False
     cum_step: list[int] = []
@@ -158,18 +159,23 @@ def step_counts(steps_jsonl: Path, early: int = EARLY_STEPS) -> dict[str, Any]:
             last = step
             v = bool(d["violated"])
             s = (d.get("slack") or 0.0) > 0.0
+            V, V_next = d.get("V"), d.get("V_next")
+            r = V_next is None or (V is not None and V_next > V)  # a diverged step counts as a rise
             n += 1
             viol += v
             slack += s
+            rose += r
             if step <= early:
                 n_early += 1
                 viol_early += v
                 slack_early += s
+                rose_early += r
             if step % (10 if step <= early else CUMULATIVE_EVERY) == 0:
                 cum_step.append(step)
                 cum_viol.append(viol)
     return {"steps": n, "violations": viol, "slack_steps": slack, "early_window": early, "early_steps": n_early,
             "early_violations": viol_early, "early_slack_steps": slack_early, "decimated": decimated,
+            "rose": rose, "early_rose": rose_early,
             "cumulative": {"step": cum_step, "violations": cum_viol}}
 
 
