@@ -48,8 +48,8 @@ def _overrides(variant: str) -> list[str]:
 
 
 def train_speed(env: str, variant: str, *, steps: int, learning_starts: int, seed: int, root: Path,
-                tag: str) -> float:
-    """Env steps per second of one short training run through the Runner."""
+                tag: str) -> tuple[float, float]:
+    """(env steps per wall second, env steps per CPU second of this process) of one short run."""
     from sacclf_core.config import RunConfig
     from sacclf_core.training import Runner
 
@@ -58,15 +58,15 @@ def train_speed(env: str, variant: str, *, steps: int, learning_starts: int, see
         "final_eval=false", "checkpoint_interval=0", *_overrides(variant),
     ])
     runner = Runner(cfg, root / tag)
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     summary = runner.run()
-    wall = time.perf_counter() - t0
+    wall, cpu = time.perf_counter() - t0, time.process_time() - c0
     assert summary.steps == steps
-    return steps / wall
+    return steps / wall, steps / cpu
 
 
 def env_speed(env: str, variant: str, *, steps: int, seed: int) -> float:
-    """Env steps per second of the wrapped environment alone, random actions, no learning."""
+    """Env steps per CPU second of the wrapped environment alone, random actions, no learning."""
     from sacclf_core.config import RunConfig
     from sacclf_core.training import build_clf, build_env, build_system
 
@@ -76,17 +76,17 @@ def env_speed(env: str, variant: str, *, steps: int, seed: int) -> float:
     rng = np.random.default_rng(seed)
     actions = rng.uniform(-1, 1, size=(steps, system.m)).astype(np.float32)
     wrapped.reset(seed=seed)
-    t0 = time.perf_counter()
+    t0 = time.process_time()
     for a in actions:
         _, _, term, trunc, _ = wrapped.step(a)
         if term or trunc:
             wrapped.reset()
-    return steps / (time.perf_counter() - t0)
+    return steps / (time.process_time() - t0)
 
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--steps", type=int, default=1500, help="training steps per run (default 1500)")
+    ap.add_argument("--steps", type=int, default=800, help="training steps per run (default 800)")
     ap.add_argument("--learning-starts", type=int, default=200, help="warm-up steps before updates (default 200)")
     ap.add_argument("--repeats", type=int, default=2, help="rounds per env, order rotated (default 2)")
     ap.add_argument("--env-steps", type=int, default=2000, help="steps of the env-only timing (default 2000)")
@@ -109,18 +109,26 @@ def main(argv: list[str] | None = None) -> int:
         root = Path(tmp)
         names = list(VARIANTS)
         for env in ("nct", "satellite"):
-            speeds: dict[str, list[float]] = {v: [] for v in names}
+            wall: dict[str, list[float]] = {v: [] for v in names}
+            cpu: dict[str, list[float]] = {v: [] for v in names}
             ratios: dict[str, list[float]] = {v: [] for v in names}
+            wall_ratios: dict[str, list[float]] = {v: [] for v in names}
             for r in range(args.repeats):
                 order = names[r % len(names):] + names[:r % len(names)]
                 got = {v: train_speed(env, v, steps=args.steps, learning_starts=args.learning_starts,
                                       seed=args.seed, root=root, tag=f"{env}-{r}-{i}") for i, v in enumerate(order)}
                 for v in names:
-                    speeds[v].append(got[v])
-                    ratios[v].append(got[v] / got["SAC"])
-                print(f"{env} round {r}: " + ", ".join(f"{v} {got[v]:.1f} steps/s" for v in names), file=sys.stderr)
-            train_rows.append({"env": env, "speed": {v: statistics.median(speeds[v]) for v in names},
-                               "ratio": {v: statistics.median(ratios[v]) for v in names}, "ratios": ratios})
+                    wall[v].append(got[v][0])
+                    cpu[v].append(got[v][1])
+                    ratios[v].append(got[v][1] / got["SAC"][1])
+                    wall_ratios[v].append(got[v][0] / got["SAC"][0])
+                print(f"{env} round {r}: " + ", ".join(f"{v} {got[v][0]:.1f} steps/s wall, {got[v][1]:.1f} per CPU s"
+                                                       for v in names), file=sys.stderr)
+            train_rows.append({"env": env, "cpu": {v: statistics.median(cpu[v]) for v in names},
+                               "wall": {v: statistics.median(wall[v]) for v in names},
+                               "ratio": {v: statistics.median(ratios[v]) for v in names},
+                               "wall_ratio": {v: statistics.median(wall_ratios[v]) for v in names},
+                               "ratios": ratios})
             e: dict[str, list[float]] = {v: [] for v in names}
             for r in range(max(args.repeats, 2)):
                 for v in names[r % len(names):] + names[:r % len(names)]:
@@ -140,23 +148,29 @@ def main(argv: list[str] | None = None) -> int:
         f"learning_starts={args.learning_starts}, net {list(sac.net_arch)}, batch {sac.batch_size}, "
         f"seed {args.seed}; {args.repeats} round(s) per env with the order rotated; medians.",
         "",
-        "| env | plain SAC steps/s | SAC-CLF sampled steps/s | SAC-CLF continuous steps/s | "
-        "sampled / SAC | continuous / SAC | per-round ratios (sampled; continuous) |",
-        "| --- | ---: | ---: | ---: | ---: | ---: | --- |",
+        "Speed is env steps per CPU second of the training process (`time.process_time`, one torch thread): on "
+        "a machine shared with other jobs the wall-clock rate mostly measures the neighbours, the CPU rate "
+        "measures the work. The wall-clock rates of the same runs are in the last columns.",
+        "",
+        "| env | plain SAC steps/CPU-s | SAC-CLF sampled | SAC-CLF continuous | sampled / SAC | continuous / SAC | "
+        "per-round ratios (sampled; continuous) | wall steps/s (SAC, sampled, continuous) |",
+        "| --- | ---: | ---: | ---: | ---: | ---: | --- | --- |",
     ]
     for row in train_rows:
-        sp, ra = row["speed"], row["ratio"]
+        sp, ra, w = row["cpu"], row["ratio"], row["wall"]
         per = "; ".join(", ".join(f"{x:.3f}" for x in row["ratios"][v]) for v in ("SAC-CLF sampled",
                                                                                   "SAC-CLF continuous"))
         lines.append(f"| {row['env']} | {sp['SAC']:.1f} | {sp['SAC-CLF sampled']:.1f} | "
                      f"{sp['SAC-CLF continuous']:.1f} | {ra['SAC-CLF sampled']:.3f} | "
-                     f"{ra['SAC-CLF continuous']:.3f} | {per} |")
+                     f"{ra['SAC-CLF continuous']:.3f} | {per} | "
+                     f"{w['SAC']:.1f}, {w['SAC-CLF sampled']:.1f}, {w['SAC-CLF continuous']:.1f} |")
     lines += [
         "",
-        f"Environment alone ({args.env_steps} random-action steps, no learning): each filter wrapper against "
-        "the monitoring wrapper plain SAC trains with (it computes V and the CLF condition but changes nothing).",
+        f"Environment alone ({args.env_steps} random-action steps, no learning, per CPU second): each filter "
+        "wrapper against the monitoring wrapper plain SAC trains with (it computes V and the CLF condition but "
+        "changes nothing).",
         "",
-        "| env | monitor only steps/s | sampled filter steps/s | continuous filter steps/s | "
+        "| env | monitor only steps/CPU-s | sampled filter | continuous filter | "
         "sampled cost per step (ms) | continuous cost per step (ms) |",
         "| --- | ---: | ---: | ---: | ---: | ---: |",
     ]

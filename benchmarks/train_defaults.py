@@ -2,14 +2,14 @@
 
 1. **torch threads.** For each network, fill a replay buffer with random NCT transitions and time
    SAC gradient steps (batch 256) with ``torch.set_num_threads(1)`` and ``(2)``, alternated.
-2. **network size.** Train SAC-CLF on nominal NCT through the runner for ``--steps`` steps with
-   each network and each seed, then evaluate the deterministic policy (with the filter, and
-   without it) from the same initial states; LQR is the reference (NCT's optimum is about LQR's
-   cost for these initial states). Reports steps/s and cost J.
+2. **network size.** Train SAC-CLF and plain SAC on nominal NCT through the runner for
+   ``--steps`` steps with each network and each seed, then evaluate the deterministic policy
+   (with the filter, and without it) from the same initial states; LQR is the reference (NCT's
+   optimum is about LQR's cost for these initial states). Reports steps/s and cost J.
 
 Usage::
 
-    python benchmarks/train_defaults.py            # ~15 min on 2 shared cores
+    python benchmarks/train_defaults.py            # ~5 min on 2 idle cores
     python benchmarks/train_defaults.py --quick
 """
 
@@ -48,20 +48,21 @@ def grad_step_ms(net: list[int], threads: int, *, steps: int, seed: int = 0) -> 
     return (time.perf_counter() - t0) / steps * 1e3
 
 
-def learn(net: list[int], seed: int, *, steps: int, episodes: int, root: Path) -> dict[str, Any]:
+def learn(net: list[int], seed: int, use_filter: bool, *, steps: int, episodes: int, root: Path) -> dict[str, Any]:
     from sacclf_core.config import RunConfig
     from sacclf_core.training import Runner
 
     cfg = RunConfig.for_env("nct").with_overrides([
         f"total_steps={steps}", f"seed={seed}", "sac.net_arch=" + ",".join(map(str, net)),
-        f"eval_episodes={episodes}", "checkpoint_interval=0",
+        f"eval_episodes={episodes}", "checkpoint_interval=0", f"use_filter={str(use_filter).lower()}",
     ])
-    runner = Runner(cfg, root / f"{'x'.join(map(str, net))}-{seed}")
-    t0 = time.perf_counter()
+    runner = Runner(cfg, root / f"{'x'.join(map(str, net))}-{seed}-{use_filter}")
+    t0, c0 = time.perf_counter(), time.process_time()
     s = runner.run()
-    wall = time.perf_counter() - t0
+    wall, cpu = time.perf_counter() - t0, time.process_time() - c0
     ev = s.evaluation
-    return {"net": net, "seed": seed, "steps_per_s": steps / wall,
+    return {"net": net, "seed": seed, "algo": "SAC-CLF" if use_filter else "SAC", "steps_per_s": steps / wall,
+            "steps_per_cpu_s": steps / cpu,
             "J_filtered": ev["policy_filtered"]["cost_J"], "J_unfiltered": ev["policy_unfiltered"]["cost_J"],
             "len_unfiltered": ev["policy_unfiltered"]["length"], "J_lqr": ev["lqr"]["cost_J"],
             "return_filtered": ev["policy_filtered"]["return_"], "return_lqr": ev["lqr"]["return_"],
@@ -70,11 +71,11 @@ def learn(net: list[int], seed: int, *, steps: int, episodes: int, root: Path) -
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--steps", type=int, default=10_000)
-    ap.add_argument("--seeds", type=int, default=2)
+    ap.add_argument("--steps", type=int, default=5000)
+    ap.add_argument("--seeds", type=int, default=1)
     ap.add_argument("--episodes", type=int, default=10)
     ap.add_argument("--grad-steps", type=int, default=300)
-    ap.add_argument("--nets", default="32x32,64x64,256x256")
+    ap.add_argument("--nets", default="64x64,256x256")
     ap.add_argument("--quick", action="store_true")
     ap.add_argument("--out", type=Path, default=DEFAULT_OUT)
     args = ap.parse_args(argv)
@@ -97,10 +98,11 @@ def main(argv: list[str] | None = None) -> int:
     learn_rows = []
     with tempfile.TemporaryDirectory(prefix="sacclf-defaults-") as tmp:
         for seed in range(args.seeds):
-            for net in nets:
-                row = learn(net, seed, steps=args.steps, episodes=args.episodes, root=Path(tmp))
-                learn_rows.append(row)
-                print(row, file=sys.stderr)
+            for use_filter in (True, False):
+                for net in nets:
+                    row = learn(net, seed, use_filter, steps=args.steps, episodes=args.episodes, root=Path(tmp))
+                    learn_rows.append(row)
+                    print(row, file=sys.stderr)
     elapsed = time.perf_counter() - t_start
     lines = [
         "# Default SAC network size and torch threads",
@@ -109,7 +111,7 @@ def main(argv: list[str] | None = None) -> int:
         f"(wall time {elapsed:.0f} s, {platform.machine()}, torch {torch.__version__}, a machine shared with "
         "other jobs).",
         "",
-        f"## torch threads: ms per SAC gradient step (batch 256, median of 2, {args.grad_steps} steps each)",
+        f"## torch threads: wall ms per SAC gradient step (batch 256, median of 2, {args.grad_steps} steps each)",
         "",
         "| net | 1 thread | 2 threads | 2 / 1 |",
         "| --- | ---: | ---: | ---: |",
@@ -118,26 +120,28 @@ def main(argv: list[str] | None = None) -> int:
         lines.append(f"| {net} | {m1:.2f} | {m2:.2f} | {m2 / m1:.2f} |")
     lines += [
         "",
-        f"## network size: SAC-CLF on nominal NCT, {args.steps} steps, then {args.episodes} deterministic "
-        "evaluation episodes",
+        f"## network size: SAC-CLF and plain SAC on nominal NCT, {args.steps} steps, then {args.episodes} "
+        "deterministic evaluation episodes",
         "",
         "cost J = the paper's state cost over the 10 s episode; 'unfiltered' runs the same policy without the "
         "filter (length < 200 means it diverged).",
         "",
-        "| net | seed | train steps/s | J with filter | J without filter | episode length without filter | "
-        "J of LQR |",
-        "| --- | ---: | ---: | ---: | ---: | ---: | ---: |",
+        "| trained as | net | seed | steps per CPU s (wall steps/s) | J with filter | J without filter | "
+        "episode length without filter | J of LQR |",
+        "| --- | --- | ---: | ---: | ---: | ---: | ---: | ---: |",
     ]
     for r in learn_rows:
-        lines.append(f"| {r['net']} | {r['seed']} | {r['steps_per_s']:.0f} | {r['J_filtered']:.3f} | "
+        lines.append(f"| {r['algo']} | {r['net']} | {r['seed']} | "
+                     f"{r['steps_per_cpu_s']:.1f} ({r['steps_per_s']:.1f}) | {r['J_filtered']:.3f} | "
                      f"{r['J_unfiltered']:.3f} | {r['len_unfiltered']:.0f} | {r['J_lqr']:.3f} |")
-    lines += ["", "| net | median steps/s | median J with filter | median J without filter |",
-              "| --- | ---: | ---: | ---: |"]
-    for net in nets:
-        rs = [r for r in learn_rows if r["net"] == net]
-        lines.append(f"| {net} | {statistics.median(r['steps_per_s'] for r in rs):.0f} | "
-                     f"{statistics.median(r['J_filtered'] for r in rs):.3f} | "
-                     f"{statistics.median(r['J_unfiltered'] for r in rs):.3f} |")
+    lines += ["", "| trained as | net | median steps per CPU s | median J with filter | median J without filter |",
+              "| --- | --- | ---: | ---: | ---: |"]
+    for algo in ("SAC-CLF", "SAC"):
+        for net in nets:
+            rs = [r for r in learn_rows if r["net"] == net and r["algo"] == algo]
+            lines.append(f"| {algo} | {net} | {statistics.median(r['steps_per_cpu_s'] for r in rs):.1f} | "
+                         f"{statistics.median(r['J_filtered'] for r in rs):.3f} | "
+                         f"{statistics.median(r['J_unfiltered'] for r in rs):.3f} |")
     lines.append("")
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text("\n".join(lines))
