@@ -350,6 +350,13 @@ class CLFQPFilter:
             u_ref = np.clip(u_bar, self._lo, self._hi)
             tol = SAMPLED_UTOL * float(np.max(self._hi - self._lo))
             e_ref = self.error_near(x, sys.step(x, u_ref, dt, nominal=True))
+            v_ref = float(e_ref @ self.clf.P @ e_ref)
+            if v_ref <= math.exp(-eta * dt) * V:
+                # The clipped proposal already meets the condition: it is the solution (lambda = 0),
+                # whatever the sensitivity, so skip the linearisation.
+                sol = QPSolution(u_ref, 0.0, 0.0, "exact" if p.backend == "exact" else "proxsuite",
+                                 time.perf_counter() - t0)
+                return sol, v_ref, 1
             G = self._predict_jacobian(x, u_ref, e_ref)
             hint: dict[str, float] = {}
             for iterations in range(1, SAMPLED_MAX_ITER + 1):  # noqa: B007 (reported)
