@@ -28,7 +28,6 @@ from typing import Any
 import msgspec.msgpack
 import zstandard
 
-
 #: what a browser sends first: its viewport camera (a 640 x 480 view from +z).
 CAMERA = {"type": "ViewerCameraMessage", "wxyz": [1.0, 0.0, 0.0, 0.0], "position": [0.0, 0.0, 3.0],
           "fov": 1.0, "near": 0.01, "far": 100.0, "image_height": 480, "image_width": 640,

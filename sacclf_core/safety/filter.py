@@ -69,8 +69,9 @@ import numpy as np
 
 from sacclf_core.clf import QuadraticCLF
 from sacclf_core.config import FilterParams
-from sacclf_core.errors import FilterError
+from sacclf_core.errors import FilterError, SolverError
 from sacclf_core.safety.adaptive import adapt_k_eta, eta_of
+from sacclf_core.safety.guard import FallbackCounter, NonFiniteError, check_solution, safe_command, sanitize_proposal
 from sacclf_core.safety.qp import SAMPLED_SOLVERS, SOLVERS, QPSolution, QuadraticConstraint
 from sacclf_core.systems.base import ControlAffineSystem
 
@@ -107,6 +108,10 @@ class FilterResult:
         v_next_pred: V at the nominal RK4 prediction of the next state under ``u`` (sampled
             condition; NaN for the continuous one, which does not predict over the step).
         iterations: QP solves this step took (re-linearisations of the sampled condition).
+        fallback: ``None``, or the fallback this step took (``"nonfinite_proposal"``,
+            ``"backend_failed"``, ``"sampled_failed"``, ``"safe_command"``; see
+            :mod:`sacclf_core.safety.guard`).
+        fallback_reason: what failed, when ``fallback`` is set.
     """
 
     u: np.ndarray
@@ -124,6 +129,8 @@ class FilterResult:
     condition: str = "continuous"
     v_next_pred: float = math.nan
     iterations: int = 1
+    fallback: str | None = None
+    fallback_reason: str = ""
 
 
 @dataclass(frozen=True)
@@ -188,6 +195,8 @@ class CLFQPFilter:
         self.k_eta = 0.0
         self.u_prev = np.clip(np.zeros(system.m), self._lo, self._hi)
         self._last: tuple[np.ndarray, np.ndarray, float, float] | None = None
+        #: how many times each fallback of :mod:`sacclf_core.safety.guard` was taken.
+        self.fallbacks = FallbackCounter()
 
     # ----------------------------------------------------------------- parameters
     @property
@@ -252,24 +261,32 @@ class CLFQPFilter:
     def filter(self, x: np.ndarray, u_rl: np.ndarray) -> FilterResult:
         """Filter the proposed command ``u_rl`` at state ``x`` (both physical units).
 
+        A proposal with NaN or inf entries, a failing backend or a failing sampled solve take the
+        fallbacks of :mod:`sacclf_core.safety.guard` (reported in ``fallback``, counted in
+        :attr:`fallbacks`); the command returned is always finite and inside the box.
+
         Raises:
-            FilterError: ``x`` or ``u_rl`` has the wrong shape or is not finite.
+            FilterError: ``x`` or ``u_rl`` has the wrong shape.
+            NonFiniteError: ``x`` is not finite, or V and its Lie derivatives are not finite there.
         """
         p = self._params
         x = self._vector("x", x, self.system.n)
-        u_rl = self._vector("u_rl", u_rl, self.system.m)
-        V, Lf, Lg = self.lie_derivatives(x)
+        u_rl, replaced = sanitize_proposal(self._vector("u_rl", u_rl, self.system.m, finite=False), self.u_prev)
+        with np.errstate(over="ignore", invalid="ignore"):
+            V, Lf, Lg = self.lie_derivatives(x)
         if not (math.isfinite(V) and math.isfinite(Lf) and np.all(np.isfinite(Lg))):
-            raise FilterError(f"the CLF Lie derivatives are not finite at x={x.tolist()}")
+            raise NonFiniteError(f"the CLF Lie derivatives are not finite at x={x.tolist()}")
         k_eta = self.k_eta
         eta = eta_of(k_eta, p.eta0)
         weight = 1.0 + p.beta
         u_bar = (u_rl + p.beta * self.u_prev) / weight if p.beta > 0.0 else u_rl
-        v_next_pred, iterations = math.nan, 1
-        if p.condition == "sampled":
-            sol, v_next_pred, iterations = self._solve_sampled(x, V, eta, u_bar, weight, p)
-        else:
-            sol = SOLVERS[p.backend](u_bar, Lg, Lf + eta * V, self._lo, self._hi, weight=weight, k_eps=p.k_eps)
+        sol, v_next_pred, iterations, fallback, reason = self._solve(x, V, Lf, Lg, eta, u_bar, weight, p)
+        if replaced:
+            self.fallbacks.add("nonfinite_proposal")
+            if fallback is None:
+                fallback, reason = "nonfinite_proposal", "the proposed command had NaN or inf entries (u_prev used)"
+        if fallback is not None and fallback != "nonfinite_proposal":
+            self.fallbacks.add(fallback)
         u = sol.u
         with self._lock:
             self.u_prev = u
@@ -290,7 +307,42 @@ class CLFQPFilter:
             condition=p.condition,
             v_next_pred=v_next_pred,
             iterations=iterations,
+            fallback=fallback,
+            fallback_reason=reason,
         )
+
+    def _solve(
+        self, x: np.ndarray, V: float, Lf: float, Lg: np.ndarray, eta: float, u_bar: np.ndarray, weight: float,
+        p: FilterParams,
+    ) -> tuple[QPSolution, float, int, str | None, str]:
+        """The QP with the fallbacks of :mod:`sacclf_core.safety.guard`.
+
+        Returns:
+            (solution inside the box, V at the prediction or NaN, solves, fallback or None, reason).
+        """
+        lo, hi, reason = self._lo, self._hi, ""
+        kind: str | None = None
+        backends = [p.backend] if p.backend == "exact" else [p.backend, "exact"]
+        if p.condition == "sampled":
+            for backend in backends:
+                try:
+                    with np.errstate(over="ignore", invalid="ignore"):
+                        sol, v_next_pred, iterations = self._solve_sampled(
+                            x, V, eta, u_bar, weight, p if backend == p.backend else p.replace(backend=backend))
+                    return check_solution(sol, lo, hi), v_next_pred, iterations, kind, reason
+                except (SolverError, np.linalg.LinAlgError, OverflowError, ValueError) as e:
+                    reason += f"{backend} (sampled): {type(e).__name__}: {e}; "
+                    kind = "backend_failed"
+            kind, backends = "sampled_failed", ["exact"]
+        b = Lf + eta * V
+        for backend in backends:
+            try:
+                sol = SOLVERS[backend](u_bar, Lg, b, lo, hi, weight=weight, k_eps=p.k_eps)
+                return check_solution(sol, lo, hi), math.nan, 1, kind, reason
+            except (SolverError, OverflowError, ValueError, ZeroDivisionError) as e:
+                reason += f"{backend}: {type(e).__name__}: {e}; "
+                kind = "backend_failed"
+        return safe_command(Lg, b, u_bar, lo, hi), math.nan, 1, "safe_command", reason
 
     # ----------------------------------------------------------------- sampled condition
     def error_near(self, x: np.ndarray, x_new: np.ndarray) -> np.ndarray:
@@ -405,13 +457,13 @@ class CLFQPFilter:
         )
 
     @staticmethod
-    def _vector(name: str, value: np.ndarray, size: int) -> np.ndarray:
+    def _vector(name: str, value: np.ndarray, size: int, *, finite: bool = True) -> np.ndarray:
         try:
             arr = np.asarray(value, dtype=np.float64)
         except (TypeError, ValueError) as e:
             raise FilterError(f"{name} must be a real vector of shape ({size},), got {value!r}") from e
         if arr.shape != (size,):
             raise FilterError(f"{name} must have shape ({size},), got shape {arr.shape}")
-        if not math.isfinite(float(arr.sum())) and not np.all(np.isfinite(arr)):
-            raise FilterError(f"{name} must be finite (no NaN or inf), got {arr.tolist()}")
+        if finite and not np.all(np.isfinite(arr)):
+            raise NonFiniteError(f"{name} must be finite (no NaN or inf), got {arr.tolist()}")
         return arr

@@ -31,7 +31,9 @@ class CLFFilterWrapper(gym.Wrapper):
     ``action_proposed`` / ``action_applied`` (normalised, float32), ``u_rl`` / ``u`` (physical),
     ``slack``, ``eta``, ``k_eta``, ``V``, ``V_next``, ``vdot_pred``, ``intervened``,
     ``violated`` (measured, ARCHITECTURE decision 7), ``rose``, ``solve_time``, ``condition``
-    (``"continuous"`` or ``"sampled"``, the CLF condition the filter enforced).
+    (``"continuous"`` or ``"sampled"``, the CLF condition the filter enforced), ``fallback`` and
+    ``fallback_reason`` (``None`` and ``""`` unless the step took a fallback of
+    :mod:`sacclf_core.safety.guard`).
 
     Args:
         env: an environment whose ``unwrapped`` is a :class:`ControlEnv`.
@@ -86,5 +88,7 @@ class CLFFilterWrapper(gym.Wrapper):
             "rose": bool(obs_res.rose) if obs_res else True,
             "solve_time": res.solve_time,
             "condition": res.condition,
+            "fallback": res.fallback,
+            "fallback_reason": res.fallback_reason,
         }
         return obs, reward, terminated, truncated, info

@@ -27,6 +27,7 @@ from stable_baselines3.common.vec_env import DummyVecEnv
 
 from sacclf_core.config import FilterParams, RunConfig
 from sacclf_core.errors import ConfigError, SacClfError
+from sacclf_core.safety.guard import record_fallback
 from sacclf_core.telemetry import EpisodeAccumulator, EpisodeRecord, StepRecord, Telemetry
 from sacclf_core.training.envs import build_clf, build_env, build_system
 from sacclf_core.training.record import (
@@ -436,7 +437,7 @@ class Runner:
         )
         self._summary = summary
         write_json_atomic(self.out_dir / "summary.json", {"config": self.config.to_dict(), **summary.to_dict()})
-        self.record.event("end", self._step, state=state, stopped=stopped)
+        self.record.event("end", self._step, state=state, stopped=stopped, fallbacks=self.filter.fallbacks.as_dict())
         self.record.flush()
         self.model.logger.close()
         self.record.close()
@@ -469,6 +470,8 @@ class Runner:
         flt = info["filter"]
         step = int(self.model.num_timesteps)
         terminated = done and not info.get("TimeLimit.truncated", False)
+        if flt.get("fallback"):  # a documented filter fallback (sacclf_core.safety.guard) -> events.jsonl
+            record_fallback(self.record, step, flt, self.filter.fallbacks)
         self._acc.add(state_cost=info["state_cost"], reward=float(loc["rewards"][0]), u=flt["u"],
                       slack=flt["slack"], intervened=flt["intervened"], violated=flt["violated"], eta=flt["eta"],
                       solve_time=flt["solve_time"], V_next=flt["V_next"])

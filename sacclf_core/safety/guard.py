@@ -1,0 +1,178 @@
+r"""What the safety filter does with bad input and failing solvers.
+
+The promise: :meth:`~sacclf_core.safety.filter.CLFQPFilter.filter` returns a finite command
+inside the actuator box and a finite, non-negative slack for every finite state, or raises a
+named error. It never returns NaN. Each case below either raises or takes a documented fallback;
+a fallback is reported in ``FilterResult.fallback`` (and ``info["filter"]["fallback"]``), counted
+in ``CLFQPFilter.fallbacks`` and written to the run's ``events.jsonl`` by the runner
+(:func:`record_fallback`).
+
+===========================================  =================================================
+input or fault                               what the filter does
+===========================================  =================================================
+state ``x`` with NaN or inf                  raises :class:`NonFiniteError` (no command can be
+                                             certified for a plant state that is not a number)
+V or its Lie derivatives not finite at a     raises :class:`NonFiniteError`
+finite ``x`` (overflow far from the target)
+proposed command with NaN or inf entries     fallback ``"nonfinite_proposal"``: each such entry
+                                             is replaced by the last applied command's
+                                             (``u_prev``, inside the box), then filtered as usual
+filter parameters NaN, inf or out of range   refused by ``FilterParams``
+                                             (:class:`~sacclf_core.errors.ConfigError`); a
+                                             running filter keeps its parameters
+L_gV near zero (near-singular gradient)      no fallback needed: the exact solvers handle
+                                             ``a = 0`` and tiny ``a``; the slack takes what the
+                                             box cannot give
+CLF condition infeasible on the whole box    no fallback needed: the least-violation point (a
+                                             box corner or face) with slack = the violation
+the configured backend (``proxsuite``)       fallback ``"backend_failed"``: the exact solver of
+raises, stops at its iteration limit (its    the same condition
+bound on time), or returns a point that is
+not finite or not in the box
+the sampled condition's exact solve fails    fallback ``"sampled_failed"``: the continuous
+(non-finite prediction, active set not       condition's closed form (which needs only finite
+finishing)                                   L_fV, L_gV)
+every solve above gave no usable point       fallback ``"safe_command"``: the box corner that
+                                             decreases the linearised V fastest, ``u_i = lo_i``
+                                             where ``(L_gV)_i > 0``, ``hi_i`` where it is ``< 0``
+===========================================  =================================================
+
+This module holds the checks; :mod:`sacclf_core.safety.filter` applies them in that order.
+"""
+
+from __future__ import annotations
+
+import math
+import sys
+import threading
+from collections import Counter
+from typing import Any
+
+import numpy as np
+
+from sacclf_core.errors import FilterError, SolverError
+from sacclf_core.safety.qp import QPSolution
+
+#: fallback kinds, in the order the filter may take them.
+FALLBACKS = ("nonfinite_proposal", "backend_failed", "sampled_failed", "safe_command")
+#: a solution may leave the box by this fraction of its width (rounding) before it is refused.
+BOX_RTOL = 1e-9
+#: events.jsonl gets the first RECORD_FIRST fallbacks of a kind, then every RECORD_EVERY-th.
+RECORD_FIRST = 100
+RECORD_EVERY = 1000
+
+
+class NonFiniteError(FilterError):
+    """The state, or V and its Lie derivatives there, are not finite: no command can be certified."""
+
+
+def sanitize_proposal(u_rl: np.ndarray, u_safe: np.ndarray) -> tuple[np.ndarray, bool]:
+    """``u_rl`` with its NaN / inf entries replaced by ``u_safe``'s; and whether any was.
+
+    Args:
+        u_rl: (m,) proposed command, physical units.
+        u_safe: (m,) a finite command inside the box (the last applied one).
+    """
+    bad = ~np.isfinite(u_rl)
+    if not bad.any():
+        return u_rl, False
+    return np.where(bad, u_safe, u_rl), True
+
+
+def check_solution(sol: QPSolution, lo: np.ndarray, hi: np.ndarray) -> QPSolution:
+    """``sol`` clipped exactly into the box, if it is usable.
+
+    Raises:
+        SolverError: ``u``, the slack or the multiplier is not finite, the slack is negative, or
+            ``u`` lies outside the box by more than ``BOX_RTOL`` of its width.
+    """
+    u = np.asarray(sol.u, dtype=np.float64)
+    if u.shape != lo.shape or not np.all(np.isfinite(u)):
+        raise SolverError(f"{sol.backend} returned a command that is not finite: {u.tolist()}")
+    if not (math.isfinite(sol.slack) and sol.slack >= 0.0 and math.isfinite(sol.multiplier)):
+        raise SolverError(f"{sol.backend} returned slack {sol.slack!r}, multiplier {sol.multiplier!r}")
+    tol = BOX_RTOL * np.maximum(hi - lo, 1e-300)
+    if np.any(u < lo - tol) or np.any(u > hi + tol):
+        raise SolverError(f"{sol.backend} returned a command outside the box: {u.tolist()}")
+    return QPSolution(np.clip(u, lo, hi), float(sol.slack), float(sol.multiplier), sol.backend, sol.solve_time)
+
+
+def safe_command(a: np.ndarray, b: float, u_bar: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> QPSolution:
+    """The box corner that minimises a'u (coordinates with a_i = 0 stay at clip(u_bar)).
+
+    Args:
+        a: (m,) finite L_gV.
+        b: finite L_fV + eta V.
+        u_bar: (m,) finite point to stay near where a_i = 0.
+        lo, hi: (m,) box.
+
+    Returns:
+        A solution with backend ``"safe_command"``; its slack is ``max(0, a'u + b)``, capped at
+        the largest float so that it stays finite.
+    """
+    u = np.where(a > 0, lo, np.where(a < 0, hi, np.clip(u_bar, lo, hi)))
+    with np.errstate(all="ignore"):
+        c = float(b + np.sum(a * u))
+    slack = 0.0 if c <= 0.0 else (c if math.isfinite(c) else sys.float_info.max)
+    return QPSolution(u.astype(np.float64), slack, 0.0, "safe_command", 0.0)
+
+
+class FallbackCounter:
+    """Thread-safe counts of fallbacks by kind."""
+
+    def __init__(self) -> None:
+        self._lock = threading.Lock()
+        self._counts: Counter[str] = Counter()
+
+    def add(self, kind: str) -> int:
+        """Count one ``kind``; returns its new count."""
+        with self._lock:
+            self._counts[kind] += 1
+            return self._counts[kind]
+
+    def __getitem__(self, kind: str) -> int:
+        with self._lock:
+            return self._counts[kind]
+
+    def as_dict(self) -> dict[str, int]:
+        with self._lock:
+            return dict(self._counts)
+
+    def total(self) -> int:
+        with self._lock:
+            return sum(self._counts.values())
+
+
+def record_fallback(record: Any, step: int, report: dict[str, Any], counts: FallbackCounter) -> bool:
+    """Write a ``filter_fallback`` event for the step's filter report, rate-limited.
+
+    Args:
+        record: has ``event(kind, step, **data)`` (the run's :class:`RunRecord`).
+        step: environment step.
+        report: ``info["filter"]`` of the step (with ``fallback`` and ``fallback_reason``).
+        counts: the filter's counter (its count for this kind decides whether to write).
+
+    Returns:
+        Whether an event was written (the first ``RECORD_FIRST`` of a kind, then every
+        ``RECORD_EVERY``-th; each event carries the running count).
+    """
+    kind = report.get("fallback")
+    if not kind:
+        return False
+    n = counts[kind]
+    if n > RECORD_FIRST and n % RECORD_EVERY:
+        return False
+    record.event("filter_fallback", step, fallback=kind, reason=str(report.get("fallback_reason", ""))[:500], count=n)
+    return True
+
+
+__all__ = [
+    "BOX_RTOL",
+    "FALLBACKS",
+    "FallbackCounter",
+    "NonFiniteError",
+    "check_solution",
+    "record_fallback",
+    "safe_command",
+    "sanitize_proposal",
+]
