@@ -220,8 +220,10 @@ def write_markdown(
         f"* violated: share of feasible steps (no slack) with V(e_{{k+1}}) > V(e_k) exp(-eta dt) + "
         f"{VIOLATION_RTOL:g} V(e_k) + {VIOLATION_ATOL:g}.",
         "* slack: share of steps where the QP needed slack.",
-        "* solve: filter wall time per step (for the sampled condition: the RK4 predictions, the",
-        "  finite-difference sensitivity and every QP solve).",
+        "* solve: `FilterResult.solve_time` per step: for the continuous condition the QP solve alone, for the",
+        "  sampled one the RK4 predictions, the finite-difference sensitivity and every QP solve. Cells run one",
+        "  after another on a shared machine; the interleaved table at the end times whole `filter()` calls of",
+        "  both conditions alternately on the same inputs and is the fair speed comparison.",
         "* J: mean episode cost (integral of x'x + u'Ru, or the satellite's e'e + u'u).",
         f"* sac (X-trained): SB3 SAC trained through `sacclf_core.training.runner.Runner` for {args.train_steps} "
         "steps at dt = 0.05 s (seed 0, nets 64x64, batch 128, 500 warm-up steps) with the filter of condition X; "
