@@ -87,7 +87,7 @@ class FilterParams(_Config):
         condition: the CLF condition the QP enforces. ``"sampled"`` (default) requires the
             decrease over the held step, V(e(x_pred(u))) <= exp(-eta dt) V(e(x)); ``"continuous"``
             is the paper's Vdot <= -eta V at the start of the step, which the measured V breaks on
-            a third or more of the steps with random proposals (see
+            20-60 % of the steps with random proposals (see
             :mod:`sacclf_core.safety.filter` for the measurements behind the default).
         predictor: the sampled condition's one-step prediction x_pred(u): ``"rk4"`` (the nominal
             RK4 step, linearised in u and re-linearised at the solution) or ``"euler"``
