@@ -23,10 +23,10 @@ q3 now), so that the prediction stays smooth in u.
 Which prediction. ``predictor="euler"``, :math:`\hat x = x + \Delta t (f + g u)`, makes e
 affine in u at once, but it misses the O(dt^2) effect of u on the states u does not drive
 directly (x1 of NCT, the satellite's quaternion), and that is exactly where the continuous
-condition leaks. Measured at dt = 0.05 s with random proposals on the nominal plants (5
+condition leaks. Measured at dt = 0.05 s with random proposals on the nominal plants (3
 episodes, ``benchmarks/results/sampled.md`` has the full table): the measured V broke the
-discrete rate on 39% (NCT) and 64% (satellite) of feasible steps under the continuous
-condition, 49% and 53% under the Euler prediction, and on none under ``predictor="rk4"``. The
+discrete rate on 36% (NCT) and 61% (satellite) of feasible steps under the continuous
+condition, 45% and 51% under the Euler prediction, and on none under ``predictor="rk4"``. The
 RK4 predictor is the nominal one-step RK4 map the adaptation law and the violation test use:
 it is linearised in u at the clipped proposal (finite differences, ``G``), the quadratic is
 solved, and the offset is re-evaluated at the solution with the same ``G`` until the command
@@ -39,10 +39,11 @@ violation test's ``VIOLATION_RTOL``.
 
 Why the default is ``"sampled"``: the product promises that V decreases during learning, and
 only the sampled condition keeps that promise for the measured V at the envs' control period
-(0 violations where the continuous one breaks it on a third to two thirds of the steps with
-random proposals). The price is solve time: about 1-2 ms a step in pure Python against ~10
-us for the continuous closed form (ratios in the benchmark); the cost J of the filtered
-policies is not worse. ``condition="continuous"`` reproduces the paper.
+(0 violations at dt = 0.05, 0.01 and 0.002 s, where the continuous one breaks it on 20-60% of
+the steps with random proposals and on up to 6% with a trained SAC policy). The price is filter
+time: a ``filter()`` call takes about 20x (NCT) and 40x (satellite) longer, about 0.5 and 1.7 ms
+in pure Python; the cost J of one trained policy changes by less than 5% (ratios in the
+benchmark). ``condition="continuous"`` reproduces the paper.
 
 Example:
     >>> import numpy as np
