@@ -6,6 +6,8 @@ Examples::
     sacclf train --env satellite --steps 50000 --out runs/sat --set env.bias=both --set filter.omega_eta=1
     sacclf train --env nct --steps 20000 --out runs/nct-sac --no-filter
     sacclf train --resume runs/nct --steps 40000          # continue from the last checkpoint
+
+Ctrl-C (SIGINT) or SIGTERM writes a checkpoint and exits with status 0.
 """
 
 from __future__ import annotations
@@ -118,7 +120,24 @@ def run(args: argparse.Namespace) -> int:
 
 
 def _drive(runner: Any, *, quiet: bool) -> int:
-    """Run in a background thread; show progress; Ctrl-C stops with a checkpoint."""
+    """Run in a background thread and show progress.
+
+    SIGINT (Ctrl-C) or SIGTERM stops the run after the current step with a checkpoint; the
+    command then exits 0 and prints how to resume. The handler only records the signal (the
+    loop below stops the runner), so it never waits on a lock the interrupted code holds; a
+    second signal while the checkpoint is written is ignored.
+    """
+    import signal
+    import threading
+
+    received: list[int] = []
+
+    def on_signal(signum: int, _frame: object) -> None:
+        received.append(signum)
+
+    handlers = {}
+    if threading.current_thread() is threading.main_thread():
+        handlers = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
     runner.start()
     bar = None
     if not quiet:
@@ -127,15 +146,19 @@ def _drive(runner: Any, *, quiet: bool) -> int:
         st = runner.status()
         bar = tqdm(total=st.total_steps, initial=st.step, unit="step", dynamic_ncols=True, file=sys.stderr,
                    desc="SAC-CLF" if st.use_filter else "SAC")
+    stopping = False
     try:
-        while not runner.join(timeout=0.5):
+        while not runner.join(timeout=0.2):
+            if received and not stopping:
+                stopping = True
+                print(f"\n{signal.Signals(received[0]).name}: stopping after this step and writing a checkpoint ...",
+                      file=sys.stderr, flush=True)
+                runner.stop()
             if bar is not None:
                 _update(bar, runner.status())
-    except KeyboardInterrupt:
-        print("\nstopping: writing a checkpoint ...", file=sys.stderr)
-        runner.stop()
-        runner.join()
     finally:
+        for s, handler in handlers.items():
+            signal.signal(s, handler)
         if bar is not None:
             _update(bar, runner.status())
             bar.close()
@@ -145,8 +168,10 @@ def _drive(runner: Any, *, quiet: bool) -> int:
         return 1
     summary = runner.summary
     if summary is not None and summary.stopped:
-        print(f"stopped at step {summary.steps}; continue with: sacclf train --resume {st.out_dir}")
-        return 130
+        where = "" if summary.checkpoint is None else f"checkpoint {summary.checkpoint}; "
+        print(f"stopped at step {summary.steps}; {where}continue with: sacclf train --resume {st.out_dir}",
+              flush=True)
+        return 0
     _print_summary(runner)
     return 0
 

@@ -29,6 +29,7 @@ from sacclf_core.config import FilterParams, RunConfig
 from sacclf_core.errors import ConfigError, SacClfError
 from sacclf_core.safety.guard import record_fallback
 from sacclf_core.telemetry import EpisodeAccumulator, EpisodeRecord, StepRecord, Telemetry
+from sacclf_core.training.checkpoint import verify_checkpoint
 from sacclf_core.training.envs import build_clf, build_env, build_system
 from sacclf_core.training.record import (
     RunRecord,
@@ -180,6 +181,8 @@ class Runner:
             raise ConfigError(f"config must be a RunConfig, got {type(config).__name__}")
         self.config = config
         self._resumed_from = latest_checkpoint(self.out_dir) if resume else None
+        if self._resumed_from is not None:  # a damaged checkpoint is refused before the run dir is touched
+            verify_checkpoint(self._resumed_from)
         self.telemetry = telemetry if telemetry is not None else Telemetry(decimate=config.telemetry_decimate)
 
         torch.set_num_threads(config.sac.torch_threads)
