@@ -27,6 +27,7 @@ import json
 import logging
 import os
 import platform
+import resource
 import statistics
 import sys
 import tempfile
@@ -43,6 +44,12 @@ def _load() -> float:
     return round(os.getloadavg()[0], 2)
 
 
+def _cpu() -> float:
+    """CPU seconds of this process and of its finished descendants (pool workers, Ray's processes)."""
+    s, c = resource.getrusage(resource.RUSAGE_SELF), resource.getrusage(resource.RUSAGE_CHILDREN)
+    return s.ru_utime + s.ru_stime + c.ru_utime + c.ru_stime
+
+
 def one_sweep(backend: str, workers: int, *, steps: int, seeds: int, root: Path, tag: str) -> dict[str, Any]:
     """Run the sweep once on ``backend``; return its wall times and the summaries it wrote."""
     from sacclf_core.studies.backends import LocalBackend, RayBackend
@@ -52,6 +59,7 @@ def one_sweep(backend: str, workers: int, *, steps: int, seeds: int, root: Path,
     out = root / tag
     startup = 0.0
     ray = None
+    cpu0 = _cpu()
     if backend == "ray":
         import ray
 
@@ -70,6 +78,7 @@ def one_sweep(backend: str, workers: int, *, steps: int, seeds: int, root: Path,
         wall = time.perf_counter() - t0
         if ray is not None:
             ray.shutdown()
+    cpu = _cpu() - cpu0
     if res.failed or res.missing:
         raise RuntimeError(f"{tag}: {len(res.failed)} run(s) failed: {[o.error[:200] for _, o in res.failed]}")
     sums = {p.stem: {k: v for k, v in json.loads(p.read_text()).items() if k not in VOLATILE}
@@ -77,7 +86,7 @@ def one_sweep(backend: str, workers: int, *, steps: int, seeds: int, root: Path,
     run_walls = [json.loads(p.read_text())["task_wall_time_s"] for p in (out / "summaries").glob("*.json")]
     records = sum(f.stat().st_size for f in (out / "runs").rglob("*") if f.is_file())
     return {"wall": wall, "startup": startup, "runs": len(sums), "run_wall_mean": statistics.mean(run_walls),
-            "summaries": sums, "record_bytes": records, "load": (load0, _load())}
+            "summaries": sums, "record_bytes": records, "load": (load0, _load()), "cpu": cpu}
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -108,11 +117,13 @@ def main(argv: list[str] | None = None) -> int:
                 results[(backend, workers)].append(m)
                 print(f"round {r + 1}: {backend:<5} workers={workers}: sweep {m['wall']:6.1f} s"
                       + (f" (+ Ray start-up {m['startup']:.1f} s)" if backend == "ray" else "")
+                      + (f", CPU {m['cpu']:.1f} s" if backend == "local" else "")
                       + f", load {m['load'][0]}->{m['load'][1]}", flush=True)
     reference = results[CASES[0]][0]["summaries"]
     identical = all(m["summaries"] == reference for ms in results.values() for m in ms)
     med = {c: statistics.median(m["wall"] for m in ms) for c, ms in results.items()}
     med_start = {c: statistics.median(m["startup"] for m in ms) for c, ms in results.items()}
+    cpu = {c: statistics.median(m["cpu"] for m in ms) for c, ms in results.items()}
     n_runs = results[CASES[0]][0]["runs"]
     lines = [
         "# Sweep wall time: local process pool vs Ray, 1 and 2 workers",
@@ -130,8 +141,9 @@ def main(argv: list[str] | None = None) -> int:
         "worker processes on both backends.",
         "",
         "| backend | workers | sweep wall s | per run s (mean, in the worker) | speed-up vs 1 worker "
-        "| vs local pool, same workers | Ray start-up s | vs local pool incl. start-up |",
-        "|---|---|---|---|---|---|---|---|",
+        "| vs local pool, same workers | Ray start-up s | vs local pool incl. start-up | CPU s "
+        "| CPU s / wall s |",
+        "|---|---|---|---|---|---|---|---|---|---|",
     ]
     for backend, workers in CASES:
         c = (backend, workers)
@@ -142,7 +154,8 @@ def main(argv: list[str] | None = None) -> int:
         lines.append(f"| {backend} | {workers} | {med[c]:.1f} | {per_run:.1f} | {speed:.2f}x | "
                      + ("–" if backend == "local" else f"{vs:.2f}x") + " | "
                      + ("–" if backend == "local" else f"{med_start[c]:.1f}") + " | "
-                     + ("–" if backend == "local" else f"{vs_total:.2f}x") + " |")
+                     + ("–" if backend == "local" else f"{vs_total:.2f}x") + " | "
+                     + (f"{cpu[c]:.1f} | {cpu[c] / med[c]:.2f} |" if backend == "local" else "– | – |"))
     over1 = med[("ray", 1)] - med[("local", 1)]
     over2 = med[("ray", 2)] - med[("local", 2)]
     rec = statistics.mean(m["record_bytes"] for m in results[("ray", 2)]) / n_runs / 1e3
@@ -152,6 +165,12 @@ def main(argv: list[str] | None = None) -> int:
         f"({over1 / n_runs:+.2f} s and {over2 / n_runs:+.2f} s a run), plus {med_start[('ray', 2)]:.1f} s to "
         "start a local Ray instance (none when joining a running cluster with --address). Each Ray run "
         f"sends its run record ({rec:.0f} kB a run here) back to the driver as a gzipped tar.",
+        "",
+        "CPU s (local backend only): CPU time of this process and its pool workers, start-up "
+        "(spawn, imports of sacclf and torch) included; Ray's workers are children of its own daemons "
+        "and cannot be counted from here. CPU s / wall s is the share of the cores the sweep got: "
+        "a second worker speeds a sweep up only while that share can grow, which it cannot when "
+        "other sessions keep the machine's cores busy (Linux shares CPU time between sessions).",
         "",
         f"Per-run summaries of all {sum(len(v) for v in results.values())} sweeps identical apart from wall "
         f"times and load average: {'yes' if identical else 'NO'}.",
