@@ -113,7 +113,8 @@ TABLE_COLUMNS = {
     "train_steps": "training steps per run",
     "J_mean": "final state cost J (deterministic policy, shared start states), mean over seeds",
     "J_std": "its standard deviation over seeds",
-    "J_ratio_mean": "NCT: J_total / J* with J* = V*(x0) (total = state + control cost), mean over seeds",
+    "J_ratio_mean": "NCT: sum of J_total over the evaluation episodes / sum of J* = V*(x0) (total = state + "
+                    "control cost; V* is the optimum of that cost), mean over seeds",
     "J_ratio_std": "its standard deviation over seeds",
     "viol_first_1000": "fraction of the first 1,000 training steps whose measured V broke the decay rate",
     "viol_train": "the same over the whole run",
@@ -138,8 +139,7 @@ def table_row(env: str, variant: str, summaries: Sequence[dict[str, Any]]) -> di
     for f in finals:
         per = f["per_episode"]
         if per.get("J_star") and per["J_star"][0] is not None:
-            r = _arr(per["J_total"]) / _arr(per["J_star"])
-            ratios.append(float(np.nanmean(r)))
+            ratios.append(float(np.nansum(_arr(per["J_total"])) / np.nansum(_arr(per["J_star"]))))
     Jr = _ms(ratios) if ratios else (math.nan, math.nan)
     trained = [s for s in summaries if "counts" in s]
     row: dict[str, Any] = {
