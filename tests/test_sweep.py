@@ -5,6 +5,7 @@ from __future__ import annotations
 import csv
 import json
 import logging
+import socket
 import sys
 from pathlib import Path
 from typing import Any
@@ -93,7 +94,23 @@ def test_ray_backend_without_ray_says_how_to_install(monkeypatch: pytest.MonkeyP
         RayBackend().start()
     assert main(["sweep", "--backend", "ray", "--out", str(tmp_path), "--set", "total_steps=200"]) == 2
     assert "pip install '.[ray]'" in capsys.readouterr().err
+    assert main(["study", "clf-design", "--backend", "ray", "--address", "auto", "--out", str(tmp_path)]) == 2
+    assert "pip install '.[ray]'" in capsys.readouterr().err
     assert not (tmp_path / "summaries").exists()
+
+
+def test_ray_address_is_checked_before_ray_waits_on_it(capsys: pytest.CaptureFixture[str], tmp_path: Path) -> None:
+    pytest.importorskip("ray")
+    with pytest.raises(ConfigError, match=r"address must be 'auto' or HOST:PORT .*got 'headnode'"):
+        make_backend("ray", address="headnode")
+    with socket.socket() as s:  # a port on this machine that nothing listens on
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    args = ["sweep", "--backend", "ray", "--address", f"127.0.0.1:{port}", "--set", "total_steps=200",
+            "--out", str(tmp_path)]
+    assert main(args) == 2
+    err = capsys.readouterr().err
+    assert f"no Ray cluster answers at address '127.0.0.1:{port}'" in err and f"--port={port}" in err
 
 
 # ----------------------------------------------------------------------------- local runs
@@ -174,7 +191,8 @@ def ray_local(tmp_path_factory: pytest.TempPathFactory) -> Any:
         ray.shutdown()
 
 
-def test_ray_sweep_gives_the_local_summaries(ray_local: Any, local_sweep: Path, tmp_path: Path) -> None:
+def test_ray_sweep_gives_the_local_summaries(ray_local: Any, local_sweep: Path, tmp_path: Path,
+                                             capsys: pytest.CaptureFixture[str]) -> None:
     backend = RayBackend(workers=2)
     calls: list[tuple[str, str]] = []
     res = run_sweep(SPEC, tmp_path, backend=backend,
@@ -197,6 +215,8 @@ def test_ray_sweep_gives_the_local_summaries(ray_local: Any, local_sweep: Path, 
             [{k: v for k, v in r.items() if k not in drop} for r in csv.DictReader(g)]
     man = json.loads((tmp_path / "sweep" / "sweep.json").read_text())
     assert man["invocations"][-1]["backend"] == "ray" and man["invocations"][-1]["cluster_cpus"] == 2
-    # started again on Ray: nothing left to run
-    again = run_sweep(SPEC, tmp_path, backend=RayBackend(workers=2))
-    assert [o.status for o in again.outcomes] == ["skipped", "skipped"]
+    # started again from the command line on this Ray: nothing left to run
+    capsys.readouterr()
+    assert main(["sweep", "--grid", "filter.beta=0,1", "--set", "total_steps=200", "--backend", "ray",
+                 "--workers", "2", "--out", str(tmp_path)]) == 0
+    assert "2 finished run(s) skipped" in capsys.readouterr().out

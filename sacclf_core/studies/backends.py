@@ -45,6 +45,7 @@ import logging
 import multiprocessing
 import os
 import shutil
+import socket
 import tarfile
 import tempfile
 import time
@@ -247,6 +248,36 @@ def ray_worker_task(task: Task) -> tuple[Outcome, dict[str, Any] | None, bytes |
         return outcome, summary, _pack_dir(run_dir) if run_dir.is_dir() else None
 
 
+def _check_address(address: str | None) -> str | None:
+    """``None``, ``"auto"``, ``ray://...`` or ``HOST:PORT``.
+
+    Raises:
+        ConfigError: anything else.
+    """
+    if address is None or address == "auto" or (isinstance(address, str) and address.startswith("ray://")):
+        return address
+    host, sep, port = address.rpartition(":") if isinstance(address, str) else ("", "", "")
+    if not sep or not host or not port.isdigit() or not 0 < int(port) < 65536:
+        raise ConfigError(f"address must be 'auto' or HOST:PORT with a port in [1, 65535], got {address!r}")
+    return address
+
+
+def _probe(address: str) -> None:
+    """Fail fast when nothing listens at ``HOST:PORT`` (Ray itself retries for minutes).
+
+    Raises:
+        BackendError: the connection is refused or times out.
+    """
+    if address.startswith("ray://"):
+        return  # a Ray Client address: Ray checks it
+    host, _, port = address.rpartition(":")
+    try:
+        socket.create_connection((host.strip("[]"), int(port)), timeout=5.0).close()
+    except OSError as e:
+        raise BackendError(f"no Ray cluster answers at address {address!r} ({e}); start its head there with "
+                           f"`ray start --head --port={port}`, or use --address auto on the head itself") from e
+
+
 class RayBackend(RunBackend):
     """Ray core tasks on a local Ray instance or an existing cluster.
 
@@ -259,15 +290,14 @@ class RayBackend(RunBackend):
         workers: tasks in flight at once; default the cluster's CPUs.
 
     Raises:
+        ConfigError: an address of another form.
         BackendError: (on :meth:`start`) Ray is not installed, or the cluster cannot be reached.
     """
 
     name = "ray"
 
     def __init__(self, address: str | None = None, workers: int | None = None) -> None:
-        if address is not None and (not isinstance(address, str) or not address.strip()):
-            raise ConfigError(f"address must be 'auto' or HOST:PORT, got {address!r}")
-        self.address = address
+        self.address = _check_address(address)
         self._workers = None if workers is None else _check_workers(workers)
         self._ray: Any = None
         self._remote: Any = None
@@ -294,6 +324,8 @@ class RayBackend(RunBackend):
         except ImportError as e:
             raise BackendError(RAY_INSTALL_HINT) from e
         if not ray.is_initialized():
+            if self.address is not None and self.address != "auto":
+                _probe(self.address)
             try:
                 if self.address is None:  # "local": a new instance even if `ray start` left one running
                     ray.init(address="local", num_cpus=self._workers or os.cpu_count() or 1,
