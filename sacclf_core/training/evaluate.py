@@ -13,7 +13,7 @@ import json
 from pathlib import Path
 from typing import Any
 
-from sacclf_core.baselines import LQRController
+from sacclf_core.baselines import LQRController, ZeroController
 from sacclf_core.clf import QuadraticCLF
 from sacclf_core.config import EnvConfig, FilterParams, RunConfig
 from sacclf_core.errors import ConfigError
@@ -84,11 +84,12 @@ def evaluate_run(
     episodes: int,
     params: FilterParams | None = None,
 ) -> dict[str, dict[str, float]]:
-    """The final evaluation: the policy with the filter, without it, and the LQR baseline.
+    """The final evaluation: the policy with the filter, without it, and the baselines.
 
     Returns:
-        ``{"policy_filtered": ..., "policy_unfiltered": ..., "lqr": ...}``, each the
-        :func:`summarize` of ``episodes`` episodes from the same initial states.
+        ``{"policy_filtered": ..., "policy_unfiltered": ..., "lqr": ..., "clf_qp": ...}``, each
+        the :func:`summarize` of ``episodes`` episodes from the same initial states; ``clf_qp``
+        is the filter on a zero proposal.
     """
     params = params or config.filter
     seed = config.seed + EVAL_SEED_OFFSET
@@ -99,6 +100,8 @@ def evaluate_run(
                                                        use_filter=False, params=params)),
         "lqr": summarize(rollout_episodes(state_feedback_controller(LQRController(system, clf)), system, clf,
                                           config.env, params, use_filter=False, episodes=episodes, seed=seed)),
+        "clf_qp": summarize(rollout_episodes(state_feedback_controller(ZeroController(system)), system, clf,
+                                             config.env, params, use_filter=True, episodes=episodes, seed=seed)),
     }
 
 

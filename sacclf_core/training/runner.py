@@ -196,6 +196,7 @@ class Runner:
         self._run_event = threading.Event()
         self._run_event.set()
         self._stop = threading.Event()
+        self._done = threading.Event()
         self._pending: FilterParams | None = None
         self._state = "created"
         self._error: str | None = None
@@ -289,11 +290,14 @@ class Runner:
         return self._thread
 
     def join(self, timeout: float | None = None) -> bool:
-        """Wait for a :meth:`start`-ed run; True once it has ended."""
+        """Wait for a :meth:`start`-ed run; True once it has ended.
+
+        Waits on an event rather than ``Thread.join``: a ``join`` interrupted by Ctrl-C can leave
+        the thread marked as stopped while it still runs (CPython < 3.12).
+        """
         if self._thread is None:
             return self._state in ("finished", "failed")
-        self._thread.join(timeout)
-        return not self._thread.is_alive()
+        return self._done.wait(timeout)
 
     def pause(self) -> None:
         """Hold the training loop before its next environment step."""
@@ -397,6 +401,8 @@ class Runner:
             self._run()
         except Exception:  # recorded in status() and events.jsonl by _run
             log.exception("training run in %s failed", self.out_dir)
+        finally:
+            self._done.set()
 
     def _run(self) -> RunSummary:
         cfg = self.config
