@@ -30,12 +30,44 @@ if TYPE_CHECKING:
 DEFAULT_STEPS = 200_000
 
 
+def _port(text: str) -> int:
+    """``--port``: an integer in [1, 65535] (viser would retry an impossible port forever)."""
+    try:
+        v = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"must be an integer in [1, 65535], got {text!r}") from None
+    if not 1 <= v <= 65535:
+        raise argparse.ArgumentTypeError(f"must be an integer in [1, 65535], got {v}")
+    return v
+
+
+def check_host(host: str) -> str:
+    """``host`` if this machine can listen on it (viser would retry a bad address forever).
+
+    Raises:
+        ConfigError: the name does not resolve or no socket can be bound to it.
+    """
+    import socket
+
+    from sacclf_core.errors import ConfigError
+
+    try:
+        infos = socket.getaddrinfo(host or None, 0, type=socket.SOCK_STREAM, flags=socket.AI_PASSIVE)
+        family, kind, proto, _, addr = infos[0]
+        with socket.socket(family, kind, proto) as probe:
+            probe.bind(addr)
+    except (OSError, UnicodeError) as e:
+        raise ConfigError(f"--host must be an address of this machine (e.g. 127.0.0.1 or 0.0.0.0), got {host!r}: "
+                          f"{e}") from None
+    return host
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="sacclf-dashboard",
                                 description="Live SAC-CLF training dashboard (viser) over a background worker.")
     p.add_argument("--host", default="127.0.0.1",
                    help="address to listen on (default 127.0.0.1: this machine only; 0.0.0.0 for everyone)")
-    p.add_argument("--port", type=int, default=8080,
+    p.add_argument("--port", type=_port, default=8080,
                    help="port to listen on; if taken, the next free one is used and printed (default 8080)")
     p.add_argument("--env", choices=("satellite", "nct"), default=None,
                    help="environment of the first run (default satellite, or the config file's)")
@@ -62,7 +94,7 @@ def load_config(path: Path | None, env: str | None, steps: int | None) -> RunCon
     from sacclf_core.errors import ConfigError
 
     if path is None:
-        config = RunConfig.for_env(env or "satellite", total_steps=steps or DEFAULT_STEPS)
+        config = RunConfig.for_env(env or "satellite", total_steps=DEFAULT_STEPS if steps is None else steps)
     else:
         try:
             data = json.loads(path.read_text())
@@ -85,6 +117,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     try:
         config = load_config(args.config, args.env, args.steps)
         passcode = _passcode(args.passcode)
+        check_host(args.host)
         return serve(config, host=args.host, port=args.port, runs_dir=args.runs_dir, worker_kind=args.worker,
                      start_training=not args.no_start, passcode=passcode)
     except SacClfError as e:

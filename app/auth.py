@@ -212,6 +212,18 @@ class AccessPolicy:
                 "entered the operator passcode (folder *Operator*).")
 
 
+def check_setting(name: str, value: Any) -> str | None:
+    """``None`` if ``value`` is one the run-setting widget ``name`` offers, else the reason."""
+    from app.controls import CLF_OPTIONS, ENV_OPTIONS
+
+    allowed: dict[str, tuple[Any, ...]] = {"env": ENV_OPTIONS, "clf": CLF_OPTIONS, "bias": (True, False)}
+    if name not in allowed:
+        return f"unknown run setting {name!r}; allowed: {', '.join(allowed)}"
+    if isinstance(value, bool) != (name == "bias") or value not in allowed[name]:
+        return f"{name} must be one of {', '.join(map(repr, allowed[name]))}, got {value!r}"
+    return None
+
+
 def resolve_run_path(runs_dir: Path, text: str) -> Path:
     """The run directory that ``text`` names, if it lies inside ``runs_dir``.
 
@@ -286,17 +298,31 @@ class OperatorGate:
         dashboard.gate = self
 
     # ------------------------------------------------------------------ the check
-    def allow(self, kind: str, name: str, client: viser.ClientHandle | None) -> bool:
+    def allow(self, kind: str, name: str, client: viser.ClientHandle | None, value: Any = None) -> bool:
         """Whether an event may act; if not, undo what the client's widget shows and tell it.
 
         Args:
             kind: ``"param"`` (slider), ``"setting"`` (dropdown or checkbox) or ``"command"``.
             name: the parameter, setting or command name.
             client: the client that sent the event (``None``: the server itself).
+            value: a setting's new value, checked against the options the widget offers (a
+                client can send any string for a dropdown; an unknown environment would leave
+                the dashboard unable to start any run).
         """
         client_id = None if client is None else client.client_id
-        if self.policy.may_control(client_id):
+        if not self.policy.may_control(client_id):
+            return self._deny(kind, name, client)
+        problem = check_setting(name, value) if kind == "setting" else None
+        if problem is None:
             return True
+        self._undo(kind, name)
+        self.dashboard.controls.param_message.content = f"✗ {problem}"
+        if client is not None:
+            client.add_notification("Value refused", problem, auto_close_seconds=6.0, color="red")
+        return False
+
+    def _deny(self, kind: str, name: str, client: viser.ClientHandle | None) -> bool:
+        client_id = None if client is None else client.client_id
         self.refused += 1
         log.info("refused %s %s from client %s: no operator rights", kind, name, client_id)
         self._undo(kind, name)
@@ -443,6 +469,7 @@ __all__ = [
     "OperatorGate",
     "PathRefusedError",
     "check_passcode",
+    "check_setting",
     "is_loopback",
     "resolve_run_path",
     "resume_run",

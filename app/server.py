@@ -211,13 +211,13 @@ class Dashboard:
             self._snap_tokens[name] = self._snap_tokens.get(name, 0) + 1
             spec = next(s for s in SLIDERS if s.name == name)
             try:
+                new = self.params.replace(**{name: value})  # validated; used by the next run
+                # the slider's range is checked before the running filter is touched
+                if not spec.low <= value <= spec.high:
+                    raise SacClfError(f"{name} must be in [{spec.low:g}, {spec.high:g}] on this slider, got {value:g}")
                 status = self.worker.status()
                 if status is not None and status.state in ACTIVE_STATES:
                     new = self.worker.set_filter_params(**{name: value})
-                else:
-                    new = self.params.replace(**{name: value})  # validated; used by the next run
-                if not spec.low <= value <= spec.high:
-                    raise SacClfError(f"{name} must be in [{spec.low:g}, {spec.high:g}] on this slider, got {value:g}")
             except SacClfError as e:
                 self._refuse(name, value, str(e), client)
                 return
@@ -249,7 +249,7 @@ class Dashboard:
 
     def on_setting(self, name: str, value: Any, client: viser.ClientHandle | None) -> None:
         """Environment, CLF design or model bias changed: start a new run with it."""
-        if self.gate is not None and not self.gate.allow("setting", name, client):
+        if self.gate is not None and not self.gate.allow("setting", name, client, value):
             return
         with self._run_lock:
             if self.settings.get(name) == value:

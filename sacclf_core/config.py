@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import re
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import Any, TypeVar
@@ -140,6 +141,12 @@ class EnvConfig(_Config):
         check_choice("env.name", self.name, ENV_NAMES)
         if not isinstance(self.bias, str):
             raise ConfigError(f"env.bias must be a preset name, got {self.bias!r}")
+        from sacclf_core.systems import SYSTEMS  # local: the systems import this module
+
+        presets = SYSTEMS[self.name].bias_presets
+        if self.bias not in presets:
+            raise ConfigError(f"env.bias must be one of {', '.join(map(repr, presets))} for {self.name}, "
+                              f"got {self.bias!r}")
         _set(self, "dt", check_real("env.dt", self.dt, low=0.0, high=1.0, low_open=True))
         _set(self, "horizon", check_int("env.horizon", self.horizon, low=1, high=1_000_000))
         _set(self, "substeps", check_int("env.substeps", self.substeps, low=1, high=100))
@@ -231,8 +238,8 @@ class SacConfig(_Config):
             raise ConfigError(f"sac.net_arch must be a non-empty list of layer widths in [1, 4096], got {arch!r}")
         _set(self, "net_arch", arch)
         _set(self, "torch_threads", check_int("sac.torch_threads", self.torch_threads, low=1, high=64))
-        if not isinstance(self.device, str) or not self.device:
-            raise ConfigError(f"sac.device must be a torch device name such as 'cpu', got {self.device!r}")
+        if not isinstance(self.device, str) or not re.fullmatch(r"cpu|auto|mps|cuda(:\d+)?", self.device):
+            raise ConfigError(f"sac.device must be 'cpu', 'cuda', 'cuda:<n>', 'mps' or 'auto', got {self.device!r}")
 
 
 def _is_positive(text: str) -> bool:
