@@ -351,6 +351,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--rate", type=float, default=100.0)
     p.add_argument("--slider-s", type=float, default=10.0)
     p.add_argument("--soak-s", type=float, default=600.0)
+    p.add_argument("--warm-steps", type=int, default=0,
+                   help="before the soak, wait (at most 30 min) until training passes this step, so that the "
+                        "bounded buffers (telemetry ring of 20,000 steps, replay buffer) are full")
     p.add_argument("--worker", choices=("process", "thread"), default=None)
     p.add_argument("--out", type=Path, default=ROOT / "benchmarks" / "results" / "load.md")
     args = p.parse_args(argv)
@@ -373,12 +376,19 @@ def main(argv: list[str] | None = None) -> int:
                 elif ph == "sliders":
                     results[ph] = phase_sliders(s, args.rate, args.slider_s)
                 else:
+                    if args.warm_steps:
+                        from app.worker import wait_for
+
+                        t0 = time.monotonic()
+                        wait_for(lambda: s.step() >= args.warm_steps, 1800.0, period=1.0)
+                        s.notes.append(f"The soak started at training step {s.step():,} after a warm-up of "
+                                       f"{time.monotonic() - t0:.0f} s (`--warm-steps {args.warm_steps}`).")
                     results[ph] = phase_soak(s, args.soak_s, log=lambda m: print(m, flush=True))
                 print(json.dumps({k: v for k, v in results[ph].items() if k != "samples"}, default=str), flush=True)
         finally:
             s.close()
     out = args.out
-    text = report(results, args, [])
+    text = report(results, args, s.notes)
     if out.exists() and args.phase:  # keep the other phases' sections of an earlier run
         old = out.read_text()
         kept = [sec for sec in old.split("\n## ")[1:] if not any(sec.startswith(t) for t in _titles(phases))]
