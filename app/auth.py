@@ -22,7 +22,9 @@ at once (viser has already shown it to every tab) and the client is told why.
 The passcode is compared with :func:`hmac.compare_digest` on its UTF-8 bytes, never logged, never
 put into a GUI element, and the text box it is typed into belongs to that one client and is
 cleared after every attempt. After :attr:`AccessPolicy.max_failures` wrong attempts in a row a
-client must wait :attr:`AccessPolicy.lockout_s` seconds before the next one.
+client must wait :attr:`AccessPolicy.lockout_s` seconds before the next one; since a reconnecting
+tab is a new client, :data:`GLOBAL_FAILURES` wrong attempts from all clients within
+``lockout_s`` make every client wait.
 
 :func:`resolve_run_path` is the only way a path typed into the GUI reaches the worker: it
 accepts run directories (and a run's latest checkpoint) inside the runs directory only, after
@@ -53,6 +55,8 @@ log = logging.getLogger(__name__)
 #: environment variable holding the operator passcode.
 PASSCODE_ENV = "SACCLF_PASSCODE"
 PASSCODE_MIN, PASSCODE_MAX = 4, 256
+#: wrong attempts from all clients together within ``lockout_s`` that lock out every client.
+GLOBAL_FAILURES = 20
 MODES = ("open", "passcode", "read-only")
 
 
@@ -139,6 +143,8 @@ class AccessPolicy:
         self._unlocked: set[int] = set()
         self._failures: dict[int, int] = {}
         self._blocked_until: dict[int, float] = {}
+        self._recent_failures: list[float] = []  # times of wrong attempts from any client
+        self._all_blocked_until = 0.0
         if self._secret is not None:
             self.mode = "passcode"
         elif is_loopback(host):
@@ -171,7 +177,7 @@ class AccessPolicy:
             raise AccessDeniedError("no operator passcode is configured on this server")
         now = self._clock()
         with self._lock:
-            wait = self._blocked_until.get(client_id, 0.0) - now
+            wait = max(self._blocked_until.get(client_id, 0.0), self._all_blocked_until) - now
             if wait > 0:
                 raise AccessDeniedError(f"too many wrong passcodes; try again in {math.ceil(wait)} s")
             ok = hmac.compare_digest(attempt.encode("utf-8", "surrogatepass"), self._secret)
@@ -185,6 +191,11 @@ class AccessPolicy:
                 if n >= self.max_failures:
                     self._failures[client_id] = 0
                     self._blocked_until[client_id] = now + self.lockout_s
+                # a new connection is a new client: bound the attempts of all clients together too
+                self._recent_failures = [t for t in self._recent_failures if t > now - self.lockout_s] + [now]
+                if len(self._recent_failures) >= GLOBAL_FAILURES:
+                    self._recent_failures = []
+                    self._all_blocked_until = now + self.lockout_s
         log.info("operator unlock %s for client %d", "granted" if ok else "refused", client_id)
         return ok
 

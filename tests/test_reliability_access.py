@@ -22,7 +22,7 @@ import pytest
 pytest.importorskip("stable_baselines3")
 pytest.importorskip("viser")
 
-from app.auth import (  # noqa: E402
+from app.auth import (
     AccessDeniedError,
     AccessPolicy,
     OperatorGate,
@@ -31,11 +31,11 @@ from app.auth import (  # noqa: E402
     is_loopback,
     resolve_run_path,
 )
-from app.server import Dashboard, make_server  # noqa: E402
-from app.worker import ThreadWorker, wait_for  # noqa: E402
-from app.wsclient import WsClient  # noqa: E402
-from sacclf_core.config import RunConfig  # noqa: E402
-from sacclf_core.errors import ConfigError  # noqa: E402
+from app.server import Dashboard, make_server
+from app.worker import ThreadWorker, wait_for
+from app.wsclient import WsClient
+from sacclf_core.config import RunConfig
+from sacclf_core.errors import ConfigError
 
 ROOT = Path(__file__).resolve().parent.parent
 CODE = "operator-Passcode-42"
@@ -95,6 +95,19 @@ def test_unlock_is_per_client_and_wrong_attempts_lock_out() -> None:
     assert not policy.may_control(2)
     with pytest.raises(AccessDeniedError, match="no operator passcode"):
         AccessPolicy(host="0.0.0.0", passcode=None).unlock(1, CODE)
+
+
+def test_reconnecting_does_not_buy_more_attempts() -> None:
+    from app.auth import GLOBAL_FAILURES
+
+    now = [0.0]
+    policy = AccessPolicy(host="0.0.0.0", passcode=CODE, max_failures=5, lockout_s=60.0, clock=lambda: now[0])
+    for client in range(GLOBAL_FAILURES):  # one wrong attempt from each of many fresh connections
+        assert not policy.unlock(client, f"guess-{client}")
+    with pytest.raises(AccessDeniedError, match="try again in 60 s"):
+        policy.unlock(999, CODE)
+    now[0] = 61.0
+    assert policy.unlock(999, CODE)
 
 
 def test_dashboard_cli_refuses_a_bad_passcode_with_status_2(tmp_path: Path) -> None:
