@@ -65,8 +65,7 @@ class EpisodeTrace:
             return {}
         cols = list(zip(*rows, strict=True))
         names = ("t", "V", "eta", "k_eta", "u_rl", "u", "slack", "intervened", "violated", "x")
-        out = {name: np.asarray(col, dtype=np.float64) for name, col in zip(names, cols, strict=True)}
-        return out
+        return {name: np.asarray(col, dtype=np.float64) for name, col in zip(names, cols, strict=True)}
 
     @property
     def latest_x(self) -> np.ndarray | None:
@@ -217,18 +216,20 @@ class LivePlots:
         """Push the data that changed since the last call (call inside ``server.atomic()``)."""
         if self.handles and self._sent.get("trace") != trace.version and len(trace) > 0:
             self._sent["trace"] = trace.version
-            a = trace.arrays()
+            a = {k: v.astype(np.float32) for k, v in trace.arrays().items()}  # half the bytes on the wire
             t = a["t"]
             self.handles["V"].data = (t, a["V"], decay_reference(t, a["V"], a["eta"]))
             eta0 = a["eta"] / (1.0 + a["k_eta"])  # eta = eta0 (1 + k_eta): the eta0 each step used
             self.handles["eta"].data = (t, a["eta"], eta0)
             cols: list[np.ndarray] = [t]
-            for i in range(self._m):
-                cols.append(a["u_rl"][:, i])
-                cols.append(a["u"][:, i])
+            nan = np.full_like(t, np.nan)
+            for i in range(self._m):  # a trace of another system (just after a switch) gives NaN columns
+                cols.append(a["u_rl"][:, i] if i < a["u_rl"].shape[1] else nan)
+                cols.append(a["u"][:, i] if i < a["u"].shape[1] else nan)
             self.handles["u"].data = tuple(cols)
             self.handles["filter"].data = (t, a["intervened"], a["violated"], a["slack"])
         if self.handles and self._sent.get("history") != history.version and history.episode:
             self._sent["history"] = history.version
-            self.handles["cost"].data = (np.asarray(history.episode), np.asarray(history.cost),
-                                         np.asarray(history.violation_rate))
+            self.handles["cost"].data = (np.asarray(history.episode, dtype=np.float32),
+                                         np.asarray(history.cost, dtype=np.float32),
+                                         np.asarray(history.violation_rate, dtype=np.float32))

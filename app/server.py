@@ -88,7 +88,7 @@ class Dashboard:
         runs_dir: Path,
         *,
         update_hz: float = 25.0,
-        plot_every: int = 2,
+        plot_every: int = 3,
         status_every: int = 5,
         snap_back_s: float = 0.6,
     ) -> None:
@@ -105,6 +105,7 @@ class Dashboard:
         self._run_lock = threading.RLock()
         self._data_lock = threading.Lock()
         self._stop = threading.Event()
+        self._suspended = threading.Event()
         self._thread: threading.Thread | None = None
         self._snap_tokens: dict[str, int] = {}
         self._timers: list[threading.Timer] = []
@@ -145,6 +146,13 @@ class Dashboard:
         self._thread = threading.Thread(target=self._loop, name="sacclf-dashboard", daemon=True)
         self._thread.start()
 
+    def suspend_updates(self, suspended: bool) -> None:
+        """Stop (or restart) pushing scene, charts and status; training is not affected."""
+        if suspended:
+            self._suspended.set()
+        else:
+            self._suspended.clear()
+
     def shutdown(self, timeout: float = 120.0) -> Path | None:
         """Stop the update loop and the run (which checkpoints it); returns the checkpoint path."""
         self._stop.set()
@@ -177,6 +185,8 @@ class Dashboard:
             with self._data_lock:
                 self.changes = []
                 self._start_error = None
+                self.trace.clear()
+                self.history.clear()
                 if self.settings["env"] != self._shown_env:
                     self._show_env(self.settings["env"])
             try:
@@ -300,7 +310,8 @@ class Dashboard:
             if self._stop.is_set():
                 return
             try:
-                self._tick(tick)
+                if not self._suspended.is_set():
+                    self._tick(tick)
             except Exception:  # the loop must outlive a bad frame
                 log.exception("dashboard update failed")
             next_t += period

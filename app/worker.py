@@ -44,6 +44,10 @@ WORKER_KINDS = ("process", "thread")
 #: the worker kind ``sacclf-dashboard`` uses unless ``--worker`` says otherwise (see the benchmark).
 DEFAULT_WORKER = "process"
 
+#: most records a ProcessWorker keeps between two reads.
+STEP_BACKLOG = 20_000
+EPISODE_BACKLOG = 10_000
+
 #: ``factory(config, out_dir, resume=..., overwrite=...) -> runner``; a module-level callable so a
 #: child process can import it.
 RunnerFactory = Callable[..., Any]
@@ -145,6 +149,12 @@ class ThreadWorker(Worker):
         self._step_cursor = 0
         self._episode_cursor = 0
         self._run_id = 0
+        self._thread: threading.Thread | None = None
+
+    @property
+    def training_thread_id(self) -> int | None:
+        """Native id of the current run's training thread (for CPU accounting)."""
+        return None if self._thread is None else self._thread.native_id
 
     @property
     def runner(self) -> Any | None:
@@ -160,7 +170,7 @@ class ThreadWorker(Worker):
             self._step_cursor = 0
             self._episode_cursor = 0
             self._run_id += 1
-            runner.start()
+            self._thread = runner.start()
 
     def _current(self) -> Any:
         if self._runner is None:
@@ -295,6 +305,8 @@ class ProcessWorker(Worker):
                 self._adopt(run_id)
                 self._steps.extend(steps)
                 self._episodes.extend(episodes)
+                # bounded when nobody reads (the same capacity as the runner's own stream)
+                del self._steps[:-STEP_BACKLOG], self._episodes[:-EPISODE_BACKLOG]
                 self._status = status
         proc = self._proc
         if proc is not None:
@@ -393,6 +405,14 @@ class ProcessWorker(Worker):
                 conn.close()
         self._proc = None
 
+    def fetch_status(self) -> Any | None:
+        """The status asked of the child now (not the last forwarded one)."""
+        return self._call("status")
+
+    def set_forwarding(self, on: bool) -> None:
+        """Turn the child's telemetry forwarding on or off (the benchmark's headless windows)."""
+        self._call("forward", bool(on))
+
     @property
     def pid(self) -> int | None:
         """Process id of the training process (``None`` when it is not running)."""
@@ -421,7 +441,7 @@ def _child_main(cmd: Connection, data: Connection, factory: RunnerFactory, forwa
     """Body of the training process: answer commands, forward telemetry."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s [training process]: %(message)s")
-    state: dict[str, Any] = {"runner": None, "run_id": 0, "factory": factory}
+    state: dict[str, Any] = {"runner": None, "run_id": 0, "factory": factory, "forward": True}
     lock = threading.Lock()
     done = threading.Event()
 
@@ -431,7 +451,7 @@ def _child_main(cmd: Connection, data: Connection, factory: RunnerFactory, forwa
         while not done.wait(forward_period):
             with lock:
                 runner, run_id = state["runner"], state["run_id"]
-                if runner is None:
+                if runner is None or not state["forward"]:
                     continue
                 if runner is not current:
                     current, cursors = runner, [0, 0]
@@ -484,6 +504,10 @@ def _child_command(state: dict[str, Any], lock: threading.Lock, name: str, args:
         return None
     if name == "status":
         return None if runner is None else runner.status()
+    if name == "forward":
+        with lock:
+            state["forward"] = bool(args[0])
+        return None
     if runner is None:
         raise WorkerError("no run has been started")
     if name == "pause":
