@@ -75,8 +75,8 @@ def _satellite_pose(page: sync_api.Page) -> list[float] | None:
 @pytest.fixture
 def dashboard(tmp_path: Path):
     config = RunConfig.for_env("satellite").with_overrides(
-        ["total_steps=1000000", "env.horizon=200", "final_eval=false", "checkpoint_interval=0", "save_replay_buffer=false",
-         "sac.learning_starts=100", "sac.batch_size=64", "sac.net_arch=32,32"])
+        ["total_steps=1000000", "env.horizon=200", "final_eval=false", "checkpoint_interval=0",
+         "save_replay_buffer=false", "sac.learning_starts=100", "sac.batch_size=64", "sac.net_arch=32,32"])
     server = make_server("127.0.0.1", _free_port())
     worker = make_worker(DEFAULT_WORKER)
     dash = Dashboard(server, worker, config, tmp_path / "runs")
