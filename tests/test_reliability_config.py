@@ -163,9 +163,12 @@ def test_bad_gui_values_are_refused_and_the_running_run_does_not_change(tmp_path
         eta0 = tab.find("eta0")
         for value, shown in [(math.nan, "got nan"), (-1.0, "got -1.0"), (1e9, "got 1000000000.0"),
                              (math.inf, "got inf"), (5.0, "on this slider, got 5")]:
-            tab.notifications.clear()
+            with tab._lock:
+                tab.notifications.clear()
             tab.set_value(eta0, value)
-            assert tab.wait_for(lambda: tab.notified("Value refused"), 10), value
+            assert wait_for(lambda s=shown: s in dash.controls.param_message.content, 20), \
+                (value, dash.controls.param_message.content)
+            assert tab.wait_for(lambda s=shown: tab.notified(s), 20), (value, tab.notifications[-3:])
             message = dash.controls.param_message.content
             assert "eta0" in message and shown in message and ("(0, 100]" in message or "[0, 2]" in message)
             assert tab.wait_for(lambda: tab.value(eta0) == 0.1, 5), "the slider did not snap back"
