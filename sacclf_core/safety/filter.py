@@ -41,8 +41,8 @@ Why the default is ``"sampled"``: the product promises that V decreases during l
 only the sampled condition keeps that promise for the measured V at the envs' control period
 (0 violations at dt = 0.05, 0.01 and 0.002 s, where the continuous one breaks it on 20-60% of
 the steps with random proposals and on up to 6% with a trained SAC policy). The price is filter
-time: a ``filter()`` call takes about 20x (NCT) and 40x (satellite) longer, about 0.5 and 1.7 ms
-in pure Python; the cost J of one trained policy changes by less than 5% (ratios in the
+time: a ``filter()`` call takes about 10-20x (NCT) and 20-40x (satellite) longer, about 0.5 and
+1.2-1.7 ms in pure Python; the cost J of one trained policy changes by at most 7% (ratios in the
 benchmark). ``condition="continuous"`` reproduces the paper.
 
 Example:
