@@ -17,7 +17,7 @@ from sacclf_core.studies import run_studies, study_tasks
 from sacclf_core.studies.analysis import TABLE_COLUMNS, binned_curve, eval_curve
 from sacclf_core.studies.executor import load_summary
 from sacclf_core.studies.spec import build_study, get_profile, resolve, run_key
-from sacclf_core.studies.summarize import step_counts
+from sacclf_core.studies.summarize import step_counts, training_trace
 
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
 QUICK = get_profile("quick")
@@ -104,6 +104,17 @@ def test_step_counts_are_exact_for_the_first_1000_steps(tmp_path: Path) -> None:
     assert c["cumulative"]["step"][-1] == 1500 and c["cumulative"]["violations"][-1] == 750
 
 
+def test_training_trace_is_the_whole_episode_around_a_step(tmp_path: Path) -> None:
+    path = tmp_path / "steps.jsonl"
+    with open(path, "w") as f:
+        for s in range(1, 31):  # episodes of 10 steps: 0 (steps 1-10), 1 (11-20), 2 (21-30)
+            f.write(json.dumps({"step": s, "episode": (s - 1) // 10, "t": 0.05 * ((s - 1) % 10 + 1),
+                                "u_rl": [float(s)], "u": [float(-s)]}) + "\n")
+    tr = training_trace(path, 15)
+    assert tr["episode"] == 1 and [u[0] for u in tr["u"]] == [-float(s) for s in range(11, 21)]
+    assert len(tr["t"]) == 10 and tr["t"][0] == pytest.approx(0.05)
+
+
 # ----------------------------------------------------------------------------- end to end
 @pytest.fixture(scope="module")
 def quick_out(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, dict]:
@@ -121,7 +132,7 @@ def test_quick_profile_writes_figures_and_tables(quick_out: tuple[Path, dict]) -
     out, results = quick_out
     import matplotlib.image as mpimg
 
-    expected_figures = {"clf-design": 1, "adaptive": 1, "smoothing": 2, "safety": 3}
+    expected_figures = {"clf-design": 1, "adaptive": 1, "smoothing": 3, "safety": 3}
     for name, res in results.items():
         assert res.missing == 0
         assert len(res.figures) == expected_figures[name]
@@ -196,6 +207,6 @@ def test_render_only_redraws_from_summaries(quick_out: tuple[Path, dict], tmp_pa
     shutil.copytree(out / "summaries", copy / "summaries")  # the committed part of a study
     assert main(["study", "smoothing", "--profile", "quick", "--out", str(copy), "--render-only"]) == 0
     assert (copy / "smoothing" / "smoothing_traces.png").read_bytes()[:8] == PNG_MAGIC
-    assert "smoothing: 4 table rows, 2 figures" in capsys.readouterr().out
+    assert "smoothing: 4 table rows, 3 figures" in capsys.readouterr().out
     empty = tmp_path / "empty"
     assert main(["study", "smoothing", "--profile", "quick", "--out", str(empty), "--render-only"]) == 1

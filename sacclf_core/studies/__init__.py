@@ -179,12 +179,13 @@ def _refresh_counts(out_dir: Path, summary: dict[str, Any]) -> dict[str, Any]:
     """Recount a training summary's step counts from its run record when they predate a field."""
     counts = summary.get("counts")
     steps = out_dir / "runs" / str(summary.get("key")) / "steps.jsonl"
-    if counts is None or "rose" in counts or not steps.is_file():
+    if counts is None or ("rose" in counts and "train_trace" in summary) or not steps.is_file():
         return summary
     from sacclf_core.studies.executor import write_summary
-    from sacclf_core.studies.summarize import step_counts
+    from sacclf_core.studies.summarize import step_counts, training_trace
 
     summary["counts"] = step_counts(steps)
+    summary["train_trace"] = training_trace(steps, int(summary["config"]["total_steps"]) // 2)
     write_summary(out_dir, summary["key"], summary)
     return summary
 
@@ -208,14 +209,18 @@ def render_study(study: Study, keys: dict[tuple[str, str], list[str]], out_dir: 
     if not trained:
         return res
     safety = study.name == "safety"
-    rows = ("cost", "eval", "viol", "cumviol") if safety else ("cost", "eval", "viol", "eta") \
-        if study.name == "adaptive" else ("cost", "eval", "viol")
+    rows = {"safety": ("cost", "eval", "viol", "cumviol"), "adaptive": ("cost", "eval", "viol", "eta"),
+            "smoothing": ("cost", "eval", "smooth")}.get(study.name, ("cost", "eval", "viol"))
     res.figures.append(figures.learning_curves(trained, d / f"{study.name}_curves.png", title=study.title,
                                                rows=rows, baselines=base if safety else None))
     if study.name == "smoothing":
         res.figures.append(figures.command_traces(trained, d / "smoothing_traces.png",
                                                   title="Applied commands of the final policies (first evaluation "
                                                         "episode)"))
+        if any(s.get("train_trace") for vs in trained.values() for runs in vs.values() for s in runs):
+            res.figures.append(figures.command_traces(
+                trained, d / "smoothing_train_traces.png", trace_key="train_trace",
+                title="Applied commands during training (stochastic policy, the episode at mid-run)"))
     if safety:
         if any(r["env"] == "nct" and r["J_ratio_mean"] == r["J_ratio_mean"] for r in res.rows):
             res.figures.append(figures.ratio_bars(res.rows, d / "safety_optimality_gap.png",

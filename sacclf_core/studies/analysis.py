@@ -124,6 +124,7 @@ TABLE_COLUMNS = {
     "slack_rate_train": "fraction of training steps where the QP needed slack (CLF condition infeasible)",
     "slack_sum_final": "sum of slack per final-evaluation episode",
     "smoothness": "final evaluation: mean |u_t - u_(t-1)| per input, physical units",
+    "smoothness_train": "the same over all training steps (stochastic, exploring policy)",
     "total_variation": "final evaluation: sum |u_t - u_(t-1)| per episode",
     "eta_min": "smallest eta(t) seen in training, 1/s",
     "eta_max": "largest eta(t) seen in training, 1/s",
@@ -159,6 +160,7 @@ def table_row(env: str, variant: str, summaries: Sequence[dict[str, Any]]) -> di
         "slack_rate_train": math.nan,
         "slack_sum_final": _ms([f["mean"]["slack_sum"] for f in finals])[0],
         "smoothness": _ms([f["mean"]["smoothness"] for f in finals])[0],
+        "smoothness_train": math.nan,
         "total_variation": _ms([f["mean"]["total_variation"] for f in finals])[0],
         "eta_min": math.nan,
         "eta_max": math.nan,
@@ -172,6 +174,8 @@ def table_row(env: str, variant: str, summaries: Sequence[dict[str, Any]]) -> di
         if all("rose" in x for x in c):
             row["rose_first_1000"] = sum(x["early_rose"] for x in c) / max(sum(x["early_steps"] for x in c), 1)
             row["rose_train"] = sum(x["rose"] for x in c) / max(sum(x["steps"] for x in c), 1)
+        row["smoothness_train"] = _ms([_weighted(s["train"]["smoothness"], s["train"]["length"])
+                                       for s in trained])[0]
         emin = [v for s in trained for v in s["train"]["eta_min"] if v is not None]
         emax = [v for s in trained for v in s["train"]["eta_max"] if v is not None]
         row["eta_min"] = min(emin) if emin else math.nan
@@ -182,6 +186,12 @@ def table_row(env: str, variant: str, summaries: Sequence[dict[str, Any]]) -> di
         row["eta_max"] = max((v for f in finals for v in f["per_episode"]["eta_max"] if v is not None),
                              default=math.nan)
     return row
+
+
+def _weighted(values: Sequence[float | None], weights: Sequence[float | None]) -> float:
+    v, w = _arr(values), _arr(weights)
+    ok = np.isfinite(v) & np.isfinite(w)
+    return float(np.sum(v[ok] * w[ok]) / np.sum(w[ok])) if np.any(ok) else math.nan
 
 
 def early_rates(summaries: Sequence[dict[str, Any]]) -> tuple[float, float, float, float]:

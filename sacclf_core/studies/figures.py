@@ -59,7 +59,8 @@ def learning_curves(groups: Grouped, path: Path, *, title: str, rows: Sequence[s
     envs = list(groups)
     fig, axes = plt.subplots(len(rows), len(envs), figsize=(5.2 * len(envs), 2.8 * len(rows)), squeeze=False)
     labels = {"cost": "training episode cost J", "eval": "evaluation cost J", "viol": "CLF violation rate",
-              "cumviol": "cumulative violation rate", "eta": "max eta(t) per episode [1/s]"}
+              "cumviol": "cumulative violation rate", "eta": "max eta(t) per episode [1/s]",
+              "smooth": "training mean |du| per step"}
     for j, env in enumerate(envs):
         variants = groups[env]
         colors = _colors(len(variants) + (len(baselines.get(env, {})) if baselines else 0))
@@ -77,6 +78,8 @@ def learning_curves(groups: Grouped, path: Path, *, title: str, rows: Sequence[s
                     c = cumulative_violation_curve(runs)
                 elif row == "eta":
                     c = binned_curve(runs, "eta_max", total)
+                elif row == "smooth":
+                    c = binned_curve(runs, "smoothness", total)
                 else:
                     raise ValueError(f"row must be one of {sorted(labels)}, got {row!r}")
                 _band(ax, c, f"{label} (n={len(runs)})", color)
@@ -107,13 +110,18 @@ def learning_curves(groups: Grouped, path: Path, *, title: str, rows: Sequence[s
     return path
 
 
-def command_traces(groups: Grouped, path: Path, *, title: str, seed: int = 0) -> Path:
-    """Applied command u(t) of the final policy in the first evaluation episode, per variant.
+def command_traces(groups: Grouped, path: Path, *, title: str, seed: int = 0, trace_key: str = "trace") -> Path:
+    """Applied command u(t) per variant: ``trace_key="trace"`` the final policy's first evaluation
+    episode, ``"train_trace"`` one training episode (stochastic policy) from the middle of the run.
 
     One panel per input channel (NCT: u; satellite: three torques), one column per system.
+    Runs without the trace are left out.
     """
+    groups = {e: {lab: [s for s in runs if s.get(trace_key)] for lab, runs in vs.items()} for e, vs in groups.items()}
+    groups = {e: {lab: runs for lab, runs in vs.items() if runs} for e, vs in groups.items()}
+    groups = {e: vs for e, vs in groups.items() if vs}
     envs = list(groups)
-    m_max = max(len(np.atleast_1d(next(iter(groups[e].values()))[0]["trace"]["u"][0])) for e in envs)
+    m_max = max(len(np.atleast_1d(next(iter(groups[e].values()))[0][trace_key]["u"][0])) for e in envs)
     fig, axes = plt.subplots(m_max, len(envs), figsize=(5.2 * len(envs), 2.2 * m_max), squeeze=False)
     for j, env in enumerate(envs):
         variants = groups[env]
@@ -121,7 +129,7 @@ def command_traces(groups: Grouped, path: Path, *, title: str, seed: int = 0) ->
         m = None
         for (label, runs), color in zip(variants.items(), colors, strict=False):
             run = next((s for s in runs if int(s["config"]["seed"]) == seed), runs[0])
-            tr = run["trace"]
+            tr = run[trace_key]
             t = np.asarray(tr["t"], dtype=float)
             u = np.asarray(tr["u"], dtype=float).reshape(len(t), -1)
             m = u.shape[1]

@@ -49,7 +49,7 @@ def write_markdown(rows: Sequence[dict[str, Any]], path: Path, *, title: str, wi
     if with_early:
         head += ["violations, first 1,000 steps", "V rose, first 1,000 steps", "V rose, training"]
     head += ["violations, training", "violations, final eval", "slack steps, training", "slack/episode, final",
-             "smoothness mean abs du", "eta range [1/s]", "wall s/run"]
+             "mean abs du, final", "mean abs du, training", "eta range [1/s]", "wall s/run"]
     lines = [f"**{title}**", "", "| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for r in rows:
         J = f"{_fmt(r['J_mean'], 4)} ± {_fmt(r['J_std'], 2)}" if math.isfinite(r["J_mean"]) else ""
@@ -63,7 +63,7 @@ def write_markdown(rows: Sequence[dict[str, Any]], path: Path, *, title: str, wi
         eta = (f"{_fmt(r['eta_min'])} – {_fmt(r['eta_max'])}"
                if math.isfinite(r["eta_min"]) and math.isfinite(r["eta_max"]) else "–")
         cells += [_pct(r["viol_train"]) or "–", _pct(r["viol_final"]), _pct(r["slack_rate_train"]) or "–",
-                  _fmt(r["slack_sum_final"]), _fmt(r["smoothness"]), eta,
+                  _fmt(r["slack_sum_final"]), _fmt(r["smoothness"]), _fmt(r["smoothness_train"]) or "–", eta,
                   _fmt(r["wall_s"], 3) if r["seeds"] and r["train_steps"] else "–"]
         lines.append("| " + " | ".join(cells) + " |")
     lines += ["", "Column meanings: " + "; ".join(f"`{k}`: {v}" for k, v in TABLE_COLUMNS.items()) + ".", ""]

@@ -179,6 +179,29 @@ def step_counts(steps_jsonl: Path, early: int = EARLY_STEPS) -> dict[str, Any]:
             "cumulative": {"step": cum_step, "violations": cum_viol}}
 
 
+def training_trace(steps_jsonl: Path, at_step: int) -> dict[str, Any]:
+    """The commands of the training episode that contains step ``at_step`` (stochastic policy).
+
+    Returns ``{"episode", "t", "u_rl", "u"}`` from ``steps.jsonl`` (every step recorded).
+    """
+    current: list[dict[str, Any]] = []  # the rows of the episode being read
+    found = False
+    with open(steps_jsonl) as f:
+        for line in f:
+            if not line.strip():
+                continue
+            d = json.loads(line)
+            if current and int(d["episode"]) != int(current[-1]["episode"]):
+                if found:
+                    break
+                current = []
+            current.append(d)
+            found = found or int(d["step"]) >= at_step
+    return {"episode": int(current[0]["episode"]) if current else None,
+            "t": [round(float(r["t"]), 6) for r in current],
+            "u_rl": [r["u_rl"] for r in current], "u": [r["u"] for r in current]}
+
+
 # --------------------------------------------------------------------------- tasks
 def train_and_summarize(task: Any, run_dir: Path) -> dict[str, Any]:
     """Train the task's run in ``run_dir``, evaluate it, and return its summary."""
