@@ -75,9 +75,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--runs-dir", type=Path, default=Path("runs"), help="where run directories go (default runs/)")
     p.add_argument("--steps", type=int, default=None,
                    help=f"training steps per run (default {DEFAULT_STEPS:,}, or the config file's)")
-    p.add_argument("--worker", choices=("process", "thread"), default=None,
-                   help="run training in a child process or a thread (default: the faster one measured, see "
-                        "benchmarks/results/dashboard.md)")
+    p.add_argument("--worker", choices=("thread", "process"), default=None,
+                   help="run training in a thread of the server or in a child process (default: thread, the "
+                        "one that measured better, see benchmarks/results/dashboard.md)")
     p.add_argument("--no-start", action="store_true", help="serve the dashboard without starting a run")
     p.add_argument("--passcode", default=None, metavar="CODE",
                    help="operator passcode: only browser tabs that enter it may change the run (prefer the "

@@ -17,7 +17,9 @@ only talks to this interface, so it does not care where training runs.
   the server, not the child, decides how the run ends (checkpoint, then stop).
 
 ``benchmarks/dashboard_bench.py`` measures the two side by side; :data:`DEFAULT_WORKER` is the
-kind that measured faster with a browser connected.
+kind that measured better with a browser connected: the thread (the server's own work costs
+about 0.04 of a core, so the GIL it takes from training is small, while the process worker's
+child pickles and sends every telemetry record under the training interpreter's GIL).
 """
 
 from __future__ import annotations
@@ -42,7 +44,7 @@ log = logging.getLogger(__name__)
 
 WORKER_KINDS = ("process", "thread")
 #: the worker kind ``sacclf-dashboard`` uses unless ``--worker`` says otherwise (see the benchmark).
-DEFAULT_WORKER = "process"
+DEFAULT_WORKER = "thread"
 
 #: most records a ProcessWorker keeps between two reads.
 STEP_BACKLOG = 20_000

@@ -196,7 +196,7 @@ def _start_dashboard(args: list[str], cwd: Path) -> tuple[subprocess.Popen[str],
     """Start ``python -m app`` and return it with the URL it printed."""
     env = dict(os.environ, PYTHONUNBUFFERED="1")
     proc = subprocess.Popen([sys.executable, "-m", "app", *args], cwd=cwd, env=env, stdout=subprocess.PIPE,
-                            stderr=subprocess.STDOUT, text=True)
+                            stderr=subprocess.STDOUT, text=True, start_new_session=True)
     lines: list[str] = []
     deadline = time.monotonic() + 90
     assert proc.stdout is not None
@@ -212,9 +212,11 @@ def _start_dashboard(args: list[str], cwd: Path) -> tuple[subprocess.Popen[str],
     raise AssertionError("the dashboard printed no URL:\n" + "".join(lines))
 
 
-# SIGTERM with the default (process) worker is tested on the Dockerfile's command in test_dockerfile.py.
-@pytest.mark.parametrize(("sig", "kind"), [(signal.SIGINT, "thread"), pytest.param(signal.SIGTERM, "process",
-                                                                                  marks=pytest.mark.slow)])
+# SIGTERM with the default (thread) worker is tested on the Dockerfile's command in test_dockerfile.py.
+# SIGINT goes to the whole process group, as Ctrl-C in a terminal does: the training process must
+# leave the stop to the server.
+@pytest.mark.parametrize(("sig", "kind"), [(signal.SIGINT, "process"), pytest.param(signal.SIGTERM, "process",
+                                                                                   marks=pytest.mark.slow)])
 def test_signal_checkpoints_the_run_and_exits_zero(sig: int, kind: str, tmp_path: Path) -> None:
     config = tmp_path / "config.json"
     config.write_text(json.dumps(tiny_config().to_dict()))
@@ -226,7 +228,10 @@ def test_signal_checkpoints_the_run_and_exits_zero(sig: int, kind: str, tmp_path
         assert wait_for(lambda: any((tmp_path / "runs").glob("*/steps.jsonl")), 90)
         run = next((tmp_path / "runs").iterdir())
         assert wait_for(lambda: len((run / "steps.jsonl").read_text().splitlines()) >= 5, 90)
-        proc.send_signal(sig)
+        if sig == signal.SIGINT:
+            os.killpg(proc.pid, sig)  # the process group, like Ctrl-C
+        else:
+            proc.send_signal(sig)
         out, _ = proc.communicate(timeout=120)
     finally:
         if proc.poll() is None:
