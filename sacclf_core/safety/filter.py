@@ -72,7 +72,14 @@ from sacclf_core.clf import QuadraticCLF
 from sacclf_core.config import FilterParams
 from sacclf_core.errors import FilterError, SolverError
 from sacclf_core.safety.adaptive import adapt_k_eta, eta_of
-from sacclf_core.safety.guard import FallbackCounter, NonFiniteError, check_solution, safe_command, sanitize_proposal
+from sacclf_core.safety.guard import (
+    FallbackCounter,
+    NonFiniteError,
+    box_margins,
+    check_solution,
+    safe_command,
+    sanitize_proposal,
+)
 from sacclf_core.safety.qp import SAMPLED_SOLVERS, SOLVERS, QPSolution, QuadraticConstraint
 from sacclf_core.systems.base import ControlAffineSystem
 
@@ -193,6 +200,7 @@ class CLFQPFilter:
         self._P2 = 2.0 * clf.P
         self._lo = np.asarray(system.action_low, dtype=np.float64)
         self._hi = np.asarray(system.action_high, dtype=np.float64)
+        self._margins = box_margins(self._lo, self._hi)
         self.k_eta = 0.0
         self.u_prev = np.clip(np.zeros(system.m), self._lo, self._hi)
         self._last: tuple[np.ndarray, np.ndarray, float, float] | None = None
@@ -273,8 +281,7 @@ class CLFQPFilter:
         p = self._params
         x = self._vector("x", x, self.system.n)
         u_rl, replaced = sanitize_proposal(self._vector("u_rl", u_rl, self.system.m, finite=False), self.u_prev)
-        with np.errstate(over="ignore", invalid="ignore"):
-            V, Lf, Lg = self.lie_derivatives(x)
+        V, Lf, Lg = self.lie_derivatives(x)
         if not (math.isfinite(V) and math.isfinite(Lf) and np.all(np.isfinite(Lg))):
             raise NonFiniteError(f"the CLF Lie derivatives are not finite at x={x.tolist()}")
         k_eta = self.k_eta
@@ -327,10 +334,9 @@ class CLFQPFilter:
         if p.condition == "sampled":
             for backend in backends:
                 try:
-                    with np.errstate(over="ignore", invalid="ignore"):
-                        sol, v_next_pred, iterations = self._solve_sampled(
-                            x, V, eta, u_bar, weight, p if backend == p.backend else p.replace(backend=backend))
-                    return check_solution(sol, lo, hi), v_next_pred, iterations, kind, reason
+                    sol, v_next_pred, iterations = self._solve_sampled(
+                        x, V, eta, u_bar, weight, p if backend == p.backend else p.replace(backend=backend))
+                    return check_solution(sol, lo, hi, self._margins), v_next_pred, iterations, kind, reason
                 except (SolverError, np.linalg.LinAlgError, OverflowError, ValueError) as e:
                     reason += f"{backend} (sampled): {type(e).__name__}: {e}; "
                     kind = "backend_failed"
@@ -339,7 +345,7 @@ class CLFQPFilter:
         for backend in backends:
             try:
                 sol = SOLVERS[backend](u_bar, Lg, b, lo, hi, weight=weight, k_eps=p.k_eps)
-                return check_solution(sol, lo, hi), math.nan, 1, kind, reason
+                return check_solution(sol, lo, hi, self._margins), math.nan, 1, kind, reason
             except (SolverError, OverflowError, ValueError, ZeroDivisionError) as e:
                 reason += f"{backend}: {type(e).__name__}: {e}; "
                 kind = "backend_failed"

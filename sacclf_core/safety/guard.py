@@ -73,28 +73,44 @@ def sanitize_proposal(u_rl: np.ndarray, u_safe: np.ndarray) -> tuple[np.ndarray,
         u_rl: (m,) proposed command, physical units.
         u_safe: (m,) a finite command inside the box (the last applied one).
     """
-    bad = ~np.isfinite(u_rl)
-    if not bad.any():
+    if all(map(math.isfinite, u_rl.tolist())):  # the common case, without numpy temporaries
         return u_rl, False
-    return np.where(bad, u_safe, u_rl), True
+    return np.where(np.isfinite(u_rl), u_rl, u_safe), True
 
 
-def check_solution(sol: QPSolution, lo: np.ndarray, hi: np.ndarray) -> QPSolution:
-    """``sol`` clipped exactly into the box, if it is usable.
+def box_margins(lo: np.ndarray, hi: np.ndarray) -> tuple[list[float], list[float], list[float], list[float]]:
+    """(lo - tol, hi + tol, lo, hi) as lists, tol = ``BOX_RTOL`` of the width: for :func:`check_solution`."""
+    tol = BOX_RTOL * np.maximum(hi - lo, 1e-300)
+    return (lo - tol).tolist(), (hi + tol).tolist(), lo.tolist(), hi.tolist()
+
+
+def check_solution(sol: QPSolution, lo: np.ndarray, hi: np.ndarray,
+                   margins: tuple[list[float], list[float], list[float], list[float]] | None = None) -> QPSolution:
+    """``sol``, clipped exactly into the box if it lay within rounding of it, if it is usable.
+
+    Args:
+        sol: a solver's answer.
+        lo, hi: (m,) box.
+        margins: :func:`box_margins` of the box (computed here when omitted).
 
     Raises:
         SolverError: ``u``, the slack or the multiplier is not finite, the slack is negative, or
             ``u`` lies outside the box by more than ``BOX_RTOL`` of its width.
     """
-    u = np.asarray(sol.u, dtype=np.float64)
-    if u.shape != lo.shape or not np.all(np.isfinite(u)):
-        raise SolverError(f"{sol.backend} returned a command that is not finite: {u.tolist()}")
-    if not (math.isfinite(sol.slack) and sol.slack >= 0.0 and math.isfinite(sol.multiplier)):
+    lo_ok, hi_ok, lo_l, hi_l = margins if margins is not None else box_margins(lo, hi)
+    u = sol.u
+    ul = u.tolist() if isinstance(u, np.ndarray) and u.ndim == 1 else None
+    if ul is None or len(ul) != len(lo_l):
+        raise SolverError(f"{sol.backend} returned a command of the wrong shape: {u!r}")
+    # NaN fails every comparison, inf the bounds: one pass checks finiteness and the box
+    if not all(a <= v <= b for v, a, b in zip(ul, lo_ok, hi_ok, strict=True)):
+        raise SolverError(f"{sol.backend} returned a command that is not finite or outside the box: {ul}")
+    if not (0.0 <= sol.slack < math.inf and math.isfinite(sol.multiplier)):
         raise SolverError(f"{sol.backend} returned slack {sol.slack!r}, multiplier {sol.multiplier!r}")
-    tol = BOX_RTOL * np.maximum(hi - lo, 1e-300)
-    if np.any(u < lo - tol) or np.any(u > hi + tol):
-        raise SolverError(f"{sol.backend} returned a command outside the box: {u.tolist()}")
-    return QPSolution(np.clip(u, lo, hi), float(sol.slack), float(sol.multiplier), sol.backend, sol.solve_time)
+    if all(a <= v <= b for v, a, b in zip(ul, lo_l, hi_l, strict=True)):
+        return sol
+    return QPSolution(np.minimum(np.maximum(u, lo), hi), float(sol.slack), float(sol.multiplier), sol.backend,
+                      sol.solve_time)
 
 
 def safe_command(a: np.ndarray, b: float, u_bar: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> QPSolution:
@@ -171,6 +187,7 @@ __all__ = [
     "FALLBACKS",
     "FallbackCounter",
     "NonFiniteError",
+    "box_margins",
     "check_solution",
     "record_fallback",
     "safe_command",
