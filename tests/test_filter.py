@@ -143,9 +143,16 @@ def test_invalid_inputs_name_the_input_and_what_was_wrong() -> None:
     bad[5] = np.nan
     with pytest.raises(FilterError, match=r"x must be finite \(no NaN or inf\), got \[.*nan.*\]"):
         flt.filter(bad, np.zeros(3))
-    # a non-finite proposal is not an error but a documented fallback (sacclf_core.safety.guard)
-    res = flt.filter(x, np.array([0.0, np.inf, 0.0]))
+    # a non-finite proposal is an error by default, and a documented fallback when asked for
+    with pytest.raises(FilterError, match=r"u_rl must be finite \(no NaN or inf\), got \[0.0, inf, 0.0\]"):
+        flt.filter(x, np.array([0.0, np.inf, 0.0]))
+    with pytest.raises(FilterError, match=r"u_rl must be finite \(no NaN or inf\), got \[nan, 0.0, 0.0\]"):
+        flt.filter(x, np.array([np.nan, 0.0, 0.0]))
+    lenient = CLFQPFilter(sys, design_clf(sys), nonfinite_proposal="fallback")
+    res = lenient.filter(x, np.array([0.0, np.inf, 0.0]))
     assert res.fallback == "nonfinite_proposal" and np.all(np.isfinite(res.u))
+    with pytest.raises(FilterError, match="nonfinite_proposal must be 'raise' or 'fallback', got 'ignore'"):
+        CLFQPFilter(sys, design_clf(sys), nonfinite_proposal="ignore")
     with pytest.raises(FilterError, match="params must be a FilterParams, got dict"):
         flt.params = {"eta0": 0.1}
     with pytest.raises(FilterError, match=r"clf.P must have shape \(6, 6\) for satellite, got \(2, 2\)"):

@@ -30,7 +30,7 @@ BAD = (math.nan, math.inf, -math.inf)
 
 def _filter(name: str, **params: object) -> CLFQPFilter:
     sys = make_system(name)
-    return CLFQPFilter(sys, design_clf(sys), FilterParams(**params))
+    return CLFQPFilter(sys, design_clf(sys), FilterParams(**params), nonfinite_proposal="fallback")
 
 
 def _x0(name: str) -> np.ndarray:
@@ -277,7 +277,10 @@ def cases(draw: st.DrawFn, condition: str) -> tuple:
     return name, x, u_rl, u_prev, params, k_eta
 
 
-FILTERS = {name: CLFQPFilter(make_system(name), design_clf(make_system(name))) for name in ("nct", "satellite")}
+FILTERS = {
+    name: CLFQPFilter(make_system(name), design_clf(make_system(name)), nonfinite_proposal="fallback")
+    for name in ("nct", "satellite")
+}
 
 
 def _check(case: tuple) -> None:

@@ -187,7 +187,14 @@ class CLFQPFilter:
         params: FilterParams | None = None,
         *,
         dt: float | None = None,
+        nonfinite_proposal: str = "raise",
     ) -> None:
+        if nonfinite_proposal not in ("raise", "fallback"):
+            raise FilterError(f"nonfinite_proposal must be 'raise' or 'fallback', got {nonfinite_proposal!r}")
+        #: what a proposal with NaN or inf entries does: ``"raise"`` a :class:`NonFiniteError`
+        #: (the library default), or ``"fallback"`` to the last applied command's entries (what
+        #: the training wrappers use, so that a diverging policy cannot stop a run).
+        self.nonfinite_proposal = nonfinite_proposal
         if clf.P.shape != (system.k, system.k):
             raise FilterError(f"clf.P must have shape ({system.k}, {system.k}) for {system.name}, got {clf.P.shape}")
         self.system = system
@@ -270,17 +277,20 @@ class CLFQPFilter:
     def filter(self, x: np.ndarray, u_rl: np.ndarray) -> FilterResult:
         """Filter the proposed command ``u_rl`` at state ``x`` (both physical units).
 
-        A proposal with NaN or inf entries, a failing backend or a failing sampled solve take the
-        fallbacks of :mod:`sacclf_core.safety.guard` (reported in ``fallback``, counted in
-        :attr:`fallbacks`); the command returned is always finite and inside the box.
+        A failing backend or a failing sampled solve take the fallbacks of
+        :mod:`sacclf_core.safety.guard` (reported in ``fallback``, counted in :attr:`fallbacks`),
+        and so does a proposal with NaN or inf entries when the filter was built with
+        ``nonfinite_proposal="fallback"``; the command returned is always finite and inside the box.
 
         Raises:
             FilterError: ``x`` or ``u_rl`` has the wrong shape.
-            NonFiniteError: ``x`` is not finite, or V and its Lie derivatives are not finite there.
+            NonFiniteError: ``x`` is not finite, V and its Lie derivatives are not finite there,
+                or ``u_rl`` is not finite and ``nonfinite_proposal="raise"``.
         """
         p = self._params
         x = self._vector("x", x, self.system.n)
-        u_rl, replaced = sanitize_proposal(self._vector("u_rl", u_rl, self.system.m, finite=False), self.u_prev)
+        u_rl = self._vector("u_rl", u_rl, self.system.m, finite=self.nonfinite_proposal == "raise")
+        u_rl, replaced = sanitize_proposal(u_rl, self.u_prev)
         V, Lf, Lg = self.lie_derivatives(x)
         if not (math.isfinite(V) and math.isfinite(Lf) and np.all(np.isfinite(Lg))):
             raise NonFiniteError(f"the CLF Lie derivatives are not finite at x={x.tolist()}")

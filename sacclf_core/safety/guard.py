@@ -14,9 +14,12 @@ state ``x`` with NaN or inf                  raises :class:`NonFiniteError` (no 
                                              certified for a plant state that is not a number)
 V or its Lie derivatives not finite at a     raises :class:`NonFiniteError`
 finite ``x`` (overflow far from the target)
-proposed command with NaN or inf entries     fallback ``"nonfinite_proposal"``: each such entry
-                                             is replaced by the last applied command's
-                                             (``u_prev``, inside the box), then filtered as usual
+proposed command with NaN or inf entries     raises :class:`NonFiniteError` by default; with
+                                             ``nonfinite_proposal="fallback"`` (the training
+                                             wrappers' setting) fallback ``"nonfinite_proposal"``:
+                                             each such entry is replaced by the last applied
+                                             command's (``u_prev``, inside the box), then
+                                             filtered as usual
 filter parameters NaN, inf or out of range   refused by ``FilterParams``
                                              (:class:`~sacclf_core.errors.ConfigError`); a
                                              running filter keeps its parameters

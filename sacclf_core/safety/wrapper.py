@@ -58,7 +58,9 @@ class CLFFilterWrapper(gym.Wrapper):
             raise TypeError(f"CLFFilterWrapper requires a Box action space, got {type(env.action_space)}")
         self.base: ControlEnv = base
         if filter is None:
-            filter = CLFQPFilter(base.system, clf or design_clf(base.system), params, dt=base.dt)
+            filter = CLFQPFilter(
+                base.system, clf or design_clf(base.system), params, dt=base.dt, nonfinite_proposal="fallback"
+            )
         self.filter = filter
 
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
