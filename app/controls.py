@@ -182,12 +182,24 @@ def format_status(status: Any, *, worker: str, scene_hz: float) -> str:
         ("eta0", num(p.eta0, ".4g") + " 1/s"),
         ("omega_eta", num(p.omega_eta, ".4g") + " 1/s"),
         ("beta", num(p.beta, ".4g")),
+        ("CLF condition", _condition_label(p) if getattr(status, "use_filter", True) else NO_FILTER),
         ("K_eps, QP", f"{num(p.k_eps, '.0e')}, {p.backend}"),
         ("worker", worker),
         ("scene", f"{scene_hz:.0f} new states/s"),
         ("run dir", f"`{status.out_dir}`"),
     ]
     return "| | |\n|---|---|\n" + "\n".join(f"| {k} | {v} |" for k, v in rows)
+
+
+NO_FILTER = "none (plain SAC, monitored)"
+
+
+def _condition_label(p: object) -> str:
+    """The CLF condition the filter enforces, as a person reads it."""
+    condition = getattr(p, "condition", "continuous")
+    if condition == "sampled":
+        return f"sampled (V decreases over each step, {getattr(p, 'predictor', 'rk4')} prediction)"
+    return "continuous (paper: Vdot <= -eta V at the step start)"
 
 
 def format_changes(changes: list[tuple[int, str, float, float, str]], limit: int = 12) -> str:
