@@ -159,12 +159,12 @@ def command_traces(groups: Grouped, path: Path, *, title: str, seed: int = 0, tr
 def ratio_bars(rows: Sequence[dict[str, Any]], path: Path, *, title: str) -> Path:
     """Bar chart of J / J* (NCT) per controller, with the std over seeds as error bars."""
     sel = [r for r in rows if r["env"] == "nct" and np.isfinite(r["J_ratio_mean"])]
-    fig, ax = plt.subplots(figsize=(6.0, 3.2))
+    fig, ax = plt.subplots(figsize=(6.4, 3.8))
     x = np.arange(len(sel))
     ax.bar(x, [r["J_ratio_mean"] for r in sel], yerr=[r["J_ratio_std"] for r in sel], color=_colors(len(sel)),
            capsize=4)
     ax.axhline(1.0, color="k", lw=1.0, ls=":", label="optimum J = V*(x0)")
-    ax.set_xticks(x, [r["variant"] for r in sel], fontsize=8)
+    ax.set_xticks(x, [r["variant"] for r in sel], fontsize=8, rotation=20, ha="right")
     ax.set_ylabel("J / J*  (NCT, total cost)")
     ax.set_yscale("log")
     ax.grid(alpha=0.3, axis="y")
