@@ -170,7 +170,8 @@ def phase_cycles(s: Served, cycles: int = 50) -> dict[str, Any]:
     """Connect, wait for the GUI, disconnect, ``cycles`` times."""
     from app.worker import wait_for
 
-    base = len(s.server.get_clients())
+    # Tabs of an earlier phase may still be leaving: start from a client count that holds still.
+    base = _steady_client_count(s)
     rss0 = s.rss()
     step0 = s.step()
     times = []
@@ -180,9 +181,22 @@ def phase_cycles(s: Served, cycles: int = 50) -> dict[str, Any]:
         c.close()
         times.append(time.perf_counter() - t0)
     settled = wait_for(lambda: len(s.server.get_clients()) == base, 10)
+    wait_for(lambda: s.step() > step0, 10)  # training goes on (its counter reaches the server in batches)
     return {"cycles": cycles, "cycle_s_median": statistics.median(times), "cycle_s_max": max(times),
             "clients_left": len(s.server.get_clients()) - base, "settled": settled, "rss_before": rss0,
             "rss_after": s.rss(), "steps": s.step() - step0, "http_ms": s.http_ms()}
+
+
+def _steady_client_count(s: Served, quiet: float = 0.5, timeout: float = 10.0) -> int:
+    """The number of connected clients once it has not changed for ``quiet`` s (or at ``timeout``)."""
+    end = time.monotonic() + timeout
+    count, since = len(s.server.get_clients()), time.monotonic()
+    while time.monotonic() < end and time.monotonic() - since < quiet:
+        time.sleep(0.02)
+        now = len(s.server.get_clients())
+        if now != count:
+            count, since = now, time.monotonic()
+    return count
 
 
 def _is_subsequence(sub: list[float], seq: list[float]) -> bool:
