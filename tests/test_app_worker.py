@@ -22,13 +22,14 @@ import pytest
 pytest.importorskip("stable_baselines3")
 viser = pytest.importorskip("viser")
 
+from _support import TINY, free_port  # noqa: E402
+
 from app.server import Dashboard, make_server  # noqa: E402
 from app.worker import ProcessWorker, ThreadWorker, Worker, WorkerError, default_runner_factory, wait_for  # noqa: E402
 from sacclf_core.config import RunConfig  # noqa: E402
 from sacclf_core.errors import ConfigError  # noqa: E402
 
 ROOT = Path(__file__).resolve().parent.parent
-TINY = ["sac.learning_starts=40", "sac.batch_size=32", "sac.net_arch=8,8", "sac.buffer_size=5000"]
 CRASH_AT = 120
 
 
@@ -124,7 +125,7 @@ def test_training_exception_is_reported_and_a_new_run_starts(kind: str, tmp_path
 
 
 def test_dashboard_shows_a_crash_and_restarts_from_the_start_button(tmp_path: Path) -> None:
-    server = make_server("127.0.0.1", _free_port())
+    server = make_server("127.0.0.1", free_port())
     worker = ThreadWorker(crashing_runner_factory)
     dash = Dashboard(server, worker, tiny_config(), tmp_path / "runs", update_hz=25.0)
     try:
@@ -143,7 +144,7 @@ def test_dashboard_shows_a_crash_and_restarts_from_the_start_button(tmp_path: Pa
 
 
 def test_dashboard_validates_sliders_on_the_server_and_every_tab_shares_them(tmp_path: Path) -> None:
-    server = make_server("127.0.0.1", _free_port())
+    server = make_server("127.0.0.1", free_port())
     worker = ThreadWorker()
     dash = Dashboard(server, worker, tiny_config(), tmp_path / "runs", snap_back_s=0.2)
     try:
@@ -184,14 +185,6 @@ def test_process_worker_reports_a_dead_training_process_and_starts_a_new_one(tmp
         worker.close()
 
 
-def _free_port() -> int:
-    import socket
-
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
-
-
 def _start_dashboard(args: list[str], cwd: Path) -> tuple[subprocess.Popen[str], str, list[str]]:
     """Start ``python -m app`` and return it with the URL it printed."""
     env = dict(os.environ, PYTHONUNBUFFERED="1")
@@ -221,7 +214,7 @@ def test_signal_checkpoints_the_run_and_exits_zero(sig: int, kind: str, tmp_path
     config = tmp_path / "config.json"
     config.write_text(json.dumps(tiny_config().to_dict()))
     proc, url, lines = _start_dashboard(
-        ["--port", str(_free_port()), "--config", str(config), "--runs-dir", str(tmp_path / "runs"), "--worker", kind],
+        ["--port", str(free_port()), "--config", str(config), "--runs-dir", str(tmp_path / "runs"), "--worker", kind],
         tmp_path)
     try:
         assert url.startswith("http://127.0.0.1:")

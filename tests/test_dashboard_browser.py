@@ -12,7 +12,6 @@ WebGL is software-rendered here, so the test checks function, not frame rate.
 from __future__ import annotations
 
 import re
-import socket
 import time
 from pathlib import Path
 
@@ -21,6 +20,8 @@ import pytest
 pytest.importorskip("stable_baselines3")
 viser = pytest.importorskip("viser")
 sync_api = pytest.importorskip("playwright.sync_api")
+
+from _support import free_port  # noqa: E402
 
 from app.server import Dashboard, make_server  # noqa: E402
 from app.worker import DEFAULT_WORKER, make_worker, wait_for  # noqa: E402
@@ -35,12 +36,6 @@ SCREENSHOT = Path(__file__).resolve().parent.parent / "docs" / "dashboard.png"
 
 if not CHROMIUM.exists():
     pytest.skip(f"{CHROMIUM} not installed (scripts/setup.sh installs it)", allow_module_level=True)
-
-
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
 
 
 def _number_box(page: sync_api.Page, label: str) -> sync_api.Locator:
@@ -77,7 +72,7 @@ def dashboard(tmp_path: Path):
     config = RunConfig.for_env("satellite").with_overrides(
         ["total_steps=1000000", "env.horizon=200", "final_eval=false", "checkpoint_interval=0",
          "save_replay_buffer=false", "sac.learning_starts=100", "sac.batch_size=64", "sac.net_arch=32,32"])
-    server = make_server("127.0.0.1", _free_port())
+    server = make_server("127.0.0.1", free_port())
     worker = make_worker(DEFAULT_WORKER)
     dash = Dashboard(server, worker, config, tmp_path / "runs")
     dash.start()

@@ -12,7 +12,6 @@ from __future__ import annotations
 import json
 import logging
 import os
-import socket
 import subprocess
 import sys
 from pathlib import Path
@@ -21,6 +20,8 @@ import pytest
 
 pytest.importorskip("stable_baselines3")
 pytest.importorskip("viser")
+
+from _support import TINY, free_port
 
 from app.auth import (
     AccessDeniedError,
@@ -39,18 +40,11 @@ from sacclf_core.errors import ConfigError
 
 ROOT = Path(__file__).resolve().parent.parent
 CODE = "operator-Passcode-42"
-TINY = ["sac.learning_starts=40", "sac.batch_size=32", "sac.net_arch=8,8", "sac.buffer_size=5000"]
 
 
 def tiny_config(steps: int = 1_000_000) -> RunConfig:
     return RunConfig.for_env("nct").with_overrides(
         [f"total_steps={steps}", "final_eval=false", "checkpoint_interval=0", "save_replay_buffer=false", *TINY])
-
-
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
 
 
 def _step(worker: ThreadWorker) -> int:
@@ -158,7 +152,7 @@ def test_run_paths_must_resolve_inside_the_runs_directory(tmp_path: Path) -> Non
 def served(tmp_path: Path, request: pytest.FixtureRequest):
     """(dashboard, gate, url) with real training; the policy comes from the test's parameter."""
     policy: AccessPolicy = request.param
-    server = make_server("127.0.0.1", _free_port())
+    server = make_server("127.0.0.1", free_port())
     worker = ThreadWorker()
     dash = Dashboard(server, worker, tiny_config(), tmp_path / "runs", update_hz=10.0)
     gate = OperatorGate(dash, policy)

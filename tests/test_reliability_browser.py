@@ -9,7 +9,6 @@ enters a wrong then the right passcode, and then changes eta0; a second tab stay
 from __future__ import annotations
 
 import re
-import socket
 from pathlib import Path
 
 import pytest
@@ -17,6 +16,8 @@ import pytest
 pytest.importorskip("stable_baselines3")
 pytest.importorskip("viser")
 sync_api = pytest.importorskip("playwright.sync_api")
+
+from _support import free_port  # noqa: E402
 
 from app.auth import AccessPolicy, OperatorGate  # noqa: E402
 from app.server import Dashboard, make_server  # noqa: E402
@@ -44,9 +45,7 @@ def _input(page: sync_api.Page, label: str, css: str) -> sync_api.Locator:
 
 
 def test_only_the_tab_with_the_passcode_changes_the_run(tmp_path: Path) -> None:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        port = s.getsockname()[1]
+    port = free_port()
     cfg = RunConfig.for_env("nct").with_overrides(
         ["total_steps=1000000", "final_eval=false", "checkpoint_interval=0", "save_replay_buffer=false",
          "sac.learning_starts=40", "sac.batch_size=32", "sac.net_arch=8,8"])

@@ -11,13 +11,13 @@ from __future__ import annotations
 import json
 import math
 import re
-import socket
 import subprocess
 import sys
 from pathlib import Path
 from typing import Any
 
 import pytest
+from _support import free_port
 
 from sacclf_core.cli import main as cli_main
 from sacclf_core.config import RunConfig
@@ -145,9 +145,7 @@ def test_bad_gui_values_are_refused_and_the_running_run_does_not_change(tmp_path
     from app.worker import ThreadWorker, wait_for
     from app.wsclient import WsClient
 
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        port = s.getsockname()[1]
+    port = free_port()
     cfg = RunConfig.for_env("nct").with_overrides(
         ["total_steps=1000000", "final_eval=false", "checkpoint_interval=0", "save_replay_buffer=false",
          "sac.learning_starts=40", "sac.batch_size=32", "sac.net_arch=8,8"])

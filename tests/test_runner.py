@@ -15,14 +15,14 @@ import pytest
 
 pytest.importorskip("stable_baselines3")
 
+from _support import TINY
+
 from sacclf_core.cli import main as cli_main
 from sacclf_core.config import RunConfig
 from sacclf_core.errors import ConfigError
 from sacclf_core.training import Runner
 from sacclf_core.training.record import latest_checkpoint
 from sacclf_core.training.sacclf import SACCLF
-
-TINY = ["sac.learning_starts=40", "sac.batch_size=32", "sac.net_arch=8,8", "sac.buffer_size=5000"]
 
 
 def tiny_config(steps: int, *extra: str) -> RunConfig:

@@ -11,13 +11,12 @@ import pytest
 
 pytest.importorskip("stable_baselines3")
 
+from _support import TINY
 from stable_baselines3.common.callbacks import BaseCallback
 
 from sacclf_core.config import FilterParams, RunConfig
 from sacclf_core.errors import ConfigError
 from sacclf_core.training import SACCLF, Runner, build_clf, build_env, build_system
-
-TINY = ["sac.learning_starts=40", "sac.batch_size=32", "sac.net_arch=8,8", "sac.buffer_size=5000"]
 
 
 def tiny_config(env: str, steps: int, *extra: str) -> RunConfig:
