@@ -76,7 +76,7 @@ def _filter_instances(rng: np.random.Generator, n: int) -> list[tuple]:
             eta = rng.uniform(0.05, 2.0)
             u_ref = rng.uniform(system.action_low, system.action_high)
             e_ref = flt.error_near(x, system.step(x, u_ref, flt.dt, nominal=True))
-            G = flt._predict_jacobian(x, u_ref, e_ref)
+            G = flt._predict_jacobian(x, u_ref)
             con = flt.sampled_constraint(e_ref - G @ u_ref, G, V, eta)
             assert e.shape == (system.k,)
             out.append((rng.uniform(system.action_low, system.action_high), con,

@@ -210,7 +210,8 @@ class CLFQPFilter:
         self._margins = box_margins(self._lo, self._hi)
         self.k_eta = 0.0
         self.u_prev = np.clip(np.zeros(system.m), self._lo, self._hi)
-        self._last: tuple[np.ndarray, np.ndarray, float, float] | None = None
+        # (x, u, V, eta, nominal prediction of the next state under u or None) of the last filter()
+        self._last: tuple[np.ndarray, np.ndarray, float, float, np.ndarray | None] | None = None
         #: how many times each fallback of :mod:`sacclf_core.safety.guard` was taken.
         self.fallbacks = FallbackCounter()
 
@@ -298,7 +299,7 @@ class CLFQPFilter:
         eta = eta_of(k_eta, p.eta0)
         weight = 1.0 + p.beta
         u_bar = (u_rl + p.beta * self.u_prev) / weight if p.beta > 0.0 else u_rl
-        sol, v_next_pred, iterations, fallback, reason = self._solve(x, V, Lf, Lg, eta, u_bar, weight, p)
+        sol, v_next_pred, x_pred, iterations, fallback, reason = self._solve(x, V, Lf, Lg, eta, u_bar, weight, p)
         if replaced:
             self.fallbacks.add("nonfinite_proposal")
             if fallback is None:
@@ -308,7 +309,7 @@ class CLFQPFilter:
         u = sol.u
         with self._lock:
             self.u_prev = u
-            self._last = (x, u, V, eta)
+            self._last = (x, u, V, eta, x_pred)
         return FilterResult(
             u=u,
             u_rl=u_rl,
@@ -332,11 +333,12 @@ class CLFQPFilter:
     def _solve(
         self, x: np.ndarray, V: float, Lf: float, Lg: np.ndarray, eta: float, u_bar: np.ndarray, weight: float,
         p: FilterParams,
-    ) -> tuple[QPSolution, float, int, str | None, str]:
+    ) -> tuple[QPSolution, float, np.ndarray | None, int, str | None, str]:
         """The QP with the fallbacks of :mod:`sacclf_core.safety.guard`.
 
         Returns:
-            (solution inside the box, V at the prediction or NaN, solves, fallback or None, reason).
+            (solution inside the box, V at the prediction or NaN, the nominal prediction of the
+            next state under the solution's u or None, solves, fallback or None, reason).
         """
         lo, hi, reason = self._lo, self._hi, ""
         kind: str | None = None
@@ -344,9 +346,12 @@ class CLFQPFilter:
         if p.condition == "sampled":
             for backend in backends:
                 try:
-                    sol, v_next_pred, iterations = self._solve_sampled(
+                    sol, v_next_pred, x_pred, iterations = self._solve_sampled(
                         x, V, eta, u_bar, weight, p if backend == p.backend else p.replace(backend=backend))
-                    return check_solution(sol, lo, hi, self._margins), v_next_pred, iterations, kind, reason
+                    checked = check_solution(sol, lo, hi, self._margins)
+                    if checked.u is not sol.u:  # moved into the box by rounding: predict again in observe()
+                        x_pred = None
+                    return checked, v_next_pred, x_pred, iterations, kind, reason
                 except (SolverError, np.linalg.LinAlgError, OverflowError, ValueError) as e:
                     reason += f"{backend} (sampled): {type(e).__name__}: {e}; "
                     kind = "backend_failed"
@@ -355,11 +360,11 @@ class CLFQPFilter:
         for backend in backends:
             try:
                 sol = SOLVERS[backend](u_bar, Lg, b, lo, hi, weight=weight, k_eps=p.k_eps)
-                return check_solution(sol, lo, hi, self._margins), math.nan, 1, kind, reason
+                return check_solution(sol, lo, hi, self._margins), math.nan, None, 1, kind, reason
             except (SolverError, OverflowError, ValueError, ZeroDivisionError) as e:
                 reason += f"{backend}: {type(e).__name__}: {e}; "
                 kind = "backend_failed"
-        return safe_command(Lg, b, u_bar, lo, hi), math.nan, 1, "safe_command", reason
+        return safe_command(Lg, b, u_bar, lo, hi), math.nan, None, 1, "safe_command", reason
 
     # ----------------------------------------------------------------- sampled condition
     def error_near(self, x: np.ndarray, x_new: np.ndarray) -> np.ndarray:
@@ -371,7 +376,7 @@ class CLFQPFilter:
         return self.system.error(x) + self.system.error_jacobian(x) @ (x_new - x)
 
     def sampled_constraint(
-        self, e0: np.ndarray, G: np.ndarray, V: float, eta: float
+        self, e0: np.ndarray, G: np.ndarray, V: float, eta: float, *, like: QuadraticConstraint | None = None
     ) -> QuadraticConstraint:
         r"""The sampled condition for the affine prediction e_pred(u) = e0 + G u.
 
@@ -382,30 +387,32 @@ class CLFQPFilter:
             G: (k, m) its sensitivity to u.
             V: V(e(x)) now.
             eta: the decay rate in 1/s.
+            like: a constraint built by this method with the same ``G``: its H (and what the
+                solver derived from it) is reused, only h and c are computed.
         """
         P, dt = self.clf.P, self.dt
         PG = P @ G
-        return QuadraticConstraint(
-            H=(G.T @ PG) / dt,
-            h=(e0 @ PG) / dt,
-            c=(float(e0 @ P @ e0) - math.exp(-eta * dt) * V) / dt,
-        )
+        h = (e0 @ PG) / dt
+        c = (float(e0 @ P @ e0) - math.exp(-eta * dt) * V) / dt
+        if like is not None:
+            return like.with_linear(h, c)
+        return QuadraticConstraint(H=(G.T @ PG) / dt, h=h, c=c)
 
-    def _predict_jacobian(self, x: np.ndarray, u: np.ndarray, e_u: np.ndarray) -> np.ndarray:
-        """d e_pred / d u of the nominal RK4 step at u by forward differences, (k, m)."""
-        G = np.empty((self.system.k, self.system.m))
-        width = self._hi - self._lo
-        for j in range(self.system.m):
-            du = np.zeros(self.system.m)
-            du[j] = 1e-7 * max(float(width[j]), 1e-12)
-            x_j = self.system.step(x, u + du, self.dt, nominal=True)
-            G[:, j] = (self.error_near(x, x_j) - e_u) / du[j]
-        return G
+    def _predict_jacobian(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
+        """d e_pred / d u of the nominal RK4 step at u, (k, m): the step's exact sensitivity
+        (:meth:`~sacclf_core.systems.base.ControlAffineSystem.step_sensitivity`) through the
+        error on x's branch, which is affine in the state."""
+        _, S = self.system.step_sensitivity(x, u, self.dt)
+        return self.system.error_jacobian(x) @ S
 
     def _solve_sampled(
         self, x: np.ndarray, V: float, eta: float, u_bar: np.ndarray, weight: float, p: FilterParams
-    ) -> tuple[QPSolution, float, int]:
-        """Solve the sampled condition; returns (solution, V at the RK4 prediction, solves)."""
+    ) -> tuple[QPSolution, float, np.ndarray, int]:
+        """Solve the sampled condition.
+
+        Returns:
+            (solution, V at the nominal prediction, that prediction of the next state, solves).
+        """
         t0 = time.perf_counter()
         solve = SAMPLED_SOLVERS[p.backend]
         sys, dt = self.system, self.dt
@@ -415,35 +422,39 @@ class CLFQPFilter:
             sol = solve(u_bar, self.sampled_constraint(sys.error(x) + dt * (Je @ sys.f(x)), G, V, eta),
                         self._lo, self._hi, weight=weight, k_eps=p.k_eps)
             iterations = 1
+            x_pred = sys.step(x, sol.u, dt, nominal=True)
+            e_pred = self.error_near(x, x_pred)
         else:
             u_ref = np.clip(u_bar, self._lo, self._hi)
             tol = SAMPLED_UTOL * float(np.max(self._hi - self._lo))
-            e_ref = self.error_near(x, sys.step(x, u_ref, dt, nominal=True))
-            v_ref = float(e_ref @ self.clf.P @ e_ref)
+            x_pred = sys.step(x, u_ref, dt, nominal=True)
+            e_pred = self.error_near(x, x_pred)
+            v_ref = float(e_pred @ self.clf.P @ e_pred)
             if v_ref <= math.exp(-eta * dt) * V:
                 # The clipped proposal already meets the condition: it is the solution (lambda = 0),
                 # whatever the sensitivity, so skip the linearisation.
                 sol = QPSolution(u_ref, 0.0, 0.0, "exact" if p.backend == "exact" else "proxsuite",
                                  time.perf_counter() - t0)
-                return sol, v_ref, 1
-            G = self._predict_jacobian(x, u_ref, e_ref)
+                return sol, v_ref, x_pred, 1
+            G = self._predict_jacobian(x, u_ref)
             hint: dict[str, float] = {}
+            con: QuadraticConstraint | None = None
             for iterations in range(1, SAMPLED_MAX_ITER + 1):  # noqa: B007 (reported)
-                sol = solve(u_bar, self.sampled_constraint(e_ref - G @ u_ref, G, V, eta),
-                            self._lo, self._hi, weight=weight, k_eps=p.k_eps, **hint)
+                con = self.sampled_constraint(e_pred - G @ u_ref, G, V, eta, like=con)
+                sol = solve(u_bar, con, self._lo, self._hi, weight=weight, k_eps=p.k_eps, **hint)
+                # Chord step: new offset at the new command, same sensitivity G. At a fixed point
+                # the prediction is exact at u, whatever the error in G. (Re-linearising G at each
+                # command, a Newton step, was measured: no fewer solves, more time.)
+                x_pred = sys.step(x, sol.u, dt, nominal=True)
+                e_pred = self.error_near(x, x_pred)
                 if float(np.max(np.abs(sol.u - u_ref))) <= tol:
                     break
                 if p.backend == "exact" and sol.multiplier > 0.0:
                     hint = {"lam0": sol.multiplier}  # the next problem's multiplier is close
-                # Chord step: new offset at the new command, same sensitivity G. At a fixed point
-                # the prediction is exact at u, whatever the error in G.
                 u_ref = sol.u
-                e_ref = self.error_near(x, sys.step(x, u_ref, dt, nominal=True))
-        x_pred = sys.step(x, sol.u, dt, nominal=True)
-        e_pred = self.error_near(x, x_pred)
         v_next_pred = float(e_pred @ self.clf.P @ e_pred)
         sol = QPSolution(sol.u, sol.slack, sol.multiplier, sol.backend, time.perf_counter() - t0)
-        return sol, v_next_pred, iterations
+        return sol, v_next_pred, x_pred, iterations
 
     def observe(self, x_next: np.ndarray) -> ObserveResult:
         """Feed the state the plant reached after the last :meth:`filter`; updates k_eta.
@@ -454,9 +465,10 @@ class CLFQPFilter:
         if self._last is None:
             raise FilterError("observe() needs a filter() call first in this episode")
         x_next = self._vector("x_next", x_next, self.system.n)
-        x, u, V, eta = self._last
+        x, u, V, eta, x_pred = self._last
         p = self._params
-        x_pred = self.system.step(x, u, self.dt, nominal=True)
+        if x_pred is None:
+            x_pred = self.system.step(x, u, self.dt, nominal=True)
         V_next = self.value(x_next)
         V_pred = self.value(x_pred)
         mismatch = (V_next - V_pred) / self.dt

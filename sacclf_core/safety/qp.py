@@ -36,13 +36,17 @@ pose). It agrees with the exact solver whenever the penalty is exact
 
 from __future__ import annotations
 
+import functools
 import math
+import sys
 import time
 from dataclasses import dataclass
 
 import numpy as np
 
 from sacclf_core.errors import SolverError
+
+EPS = sys.float_info.epsilon
 
 
 @dataclass(frozen=True)
@@ -233,9 +237,168 @@ class QuadraticConstraint:
         """q(u)."""
         return float(u @ self.H @ u + 2.0 * self.h @ u + self.c)
 
+    @functools.cached_property
+    def curvature(self) -> Curvature:
+        """What the exact solver needs of H, computed once and shared by :meth:`with_linear`."""
+        return Curvature(self.H)
 
-def _is_diagonal(H: np.ndarray) -> bool:
-    return not np.any(H - np.diag(np.diag(H)))
+    def with_linear(self, h: np.ndarray, c: float) -> QuadraticConstraint:
+        """The constraint with the same H and new h, c (the filter's re-linearisations)."""
+        new = QuadraticConstraint(self.H, h, c)
+        if "curvature" in self.__dict__:
+            new.__dict__["curvature"] = self.__dict__["curvature"]
+        return new
+
+
+# The sampled solver below works on Python lists of floats: its matrices are at most 3 x 3 and
+# it runs ~10 small solves per control step, where numpy's per-call overhead (about 1 us per
+# operation on a 3-vector) would cost more than the arithmetic.
+Matrix = list[list[float]]
+
+
+def _cholesky(A: Matrix) -> Matrix:
+    """Lower Cholesky factor of a small symmetric positive definite matrix.
+
+    Raises:
+        SolverError: ``A`` is not numerically positive definite.
+    """
+    m = len(A)
+    L = [[0.0] * m for _ in range(m)]
+    for i in range(m):
+        Li, Ai = L[i], A[i]
+        for j in range(i + 1):
+            Lj = L[j]
+            s = Ai[j]
+            for k in range(j):
+                s -= Li[k] * Lj[k]
+            if i == j:
+                if not s > 0.0:  # also catches NaN
+                    raise SolverError(f"matrix is not positive definite (pivot {s!r})")
+                Li[i] = math.sqrt(s)
+            else:
+                Li[j] = s / Lj[j]
+    return L
+
+
+def _forward(L: Matrix, b: list[float]) -> list[float]:
+    """Solve L y = b for lower triangular L."""
+    y = list(b)
+    for i, Li in enumerate(L):
+        s = y[i]
+        for k in range(i):
+            s -= Li[k] * y[k]
+        y[i] = s / Li[i]
+    return y
+
+
+def _cho_solve(L: Matrix, b: list[float]) -> list[float]:
+    """Solve (L L') x = b."""
+    x = _forward(L, b)
+    for i in range(len(x) - 1, -1, -1):
+        s = x[i]
+        for k in range(i + 1, len(x)):
+            s -= L[k][i] * x[k]
+        x[i] = s / L[i][i]
+    return x
+
+
+def _matvec(A: Matrix, x: list[float]) -> list[float]:
+    out = []
+    for row in A:
+        s = 0.0
+        for a, v in zip(row, x, strict=True):
+            s += a * v
+        out.append(s)
+    return out
+
+
+class Curvature:
+    """H of a :class:`QuadraticConstraint` as the exact solver uses it.
+
+    Attributes:
+        H: H as lists.
+        diag: its diagonal when H is diagonal, else None.
+        d, V: the eigenvalues (clamped at 0) and eigenvectors (columns) of H when it is not
+            diagonal, as lists: in that basis the Lagrangian's minimiser off the box bounds is a
+            per-coordinate division.
+        positive_definite: every eigenvalue above 1e-12 of the largest.
+        abs_sum: the sum of |H_ij| (for the root tolerance).
+    """
+
+    __slots__ = ("H", "V", "VT", "abs_sum", "d", "diag", "positive_definite")
+
+    def __init__(self, H: np.ndarray) -> None:
+        H = np.asarray(H, dtype=np.float64)
+        self.H: Matrix = H.tolist()
+        m = len(self.H)
+        diagonal = all(self.H[i][j] == 0.0 for i in range(m) for j in range(m) if i != j)
+        self.diag = [self.H[i][i] for i in range(m)] if diagonal else None
+        self.abs_sum = sum(abs(v) for row in self.H for v in row)
+        if diagonal or not np.all(np.isfinite(H)):  # a non-finite H is refused by the solver
+            self.d, self.V, self.VT = [self.H[i][i] for i in range(m)], None, None
+        else:
+            with np.errstate(all="ignore"):
+                d, V = np.linalg.eigh(0.5 * (H + H.T))
+            self.d, self.V, self.VT = np.maximum(d, 0.0).tolist(), V.tolist(), V.T.tolist()
+        top = max(self.d)
+        self.positive_definite = top > 0.0 and min(self.d) > 1e-12 * top
+
+
+def _box_qp(
+    Q: Matrix, r: list[float], lo: list[float], hi: list[float], u_start: list[float], max_iter: int
+) -> tuple[list[float], list[int], Matrix | None]:
+    """:func:`box_qp` on lists; also returns the free coordinates and the Cholesky factor of Q_FF."""
+    m = len(r)
+    u = [min(max(u_start[i], lo[i]), hi[i]) for i in range(m)]
+    # Working set: -1 at the lower bound, +1 at the upper bound, 0 free.
+    ws = [-1 if (lo[i] >= hi[i] or u[i] <= lo[i]) else (1 if u[i] >= hi[i] else 0) for i in range(m)]
+    gscale = 1e-13 * (1.0 + max(map(abs, r)) + max(abs(v) for row in Q for v in row) * max(map(abs, u)))
+    for _ in range(max_iter):
+        free = [i for i in range(m) if ws[i] == 0]
+        L: Matrix | None = None
+        if free:
+            # Minimise over the free coordinates with the others held at their bounds.
+            rhs = []
+            for i in free:
+                s, Qi = r[i], Q[i]
+                for j in range(m):
+                    if ws[j]:
+                        s -= Qi[j] * u[j]
+                rhs.append(s)
+            L = _cholesky([[Q[i][j] for j in free] for i in free])
+            alpha, block, lower = 1.0, -1, False
+            step = []
+            for t, i in zip(_cho_solve(L, rhs), free, strict=True):
+                p = t - u[i]
+                step.append(p)
+                if p < 0.0 and u[i] + p < lo[i]:
+                    t = (lo[i] - u[i]) / p
+                    if t < alpha:
+                        alpha, block, lower = t, i, True
+                elif p > 0.0 and u[i] + p > hi[i]:
+                    t = (hi[i] - u[i]) / p
+                    if t < alpha:
+                        alpha, block, lower = t, i, False
+            for p, i in zip(step, free, strict=True):
+                u[i] = min(max(u[i] + alpha * p, lo[i]), hi[i])
+            if block >= 0:
+                ws[block] = -1 if lower else 1
+                u[block] = lo[block] if lower else hi[block]
+                continue
+        # u minimises over the working set's face: check the bound multipliers.
+        j_min, mult_min = -1, 0.0
+        for i in range(m):
+            if ws[i] and lo[i] < hi[i]:
+                grad = -r[i]  # half the gradient
+                for a, v in zip(Q[i], u, strict=True):
+                    grad += a * v
+                mult = grad if ws[i] < 0 else -grad
+                if mult < mult_min:
+                    j_min, mult_min = i, mult
+        if j_min < 0 or mult_min >= -gscale:
+            return u, free, L
+        ws[j_min] = 0
+    raise SolverError(f"box QP active-set method did not finish in {max_iter} iterations")
 
 
 def box_qp(
@@ -260,84 +423,174 @@ def box_qp(
 
     Returns:
         (m,) the minimiser.
+
+    Raises:
+        SolverError: Q is not positive definite, or the method did not finish in ``max_iter``.
     """
-    m = r.shape[0]
-    u = np.clip(u_start, lo, hi)
-    # Working set: -1 at the lower bound, +1 at the upper bound, 0 free.
-    ws = np.zeros(m, dtype=np.int8)
-    ws[u <= lo] = -1
-    ws[u >= hi] = 1
-    ws[lo >= hi] = -1
-    gscale = 1e-13 * (1.0 + float(np.max(np.abs(r))) + float(np.max(np.abs(Q))) * float(np.max(np.abs(u))))
-    for _ in range(max_iter):
-        free = ws == 0
-        if np.any(free):
-            # Minimise over the free coordinates with the others held at their bounds.
-            target = np.linalg.solve(Q[np.ix_(free, free)], r[free] - Q[np.ix_(free, ~free)] @ u[~free])
-            p = np.zeros(m)
-            p[free] = target - u[free]
-            alpha, block = 1.0, -1
-            for i in np.flatnonzero(free):
-                if p[i] < 0.0 and u[i] + p[i] < lo[i]:
-                    t = (lo[i] - u[i]) / p[i]
-                    if t < alpha:
-                        alpha, block = t, i
-                elif p[i] > 0.0 and u[i] + p[i] > hi[i]:
-                    t = (hi[i] - u[i]) / p[i]
-                    if t < alpha:
-                        alpha, block = t, i
-            if block >= 0:
-                u = np.clip(u + alpha * p, lo, hi)
-                ws[block] = -1 if p[block] < 0.0 else 1
-                u[block] = lo[block] if p[block] < 0.0 else hi[block]
-                continue
-            u = np.clip(u + p, lo, hi)
-        # u minimises over the working set's face: check the bound multipliers.
-        grad = Q @ u - r  # half the gradient
-        mult = np.where(ws == -1, grad, np.where(ws == 1, -grad, 0.0))
-        mult[lo >= hi] = 0.0
-        j = int(np.argmin(mult))
-        if mult[j] >= -gscale:
-            return u
-        ws[j] = 0
-    raise SolverError(f"box QP active-set method did not finish in {max_iter} iterations")
+    u, _, _ = _box_qp(Q.tolist(), r.tolist(), lo.tolist(), hi.tolist(), u_start.tolist(), max_iter)
+    return np.array(u)
 
 
 class _Inner:
-    """u(lambda) = argmin over the box of w ||u - u_bar||^2 + lambda (u'Hu + 2h'u), q and dq/dlambda."""
+    r"""The inner problem of the dual, on lists.
 
-    def __init__(self, u_bar: np.ndarray, con: QuadraticConstraint, lo: np.ndarray, hi: np.ndarray, w: float):
-        self.u_bar, self.con, self.lo, self.hi, self.w = u_bar, con, lo, hi, w
-        self.diag = np.diag(con.H).copy() if _is_diagonal(con.H) else None
-        self.wI = w * np.eye(u_bar.shape[0])
-        self.last = np.clip(u_bar, lo, hi)
+    ``inner(lam)`` returns :math:`u(\lambda) = \arg\min_{box} w\|u - \bar u\|^2 + \lambda(u^\top H u + 2h^\top u)`,
+    :math:`q(u(\lambda))` and :math:`dq/d\lambda \le 0`. With H diagonal the minimiser is a clip
+    per coordinate; otherwise it is computed in H's eigenbasis (a division per coordinate) and,
+    when that point leaves the box, by the active-set method :func:`box_qp`.
+    """
 
-    def __call__(self, lam: float) -> tuple[np.ndarray, float, float]:
+    def __init__(self, u_bar: list[float], con: QuadraticConstraint, lo: list[float], hi: list[float], w: float):
+        self.u_bar, self.lo, self.hi, self.w = u_bar, lo, hi, w
+        curv = con.curvature
+        self.H, self.diag, self.V, self.d = curv.H, curv.diag, curv.V, curv.d
+        self.h, self.c = con.h.tolist(), float(con.c)
+        self.last = [min(max(v, a), b) for v, a, b in zip(u_bar, lo, hi, strict=True)]
+        if self.V is None:
+            self.ub_e, self.h_e = u_bar, self.h
+        else:  # u_bar and h in the eigenbasis: V'x
+            self.ub_e, self.h_e = _matvec(curv.VT, u_bar), _matvec(curv.VT, self.h)
+        # q(u) = ||u - u_c||_H^2 - rho^2 with u_c = -H^{-1} h, rho^2 = h'H^{-1}h - c (H positive definite)
+        self.rho2 = sum(v * v / d for v, d in zip(self.h_e, self.d, strict=True)) - self.c \
+            if curv.positive_definite else None
+
+    def value(self, u: list[float]) -> float:
+        """q(u)."""
+        q = self.c
+        for ui, Hi, hi_ in zip(u, self.H, self.h, strict=True):
+            s = 2.0 * hi_
+            for a, v in zip(Hi, u, strict=True):
+                s += a * v
+            q += ui * s
+        return q
+
+    def __call__(self, lam: float) -> tuple[list[float], float, float]:
         """(u(lambda), q(u(lambda)), dq/dlambda <= 0)."""
-        w, con = self.w, self.con
-        r = w * self.u_bar - lam * con.h
-        if self.diag is not None:
-            den = w + lam * self.diag
-            u_free = r / den
-            u = np.clip(u_free, self.lo, self.hi)
-            free = (u_free > self.lo) & (u_free < self.hi)
-            grad = self.diag * u + con.h  # half the gradient of q
-            dq = -2.0 * float(np.sum(grad[free] ** 2 / den[free]))
+        w, lo, hi = self.w, self.lo, self.hi
+        dq = 0.0
+        if lam == 0.0:  # the clipped proposal, exactly; M = w I
+            u = [min(max(v, a), b) for v, a, b in zip(self.u_bar, lo, hi, strict=True)]
+            for ui, ub, Hi, hi_ in zip(u, self.u_bar, self.H, self.h, strict=True):
+                if ui == ub:
+                    grad = hi_
+                    for a, v in zip(Hi, u, strict=True):
+                        grad += a * v
+                    dq -= 2.0 * grad * grad / w
+        elif self.V is None:  # H diagonal: clip per coordinate
+            u = []
+            for ub, hi_, d, a, b in zip(self.u_bar, self.h, self.d, lo, hi, strict=True):
+                den = w + lam * d
+                u_free = (w * ub - lam * hi_) / den
+                ui = min(max(u_free, a), b)
+                u.append(ui)
+                if a < u_free < b:
+                    grad = d * ui + hi_  # half the gradient of q
+                    dq -= 2.0 * grad * grad / den
         else:
-            M = self.wI + lam * con.H
-            u = box_qp(M, r, self.lo, self.hi, self.last)
-            free = (u > self.lo) & (u < self.hi)
-            grad = con.H @ u + con.h
-            dq = -2.0 * float(grad[free] @ np.linalg.solve(M[np.ix_(free, free)], grad[free])) if np.any(free) else 0.0
+            z, dens = [], []
+            for ub, hi_, d in zip(self.ub_e, self.h_e, self.d, strict=True):
+                den = w + lam * d
+                z.append((w * ub - lam * hi_) / den)
+                dens.append(den)
+            u = _matvec(self.V, z)
+            if all(a < v < b for v, a, b in zip(u, lo, hi, strict=True)):
+                for zi, hi_, d, den in zip(z, self.h_e, self.d, dens, strict=True):
+                    grad = d * zi + hi_
+                    dq -= 2.0 * grad * grad / den
+            else:
+                H, h, m = self.H, self.h, len(z)
+                M = [[lam * a for a in row] for row in H]
+                for i in range(m):
+                    M[i][i] += w
+                r = [w * ub - lam * hi_ for ub, hi_ in zip(self.u_bar, h, strict=True)]
+                u, free, L = _box_qp(M, r, lo, hi, self.last, 100)
+                if L is not None:
+                    Hu = _matvec(H, u)
+                    y = _forward(L, [Hu[i] + h[i] for i in free])
+                    dq = -2.0 * sum(v * v for v in y)
         self.last = u
-        return u, con.value(u), dq
+        return u, self.value(u), dq
+
+    def interior_root(self, lam: float, k_eps: float, tol: float) -> tuple[list[float], float, float] | None:
+        r"""The root of q(u(lambda)) if it lies where u(lambda) is off the box bounds.
+
+        In H's eigenbasis, with :math:`t = V^\top \bar u - z_c` the proposal's offset from the
+        ellipsoid's centre :math:`z_c = -D^{-1} V^\top h`, the minimiser off the bounds is
+        :math:`z(\lambda) = z_c + w t / (w + \lambda d)` per coordinate and
+        :math:`q + \rho^2 = s^2(\lambda) = \sum_i d_i w^2 t_i^2 / (w + \lambda d_i)^2`: a secular
+        equation in scalars, solved by Newton on :math:`1/s - 1/\rho` (concave and increasing, so
+        that the iterates approach the root from the left, one ulp at a time at the end) without
+        forming u. The root is accepted when :math:`u = V z` lies strictly inside the box and
+        :math:`|q(u)| \le` ``tol`` in the original coordinates.
+
+        Args:
+            lam: where to start (a guess of the multiplier, or 0).
+            k_eps: the bound of the multiplier.
+            tol: the root tolerance on q.
+
+        Returns:
+            (u, lambda, q(u)), or None when H is not positive definite, there is no such root
+            below ``k_eps``, or ``u`` touches the box (then the active-set path decides).
+        """
+        rho2 = self.rho2
+        if rho2 is None or not rho2 > 0.0:
+            return None
+        w, d = self.w, self.d
+        zc = [-he / di for he, di in zip(self.h_e, d, strict=True)]
+        t2 = [di * w * w * (ub - z) ** 2 for ub, z, di in zip(self.ub_e, zc, d, strict=True)]  # d_i w^2 t_i^2
+        inv_rho = 1.0 / math.sqrt(rho2)
+        for _ in range(60):
+            s2 = ds2 = 0.0
+            for ti, di in zip(t2, d, strict=True):
+                r = 1.0 / (w + lam * di)
+                s2 += ti * r * r
+                ds2 -= 2.0 * di * ti * r * r * r
+            if abs(s2 - rho2) <= tol:
+                break
+            if not ds2 < 0.0:
+                return None
+            s = math.sqrt(s2)
+            # psi = 1/s - 1/rho, dpsi/dlam = -ds2 / (2 s^3); a step from the right of the root lands left of it
+            lam_new = max(0.0, lam + (1.0 / s - inv_rho) * 2.0 * s2 * s / ds2)
+            if lam_new >= k_eps:
+                return None
+            if lam_new == lam:
+                break
+            lam = lam_new
+        else:
+            return None
+        z = [c + w * (ub - c) / (w + lam * di) for ub, c, di in zip(self.ub_e, zc, d, strict=True)]
+        u = z if self.V is None else _matvec(self.V, z)
+        if not all(a < v < b for v, a, b in zip(u, self.lo, self.hi, strict=True)):
+            return None
+        q = self.value(u)
+        return (u, lam, q) if abs(q) <= tol else None
+
+    def newton(self, lam: float, q: float, dq: float) -> float:
+        r"""The Newton step for the root of q(u(lambda)), or NaN when there is none.
+
+        When H is positive definite the step is taken on :math:`\psi(\lambda) = 1/s - 1/\rho`
+        with :math:`s^2 = q + \rho^2 = \|u(\lambda) - u_c\|_H^2`, the secular-equation form of
+        trust-region methods: off the box bounds :math:`\psi` is exactly linear in
+        :math:`\lambda` when H is a multiple of the identity (so always for m = 1) and nearly
+        linear otherwise, where q itself is a rational function that Newton approaches slowly.
+        """
+        if not dq < 0.0:
+            return math.nan
+        rho2 = self.rho2
+        if rho2 is not None and rho2 > 0.0 and q + rho2 > 0.0:
+            s2 = q + rho2
+            s = math.sqrt(s2)
+            # psi = 1/s - 1/rho, dpsi/dlam = -dq / (2 s^3)
+            return lam + (1.0 / s - 1.0 / math.sqrt(rho2)) * 2.0 * s2 * s / dq
+        return lam - q / dq
 
 
-def _q_tolerance(con: QuadraticConstraint, lo: np.ndarray, hi: np.ndarray) -> float:
+def _q_tolerance(con: QuadraticConstraint, lo: np.ndarray | list[float], hi: np.ndarray | list[float]) -> float:
     """Accept |q| below this as the root: 1e-13 of the size of q's terms on the box."""
-    span = float(np.max(np.maximum(np.abs(lo), np.abs(hi))))
-    return 1e-13 * (abs(con.c) + 2.0 * float(np.sum(np.abs(con.h))) * span
-                    + float(np.sum(np.abs(con.H))) * span * span + 1e-300)
+    span = max(max(abs(a), abs(b)) for a, b in zip(np.asarray(lo).tolist(), np.asarray(hi).tolist(), strict=True))
+    return 1e-13 * (abs(float(con.c)) + 2.0 * sum(map(abs, con.h.tolist())) * span
+                    + con.curvature.abs_sum * span * span + 1e-300)
 
 
 def solve_sampled_exact(
@@ -356,11 +609,13 @@ def solve_sampled_exact(
     per-coordinate clip when H is diagonal, else :func:`box_qp`); :math:`\phi(\lambda) =
     q(u(\lambda))` is continuous and non-increasing, with derivative
     :math:`-2 g_F^\top M_{FF}^{-1} g_F` (g = Hu + h, M = weight I + lambda H, F the coordinates
-    off the bounds). A safeguarded Newton iteration (bisection inside the bracket when a step
-    leaves it) finds the root in :math:`(0, K_\varepsilon]` to :math:`|\phi| \le` 1e-13 of the
-    size of q's terms on the box (or ends on the feasible side of a bracket one ulp wide). If
-    :math:`\phi(K_\varepsilon) > 0` (checked first) the multiplier is :math:`K_\varepsilon` and
-    that value is the slack.
+    off the bounds). A safeguarded Newton iteration (on the secular form of
+    :meth:`_Inner.newton`; bisection inside the bracket when a step leaves it) finds the root
+    in :math:`(0, K_\varepsilon]` to :math:`|\phi| \le` 1e-13 of the size of q's terms on the box
+    (or ends on the feasible side of a bracket one ulp wide). If :math:`\phi(K_\varepsilon) > 0`
+    the multiplier is :math:`K_\varepsilon` and that value is the slack; this is checked only
+    when the iteration needs the bracket's upper end, so that a problem with a root pays for
+    no evaluation at :math:`K_\varepsilon`.
 
     Args:
         u_bar: (m,) the point to stay near, ``(u_rl + beta u_prev) / (1 + beta)``.
@@ -377,39 +632,68 @@ def solve_sampled_exact(
         SolverError: the constraint data are not finite.
     """
     t0 = time.perf_counter()
-    if not (np.all(np.isfinite(con.H)) and np.all(np.isfinite(con.h)) and math.isfinite(con.c)):
+    h_list = con.h.tolist()
+    # a sum of finite entries may overflow: then the exact test decides
+    if not (math.isfinite(sum(h_list)) and math.isfinite(con.c) and math.isfinite(con.curvature.abs_sum)) and not (
+            np.all(np.isfinite(con.H)) and np.all(np.isfinite(con.h)) and math.isfinite(con.c)):
         raise SolverError("the sampled CLF constraint has non-finite data")
-    inner = _Inner(np.asarray(u_bar, dtype=np.float64), con, lo, hi, weight)
+    lo_l, hi_l = np.asarray(lo, dtype=np.float64).tolist(), np.asarray(hi, dtype=np.float64).tolist()
+    inner = _Inner(np.asarray(u_bar, dtype=np.float64).tolist(), con, lo_l, hi_l, float(weight))
+
+    def done(u: list[float], slack: float, lam: float) -> QPSolution:
+        return QPSolution(np.array(u), slack, float(lam), "exact", time.perf_counter() - t0)
+
+    u = list(inner.last)  # clip(u_bar): lambda = 0
+    if inner.value(u) <= 0.0:
+        return done(u, 0.0, 0.0)
+    tol = _q_tolerance(con, lo_l, hi_l)
+    if not math.isfinite(tol):
+        raise SolverError("the sampled CLF constraint overflows on the box")
+    hinted = lam0 is not None and 0.0 < lam0 < k_eps
+    root = inner.interior_root(float(lam0) if hinted else 0.0, k_eps, tol)  # type: ignore[arg-type]
+    if root is not None:  # the common case: the solution lies inside the box
+        return done(root[0], 0.0, root[1])
     u, q, dq = inner(0.0)
-    if q <= 0.0:
-        return QPSolution(u, 0.0, 0.0, "exact", time.perf_counter() - t0)
     lam = 0.0
-    if lam0 is not None and 0.0 < lam0 < k_eps:
+    if hinted:
         lam = float(lam0)
         u, q, dq = inner(lam)
-    if q > 0.0:
+    # Bracket [a, b] of the root: phi(a) > 0 >= phi(b). b = k_eps is assumed until it is needed.
+    a, b, u_b, lam_b, b_known = 0.0, k_eps, u, k_eps, False
+
+    def upper_end() -> QPSolution | None:
+        """Evaluate phi(k_eps): the least-violation solution if it is positive, else None."""
+        nonlocal u_b, b_known
         u_k, q_k, _ = inner(k_eps)
+        if math.isnan(q_k):
+            raise SolverError("the sampled CLF constraint overflowed (q is NaN)")
         if q_k > 0.0:  # no box point meets the condition (at this penalty): least violation
-            return QPSolution(u_k, q_k, k_eps, "exact", time.perf_counter() - t0)
-        a, b, u_b, lam_b = lam, k_eps, u_k, k_eps  # phi(a) > 0 >= phi(b)
-    else:
-        a, b, u_b, lam_b = 0.0, lam, u, lam
-    tol = _q_tolerance(con, lo, hi)
+            return done(u_k, q_k, k_eps)
+        u_b, b_known = u_k, True
+        return None
+
     for _ in range(200):
+        if math.isnan(q):
+            raise SolverError("the sampled CLF constraint overflowed (q is NaN)")
         if abs(q) <= tol:
-            return QPSolution(u, 0.0, float(lam), "exact", time.perf_counter() - t0)
+            return done(u, 0.0, lam)
         if q > 0.0:
             a = lam
         else:
-            b, u_b, lam_b = lam, u, lam
-        if b - a <= 4.0 * np.finfo(float).eps * b:
+            b, u_b, lam_b, b_known = lam, u, lam, True
+        if b - a <= 4.0 * EPS * b:
             break
-        cand = lam - q / dq if dq < 0.0 else math.nan  # Newton, safeguarded by the bracket
-        if not a < cand < b:  # bisection, geometric while the bracket spans decades
+        cand = inner.newton(lam, q, dq)  # safeguarded by the bracket
+        if not a < cand < b:
+            if not b_known and (slack := upper_end()) is not None:
+                return slack
+            # bisection, geometric while the bracket spans decades
             cand = math.sqrt(max(a, 1e-9 * b) * b) if b > 4.0 * a else 0.5 * (a + b)
         lam = cand
         u, q, dq = inner(lam)
-    return QPSolution(u_b, 0.0, float(lam_b), "exact", time.perf_counter() - t0)
+    if not b_known and (slack := upper_end()) is not None:
+        return slack
+    return done(u_b, 0.0, lam_b)
 
 
 def solve_sampled_qpsolvers(

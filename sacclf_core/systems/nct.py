@@ -65,12 +65,25 @@ class NCT(ControlAffineSystem):
         self._eye.flags.writeable = False
 
     def f(self, x: np.ndarray) -> np.ndarray:
-        x1, x2 = float(x[0]), float(x[1])
-        c = math.cos(2.0 * x1) + 2.0
-        return np.array([-x1 + x2, -0.5 * x1 - 0.5 * x2 * (1.0 - c * c)])
+        return np.array(self.nominal_floats([float(x[0]), float(x[1])], [0.0]))
 
     def g(self, x: np.ndarray) -> np.ndarray:
         return np.array([[0.0], [math.cos(2.0 * float(x[0])) + 2.0]])
+
+    def nominal_dynamics(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
+        return np.array(self.nominal_floats([float(x[0]), float(x[1])], [float(u[0])]))
+
+    def nominal_floats(self, x: list[float], u: list[float]) -> list[float]:
+        x1, x2 = x
+        c = math.cos(2.0 * x1) + 2.0
+        return [-x1 + x2, -0.5 * x1 - 0.5 * x2 * (1.0 - c * c) + c * u[0]]
+
+    def dynamics_jacobian(self, x: np.ndarray, u: np.ndarray, *, h: float = 1e-7) -> np.ndarray:
+        """The analytic derivative of f(x) + g(x) u, (2, 2); dc/dx1 = -2 sin(2 x1)."""
+        x1, x2 = float(x[0]), float(x[1])
+        c = math.cos(2.0 * x1) + 2.0
+        dc = -2.0 * math.sin(2.0 * x1)
+        return np.array([[-1.0, 1.0], [-0.5 + x2 * c * dc + dc * float(u[0]), -0.5 * (1.0 - c * c)]])
 
     def bias(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
         d = np.zeros(2)

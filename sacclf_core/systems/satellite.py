@@ -71,6 +71,7 @@ class Satellite(ControlAffineSystem):
             raise ConfigError(f"inertia_scale must be in (0, inf) on each axis, got {scale.tolist()}")
         u_max = check_real("u_max", u_max, low=0.0, low_open=True)
         self.J = J
+        self._J = tuple(J.tolist())
         self.J_inv = 1.0 / J
         self.J_true = J * scale
         self.disturbance = check_vector("disturbance", disturbance, 3)
@@ -89,21 +90,41 @@ class Satellite(ControlAffineSystem):
 
     # ----------------------------------------------------------------- dynamics
     def f(self, x: np.ndarray) -> np.ndarray:
-        q0, q1, q2, q3, wx, wy, wz = (float(v) for v in x)
-        J0, J1, J2 = self.J
+        return np.array(self.nominal_floats(np.asarray(x, dtype=np.float64).tolist(), [0.0, 0.0, 0.0]))
+
+    def nominal_dynamics(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
+        return np.array(self.nominal_floats(np.asarray(x, dtype=np.float64).tolist(),
+                                            np.asarray(u, dtype=np.float64).tolist()))
+
+    def nominal_floats(self, x: list[float], u: list[float]) -> list[float]:
+        q0, q1, q2, q3, wx, wy, wz = x
+        ux, uy, uz = u
+        J0, J1, J2 = self._J
         # w x (J w), written out: np.cross costs more than the rest of this function.
         h0, h1, h2 = J0 * wx, J1 * wy, J2 * wz
-        c0 = wy * h2 - wz * h1
-        c1 = wz * h0 - wx * h2
-        c2 = wx * h1 - wy * h0
-        return np.array([
+        return [
             0.5 * (q3 * wx + q1 * wz - q2 * wy),
             0.5 * (q3 * wy + q2 * wx - q0 * wz),
             0.5 * (q3 * wz + q0 * wy - q1 * wx),
             -0.5 * (q0 * wx + q1 * wy + q2 * wz),
-            -c0 / J0,
-            -c1 / J1,
-            -c2 / J2,
+            (ux - (wy * h2 - wz * h1)) / J0,
+            (uy - (wz * h0 - wx * h2)) / J1,
+            (uz - (wx * h1 - wy * h0)) / J2,
+        ]
+
+    def dynamics_jacobian(self, x: np.ndarray, u: np.ndarray, *, h: float = 1e-7) -> np.ndarray:
+        """The analytic derivative of the quaternion kinematics and Euler's equations, (7, 7)."""
+        q0, q1, q2, q3, wx, wy, wz = np.asarray(x, dtype=np.float64).tolist()
+        J0, J1, J2 = self._J
+        a0, a1, a2 = (J2 - J1) / J0, (J0 - J2) / J1, (J1 - J0) / J2  # wdot_x = -a0 wy wz, ...
+        return np.array([
+            [0.0, 0.5 * wz, -0.5 * wy, 0.5 * wx, 0.5 * q3, -0.5 * q2, 0.5 * q1],
+            [-0.5 * wz, 0.0, 0.5 * wx, 0.5 * wy, 0.5 * q2, 0.5 * q3, -0.5 * q0],
+            [0.5 * wy, -0.5 * wx, 0.0, 0.5 * wz, -0.5 * q1, 0.5 * q0, 0.5 * q3],
+            [-0.5 * wx, -0.5 * wy, -0.5 * wz, 0.0, -0.5 * q0, -0.5 * q1, -0.5 * q2],
+            [0.0, 0.0, 0.0, 0.0, 0.0, -a0 * wz, -a0 * wy],
+            [0.0, 0.0, 0.0, 0.0, -a1 * wz, 0.0, -a1 * wx],
+            [0.0, 0.0, 0.0, 0.0, -a2 * wy, -a2 * wx, 0.0],
         ])
 
     def g(self, x: np.ndarray) -> np.ndarray:
@@ -120,6 +141,16 @@ class Satellite(ControlAffineSystem):
         d = np.zeros(7)
         d[4:] = wdot_true - wdot_nominal
         return d
+
+    def normalize_jacobian(self, x: np.ndarray) -> np.ndarray:
+        """d(q / |q|)/dq = (I - y y') / |q| on the quaternion block, identity on the rates."""
+        q = np.asarray(x[:4], dtype=np.float64)
+        norm = math.sqrt(float(q @ q))
+        N = np.eye(7)
+        if norm > 0.0 and math.isfinite(norm):
+            y = q / norm
+            N[:4, :4] = (np.eye(4) - np.outer(y, y)) / norm
+        return N
 
     def normalize_state(self, x: np.ndarray) -> np.ndarray:
         out = np.array(x, dtype=np.float64)
