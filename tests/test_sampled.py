@@ -113,6 +113,27 @@ def test_exact_agrees_with_proxsuite_cross_check_on_1000_instances(instances: li
     assert min(kinds.values()) >= 100, kinds
 
 
+def test_exact_takes_both_paths_and_a_multiplier_hint_changes_nothing(instances: list[tuple]) -> None:
+    """The interior (secular-equation) path and the active-set path both run on the instances,
+    and a guess of the multiplier, good or bad, gives the same solution as none."""
+    from sacclf_core.safety import qp
+
+    rng = np.random.default_rng(11)
+    paths = {"interior": 0, "active set": 0}
+    for u_bar, con, lo, hi, w in instances[::3]:
+        ref = solve_sampled_exact(u_bar, con, lo, hi, weight=w)
+        if ref.multiplier == 0.0 or ref.slack > 0.0:
+            continue
+        inner = qp._Inner(u_bar.tolist(), con, lo.tolist(), hi.tolist(), w)
+        took = inner.interior_root(0.0, 1e8, _q_tolerance(con, lo, hi)) is not None
+        paths["interior" if took else "active set"] += 1
+        for lam0 in (ref.multiplier * (1 + 1e-6), ref.multiplier * rng.uniform(0.01, 100.0)):
+            hinted = solve_sampled_exact(u_bar, con, lo, hi, weight=w, lam0=lam0)
+            np.testing.assert_allclose(hinted.u, ref.u, atol=AGREE)
+            assert hinted.slack == 0.0
+    assert min(paths.values()) >= 20, paths
+
+
 def test_exact_agrees_with_clarabel_cross_check(instances: list[tuple]) -> None:
     pytest.importorskip("clarabel")
     for u_bar, con, lo, hi, w in instances[::12]:
@@ -174,6 +195,15 @@ def test_non_finite_constraint_is_a_solver_error() -> None:
     con = QuadraticConstraint(np.eye(1), np.array([math.nan]), 0.0)
     with pytest.raises(SolverError, match="non-finite"):
         solve_sampled_exact(np.zeros(1), con, -np.ones(1), np.ones(1))
+
+
+def test_a_constraint_that_overflows_on_the_box_is_a_solver_error() -> None:
+    """Finite data whose q overflows cannot certify any command: the filter's fallback takes over."""
+    from sacclf_core.errors import SolverError
+
+    con = QuadraticConstraint(np.full((2, 2), 1e308), np.ones(2), 1.0)
+    with pytest.raises(SolverError, match="overflow"):
+        solve_sampled_exact(np.zeros(2), con, -np.ones(2), np.ones(2))
 
 
 @settings(max_examples=150, deadline=None, suppress_health_check=[HealthCheck.too_slow])
