@@ -376,7 +376,8 @@ class CLFQPFilter:
         return self.system.error(x) + self.system.error_jacobian(x) @ (x_new - x)
 
     def sampled_constraint(
-        self, e0: np.ndarray, G: np.ndarray, V: float, eta: float, *, like: QuadraticConstraint | None = None
+        self, e0: np.ndarray, G: np.ndarray, V: float, eta: float, *, like: QuadraticConstraint | None = None,
+        PG: np.ndarray | None = None,
     ) -> QuadraticConstraint:
         r"""The sampled condition for the affine prediction e_pred(u) = e0 + G u.
 
@@ -389,21 +390,23 @@ class CLFQPFilter:
             eta: the decay rate in 1/s.
             like: a constraint built by this method with the same ``G``: its H (and what the
                 solver derived from it) is reused, only h and c are computed.
+            PG: ``P @ G``, if known.
         """
         P, dt = self.clf.P, self.dt
-        PG = P @ G
+        if PG is None:
+            PG = P @ G
         h = (e0 @ PG) / dt
         c = (float(e0 @ P @ e0) - math.exp(-eta * dt) * V) / dt
         if like is not None:
             return like.with_linear(h, c)
         return QuadraticConstraint(H=(G.T @ PG) / dt, h=h, c=c)
 
-    def _predict_jacobian(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
+    def _predict_jacobian(self, x: np.ndarray, u: np.ndarray, Je: np.ndarray | None = None) -> np.ndarray:
         """d e_pred / d u of the nominal RK4 step at u, (k, m): the step's exact sensitivity
         (:meth:`~sacclf_core.systems.base.ControlAffineSystem.step_sensitivity`) through the
-        error on x's branch, which is affine in the state."""
+        error on x's branch, which is affine in the state (``Je``: its Jacobian at x, if known)."""
         _, S = self.system.step_sensitivity(x, u, self.dt)
-        return self.system.error_jacobian(x) @ S
+        return (self.system.error_jacobian(x) if Je is None else Je) @ S
 
     def _solve_sampled(
         self, x: np.ndarray, V: float, eta: float, u_bar: np.ndarray, weight: float, p: FilterParams
@@ -415,46 +418,66 @@ class CLFQPFilter:
         """
         t0 = time.perf_counter()
         solve = SAMPLED_SOLVERS[p.backend]
-        sys, dt = self.system, self.dt
+        sys, dt, P = self.system, self.dt, self.clf.P
+        e_x, Je = sys.error(x), sys.error_jacobian(x)  # e(x_new) = e_x + Je (x_new - x) on x's branch
         if p.predictor == "euler":
-            Je = sys.error_jacobian(x)
             G = dt * (Je @ sys.g(x))
-            sol = solve(u_bar, self.sampled_constraint(sys.error(x) + dt * (Je @ sys.f(x)), G, V, eta),
+            sol = solve(u_bar, self.sampled_constraint(e_x + dt * (Je @ sys.f(x)), G, V, eta),
                         self._lo, self._hi, weight=weight, k_eps=p.k_eps)
             iterations = 1
             x_pred = sys.step(x, sol.u, dt, nominal=True)
-            e_pred = self.error_near(x, x_pred)
+            e_pred = e_x + Je @ (x_pred - x)
         else:
+            target = math.exp(-eta * dt) * V
             u_ref = np.clip(u_bar, self._lo, self._hi)
-            tol = SAMPLED_UTOL * float(np.max(self._hi - self._lo))
             x_pred = sys.step(x, u_ref, dt, nominal=True)
-            e_pred = self.error_near(x, x_pred)
-            v_ref = float(e_pred @ self.clf.P @ e_pred)
-            if v_ref <= math.exp(-eta * dt) * V:
+            e_pred = e_x + Je @ (x_pred - x)
+            v_ref = float(e_pred @ P @ e_pred)
+            if v_ref <= target:
                 # The clipped proposal already meets the condition: it is the solution (lambda = 0),
                 # whatever the sensitivity, so skip the linearisation.
                 sol = QPSolution(u_ref, 0.0, 0.0, "exact" if p.backend == "exact" else "proxsuite",
                                  time.perf_counter() - t0)
                 return sol, v_ref, x_pred, 1
-            G = self._predict_jacobian(x, u_ref)
+            tol = SAMPLED_UTOL * float(np.max(self._hi - self._lo))
+            G = self._predict_jacobian(x, u_ref, Je)
+            PG = P @ G
             hint: dict[str, float] = {}
             con: QuadraticConstraint | None = None
             for iterations in range(1, SAMPLED_MAX_ITER + 1):  # noqa: B007 (reported)
-                con = self.sampled_constraint(e_pred - G @ u_ref, G, V, eta, like=con)
+                con = self.sampled_constraint(e_pred - G @ u_ref, G, V, eta, like=con, PG=PG)
                 sol = solve(u_bar, con, self._lo, self._hi, weight=weight, k_eps=p.k_eps, **hint)
                 # Chord step: new offset at the new command, same sensitivity G. At a fixed point
                 # the prediction is exact at u, whatever the error in G. (Re-linearising G at each
                 # command, a Newton step, was measured: no fewer solves, more time.)
                 x_pred = sys.step(x, sol.u, dt, nominal=True)
-                e_pred = self.error_near(x, x_pred)
+                e_pred = e_x + Je @ (x_pred - x)
                 if float(np.max(np.abs(sol.u - u_ref))) <= tol:
+                    break
+                if 0.0 < sol.multiplier < p.k_eps and self._settled(sol.u, e_pred, PG, target, tol):
                     break
                 if p.backend == "exact" and sol.multiplier > 0.0:
                     hint = {"lam0": sol.multiplier}  # the next problem's multiplier is close
                 u_ref = sol.u
-        v_next_pred = float(e_pred @ self.clf.P @ e_pred)
+        v_next_pred = float(e_pred @ P @ e_pred)
         sol = QPSolution(sol.u, sol.slack, sol.multiplier, sol.backend, time.perf_counter() - t0)
         return sol, v_next_pred, x_pred, iterations
+
+    def _settled(self, u: np.ndarray, e_pred: np.ndarray, PG: np.ndarray, target: float, tol: float) -> bool:
+        """Whether the next chord solve would move u by less than ``tol``, without solving it.
+
+        At a solution on the constraint, the exact prediction's V(e_pred) tells how far the next
+        solve moves: V - target divided by the gradient of V in the free coordinates, to first
+        order. The step ends early only on the safe side (V <= target, so the command meets the
+        condition for the exact prediction) and when that move is below ``tol``.
+        """
+        slack = target - float(e_pred @ self.clf.P @ e_pred)
+        if slack < 0.0:
+            return False
+        grad = 2.0 * (e_pred @ PG)
+        free = (u > self._lo) & (u < self._hi)
+        norm = float(np.sqrt(np.sum(grad[free] ** 2)))
+        return norm > 0.0 and slack <= tol * norm
 
     def observe(self, x_next: np.ndarray) -> ObserveResult:
         """Feed the state the plant reached after the last :meth:`filter`; updates k_eta.
