@@ -83,18 +83,6 @@ def test_error_jacobian_matches_finite_differences(system, rng) -> None:
     np.testing.assert_allclose(system.error_jacobian(x), fd, atol=1e-8)
 
 
-def test_dynamics_jacobian_matches_finite_differences(system, rng) -> None:
-    """The analytic d(f + g u)/dx the filter's sensitivity uses, against central differences."""
-    from sacclf_core.systems.base import ControlAffineSystem
-
-    for _ in range(10):
-        x = system.sample_initial_state(rng)
-        x[system.n - 3:] += rng.normal(size=3) if system.name == "satellite" else 0.0
-        u = rng.uniform(system.action_low, system.action_high)
-        np.testing.assert_allclose(system.dynamics_jacobian(x, u), ControlAffineSystem.dynamics_jacobian(system, x, u),
-                                   atol=1e-6)
-
-
 def test_nominal_step_on_floats_is_the_array_rk4_of_f_plus_g_u(system, rng) -> None:
     for _ in range(10):
         x = system.sample_initial_state(rng)
@@ -103,21 +91,6 @@ def test_nominal_step_on_floats_is_the_array_rk4_of_f_plus_g_u(system, rng) -> N
                                    rtol=1e-14, atol=1e-15)
         by_arrays = system.normalize_state(rk4(lambda x, u: system.f(x) + system.g(x) @ u, x, u, 0.05))
         np.testing.assert_allclose(system.step(x, u, 0.05, nominal=True), by_arrays, rtol=1e-13, atol=1e-15)
-
-
-def test_step_sensitivity_is_the_derivative_of_the_nominal_step(system, rng) -> None:
-    """The exact RK4 sensitivity (through the quaternion renormalisation) vs central differences."""
-    for _ in range(10):
-        x = system.sample_initial_state(rng)
-        u = rng.uniform(0.8 * system.action_low, 0.8 * system.action_high)
-        x_next, S = system.step_sensitivity(x, u, 0.05)
-        np.testing.assert_allclose(x_next, system.step(x, u, 0.05, nominal=True), rtol=1e-13, atol=1e-15)
-        h = 1e-5 * (system.action_high - system.action_low)
-        fd = np.column_stack([
-            (system.step(x, u + h[j] * d, 0.05, nominal=True) - system.step(x, u - h[j] * d, 0.05, nominal=True))
-            / (2 * h[j]) for j, d in enumerate(np.eye(system.m))
-        ])
-        np.testing.assert_allclose(S, fd, rtol=1e-6, atol=1e-9)
 
 
 def test_linearisations_match_the_analytic_ones() -> None:

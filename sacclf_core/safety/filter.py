@@ -208,6 +208,9 @@ class CLFQPFilter:
         self._lo = np.asarray(system.action_low, dtype=np.float64)
         self._hi = np.asarray(system.action_high, dtype=np.float64)
         self._margins = box_margins(self._lo, self._hi)
+        #: forward-difference steps of the sensitivity, and the chord tolerance, in the box's units
+        self._fd_steps = [1e-7 * max(float(w), 1e-12) for w in (self._hi - self._lo).tolist()]
+        self._utol = SAMPLED_UTOL * float(np.max(self._hi - self._lo))
         self.k_eta = 0.0
         self.u_prev = np.clip(np.zeros(system.m), self._lo, self._hi)
         # (x, u, V, eta, nominal prediction of the next state under u or None) of the last filter()
@@ -401,12 +404,25 @@ class CLFQPFilter:
             return like.with_linear(h, c)
         return QuadraticConstraint(H=(G.T @ PG) / dt, h=h, c=c)
 
-    def _predict_jacobian(self, x: np.ndarray, u: np.ndarray, Je: np.ndarray | None = None) -> np.ndarray:
-        """d e_pred / d u of the nominal RK4 step at u, (k, m): the step's exact sensitivity
-        (:meth:`~sacclf_core.systems.base.ControlAffineSystem.step_sensitivity`) through the
-        error on x's branch, which is affine in the state (``Je``: its Jacobian at x, if known)."""
-        _, S = self.system.step_sensitivity(x, u, self.dt)
-        return (self.system.error_jacobian(x) if Je is None else Je) @ S
+    def _predict_jacobian(self, x: np.ndarray, u: np.ndarray, Je: np.ndarray | None = None,
+                          x_u: np.ndarray | None = None) -> np.ndarray:
+        """d e_pred / d u of the nominal RK4 step at u by forward differences, (k, m).
+
+        ``Je`` is the error's Jacobian at x (the error is affine in the state on x's branch) and
+        ``x_u`` the step at u, if known. Forward differences on the float RK4 cost m steps; they
+        were measured cheaper than differentiating the RK4 stages (a pass with three Jacobians
+        of f on arrays) for both systems, and their ~1e-7 relative error only slows the chord
+        iteration below, whose fixed point does not depend on G.
+        """
+        sys, dt = self.system, self.dt
+        Je = sys.error_jacobian(x) if Je is None else Je
+        x_u = sys.step(x, u, dt, nominal=True) if x_u is None else x_u
+        cols = []
+        for j, du in enumerate(self._fd_steps):
+            u_j = u.copy()
+            u_j[j] += du
+            cols.append((sys.step(x, u_j, dt, nominal=True) - x_u) / du)
+        return Je @ np.column_stack(cols)
 
     def _solve_sampled(
         self, x: np.ndarray, V: float, eta: float, u_bar: np.ndarray, weight: float, p: FilterParams
@@ -439,8 +455,8 @@ class CLFQPFilter:
                 sol = QPSolution(u_ref, 0.0, 0.0, "exact" if p.backend == "exact" else "proxsuite",
                                  time.perf_counter() - t0)
                 return sol, v_ref, x_pred, 1
-            tol = SAMPLED_UTOL * float(np.max(self._hi - self._lo))
-            G = self._predict_jacobian(x, u_ref, Je)
+            tol = self._utol
+            G = self._predict_jacobian(x, u_ref, Je, x_pred)
             PG = P @ G
             hint: dict[str, float] = {}
             con: QuadraticConstraint | None = None

@@ -97,23 +97,6 @@ class ControlAffineSystem(ABC):
         """
         return self.nominal_dynamics(np.array(x), np.array(u)).tolist()
 
-    def dynamics_jacobian(self, x: np.ndarray, u: np.ndarray, *, h: float = 1e-7) -> np.ndarray:
-        """:math:`\\partial (f + g u) / \\partial x` of the nominal model at (x, u), (n, n).
-
-        Central differences here; the systems override it with the analytic derivative.
-        """
-        x = np.asarray(x, dtype=np.float64)
-        A = np.empty((self.n, self.n))
-        for j in range(self.n):
-            dx = np.zeros(self.n)
-            dx[j] = h * max(1.0, abs(float(x[j])))
-            A[:, j] = (self.nominal_dynamics(x + dx, u) - self.nominal_dynamics(x - dx, u)) / (2.0 * dx[j])
-        return A
-
-    def normalize_jacobian(self, x: np.ndarray) -> np.ndarray | None:
-        """The derivative of :meth:`normalize_state` at ``x``, (n, n); None for the identity."""
-        return None
-
     def true_dynamics(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
         """:math:`f(x) + g(x) u + d(x, u)`, (n,): what the environment integrates."""
         xdot = self.nominal_dynamics(x, u)
@@ -183,29 +166,6 @@ class ControlAffineSystem(ABC):
                                np.asarray(u, dtype=np.float64).tolist(), dt, substeps)
             return self.normalize_state(np.array(x_new))
         return self.normalize_state(rk4(self.true_dynamics, x, u, dt, substeps))
-
-    def step_sensitivity(self, x: np.ndarray, u: np.ndarray, dt: float) -> tuple[np.ndarray, np.ndarray]:
-        """The nominal :meth:`step` (one RK4 substep) and its exact derivative in u, (n,) and (n, m).
-
-        Forward-mode differentiation of the RK4 stages: with :math:`k_i = F(x_i, u)`,
-        :math:`x_{i+1} = x + c_i h k_i`, the stage sensitivities are
-        :math:`K_1 = g(x)`, :math:`K_{i+1} = A(x_{i+1}) c_i h K_i + g(x_{i+1})` (A =
-        :meth:`dynamics_jacobian`), and :math:`\\partial x_{k+1} / \\partial u = N \\tfrac h6
-        (K_1 + 2K_2 + 2K_3 + K_4)` with N the derivative of :meth:`normalize_state`. One pass costs
-        about two RK4 steps, where forward differences cost m + 1.
-        """
-        F = self.nominal_dynamics
-        k1, K1 = F(x, u), self.g(x)
-        x2 = x + (0.5 * dt) * k1
-        k2, K2 = F(x2, u), self.dynamics_jacobian(x2, u) @ ((0.5 * dt) * K1) + self.g(x2)
-        x3 = x + (0.5 * dt) * k2
-        k3, K3 = F(x3, u), self.dynamics_jacobian(x3, u) @ ((0.5 * dt) * K2) + self.g(x3)
-        x4 = x + dt * k3
-        k4, K4 = F(x4, u), self.dynamics_jacobian(x4, u) @ (dt * K3) + self.g(x4)
-        x_new = x + (dt / 6.0) * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
-        S = (dt / 6.0) * (K1 + 2.0 * K2 + 2.0 * K3 + K4)
-        N = self.normalize_jacobian(x_new)
-        return self.normalize_state(x_new), (S if N is None else N @ S)
 
 
 def rk4(

@@ -78,13 +78,6 @@ class NCT(ControlAffineSystem):
         c = math.cos(2.0 * x1) + 2.0
         return [-x1 + x2, -0.5 * x1 - 0.5 * x2 * (1.0 - c * c) + c * u[0]]
 
-    def dynamics_jacobian(self, x: np.ndarray, u: np.ndarray, *, h: float = 1e-7) -> np.ndarray:
-        """The analytic derivative of f(x) + g(x) u, (2, 2); dc/dx1 = -2 sin(2 x1)."""
-        x1, x2 = float(x[0]), float(x[1])
-        c = math.cos(2.0 * x1) + 2.0
-        dc = -2.0 * math.sin(2.0 * x1)
-        return np.array([[-1.0, 1.0], [-0.5 + x2 * c * dc + dc * float(u[0]), -0.5 * (1.0 - c * c)]])
-
     def bias(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
         d = np.zeros(2)
         if self.bias_name in ("weak-actuator", "both"):

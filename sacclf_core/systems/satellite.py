@@ -112,21 +112,6 @@ class Satellite(ControlAffineSystem):
             (uz - (wx * h1 - wy * h0)) / J2,
         ]
 
-    def dynamics_jacobian(self, x: np.ndarray, u: np.ndarray, *, h: float = 1e-7) -> np.ndarray:
-        """The analytic derivative of the quaternion kinematics and Euler's equations, (7, 7)."""
-        q0, q1, q2, q3, wx, wy, wz = np.asarray(x, dtype=np.float64).tolist()
-        J0, J1, J2 = self._J
-        a0, a1, a2 = (J2 - J1) / J0, (J0 - J2) / J1, (J1 - J0) / J2  # wdot_x = -a0 wy wz, ...
-        return np.array([
-            [0.0, 0.5 * wz, -0.5 * wy, 0.5 * wx, 0.5 * q3, -0.5 * q2, 0.5 * q1],
-            [-0.5 * wz, 0.0, 0.5 * wx, 0.5 * wy, 0.5 * q2, 0.5 * q3, -0.5 * q0],
-            [0.5 * wy, -0.5 * wx, 0.0, 0.5 * wz, -0.5 * q1, 0.5 * q0, 0.5 * q3],
-            [-0.5 * wx, -0.5 * wy, -0.5 * wz, 0.0, -0.5 * q0, -0.5 * q1, -0.5 * q2],
-            [0.0, 0.0, 0.0, 0.0, 0.0, -a0 * wz, -a0 * wy],
-            [0.0, 0.0, 0.0, 0.0, -a1 * wz, 0.0, -a1 * wx],
-            [0.0, 0.0, 0.0, 0.0, -a2 * wy, -a2 * wx, 0.0],
-        ])
-
     def g(self, x: np.ndarray) -> np.ndarray:
         return self._g
 
@@ -141,16 +126,6 @@ class Satellite(ControlAffineSystem):
         d = np.zeros(7)
         d[4:] = wdot_true - wdot_nominal
         return d
-
-    def normalize_jacobian(self, x: np.ndarray) -> np.ndarray:
-        """d(q / |q|)/dq = (I - y y') / |q| on the quaternion block, identity on the rates."""
-        q = np.asarray(x[:4], dtype=np.float64)
-        norm = math.sqrt(float(q @ q))
-        N = np.eye(7)
-        if norm > 0.0 and math.isfinite(norm):
-            y = q / norm
-            N[:4, :4] = (np.eye(4) - np.outer(y, y)) / norm
-        return N
 
     def normalize_state(self, x: np.ndarray) -> np.ndarray:
         out = np.array(x, dtype=np.float64)
