@@ -470,8 +470,13 @@ class CLFQPFilter:
                 e_pred = e_x + Je @ (x_pred - x)
                 if float(np.max(np.abs(sol.u - u_ref))) <= tol:
                     break
-                if 0.0 < sol.multiplier < p.k_eps and self._settled(sol.u, e_pred, PG, target, tol):
-                    break
+                if 0.0 < sol.multiplier < p.k_eps:
+                    settled = self._settle(x, sol.u, x_pred, e_pred, PG, target, tol, e_x, Je)
+                    if settled is not None:
+                        u_s, x_pred, e_pred = settled
+                        if u_s is not sol.u:
+                            sol = QPSolution(u_s, sol.slack, sol.multiplier, sol.backend, sol.solve_time)
+                        break
                 if p.backend == "exact" and sol.multiplier > 0.0:
                     hint = {"lam0": sol.multiplier}  # the next problem's multiplier is close
                 u_ref = sol.u
@@ -479,21 +484,38 @@ class CLFQPFilter:
         sol = QPSolution(sol.u, sol.slack, sol.multiplier, sol.backend, time.perf_counter() - t0)
         return sol, v_next_pred, x_pred, iterations
 
-    def _settled(self, u: np.ndarray, e_pred: np.ndarray, PG: np.ndarray, target: float, tol: float) -> bool:
-        """Whether the next chord solve would move u by less than ``tol``, without solving it.
+    def _settle(
+        self, x: np.ndarray, u: np.ndarray, x_pred: np.ndarray, e_pred: np.ndarray, PG: np.ndarray, target: float,
+        tol: float, e_x: np.ndarray, Je: np.ndarray,
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
+        """End the chord iteration at ``u`` if the next solve would move it by less than ``tol``.
 
         At a solution on the constraint, the exact prediction's V(e_pred) tells how far the next
-        solve moves: V - target divided by the gradient of V in the free coordinates, to first
-        order. The step ends early only on the safe side (V <= target, so the command meets the
-        condition for the exact prediction) and when that move is below ``tol``.
+        solve would move: (V - target) over the gradient of V in the free coordinates, to first
+        order. On the safe side (V <= target) the command is kept. On the unsafe side the command
+        is moved onto the constraint along that gradient (a Newton step on the constraint alone,
+        aimed 0.1 % past it; its length is below ``tol``, the iteration's own resolution), and
+        kept if the exact prediction there meets the condition.
+
+        Returns:
+            (command, its nominal prediction, the prediction's error), or None to iterate on.
         """
-        slack = target - float(e_pred @ self.clf.P @ e_pred)
-        if slack < 0.0:
-            return False
-        grad = 2.0 * (e_pred @ PG)
+        excess = float(e_pred @ self.clf.P @ e_pred) - target
+        grad = 2.0 * (e_pred @ PG)  # dV(e_pred)/du in the chord's linearisation
         free = (u > self._lo) & (u < self._hi)
-        norm = float(np.sqrt(np.sum(grad[free] ** 2)))
-        return norm > 0.0 and slack <= tol * norm
+        g2 = float(np.sum(grad[free] ** 2))
+        if not g2 > 0.0 or abs(excess) > tol * math.sqrt(g2):
+            return None
+        if excess <= 0.0:
+            return u, x_pred, e_pred
+        u_s = u.copy()
+        u_s[free] -= (1.0 + 1e-3) * excess * grad[free] / g2
+        u_s = np.minimum(np.maximum(u_s, self._lo), self._hi)
+        x_s = self.system.step(x, u_s, self.dt, nominal=True)
+        e_s = e_x + Je @ (x_s - x)
+        if float(e_s @ self.clf.P @ e_s) > target:
+            return None
+        return u_s, x_s, e_s
 
     def observe(self, x_next: np.ndarray) -> ObserveResult:
         """Feed the state the plant reached after the last :meth:`filter`; updates k_eta.
