@@ -4,15 +4,23 @@ For each environment (nominal NCT and satellite) the benchmark trains three vari
 same network, seed and SAC settings through the project's runner
 (:class:`sacclf_core.training.Runner`, the code path ``sacclf train`` uses, run record and
 telemetry included): plain SAC, SAC-CLF with the default (sampled-data) CLF condition, and
-SAC-CLF with the paper's continuous condition. Their order rotates over ``--repeats`` rounds so
-that a slow spell on the shared machine hits all of them. It reports the median steps/s of each
-and the ratios to plain SAC (median of the per-round ratios). A second table times the
-environment alone (random actions, no learning): each filter wrapper against the monitoring
-wrapper plain SAC runs with, to show what the filter itself costs per step.
+SAC-CLF with the paper's continuous condition.
+
+The three runs are interleaved in one process: each runs in its own thread, paused, and the
+benchmark lets one of them train for ``--chunk`` steps at a time, in rotating order, timing the
+chunk with that thread's own CPU clock. Each round of chunks thus sees the same machine, so that
+the slow and fast spells of a shared machine (measured swings of 20-30 % between whole runs a
+minute apart) cancel in the per-round ratios. Chunks that start before the gradient updates
+(``learning_starts``) are left out. It reports pooled steps per CPU second of each variant and
+the ratios to plain SAC (median of the per-round ratios, and pooled).
+
+A second table times the environment alone (random actions, no learning): each filter wrapper
+against the monitoring wrapper plain SAC runs with, to show what the filter itself costs per
+step (best of ``--env-repeats`` repeats, the three wrappers alternated).
 
 Usage::
 
-    python benchmarks/train_bench.py                 # ~5 min on 2 idle cores
+    python benchmarks/train_bench.py                 # ~3 min on 2 idle cores
     python benchmarks/train_bench.py --quick         # smoke run
     sacclf bench train
 """
@@ -40,6 +48,8 @@ VARIANTS: dict[str, tuple[bool, str | None]] = {
     "SAC-CLF sampled": (True, "sampled"),
     "SAC-CLF continuous": (True, "continuous"),
 }
+#: a paused runner is held when its step counter stays put this long (its hold loop polls every 50 ms)
+HELD_AFTER_S = 0.08
 
 
 def _overrides(variant: str) -> list[str]:
@@ -47,22 +57,57 @@ def _overrides(variant: str) -> list[str]:
     return [f"use_filter={str(use_filter).lower()}"] + ([f"filter.condition={condition}"] if condition else [])
 
 
-def train_speed(env: str, variant: str, *, steps: int, learning_starts: int, seed: int, root: Path,
-                tag: str) -> tuple[float, float]:
-    """(env steps per wall second, env steps per CPU second of this process) of one short run."""
+def _wait_held(runner: Any) -> int:
+    """Wait until a paused runner's training thread sits in its hold loop; returns its step."""
+    step, since = runner.status().step, time.perf_counter()
+    while time.perf_counter() - since < HELD_AFTER_S:
+        time.sleep(0.005)
+        st = runner.status()
+        if st.state in ("finished", "failed"):
+            return st.step
+        if st.step != step:
+            step, since = st.step, time.perf_counter()
+    return step
+
+
+def interleaved_speeds(env: str, *, steps: int, learning_starts: int, chunk: int, seed: int,
+                       root: Path) -> dict[str, list[tuple[int, float, float]]]:
+    """Train the variants in interleaved chunks; per variant, (steps, CPU s, wall s) of each round."""
     from sacclf_core.config import RunConfig
     from sacclf_core.training import Runner
 
-    cfg = RunConfig.for_env(env).with_overrides([
-        f"total_steps={steps}", f"sac.learning_starts={learning_starts}", f"seed={seed}",
-        "final_eval=false", "checkpoint_interval=0", *_overrides(variant),
-    ])
-    runner = Runner(cfg, root / tag)
-    t0, c0 = time.perf_counter(), time.process_time()
-    summary = runner.run()
-    wall, cpu = time.perf_counter() - t0, time.process_time() - c0
-    assert summary.steps == steps
-    return steps / wall, steps / cpu
+    names = list(VARIANTS)
+    runners, clocks = {}, {}
+    for v in names:
+        cfg = RunConfig.for_env(env).with_overrides([
+            f"total_steps={steps}", f"sac.learning_starts={learning_starts}", f"seed={seed}",
+            "final_eval=false", "checkpoint_interval=0", "eval_interval=0", *_overrides(v),
+        ])
+        runners[v] = Runner(cfg, root / f"{env}-{v.replace(' ', '-')}")
+        thread = runners[v].start()
+        runners[v].pause()
+        clocks[v] = time.pthread_getcpuclockid(thread.ident)
+    for v in names:
+        _wait_held(runners[v])
+    rounds: dict[str, list[tuple[int, float, float]]] = {v: [] for v in names}
+    r = 0
+    while all(runners[v].status().step + chunk <= steps for v in names):
+        for v in names[r % len(names):] + names[:r % len(names)]:
+            runner = runners[v]
+            s0, c0, t0 = runner.status().step, time.clock_gettime(clocks[v]), time.perf_counter()
+            runner.resume()
+            while runner.status().step < s0 + chunk and runner.status().state == "running":
+                time.sleep(0.02)
+            runner.pause()
+            s1 = _wait_held(runner)
+            c1, t1 = time.clock_gettime(clocks[v]), time.perf_counter()
+            if s0 >= learning_starts:
+                rounds[v].append((s1 - s0, c1 - c0, t1 - t0))
+        r += 1
+    for runner in runners.values():
+        runner.stop()
+        runner.join(60)
+    return rounds
 
 
 def env_speed(env: str, variant: str, *, steps: int, seed: int) -> float:
@@ -86,16 +131,21 @@ def env_speed(env: str, variant: str, *, steps: int, seed: int) -> float:
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--steps", type=int, default=800, help="training steps per run (default 800)")
-    ap.add_argument("--learning-starts", type=int, default=200, help="warm-up steps before updates (default 200)")
-    ap.add_argument("--repeats", type=int, default=2, help="rounds per env, order rotated (default 2)")
+    ap.add_argument("--steps", type=int, default=3100, help="training steps per variant (default 3100)")
+    ap.add_argument("--learning-starts", type=int, default=100, help="warm-up steps before updates (default 100)")
+    ap.add_argument("--chunk", type=int, default=100, help="steps a variant trains before the next one (default 100)")
     ap.add_argument("--env-steps", type=int, default=2000, help="steps of the env-only timing (default 2000)")
+    ap.add_argument("--env-repeats", type=int, default=3, help="repeats of the env-only timing, best kept (default 3)")
     ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--quick", action="store_true", help="smoke run: 400 steps, 1 round")
+    ap.add_argument("--quick", action="store_true", help="smoke run: 600 steps, 1 env-only repeat")
     ap.add_argument("--out", type=Path, default=DEFAULT_OUT)
     args = ap.parse_args(argv)
     if args.quick:
-        args.steps, args.learning_starts, args.repeats, args.env_steps = 400, 100, 1, 2000
+        args.steps, args.learning_starts, args.env_steps, args.env_repeats = 600, 100, 1000, 1
+    if not hasattr(time, "pthread_getcpuclockid"):
+        print("error: this benchmark times each training thread with time.pthread_getcpuclockid (Linux, BSD)",
+              file=sys.stderr)
+        return 2
     logging.basicConfig(level=logging.WARNING)
 
     import torch
@@ -103,37 +153,26 @@ def main(argv: list[str] | None = None) -> int:
     from sacclf_core.config import SacConfig
 
     t_start = time.perf_counter()
+    names = list(VARIANTS)
     train_rows: list[dict[str, Any]] = []
     env_rows: list[dict[str, Any]] = []
     with tempfile.TemporaryDirectory(prefix="sacclf-train-bench-") as tmp:
-        root = Path(tmp)
-        names = list(VARIANTS)
         for env in ("nct", "satellite"):
-            wall: dict[str, list[float]] = {v: [] for v in names}
-            cpu: dict[str, list[float]] = {v: [] for v in names}
-            ratios: dict[str, list[float]] = {v: [] for v in names}
-            wall_ratios: dict[str, list[float]] = {v: [] for v in names}
-            for r in range(args.repeats):
-                order = names[r % len(names):] + names[:r % len(names)]
-                got = {v: train_speed(env, v, steps=args.steps, learning_starts=args.learning_starts,
-                                      seed=args.seed, root=root, tag=f"{env}-{r}-{i}") for i, v in enumerate(order)}
-                for v in names:
-                    wall[v].append(got[v][0])
-                    cpu[v].append(got[v][1])
-                    ratios[v].append(got[v][1] / got["SAC"][1])
-                    wall_ratios[v].append(got[v][0] / got["SAC"][0])
-                print(f"{env} round {r}: " + ", ".join(f"{v} {got[v][0]:.1f} steps/s wall, {got[v][1]:.1f} per CPU s"
-                                                       for v in names), file=sys.stderr)
-            train_rows.append({"env": env, "cpu": {v: statistics.median(cpu[v]) for v in names},
-                               "wall": {v: statistics.median(wall[v]) for v in names},
-                               "ratio": {v: statistics.median(ratios[v]) for v in names},
-                               "wall_ratio": {v: statistics.median(wall_ratios[v]) for v in names},
-                               "ratios": ratios})
+            rounds = interleaved_speeds(env, steps=args.steps, learning_starts=args.learning_starts,
+                                        chunk=args.chunk, seed=args.seed, root=Path(tmp))
+            n = min(len(rounds[v]) for v in names)
+            cpu = {v: sum(s for s, _, _ in rounds[v][:n]) / sum(c for _, c, _ in rounds[v][:n]) for v in names}
+            wall = {v: sum(s for s, _, _ in rounds[v][:n]) / sum(w for _, _, w in rounds[v][:n]) for v in names}
+            per_round = {v: [(rounds[v][i][0] / rounds[v][i][1]) / (rounds["SAC"][i][0] / rounds["SAC"][i][1])
+                             for i in range(n)] for v in names}
+            train_rows.append({"env": env, "rounds": n, "cpu": cpu, "wall": wall, "per_round": per_round})
+            print(f"{env}: {n} rounds, " + ", ".join(f"{v} {cpu[v]:.1f} steps/CPU-s" for v in names),
+                  file=sys.stderr)
             e: dict[str, list[float]] = {v: [] for v in names}
-            for r in range(max(args.repeats, 2)):
+            for r in range(args.env_repeats):
                 for v in names[r % len(names):] + names[:r % len(names)]:
                     e[v].append(env_speed(env, v, steps=args.env_steps, seed=args.seed))
-            env_rows.append({"env": env, "speed": {v: statistics.median(e[v]) for v in names}})
+            env_rows.append({"env": env, "speed": {v: max(e[v]) for v in names}})
     elapsed = time.perf_counter() - t_start
     sac = SacConfig()
     lines = [
@@ -144,31 +183,36 @@ def main(argv: list[str] | None = None) -> int:
         "",
         f"Machine: {platform.processor() or platform.machine()}, {torch.get_num_threads()} torch thread(s), "
         f"Python {platform.python_version()}, torch {torch.__version__}. Wall time {elapsed:.0f} s.",
-        f"Each run: {args.steps} env steps through `Runner` (run record and telemetry on), "
+        f"Each variant: {args.steps} env steps through `Runner` (run record and telemetry on), "
         f"learning_starts={args.learning_starts}, net {list(sac.net_arch)}, batch {sac.batch_size}, "
-        f"seed {args.seed}; {args.repeats} round(s) per env with the order rotated; medians.",
+        f"seed {args.seed}. The three runs are interleaved in one process in chunks of {args.chunk} steps, "
+        "rotating order; chunks that start in the warm-up are left out.",
         "",
-        "Speed is env steps per CPU second of the training process (`time.process_time`, one torch thread): on "
-        "a machine shared with other jobs the wall-clock rate mostly measures the neighbours, the CPU rate "
-        "measures the work. The wall-clock rates of the same runs are in the last columns.",
+        "Speed is env steps per CPU second of the run's training thread (its own CPU clock): on a machine "
+        "shared with other jobs the wall-clock rate mostly measures the neighbours, the CPU rate measures the "
+        "work. Ratios to plain SAC: the median over rounds of the per-round ratio (each round's chunks ran "
+        "within a few seconds of each other), and the pooled ratio of the speeds; the spread is the "
+        "middle half of the per-round ratios.",
         "",
-        "| env | plain SAC steps/CPU-s | SAC-CLF sampled | SAC-CLF continuous | sampled / SAC | continuous / SAC | "
-        "per-round ratios (sampled; continuous) | wall steps/s (SAC, sampled, continuous) |",
-        "| --- | ---: | ---: | ---: | ---: | ---: | --- | --- |",
+        "| env | rounds | plain SAC steps/CPU-s | SAC-CLF sampled (default) | SAC-CLF continuous | "
+        "sampled / SAC median (pooled) | middle half | continuous / SAC median (pooled) | middle half | "
+        "wall steps/s (SAC, sampled, continuous) |",
+        "| --- | ---: | ---: | ---: | ---: | ---: | --- | ---: | --- | --- |",
     ]
     for row in train_rows:
-        sp, ra, w = row["cpu"], row["ratio"], row["wall"]
-        per = "; ".join(", ".join(f"{x:.3f}" for x in row["ratios"][v]) for v in ("SAC-CLF sampled",
-                                                                                  "SAC-CLF continuous"))
-        lines.append(f"| {row['env']} | {sp['SAC']:.1f} | {sp['SAC-CLF sampled']:.1f} | "
-                     f"{sp['SAC-CLF continuous']:.1f} | {ra['SAC-CLF sampled']:.3f} | "
-                     f"{ra['SAC-CLF continuous']:.3f} | {per} | "
+        sp, w, pr = row["cpu"], row["wall"], row["per_round"]
+        cells = []
+        for v in ("SAC-CLF sampled", "SAC-CLF continuous"):
+            q1, _, q3 = statistics.quantiles(pr[v], n=4) if len(pr[v]) >= 2 else (pr[v][0],) * 3
+            cells += [f"{statistics.median(pr[v]):.3f} ({sp[v] / sp['SAC']:.3f})", f"{q1:.3f}-{q3:.3f}"]
+        lines.append(f"| {row['env']} | {row['rounds']} | {sp['SAC']:.1f} | {sp['SAC-CLF sampled']:.1f} | "
+                     f"{sp['SAC-CLF continuous']:.1f} | {' | '.join(cells)} | "
                      f"{w['SAC']:.1f}, {w['SAC-CLF sampled']:.1f}, {w['SAC-CLF continuous']:.1f} |")
     lines += [
         "",
-        f"Environment alone ({args.env_steps} random-action steps, no learning, per CPU second): each filter "
-        "wrapper against the monitoring wrapper plain SAC trains with (it computes V and the CLF condition but "
-        "changes nothing).",
+        f"Environment alone ({args.env_steps} random-action steps, no learning, per CPU second, best of "
+        f"{args.env_repeats}): each filter wrapper against the monitoring wrapper plain SAC trains with (it "
+        "computes V and the CLF condition but changes nothing).",
         "",
         "| env | monitor only steps/CPU-s | sampled filter | continuous filter | "
         "sampled cost per step (ms) | continuous cost per step (ms) |",

@@ -271,12 +271,17 @@ class CLFQPFilter:
 
     def lie_derivatives(self, x: np.ndarray) -> tuple[float, float, np.ndarray]:
         """(V, L_fV, L_gV) at x; L_gV is (m,)."""
+        V, Lf, Lg, _, _ = self._lie(x)
+        return V, Lf, Lg
+
+    def _lie(self, x: np.ndarray) -> tuple[float, float, np.ndarray, np.ndarray, np.ndarray]:
+        """(V, L_fV, L_gV, e(x), de/dx(x))."""
         sys = self.system
-        e = sys.error(x)
+        e, Je = sys.error(x), sys.error_jacobian(x)
         grad_e = self._P2 @ e
         V = 0.5 * float(grad_e @ e)
-        grad_x = grad_e @ sys.error_jacobian(x)
-        return V, float(grad_x @ sys.f(x)), grad_x @ sys.g(x)
+        grad_x = grad_e @ Je
+        return V, float(grad_x @ sys.f(x)), grad_x @ sys.g(x), e, Je
 
     def filter(self, x: np.ndarray, u_rl: np.ndarray) -> FilterResult:
         """Filter the proposed command ``u_rl`` at state ``x`` (both physical units).
@@ -295,14 +300,15 @@ class CLFQPFilter:
         x = self._vector("x", x, self.system.n)
         u_rl = self._vector("u_rl", u_rl, self.system.m, finite=self.nonfinite_proposal == "raise")
         u_rl, replaced = sanitize_proposal(u_rl, self.u_prev)
-        V, Lf, Lg = self.lie_derivatives(x)
+        V, Lf, Lg, e_x, Je = self._lie(x)
         if not (math.isfinite(V) and math.isfinite(Lf) and np.all(np.isfinite(Lg))):
             raise NonFiniteError(f"the CLF Lie derivatives are not finite at x={x.tolist()}")
         k_eta = self.k_eta
         eta = eta_of(k_eta, p.eta0)
         weight = 1.0 + p.beta
         u_bar = (u_rl + p.beta * self.u_prev) / weight if p.beta > 0.0 else u_rl
-        sol, v_next_pred, x_pred, iterations, fallback, reason = self._solve(x, V, Lf, Lg, eta, u_bar, weight, p)
+        sol, v_next_pred, x_pred, iterations, fallback, reason = self._solve(x, V, Lf, Lg, eta, u_bar, weight, p,
+                                                                             e_x, Je)
         if replaced:
             self.fallbacks.add("nonfinite_proposal")
             if fallback is None:
@@ -335,7 +341,7 @@ class CLFQPFilter:
 
     def _solve(
         self, x: np.ndarray, V: float, Lf: float, Lg: np.ndarray, eta: float, u_bar: np.ndarray, weight: float,
-        p: FilterParams,
+        p: FilterParams, e_x: np.ndarray, Je: np.ndarray,
     ) -> tuple[QPSolution, float, np.ndarray | None, int, str | None, str]:
         """The QP with the fallbacks of :mod:`sacclf_core.safety.guard`.
 
@@ -350,7 +356,7 @@ class CLFQPFilter:
             for backend in backends:
                 try:
                     sol, v_next_pred, x_pred, iterations = self._solve_sampled(
-                        x, V, eta, u_bar, weight, p if backend == p.backend else p.replace(backend=backend))
+                        x, V, eta, u_bar, weight, p if backend == p.backend else p.replace(backend=backend), e_x, Je)
                     checked = check_solution(sol, lo, hi, self._margins)
                     if checked.u is not sol.u:  # moved into the box by rounding: predict again in observe()
                         x_pred = None
@@ -425,9 +431,10 @@ class CLFQPFilter:
         return Je @ np.column_stack(cols)
 
     def _solve_sampled(
-        self, x: np.ndarray, V: float, eta: float, u_bar: np.ndarray, weight: float, p: FilterParams
+        self, x: np.ndarray, V: float, eta: float, u_bar: np.ndarray, weight: float, p: FilterParams,
+        e_x: np.ndarray, Je: np.ndarray,
     ) -> tuple[QPSolution, float, np.ndarray, int]:
-        """Solve the sampled condition.
+        """Solve the sampled condition (``e_x``, ``Je``: the error and its Jacobian at x).
 
         Returns:
             (solution, V at the nominal prediction, that prediction of the next state, solves).
@@ -435,7 +442,7 @@ class CLFQPFilter:
         t0 = time.perf_counter()
         solve = SAMPLED_SOLVERS[p.backend]
         sys, dt, P = self.system, self.dt, self.clf.P
-        e_x, Je = sys.error(x), sys.error_jacobian(x)  # e(x_new) = e_x + Je (x_new - x) on x's branch
+        # e(x_new) = e_x + Je (x_new - x) on x's branch
         if p.predictor == "euler":
             G = dt * (Je @ sys.g(x))
             sol = solve(u_bar, self.sampled_constraint(e_x + dt * (Je @ sys.f(x)), G, V, eta),
@@ -445,7 +452,7 @@ class CLFQPFilter:
             e_pred = e_x + Je @ (x_pred - x)
         else:
             target = math.exp(-eta * dt) * V
-            u_ref = np.clip(u_bar, self._lo, self._hi)
+            u_ref = np.minimum(np.maximum(u_bar, self._lo), self._hi)
             x_pred = sys.step(x, u_ref, dt, nominal=True)
             e_pred = e_x + Je @ (x_pred - x)
             v_ref = float(e_pred @ P @ e_pred)
@@ -554,6 +561,6 @@ class CLFQPFilter:
             raise FilterError(f"{name} must be a real vector of shape ({size},), got {value!r}") from e
         if arr.shape != (size,):
             raise FilterError(f"{name} must have shape ({size},), got shape {arr.shape}")
-        if finite and not np.all(np.isfinite(arr)):
+        if finite and not math.isfinite(sum(arr.tolist())) and not np.all(np.isfinite(arr)):
             raise NonFiniteError(f"{name} must be finite (no NaN or inf), got {arr.tolist()}")
         return arr

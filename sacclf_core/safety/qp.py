@@ -334,11 +334,11 @@ class Curvature:
         diagonal = all(self.H[i][j] == 0.0 for i in range(m) for j in range(m) if i != j)
         self.diag = [self.H[i][i] for i in range(m)] if diagonal else None
         self.abs_sum = sum(abs(v) for row in self.H for v in row)
-        if diagonal or not np.all(np.isfinite(H)):  # a non-finite H is refused by the solver
+        # H with a NaN or inf (or so large that |H| overflows) is refused by the solver
+        if diagonal or not math.isfinite(self.abs_sum):
             self.d, self.V, self.VT = [self.H[i][i] for i in range(m)], None, None
         else:
-            with np.errstate(all="ignore"):
-                d, V = np.linalg.eigh(0.5 * (H + H.T))
+            d, V = np.linalg.eigh(H)  # reads the lower triangle: H is symmetric up to rounding
             self.d, self.V, self.VT = np.maximum(d, 0.0).tolist(), V.tolist(), V.T.tolist()
         top = max(self.d)
         self.positive_definite = top > 0.0 and min(self.d) > 1e-12 * top
