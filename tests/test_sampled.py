@@ -18,6 +18,7 @@ from hypothesis import strategies as st
 
 from sacclf_core import CLFQPFilter, FilterParams, design_clf, make_system
 from sacclf_core.errors import ConfigError
+from sacclf_core.safety.filter import SAMPLED_UTOL
 from sacclf_core.safety.qp import (
     QuadraticConstraint,
     _q_tolerance,
@@ -325,6 +326,42 @@ def test_euler_predictor_does_not_hold_the_rate_on_nct() -> None:
     """Why the default predictor is RK4: the Euler prediction misses the O(dt^2) effect of u."""
     euler = _rollout("nct", FilterParams(condition="sampled", predictor="euler"), 150)
     assert euler["violated"] > 0.1
+
+
+@pytest.mark.parametrize("name", ["nct", "satellite"])
+def test_early_end_of_the_chord_iteration_costs_nothing_that_matters(name: str, monkeypatch: pytest.MonkeyPatch) -> None:
+    """The iteration may end before the command stops moving (CLFQPFilter._settle); against the fully
+    converged fixed point the command still meets the exact prediction's condition and lies as near
+    to the proposal, within a few times the iteration's tolerance (SAMPLED_UTOL of the box width)."""
+    system = make_system(name)
+    clf = design_clf(system)
+    rng = np.random.default_rng(21)
+    cases = []
+    for _ in range(150):
+        x = system.sample_initial_state(rng)
+        cases.append((x, rng.uniform(system.action_low, system.action_high), rng.uniform(0.05, 2.0)))
+
+    def run() -> list:
+        out = []
+        for x, u_rl, eta0 in cases:
+            flt = CLFQPFilter(system, clf, FilterParams(condition="sampled", eta0=eta0))
+            out.append(flt.filter(x, u_rl))
+        return out
+
+    tol = SAMPLED_UTOL * float(np.max(system.action_high - system.action_low))
+    fast = run()
+    monkeypatch.setattr(CLFQPFilter, "_settle", lambda self, *args: None)
+    converged = run()
+    settled = 0
+    for (x, u_rl, _), a, b in zip(cases, fast, converged, strict=True):
+        settled += a.iterations < b.iterations
+        if a.slack > 0.0:
+            continue
+        target = math.exp(-a.eta * 0.05) * a.V
+        assert a.v_next_pred <= target + 1e-6 * a.V  # the violation test allows 1e-3 V
+        d_fast, d_conv = np.linalg.norm(a.u - u_rl), np.linalg.norm(b.u - u_rl)
+        assert d_fast <= d_conv + 2.0 * tol  # measured at most 1.03 tol on 1,500 cases per system
+    assert settled >= 30  # the early end is taken, and often
 
 
 def test_sampled_smoothing_and_box_are_as_for_continuous() -> None:

@@ -28,22 +28,29 @@ episodes, ``benchmarks/results/sampled.md`` has the full table): the measured V 
 discrete rate on 36% (NCT) and 61% (satellite) of feasible steps under the continuous
 condition, 45% and 51% under the Euler prediction, and on none under ``predictor="rk4"``. The
 RK4 predictor is the nominal one-step RK4 map the adaptation law and the violation test use:
-it is linearised in u at the clipped proposal (finite differences, ``G``), the quadratic is
-solved, and the offset is re-evaluated at the solution with the same ``G`` until the command
-moves by less than ``SAMPLED_UTOL`` of the box width (2-3 solves a step on average, at most
-``SAMPLED_MAX_ITER``). At that fixed point the prediction is exact at u whatever the error in
-``G``, so the constraint holds for the model the plant is measured against; a model bias
-remains the adaptation law's job, as for the continuous condition. No extra margin is needed
-on the nominal plants: the remaining gap is the re-linearisation tolerance, far below the
-violation test's ``VIOLATION_RTOL``.
+it is linearised in u at the clipped proposal (forward differences, ``G``), the quadratic is
+solved, and the offset is re-evaluated at the solution with the same ``G`` (a chord iteration)
+until the command moves by less than ``SAMPLED_UTOL`` of the box width, at most
+``SAMPLED_MAX_ITER`` times. At that fixed point the prediction is exact at u whatever the error
+in ``G``, so the constraint holds for the model the plant is measured against; a model bias
+remains the adaptation law's job, as for the continuous condition. The iteration also ends as
+soon as the exact prediction at the last solution lies within that tolerance of the constraint
+(:meth:`CLFQPFilter._settle`; on its unsafe side the command is first moved onto the
+constraint by a Newton step checked with one more prediction): on 1,500 random cases per
+system the command then lay at most 1.03 tolerances farther from the proposal than the
+converged fixed point's, and the solves per intervening step fell from 2.8 to 2.1 (NCT) and
+1.4 (satellite). No extra margin is needed on the nominal plants: the remaining gap is the
+iteration's tolerance, far below the violation test's ``VIOLATION_RTOL``.
 
 Why the default is ``"sampled"``: the product promises that V decreases during learning, and
 only the sampled condition keeps that promise for the measured V at the envs' control period
 (0 violations at dt = 0.05, 0.01 and 0.002 s, where the continuous one breaks it on 20-60% of
 the steps with random proposals and on up to 6% with a trained SAC policy). The price is filter
-time: a ``filter()`` call takes about 10-20x (NCT) and 20-40x (satellite) longer, about 0.5 and
-1.2-1.7 ms in pure Python; the cost J of one trained policy changes by at most 7% (ratios in the
-benchmark). ``condition="continuous"`` reproduces the paper.
+time: with the nominal step integrated on floats and the list-based solver of
+:mod:`sacclf_core.safety.qp`, a ``filter()`` call that intervenes costs about 0.15-0.2 ms in
+pure Python against 0.02-0.05 ms for the continuous condition (``benchmarks/results/train.md``
+times both inside training); the cost J of one trained policy changes by at most 7% (ratios in
+``benchmarks/results/sampled.md``). ``condition="continuous"`` reproduces the paper.
 
 Example:
     >>> import numpy as np
