@@ -4,9 +4,10 @@ For each environment (nominal NCT and satellite) the benchmark trains three vari
 same network, seed and SAC settings through the project's runner
 (:class:`sacclf_core.training.Runner`, the code path ``sacclf train`` uses, run record and
 telemetry included): plain SAC, SAC-CLF with the default (sampled-data) CLF condition, and
-SAC-CLF with the paper's continuous condition.
+SAC-CLF with the paper's continuous condition, plus a second plain SAC run identical to the
+first, whose ratio to it shows how precise the measurement is (an A/A control).
 
-The three runs are interleaved in one process: each runs in its own thread, paused, and the
+The four runs are interleaved in one process: each runs in its own thread, paused, and the
 benchmark lets one of them train for ``--chunk`` steps at a time, in rotating order, timing the
 chunk with that thread's own CPU clock. Each round of chunks thus sees the same machine, so that
 the slow and fast spells of a shared machine (measured swings of 20-30 % between whole runs a
@@ -20,7 +21,7 @@ step (best of ``--env-repeats`` repeats, the three wrappers alternated).
 
 Usage::
 
-    python benchmarks/train_bench.py                 # ~3 min on 2 idle cores
+    python benchmarks/train_bench.py                 # ~10 min on 2 idle cores
     python benchmarks/train_bench.py --quick         # smoke run
     sacclf bench train
 """
@@ -47,7 +48,10 @@ VARIANTS: dict[str, tuple[bool, str | None]] = {
     "SAC": (False, None),
     "SAC-CLF sampled": (True, "sampled"),
     "SAC-CLF continuous": (True, "continuous"),
+    "SAC again": (False, None),  # a second plain SAC run: the measurement's own spread (A/A control)
 }
+#: the env-only table times the wrappers, once each
+WRAPPERS = ("SAC", "SAC-CLF sampled", "SAC-CLF continuous")
 #: a paused runner is held when its step counter stays put this long (its hold loop polls every 50 ms)
 HELD_AFTER_S = 0.08
 
@@ -131,9 +135,9 @@ def env_speed(env: str, variant: str, *, steps: int, seed: int) -> float:
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--steps", type=int, default=3100, help="training steps per variant (default 3100)")
+    ap.add_argument("--steps", type=int, default=6100, help="training steps per variant (default 6100)")
     ap.add_argument("--learning-starts", type=int, default=100, help="warm-up steps before updates (default 100)")
-    ap.add_argument("--chunk", type=int, default=100, help="steps a variant trains before the next one (default 100)")
+    ap.add_argument("--chunk", type=int, default=50, help="steps a variant trains before the next one (default 50)")
     ap.add_argument("--env-steps", type=int, default=2000, help="steps of the env-only timing (default 2000)")
     ap.add_argument("--env-repeats", type=int, default=3, help="repeats of the env-only timing, best kept (default 3)")
     ap.add_argument("--seed", type=int, default=0)
@@ -168,11 +172,11 @@ def main(argv: list[str] | None = None) -> int:
             train_rows.append({"env": env, "rounds": n, "cpu": cpu, "wall": wall, "per_round": per_round})
             print(f"{env}: {n} rounds, " + ", ".join(f"{v} {cpu[v]:.1f} steps/CPU-s" for v in names),
                   file=sys.stderr)
-            e: dict[str, list[float]] = {v: [] for v in names}
+            e: dict[str, list[float]] = {v: [] for v in WRAPPERS}
             for r in range(args.env_repeats):
-                for v in names[r % len(names):] + names[:r % len(names)]:
+                for v in WRAPPERS[r % len(WRAPPERS):] + WRAPPERS[:r % len(WRAPPERS)]:
                     e[v].append(env_speed(env, v, steps=args.env_steps, seed=args.seed))
-            env_rows.append({"env": env, "speed": {v: max(e[v]) for v in names}})
+            env_rows.append({"env": env, "speed": {v: max(e[v]) for v in WRAPPERS}})
     elapsed = time.perf_counter() - t_start
     sac = SacConfig()
     lines = [
@@ -185,8 +189,9 @@ def main(argv: list[str] | None = None) -> int:
         f"Python {platform.python_version()}, torch {torch.__version__}. Wall time {elapsed:.0f} s.",
         f"Each variant: {args.steps} env steps through `Runner` (run record and telemetry on), "
         f"learning_starts={args.learning_starts}, net {list(sac.net_arch)}, batch {sac.batch_size}, "
-        f"seed {args.seed}. The three runs are interleaved in one process in chunks of {args.chunk} steps, "
-        "rotating order; chunks that start in the warm-up are left out.",
+        f"seed {args.seed}. The four runs are interleaved in one process in chunks of {args.chunk} steps, "
+        "rotating order; chunks that start in the warm-up are left out. \"SAC again\" is a second plain SAC "
+        "run, identical to the first: its ratio is the measurement's own spread.",
         "",
         "Speed is env steps per CPU second of the run's training thread (its own CPU clock): on a machine "
         "shared with other jobs the wall-clock rate mostly measures the neighbours, the CPU rate measures the "
@@ -194,20 +199,17 @@ def main(argv: list[str] | None = None) -> int:
         "within a few seconds of each other), and the pooled ratio of the speeds; the spread is the "
         "middle half of the per-round ratios.",
         "",
-        "| env | rounds | plain SAC steps/CPU-s | SAC-CLF sampled (default) | SAC-CLF continuous | "
-        "sampled / SAC median (pooled) | middle half | continuous / SAC median (pooled) | middle half | "
-        "wall steps/s (SAC, sampled, continuous) |",
-        "| --- | ---: | ---: | ---: | ---: | ---: | --- | ---: | --- | --- |",
+        "| env | rounds | variant | steps/CPU-s | / plain SAC, median of rounds | pooled | middle half of rounds "
+        "| wall steps/s |",
+        "| --- | ---: | --- | ---: | ---: | ---: | --- | ---: |",
     ]
     for row in train_rows:
         sp, w, pr = row["cpu"], row["wall"], row["per_round"]
-        cells = []
-        for v in ("SAC-CLF sampled", "SAC-CLF continuous"):
+        for v in names:
             q1, _, q3 = statistics.quantiles(pr[v], n=4) if len(pr[v]) >= 2 else (pr[v][0],) * 3
-            cells += [f"{statistics.median(pr[v]):.3f} ({sp[v] / sp['SAC']:.3f})", f"{q1:.3f}-{q3:.3f}"]
-        lines.append(f"| {row['env']} | {row['rounds']} | {sp['SAC']:.1f} | {sp['SAC-CLF sampled']:.1f} | "
-                     f"{sp['SAC-CLF continuous']:.1f} | {' | '.join(cells)} | "
-                     f"{w['SAC']:.1f}, {w['SAC-CLF sampled']:.1f}, {w['SAC-CLF continuous']:.1f} |")
+            label = f"{v} (default)" if v == "SAC-CLF sampled" else v
+            lines.append(f"| {row['env']} | {row['rounds']} | {label} | {sp[v]:.1f} | {statistics.median(pr[v]):.3f} | "
+                         f"{sp[v] / sp['SAC']:.3f} | {q1:.3f}-{q3:.3f} | {w[v]:.1f} |")
     lines += [
         "",
         f"Environment alone ({args.env_steps} random-action steps, no learning, per CPU second, best of "
