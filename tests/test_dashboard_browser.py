@@ -5,12 +5,14 @@ on a free port) with real SAC-CLF training on the satellite (small networks). Th
 eta0, omega_eta and beta controls in the page, changes eta0 by typing into its number box and
 checks the running filter holds the new value within 2 s; checks that a refused value snaps
 back in the page with the reason shown; that a second tab shows the same value; that the charts
-receive growing data and the satellite node moves; and saves ``docs/dashboard.png``.
+receive growing data and the satellite node moves; and takes a screenshot (into the test's temporary
+directory; ``SACCLF_SCREENSHOT=docs/dashboard.png`` refreshes the README's picture).
 WebGL is software-rendered here, so the test checks function, not frame rate.
 """
 
 from __future__ import annotations
 
+import os
 import re
 import time
 from pathlib import Path
@@ -32,7 +34,9 @@ pytestmark = pytest.mark.browser
 CHROMIUM = Path("/usr/bin/chromium")
 CHROMIUM_ARGS = ["--headless=new", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
                  "--disable-background-networking", "--disable-component-update", "--disable-sync"]
-SCREENSHOT = Path(__file__).resolve().parent.parent / "docs" / "dashboard.png"
+#: where the screenshot goes when set (relative to the repository root), else the test's tmp_path
+SCREENSHOT_ENV = "SACCLF_SCREENSHOT"
+ROOT = Path(__file__).resolve().parent.parent
 
 if not CHROMIUM.exists():
     pytest.skip(f"{CHROMIUM} not installed (scripts/setup.sh installs it)", allow_module_level=True)
@@ -84,7 +88,7 @@ def dashboard(tmp_path: Path):
         worker.close()
 
 
-def test_dashboard_in_chromium(dashboard: tuple[Dashboard, str]) -> None:
+def test_dashboard_in_chromium(dashboard: tuple[Dashboard, str], tmp_path: Path) -> None:
     dash, url = dashboard
     worker = dash.worker
     with sync_api.sync_playwright() as p:
@@ -132,19 +136,20 @@ def test_dashboard_in_chromium(dashboard: tuple[Dashboard, str]) -> None:
             # the changes list and the status show the change
             sync_api.expect(page.get_by_text(re.compile(r"eta0\s*0\.1 → 0\.42"))).to_be_visible()
             assert wait_for(lambda: len(_charts(page)["Episode cost J over episodes (lower is better)"]) > 0, 5)
-            _screenshot(page, dash)
+            target = os.environ.get(SCREENSHOT_ENV)
+            _screenshot(page, dash, ROOT / target if target else tmp_path / "dashboard.png")
         finally:
             browser.close()
 
 
-def _screenshot(page: sync_api.Page, dash: Dashboard) -> None:
-    """docs/dashboard.png, once episodes have finished and the current one is half through."""
+def _screenshot(page: sync_api.Page, dash: Dashboard, path: Path) -> None:
+    """A screenshot at ``path``, once episodes have finished and the current one is half through."""
     wait_for(lambda: dash.worker.status().episodes >= 2 and len(dash.trace) >= 120, 120)
     for button in page.locator(".mantine-Notification-closeButton").all():
         if button.is_visible():
             button.click()
     page.mouse.move(800, 990)  # keep the cursor off the charts
     time.sleep(1.0)
-    SCREENSHOT.parent.mkdir(exist_ok=True)
-    page.screenshot(path=str(SCREENSHOT))
-    assert SCREENSHOT.stat().st_size > 50_000
+    path.parent.mkdir(parents=True, exist_ok=True)
+    page.screenshot(path=str(path))
+    assert path.stat().st_size > 50_000

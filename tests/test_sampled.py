@@ -329,7 +329,9 @@ def test_euler_predictor_does_not_hold_the_rate_on_nct() -> None:
 
 
 @pytest.mark.parametrize("name", ["nct", "satellite"])
-def test_early_end_of_the_chord_iteration_costs_nothing_that_matters(name: str, monkeypatch: pytest.MonkeyPatch) -> None:
+def test_early_end_of_the_chord_iteration_costs_nothing_that_matters(
+    name: str, monkeypatch: pytest.MonkeyPatch
+) -> None:
     """The iteration may end before the command stops moving (CLFQPFilter._settle); against the fully
     converged fixed point the command still meets the exact prediction's condition and lies as near
     to the proposal, within a few times the iteration's tolerance (SAMPLED_UTOL of the box width)."""
@@ -353,7 +355,7 @@ def test_early_end_of_the_chord_iteration_costs_nothing_that_matters(name: str, 
     monkeypatch.setattr(CLFQPFilter, "_settle", lambda self, *args: None)
     converged = run()
     settled = 0
-    for (x, u_rl, _), a, b in zip(cases, fast, converged, strict=True):
+    for (_, u_rl, _), a, b in zip(cases, fast, converged, strict=True):
         settled += a.iterations < b.iterations
         if a.slack > 0.0:
             continue

@@ -215,6 +215,7 @@ class CLFQPFilter:
         self._lo = np.asarray(system.action_low, dtype=np.float64)
         self._hi = np.asarray(system.action_high, dtype=np.float64)
         self._margins = box_margins(self._lo, self._hi)
+        self._lo_l, self._hi_l = self._lo.tolist(), self._hi.tolist()
         #: forward-difference steps of the sensitivity, and the chord tolerance, in the box's units
         self._fd_steps = [1e-7 * max(float(w), 1e-12) for w in (self._hi - self._lo).tolist()]
         self._utol = SAMPLED_UTOL * float(np.max(self._hi - self._lo))
@@ -429,13 +430,14 @@ class CLFQPFilter:
         """
         sys, dt = self.system, self.dt
         Je = sys.error_jacobian(x) if Je is None else Je
-        x_u = sys.step(x, u, dt, nominal=True) if x_u is None else x_u
+        xl, ul = x.tolist(), u.tolist()
+        base = (sys.step(x, u, dt, nominal=True) if x_u is None else x_u).tolist()
         cols = []
         for j, du in enumerate(self._fd_steps):
-            u_j = u.copy()
+            u_j = list(ul)
             u_j[j] += du
-            cols.append((sys.step(x, u_j, dt, nominal=True) - x_u) / du)
-        return Je @ np.column_stack(cols)
+            cols.append([(a - b) / du for a, b in zip(sys.nominal_step_floats(xl, u_j, dt), base, strict=True)])
+        return Je @ np.array(cols).T
 
     def _solve_sampled(
         self, x: np.ndarray, V: float, eta: float, u_bar: np.ndarray, weight: float, p: FilterParams,
@@ -459,7 +461,8 @@ class CLFQPFilter:
             e_pred = e_x + Je @ (x_pred - x)
         else:
             target = math.exp(-eta * dt) * V
-            u_ref = np.minimum(np.maximum(u_bar, self._lo), self._hi)
+            u_ref = np.array([min(max(v, a), b)
+                              for v, a, b in zip(u_bar.tolist(), self._lo_l, self._hi_l, strict=True)])
             x_pred = sys.step(x, u_ref, dt, nominal=True)
             e_pred = e_x + Je @ (x_pred - x)
             v_ref = float(e_pred @ P @ e_pred)
@@ -482,10 +485,11 @@ class CLFQPFilter:
                 # command, a Newton step, was measured: no fewer solves, more time.)
                 x_pred = sys.step(x, sol.u, dt, nominal=True)
                 e_pred = e_x + Je @ (x_pred - x)
-                if float(np.max(np.abs(sol.u - u_ref))) <= tol:
+                u_l = sol.u.tolist()
+                if max(abs(a - b) for a, b in zip(u_l, u_ref.tolist(), strict=True)) <= tol:
                     break
                 if 0.0 < sol.multiplier < p.k_eps:
-                    settled = self._settle(x, sol.u, x_pred, e_pred, PG, target, tol, e_x, Je)
+                    settled = self._settle(x, sol.u, u_l, x_pred, e_pred, PG, target, tol, e_x, Je)
                     if settled is not None:
                         u_s, x_pred, e_pred = settled
                         if u_s is not sol.u:
@@ -499,8 +503,8 @@ class CLFQPFilter:
         return sol, v_next_pred, x_pred, iterations
 
     def _settle(
-        self, x: np.ndarray, u: np.ndarray, x_pred: np.ndarray, e_pred: np.ndarray, PG: np.ndarray, target: float,
-        tol: float, e_x: np.ndarray, Je: np.ndarray,
+        self, x: np.ndarray, u: np.ndarray, u_l: list[float], x_pred: np.ndarray, e_pred: np.ndarray, PG: np.ndarray,
+        target: float, tol: float, e_x: np.ndarray, Je: np.ndarray,
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
         """End the chord iteration at ``u`` if the next solve would move it by less than ``tol``.
 
@@ -515,16 +519,17 @@ class CLFQPFilter:
             (command, its nominal prediction, the prediction's error), or None to iterate on.
         """
         excess = float(e_pred @ self.clf.P @ e_pred) - target
-        grad = 2.0 * (e_pred @ PG)  # dV(e_pred)/du in the chord's linearisation
-        free = (u > self._lo) & (u < self._hi)
-        g2 = float(np.sum(grad[free] ** 2))
+        # dV(e_pred)/du in the chord's linearisation, on the coordinates off the box bounds
+        grad = [2.0 * g if a < v < b else 0.0
+                for g, v, a, b in zip((e_pred @ PG).tolist(), u_l, self._lo_l, self._hi_l, strict=True)]
+        g2 = sum(g * g for g in grad)
         if not g2 > 0.0 or abs(excess) > tol * math.sqrt(g2):
             return None
         if excess <= 0.0:
             return u, x_pred, e_pred
-        u_s = u.copy()
-        u_s[free] -= (1.0 + 1e-3) * excess * grad[free] / g2
-        u_s = np.minimum(np.maximum(u_s, self._lo), self._hi)
+        step = (1.0 + 1e-3) * excess / g2
+        u_s = np.array([min(max(v - step * g, a), b) for v, g, a, b in zip(u_l, grad, self._lo_l, self._hi_l,
+                                                                            strict=True)])
         x_s = self.system.step(x, u_s, self.dt, nominal=True)
         e_s = e_x + Je @ (x_s - x)
         if float(e_s @ self.clf.P @ e_s) > target:

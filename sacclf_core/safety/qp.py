@@ -318,30 +318,28 @@ class Curvature:
     Attributes:
         H: H as lists.
         diag: its diagonal when H is diagonal, else None.
-        d, V: the eigenvalues (clamped at 0) and eigenvectors (columns) of H when it is not
-            diagonal, as lists: in that basis the Lagrangian's minimiser off the box bounds is a
-            per-coordinate division.
-        positive_definite: every eigenvalue above 1e-12 of the largest.
+        L: the Cholesky factor of H, None unless H is positive definite (pivots above 1e-12 of
+            the largest diagonal entry).
         abs_sum: the sum of |H_ij| (for the root tolerance).
     """
 
-    __slots__ = ("H", "V", "VT", "abs_sum", "d", "diag", "positive_definite")
+    __slots__ = ("H", "L", "abs_sum", "diag")
 
     def __init__(self, H: np.ndarray) -> None:
-        H = np.asarray(H, dtype=np.float64)
-        self.H: Matrix = H.tolist()
+        self.H: Matrix = np.asarray(H, dtype=np.float64).tolist()
         m = len(self.H)
         diagonal = all(self.H[i][j] == 0.0 for i in range(m) for j in range(m) if i != j)
         self.diag = [self.H[i][i] for i in range(m)] if diagonal else None
         self.abs_sum = sum(abs(v) for row in self.H for v in row)
-        # H with a NaN or inf (or so large that |H| overflows) is refused by the solver
-        if diagonal or not math.isfinite(self.abs_sum):
-            self.d, self.V, self.VT = [self.H[i][i] for i in range(m)], None, None
-        else:
-            d, V = np.linalg.eigh(H)  # reads the lower triangle: H is symmetric up to rounding
-            self.d, self.V, self.VT = np.maximum(d, 0.0).tolist(), V.tolist(), V.T.tolist()
-        top = max(self.d)
-        self.positive_definite = top > 0.0 and min(self.d) > 1e-12 * top
+        self.L: Matrix | None = None
+        top = max(self.H[i][i] for i in range(m))
+        if math.isfinite(self.abs_sum) and top > 0.0:  # a non-finite H is refused by the solver
+            try:
+                L = _cholesky(self.H)
+            except SolverError:
+                L = None
+            if L is not None and min(L[i][i] ** 2 for i in range(m)) > 1e-12 * top:
+                self.L = L
 
 
 def _box_qp(
@@ -436,23 +434,18 @@ class _Inner:
 
     ``inner(lam)`` returns :math:`u(\lambda) = \arg\min_{box} w\|u - \bar u\|^2 + \lambda(u^\top H u + 2h^\top u)`,
     :math:`q(u(\lambda))` and :math:`dq/d\lambda \le 0`. With H diagonal the minimiser is a clip
-    per coordinate; otherwise it is computed in H's eigenbasis (a division per coordinate) and,
-    when that point leaves the box, by the active-set method :func:`box_qp`.
+    per coordinate; otherwise it is the minimiser off the bounds (a Cholesky solve) if that lies
+    inside the box, else the active-set method :func:`box_qp` decides.
     """
 
     def __init__(self, u_bar: list[float], con: QuadraticConstraint, lo: list[float], hi: list[float], w: float):
         self.u_bar, self.lo, self.hi, self.w = u_bar, lo, hi, w
         curv = con.curvature
-        self.H, self.diag, self.V, self.d = curv.H, curv.diag, curv.V, curv.d
+        self.H, self.diag = curv.H, curv.diag
         self.h, self.c = con.h.tolist(), float(con.c)
         self.last = [min(max(v, a), b) for v, a, b in zip(u_bar, lo, hi, strict=True)]
-        if self.V is None:
-            self.ub_e, self.h_e = u_bar, self.h
-        else:  # u_bar and h in the eigenbasis: V'x
-            self.ub_e, self.h_e = _matvec(curv.VT, u_bar), _matvec(curv.VT, self.h)
         # q(u) = ||u - u_c||_H^2 - rho^2 with u_c = -H^{-1} h, rho^2 = h'H^{-1}h - c (H positive definite)
-        self.rho2 = sum(v * v / d for v, d in zip(self.h_e, self.d, strict=True)) - self.c \
-            if curv.positive_definite else None
+        self.rho2 = None if curv.L is None else sum(v * v for v in _forward(curv.L, self.h)) - self.c
 
     def value(self, u: list[float]) -> float:
         """q(u)."""
@@ -476,9 +469,9 @@ class _Inner:
                     for a, v in zip(Hi, u, strict=True):
                         grad += a * v
                     dq -= 2.0 * grad * grad / w
-        elif self.V is None:  # H diagonal: clip per coordinate
+        elif self.diag is not None:  # H diagonal: clip per coordinate
             u = []
-            for ub, hi_, d, a, b in zip(self.u_bar, self.h, self.d, lo, hi, strict=True):
+            for ub, hi_, d, a, b in zip(self.u_bar, self.h, self.diag, lo, hi, strict=True):
                 den = w + lam * d
                 u_free = (w * ub - lam * hi_) / den
                 ui = min(max(u_free, a), b)
@@ -487,41 +480,54 @@ class _Inner:
                     grad = d * ui + hi_  # half the gradient of q
                     dq -= 2.0 * grad * grad / den
         else:
-            z, dens = [], []
-            for ub, hi_, d in zip(self.ub_e, self.h_e, self.d, strict=True):
-                den = w + lam * d
-                z.append((w * ub - lam * hi_) / den)
-                dens.append(den)
-            u = _matvec(self.V, z)
-            if all(a < v < b for v, a, b in zip(u, lo, hi, strict=True)):
-                for zi, hi_, d, den in zip(z, self.h_e, self.d, dens, strict=True):
-                    grad = d * zi + hi_
-                    dq -= 2.0 * grad * grad / den
-            else:
-                H, h, m = self.H, self.h, len(z)
+            u, dq, _ = self._free(lam)
+            if not all(a < v < b for v, a, b in zip(u, lo, hi, strict=True)):  # a bound is active
+                H, h, m = self.H, self.h, len(self.h)
                 M = [[lam * a for a in row] for row in H]
                 for i in range(m):
                     M[i][i] += w
                 r = [w * ub - lam * hi_ for ub, hi_ in zip(self.u_bar, h, strict=True)]
-                u, free, L = _box_qp(M, r, lo, hi, self.last, 100)
-                if L is not None:
+                u, free, L_free = _box_qp(M, r, lo, hi, self.last, 100)
+                dq = 0.0
+                if L_free is not None:
                     Hu = _matvec(H, u)
-                    y = _forward(L, [Hu[i] + h[i] for i in free])
+                    y = _forward(L_free, [Hu[i] + h[i] for i in free])
                     dq = -2.0 * sum(v * v for v in y)
         self.last = u
         return u, self.value(u), dq
 
+    def _free(self, lam: float) -> tuple[list[float], float, Matrix | None]:
+        """The Lagrangian's minimiser ignoring the box, dq/dlambda there, and the Cholesky factor of M."""
+        w, H, h = self.w, self.H, self.h
+        r = [w * ub - lam * hi_ for ub, hi_ in zip(self.u_bar, h, strict=True)]
+        if self.diag is not None:
+            u, dq = [], 0.0
+            for ri, hi_, d in zip(r, h, self.diag, strict=True):
+                den = w + lam * d
+                ui = ri / den
+                u.append(ui)
+                grad = d * ui + hi_
+                dq -= 2.0 * grad * grad / den
+            return u, dq, None
+        M = [[lam * a for a in row] for row in H]
+        for i in range(len(r)):
+            M[i][i] += w
+        L = _cholesky(M)
+        u = _cho_solve(L, r)
+        Hu = _matvec(H, u)
+        y = _forward(L, [a + b for a, b in zip(Hu, h, strict=True)])
+        return u, -2.0 * sum(v * v for v in y), L
+
     def interior_root(self, lam: float, k_eps: float, tol: float) -> tuple[list[float], float, float] | None:
         r"""The root of q(u(lambda)) if it lies where u(lambda) is off the box bounds.
 
-        In H's eigenbasis, with :math:`t = V^\top \bar u - z_c` the proposal's offset from the
-        ellipsoid's centre :math:`z_c = -D^{-1} V^\top h`, the minimiser off the bounds is
-        :math:`z(\lambda) = z_c + w t / (w + \lambda d)` per coordinate and
-        :math:`q + \rho^2 = s^2(\lambda) = \sum_i d_i w^2 t_i^2 / (w + \lambda d_i)^2`: a secular
-        equation in scalars, solved by Newton on :math:`1/s - 1/\rho` (concave and increasing, so
-        that the iterates approach the root from the left, one ulp at a time at the end) without
-        forming u. The root is accepted when :math:`u = V z` lies strictly inside the box and
-        :math:`|q(u)| \le` ``tol`` in the original coordinates.
+        Off the bounds :math:`u(\lambda) = (wI + \lambda H)^{-1}(w \bar u - \lambda h)` and
+        :math:`q + \rho^2 = \|u(\lambda) - u_c\|_H^2`, the secular equation of trust-region
+        methods: Newton on :math:`1/\sqrt{q + \rho^2} - 1/\rho` (:meth:`newton`), which is
+        concave and increasing in :math:`\lambda`, approaches the root from the left in a few
+        steps (one when H is a multiple of the identity, so always for m = 1), each a 3 x 3
+        Cholesky factorisation on floats. The root is accepted when u lies strictly inside the box
+        and :math:`|q(u)| \le` ``tol``.
 
         Args:
             lam: where to start (a guess of the multiplier, or 0).
@@ -532,38 +538,23 @@ class _Inner:
             (u, lambda, q(u)), or None when H is not positive definite, there is no such root
             below ``k_eps``, or ``u`` touches the box (then the active-set path decides).
         """
-        rho2 = self.rho2
-        if rho2 is None or not rho2 > 0.0:
+        if self.rho2 is None or not self.rho2 > 0.0:
             return None
-        w, d = self.w, self.d
-        zc = [-he / di for he, di in zip(self.h_e, d, strict=True)]
-        t2 = [di * w * w * (ub - z) ** 2 for ub, z, di in zip(self.ub_e, zc, d, strict=True)]  # d_i w^2 t_i^2
-        inv_rho = 1.0 / math.sqrt(rho2)
         for _ in range(60):
-            s2 = ds2 = 0.0
-            for ti, di in zip(t2, d, strict=True):
-                r = 1.0 / (w + lam * di)
-                s2 += ti * r * r
-                ds2 -= 2.0 * di * ti * r * r * r
-            if abs(s2 - rho2) <= tol:
+            u, dq, _ = self._free(lam)
+            q = self.value(u)
+            if abs(q) <= tol:
                 break
-            if not ds2 < 0.0:
-                return None
-            s = math.sqrt(s2)
-            # psi = 1/s - 1/rho, dpsi/dlam = -ds2 / (2 s^3); a step from the right of the root lands left of it
-            lam_new = max(0.0, lam + (1.0 / s - inv_rho) * 2.0 * s2 * s / ds2)
-            if lam_new >= k_eps:
+            lam_new = max(0.0, self.newton(lam, q, dq))  # a step from the right of the root lands left of it
+            if not lam_new < k_eps:  # also NaN (no descent)
                 return None
             if lam_new == lam:
                 break
             lam = lam_new
         else:
             return None
-        z = [c + w * (ub - c) / (w + lam * di) for ub, c, di in zip(self.ub_e, zc, d, strict=True)]
-        u = z if self.V is None else _matvec(self.V, z)
         if not all(a < v < b for v, a, b in zip(u, self.lo, self.hi, strict=True)):
             return None
-        q = self.value(u)
         return (u, lam, q) if abs(q) <= tol else None
 
     def newton(self, lam: float, q: float, dq: float) -> float:

@@ -117,6 +117,10 @@ class ControlAffineSystem(ABC):
         """Project a state back onto the state manifold (identity unless overridden)."""
         return x
 
+    def normalize_floats(self, x: list[float]) -> list[float]:
+        """:meth:`normalize_state` on a list of floats (identity unless overridden)."""
+        return x
+
     def linearize(self, *, h: float = 1e-6) -> Linearization:
         """Linearise the nominal error dynamics at the desired state by central differences.
 
@@ -162,10 +166,13 @@ class ControlAffineSystem(ABC):
     def step(self, x: np.ndarray, u: np.ndarray, dt: float, *, substeps: int = 1, nominal: bool = False) -> np.ndarray:
         """Integrate one zero-order-hold period with RK4 and project onto the state manifold."""
         if nominal:
-            x_new = rk4_floats(self.nominal_floats, np.asarray(x, dtype=np.float64).tolist(),
-                               np.asarray(u, dtype=np.float64).tolist(), dt, substeps)
-            return self.normalize_state(np.array(x_new))
+            return np.array(self.nominal_step_floats(np.asarray(x, dtype=np.float64).tolist(),
+                                                     np.asarray(u, dtype=np.float64).tolist(), dt, substeps))
         return self.normalize_state(rk4(self.true_dynamics, x, u, dt, substeps))
+
+    def nominal_step_floats(self, x: list[float], u: list[float], dt: float, substeps: int = 1) -> list[float]:
+        """The nominal :meth:`step` on lists of floats."""
+        return self.normalize_floats(rk4_floats(self.nominal_floats, x, u, dt, substeps))
 
 
 def rk4(

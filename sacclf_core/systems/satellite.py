@@ -128,11 +128,14 @@ class Satellite(ControlAffineSystem):
         return d
 
     def normalize_state(self, x: np.ndarray) -> np.ndarray:
-        out = np.array(x, dtype=np.float64)
-        norm = math.sqrt(float(out[0] ** 2 + out[1] ** 2 + out[2] ** 2 + out[3] ** 2))
+        return np.array(self.normalize_floats(np.asarray(x, dtype=np.float64).tolist()))
+
+    def normalize_floats(self, x: list[float]) -> list[float]:
+        q0, q1, q2, q3 = x[:4]
+        norm = math.sqrt(q0 * q0 + q1 * q1 + q2 * q2 + q3 * q3)
         if norm > 0.0 and math.isfinite(norm):
-            out[:4] /= norm
-        return out
+            return [q0 / norm, q1 / norm, q2 / norm, q3 / norm, *x[4:]]
+        return list(x)
 
     # ----------------------------------------------------------------- error state
     def error(self, x: np.ndarray) -> np.ndarray:
