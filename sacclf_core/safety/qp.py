@@ -312,18 +312,60 @@ def _matvec(A: Matrix, x: list[float]) -> list[float]:
     return out
 
 
+def _jacobi_eigh(A: Matrix) -> tuple[list[float], Matrix]:
+    """Eigenvalues and eigenvectors (columns) of a small symmetric matrix by cyclic Jacobi rotations.
+
+    Each rotation zeroes one off-diagonal pair (Rutishauser's stable form of the angle); sweeps
+    repeat until the off-diagonal part is below 1e-15 of the matrix's size, which takes 2-3 sweeps
+    for the nearly diagonal H of the sampled condition. Pure Python on purpose: inside a training
+    step LAPACK's eigh costs ~50 us (its code is cold after the network update), these rotations
+    a fraction of that.
+    """
+    n = len(A)
+    A = [list(row) for row in A]
+    V = [[1.0 if i == j else 0.0 for j in range(n)] for i in range(n)]
+    size2 = sum(v * v for row in A for v in row)
+    for _ in range(50):
+        off2 = sum(A[p][q] * A[p][q] for p in range(n) for q in range(p + 1, n))
+        if off2 <= 1e-30 * size2:
+            break
+        for p in range(n - 1):
+            for q in range(p + 1, n):
+                apq = A[p][q]
+                if apq == 0.0:
+                    continue
+                theta = (A[q][q] - A[p][p]) / (2.0 * apq)
+                t = (1.0 if theta >= 0.0 else -1.0) / (abs(theta) + math.sqrt(theta * theta + 1.0))
+                c = 1.0 / math.sqrt(t * t + 1.0)
+                sn = t * c
+                for row in A:  # A <- A R
+                    akp, akq = row[p], row[q]
+                    row[p], row[q] = c * akp - sn * akq, sn * akp + c * akq
+                Ap, Aq = A[p], A[q]  # A <- R' A
+                for k in range(n):
+                    apk, aqk = Ap[k], Aq[k]
+                    Ap[k], Aq[k] = c * apk - sn * aqk, sn * apk + c * aqk
+                Ap[q] = Aq[p] = 0.0
+                for row in V:  # V <- V R
+                    vkp, vkq = row[p], row[q]
+                    row[p], row[q] = c * vkp - sn * vkq, sn * vkp + c * vkq
+    return [A[i][i] for i in range(n)], V
+
+
 class Curvature:
     """H of a :class:`QuadraticConstraint` as the exact solver uses it.
 
     Attributes:
         H: H as lists.
         diag: its diagonal when H is diagonal, else None.
-        L: the Cholesky factor of H, None unless H is positive definite (pivots above 1e-12 of
-            the largest diagonal entry).
+        d, V, VT: the eigenvalues (clamped at 0) of H and, when H is not diagonal, its
+            eigenvectors (columns of V; VT the transpose), as lists: in that basis the Lagrangian's
+            minimiser off the box bounds is a division per coordinate.
+        positive_definite: every eigenvalue above 1e-12 of the largest.
         abs_sum: the sum of |H_ij| (for the root tolerance).
     """
 
-    __slots__ = ("H", "L", "abs_sum", "diag")
+    __slots__ = ("H", "V", "VT", "abs_sum", "d", "diag", "positive_definite")
 
     def __init__(self, H: np.ndarray) -> None:
         self.H: Matrix = np.asarray(H, dtype=np.float64).tolist()
@@ -331,15 +373,16 @@ class Curvature:
         diagonal = all(self.H[i][j] == 0.0 for i in range(m) for j in range(m) if i != j)
         self.diag = [self.H[i][i] for i in range(m)] if diagonal else None
         self.abs_sum = sum(abs(v) for row in self.H for v in row)
-        self.L: Matrix | None = None
-        top = max(self.H[i][i] for i in range(m))
-        if math.isfinite(self.abs_sum) and top > 0.0:  # a non-finite H is refused by the solver
-            try:
-                L = _cholesky(self.H)
-            except SolverError:
-                L = None
-            if L is not None and min(L[i][i] ** 2 for i in range(m)) > 1e-12 * top:
-                self.L = L
+        self.d, self.V, self.VT = [self.H[i][i] for i in range(m)], None, None
+        if not math.isfinite(self.abs_sum):  # refused by the solver
+            self.positive_definite = False
+            return
+        if not diagonal:
+            d, self.V = _jacobi_eigh(self.H)
+            self.d = [max(v, 0.0) for v in d]
+            self.VT = [list(col) for col in zip(*self.V, strict=True)]
+        top = max(self.d)
+        self.positive_definite = top > 0.0 and min(self.d) > 1e-12 * top
 
 
 def _box_qp(
@@ -438,14 +481,20 @@ class _Inner:
     inside the box, else the active-set method :func:`box_qp` decides.
     """
 
-    def __init__(self, u_bar: list[float], con: QuadraticConstraint, lo: list[float], hi: list[float], w: float):
+    def __init__(self, u_bar: list[float], con: QuadraticConstraint, lo: list[float], hi: list[float], w: float,
+                 h: list[float] | None = None):
         self.u_bar, self.lo, self.hi, self.w = u_bar, lo, hi, w
         curv = con.curvature
-        self.H, self.diag = curv.H, curv.diag
-        self.h, self.c = con.h.tolist(), float(con.c)
+        self.H, self.diag, self.V, self.d = curv.H, curv.diag, curv.V, curv.d
+        self.h, self.c = (con.h.tolist() if h is None else h), float(con.c)
         self.last = [min(max(v, a), b) for v, a, b in zip(u_bar, lo, hi, strict=True)]
+        if self.V is None:
+            self.ub_e, self.h_e = u_bar, self.h
+        else:  # u_bar and h in the eigenbasis: V'x
+            self.ub_e, self.h_e = _matvec(curv.VT, u_bar), _matvec(curv.VT, self.h)
         # q(u) = ||u - u_c||_H^2 - rho^2 with u_c = -H^{-1} h, rho^2 = h'H^{-1}h - c (H positive definite)
-        self.rho2 = None if curv.L is None else sum(v * v for v in _forward(curv.L, self.h)) - self.c
+        self.rho2 = sum(v * v / d for v, d in zip(self.h_e, self.d, strict=True)) - self.c \
+            if curv.positive_definite else None
 
     def value(self, u: list[float]) -> float:
         """q(u)."""
@@ -521,13 +570,14 @@ class _Inner:
     def interior_root(self, lam: float, k_eps: float, tol: float) -> tuple[list[float], float, float] | None:
         r"""The root of q(u(lambda)) if it lies where u(lambda) is off the box bounds.
 
-        Off the bounds :math:`u(\lambda) = (wI + \lambda H)^{-1}(w \bar u - \lambda h)` and
-        :math:`q + \rho^2 = \|u(\lambda) - u_c\|_H^2`, the secular equation of trust-region
-        methods: Newton on :math:`1/\sqrt{q + \rho^2} - 1/\rho` (:meth:`newton`), which is
-        concave and increasing in :math:`\lambda`, approaches the root from the left in a few
-        steps (one when H is a multiple of the identity, so always for m = 1), each a 3 x 3
-        Cholesky factorisation on floats. The root is accepted when u lies strictly inside the box
-        and :math:`|q(u)| \le` ``tol``.
+        In H's eigenbasis, with :math:`t = V^\top \bar u - z_c` the proposal's offset from the
+        ellipsoid's centre :math:`z_c = -D^{-1} V^\top h`, the minimiser off the bounds is
+        :math:`z(\lambda) = z_c + w t / (w + \lambda d)` per coordinate and
+        :math:`q + \rho^2 = s^2(\lambda) = \sum_i d_i w^2 t_i^2 / (w + \lambda d_i)^2`: a secular
+        equation in scalars, solved by Newton on :math:`1/s - 1/\rho` (concave and increasing, so
+        that the iterates approach the root from the left, one ulp at a time at the end) without
+        forming u. The root is accepted when :math:`u = V z` lies strictly inside the box and
+        :math:`|q(u)| \le` ``tol`` in the original coordinates.
 
         Args:
             lam: where to start (a guess of the multiplier, or 0).
@@ -538,23 +588,38 @@ class _Inner:
             (u, lambda, q(u)), or None when H is not positive definite, there is no such root
             below ``k_eps``, or ``u`` touches the box (then the active-set path decides).
         """
-        if self.rho2 is None or not self.rho2 > 0.0:
+        rho2 = self.rho2
+        if rho2 is None or not rho2 > 0.0:
             return None
+        w, d = self.w, self.d
+        zc = [-he / di for he, di in zip(self.h_e, d, strict=True)]
+        t2 = [di * w * w * (ub - z) ** 2 for ub, z, di in zip(self.ub_e, zc, d, strict=True)]  # d_i w^2 t_i^2
+        inv_rho = 1.0 / math.sqrt(rho2)
         for _ in range(60):
-            u, dq, _ = self._free(lam)
-            q = self.value(u)
-            if abs(q) <= tol:
+            s2 = ds2 = 0.0
+            for ti, di in zip(t2, d, strict=True):
+                r = 1.0 / (w + lam * di)
+                s2 += ti * r * r
+                ds2 -= 2.0 * di * ti * r * r * r
+            if abs(s2 - rho2) <= tol:
                 break
-            lam_new = max(0.0, self.newton(lam, q, dq))  # a step from the right of the root lands left of it
-            if not lam_new < k_eps:  # also NaN (no descent)
+            if not ds2 < 0.0:
+                return None
+            s = math.sqrt(s2)
+            # psi = 1/s - 1/rho, dpsi/dlam = -ds2 / (2 s^3); a step from the right of the root lands left of it
+            lam_new = max(0.0, lam + (1.0 / s - inv_rho) * 2.0 * s2 * s / ds2)
+            if lam_new >= k_eps:
                 return None
             if lam_new == lam:
                 break
             lam = lam_new
         else:
             return None
+        z = [c + w * (ub - c) / (w + lam * di) for ub, c, di in zip(self.ub_e, zc, d, strict=True)]
+        u = z if self.V is None else _matvec(self.V, z)
         if not all(a < v < b for v, a, b in zip(u, self.lo, self.hi, strict=True)):
             return None
+        q = self.value(u)
         return (u, lam, q) if abs(q) <= tol else None
 
     def newton(self, lam: float, q: float, dq: float) -> float:
@@ -577,10 +642,13 @@ class _Inner:
         return lam - q / dq
 
 
-def _q_tolerance(con: QuadraticConstraint, lo: np.ndarray | list[float], hi: np.ndarray | list[float]) -> float:
-    """Accept |q| below this as the root: 1e-13 of the size of q's terms on the box."""
-    span = max(max(abs(a), abs(b)) for a, b in zip(np.asarray(lo).tolist(), np.asarray(hi).tolist(), strict=True))
-    return 1e-13 * (abs(float(con.c)) + 2.0 * sum(map(abs, con.h.tolist())) * span
+def _q_tolerance(con: QuadraticConstraint, lo: np.ndarray | list[float], hi: np.ndarray | list[float],
+                 h: list[float] | None = None) -> float:
+    """Accept |q| below this as the root: 1e-13 of the size of q's terms on the box (``h``: con.h as a list)."""
+    lo_l = lo if isinstance(lo, list) else np.asarray(lo).tolist()
+    hi_l = hi if isinstance(hi, list) else np.asarray(hi).tolist()
+    span = max(max(abs(a), abs(b)) for a, b in zip(lo_l, hi_l, strict=True))
+    return 1e-13 * (abs(float(con.c)) + 2.0 * sum(map(abs, con.h.tolist() if h is None else h)) * span
                     + con.curvature.abs_sum * span * span + 1e-300)
 
 
@@ -629,7 +697,7 @@ def solve_sampled_exact(
             np.all(np.isfinite(con.H)) and np.all(np.isfinite(con.h)) and math.isfinite(con.c)):
         raise SolverError("the sampled CLF constraint has non-finite data")
     lo_l, hi_l = np.asarray(lo, dtype=np.float64).tolist(), np.asarray(hi, dtype=np.float64).tolist()
-    inner = _Inner(np.asarray(u_bar, dtype=np.float64).tolist(), con, lo_l, hi_l, float(weight))
+    inner = _Inner(np.asarray(u_bar, dtype=np.float64).tolist(), con, lo_l, hi_l, float(weight), h_list)
 
     def done(u: list[float], slack: float, lam: float) -> QPSolution:
         return QPSolution(np.array(u), slack, float(lam), "exact", time.perf_counter() - t0)
@@ -637,7 +705,7 @@ def solve_sampled_exact(
     u = list(inner.last)  # clip(u_bar): lambda = 0
     if inner.value(u) <= 0.0:
         return done(u, 0.0, 0.0)
-    tol = _q_tolerance(con, lo_l, hi_l)
+    tol = _q_tolerance(con, lo_l, hi_l, h_list)
     if not math.isfinite(tol):
         raise SolverError("the sampled CLF constraint overflows on the box")
     hinted = lam0 is not None and 0.0 < lam0 < k_eps
