@@ -47,10 +47,12 @@ only the sampled condition keeps that promise for the measured V at the envs' co
 (0 violations at dt = 0.05, 0.01 and 0.002 s, where the continuous one breaks it on 20-60% of
 the steps with random proposals and on up to 6% with a trained SAC policy). The price is filter
 time: with the nominal step integrated on floats and the list-based solver of
-:mod:`sacclf_core.safety.qp`, a ``filter()`` call that intervenes costs about 0.15-0.2 ms in
-pure Python against 0.02-0.05 ms for the continuous condition (``benchmarks/results/train.md``
-times both inside training); the cost J of one trained policy changes by at most 7% (ratios in
-``benchmarks/results/sampled.md``). ``condition="continuous"`` reproduces the paper.
+:mod:`sacclf_core.safety.qp`, the sampled condition costs 0.16-0.20 ms a step with the
+environment alone (0.02-0.04 ms for the continuous one) and about 0.3 ms inside training, where
+its code runs cold after each network update: SAC-CLF trains at 0.94-0.97x of plain SAC with it
+and at 0.99-1.00x with the continuous condition (``benchmarks/results/train.md``). The cost J of
+one trained policy changes by at most 7% (ratios in ``benchmarks/results/sampled.md``).
+``condition="continuous"`` reproduces the paper.
 
 Example:
     >>> import numpy as np
