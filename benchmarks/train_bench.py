@@ -84,7 +84,8 @@ def interleaved_speeds(env: str, *, steps: int, learning_starts: int, chunk: int
     runners, clocks = {}, {}
     for v in names:
         cfg = RunConfig.for_env(env).with_overrides([
-            f"total_steps={steps}", f"sac.learning_starts={learning_starts}", f"seed={seed}",
+            # a margin the loop never reaches: a run that ended would take its thread's CPU clock with it
+            f"total_steps={steps + 10 * chunk}", f"sac.learning_starts={learning_starts}", f"seed={seed}",
             "final_eval=false", "checkpoint_interval=0", "eval_interval=0", *_overrides(v),
         ])
         runners[v] = Runner(cfg, root / f"{env}-{v.replace(' ', '-')}")
@@ -104,6 +105,9 @@ def interleaved_speeds(env: str, *, steps: int, learning_starts: int, chunk: int
                 time.sleep(0.02)
             runner.pause()
             s1 = _wait_held(runner)
+            st = runner.status()
+            if st.state != "paused":
+                raise RuntimeError(f"the {v} run on {env} stopped being trainable ({st.state}): {st.error}")
             c1, t1 = time.clock_gettime(clocks[v]), time.perf_counter()
             if s0 >= learning_starts:
                 rounds[v].append((s1 - s0, c1 - c0, t1 - t0))
