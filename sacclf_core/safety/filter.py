@@ -50,7 +50,7 @@ time: with the nominal step integrated on floats and the list-based solver of
 :mod:`sacclf_core.safety.qp`, the sampled condition costs 0.16-0.20 ms a step with the
 environment alone (0.02-0.04 ms for the continuous one) and about 0.3 ms inside training, where
 its code runs cold after each network update: SAC-CLF trains at 0.94-0.97x of plain SAC with it
-and at 0.99-1.00x with the continuous condition (``benchmarks/results/train.md``). The cost J of
+and at 0.98-1.03x with the continuous condition (``benchmarks/results/train.md``, two runs). The cost J of
 one trained policy changes by at most 7% (ratios in ``benchmarks/results/sampled.md``).
 ``condition="continuous"`` reproduces the paper.
 
