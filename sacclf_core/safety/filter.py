@@ -73,6 +73,7 @@ from __future__ import annotations
 import math
 import threading
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -453,20 +454,23 @@ class CLFQPFilter:
         t0 = time.perf_counter()
         solve = SAMPLED_SOLVERS[p.backend]
         sys, dt, P = self.system, self.dt, self.clf.P
-        # e(x_new) = e_x + Je (x_new - x) on x's branch
+
+        def err(x_new: np.ndarray) -> np.ndarray:  # error_near(x, x_new), with e(x) and de/dx(x) known
+            return e_x + Je @ (x_new - x)
+
         if p.predictor == "euler":
             G = dt * (Je @ sys.g(x))
             sol = solve(u_bar, self.sampled_constraint(e_x + dt * (Je @ sys.f(x)), G, V, eta),
                         self._lo, self._hi, weight=weight, k_eps=p.k_eps)
             iterations = 1
             x_pred = sys.step(x, sol.u, dt, nominal=True)
-            e_pred = e_x + Je @ (x_pred - x)
+            e_pred = err(x_pred)
         else:
             target = math.exp(-eta * dt) * V
             u_ref = np.array([min(max(v, a), b)
                               for v, a, b in zip(u_bar.tolist(), self._lo_l, self._hi_l, strict=True)])
             x_pred = sys.step(x, u_ref, dt, nominal=True)
-            e_pred = e_x + Je @ (x_pred - x)
+            e_pred = err(x_pred)
             v_ref = float(e_pred @ P @ e_pred)
             if v_ref <= target:
                 # The clipped proposal already meets the condition: it is the solution (lambda = 0),
@@ -486,12 +490,12 @@ class CLFQPFilter:
                 # the prediction is exact at u, whatever the error in G. (Re-linearising G at each
                 # command, a Newton step, was measured: no fewer solves, more time.)
                 x_pred = sys.step(x, sol.u, dt, nominal=True)
-                e_pred = e_x + Je @ (x_pred - x)
+                e_pred = err(x_pred)
                 u_l = sol.u.tolist()
                 if max(abs(a - b) for a, b in zip(u_l, u_ref.tolist(), strict=True)) <= tol:
                     break
                 if 0.0 < sol.multiplier < p.k_eps:
-                    settled = self._settle(x, sol.u, u_l, x_pred, e_pred, PG, target, tol, e_x, Je)
+                    settled = self._settle(x, sol.u, u_l, x_pred, e_pred, PG, target, tol, err)
                     if settled is not None:
                         u_s, x_pred, e_pred = settled
                         if u_s is not sol.u:
@@ -506,7 +510,7 @@ class CLFQPFilter:
 
     def _settle(
         self, x: np.ndarray, u: np.ndarray, u_l: list[float], x_pred: np.ndarray, e_pred: np.ndarray, PG: np.ndarray,
-        target: float, tol: float, e_x: np.ndarray, Je: np.ndarray,
+        target: float, tol: float, err: Callable[[np.ndarray], np.ndarray],
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
         """End the chord iteration at ``u`` if the next solve would move it by less than ``tol``.
 
@@ -533,7 +537,7 @@ class CLFQPFilter:
         u_s = np.array([min(max(v - step * g, a), b) for v, g, a, b in zip(u_l, grad, self._lo_l, self._hi_l,
                                                                             strict=True)])
         x_s = self.system.step(x, u_s, self.dt, nominal=True)
-        e_s = e_x + Je @ (x_s - x)
+        e_s = err(x_s)
         if float(e_s @ self.clf.P @ e_s) > target:
             return None
         return u_s, x_s, e_s
