@@ -276,7 +276,7 @@ def report(total: dict[str, Stats], groups: dict[str, dict[str, Stats]], filt: l
     lines += ["", "## A whole `CLFQPFilter.filter()` call (eta0 = 0.1, beta = 0, exact backend)", "",
               "Random states (`sample_initial_state`) and uniform proposals. *continuous* is the paper's QP "
               "(Vdot <= -eta V, the one the solvers above solve); *sampled* (the current `FilterParams` default) "
-              "linearises the RK4 step and solves a quadratic constraint, 2-3 times a step.", "",
+              "linearises the RK4 step and solves a quadratic constraint, 1-3 times a step.", "",
               "| system, condition | calls | median [us] | p95 [us] |", "| --- | ---: | ---: | ---: |"]
     for st in filt:
         lines.append(f"| {st.name} | {st.calls} | {_us(st.median())} | {_us(st.p95())} |")
