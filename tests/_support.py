@@ -2,7 +2,11 @@
 
 from __future__ import annotations
 
+import re
 import socket
+import subprocess
+import time
+from collections.abc import Callable
 
 #: SAC overrides for real but tiny training runs: updates start after 40 steps on 8x8 networks.
 TINY = ["sac.learning_starts=40", "sac.batch_size=32", "sac.net_arch=8,8", "sac.buffer_size=5000"]
@@ -13,3 +17,32 @@ def free_port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         return int(s.getsockname()[1])
+
+
+def wait_until(predicate: Callable[[], bool], timeout: float, period: float = 0.1) -> bool:
+    """Poll ``predicate`` every ``period`` s until it is true or ``timeout`` s pass; its last value."""
+    end = time.monotonic() + timeout
+    while time.monotonic() < end:
+        if predicate():
+            return True
+        time.sleep(period)
+    return predicate()
+
+
+def read_dashboard_url(proc: subprocess.Popen[str], lines: list[str], timeout: float) -> str:
+    """The URL a starting dashboard prints on its stdout; every line read is appended to ``lines``.
+
+    Raises:
+        AssertionError: no URL within ``timeout`` s or before the output ended.
+    """
+    assert proc.stdout is not None
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        line = proc.stdout.readline()
+        if not line:
+            break
+        lines.append(line)
+        m = re.search(r"SAC-CLF dashboard: (http://\S+)", line)
+        if m:
+            return m.group(1)
+    raise AssertionError("the dashboard printed no URL:\n" + "".join(lines))

@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import json
 import os
-import re
 import signal
 import subprocess
 import sys
@@ -22,7 +21,7 @@ import pytest
 pytest.importorskip("stable_baselines3")
 viser = pytest.importorskip("viser")
 
-from _support import TINY, free_port  # noqa: E402
+from _support import TINY, free_port, read_dashboard_url  # noqa: E402
 
 from app.server import Dashboard, make_server  # noqa: E402
 from app.worker import ProcessWorker, ThreadWorker, Worker, WorkerError, default_runner_factory, wait_for  # noqa: E402
@@ -191,18 +190,11 @@ def _start_dashboard(args: list[str], cwd: Path) -> tuple[subprocess.Popen[str],
     proc = subprocess.Popen([sys.executable, "-m", "app", *args], cwd=cwd, env=env, stdout=subprocess.PIPE,
                             stderr=subprocess.STDOUT, text=True, start_new_session=True)
     lines: list[str] = []
-    deadline = time.monotonic() + 90
-    assert proc.stdout is not None
-    while time.monotonic() < deadline:
-        line = proc.stdout.readline()
-        if not line:
-            break
-        lines.append(line)
-        m = re.search(r"SAC-CLF dashboard: (http://\S+)", line)
-        if m:
-            return proc, m.group(1), lines
-    proc.kill()
-    raise AssertionError("the dashboard printed no URL:\n" + "".join(lines))
+    try:
+        return proc, read_dashboard_url(proc, lines, 90), lines
+    except AssertionError:
+        proc.kill()
+        raise
 
 
 # SIGTERM with the default (thread) worker is tested on the Dockerfile's command in test_dockerfile.py.

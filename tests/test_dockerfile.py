@@ -14,11 +14,11 @@ import shutil
 import signal
 import subprocess
 import sys
-import time
 import urllib.request
 from pathlib import Path
 
 import pytest
+from _support import read_dashboard_url, wait_until
 
 ROOT = Path(__file__).resolve().parent.parent
 DOCKERFILE = ROOT / "Dockerfile"
@@ -82,14 +82,14 @@ def test_the_cmd_serves_the_dashboard_and_stops_cleanly_on_sigterm(tmp_path: Pat
                             text=True, env=dict(os.environ, PYTHONUNBUFFERED="1"))
     lines: list[str] = []
     try:
-        url = _read_url(proc, lines)
+        url = read_dashboard_url(proc, lines, 120)
         with urllib.request.urlopen(url, timeout=30) as response:
             assert response.status == 200 and b"<html" in response.read(4096).lower()
         runs = tmp_path / "runs"
-        assert _wait(lambda: any(runs.glob("dashboard-satellite-*/steps.jsonl")), 120), "no training started"
+        assert wait_until(lambda: any(runs.glob("dashboard-satellite-*/steps.jsonl")), 120), "no training started"
         run = next(runs.glob("dashboard-satellite-*"))
         assert json.loads((run / "config.json").read_text())["env"]["name"] == "satellite"
-        assert _wait(lambda: (run / "steps.jsonl").stat().st_size > 0, 120)
+        assert wait_until(lambda: (run / "steps.jsonl").stat().st_size > 0, 120)
         proc.send_signal(signal.SIGTERM)
         out, _ = proc.communicate(timeout=120)
     finally:
@@ -103,24 +103,3 @@ def test_the_cmd_serves_the_dashboard_and_stops_cleanly_on_sigterm(tmp_path: Pat
     assert (run / "checkpoints" / latest["dir"] / "model.zip").is_file()
 
 
-def _read_url(proc: subprocess.Popen[str], lines: list[str]) -> str:
-    assert proc.stdout is not None
-    deadline = time.monotonic() + 120
-    while time.monotonic() < deadline:
-        line = proc.stdout.readline()
-        if not line:
-            break
-        lines.append(line)
-        m = re.search(r"SAC-CLF dashboard: (http://\S+)", line)
-        if m:
-            return m.group(1)
-    raise AssertionError("the dashboard printed no URL:\n" + "".join(lines))
-
-
-def _wait(cond, timeout: float) -> bool:
-    end = time.monotonic() + timeout
-    while time.monotonic() < end:
-        if cond():
-            return True
-        time.sleep(0.1)
-    return cond()

@@ -16,11 +16,11 @@ import shutil
 import signal
 import subprocess
 import sys
-import time
 import zipfile
 from pathlib import Path
 
 import pytest
+from _support import wait_until
 
 pytest.importorskip("stable_baselines3")
 
@@ -47,23 +47,14 @@ def _trace_steps(run: Path) -> list[int]:
     return out
 
 
-def _wait(pred, timeout: float) -> bool:
-    end = time.monotonic() + timeout
-    while time.monotonic() < end:
-        if pred():
-            return True
-        time.sleep(0.1)
-    return pred()
-
-
 def _start(cmd: list[str]) -> subprocess.Popen[str]:
     return subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
                             env={**os.environ, "OMP_NUM_THREADS": "1", "PYTHONUNBUFFERED": "1"})
 
 
 def _wait_for_steps(proc: subprocess.Popen[str], run: Path, n: int) -> None:
-    ok = _wait(lambda: proc.poll() is not None or ((run / "steps.jsonl").is_file() and len(_trace_steps(run)) >= n),
-               180)
+    ok = wait_until(
+        lambda: proc.poll() is not None or ((run / "steps.jsonl").is_file() and len(_trace_steps(run)) >= n), 180)
     assert ok and proc.poll() is None, proc.communicate()[1] if proc.poll() is not None else "too slow"
 
 
@@ -122,7 +113,7 @@ def finished_run(tmp_path_factory: pytest.TempPathFactory) -> Path:
                                                    "save_replay_buffer=true"])
     runner = Runner(cfg, run)
     runner.start()
-    assert _wait(lambda: runner.status().step >= 65, 120)
+    assert wait_until(lambda: runner.status().step >= 65, 120)
     runner.stop()
     assert runner.join(60)
     return run
