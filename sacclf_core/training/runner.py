@@ -46,6 +46,8 @@ from sacclf_core.training.sacclf import SACCLF
 log = logging.getLogger(__name__)
 
 STATES = ("created", "running", "paused", "stopping", "finished", "failed")
+#: largest kick :meth:`Runner.kick` accepts: satellite angular-velocity impulse in rad/s, NCT state jump.
+KICK_MAX = {"satellite": 2.0, "nct": 4.0}
 
 
 @dataclass(frozen=True)
@@ -198,6 +200,7 @@ class Runner:
         self._stop = threading.Event()
         self._done = threading.Event()
         self._pending: FilterParams | None = None
+        self._kick: dict[str, Any] | None = None
         self._state = "created"
         self._error: str | None = None
         self._thread: threading.Thread | None = None
@@ -347,6 +350,64 @@ class Runner:
             self.filter.params = new
         self._log_params(old, new)
         return new
+
+    def kick(self, size: float, *, seed: int | None = None) -> dict[str, Any]:
+        """Disturb the running episode: queue a jump of the plant state for the next step boundary.
+
+        Satellite: an angular-velocity impulse of norm ``size`` rad/s in a random direction; NCT: a
+        jump of the state (x1, x2) of norm ``size`` in a random direction. The training thread adds
+        it after the current environment step (after the next one if the episode just ended), so
+        the next action sees the disturbed state, and logs it as a ``kick`` event in
+        ``events.jsonl`` (step, episode, t, delta, V before and after).
+
+        Args:
+            size: norm of the jump, in (0, :data:`KICK_MAX`] for the run's system.
+            seed: seed of the direction (default: a fresh random one).
+
+        Returns:
+            The queued request: ``{"size", "delta"}`` (``delta`` as a list).
+
+        Raises:
+            ConfigError: ``size`` is out of range, or the run is not going (nothing is queued).
+        """
+        from sacclf_core.validation import check_real
+
+        env = self.config.env.name
+        unit = "rad/s" if env == "satellite" else "state units"
+        size = check_real(f"kick size [{unit}]", size, low=0.0, high=KICK_MAX[env], low_open=True)
+        rng = np.random.default_rng(seed)
+        direction = rng.normal(size=3 if env == "satellite" else 2)
+        delta = (size * direction / np.linalg.norm(direction)).tolist()
+        request = {"size": float(size), "delta": delta}
+        with self._lock:
+            if self._state not in ("running", "paused"):
+                raise ConfigError(f"kick needs a running or paused run, this one is {self._state!r}")
+            self._kick = request
+        return dict(request)
+
+    def _apply_kick(self, step: int, loc: dict[str, Any]) -> None:
+        """Add a queued :meth:`kick` to the plant state (training thread, between two env steps)."""
+        with self._lock:
+            request = self._kick
+            if request is None or bool(loc["dones"][0]):  # just reset: kick the new episode's next step
+                return
+            self._kick = None
+        base = self.env.base
+        x_before = np.asarray(base.state, dtype=np.float64).copy()
+        x_after = x_before.copy()
+        delta = np.asarray(request["delta"], dtype=np.float64)
+        if self.config.env.name == "satellite":
+            x_after[4:7] += delta
+        else:
+            x_after[:2] += delta
+        x_after = self.system.normalize_state(x_after)
+        base.state = x_after
+        loc["new_obs"][0] = base._obs()  # SB3 acts on (and stores as next observation) the kicked state
+        V = [self.clf.V(self.system.error(x)) for x in (x_before, x_after)]
+        self.record.event("kick", step, episode=self._episodes, t=float(base.steps * base.dt), size=request["size"],
+                          delta=request["delta"], x_before=x_before.tolist(), x_after=x_after.tolist(),
+                          V_before=V[0], V_after=V[1])
+        log.info("kick of size %g after step %d: V %.4g -> %.4g", request["size"], step, V[0], V[1])
 
     def save_checkpoint(self) -> Path:
         """Write a checkpoint now and return its directory.
@@ -515,6 +576,8 @@ class Runner:
             if step % 32 == 0 or len(self._rate) < 2:
                 self._rate.append((time.monotonic(), step))
         self._apply_pending()
+        if self._kick is not None:
+            self._apply_kick(step, loc)
         if cfg.eval_interval and step % cfg.eval_interval == 0:
             self._periodic_eval(step)
         req = self._ckpt_request
@@ -581,10 +644,12 @@ class Runner:
     def _periodic_eval(self, step: int) -> None:
         from sacclf_core.training.evaluate import evaluate_policy, summarize
 
+        t0, c0 = time.monotonic(), time.thread_time()
         recs = evaluate_policy(self.model, self.system, self.clf, self.config, episodes=self.config.eval_episodes,
                                use_filter=self.config.use_filter, params=self.filter.params)
         mean = summarize(recs)
-        self.record.evaluation(step, {"use_filter": self.config.use_filter, **mean})
+        timing = {"eval_seconds": time.monotonic() - t0, "eval_cpu_seconds": time.thread_time() - c0}
+        self.record.evaluation(step, {"use_filter": self.config.use_filter, **mean, **timing})
         for k in ("cost_J", "return_", "violation_rate", "slack_rate"):
             self.model.logger.record(f"eval/{k}", mean[k])
 
@@ -639,4 +704,4 @@ def _acc_from_dict(d: dict[str, Any] | None) -> dict[str, Any]:
     return out
 
 
-__all__ = ["STATES", "RunStatus", "RunSummary", "Runner"]
+__all__ = ["KICK_MAX", "STATES", "RunStatus", "RunSummary", "Runner"]
