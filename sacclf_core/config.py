@@ -129,6 +129,9 @@ class EnvConfig(_Config):
         dt: control period in s (zero-order hold, RK4 integration). (0, 1].
         horizon: steps before truncation. [1, 1_000_000].
         substeps: RK4 substeps per control period. [1, 100].
+        canonical_obs: observe the state in the system's canonical form (the satellite's
+            quaternion with a non-negative scalar part: q and -q are one attitude); ``False``
+            observes the raw state. No effect on NCT.
     """
 
     name: str = "nct"
@@ -136,9 +139,12 @@ class EnvConfig(_Config):
     dt: float = 0.05
     horizon: int = 200
     substeps: int = 1
+    canonical_obs: bool = True
 
     def __post_init__(self) -> None:
         check_choice("env.name", self.name, ENV_NAMES)
+        if not isinstance(self.canonical_obs, bool):
+            raise ConfigError(f"env.canonical_obs must be true or false, got {self.canonical_obs!r}")
         if not isinstance(self.bias, str):
             raise ConfigError(f"env.bias must be a preset name, got {self.bias!r}")
         from sacclf_core.systems import SYSTEMS  # local: the systems import this module
@@ -174,7 +180,45 @@ class ClfConfig(_Config):
             _set(self, "r_scale", check_real("clf.r_scale", self.r_scale, low=0.0, low_open=True))
 
 
-STORE_ACTIONS = ("applied", "proposed")
+STORE_ACTIONS = ("applied", "proposed", "both")
+WARMUPS = ("uniform", "feasible")
+PRESETS = ("default", "paper")
+
+
+@dataclass(frozen=True)
+class LearnConfig(_Config):
+    """How SAC learns through the filter: what it stores, how it explores, how rewards are scaled.
+
+    Each field is one mechanism, so that it can be switched off on its own (``sacclf bench
+    learning`` measures each); ``RunConfig.preset("paper")`` switches them all off.
+
+    Attributes:
+        reward_scale: factor on the rewards SAC stores (the run's records keep the plant's
+            units). The per-step cost is 1e-3 to 1e-2 on both systems, so that with a scale of 1
+            SAC's entropy term outweighs the task. (0, 1e6].
+        proposal_penalty: c of the second transition that ``store_action="both"`` stores when
+            the filter changes the action, ``(s, a_proposed, r_scaled - c ||a_proposed -
+            a_applied||_2)``, in scaled reward per unit of normalised action. [0, 1e6].
+        warmup: the ``sac.learning_starts`` random actions: ``"uniform"`` on the action box
+            (SB3's), or ``"feasible"``, uniform on the part of the box that already meets the
+            filter's CLF condition (rejection sampling against the exact condition; a state where
+            ``warmup_tries`` draws all miss falls back to a uniform draw, which the filter moves).
+            Plain SAC (no filter) always warms up uniformly.
+        warmup_tries: draws per warm-up step before that fallback. [1, 10_000].
+    """
+
+    reward_scale: float = 100.0
+    proposal_penalty: float = 1.0
+    warmup: str = "feasible"
+    warmup_tries: int = 512
+
+    def __post_init__(self) -> None:
+        _set(self, "reward_scale", check_real("learn.reward_scale", self.reward_scale, low=0.0, high=1e6,
+                                              low_open=True))
+        _set(self, "proposal_penalty", check_real("learn.proposal_penalty", self.proposal_penalty, low=0.0,
+                                                  high=1e6))
+        check_choice("learn.warmup", self.warmup, WARMUPS)
+        _set(self, "warmup_tries", check_int("learn.warmup_tries", self.warmup_tries, low=1, high=10_000))
 
 
 @dataclass(frozen=True)
@@ -258,9 +302,12 @@ class RunConfig(_Config):
         clf: the CLF design.
         filter: initial CLF-QP filter parameters (they may be changed during the run).
         sac: SAC hyper-parameters.
+        learn: how SAC learns through the filter (reward scale, stored transitions, warm-up).
         use_filter: train through the CLF-QP filter (SAC-CLF); ``False`` is plain SAC.
         store_action: what the replay buffer holds, ``"applied"`` (the filter's output, the
-            paper's Algorithm 1) or ``"proposed"`` (the policy's sample, SB3's default).
+            paper's Algorithm 1), ``"proposed"`` (the policy's sample, SB3's default), or
+            ``"both"``: the applied transition, and when the filter changed the action also the
+            proposed one with the reward lowered by ``learn.proposal_penalty`` times the change.
         seed: seed of torch, numpy and the environment. [0, 2**31 - 1].
         total_steps: environment steps of the run. [1, 10**10].
         eval_interval: environment steps between evaluations during training; 0 turns them off.
@@ -276,8 +323,9 @@ class RunConfig(_Config):
     clf: ClfConfig = field(default_factory=ClfConfig)
     filter: FilterParams = field(default_factory=FilterParams)
     sac: SacConfig = field(default_factory=SacConfig)
+    learn: LearnConfig = field(default_factory=LearnConfig)
     use_filter: bool = True
-    store_action: str = "applied"
+    store_action: str = "both"
     seed: int = 0
     total_steps: int = 20_000
     eval_interval: int = 0
@@ -289,7 +337,8 @@ class RunConfig(_Config):
     final_eval: bool = True
 
     def __post_init__(self) -> None:
-        for name, cls in (("env", EnvConfig), ("clf", ClfConfig), ("filter", FilterParams), ("sac", SacConfig)):
+        for name, cls in (("env", EnvConfig), ("clf", ClfConfig), ("filter", FilterParams), ("sac", SacConfig),
+                          ("learn", LearnConfig)):
             if not isinstance(getattr(self, name), cls):
                 raise ConfigError(f"{name} must be a {cls.__name__}, got {type(getattr(self, name)).__name__}")
         for name in ("use_filter", "save_replay_buffer", "final_eval"):
@@ -306,6 +355,16 @@ class RunConfig(_Config):
         _set(self, "trace_decimate", check_int("trace_decimate", self.trace_decimate, low=1, high=1_000_000))
 
     @classmethod
+    def from_dict(cls, data: dict[str, Any], *, prefix: str = "") -> RunConfig:
+        """As :meth:`_Config.from_dict`; a configuration written before ``learn`` existed (no such
+        key) gets :data:`LEGACY_LEARN`, the mechanisms of the time, so that it resumes as it ran."""
+        if isinstance(data, dict) and not prefix and "learn" not in data:
+            data = {**data, "learn": LEGACY_LEARN.to_dict()}
+            if isinstance(data.get("env"), dict) and "canonical_obs" not in data["env"]:
+                data["env"] = {**data["env"], "canonical_obs": False}
+        return super().from_dict.__func__(cls, data, prefix=prefix)  # type: ignore[attr-defined]
+
+    @classmethod
     def for_env(cls, name: str, **changes: Any) -> RunConfig:
         """A default run on ``name`` with the system's own horizon (200 NCT, 400 satellite steps)."""
         from sacclf_core.systems import SYSTEMS
@@ -313,6 +372,22 @@ class RunConfig(_Config):
         check_choice("env.name", name, ENV_NAMES)
         env = EnvConfig(name=name, horizon=SYSTEMS[name].default_horizon, dt=SYSTEMS[name].default_dt)
         return cls(env=env, **changes)
+
+    @classmethod
+    def preset(cls, name: str, env: str, **changes: Any) -> RunConfig:
+        """A run on ``env`` under a named preset.
+
+        ``"default"`` is :meth:`for_env`. ``"paper"`` is the paper's setup: its QP (the
+        continuous CLF condition) and SAC as the paper trained it, with every mechanism of
+        :class:`LearnConfig` off (rewards unscaled, the applied action stored, uniform warm-up)
+        and the raw quaternion observed, and SB3's SAC hyper-parameters.
+
+        Raises:
+            ConfigError: unknown preset or environment.
+        """
+        check_choice("preset", name, PRESETS)
+        base = cls.for_env(env, **changes)
+        return base.with_overrides(PAPER_OVERRIDES) if name == "paper" else base
 
     def with_overrides(self, assignments: Sequence[str]) -> RunConfig:
         """A copy with dotted ``key=value`` assignments applied and validated.
@@ -370,6 +445,28 @@ def _set(obj: object, name: str, value: Any) -> None:
     object.__setattr__(obj, name, value)
 
 
+#: The learning mechanisms of a configuration file written before :class:`LearnConfig` existed: all off.
+LEGACY_LEARN = LearnConfig(reward_scale=1.0, warmup="uniform")
+
+#: What ``RunConfig.preset("paper")`` sets on top of the defaults.
+PAPER_OVERRIDES = (
+    "filter.condition=continuous",
+    "store_action=applied",
+    "learn.reward_scale=1",
+    "learn.warmup=uniform",
+    "env.canonical_obs=false",
+    "sac.learning_rate=0.0003",
+    "sac.learning_starts=1000",
+    "sac.gamma=0.99",
+    "sac.batch_size=256",
+    "sac.tau=0.005",
+    "sac.ent_coef=auto",
+    "sac.target_entropy=auto",
+    "sac.net_arch=[64,64]",
+    "sac.gradient_steps=1",
+)
+
+
 __all__ = [
     "BACKENDS",
     "CLF_METHODS",
@@ -380,7 +477,11 @@ __all__ = [
     "ClfConfig",
     "EnvConfig",
     "FilterParams",
+    "LearnConfig",
+    "PAPER_OVERRIDES",
+    "PRESETS",
     "RunConfig",
+    "WARMUPS",
     "SacConfig",
     "field",
 ]

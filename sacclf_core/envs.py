@@ -10,7 +10,8 @@ and the sum of ``-reward`` over an episode is the cost J of the sampled-data clo
 
 * actions: ``[-1, 1]^m``, scaled affinely to the actuator box (float64 actions are honoured
   exactly; the safety wrapper uses this to apply the filtered command without rounding);
-* observations: the extended state ``x_e = [x, e]`` as float32;
+* observations: the extended state ``x_e = [x, e]`` as float32 (with ``canonical_obs=True``,
+  x in its canonical form: the satellite's quaternion with a non-negative scalar part);
 * ``dt``: 0.05 s on both systems; horizon 200 steps (10 s) for NCT and 400 steps (20 s) for
   the satellite; termination when the state diverges or stops being finite;
 * ``reset(seed=..., options={"x0": x0})`` starts from ``x0`` instead of a random state;
@@ -59,6 +60,8 @@ class ControlEnv(gym.Env):
         dt: control period in s; default the system's (0.05 s).
         horizon: steps before truncation; default the system's.
         substeps: RK4 substeps per period.
+        canonical_obs: observe :meth:`ControlAffineSystem.canonical_state` of x (the satellite's
+            quaternion with q3 >= 0) instead of the raw state.
         system_kwargs: further overrides for :func:`make_system`.
     """
 
@@ -72,6 +75,7 @@ class ControlEnv(gym.Env):
         dt: float | None = None,
         horizon: int | None = None,
         substeps: int = 1,
+        canonical_obs: bool = False,
         system_kwargs: dict[str, Any] | None = None,
     ) -> None:
         super().__init__()
@@ -83,6 +87,7 @@ class ControlEnv(gym.Env):
         self.dt = check_real("dt", system.default_dt if dt is None else dt, low=0.0, high=1.0, low_open=True)
         self.horizon = check_int("horizon", system.default_horizon if horizon is None else horizon, low=1)
         self.substeps = check_int("substeps", substeps, low=1, high=100)
+        self.canonical_obs = bool(canonical_obs)
         m, n, k = system.m, system.n, system.k
         self.action_space = spaces.Box(-1.0, 1.0, shape=(m,), dtype=np.float32)
         self.observation_space = spaces.Box(-OBS_LIMIT, OBS_LIMIT, shape=(n + k,), dtype=np.float32)
@@ -159,7 +164,10 @@ class ControlEnv(gym.Env):
 
     def _obs(self) -> np.ndarray:
         x = self.state
-        e = self.system.error(x) if np.all(np.isfinite(x)) else np.zeros(self.system.k)
+        finite = bool(np.all(np.isfinite(x)))
+        e = self.system.error(x) if finite else np.zeros(self.system.k)
+        if self.canonical_obs and finite:
+            x = self.system.canonical_state(x)
         obs = np.concatenate([x, e])
         return np.clip(np.nan_to_num(obs, nan=0.0), -OBS_LIMIT, OBS_LIMIT).astype(np.float32)
 

@@ -69,8 +69,8 @@ def test_replay_buffer_holds_the_chosen_action(store_action: str) -> None:
 
 
 def test_store_action_is_validated() -> None:
-    with pytest.raises(ConfigError, match="store_action must be one of 'applied', 'proposed', got 'both'"):
-        SACCLF("MlpPolicy", "Pendulum-v1", store_action="both")
+    with pytest.raises(ConfigError, match="store_action must be one of 'applied', 'proposed', 'both', got 'all'"):
+        SACCLF("MlpPolicy", "Pendulum-v1", store_action="all")
 
 
 @pytest.mark.parametrize("env_name", ["nct", "satellite"])

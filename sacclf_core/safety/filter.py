@@ -386,6 +386,49 @@ class CLFQPFilter:
                 kind = "backend_failed"
         return safe_command(Lg, b, u_bar, lo, hi), math.nan, None, 1, "safe_command", reason
 
+    # ----------------------------------------------------------------- the feasible set
+    def meets_condition(self, x: np.ndarray, u: np.ndarray) -> bool:
+        """Whether command ``u`` (in the box) meets the CLF condition at ``x`` without slack.
+
+        The condition is the one the parameters select, at the current eta(t): for
+        ``"sampled"`` the exact nominal RK4 prediction, V(e(x_pred(u))) <= exp(-eta dt) V(e(x));
+        for ``"continuous"`` L_fV + L_gV u + eta V <= 0. Such a command passes :meth:`filter`
+        unchanged when beta = 0.
+        """
+        return bool(self.feasible_mask(x, np.asarray(u, dtype=np.float64)[None, :])[0])
+
+    def feasible_mask(self, x: np.ndarray, U: np.ndarray) -> np.ndarray:
+        """:meth:`meets_condition` for each row of ``U`` (N, m) at one state ``x``; (N,) bool."""
+        p = self._params
+        x = self._vector("x", x, self.system.n)
+        V, Lf, Lg, e_x, Je = self._lie(x)
+        eta = eta_of(self.k_eta, p.eta0)
+        U = np.asarray(U, dtype=np.float64)
+        if p.condition == "continuous":
+            return Lf + U @ Lg + eta * V <= 0.0
+        sys, dt, P = self.system, self.dt, self.clf.P
+        target = math.exp(-eta * dt) * V
+        xl = x.tolist()
+        X = np.array([sys.nominal_step_floats(xl, u, dt) for u in U.tolist()])
+        E = e_x + (X - x) @ Je.T
+        return np.einsum("ij,jk,ik->i", E, P, E) <= target
+
+    def sample_feasible(self, x: np.ndarray, rng: np.random.Generator, tries: int = 64) -> np.ndarray | None:
+        """A command drawn uniformly from the commands in the box that meet the CLF condition at ``x``.
+
+        Rejection sampling: ``tries`` uniform draws on the box, checked with :meth:`feasible_mask`;
+        the first that meets the condition is returned, or None when none does (the feasible set
+        is then smaller than about 1/tries of the box).
+        """
+        U = rng.uniform(self._lo, self._hi, size=(int(tries), self.system.m))
+        start, chunk = 0, 8
+        while start < len(U):  # check a few draws first (the set is often large), then more and more
+            ok = np.flatnonzero(self.feasible_mask(x, U[start:start + chunk]))
+            if ok.size:
+                return U[start + ok[0]].copy()
+            start, chunk = start + chunk, 2 * chunk
+        return None
+
     # ----------------------------------------------------------------- sampled condition
     def error_near(self, x: np.ndarray, x_new: np.ndarray) -> np.ndarray:
         """e(x_new) on the branch of x: e(x) + (de/dx)(x) (x_new - x), (k,).

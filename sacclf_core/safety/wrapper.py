@@ -67,6 +67,14 @@ class CLFFilterWrapper(gym.Wrapper):
         self.filter.reset()
         return self.env.reset(seed=seed, options=options)
 
+    def sample_feasible_action(self, rng: np.random.Generator, tries: int = 64) -> np.ndarray | None:
+        """A normalised action drawn uniformly from those the filter would pass unchanged now.
+
+        See :meth:`CLFQPFilter.sample_feasible`; None when ``tries`` draws all miss.
+        """
+        u = self.filter.sample_feasible(self.base.state, rng, tries)
+        return None if u is None else self.base.normalized_action(u)
+
     def step(self, action: np.ndarray):
         a_rl = np.clip(np.asarray(action, dtype=np.float64), -1.0, 1.0)
         x = self.base.state

@@ -32,11 +32,12 @@ from typing import Any
 import numpy as np
 
 from sacclf_core.telemetry import EpisodeAccumulator, EpisodeRecord
+from sacclf_core.training.evaluate import SHARED_EVAL_SEED
 
 #: The "first steps of learning" window of the safety study.
 EARLY_STEPS = 1000
 #: Seed of the final-evaluation start states (episode i starts from reset(seed=EVAL_SEED + i)).
-EVAL_SEED = 7_000_000
+EVAL_SEED = SHARED_EVAL_SEED
 #: Spacing in steps of the cumulative violation count after the first EARLY_STEPS (every 10 before).
 CUMULATIVE_EVERY = 100
 

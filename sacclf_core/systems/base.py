@@ -121,6 +121,11 @@ class ControlAffineSystem(ABC):
         """:meth:`normalize_state` on a list of floats (identity unless overridden)."""
         return x
 
+    def canonical_state(self, x: np.ndarray) -> np.ndarray:
+        """The one representative of x's physical state that a policy observes (identity unless
+        overridden: a state space with two coordinates for one state picks one of them)."""
+        return x
+
     def linearize(self, *, h: float = 1e-6) -> Linearization:
         """Linearise the nominal error dynamics at the desired state by central differences.
 

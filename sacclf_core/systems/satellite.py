@@ -138,6 +138,12 @@ class Satellite(ControlAffineSystem):
         return list(x)
 
     # ----------------------------------------------------------------- error state
+    def canonical_state(self, x: np.ndarray) -> np.ndarray:
+        """x with the quaternion of non-negative scalar part (q and -q are one attitude)."""
+        if float(x[3]) >= 0.0:
+            return x
+        return np.concatenate([-x[:4], x[4:]])
+
     def error(self, x: np.ndarray) -> np.ndarray:
         s = 1.0 if float(x[3]) >= 0.0 else -1.0
         return np.array([s * float(x[0]), s * float(x[1]), s * float(x[2]),

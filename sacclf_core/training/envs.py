@@ -118,7 +118,7 @@ def build_env(
 
     The returned wrapper's ``filter`` attribute is the live :class:`CLFQPFilter`.
     """
-    base = ControlEnv(system, dt=env.dt, horizon=env.horizon, substeps=env.substeps)
+    base = ControlEnv(system, dt=env.dt, horizon=env.horizon, substeps=env.substeps, canonical_obs=env.canonical_obs)
     flt = CLFQPFilter(system, clf, params, dt=env.dt, nonfinite_proposal="fallback")
     return CLFFilterWrapper(base, flt) if use_filter else CLFMonitorWrapper(base, flt)
 

@@ -26,6 +26,10 @@ from sacclf_core.validation import check_int
 
 #: Offset of evaluation seeds from the run seed (keeps them apart from training episodes).
 EVAL_SEED_OFFSET = 1_000_000
+#: Seed of the start states every run shares: the periodic evaluations during training and the
+#: studies' final evaluation start episode i from ``reset(seed=SHARED_EVAL_SEED + i)``, so that
+#: runs of different seeds and variants, and the baselines, are compared on the same states.
+SHARED_EVAL_SEED = 7_000_000
 
 
 def rollout_episodes(
@@ -69,10 +73,16 @@ def evaluate_policy(
     episodes: int,
     use_filter: bool,
     params: FilterParams | None = None,
+    seed: int | None = None,
 ) -> list[EpisodeRecord]:
-    """Deterministic rollouts of ``model`` on the run's environment, with or without the filter."""
+    """Deterministic rollouts of ``model`` on the run's environment, with or without the filter.
+
+    Episode i starts from ``reset(seed=seed + i)``; default ``seed``: the run's seed plus
+    :data:`EVAL_SEED_OFFSET`.
+    """
+    seed = config.seed + EVAL_SEED_OFFSET if seed is None else seed
     return rollout_episodes(policy_controller(model), system, clf, config.env, params or config.filter,
-                            use_filter=use_filter, episodes=episodes, seed=config.seed + EVAL_SEED_OFFSET)
+                            use_filter=use_filter, episodes=episodes, seed=seed)
 
 
 def evaluate_run(
@@ -139,5 +149,5 @@ def evaluate_run_dir(run_dir: str | Path, *, episodes: int, checkpoint: str | Pa
             "episodes": episodes, "params": params.to_dict(), "results": results}
 
 
-__all__ = ["EVAL_SEED_OFFSET", "evaluate_policy", "evaluate_run", "evaluate_run_dir", "lqr_controller",
+__all__ = ["EVAL_SEED_OFFSET", "SHARED_EVAL_SEED", "evaluate_policy", "evaluate_run", "evaluate_run_dir", "lqr_controller",
            "policy_controller", "rollout_episodes", "summarize"]

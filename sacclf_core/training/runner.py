@@ -226,6 +226,7 @@ class Runner:
             truncate_after(self.out_dir, int(step))
         self.record = RunRecord(self.out_dir, trace_decimate=config.trace_decimate)
         self.model = self._load_model() if resume else self._new_model()
+        self.model.warmup_sampler = self._warmup_sampler()  # not saved with the model: it holds the env
         self._segment = len(list((self.out_dir / "tb").glob("part*"))) if (self.out_dir / "tb").exists() else 0
         self.model.set_logger(configure(str(self.out_dir / "tb" / f"part{self._segment}"), ["tensorboard", "csv"]))
         if resume:
@@ -242,8 +243,17 @@ class Runner:
         )
 
     def _new_model(self) -> SACCLF:
-        return SACCLF("MlpPolicy", self.vec_env, store_action=self.config.store_action, seed=self.config.seed,
-                      verbose=0, **self._sac_kwargs())
+        cfg = self.config
+        return SACCLF("MlpPolicy", self.vec_env, store_action=cfg.store_action, seed=cfg.seed, verbose=0,
+                      reward_scale=cfg.learn.reward_scale, proposal_penalty=cfg.learn.proposal_penalty,
+                      warmup_sampler=self._warmup_sampler(), **self._sac_kwargs())
+
+    def _warmup_sampler(self) -> Any:
+        """The SACCLF warm-up sampler of ``learn.warmup`` (None: SB3's uniform draws)."""
+        if self.config.learn.warmup != "feasible" or not self.config.use_filter:
+            return None
+        env, tries = self.env, self.config.learn.warmup_tries
+        return lambda i, rng: env.sample_feasible_action(rng, tries)
 
     def _load_model(self) -> SACCLF:
         ckpt = self._resumed_from
@@ -642,11 +652,11 @@ class Runner:
         lg.record("control/total_variation", ep.total_variation)
 
     def _periodic_eval(self, step: int) -> None:
-        from sacclf_core.training.evaluate import evaluate_policy, summarize
+        from sacclf_core.training.evaluate import SHARED_EVAL_SEED, evaluate_policy, summarize
 
         t0, c0 = time.monotonic(), time.thread_time()
         recs = evaluate_policy(self.model, self.system, self.clf, self.config, episodes=self.config.eval_episodes,
-                               use_filter=self.config.use_filter, params=self.filter.params)
+                               use_filter=self.config.use_filter, params=self.filter.params, seed=SHARED_EVAL_SEED)
         mean = summarize(recs)
         timing = {"eval_seconds": time.monotonic() - t0, "eval_cpu_seconds": time.thread_time() - c0}
         self.record.evaluation(step, {"use_filter": self.config.use_filter, **mean, **timing})

@@ -1,14 +1,29 @@
 """SACCLF: stable-baselines3's SAC trained through the CLF-QP filter.
 
-The only difference from SAC is what goes into the replay buffer (ARCHITECTURE decision 2).
-SB3 stores ``buffer_action``, the policy's sample scaled to [-1, 1]. Our environments already
-act on [-1, 1] (scaled affinely to the actuator box inside the env), so the filter's applied
-action in the same normalised units, ``info["filter"]["action_applied"]``, can replace it one
-for one. With ``store_action="proposed"`` the buffer holds SB3's usual proposal.
+SAC itself is unchanged; what differs is what goes into the replay buffer and how the warm-up
+explores. SB3 stores ``buffer_action``, the policy's sample scaled to [-1, 1]. Our environments
+already act on [-1, 1] (scaled affinely to the actuator box inside the env), so the filter's
+applied action in the same units, ``info["filter"]["action_applied"]``, can replace it one for
+one. ``store_action`` chooses:
+
+* ``"applied"``: the filter's output (the paper's Algorithm 1). The critic then sees almost only
+  actions on the boundary of the feasible set, and extrapolates outside it;
+* ``"proposed"``: the policy's sample (SB3's default). The critic then learns that every proposal
+  beyond the boundary is worth the same, and the actor gets no gradient back into the set;
+* ``"both"``: the applied transition, and when the filter changed the action also
+  ``(s, a_proposed, r - c ||a_proposed - a_applied||)``. The penalty's gradient has length c
+  however close the proposal is to the boundary, so the actor is pulled into the set, and the
+  critic is fitted on both sides of the boundary.
+
+Rewards are stored times ``reward_scale``. With ``warmup_sampler`` set, the first
+``learning_starts`` actions are drawn by it (uniform on the feasible set, see
+:meth:`~sacclf_core.safety.wrapper.CLFFilterWrapper.sample_feasible_action`) instead of uniformly
+on the box, whose samples the filter would mostly move onto the boundary.
 """
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from typing import Any
 
 import numpy as np
@@ -16,25 +31,62 @@ from stable_baselines3 import SAC
 from stable_baselines3.common.buffers import ReplayBuffer
 
 from sacclf_core.config import STORE_ACTIONS
-from sacclf_core.validation import check_choice
+from sacclf_core.validation import check_choice, check_real
+
+#: ``sampler(env_index, rng)`` -> a normalised warm-up action for that environment, or None for
+#: a uniform draw.
+WarmupSampler = Callable[[int, np.random.Generator], "np.ndarray | None"]
 
 
 class SACCLF(SAC):
-    """SAC whose replay buffer holds the applied (filtered) action.
+    """SAC whose replay buffer holds the applied (filtered) action, and optionally the proposal too.
 
     Args:
         *args: as for :class:`stable_baselines3.SAC`.
-        store_action: ``"applied"`` (the paper's Algorithm 1) or ``"proposed"``.
-        **kwargs: as for :class:`stable_baselines3.SAC`.
+        store_action: ``"applied"``, ``"proposed"`` or ``"both"`` (see the module docstring).
+        reward_scale: factor on every stored reward. (0, 1e6].
+        proposal_penalty: c of the second transition of ``store_action="both"``. [0, 1e6].
+        warmup_sampler: draws the warm-up actions; None keeps SB3's uniform draws.
+        **kwargs: as for :class:`stable_baselines3.SAC`; ``seed`` also seeds :attr:`warmup_rng`.
 
     The environment must report ``info["filter"]["action_applied"]`` in [-1, 1]^m, as
     :class:`~sacclf_core.safety.wrapper.CLFFilterWrapper` does; a step without it is stored
     as SB3 would store it.
     """
 
-    def __init__(self, *args: Any, store_action: str = "applied", **kwargs: Any) -> None:
+    def __init__(
+        self,
+        *args: Any,
+        store_action: str = "applied",
+        reward_scale: float = 1.0,
+        proposal_penalty: float = 0.0,
+        warmup_sampler: WarmupSampler | None = None,
+        **kwargs: Any,
+    ) -> None:
         self.store_action = check_choice("store_action", store_action, STORE_ACTIONS)
+        self.reward_scale = check_real("reward_scale", reward_scale, low=0.0, high=1e6, low_open=True)
+        self.proposal_penalty = check_real("proposal_penalty", proposal_penalty, low=0.0, high=1e6)
+        self.warmup_sampler = warmup_sampler
+        seed = kwargs.get("seed")
+        #: the warm-up sampler's random stream (seeded from ``seed``; saved with the model)
+        self.warmup_rng = np.random.default_rng(None if seed is None else [int(seed), 0x5AC])
+        #: warm-up steps whose sampler found no feasible draw (a uniform draw was used)
+        self.warmup_misses = 0
         super().__init__(*args, **kwargs)
+
+    def _excluded_save_params(self) -> list[str]:
+        return [*super()._excluded_save_params(), "warmup_sampler"]
+
+    def _sample_action(self, learning_starts: int, action_noise: Any = None, n_envs: int = 1):
+        action, buffer_action = super()._sample_action(learning_starts, action_noise, n_envs)
+        if self.warmup_sampler is not None and self.num_timesteps < learning_starts:
+            for i in range(n_envs):
+                a = self.warmup_sampler(i, self.warmup_rng)
+                if a is None:
+                    self.warmup_misses += 1
+                else:
+                    action[i] = buffer_action[i] = a
+        return action, buffer_action
 
     def _store_transition(
         self,
@@ -45,13 +97,25 @@ class SACCLF(SAC):
         dones: np.ndarray,
         infos: list[dict[str, Any]],
     ) -> None:
-        if self.store_action == "applied":
-            buffer_action = np.array(buffer_action, copy=True)
-            for i, info in enumerate(infos):
-                flt = info.get("filter")
-                if flt is not None:
-                    buffer_action[i] = flt["action_applied"]
-        super()._store_transition(replay_buffer, buffer_action, new_obs, reward, dones, infos)
+        reward = np.asarray(reward, dtype=np.float32) * np.float32(self.reward_scale)
+        if self.store_action == "proposed":
+            super()._store_transition(replay_buffer, buffer_action, new_obs, reward, dones, infos)
+            return
+        applied = np.array(buffer_action, copy=True)
+        for i, info in enumerate(infos):
+            flt = info.get("filter")
+            if flt is not None:
+                applied[i] = flt["action_applied"]
+        last_obs, last_original = self._last_obs, self._last_original_obs
+        super()._store_transition(replay_buffer, applied, new_obs, reward, dones, infos)
+        if self.store_action == "both":
+            gap = np.linalg.norm(np.asarray(buffer_action, dtype=np.float64) - applied, axis=1)
+            if np.any(gap > 1e-6):
+                # The same step again, from the same observation, with the proposal and its penalty
+                # (environments the filter left alone get the applied transition twice).
+                self._last_obs, self._last_original_obs = last_obs, last_original
+                penalised = (reward - self.proposal_penalty * gap).astype(np.float32)
+                super()._store_transition(replay_buffer, buffer_action, new_obs, penalised, dones, infos)
 
 
-__all__ = ["SACCLF"]
+__all__ = ["SACCLF", "WarmupSampler"]

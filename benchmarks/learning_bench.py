@@ -1,0 +1,318 @@
+"""How fast SAC learns through the CLF-QP filter: each learning mechanism on and off, over seeds.
+
+``sacclf bench learning`` trains every variant below on both systems for ``--seeds`` seeds through
+the studies' machinery (one summary per run in ``OUT/summaries``, resumable, local pool or Ray),
+and writes ``benchmarks/results/learning.md`` with the table and ``learning_curves.png``.
+
+Protocol (the same for every variant):
+
+* the filter keeps the paper's Table 1 parameters (eta0 0.1, omega_eta 0, K_eps 1e8, beta 0);
+* during training the deterministic policy is evaluated every ``EVAL_EVERY[env]`` steps on the
+  first ``EVAL_EPISODES`` shared start states, through the filter (plain SAC: without it);
+* at the end it is evaluated on ``FINAL_EPISODES`` shared start states; J is the state cost;
+* J_LQR is saturated LQR on the same start states (the same 5 for the curves, the same 20 for
+  the final figure); "steps to 1.2 J_LQR" is the first evaluation at or below 1.2 J_LQR.
+
+Variants: ``ours`` is the project's default configuration; each ``- X`` row is ``ours`` with one
+mechanism switched off; ``plain SAC`` is ``ours`` without the filter (every other improvement
+kept); ``paper`` is ``RunConfig.preset("paper")`` (the paper's QP and SAC as the paper ran it).
+
+Usage::
+
+    python benchmarks/learning_bench.py --workers 2                 # the committed table
+    python benchmarks/learning_bench.py --render-only               # redraw from the summaries
+    python benchmarks/learning_bench.py --variants ours,plain --seeds 2 --steps satellite=10000 --out /tmp/l
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+HERE = Path(__file__).resolve().parent
+RESULTS = HERE / "results"
+DEFAULT_OUT = HERE / "results" / "learning"
+
+ENVS = ("nct", "satellite")
+STEPS = {"nct": 10_000, "satellite": 30_000}
+EVAL_EVERY = {"nct": 500, "satellite": 1_000}
+EVAL_EPISODES = 5
+FINAL_EPISODES = 20
+#: the step budgets the table quotes J at (the last one is each system's budget)
+CHECKPOINTS = {"nct": (2_500, 5_000, 10_000), "satellite": (5_000, 10_000, 30_000)}
+TABLE1 = ("filter.eta0=0.1", "filter.omega_eta=0", "filter.k_eps=100000000.0", "filter.beta=0")
+
+
+def variants() -> dict[str, tuple[tuple[str, ...], bool, tuple[str, ...]]]:
+    """name -> (overrides on the defaults, use_filter, systems it applies to)."""
+    from sacclf_core.config import PAPER_OVERRIDES
+
+    both = ENVS
+    return {
+        "ours": ((), True, both),
+        "- reward scale": (("learn.reward_scale=1",), True, both),
+        "- proposal transition": (("store_action=applied",), True, both),
+        "- feasible warm-up": (("learn.warmup=uniform",), True, both),
+        "- canonical quaternion": (("env.canonical_obs=false",), True, ("satellite",)),
+        "plain SAC": ((), False, both),
+        "paper": (PAPER_OVERRIDES, True, both),
+    }
+
+
+def resolve(env: str, overrides: tuple[str, ...], use_filter: bool, seed: int, steps: int) -> dict[str, Any]:
+    from sacclf_core.config import RunConfig
+    from sacclf_core.studies.spec import STUDY_RUN_SETTINGS
+
+    cfg = RunConfig.for_env(env).with_overrides([
+        *overrides, *TABLE1, *STUDY_RUN_SETTINGS, f"total_steps={steps}", f"eval_interval={EVAL_EVERY[env]}",
+        f"eval_episodes={EVAL_EPISODES}", f"seed={seed}", f"use_filter={json.dumps(use_filter)}",
+    ])
+    return cfg.to_dict()
+
+
+def plan(names: list[str], seeds: int, steps: dict[str, int], extra: dict[str, tuple[str, ...]]) -> tuple[list, dict]:
+    """The tasks, and (env, variant) -> their keys; ``extra``: more variants given on the command line."""
+    from sacclf_core.studies.executor import Task
+    from sacclf_core.studies.spec import config_key
+
+    table = variants()
+    table.update({k: (v, True, ENVS) for k, v in extra.items()})
+    tasks, keys = [], {}
+    for env in ENVS:
+        for name in names:
+            overrides, use_filter, systems = table[name]
+            if env not in systems:
+                continue
+            for seed in range(seeds):
+                cfg = resolve(env, overrides, use_filter, seed, steps[env])
+                key = config_key({"config": cfg, "final_eval_episodes": FINAL_EPISODES, "kind": "train"})
+                tasks.append(Task(key=key, kind="train", config=cfg, eval_episodes=FINAL_EPISODES,
+                                  name=f"{env}/{name}/seed{seed}", order=(seed, ENVS.index(env))))
+                keys.setdefault((env, name), []).append(key)
+        base = resolve(env, (), True, 0, steps[env])
+        for ctrl in ("lqr", "clf-qp"):
+            key = config_key({"config": base["env"], "clf": base["clf"], "filter": base["filter"],
+                              "controller": ctrl, "final_eval_episodes": FINAL_EPISODES})
+            tasks.append(Task(key=key, kind="baseline", config=base, controller=ctrl, eval_episodes=FINAL_EPISODES,
+                              name=f"{env}/{ctrl}", order=(-1.0, 0.0)))
+            keys[(env, ctrl)] = [key]
+    return tasks, keys
+
+
+# ----------------------------------------------------------------------------- reduction
+def curve(summary: dict[str, Any]) -> tuple[np.ndarray, np.ndarray]:
+    ev = summary["evals"]
+    return np.asarray(ev["step"], dtype=float), np.asarray([np.nan if v is None else v for v in ev["cost_J"]])
+
+
+def j_at(summary: dict[str, Any], step: int) -> float:
+    s, j = curve(summary)
+    hit = np.flatnonzero(s == step)
+    return float(j[hit[0]]) if hit.size else math.nan
+
+
+def steps_to(summary: dict[str, Any], level: float) -> float:
+    s, j = curve(summary)
+    hit = np.flatnonzero(j <= level)
+    return float(s[hit[0]]) if hit.size else math.inf
+
+
+def final_j(summary: dict[str, Any]) -> float:
+    return float(np.mean([v for v in summary["final"]["per_episode"]["cost_J"] if v is not None]))
+
+
+def baseline_j(summary: dict[str, Any], episodes: int | None = None) -> float:
+    vals = summary["final"]["per_episode"]["cost_J"]
+    return float(np.mean(vals[:episodes] if episodes else vals))
+
+
+def fmt_steps(values: list[float]) -> str:
+    finite = [v for v in values if math.isfinite(v)]
+    med = float(np.median(values))
+    if not finite:
+        return "never"
+    rng = f"{min(values):,.0f}-{max(values):,.0f}" if all(map(math.isfinite, values)) else f"{min(finite):,.0f}-never"
+    return f"{med:,.0f} ({rng})" if math.isfinite(med) else f"never ({rng})"
+
+
+def reduce(out: Path, names: list[str], keys: dict, steps: dict[str, int]) -> dict[str, Any]:
+    from sacclf_core.studies.executor import load_summary
+
+    rows: dict[str, list[dict[str, Any]]] = {}
+    for env in ENVS:
+        lqr, cq = (load_summary(out, keys[(env, c)][0]) for c in ("lqr", "clf-qp"))
+        if lqr is None or cq is None:
+            continue
+        j_lqr, j_lqr5, j_cq = baseline_j(lqr), baseline_j(lqr, EVAL_EPISODES), baseline_j(cq)
+        env_rows = []
+        for name in names:
+            sums = [s for k in keys.get((env, name), []) if (s := load_summary(out, k)) is not None]
+            if not sums:
+                continue
+            finals = [final_j(s) for s in sums]
+            counts = [s["counts"] for s in sums]
+            row = {
+                "variant": name, "seeds": len(sums), "final": finals, "J_LQR": j_lqr, "J_LQR5": j_lqr5,
+                "J_clfqp": j_cq,
+                "at": {c: [j_at(s, c) for s in sums] for c in CHECKPOINTS[env] if c <= steps[env]},
+                "to_1.2": [steps_to(s, 1.2 * j_lqr5) for s in sums],
+                "le_lqr": sum(f <= j_lqr for f in finals),
+                "violations": sum(c["violations"] for c in counts) / max(sum(c["steps"] for c in counts), 1),
+                "slack": sum(c["slack_steps"] for c in counts) / max(sum(c["steps"] for c in counts), 1),
+                "early_violations": sum(c["early_violations"] for c in counts),
+                "early_steps": sum(c["early_steps"] for c in counts),
+                "sps": float(np.median([s["steps_per_s"] for s in sums])),
+                "curves": [curve(s) for s in sums],
+                "load": [s.get("loadavg", {}).get("start") for s in sums],
+            }
+            if env == "nct":
+                jstar = [float(np.mean(s["final"]["per_episode"]["J_star"])) for s in sums]
+                row["ratio_star"] = [f / js for f, js in zip(finals, jstar, strict=True)]
+                row["lqr_star"] = j_lqr / float(np.mean(lqr["final"]["per_episode"]["J_star"]))
+            env_rows.append(row)
+        rows[env] = env_rows
+    return rows
+
+
+def ms(values: list[float]) -> str:
+    v = np.asarray(values, dtype=float)
+    if not np.any(np.isfinite(v)):
+        return "-"
+    return f"{np.nanmean(v):.3g} ± {np.nanstd(v):.2g}"
+
+
+def render(rows: dict[str, Any], out_md: Path, fig: Path, argv: list[str], wall: float | None) -> None:
+    lines = [
+        "# Learning through the filter: each mechanism on and off",
+        "",
+        f"`python benchmarks/learning_bench.py {' '.join(argv)}`".replace("  ", " "),
+        "(`sacclf bench learning` runs the same script). Summaries: "
+        f"`{DEFAULT_OUT.relative_to(HERE.parent)}/summaries/`; redraw with `--render-only`.",
+        "",
+        "Filter: eta0 0.1, omega_eta 0, K_eps 1e8, beta 0 (paper Table 1) in every run. J: the state cost of "
+        f"the deterministic policy through the filter (plain SAC: without it); curves on {EVAL_EPISODES} shared "
+        f"start states, final J on {FINAL_EPISODES}. J_LQR: saturated LQR on the same starts. "
+        "'steps to 1.2 J_LQR': first evaluation at or below it, median (range) over seeds. "
+        "Violations and slack: measured over every training step from the first, warm-up included.",
+        "",
+    ]
+    if wall is not None:
+        lines += [f"Wall time of this invocation: {wall / 60:.1f} min.", ""]
+    for env, env_rows in rows.items():
+        if not env_rows:
+            continue
+        r0 = env_rows[0]
+        cps = list(r0["at"])
+        lines += [f"## {env}", "",
+                  f"J_LQR = {r0['J_LQR']:.3g} ({FINAL_EPISODES} starts), {r0['J_LQR5']:.3g} ({EVAL_EPISODES} starts); "
+                  f"CLF-QP on a zero proposal: {r0['J_clfqp']:.3g}."
+                  + (f" LQR J/J* = {r0['lqr_star']:.3f}." if env == "nct" else ""), ""]
+        head = ["variant", "seeds", *[f"J @ {c // 1000}k" for c in cps], "final J", "final J / J_LQR",
+                "seeds <= J_LQR"]
+        if env == "nct":
+            head.append("J / J* (final)")
+        head += ["steps to 1.2 J_LQR", "violations", "slack", "steps/s (median)"]
+        lines += ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+        for r in env_rows:
+            cells = [r["variant"], str(r["seeds"]), *[ms(r["at"][c]) for c in cps], ms(r["final"]),
+                     ms([f / r["J_LQR"] for f in r["final"]]), f"{r['le_lqr']}/{r['seeds']}"]
+            if env == "nct":
+                cells.append(ms(r["ratio_star"]) + f" ({sum(x <= 1.10 for x in r['ratio_star'])}/{r['seeds']} <= 1.10)")
+            cells += [fmt_steps(r["to_1.2"]), f"{100 * r['violations']:.2f} %", f"{100 * r['slack']:.2f} %",
+                      f"{r['sps']:.0f}"]
+            lines.append("| " + " | ".join(cells) + " |")
+        lines.append("")
+    lines += [f"![learning curves]({fig.name})", ""]
+    out_md.write_text("\n".join(lines))
+    draw(rows, fig)
+
+
+def draw(rows: dict[str, Any], path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, len(rows), figsize=(6.5 * len(rows), 4.2), squeeze=False)
+    show = {"ours": "C0", "plain SAC": "C3", "paper": "C2"}
+    for ax, (env, env_rows) in zip(axes[0], rows.items(), strict=False):
+        for r in env_rows:
+            if r["variant"] not in show:
+                continue
+            steps = r["curves"][0][0]
+            ys = np.array([c[1] for c in r["curves"] if len(c[1]) == len(steps)])
+            mean, std = np.nanmean(ys, axis=0), np.nanstd(ys, axis=0)
+            ax.plot(steps, mean, color=show[r["variant"]], label=f"{r['variant']} ({len(ys)} seeds)")
+            ax.fill_between(steps, np.maximum(mean - std, 1e-3), mean + std, color=show[r["variant"]], alpha=0.2)
+        if env_rows:
+            r0 = env_rows[0]
+            ax.axhline(r0["J_LQR5"], color="k", ls="--", lw=1, label="saturated LQR")
+            ax.axhline(1.2 * r0["J_LQR5"], color="k", ls=":", lw=1, label="1.2 J_LQR")
+        ax.set_yscale("log")
+        ax.set_xlabel("training steps")
+        ax.set_ylabel(f"J (state cost, {EVAL_EPISODES} shared starts)")
+        ax.set_title(env)
+        ax.grid(True, which="both", alpha=0.3)
+        ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = sys.argv[1:] if argv is None else argv
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--seeds", type=int, default=5)
+    p.add_argument("--workers", type=int, default=2)
+    p.add_argument("--variants", default=",".join(variants()), help="comma list of variant names")
+    p.add_argument("--extra", action="append", default=[], metavar="NAME=KEY=V;KEY=V",
+                   help="a further SAC-CLF variant: its name and ';'-separated overrides")
+    p.add_argument("--steps", action="append", default=[], metavar="ENV=N", help="step budget per system")
+    p.add_argument("--out", type=Path, default=DEFAULT_OUT, help="summaries and run records")
+    p.add_argument("--results", type=Path, default=RESULTS / "learning.md", help="the table to write")
+    p.add_argument("--backend", choices=("local", "ray"), default="local")
+    p.add_argument("--render-only", action="store_true")
+    a = p.parse_args(argv)
+    steps = dict(STEPS)
+    for item in a.steps:
+        env, _, n = item.partition("=")
+        steps[env] = int(n)
+    extra = {}
+    for item in a.extra:
+        name, _, ov = item.partition("=")
+        extra[name] = tuple(x for x in ov.split(";") if x)
+    names = [n for n in a.variants.split(",") if n]
+    unknown = [n for n in names if n not in variants() and n not in extra]
+    if unknown:
+        p.error(f"unknown variant(s) {unknown}; known: {list(variants())}")
+    names += [n for n in extra if n not in names]
+    tasks, keys = plan(names, a.seeds, steps, extra)
+    wall = None
+    if not a.render_only:
+        from sacclf_core.studies.backends import make_backend
+        from sacclf_core.studies.executor import execute
+
+        t0 = time.perf_counter()
+
+        def progress(done: int, total: int, task: Any, outcome: Any) -> None:
+            print(f"[{done}/{total}] {task.name}: {outcome.status} ({outcome.wall_time:.0f} s)", flush=True)
+
+        backend = make_backend(a.backend, workers=a.workers)
+        execute(tasks, a.out, workers=a.workers, progress=progress, backend=backend, retries=1)
+        wall = time.perf_counter() - t0
+    rows = reduce(a.out, names, keys, steps)
+    a.results.parent.mkdir(parents=True, exist_ok=True)
+    render(rows, a.results, a.results.with_name(a.results.stem + "_curves.png"), argv, wall)
+    print(a.results.read_text())
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

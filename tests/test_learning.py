@@ -1,0 +1,158 @@
+"""The learning mechanisms of SAC-CLF: reward scale, the proposal transition, feasible warm-up,
+the canonical quaternion observation, and the paper preset that switches them off."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+from _support import TINY
+from stable_baselines3.common.callbacks import BaseCallback
+
+from sacclf_core import CLFQPFilter, FilterParams, design_clf, make_system
+from sacclf_core.config import LEGACY_LEARN, PAPER_OVERRIDES, RunConfig
+from sacclf_core.errors import ConfigError
+from sacclf_core.training import SACCLF, Runner, build_clf, build_env, build_system
+
+
+class _Steps(BaseCallback):
+    def __init__(self) -> None:
+        super().__init__()
+        self.infos: list[dict] = []
+        self.rewards: list[float] = []
+
+    def _on_step(self) -> bool:
+        self.infos.append(dict(self.locals["infos"][0]["filter"]))
+        self.rewards.append(float(self.locals["rewards"][0]))
+        return True
+
+
+def _nct_env(params: FilterParams | None = None):
+    cfg = RunConfig.for_env("nct").with_overrides(["env.horizon=60"])
+    system = build_system(cfg.env)
+    return build_env(system, build_clf(system, cfg.clf), cfg.env, params or cfg.filter, use_filter=True)
+
+
+@pytest.mark.parametrize("condition", ["sampled", "continuous"])
+@pytest.mark.parametrize("name", ["nct", "satellite"])
+def test_a_feasible_sample_passes_the_filter_unchanged(name: str, condition: str) -> None:
+    system = make_system(name)
+    flt = CLFQPFilter(system, design_clf(system), FilterParams(condition=condition))
+    rng = np.random.default_rng(1)
+    found = 0
+    for _ in range(30):
+        x = system.sample_initial_state(rng)
+        U = rng.uniform(system.action_low, system.action_high, size=(50, system.m))
+        mask = flt.feasible_mask(x, U)
+        assert 0 < mask.sum() < len(U)  # the test sees both sides of the boundary
+        for u, ok in zip(U[:10], mask[:10], strict=True):
+            res = flt.filter(x, u)
+            # a command that meets the condition is left alone; one that does not is moved
+            assert res.intervened != ok, (x, u, ok)
+            flt.reset()
+        u = flt.sample_feasible(x, rng, tries=64)
+        if u is not None:
+            found += 1
+            assert np.all(u >= system.action_low) and np.all(u <= system.action_high)
+            assert flt.meets_condition(x, u)
+            assert not flt.filter(x, u).intervened
+            flt.reset()
+    assert found == 30
+
+
+def test_feasible_warmup_explores_inside_the_set_and_uniform_warmup_does_not() -> None:
+    counts = {}
+    for warmup in ("uniform", "feasible"):
+        env = _nct_env()
+        sampler = (lambda i, rng, env=env: env.sample_feasible_action(rng, 512)) if warmup == "feasible" else None
+        model = SACCLF("MlpPolicy", env, store_action="applied", learning_starts=300, batch_size=32, seed=0,
+                       policy_kwargs={"net_arch": [8, 8]}, buffer_size=1000, warmup_sampler=sampler)
+        rec = _Steps()
+        model.learn(300, callback=rec)
+        counts[warmup] = np.mean([f["intervened"] for f in rec.infos])
+        if warmup == "feasible":
+            assert model.warmup_misses < 15  # states whose feasible interval is under 0.2 % of the box
+            spread = np.std([f["action_applied"][0] for f in rec.infos])
+            assert spread > 0.1  # the warm-up actions are spread over the set, not on one boundary point
+    assert counts["uniform"] > 0.5
+    assert counts["feasible"] < 0.1
+
+
+def test_both_stores_the_proposal_with_a_penalty_and_scales_every_reward() -> None:
+    env = _nct_env()
+    scale, c = 50.0, 2.0
+    model = SACCLF("MlpPolicy", env, store_action="both", reward_scale=scale, proposal_penalty=c, learning_starts=100,
+                   batch_size=32, seed=3, policy_kwargs={"net_arch": [8, 8]}, buffer_size=1000)
+    rec = _Steps()
+    model.learn(100, callback=rec)
+    buf = model.replay_buffer
+    row = 0
+    changed = 0
+    for info, r in zip(rec.infos, rec.rewards, strict=True):
+        a_app, a_prop = info["action_applied"], info["action_proposed"]
+        np.testing.assert_array_equal(buf.actions[row, 0], a_app)
+        assert buf.rewards[row, 0] == pytest.approx(scale * r, rel=1e-5)
+        row += 1
+        gap = float(np.linalg.norm(a_prop.astype(np.float64) - a_app.astype(np.float64)))
+        if gap > 1e-6:
+            changed += 1
+            np.testing.assert_array_equal(buf.actions[row, 0], a_prop)
+            np.testing.assert_array_equal(buf.observations[row], buf.observations[row - 1])
+            np.testing.assert_array_equal(buf.next_observations[row], buf.next_observations[row - 1])
+            assert buf.rewards[row, 0] == pytest.approx(scale * r - c * gap, rel=1e-4, abs=1e-5)
+            row += 1
+    assert changed > 20 and buf.pos == row
+
+
+def test_canonical_observation_picks_the_quaternion_with_nonnegative_scalar_part() -> None:
+    cfg = RunConfig.for_env("satellite")
+    x = np.array([0.1, -0.2, 0.3, 0.0, 0.01, 0.02, 0.03])
+    x[3] = -np.sqrt(1 - np.sum(x[:3] ** 2))
+    obs = {}
+    for canonical in (True, False):
+        env = build_env(build_system(cfg.env), build_clf(build_system(cfg.env), cfg.clf),
+                        cfg.env.replace(canonical_obs=canonical), cfg.filter, use_filter=True)
+        o, _ = env.reset(options={"x0": x})
+        o2, _ = env.reset(options={"x0": np.concatenate([-x[:4], x[4:]])})
+        obs[canonical] = (o, o2)
+    np.testing.assert_array_equal(obs[True][0], obs[True][1])  # q and -q: one observation
+    assert obs[True][0][3] >= 0
+    assert not np.array_equal(obs[False][0], obs[False][1])
+
+
+def test_learn_config_refuses_bad_values_naming_the_field() -> None:
+    with pytest.raises(ConfigError, match=r"learn.reward_scale must be in \(0, 1e\+06\], got 0"):
+        RunConfig().with_overrides(["learn.reward_scale=0"])
+    with pytest.raises(ConfigError, match="learn.warmup must be one of 'uniform', 'feasible', got 'x'"):
+        RunConfig().with_overrides(["learn.warmup=x"])
+    with pytest.raises(ConfigError, match="env.canonical_obs must be true or false"):
+        RunConfig().with_overrides(["env.canonical_obs=2"])
+
+
+def test_paper_preset_switches_every_mechanism_off_and_old_configs_keep_theirs() -> None:
+    paper = RunConfig.preset("paper", "satellite")
+    assert paper.filter.condition == "continuous" and paper.store_action == "applied"
+    assert paper.learn.reward_scale == 1.0 and paper.learn.warmup == "uniform" and not paper.env.canonical_obs
+    assert paper == RunConfig.for_env("satellite").with_overrides(PAPER_OVERRIDES)
+    with pytest.raises(ConfigError, match="preset must be one of 'default', 'paper', got 'fast'"):
+        RunConfig.preset("fast", "nct")
+    old = RunConfig.for_env("nct").to_dict()
+    del old["learn"]
+    del old["env"]["canonical_obs"]
+    loaded = RunConfig.from_dict(old)
+    assert loaded.learn == LEGACY_LEARN and not loaded.env.canonical_obs
+
+
+def test_a_default_run_warms_up_inside_the_set_and_stays_safe(tmp_path: Path) -> None:
+    cfg = RunConfig.for_env("nct").with_overrides(
+        ["total_steps=160", "env.horizon=80", "final_eval=false", "checkpoint_interval=0", "trace_decimate=1", *TINY,
+         "sac.learning_starts=120"])
+    assert cfg.learn.warmup == "feasible" and cfg.store_action == "both"
+    summary = Runner(cfg, tmp_path / "run").run()
+    steps = [json.loads(line) for line in (tmp_path / "run" / "steps.jsonl").read_text().splitlines()]
+    warm = [s for s in steps if s["step"] <= 120]
+    assert len(warm) == 120
+    assert np.mean([s["intervened"] for s in warm]) < 0.1
+    assert summary.violation_rate == 0.0 and summary.slack_rate == 0.0
