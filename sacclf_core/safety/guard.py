@@ -157,6 +157,11 @@ class FallbackCounter:
         with self._lock:
             return dict(self._counts)
 
+    def restore(self, counts: dict[str, int]) -> None:
+        """Replace the counts with ``counts`` (what :meth:`as_dict` returned; a resumed run's)."""
+        with self._lock:
+            self._counts = Counter({str(k): int(v) for k, v in counts.items()})
+
     def total(self) -> int:
         with self._lock:
             return sum(self._counts.values())

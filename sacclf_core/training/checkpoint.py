@@ -12,12 +12,19 @@ Checks: ``model.zip`` is a zip archive whose members all pass their CRC check an
 SB3's ``data`` and ``policy.pth``; ``runner.json`` and ``filter.json`` are JSON objects with
 the keys and types the runner reads back (finite numbers, a state vector, ``u_prev``);
 ``replay_buffer.pkl``, when present, is a complete pickle stream (its last opcode is STOP).
+
+The layout is versioned by ``runner.json``'s ``format`` (:data:`CHECKPOINT_FORMAT`; absent means
+1). Format 2 adds ``resume_state.pkl`` (see :mod:`sacclf_core.training.resume_state`), which must
+then be a complete pickle of a dictionary with :data:`RESUME_KEYS`. A format-1 checkpoint passes
+(the runner resumes from it approximately, with a warning); a format newer than this code reads
+is refused.
 """
 
 from __future__ import annotations
 
 import json
 import math
+import pickle
 import pickletools
 import zipfile
 from pathlib import Path
@@ -28,6 +35,13 @@ from sacclf_core.errors import ConfigError
 RUNNER_KEYS = {"step": int, "episodes": int, "violations": int, "slack_steps": int, "env_state": list,
                "env_steps": int}
 FILTER_KEYS = {"k_eta": (int, float), "u_prev": list}
+
+#: Version of the checkpoint layout this code writes (and the newest it reads). 1: model.zip,
+#: replay_buffer.pkl, runner.json, filter.json. 2: also resume_state.pkl and runner.json "format".
+CHECKPOINT_FORMAT = 2
+RESUME_STATE = "resume_state.pkl"
+#: Top-level keys of resume_state.pkl.
+RESUME_KEYS = ("format", "rng", "sb3", "train_freq", "rollout", "pending", "fallbacks", "telemetry")
 
 
 class CheckpointError(ConfigError):
@@ -52,7 +66,34 @@ def verify_checkpoint(ckpt: Path) -> dict[str, Any]:
     buffer = ckpt / "replay_buffer.pkl"
     if buffer.exists():
         _check_pickle(ckpt, buffer)
+    fmt = state.get("format", 1)
+    if isinstance(fmt, bool) or not isinstance(fmt, int) or fmt < 1:
+        raise _error(ckpt, "runner.json", f"format must be an integer >= 1, got {fmt!r}")
+    if fmt > CHECKPOINT_FORMAT:
+        raise _error(ckpt, "runner.json", f"has format {fmt}, newer than this version of sacclf reads (formats 1 "
+                                          f"to {CHECKPOINT_FORMAT}); resume it with the version that wrote it")
+    if fmt >= 2:
+        _check_resume_state(ckpt, fmt)
     return state
+
+
+def _check_resume_state(ckpt: Path, fmt: int) -> None:
+    path = ckpt / RESUME_STATE
+    if not path.is_file():
+        raise _error(ckpt, RESUME_STATE, f"missing (runner.json says format {fmt}, which has one)")
+    _check_pickle(ckpt, path)
+    try:
+        with open(path, "rb") as f:
+            data = pickle.load(f)  # the run's own file, complete (checked above)
+    except Exception as e:  # a complete stream can still fail to rebuild its objects
+        raise _error(ckpt, RESUME_STATE, f"cannot be read ({type(e).__name__}: {e})") from None
+    if not isinstance(data, dict):
+        raise _error(ckpt, RESUME_STATE, f"must hold a dictionary, got {type(data).__name__}")
+    missing = [k for k in RESUME_KEYS if k not in data]
+    if missing:
+        raise _error(ckpt, RESUME_STATE, f"lacks {', '.join(missing)}")
+    if data["format"] != fmt:
+        raise _error(ckpt, RESUME_STATE, f"has format {data['format']!r} but runner.json says {fmt}")
 
 
 def _check_model(ckpt: Path) -> None:
@@ -119,4 +160,4 @@ def _error(ckpt: Path, name: str, what: str) -> CheckpointError:
     return CheckpointError(f"cannot resume from checkpoint {ckpt}: {name} {what}{hint}")
 
 
-__all__ = ["CheckpointError", "verify_checkpoint"]
+__all__ = ["CHECKPOINT_FORMAT", "RESUME_KEYS", "RESUME_STATE", "CheckpointError", "verify_checkpoint"]

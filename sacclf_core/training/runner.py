@@ -29,6 +29,7 @@ from sacclf_core.config import FilterParams, RunConfig
 from sacclf_core.errors import ConfigError, SacClfError
 from sacclf_core.safety.guard import record_fallback
 from sacclf_core.telemetry import EpisodeAccumulator, EpisodeRecord, StepRecord, Telemetry
+from sacclf_core.training import resume_state as rs
 from sacclf_core.training.checkpoint import verify_checkpoint
 from sacclf_core.training.envs import build_clf, build_env, build_system
 from sacclf_core.training.record import (
@@ -139,7 +140,16 @@ class _RunnerCallback(BaseCallback):
         self.runner._on_training_start()
 
     def _on_step(self) -> bool:
-        return self.runner._on_env_step(self.locals)
+        # A checkpoint written while this step is reported (interval, stop, pause, request) saves
+        # the step as pending: SB3 stores its transition and trains only after this returns.
+        self.runner._step_locals = self.locals
+        try:
+            return self.runner._on_env_step(self.locals)
+        finally:
+            self.runner._step_locals = None
+
+    def _on_rollout_end(self) -> None:
+        self.runner._on_rollout_end()
 
 
 class Runner:
@@ -216,6 +226,9 @@ class Runner:
         self._acc = EpisodeAccumulator()
         self._ep_time = 0.0
         self._restore: dict[str, Any] | None = None
+        self._step_locals: dict[str, Any] | None = None  # SB3's locals while a step is being reported
+        self._rollout_offset = (0, 0)  # steps, episodes of the current rollout done before a resume
+        self._train_freq: tuple[int, str] | None = None  # the configured one while a resume shortens it
         self._last_checkpoint: Path | None = None
         self._ckpt_request: threading.Event | None = None
         self._train_ident: int | None = None
@@ -267,7 +280,20 @@ class Runner:
             model.learning_starts = state["step"] + self.config.sac.batch_size
             log.warning("checkpoint %s has no replay buffer; refilling %d steps before updates resume",
                         ckpt, self.config.sac.batch_size)
-        self._restore = {"runner": state, "filter": json.loads((ckpt / "filter.json").read_text())}
+        self._restore = {"runner": state, "filter": json.loads((ckpt / "filter.json").read_text()),
+                         "exact": None, "approximate": None}
+        fmt = int(state.get("format", 1))
+        if fmt >= 2:
+            self._restore["exact"] = rs.read_resume_state(ckpt / rs.RESUME_STATE)
+        else:
+            self._restore["approximate"] = (
+                f"checkpoint {ckpt} is in format 1 (written before random-number states, SB3's counters and "
+                f"the pending step were saved); the run resumes from its model, buffer, plant and filter state, "
+                f"but its continuation is approximate, not the one the uninterrupted run takes")
+            log.warning("%s", self._restore["approximate"])
+        if not buffer.is_file():
+            self._restore["approximate"] = self._restore["approximate"] or (
+                f"checkpoint {ckpt} has no replay buffer; the continuation is approximate")
         self._step = int(state["step"])
         self._episodes = int(state["episodes"])
         self._violations = int(state["violations"])
@@ -481,7 +507,8 @@ class Runner:
         self._train_ident = threading.get_ident()
         self.record.event("resume_run" if self._resumed_from else "start", self._step,
                           total_steps=cfg.total_steps, use_filter=cfg.use_filter, store_action=cfg.store_action,
-                          checkpoint=str(self._resumed_from) if self._resumed_from else None)
+                          checkpoint=str(self._resumed_from) if self._resumed_from else None,
+                          **self._resume_event_data())
         try:
             remaining = cfg.total_steps - self.model.num_timesteps
             if remaining > 0 and not self._stop.is_set():
@@ -527,10 +554,16 @@ class Runner:
         return summary
 
     def _on_training_start(self) -> None:
-        """Put the plant and the filter back where the checkpoint left them (resume only)."""
+        """Put the run back where the checkpoint left it (resume only).
+
+        SB3's ``learn`` has reset the environment and reseeded everything by now; this undoes
+        that. A format-2 checkpoint (:mod:`~sacclf_core.training.resume_state`) then also gets its
+        random streams, SB3 counters, rollout progress and pending step back, so the run goes on
+        exactly; a format-1 one only gets the plant, the filter and the counters.
+        """
         if self._restore is None:
             return
-        r, f = self._restore["runner"], self._restore["filter"]
+        r, f, exact = self._restore["runner"], self._restore["filter"], self._restore["exact"]
         base = self.env.base
         x = np.asarray(r["env_state"], dtype=np.float64)
         if x.shape == (self.system.n,) and np.all(np.isfinite(x)):
@@ -543,6 +576,47 @@ class Runner:
         self.filter.load_state_dict(f)
         self.model._episode_num = self._episodes
         self._restore = None
+        if exact is None:
+            return
+        model = self.model
+        rs.restore_sb3(model, exact["sb3"])
+        rs.restore_rng(model, self.env, exact["rng"])
+        self.filter.fallbacks.restore(exact["fallbacks"])
+        with self._lock:
+            self._kick = exact.get("kick")
+        for rec in exact["telemetry"]:
+            self.telemetry.push_step(rec)
+        freq = tuple(exact["train_freq"])
+        model.train_freq = rs.remaining_train_freq(freq, 0, 0)  # the configured one (a save may hold a shortened one)
+        pending, rollout = exact["pending"], exact["rollout"]
+        if pending is not None:
+            rs.finish_pending_step(model, pending)
+            rollout = {"steps": 0, "episodes": 0} if pending["rollout_done"] else pending["rollout"]
+        if rollout["steps"] or rollout["episodes"]:  # the first rollout completes the interrupted one
+            self._train_freq = freq
+            self._rollout_offset = (int(rollout["steps"]), int(rollout["episodes"]))
+            model.train_freq = rs.remaining_train_freq(freq, *self._rollout_offset)
+
+    def _on_rollout_end(self) -> None:
+        """A rollout completed: the next one has the configured ``train_freq`` again."""
+        if self._train_freq is not None:
+            self.model.train_freq = rs.remaining_train_freq(self._train_freq, 0, 0)
+            self._train_freq = None
+        self._rollout_offset = (0, 0)
+
+    def _resume_event_data(self) -> dict[str, Any]:
+        if self._resumed_from is None or self._restore is None:
+            return {}
+        why = self._restore["approximate"]
+        return {"exact": why is None, **({"approximate": why} if why else {})}
+
+    def _rollout_progress(self, loc: dict[str, Any]) -> tuple[dict[str, int], bool]:
+        """Steps and episodes of the current rollout (with the reported step), and whether it ends there."""
+        done = sum(bool(d) for d in loc["dones"])
+        steps = self._rollout_offset[0] + int(loc["num_collected_steps"])
+        episodes = self._rollout_offset[1] + int(loc["num_collected_episodes"]) + done
+        freq = self._train_freq or rs.train_freq_tuple(self.model.train_freq)
+        return {"steps": steps, "episodes": episodes}, rs.rollout_done(freq, steps, episodes)
 
     def _on_env_step(self, loc: dict[str, Any]) -> bool:
         info = loc["infos"][0]
@@ -598,12 +672,11 @@ class Runner:
                 req.set()
         if not self._run_event.is_set() and not self._stop.is_set():
             self._hold(step)
-        if self._stop.is_set():
-            if step < cfg.total_steps:
-                self._write_checkpoint()
-                self.record.event("stop", step)
+        if self._stop.is_set() and step < cfg.total_steps:
+            self._write_checkpoint()
+            self.record.event("stop", step)
             return False
-        return True
+        return True  # a stop at the last step lets SB3 finish it (transition, update) like any run
 
     def _hold(self, step: int) -> None:
         self.record.event("pause", step)
@@ -672,12 +745,30 @@ class Runner:
         tmp = root / f".tmp_step_{step:010d}"
         shutil.rmtree(tmp, ignore_errors=True)
         tmp.mkdir()
-        self.model.save(tmp / "model.zip")
+        self.record.flush()  # the traces up to this step are on disk before the checkpoint that names them
+        model = self.model
+        freq = self._train_freq or rs.train_freq_tuple(model.train_freq)
+        shortened, model.train_freq = model.train_freq, rs.remaining_train_freq(freq, 0, 0)
+        try:
+            model.save(tmp / "model.zip")
+        finally:
+            model.train_freq = shortened
         if self.config.save_replay_buffer:
-            self.model.save_replay_buffer(tmp / "replay_buffer.pkl")
+            model.save_replay_buffer(tmp / "replay_buffer.pkl")
         write_json_atomic(tmp / "filter.json", self.filter.state_dict())
+        loc = self._step_locals
+        pending, rollout = None, {"steps": 0, "episodes": 0}
+        if loc is not None:
+            rollout, ends = self._rollout_progress(loc)
+            pending = rs.capture_pending(loc, rollout, ends)
+        rs.write_resume_state(tmp / rs.RESUME_STATE, {
+            "format": rs.CHECKPOINT_FORMAT, "rng": rs.capture_rng(model, self.env), "sb3": rs.capture_sb3(model),
+            "train_freq": freq, "rollout": rollout, "pending": pending, "fallbacks": self.filter.fallbacks.as_dict(),
+            "telemetry": self._episode_telemetry(), "kick": self._kick,  # a kick queued for the next step
+        })
         with self._lock:
             state = {
+                "format": rs.CHECKPOINT_FORMAT,
                 "step": step, "episodes": self._episodes, "violations": self._violations,
                 "slack_steps": self._slack_steps,
                 "last_cost": None if math.isnan(self._last_cost) else self._last_cost,
@@ -692,6 +783,12 @@ class Runner:
         self._last_checkpoint = final
         self.record.event("checkpoint", step, path=str(final.relative_to(self.out_dir)))
         return final
+
+    def _episode_telemetry(self) -> list[StepRecord]:
+        """The telemetry step records of the episode in progress (a resumed dashboard redraws them)."""
+        tel = self.telemetry
+        _, recent = tel.read_steps(max(tel.steps_pushed - self.env.base.horizon, 0))
+        return [r for r in recent if r.episode == self._episodes]
 
 
 def _acc_to_dict(acc: EpisodeAccumulator) -> dict[str, Any]:
