@@ -151,6 +151,7 @@ DAMAGE = {
     "filter.json wrong": ("filter.json", lambda p: p.write_text('{"k_eta": "high", "u_prev": [0.0]}'),
                           "filter.json k_eta must be a number, got 'high'"),
     "replay buffer truncated": ("replay_buffer.pkl", _truncate, "replay_buffer.pkl not a complete pickle"),
+    "resume state truncated": ("resume_state.pkl", _truncate, "resume_state.pkl not a complete pickle"),
 }
 
 

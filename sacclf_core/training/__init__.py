@@ -45,7 +45,9 @@ Public contract (the dashboard and the studies rely on these names; extend, do n
 Run directory (see :mod:`sacclf_core.training.record`): ``config.json``, ``episodes.csv``,
 ``steps.jsonl``, ``events.jsonl``, ``evaluations.jsonl``, ``tb/part<N>/`` (TensorBoard keys
 ``train/``, ``rollout/``, ``clf/``, ``control/``, ``eval/``), ``checkpoints/step_<S>/`` and
-``checkpoints/latest.json``, ``summary.json``.
+``checkpoints/latest.json``, ``summary.json``. A resume from a checkpoint continues the run exactly
+(the records, the final parameters and the final evaluation are those of the uninterrupted run; see
+:mod:`sacclf_core.training.resume_state`).
 """
 
 from sacclf_core.training.envs import CLFMonitorWrapper, build_clf, build_env, build_system

@@ -8,7 +8,8 @@ Layout of a run directory::
     events.jsonl          start, parameter changes (step, old, new), pauses, resumes, checkpoints, errors
     evaluations.jsonl     periodic evaluations during training
     tb/part<N>/           TensorBoard scalars and progress.csv of each (resumed) segment
-    checkpoints/step_<S>/ model.zip (SB3), filter.json (k_eta, u_prev, params), runner.json, replay_buffer.pkl
+    checkpoints/step_<S>/ model.zip (SB3), filter.json (k_eta, u_prev, params), runner.json, replay_buffer.pkl,
+                          resume_state.pkl (random streams, SB3 counters, the pending step; see resume_state)
     checkpoints/latest.json   which checkpoint is the newest complete one
     summary.json          final evaluation and counters
 """
