@@ -226,6 +226,28 @@ def test_a_finished_run_extended_by_resume_is_the_longer_run(straight: Straight,
     assert_same_run(straight("nct", True), run)
 
 
+def test_a_resume_with_nothing_left_to_train_keeps_the_run_exact(straight: Straight, tmp_path: Path) -> None:
+    """`--resume --steps k` on a run stopped at k finishes step k and rewrites its checkpoint; that
+    checkpoint must still be the run's."""
+    ref, run = straight("nct", True), tmp_path / "run"
+    k = next(e for e in episode_ends(ref) if e > 60) + 23
+    stop_at(config("nct", True), run, k)
+    assert cli_main(["train", "--resume", str(run), "--steps", str(k), "--quiet"]) == 0
+    assert cli_main(["train", "--resume", str(run), "--steps", str(N), "--quiet"]) == 0
+    assert_same_run(ref, run)
+
+
+def test_a_checkpoint_saved_before_the_first_step_resumes_to_the_same_run(straight: Straight, tmp_path: Path) -> None:
+    """The dashboard checkpoints a run it replaces, which may not have started yet."""
+    ref, run = straight("satellite", False), tmp_path / "run"
+    runner = Runner(config("satellite", False), run)
+    assert verify_checkpoint(runner.save_checkpoint())["step"] == 0
+    runner.record.close()
+    runner.model.logger.close()
+    resume(run)
+    assert_same_run(ref, run)
+
+
 # --------------------------------------------------------------------------- real processes, real signals
 def _train_cmd(env: str, use_filter: bool, out: Path) -> list[str]:
     return [sys.executable, "-m", "sacclf_core.cli", "train", "--env", env, "--steps", str(N), "--out", str(out),

@@ -110,7 +110,7 @@ def restore_sb3(model: Any, sb3: dict[str, Any]) -> None:
     from collections import deque
 
     for name in SB3_ATTRS:
-        if name in sb3:
+        if name in sb3 and not (name.startswith("_last") and sb3[name] is None):  # None: saved before any step
             setattr(model, name, copy.deepcopy(sb3[name]))
     window = int(sb3.get("_stats_window_size") or 100)
     for name in ("ep_info_buffer", "ep_success_buffer"):

@@ -514,6 +514,8 @@ class Runner:
             if remaining > 0 and not self._stop.is_set():
                 self.model.learn(total_timesteps=remaining, callback=_RunnerCallback(self), log_interval=1,
                                  reset_num_timesteps=False, progress_bar=False)
+            else:  # nothing to train (or stopped before the start): the checkpoint written below is still the run's
+                self._on_training_start()
             stopped = self._stop.is_set() and self._step < cfg.total_steps
             if not stopped:
                 self._write_checkpoint()
@@ -564,9 +566,12 @@ class Runner:
         if self._restore is None:
             return
         r, f, exact = self._restore["runner"], self._restore["filter"], self._restore["exact"]
+        # a checkpoint saved before the first step: keep the episode SB3 has just started (the plant
+        # state in runner.json is the constructor's placeholder)
+        fresh = exact is not None and exact["sb3"].get("_last_obs") is None
         base = self.env.base
         x = np.asarray(r["env_state"], dtype=np.float64)
-        if x.shape == (self.system.n,) and np.all(np.isfinite(x)):
+        if not fresh and x.shape == (self.system.n,) and np.all(np.isfinite(x)):
             base.state = x
             base.steps = int(r["env_steps"])
             obs = base._obs()[None, :]
