@@ -4,7 +4,9 @@ Example::
 
     sacclf-dashboard                        # http://127.0.0.1:8080, satellite, default run
     sacclf-dashboard --env nct --port 9000
-    sacclf-dashboard --host 0.0.0.0         # listen beyond loopback (as the Docker image does)
+    sacclf-dashboard --host 0.0.0.0         # listen beyond loopback (as the Docker image does): a
+                                            # one-time operator passcode is printed at start-up
+    sacclf-dashboard --host 0.0.0.0 --read-only   # a public screen: nobody can change the run
 
 SIGINT (Ctrl-C) and SIGTERM stop the run, which writes a checkpoint into its run directory, and
 the server exits with status 0. viser installs no signal handlers, so this module does.
@@ -38,6 +40,17 @@ def _port(text: str) -> int:
         raise argparse.ArgumentTypeError(f"must be an integer in [1, 65535], got {text!r}") from None
     if not 1 <= v <= 65535:
         raise argparse.ArgumentTypeError(f"must be an integer in [1, 65535], got {v}")
+    return v
+
+
+def _eval_every(text: str) -> int:
+    """``--eval-every``: an integer in [0, 10**9]."""
+    try:
+        v = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"must be an integer in [0, 1000000000], got {text!r}") from None
+    if not 0 <= v <= 10**9:
+        raise argparse.ArgumentTypeError(f"must be an integer in [0, 1000000000], got {v}")
     return v
 
 
@@ -83,6 +96,15 @@ def build_parser() -> argparse.ArgumentParser:
                    help="operator passcode: only browser tabs that enter it may change the run (prefer the "
                         "SACCLF_PASSCODE environment variable, a flag shows in ps). Without one, a dashboard "
                         "listening beyond loopback is read-only")
+    p.add_argument("--read-only", action="store_true",
+                   help="nobody can change the run from a browser (a public screen), whatever the address and "
+                        "passcode")
+    p.add_argument("--eval-every", type=_eval_every, default=None, metavar="STEPS",
+                   help="steps between the learning curve's evaluations of the deterministic policy when the "
+                        "config sets no eval_interval (default 2000; 0: none)")
+    p.add_argument("--ghost", action="store_true", help="show the LQR ghost from the start")
+    p.add_argument("--real-time", action="store_true",
+                   help="start with the scene replaying episodes at 1x instead of at training speed")
     p.add_argument("-v", "--verbose", action="store_true", help="log at DEBUG level")
     return p
 
@@ -119,7 +141,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         passcode = _passcode(args.passcode)
         check_host(args.host)
         return serve(config, host=args.host, port=args.port, runs_dir=args.runs_dir, worker_kind=args.worker,
-                     start_training=not args.no_start, passcode=passcode)
+                     start_training=not args.no_start, passcode=passcode, read_only=args.read_only,
+                     eval_every=args.eval_every, ghost=args.ghost, real_time=args.real_time)
     except SacClfError as e:
         print(f"sacclf-dashboard: error: {e}", file=sys.stderr)
         return 2
@@ -137,8 +160,15 @@ def _passcode(flag: str | None) -> str | None:
 
 
 def serve(config: RunConfig, *, host: str, port: int, runs_dir: Path, worker_kind: str | None,
-          start_training: bool = True, passcode: str | None = None) -> int:
-    """Run the dashboard until SIGINT or SIGTERM; checkpoint the run and return 0."""
+          start_training: bool = True, passcode: str | None = None, read_only: bool = False,
+          eval_every: int | None = None, ghost: bool = False, real_time: bool = False) -> int:
+    """Run the dashboard until SIGINT or SIGTERM; checkpoint the run and return 0.
+
+    Listening beyond loopback with no passcode and without ``read_only``, it generates a
+    one-time operator passcode and prints it (once, on standard output).
+    """
+    from app.auth import generate_passcode, is_loopback
+    from app.controls import PACE_OPTIONS
     from app.server import Dashboard, make_server
     from app.worker import DEFAULT_WORKER, make_worker
 
@@ -153,13 +183,23 @@ def serve(config: RunConfig, *, host: str, port: int, runs_dir: Path, worker_kin
     worker = make_worker(worker_kind or DEFAULT_WORKER)
     server = make_server(host, port)
     try:
-        dashboard = Dashboard(server, worker, config, runs_dir)
+        dashboard = Dashboard(server, worker, config, runs_dir, eval_every=eval_every, ghost=ghost,
+                              pace=PACE_OPTIONS[1] if real_time else PACE_OPTIONS[0])
         from app.auth import AccessPolicy, OperatorGate
 
-        policy = AccessPolicy(host=host, passcode=passcode)
+        generated = passcode is None and not read_only and not is_loopback(host)
+        if generated:
+            passcode = generate_passcode()
+        policy = AccessPolicy(host=host, passcode=passcode, read_only=read_only)
         OperatorGate(dashboard, policy)
         print(f"sacclf-dashboard: controls {policy.mode}"
-              + (" (no passcode configured)" if policy.read_only else ""), flush=True)
+              + (" (--read-only)" if read_only else " (no passcode configured)" if policy.read_only else ""),
+              flush=True)
+        if generated:
+            print(f"sacclf-dashboard: operator passcode (generated for this start only): {passcode}\n"
+                  "sacclf-dashboard: enter it in a tab's Operator folder to change the run; other tabs stay "
+                  "read-only. Set SACCLF_PASSCODE to choose one, or pass --read-only for a public screen.",
+                  flush=True)
         bound = server.get_port()
         shown = "127.0.0.1" if host in ("0.0.0.0", "::", "") else host
         print(f"SAC-CLF dashboard: http://{shown}:{bound}  (listening on {host}:{bound}; Ctrl-C to stop)",

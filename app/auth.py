@@ -10,8 +10,15 @@ listens on     passcode    who may change the run
 =============  ==========  ===============================================================
 loopback       none        everyone who can reach the page (only this machine): ``"open"``
 any            set         browser tabs that entered the passcode: ``"passcode"``
-beyond         none        nobody, the dashboard is read-only and says so: ``"read-only"``
+beyond         none        browser tabs that entered the one-time passcode that
+                           ``sacclf-dashboard`` generated at start-up and printed in its
+                           log, as Jupyter does with its token: ``"passcode"``
+any            (any)       nobody with ``--read-only`` (a public screen): ``"read-only"``
 =============  ==========  ===============================================================
+
+:func:`generate_passcode` makes the one-time passcode; ``AccessPolicy(host, passcode=None)``
+beyond loopback without ``read_only`` is read-only as before, so that only the command line
+decides to generate one.
 
 The lock is per browser client (one viser websocket connection): a tab that unlocks does not
 unlock the others, and a reloaded tab is a new client and starts locked. The check is made on
@@ -19,8 +26,9 @@ the server for every slider, dropdown, checkbox and button event, so a client th
 page or speaks the websocket protocol directly gains nothing. A locked client's change is undone
 at once (viser has already shown it to every tab) and the client is told why.
 
-The passcode is compared with :func:`hmac.compare_digest` on its UTF-8 bytes, never logged, never
-put into a GUI element, and the text box it is typed into belongs to that one client and is
+The passcode is compared with :func:`hmac.compare_digest` on its UTF-8 bytes, never logged
+(a generated one is printed once on the server's standard output, where the operator reads it),
+never put into a GUI element, and the text box it is typed into belongs to that one client and is
 cleared after every attempt. After :attr:`AccessPolicy.max_failures` wrong attempts in a row a
 client must wait :attr:`AccessPolicy.lockout_s` seconds before the next one; since a reconnecting
 tab is a new client, :data:`GLOBAL_FAILURES` wrong attempts from all clients within
@@ -109,6 +117,7 @@ class AccessPolicy:
     Args:
         host: the address the server listens on.
         passcode: the operator passcode, or ``None``.
+        read_only: nobody may change the run, whatever the address and passcode (``--read-only``).
         max_failures: wrong attempts in a row before a client must wait. [1, 1000].
         lockout_s: the wait, s. [0, 3600].
         clock: monotonic time source, s (tests pass their own).
@@ -126,6 +135,7 @@ class AccessPolicy:
         *,
         host: str,
         passcode: str | None,
+        read_only: bool = False,
         max_failures: int = 5,
         lockout_s: float = 30.0,
         clock: Callable[[], float] = time.monotonic,
@@ -145,12 +155,17 @@ class AccessPolicy:
         self._blocked_until: dict[int, float] = {}
         self._recent_failures: list[float] = []  # times of wrong attempts from any client
         self._all_blocked_until = 0.0
-        if self._secret is not None:
+        if read_only:
+            self.mode = "read-only"
+            self._secret = None
+        elif self._secret is not None:
             self.mode = "passcode"
         elif is_loopback(host):
             self.mode = "open"
         else:
             self.mode = "read-only"
+        #: read-only because ``read_only=True`` was asked for (not for want of a passcode)
+        self.forced_read_only = bool(read_only)
 
     @property
     def read_only(self) -> bool:
@@ -216,11 +231,21 @@ class AccessPolicy:
         if self.mode == "open":
             return "Controls open: this dashboard listens on loopback only."
         if self.mode == "read-only":
+            if is_loopback(self.host) or self.forced_read_only:
+                return ("**Read-only dashboard** (started with `--read-only`): nobody can change the run from a "
+                        "browser.")
             return (f"**Read-only dashboard.** It listens on `{self.host}` and no operator passcode is "
                     f"configured, so nobody can change the run from a browser. Restart it with "
                     f"`{PASSCODE_ENV}` set (or `--passcode`) to allow an operator.")
         return ("**Viewing only until unlocked.** The controls change the run only from a tab that has "
                 "entered the operator passcode (folder *Operator*).")
+
+
+def generate_passcode() -> str:
+    """A random one-time operator passcode (16 URL-safe characters, 96 bits)."""
+    import secrets
+
+    return secrets.token_urlsafe(12)
 
 
 def check_setting(name: str, value: Any) -> str | None:
@@ -352,10 +377,16 @@ class OperatorGate:
             handle = {"env": d.controls.env, "clf": d.controls.clf, "bias": d.controls.bias}.get(name)
             if handle is not None:
                 handle.value = d.settings[name]
+        elif kind == "view":
+            c = d.controls
+            handle = {"ghost": c.ghost, "pace": c.pace, "compare": c.compare, "kick_size": c.kick_size}.get(name)
+            if handle is not None and name in d.view:
+                handle.value = d.view[name]
 
     def _disable_shared_controls(self) -> None:
         c = self.dashboard.controls
-        for handle in (*c.sliders.values(), c.env, c.clf, c.bias, *c.buttons.values()):
+        for handle in (*c.sliders.values(), c.env, c.clf, c.bias, *c.buttons.values(), c.kick, c.kick_size,
+                       c.ghost, c.pace, c.compare):
             handle.disabled = True
 
     # ------------------------------------------------------------------ loading a run
@@ -481,6 +512,7 @@ __all__ = [
     "PathRefusedError",
     "check_passcode",
     "check_setting",
+    "generate_passcode",
     "is_loopback",
     "resolve_run_path",
     "resume_run",

@@ -48,6 +48,27 @@ SLIDERS = (
 
 ENV_OPTIONS = ("satellite", "nct")
 CLF_OPTIONS = ("lqr", "unit")
+#: scene pace: the newest training state as it arrives, or the episode replayed at 1x
+PACE_OPTIONS = ("training speed", "real time (1x)")
+COMPARE_AUTO, COMPARE_NONE = "previous run", "none"
+
+
+@dataclass(frozen=True)
+class KickSpec:
+    """The kick-size slider of one system: range, default and unit."""
+
+    low: float
+    high: float
+    step: float
+    default: float
+    unit: str
+
+
+KICKS = {"satellite": KickSpec(0.05, 2.0, 0.05, 0.5, "rad/s"), "nct": KickSpec(0.1, 4.0, 0.1, 1.5, "state units")}
+
+
+def kick_label(env: str) -> str:
+    return f"kick size [{KICKS[env].unit}]"
 
 
 class Controller(Protocol):
@@ -56,6 +77,8 @@ class Controller(Protocol):
     def on_param(self, name: str, value: float, client: viser.ClientHandle | None) -> None: ...
     def on_setting(self, name: str, value: Any, client: viser.ClientHandle | None) -> None: ...
     def on_command(self, name: str, client: viser.ClientHandle | None) -> None: ...
+    def on_kick(self, client: viser.ClientHandle | None) -> None: ...
+    def on_view(self, name: str, value: Any, client: viser.ClientHandle | None) -> None: ...
 
 
 class Controls:
@@ -69,7 +92,7 @@ class Controls:
     """
 
     def __init__(self, server: viser.ViserServer, controller: Controller, params: Any, *, env: str,
-                 clf_method: str, bias: bool) -> None:
+                 clf_method: str, bias: bool, ghost: bool = False, pace: str = PACE_OPTIONS[0]) -> None:
         self.server = server
         gui = server.gui
         self.error_banner = gui.add_markdown("", visible=False)
@@ -101,6 +124,24 @@ class Controls:
                 self.sliders[spec.name] = gui.add_slider(spec.label, spec.low, spec.high, spec.step, value,
                                                          hint=spec.hint)
             self.param_message = gui.add_markdown("")
+        with gui.add_folder("Disturb the plant"):
+            spec = KICKS[env]
+            self.kick_size = gui.add_slider(kick_label(env), spec.low, spec.high, spec.step, spec.default,
+                                            hint="Satellite: angular-velocity impulse of this size in a random "
+                                                 "direction. NCT: jump of the state (x1, x2) of this size.")
+            self.kick = gui.add_button("Kick", hint="Disturb the running episode once; marked on the charts and "
+                                                    "logged in events.jsonl.")
+            self.kick_message = gui.add_markdown("")
+        with gui.add_folder("View"):
+            self.ghost = gui.add_checkbox("LQR ghost", initial_value=ghost,
+                                          hint="Beside the training satellite, the plant flown by saturated LQR from "
+                                               "the same start (NCT: its trajectory in the phase plane).")
+            self.pace = gui.add_dropdown("scene pace", PACE_OPTIONS, initial_value=pace,
+                                         hint="training speed: the newest state as training makes it; real time: "
+                                              "the episode replayed at 1x while training runs on.")
+            self.compare = gui.add_dropdown("compare with", (COMPARE_AUTO, COMPARE_NONE), initial_value=COMPARE_AUTO,
+                                            hint="Another run's learning curve on the same axes (from the runs "
+                                                 "directory).")
         with gui.add_folder("Parameter changes this run"):
             self.changes = gui.add_markdown("none yet")
         with gui.add_folder("Status"):
@@ -117,6 +158,10 @@ class Controls:
         self.events.connect(self.bias, lambda v, client: controller.on_setting("bias", bool(v), client))
         for name, button in self.buttons.items():
             self.events.connect(button, lambda _v, client, name=name: controller.on_command(name, client), button=True)
+        self.events.connect(self.kick, lambda _v, client: controller.on_kick(client), button=True)
+        for name, handle in (("ghost", self.ghost), ("pace", self.pace), ("compare", self.compare),
+                             ("kick_size", self.kick_size)):
+            self.events.connect(handle, lambda v, client, name=name: controller.on_view(name, v, client))
         self._last_status = ""
         self._last_changes = ""
         #: set by :class:`app.auth.OperatorGate` on a read-only dashboard: every button stays disabled.
@@ -138,6 +183,9 @@ class Controls:
         for name, button in self.buttons.items():
             if button.disabled == enabled[name]:
                 button.disabled = not enabled[name]
+        kick = state in ("running", "paused") and not self.read_only
+        if self.kick.disabled == kick:
+            self.kick.disabled = not kick
 
     def show_status(self, text: str) -> None:
         if text != self._last_status:
@@ -159,8 +207,8 @@ class Controls:
             self.error_banner.visible = False
 
 
-def format_status(status: Any, *, worker: str, scene_hz: float) -> str:
-    """Markdown table of a ``RunStatus`` (or a placeholder when there is no run)."""
+def format_status(status: Any, *, worker: str, scene_hz: float, extra: list[tuple[str, str]] | None = None) -> str:
+    """Markdown table of a ``RunStatus`` (or a placeholder when there is no run); ``extra`` rows go last."""
     if status is None:
         return "no run yet"
     p = status.params
@@ -187,6 +235,7 @@ def format_status(status: Any, *, worker: str, scene_hz: float) -> str:
         ("worker", worker),
         ("scene", f"{scene_hz:.0f} new states/s"),
         ("run dir", f"`{status.out_dir}`"),
+        *(extra or []),
     ]
     return "| | |\n|---|---|\n" + "\n".join(f"| {k} | {v} |" for k, v in rows)
 

@@ -2,15 +2,24 @@
 
 :class:`EpisodeTrace` accumulates the per-step records of the current episode (it starts over
 when the episode changes); :class:`EpisodeHistory` keeps the per-episode metrics of the run.
-:class:`LivePlots` owns five charts and pushes new data by assigning ``handle.data``:
+:class:`LivePlots` owns six charts and pushes new data by assigning ``handle.data``:
 
-1. V(e) over the current episode with the eta-decay reference V0 exp(-int eta dt);
-2. eta(t) with eta0;
-3. commands per axis, proposed by the policy vs applied after the filter;
-4. episode cost J over episodes;
-5. filter activity in the current episode: QP intervened (0/1), CLF violated (0/1), slack.
+1. the learning curve: the deterministic policy's cost J at each periodic evaluation against
+   training steps, the training episodes faintly, reference lines (saturated LQR, the filter
+   alone on a zero proposal; NCT: the optimum J* and J/J* on the right axis) and the curve of
+   another run for comparison;
+2. V(e) over the current episode with the eta-decay reference V0 exp(-int eta dt);
+3. eta(t) with eta0;
+4. commands per axis, proposed by the policy vs applied after the filter;
+5. episode cost J over episodes;
+6. filter activity in the current episode: QP intervened (0/1), CLF violated (0/1), slack.
 
-A chart is only re-sent when its data changed since the previous push.
+Accepted parameter changes and kicks are labelled vertical markers on the learning curve, the
+cost chart and (when they fall in the current episode) the per-episode charts: each is the grid
+line of an extra top axis whose tick positions and labels are the markers. The y-axis ticks are
+chosen on the server (:func:`app.learning.nice_axis`) and re-sent only when the range changes.
+
+A chart's data is only re-sent when it changed since the previous push.
 """
 
 from __future__ import annotations
@@ -51,7 +60,7 @@ class EpisodeTrace:
                 self.episode = r.episode
             self._rows.append((r.t, r.V, r.eta, r.k_eta, np.asarray(r.u_rl, dtype=np.float64),
                                np.asarray(r.u, dtype=np.float64), r.slack, r.intervened, r.violated,
-                               np.asarray(r.x, dtype=np.float64)))
+                               np.asarray(r.x, dtype=np.float64), float(r.step)))
         if records:
             self.version += 1
 
@@ -59,17 +68,21 @@ class EpisodeTrace:
         return len(self._rows)
 
     def arrays(self) -> dict[str, np.ndarray]:
-        """Columns as arrays: t (T,), V, eta, k_eta, u_rl (T, m), u (T, m), slack, intervened, violated, x (T, n)."""
+        """Columns: t (T,), V, eta, k_eta, u_rl (T, m), u (T, m), slack, intervened, violated, x (T, n), step."""
         rows = list(self._rows)
         if not rows:
             return {}
         cols = list(zip(*rows, strict=True))
-        names = ("t", "V", "eta", "k_eta", "u_rl", "u", "slack", "intervened", "violated", "x")
+        names = ("t", "V", "eta", "k_eta", "u_rl", "u", "slack", "intervened", "violated", "x", "step")
         return {name: np.asarray(col, dtype=np.float64) for name, col in zip(names, cols, strict=True)}
 
     @property
     def latest_x(self) -> np.ndarray | None:
         return None if not self._rows else self._rows[-1][9]
+
+    @property
+    def latest_t(self) -> float | None:
+        return None if not self._rows else float(self._rows[-1][0])
 
 
 def decay_reference(t: np.ndarray, V: np.ndarray, eta: np.ndarray) -> np.ndarray:
@@ -99,7 +112,11 @@ class EpisodeHistory:
     cost: list[float] = field(default_factory=list)
     violation_rate: list[float] = field(default_factory=list)
     intervention_rate: list[float] = field(default_factory=list)
+    step: list[float] = field(default_factory=list)
+    return_: list[float] = field(default_factory=list)
     version: int = 0
+
+    NAMES = ("episode", "cost", "violation_rate", "intervention_rate", "step", "return_")
 
     def extend(self, records: list[Any]) -> None:
         for r in records:
@@ -107,15 +124,18 @@ class EpisodeHistory:
             self.cost.append(_finite(getattr(r, "cost_J", math.nan)))
             self.violation_rate.append(_finite(getattr(r, "violation_rate", math.nan)))
             self.intervention_rate.append(_finite(getattr(r, "intervention_rate", math.nan)))
+            self.step.append(_finite(getattr(r, "step", math.nan)))
+            self.return_.append(_finite(getattr(r, "return_", math.nan)))
         if len(self.episode) > self.max_len:
-            for name in ("episode", "cost", "violation_rate", "intervention_rate"):
+            for name in self.NAMES:
                 values = getattr(self, name)
                 setattr(self, name, values[:-self.max_len // 2:2] + values[-self.max_len // 2:])
         if records:
             self.version += 1
 
     def clear(self) -> None:
-        self.episode, self.cost, self.violation_rate, self.intervention_rate = [], [], [], []
+        for name in self.NAMES:
+            setattr(self, name, [])
         self.version += 1
 
 
@@ -141,8 +161,80 @@ def _series(label: str, stroke: str, *, width: float = 1.5, dash: list[int] | No
     return s  # type: ignore[return-value]
 
 
+@dataclass
+class LearningView:
+    """What the learning curve shows; the dashboard fills it and bumps :attr:`version` on change.
+
+    Attributes:
+        env: the run's system (the NCT chart has J* and J/J*).
+        eval_steps, eval_values: the periodic evaluations (training step, metric).
+        refs: :func:`app.learning.reference_costs` of the run, or ``None`` until computed.
+        overlay_label, overlay_steps, overlay_values: another run's evaluations, or empty.
+        markers: :class:`app.learning.Marker` list (parameter changes and kicks), oldest first.
+    """
+
+    env: str = "satellite"
+    eval_steps: list[float] = field(default_factory=list)
+    eval_values: list[float] = field(default_factory=list)
+    refs: dict[str, Any] | None = None
+    overlay_label: str = ""
+    overlay_steps: list[float] = field(default_factory=list)
+    overlay_values: list[float] = field(default_factory=list)
+    markers: list[Any] = field(default_factory=list)
+    version: int = 0
+
+
+#: colours of the two marker kinds (parameter change, kick)
+MARKER_COLORS = {"param": "#6a3d9a", "kick": "#e6550d"}
+TITLES = {
+    "learn": "Learning curve: deterministic policy through the filter (lower is better)",
+    "V": "CLF value V(e) this episode",
+    "eta": "Constraint rate η(t) this episode",
+    "u": "Commands: proposed by SAC (dashed) vs applied after the filter (solid)",
+    "cost": "Episode cost J over episodes (lower is better)",
+    "filter": "Safety filter activity this episode",
+}
+
+
+def _marker_axis(kind: str, positions: tuple[float, ...], labels: tuple[str, ...]) -> uplot.Axis:
+    """A top axis whose grid lines are the markers of ``kind``, labelled at the top."""
+    color = MARKER_COLORS[kind]
+    return {"scale": "x", "side": 0, "splits": positions, "values": labels, "stroke": color, "size": 16,
+            "gap": 2, "font": "10px sans-serif", "ticks": {"show": False},
+            "grid": {"show": True, "stroke": color, "width": 1.5, "dash": [5, 3]}}  # type: ignore[return-value]
+
+
+def _y_axis(label: str, ticks: tuple[tuple[float, float], tuple[float, ...], tuple[str, ...]], *,
+            scale: str = "y", side: int = 3, grid: bool = True) -> uplot.Axis:
+    _, pos, labels = ticks
+    axis: dict[str, Any] = {"label": label, "scale": scale, "side": side, "splits": pos, "values": labels,
+                            "size": 58, "font": "11px sans-serif"}
+    if not grid:
+        axis["grid"] = {"show": False}
+    return axis  # type: ignore[return-value]
+
+
+def _fits(old: tuple[Any, ...], new: tuple[Any, ...]) -> bool:
+    """Whether the y range ``old`` can stay for data whose own nice range is ``new``.
+
+    It stays while the data fit inside it and fill at least 40 % of it, so that a chart is not
+    re-laid out on every push.
+    """
+    (olo, ohi), (nlo, nhi) = old[0], new[0]
+    span = ohi - olo
+    return olo <= nlo and nhi <= ohi and (nhi - nlo) >= 0.4 * span
+
+
+def _round_up(v: float) -> float:
+    """The next of 1, 2, 5 times a power of ten at or above ``v`` (at least 1)."""
+    if v <= 1.0:
+        return 1.0
+    mag = 10.0 ** math.floor(math.log10(v))
+    return next(m * mag for m in (1.0, 2.0, 5.0, 10.0) if m * mag >= v)
+
+
 class LivePlots:
-    """The five charts; :meth:`configure` (re)builds them for an environment.
+    """The six charts; :meth:`configure` (re)builds them for an environment.
 
     Args:
         server: the viser server; charts are added in the current GUI container.
@@ -151,35 +243,59 @@ class LivePlots:
     def __init__(self, server: viser.ViserServer) -> None:
         self.server = server
         self.handles: dict[str, Any] = {}
-        self._sent: dict[str, int] = {}
+        self._sent: dict[str, Any] = {}
+        self._layout: dict[str, Any] = {}
         self._m = 0
         self._u_unit = ""
+        self._env = "satellite"
 
-    def configure(self, m: int, u_unit: str, container: Any) -> None:
-        """Build the charts for an input dimension ``m`` with command unit ``u_unit``, in ``container``."""
+    def configure(self, m: int, u_unit: str, container: Any, env: str = "satellite", episode_s: float = 10.0) -> None:
+        """Build the charts for an input dimension ``m`` with command unit ``u_unit``, in ``container``.
+
+        ``episode_s`` is the episode's length in s: the per-episode charts span it, so an episode
+        fills them from left to right.
+        """
+        from app.learning import METRIC_LABEL
+
         for h in self.handles.values():
             h.remove()
-        self.handles, self._sent = {}, {}
-        self._m, self._u_unit = m, u_unit
+        self.handles, self._sent, self._layout = {}, {}, {}
+        self._m, self._u_unit, self._env = m, u_unit, env
+        self._episode_s = float(episode_s)
+        self._overlay_label: str | None = None
         gui = self.server.gui
         empty2 = (np.zeros(1), np.full(1, np.nan))
-        common = {"height": 130}
+        common = {"height": 200}
         x_t = {"x": {"time": False}}
+        nct = env == "nct"
         with container:
+            learn_series = [_series("step", "#000"),
+                            {**_series("policy J (eval)", "#8c564b", width=2.5), "points": {"show": True, "size": 6},
+                             "spanGaps": True},
+                            {**_series("training episodes", "rgba(140,86,75,0.28)", width=1), "spanGaps": True},
+                            _series("saturated LQR", "#2ca02c", dash=[8, 4]),
+                            _series("filter alone (u_RL = 0)", "#d62728", dash=[8, 4]),
+                            {**_series("other run", "#7f7f7f", width=1.5, dash=[2, 3]), "spanGaps": True}]
+            if nct:
+                learn_series += [_series("optimum J*", "#000", dash=[2, 2]),
+                                 {**_series("J/J* (eval)", "#17becf", width=1.5, scale="ratio"), "spanGaps": True}]
+            self.handles["learn"] = gui.add_uplot(
+                tuple([np.zeros(1)] + [np.full(1, np.nan)] * (len(learn_series) - 1)), tuple(learn_series),
+                title=TITLES["learn"], scales={**x_t, "ratio": {"auto": True}},
+                axes=(_axis("training steps"), _axis(METRIC_LABEL[env])), height=240,
+            )
             self.handles["V"] = gui.add_uplot(
                 (np.zeros(1), np.ones(1), np.ones(1)),
                 (_series("t [s]", "#000"), _series("V(e)", "#1f77b4", width=2),
                  _series("V0·exp(−∫η dt) bound", "#ff7f0e", dash=[6, 4])),
-                title="CLF value V(e) this episode",
-                scales=x_t,
+                title=TITLES["V"], scales=x_t,
                 axes=(_axis("time in episode [s]"), _axis("V(e)")), **common,
             )
             self.handles["eta"] = gui.add_uplot(
                 (np.zeros(1), np.full(1, np.nan), np.full(1, np.nan)),
                 (_series("t [s]", "#000"), _series("η(t)", "#9467bd", width=2),
                  _series("η0 (slider)", "#7f7f7f", dash=[4, 4])),
-                title="Constraint rate η(t) this episode",
-                scales=x_t, axes=(_axis("time in episode [s]"), _axis("η [1/s]")), **common,
+                title=TITLES["eta"], scales=x_t, axes=(_axis("time in episode [s]"), _axis("η [1/s]")), **common,
             )
             series = [_series("t [s]", "#000")]
             names = ("x", "y", "z") if m == 3 else tuple(str(i + 1) for i in range(m))
@@ -189,47 +305,157 @@ class LivePlots:
                 series.append(_series(f"u_{names[i]} applied", c, width=2))
             self.handles["u"] = gui.add_uplot(
                 tuple([np.zeros(1)] + [np.full(1, np.nan)] * (2 * m)), tuple(series),
-                title="Commands: proposed by SAC (dashed) vs applied after the filter (solid)",
-                scales=x_t, axes=(_axis("time in episode [s]"), _axis(f"u [{u_unit}]")), **common,
+                title=TITLES["u"], scales=x_t, axes=(_axis("time in episode [s]"), _axis(f"u [{u_unit}]")), **common,
             )
             self.handles["cost"] = gui.add_uplot(
                 (*empty2, np.full(1, np.nan)),
                 (_series("episode", "#000"), _series("cost J", "#8c564b", width=2),
                  _series("CLF violation rate", "#e377c2", scale="rate")),
-                title="Episode cost J over episodes (lower is better)",
-                scales={**x_t, "rate": {"range": (0.0, 1.0)}},
-                axes=(_axis("episode"), _axis("cost J"),
-                      _axis("viol. rate", side=1, scale="rate", grid={"show": False}, size=40)), **common,
+                title=TITLES["cost"], scales={**x_t, "rate": {"range": (0.0, 1.0)}},
+                axes=(_axis("episode"), _axis("cost J")), **common,
             )
             self.handles["filter"] = gui.add_uplot(
                 (np.zeros(1), np.full(1, np.nan), np.full(1, np.nan), np.full(1, np.nan)),
                 (_series("t [s]", "#000"), _series("QP intervened (1 = yes)", "#17becf", width=1.5),
                  _series("CLF violated (1 = yes)", "#d62728", width=1),
                  _series("slack ε", "#bcbd22", width=2, scale="slack")),
-                title="Safety filter activity this episode",
-                scales={**x_t, "y": {"range": (-0.05, 1.05)}},
-                axes=(_axis("time in episode [s]"), _axis("0 / 1"),
-                      _axis("slack", side=1, scale="slack", grid={"show": False}, size=40)), **common,
+                title=TITLES["filter"], scales={**x_t, "y": {"range": (-0.05, 1.05)}},
+                axes=(_axis("time in episode [s]"), _axis("0 / 1")), **common,
             )
+        self._y_labels = {"learn": METRIC_LABEL[env], "V": "V(e)", "eta": "η [1/s]", "u": f"u [{u_unit}]",
+                          "cost": "cost J", "filter": "0 / 1"}
 
-    def update(self, trace: EpisodeTrace, history: EpisodeHistory) -> None:
+    # ------------------------------------------------------------------ axes
+    def _set_layout(self, name: str, y: tuple[Any, ...], right: tuple[Any, ...] | None, markers: tuple[Any, ...],
+                    scales: dict[str, Any], x_max: float | None = None) -> None:
+        """Re-send a chart's axes and scales if its x range, ticks or markers changed.
+
+        The x range is set here too (per-episode charts: the episode's length; others: a round
+        number above the data), because viser keeps a rebuilt chart's x range relative to the old
+        one's, which drifts when the axes change.
+        """
+        x_max = self._episode_s if x_max is None else x_max
+        old = self._layout.get(name)
+        if old is not None and old[1:] == (right, markers, x_max) and _fits(old[0], y):
+            return
+        self._layout[name] = (y, right, markers, x_max)
+        x_label = {"learn": "training steps", "cost": "episode"}.get(name, "time in episode [s]")
+        axes: list[Any] = [_axis(x_label), _y_axis(self._y_labels[name], y)]
+        if right is not None:
+            label, ticks, scale = right
+            axes.append(_y_axis(label, ticks, scale=scale, side=1, grid=False))
+        for kind in ("param", "kick"):
+            pos = tuple(p for p, k, _ in markers if k == kind)
+            labels = tuple(lab for _, k, lab in markers if k == kind)
+            axes.append(_marker_axis(kind, pos, labels))
+        h = self.handles[name]
+        h.scales = {"x": {"time": False, "range": (0.0, x_max)}, "y": {"range": y[0]}, **scales}
+        h.axes = tuple(axes)
+
+    @staticmethod
+    def _episode_markers(markers: list[Any], steps: np.ndarray, t: np.ndarray) -> tuple[Any, ...]:
+        """Markers inside the current episode, at their episode time."""
+        if len(steps) == 0:
+            return ()
+        out = []
+        for mk in markers:
+            if steps[0] - 1 <= mk.step <= steps[-1]:
+                out.append((float(np.interp(mk.step, steps, t)), mk.kind, mk.label))
+        return tuple(out)
+
+    # ------------------------------------------------------------------ data
+    def update(self, trace: EpisodeTrace, history: EpisodeHistory, learning: LearningView | None = None) -> None:
         """Push the data that changed since the last call (call inside ``server.atomic()``)."""
-        if self.handles and self._sent.get("trace") != trace.version and len(trace) > 0:
-            self._sent["trace"] = trace.version
-            a = {k: v.astype(np.float32) for k, v in trace.arrays().items()}  # half the bytes on the wire
+        from app.learning import nice_axis
+
+        markers = [] if learning is None else learning.markers
+        mversion = 0 if learning is None else learning.version
+        if self.handles and self._sent.get("trace") != (trace.version, mversion) and len(trace) > 0:
+            self._sent["trace"] = (trace.version, mversion)
+            a = trace.arrays()
+            ep_markers = self._episode_markers(markers, a["step"], a["t"])
+            a = {k: v.astype(np.float32) for k, v in a.items()}  # half the bytes on the wire
             t = a["t"]
-            self.handles["V"].data = (t, a["V"], decay_reference(t, a["V"], a["eta"]))
+            ref = decay_reference(t, a["V"], a["eta"])
+            self.handles["V"].data = (t, a["V"], ref)
+            self._set_layout("V", nice_axis(np.concatenate([a["V"], ref[:1]]), ticks=4), None, ep_markers, {})
             eta0 = a["eta"] / (1.0 + a["k_eta"])  # eta = eta0 (1 + k_eta): the eta0 each step used
             self.handles["eta"].data = (t, a["eta"], eta0)
+            self._set_layout("eta", nice_axis(np.concatenate([a["eta"], eta0]), ticks=4), None, ep_markers, {})
             cols: list[np.ndarray] = [t]
             nan = np.full_like(t, np.nan)
             for i in range(self._m):  # a trace of another system (just after a switch) gives NaN columns
                 cols.append(a["u_rl"][:, i] if i < a["u_rl"].shape[1] else nan)
                 cols.append(a["u"][:, i] if i < a["u"].shape[1] else nan)
             self.handles["u"].data = tuple(cols)
+            self._set_layout("u", nice_axis(np.concatenate(cols[1:]), ticks=4), None, ep_markers, {})
             self.handles["filter"].data = (t, a["intervened"], a["violated"], a["slack"])
-        if self.handles and self._sent.get("history") != history.version and history.episode:
-            self._sent["history"] = history.version
-            self.handles["cost"].data = (np.asarray(history.episode, dtype=np.float32),
-                                         np.asarray(history.cost, dtype=np.float32),
-                                         np.asarray(history.violation_rate, dtype=np.float32))
+            self._set_layout("filter", ((-0.05, 1.05), (0.0, 0.5, 1.0), ("0", "0.5", "1")),
+                             ("slack ε", nice_axis(a["slack"], ticks=3), "slack"), ep_markers, {})
+        if self.handles and self._sent.get("history") != (history.version, mversion) and history.episode:
+            self._sent["history"] = (history.version, mversion)
+            ep = np.asarray(history.episode, dtype=np.float32)
+            cost = np.asarray(history.cost, dtype=np.float32)
+            self.handles["cost"].data = (ep, cost, np.asarray(history.violation_rate, dtype=np.float32))
+            ends = np.asarray(history.step, dtype=np.float64)
+            cost_markers = []
+            for mk in markers:
+                i = int(np.searchsorted(ends, mk.step))  # the episode the step fell in
+                cost_markers.append((float(ep[i]) if i < len(ep) else float(ep[-1]) + 1.0, mk.kind, mk.label))
+            rate_ticks = ((0.0, 1.0), (0.0, 0.25, 0.5, 0.75, 1.0), ("0%", "25%", "50%", "75%", "100%"))
+            self._set_layout("cost", nice_axis(cost, ticks=4), ("viol. rate", rate_ticks, "rate"), tuple(cost_markers),
+                             {"rate": {"range": (0.0, 1.0)}}, x_max=_round_up(float(ep[-1]) + 1.0))
+        if learning is not None and self.handles:
+            key = (learning.version, history.version)
+            if self._sent.get("learn") != key and (learning.eval_steps or history.episode or learning.overlay_steps):
+                self._sent["learn"] = key
+                self._push_learning(learning, history)
+
+    def _push_learning(self, lv: LearningView, history: EpisodeHistory) -> None:
+        from app.learning import curve_metric, nice_axis
+
+        ep_steps = np.asarray(history.step, dtype=np.float64)
+        ep_values = np.asarray([curve_metric(lv.env, {"cost_J": c, "return_": r})
+                                for c, r in zip(history.cost, history.return_, strict=True)], dtype=np.float64)
+        parts = {"eval": (np.asarray(lv.eval_steps, dtype=np.float64), np.asarray(lv.eval_values, dtype=np.float64)),
+                 "train": (ep_steps, ep_values),
+                 "other": (np.asarray(lv.overlay_steps, dtype=np.float64),
+                           np.asarray(lv.overlay_values, dtype=np.float64))}
+        x = np.unique(np.concatenate([np.zeros(1)] + [s for s, _ in parts.values()]))
+        cols = {}
+        for name, (steps, values) in parts.items():
+            col = np.full(len(x), np.nan)
+            if len(steps):
+                col[np.searchsorted(x, steps)] = values
+            cols[name] = col
+        refs = lv.refs or {}
+
+        def flat(key: str) -> np.ndarray:
+            v = refs.get(key)
+            return np.full(len(x), float(v) if v is not None else np.nan)
+
+        data = [x, cols["eval"], cols["train"], flat("lqr"), flat("filter_alone"), cols["other"]]
+        right = None
+        scales: dict[str, Any] = {}
+        if lv.env == "nct":
+            j_star = refs.get("J_star")
+            ratio = cols["eval"] / j_star if j_star else np.full(len(x), np.nan)
+            data += [flat("J_star"), ratio]
+            ratio_ticks = nice_axis(ratio, ticks=4)
+            right = ("J/J*", ratio_ticks, "ratio")
+            scales["ratio"] = {"range": ratio_ticks[0]}
+        self.handles["learn"].data = tuple(np.asarray(c, dtype=np.float32) for c in data)
+        train = ep_values[np.isfinite(ep_values)]
+        span = [cols["eval"], cols["other"], data[3][:1], data[4][:1]]
+        if lv.env == "nct":
+            span.append(data[6][:1])
+        if len(train):
+            span.append(np.array([np.percentile(train, 90)]))
+        marks = tuple((float(mk.step), mk.kind, mk.label) for mk in lv.markers)
+        if lv.overlay_label != self._overlay_label:
+            self._overlay_label = lv.overlay_label
+            series = list(self.handles["learn"].series)
+            series[5] = {**series[5], "label": f"run {lv.overlay_label}" if lv.overlay_label else "other run (none)"}
+            self.handles["learn"].series = tuple(series)
+        self._set_layout("learn", nice_axis(np.concatenate(span), ticks=4), right, marks, scales,
+                         x_max=_round_up(float(x[-1])))

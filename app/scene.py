@@ -8,6 +8,10 @@ NCT view: the phase plane (x1, x2) with the current episode's trajectory, the cu
 the CLF level set V(e) = V0 (the ellipse e' P e = V0 through the episode's first state, the
 "safe energy ball" the CLF constraint keeps the state inside).
 
+The ghost (optional, :meth:`Scene.set_ghost`): the plant flown by saturated LQR from the same
+start (see :class:`app.learning.Ghost`), drawn translucent beside the training satellite with
+its own faint target frame, or for NCT as a second trajectory and state in the phase plane.
+
 Quaternions: the systems store them scalar last ``[q0, q1, q2, q3]``; viser wants
 ``wxyz`` (scalar first), converted by :func:`to_wxyz`.
 """
@@ -28,7 +32,14 @@ import viser
 STATIC_DIR = Path(os.environ.get("SACCLF_STATIC_DIR", Path(__file__).resolve().parent.parent / "static"))
 
 SATELLITE_NODE = "/satellite"
+GHOST_NODE = "/ghost/satellite"
 TRAJECTORY_NODE = "/phase/trajectory"
+GHOST_TRAJECTORY_NODE = "/phase/ghost_trajectory"
+#: where the ghost satellite sits, scene units: above the training one as the default camera sees it
+GHOST_OFFSET = (-0.8, 1.05, 2.7)
+#: the default camera (position, look-at), and the one that frames both satellites when the ghost is on
+CAMERA = ((3.2, -4.2, 2.6), (0.0, 0.0, 0.0))
+CAMERA_WITH_GHOST = ((4.0, -5.2, 5.2), (-0.4, 0.5, 1.35))
 _PHASE_SCALE = 1.0  # scene units per state unit on the phase plane
 
 
@@ -103,10 +114,10 @@ class Scene:
         self.env: str | None = None
         self._P = np.eye(2)
         self._v0 = float("nan")
+        self.ghost_on = False
         scene = server.scene
         scene.set_up_direction("+z")
-        server.initial_camera.position = (3.2, -4.2, 2.6)  # panels seen from above and the side
-        server.initial_camera.look_at = (0.0, 0.0, 0.0)
+        server.initial_camera.position, server.initial_camera.look_at = CAMERA  # panels from above and the side
         self._build_satellite(scene)
         self._build_phase_plane(scene)
 
@@ -129,6 +140,17 @@ class Scene:
                                                position=(g.body_axes_length, 0.0, 0.0), font_screen_scale=0.8)
         self.grid = scene.add_grid("/grid", width=6.0, height=6.0, position=(0.0, 0.0, -1.5), cell_size=0.5,
                                    shadow_opacity=0.0)
+        # the ghost: same geometry, translucent, beside the training satellite
+        self.ghost_root = scene.add_frame("/ghost", show_axes=False, position=GHOST_OFFSET, visible=False)
+        scene.add_line_segments("/ghost/target", target, faint, thickness=0.012)
+        self.ghost = scene.add_frame(GHOST_NODE, show_axes=False)
+        for name, center, size, color in g.parts:
+            pale = tuple(int(0.55 * c + 0.45 * 235) for c in color)
+            scene.add_box(f"{GHOST_NODE}/{name}", color=pale, dimensions=size, position=center, opacity=0.55,
+                          cast_shadow=False, receive_shadow=False)
+        scene.add_frame(f"{GHOST_NODE}/body_axes", axes_length=g.body_axes_length, axes_radius=0.012)
+        scene.add_label("/ghost/label", "ghost: saturated LQR, same start", position=(0.0, 0.0, L + 0.1),
+                        font_screen_scale=0.8)
 
     def _build_phase_plane(self, scene: viser.SceneApi) -> None:
         self.phase = scene.add_frame("/phase", show_axes=False, visible=False)
@@ -142,6 +164,11 @@ class Scene:
         self.trajectory = scene.add_line_segments(TRAJECTORY_NODE, polyline_segments(np.zeros((2, 2))),
                                                   (30, 90, 200), thickness=0.025)
         self.state_marker = scene.add_icosphere("/phase/state", radius=0.06, color=(200, 30, 30))
+        self.ghost_trajectory = scene.add_line_segments(GHOST_TRAJECTORY_NODE, polyline_segments(np.zeros((2, 2))),
+                                                        (40, 160, 60), thickness=0.018, visible=False)
+        self.ghost_marker = scene.add_icosphere("/phase/ghost_state", radius=0.05, color=(40, 160, 60), visible=False)
+        self.ghost_label = scene.add_label("/phase/ghost_state/label", "LQR ghost", position=(0.08, 0.08, 0.0),
+                                           visible=False)
 
     # ------------------------------------------------------------------ updates
     def show_env(self, env: str, P: np.ndarray | None = None) -> None:
@@ -156,6 +183,32 @@ class Scene:
         self._v0 = float("nan")
         if sat:
             self.server.scene.set_up_direction("+z")
+        self.set_ghost(self.ghost_on)
+
+    def set_ghost(self, on: bool) -> None:
+        """Show or hide the ghost of the current view."""
+        changed = self.ghost_on != bool(on)
+        self.ghost_on = bool(on)
+        sat = self.env == "satellite"
+        self.ghost_root.visible = self.ghost_on and sat
+        if changed and sat:  # frame both satellites (or the training one alone again)
+            position, look_at = CAMERA_WITH_GHOST if self.ghost_on else CAMERA
+            self.server.initial_camera.position, self.server.initial_camera.look_at = position, look_at
+            for client in self.server.get_clients().values():
+                client.camera.position, client.camera.look_at = position, look_at
+        for node in (self.ghost_trajectory, self.ghost_marker, self.ghost_label):
+            node.visible = self.ghost_on and not sat
+
+    def update_ghost(self, x: np.ndarray | None, path: np.ndarray | None) -> None:
+        """Move the ghost to state ``x`` (n,); ``path`` (T, n): its states so far (NCT trajectory)."""
+        if x is None or not self.ghost_on:
+            return
+        if self.env == "satellite":
+            self.ghost.wxyz = to_wxyz(x[:4])
+            return
+        if path is not None and len(path) > 0:
+            self.ghost_trajectory.points = polyline_segments(path[:, :2] * _PHASE_SCALE, z=0.008)
+        self.ghost_marker.position = (float(x[0]) * _PHASE_SCALE, float(x[1]) * _PHASE_SCALE, 0.02)
 
     def update(self, x_latest: np.ndarray | None, episode_x: np.ndarray | None, v0: float | None) -> None:
         """Move the scene to the latest state.

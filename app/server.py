@@ -13,6 +13,14 @@ Parameter changes are validated on the server by the runner (``FilterParams`` ru
 slider's range); a refused value is reported to the tab that sent it and under the sliders, and
 the slider snaps back to the value the filter runs with after ``snap_back_s`` (so that typing a
 number digit by digit into the slider's box is not fought on every keystroke).
+
+The learning curve comes from the run directory (:class:`app.learning.RunFiles`: the runner's
+periodic evaluations and its events), its reference lines from
+:func:`app.learning.reference_costs`, computed once per run in a background thread. A run
+whose config has no ``eval_interval`` is started with ``eval_every`` (default
+:data:`DEFAULT_EVAL_EVERY`). The Kick button calls the worker's ``kick``; the kick reaches the
+charts through ``events.jsonl`` like the parameter changes. With the pace "real time (1x)" the
+scene replays the latest episode at 1x (the charts keep showing training as it happens).
 """
 
 from __future__ import annotations
@@ -26,10 +34,22 @@ from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import viser
 
-from app.controls import SLIDERS, Controls, format_changes, format_status
-from app.plots import EpisodeHistory, EpisodeTrace, LivePlots
+from app.controls import (
+    COMPARE_AUTO,
+    COMPARE_NONE,
+    KICKS,
+    PACE_OPTIONS,
+    SLIDERS,
+    Controls,
+    format_changes,
+    format_status,
+    kick_label,
+)
+from app.learning import Ghost, RunFiles, list_runs, reference_costs, run_env, write_references
+from app.plots import EpisodeHistory, EpisodeTrace, LearningView, LivePlots
 from app.scene import Scene
 from app.worker import ACTIVE_STATES, Worker, WorkerError
 from sacclf_core.config import FilterParams, RunConfig
@@ -41,6 +61,8 @@ log = logging.getLogger(__name__)
 #: bias preset used when "model bias" is switched on.
 BIAS_ON = "both"
 U_UNITS = {"satellite": "N·m", "nct": "–"}
+#: steps between evaluations of the policy when the run's config sets none (``eval_interval = 0``).
+DEFAULT_EVAL_EVERY = 2000
 
 
 def run_settings(config: RunConfig) -> dict[str, Any]:
@@ -78,6 +100,10 @@ class Dashboard:
         plot_every: push the charts every n-th scene tick.
         status_every: refresh the status panel every n-th scene tick.
         snap_back_s: delay before a refused slider value snaps back, s.
+        eval_every: steps between the learning curve's evaluations for a run whose config has
+            ``eval_interval = 0`` (``None``: :data:`DEFAULT_EVAL_EVERY`; 0: no evaluations).
+        ghost: show the LQR ghost from the start.
+        pace: initial scene pace, one of :data:`app.controls.PACE_OPTIONS`.
     """
 
     def __init__(
@@ -91,6 +117,9 @@ class Dashboard:
         plot_every: int = 3,
         status_every: int = 5,
         snap_back_s: float = 0.6,
+        eval_every: int | None = None,
+        ghost: bool = False,
+        pace: str = PACE_OPTIONS[0],
     ) -> None:
         self.server = server
         self.worker = worker
@@ -100,6 +129,11 @@ class Dashboard:
         self.plot_every = int(plot_every)
         self.status_every = int(status_every)
         self.snap_back_s = float(snap_back_s)
+        self.eval_every = DEFAULT_EVAL_EVERY if eval_every is None else int(eval_every)
+        if pace not in PACE_OPTIONS:
+            raise SacClfError(f"pace must be one of {', '.join(map(repr, PACE_OPTIONS))}, got {pace!r}")
+        self.view: dict[str, Any] = {"ghost": bool(ghost), "pace": pace, "compare": COMPARE_AUTO,
+                                     "kick_size": KICKS[config.env.name].default}
         self.settings = run_settings(config)
         self.params = config.filter
         self._run_lock = threading.RLock()
@@ -122,6 +156,15 @@ class Dashboard:
         self._tick_times: list[float] = []
         #: who may change the run; set by :class:`app.auth.OperatorGate` (None: everyone).
         self.gate: Any = None
+        self.learning = LearningView(env=config.env.name)
+        self._files: RunFiles | None = None
+        self._overlay: RunFiles | None = None
+        self._ghost: Ghost | None = None
+        self._ghost_episode: int | None = None
+        self._replay: dict[str, Any] | None = None
+        #: (step, seconds after the run started) of the first evaluation below the filter-alone line
+        self.below_filter_alone: tuple[int, float] | None = None
+        self._run_t0 = time.monotonic()
 
         server.gui.configure_theme(control_width="large", show_share_button=False, show_logo=False,
                                    brand_color=(40, 80, 170))
@@ -130,13 +173,15 @@ class Dashboard:
         self.scene = Scene(server)
         self.controls = Controls(server, self, self.params, **{"env": self.settings["env"],
                                                                "clf_method": self.settings["clf"],
-                                                               "bias": self.settings["bias"]})
+                                                               "bias": self.settings["bias"]},
+                                 ghost=self.view["ghost"], pace=self.view["pace"])
         self.plot_panel = server.gui.add_panel()
         self.plot_tab = self.plot_panel.add_tab("Live plots", viser.Icon.CHART_LINE)
         self.plot_panel.dock_right()
         self.plot_panel.set_width(560)
         self.plots = LivePlots(server)
         self._show_env(self.settings["env"])
+        self.scene.set_ghost(self.view["ghost"])
 
     # ------------------------------------------------------------------ lifecycle
     def start(self, *, start_training: bool = True) -> None:
@@ -180,7 +225,7 @@ class Dashboard:
             status = self.worker.status()
             if status is not None and status.state in ACTIVE_STATES:
                 self.worker.stop()
-            config = apply_settings(self.config, params=self.params, **self.settings)
+            config = self.with_evaluations(apply_settings(self.config, params=self.params, **self.settings))
             out_dir = self._new_run_dir()
             with self._data_lock:
                 self.changes = []
@@ -198,6 +243,12 @@ class Dashboard:
             log.info("started a run in %s", out_dir)
             return out_dir
 
+    def with_evaluations(self, config: RunConfig) -> RunConfig:
+        """``config`` with the dashboard's evaluation interval if it sets none."""
+        if config.eval_interval == 0 and self.eval_every > 0:
+            return config.replace(eval_interval=self.eval_every)
+        return config
+
     def _show_env(self, env: str) -> None:
         system = SYSTEMS[env]()
         P = None
@@ -206,7 +257,14 @@ class Dashboard:
 
             P = design_clf(system, self.settings["clf"]).P
         self.scene.show_env(env, P)
-        self.plots.configure(system.m, U_UNITS[env], self.plot_tab)
+        self.plots.configure(system.m, U_UNITS[env], self.plot_tab, env,
+                             episode_s=self.config.env.horizon * self.config.env.dt if self.config.env.name == env
+                             else system.default_horizon * system.default_dt)
+        spec = KICKS[env]
+        slider = self.controls.kick_size
+        slider.label, slider.min, slider.max, slider.step = kick_label(env), spec.low, spec.high, spec.step
+        self.view["kick_size"] = spec.default
+        slider.value = spec.default
         self._shown_env = env
 
     # ------------------------------------------------------------------ user actions (thread pool)
@@ -298,6 +356,57 @@ class Dashboard:
                     client.add_notification(f"{name} failed", str(e), auto_close_seconds=6.0, color="red")
                 self.controls.param_message.content = f"✗ {name}: {e}"
 
+    def on_kick(self, client: viser.ClientHandle | None, size: float | None = None) -> dict[str, Any] | None:
+        """The Kick button: disturb the running episode (``size`` default: the kick-size slider's)."""
+        if self.gate is not None and not self.gate.allow("command", "kick", client):
+            return None
+        size = float(self.view["kick_size"] if size is None else size)
+        with self._run_lock:
+            try:
+                request = self.worker.kick(size)
+            except SacClfError as e:
+                self.controls.kick_message.content = f"✗ kick refused: {e}"
+                if client is not None:
+                    client.add_notification("Kick refused", str(e), auto_close_seconds=6.0, color="red")
+                return None
+        status = self.worker.status()
+        step = 0 if status is None else int(status.step)
+        unit = KICKS[self.settings["env"]].unit
+        self.controls.kick_message.content = f"✓ kick of {size:g} {unit} sent (after step {step:,})"
+        return request
+
+    def on_view(self, name: str, value: Any, client: viser.ClientHandle | None) -> None:
+        """A view control: ghost on/off, scene pace, the run to compare with, the kick size."""
+        if self.gate is not None and not self.gate.allow("view", name, client, value):
+            return
+        with self._run_lock:
+            if self.view.get(name) == value:
+                return
+            if name == "kick_size":
+                spec = KICKS[self.settings["env"]]
+                try:
+                    size = float(value)
+                    if not spec.low <= size <= spec.high:
+                        raise ValueError
+                except (TypeError, ValueError):
+                    self.controls.kick_message.content = (
+                        f"✗ kick size must be in [{spec.low:g}, {spec.high:g}] {spec.unit}, got {value!r}")
+                    self.controls.kick_size.value = self.view["kick_size"]
+                    return
+                value = size
+            elif name == "pace" and value not in PACE_OPTIONS:
+                self.controls.pace.value = self.view["pace"]
+                return
+            self.view[name] = value
+            with self._data_lock:
+                if name == "ghost":
+                    self.scene.set_ghost(bool(value))
+                    self._ghost_episode = None  # fly it for the current episode
+                elif name == "pace":
+                    self._replay = None
+                elif name == "compare":
+                    self._choose_overlay()
+
     def _notify_all(self, title: str, body: str) -> None:
         for client in self.server.get_clients().values():
             client.add_notification(title, body, auto_close_seconds=4.0)
@@ -329,29 +438,208 @@ class Dashboard:
                 self.trace.clear()
                 self.history.clear()
                 self._run_seen = tel.run_id
+                self._replay = None
+            if tick % self.status_every == 0 or self._files is None:
+                self._poll_files(status)
             moved = bool(tel.steps)
             self.trace.extend(tel.steps)
             self.history.extend(tel.episodes)
-            x = self.trace.latest_x
-            ep_x = v0 = None
-            if moved and self._shown_env == "nct":
-                arrays = self.trace.arrays()
-                ep_x, v0 = arrays["x"], float(arrays["V"][0])
+            if moved and self.view["ghost"] and self.trace.episode != self._ghost_episode:
+                self._fly_ghost()
+            x, t, ep_x, v0 = self._scene_state(moved)
             with self.server.atomic():
-                if moved:
+                if x is not None:
                     self.scene.update(x, ep_x, v0)
+                    if self.view["ghost"] and self._ghost is not None and t is not None:
+                        self.scene.update_ghost(self._ghost.at(t), self._ghost.until(t))
                 if tick % self.plot_every == 0:
                     before = (self.plots._sent.get("trace"), self.plots._sent.get("history"))
-                    self.plots.update(self.trace, self.history)
+                    self.plots.update(self.trace, self.history, self.learning)
                     if before != (self.plots._sent.get("trace"), self.plots._sent.get("history")):
                         self.plot_updates += 1
                 if tick % self.status_every == 0:
                     self._render_status(status)
-        if moved:
+        if x is not None:
             self.scene_updates += 1
             now = time.monotonic()
             self._tick_times.append(now)
             self._tick_times = [t for t in self._tick_times if t > now - 2.0]
+
+    # ------------------------------------------------------------------ scene pace and ghost
+    def _scene_state(self, moved: bool) -> tuple[Any, float | None, Any, float | None]:
+        """(x, t, episode states so far, V0) the scene shows now; x is None when nothing moved."""
+        nct = self._shown_env == "nct"
+        if self.view["pace"] == PACE_OPTIONS[0]:
+            if not moved:
+                return None, None, None, None
+            if not nct:
+                return self.trace.latest_x, self.trace.latest_t, None, None
+            a = self.trace.arrays()
+            return self.trace.latest_x, self.trace.latest_t, a["x"], float(a["V"][0])
+        # real time: replay an episode at 1x; when it is over, start on the newest one
+        now = time.monotonic()
+        r = self._replay
+        if r is not None and r["episode"] == self.trace.episode and moved:
+            a = self.trace.arrays()
+            r["t"], r["x"] = a["t"], a["x"]
+        if r is None or (now - r["wall0"] + r["t"][0] > r["t"][-1] and r["episode"] != self.trace.episode):
+            if not len(self.trace):
+                return None, None, None, None
+            a = self.trace.arrays()
+            r = self._replay = {"episode": self.trace.episode, "wall0": now, "t": a["t"], "x": a["x"],
+                                "V0": float(a["V"][0])}
+            if self.view["ghost"]:
+                self._fly_ghost()
+        t = min(now - r["wall0"] + float(r["t"][0]), float(r["t"][-1]))
+        i = int(np.searchsorted(r["t"], t + 1e-9)) - 1
+        i = max(0, min(i, len(r["t"]) - 1))
+        if r.get("shown") == i:
+            return None, None, None, None
+        r["shown"] = i
+        if not nct:
+            return r["x"][i], float(r["t"][i]), None, None
+        return r["x"][i], float(r["t"][i]), r["x"][: i + 1], r["V0"]
+
+    def _fly_ghost(self) -> None:
+        """Fly the LQR ghost from the first recorded state of the episode the scene shows."""
+        if self._ghost is None or not len(self.trace):
+            return
+        r = self._replay
+        if r is not None and self.view["pace"] != PACE_OPTIONS[0]:
+            episode, t0, x0 = r["episode"], float(r["t"][0]), r["x"][0]
+        else:
+            a = self.trace.arrays()
+            episode, t0, x0 = self.trace.episode, float(a["t"][0]), a["x"][0]
+        self._ghost.fly(int(episode or 0), t0, x0)
+        self._ghost_episode = episode
+        if self._files is not None:
+            for k in self._files.kicks:
+                if k.get("episode") == episode and k.get("t") is not None:
+                    self._ghost.kick(float(k["t"]), np.asarray(k["delta"], dtype=np.float64))
+
+    # ------------------------------------------------------------------ the run directory
+    def _poll_files(self, status: Any) -> None:
+        """Follow the current run's evaluations and events; switch when the run changes."""
+        if status is None:
+            return
+        out_dir = Path(status.out_dir)
+        if self._files is None or self._files.run_dir != out_dir:
+            self._new_run_files(out_dir)
+        files = self._files
+        assert files is not None
+        n_kicks = len(files.kicks)
+        changed = files.poll()
+        if self._overlay is not None and self._overlay.poll(events=False):
+            self._copy_overlay()
+            changed = True
+        for k in files.kicks[n_kicks:]:  # a kick in the episode the ghost flies: the ghost gets it too
+            if self._ghost is not None and k.get("episode") == self._ghost_episode and k.get("t") is not None:
+                self._ghost.kick(float(k["t"]), np.asarray(k["delta"], dtype=np.float64))
+        if changed:
+            lv = self.learning
+            lv.eval_steps, lv.eval_values, lv.markers = files.eval_steps, files.eval_values, files.markers
+            lv.version += 1
+            self._check_below_filter_alone()
+
+    def _new_run_files(self, out_dir: Path) -> None:
+        from sacclf_core.training.record import load_config_dict
+
+        try:
+            config = RunConfig.from_dict(load_config_dict(out_dir))
+        except SacClfError:
+            config = self.config
+        self._files = RunFiles(out_dir, config.env.name)
+        self.learning = LearningView(env=config.env.name)
+        self.below_filter_alone = None
+        self._run_t0 = time.monotonic()
+        self._ghost = Ghost(config)
+        self._ghost_episode = None
+        self._choose_overlay()
+        refs = self._files.references()
+        if refs is not None:
+            self.learning.refs = refs
+        else:
+            threading.Thread(target=self._compute_references, args=(config, self._files), daemon=True,
+                             name="sacclf-references").start()
+
+    def _compute_references(self, config: RunConfig, files: RunFiles) -> None:
+        try:
+            refs = reference_costs(config)
+            write_references(files.run_dir, refs)
+        except Exception:  # the curve still shows without its reference lines
+            log.exception("could not compute the reference costs of %s", files.run_dir)
+            return
+        with self._data_lock:
+            if self._files is files:
+                self.learning.refs = refs
+                self.learning.version += 1
+                self._check_below_filter_alone()
+        log.info("reference costs of %s: LQR %.4g, filter alone %.4g%s", files.run_dir.name, refs["lqr"],
+                 refs["filter_alone"], "" if refs["J_star"] is None else f", J* {refs['J_star']:.4g}")
+
+    def _check_below_filter_alone(self) -> None:
+        refs, lv = self.learning.refs, self.learning
+        if self.below_filter_alone is not None or not refs or refs.get("filter_alone") is None:
+            return
+        for step, value in zip(lv.eval_steps, lv.eval_values, strict=True):
+            if value < refs["filter_alone"]:
+                self.below_filter_alone = (int(step), time.monotonic() - self._run_t0)
+                log.info("learning curve below the filter-alone line at step %d (J %.4g < %.4g), %.0f s after the "
+                         "run started", step, value, refs["filter_alone"], self.below_filter_alone[1])
+                return
+
+    def compare_options(self) -> tuple[str, ...]:
+        """The choices of the "compare with" dropdown: auto, none, and the runs with evaluations."""
+        current = None if self._files is None else self._files.run_dir.resolve()
+        names = [d.name for d in list_runs(self.runs_dir, exclude=current)[:30]]
+        return (COMPARE_AUTO, COMPARE_NONE, *names)
+
+    def _choose_overlay(self) -> None:
+        """Load the run the "compare with" dropdown names (auto: the newest other run of this system)."""
+        choice = self.view["compare"]
+        current = None if self._files is None else self._files.run_dir.resolve()
+        env = self.learning.env
+        target: Path | None = None
+        if choice == COMPARE_AUTO:
+            for d in list_runs(self.runs_dir, exclude=current):
+                if d.name.startswith(f"dashboard-{env}-") or run_env(d) == env:
+                    target = d
+                    break
+        elif choice != COMPARE_NONE:
+            candidate = self.runs_dir / str(choice)
+            if candidate.is_dir() and candidate.resolve().is_relative_to(self.runs_dir.resolve()):
+                target = candidate
+        options = self.compare_options()
+        if tuple(self.controls.compare.options) != options:
+            self.controls.compare.options = options
+        self._overlay = None if target is None else RunFiles(target, run_env(target) or env)
+        if self._overlay is not None:
+            self._overlay.poll(events=False)
+        self._copy_overlay()
+
+    def _copy_overlay(self) -> None:  # (call with _data_lock held)
+        lv, ov = self.learning, self._overlay
+        lv.overlay_label = "" if ov is None else ov.run_dir.name
+        lv.overlay_steps = [] if ov is None else list(ov.eval_steps)
+        lv.overlay_values = [] if ov is None else list(ov.eval_values)
+        lv.version += 1
+
+    def _learning_rows(self) -> list[tuple[str, str]]:
+        lv, files = self.learning, self._files
+        if files is None:
+            return []
+        n = len(lv.eval_values)
+        rows = [("evaluations", "none yet" if n == 0 else f"{n}, last J {lv.eval_values[-1]:.3g}"
+                 + (f" ({files.eval_seconds:.1f} s in all)" if files.eval_seconds else ""))]
+        refs = lv.refs
+        if refs:
+            text = f"LQR {refs['lqr']:.3g}, filter alone {refs['filter_alone']:.3g}"
+            if refs.get("J_star") is not None:
+                text += f", J* {refs['J_star']:.3g}"
+            rows.append(("references", text))
+        below = self.below_filter_alone
+        rows.append(("below filter alone", "not yet" if below is None else f"step {below[0]:,}, {below[1]:.0f} s in"))
+        return rows
 
     def scene_rate(self) -> float:
         """Scene pushes per second over the last two seconds."""
@@ -360,7 +648,8 @@ class Dashboard:
 
     def _render_status(self, status: Any) -> None:
         state = None if status is None else status.state
-        self.controls.show_status(format_status(status, worker=self.worker.kind, scene_hz=self.scene_rate()))
+        self.controls.show_status(format_status(status, worker=self.worker.kind, scene_hz=self.scene_rate(),
+                                                extra=self._learning_rows()))
         self.controls.show_changes(format_changes(self.changes))
         self.controls.show_buttons(state)
         error = self._start_error or (status.error if status is not None and state == "failed" else None)

@@ -117,6 +117,15 @@ class Worker(ABC):
         """
 
     @abstractmethod
+    def kick(self, size: float) -> dict[str, Any]:
+        """Disturb the running episode once (see :meth:`sacclf_core.training.Runner.kick`).
+
+        Raises:
+            ConfigError: ``size`` is out of range or the run is not going; nothing changes.
+            WorkerError: there is no run.
+        """
+
+    @abstractmethod
     def filter_params(self) -> Any:
         """The ``FilterParams`` the running filter holds now (what the last step used or the next uses)."""
 
@@ -200,6 +209,10 @@ class ThreadWorker(Worker):
     def set_filter_params(self, **changes: float) -> Any:
         with self._lock:
             return self._current().set_filter_params(**changes)
+
+    def kick(self, size: float) -> dict[str, Any]:
+        with self._lock:
+            return self._current().kick(size)
 
     def filter_params(self) -> Any:
         return self._current().filter.params
@@ -375,6 +388,9 @@ class ProcessWorker(Worker):
                 self._status = _replace_params(self._status, params)
         return params
 
+    def kick(self, size: float) -> dict[str, Any]:
+        return self._call("kick", size)
+
     def filter_params(self) -> Any:
         return self._call("filter")
 
@@ -524,6 +540,8 @@ def _child_command(state: dict[str, Any], lock: threading.Lock, name: str, args:
         return str(runner.save_checkpoint())
     if name == "filter":
         return runner.filter.params
+    if name == "kick":
+        return runner.kick(*args)
     if name == "set":
         (changes,) = args
         return runner.set_filter_params(**changes)

@@ -7,10 +7,13 @@ gradient updates run, the benchmark alternates short windows of two states on th
 ``headless``
     no browser connected, the dashboard's update loop suspended and (``process``) the child's
     telemetry forwarding off: the runner trains alone, exactly as ``sacclf train`` does (an idle
-    web server thread is all that is left);
+    web server thread is all that is left); with the ``thread`` worker the periodic evaluations
+    are off too (the runner's ``eval_interval`` set to 0 for the window), so the ratio includes
+    their cost; the ``process`` worker's child cannot be reached, it evaluates in both states;
 ``browser``
     one headless chromium showing the dashboard, the update loop at its full rate (scene every
-    tick at 25 Hz, charts every second tick, status every fifth).
+    tick at 25 Hz, charts every third tick, status every fifth), the learning curve's
+    evaluations every ``DEFAULT_EVAL_EVERY`` steps and the LQR ghost on.
 
 Pairs are taken in alternating order (headless first, then browser first), and the ratio of each
 pair is reported; the machine's background load changes slowly compared with a window, so the
@@ -104,6 +107,7 @@ class Window:
     cpu_train: float = float("nan")
     cpu_server: float = float("nan")
     cpu_browser: float = float("nan")
+    evals: int = 0
 
     @property
     def steps_per_s(self) -> float:
@@ -111,10 +115,11 @@ class Window:
 
 
 def bench_config(learning_starts: int) -> Any:
+    from app.server import DEFAULT_EVAL_EVERY
     from sacclf_core.config import RunConfig
 
     cfg = RunConfig.for_env("satellite", total_steps=10_000_000, final_eval=False, checkpoint_interval=0,
-                            save_replay_buffer=False)
+                            save_replay_buffer=False, eval_interval=DEFAULT_EVAL_EVERY)
     return cfg.with_overrides([f"sac.learning_starts={learning_starts}"])
 
 
@@ -232,7 +237,7 @@ def bench_kind(kind: str, cfg: Any, runs_dir: Path, args: argparse.Namespace,
 
     worker = make_worker(kind)
     server = make_server("127.0.0.1", _free_port())
-    dash = Dashboard(server, worker, cfg, runs_dir)
+    dash = Dashboard(server, worker, cfg, runs_dir, ghost=True)
     url = f"http://127.0.0.1:{server.get_port()}"
 
     def step() -> int:
@@ -241,10 +246,17 @@ def bench_kind(kind: str, cfg: Any, runs_dir: Path, args: argparse.Namespace,
 
     tab: dict[str, Any] = {}
 
+    def evaluations(on: bool) -> None:
+        """Periodic evaluations on or off (thread worker: the runner reads its config every step)."""
+        runner = getattr(worker, "runner", None)
+        if runner is not None:
+            runner.config = runner.config.replace(eval_interval=cfg.eval_interval if on else 0)
+
     def go_headless(launch: Any) -> None:
         if "browser" in tab:
             tab.pop("page")
             tab.pop("browser").close()
+        evaluations(False)
         dash.suspend_updates(True)
         if isinstance(worker, ProcessWorker):
             worker.set_forwarding(False)
@@ -253,6 +265,7 @@ def bench_kind(kind: str, cfg: Any, runs_dir: Path, args: argparse.Namespace,
     def go_browser(launch: Any) -> None:
         if isinstance(worker, ProcessWorker):
             worker.set_forwarding(True)
+        evaluations(True)
         dash.suspend_updates(False)
         if "browser" in tab:
             tab.pop("page")
@@ -262,7 +275,7 @@ def bench_kind(kind: str, cfg: Any, runs_dir: Path, args: argparse.Namespace,
         page.set_default_timeout(300_000)
         page.goto(url, wait_until="commit")
         page.wait_for_function("() => document.readyState == 'complete' && "
-                               "Object.keys((window.__viserTestpoints||{}).uplots||{}).length == 5")
+                               "Object.keys((window.__viserTestpoints||{}).uplots||{}).length == 6")
         page.add_style_tag(content=HIDE_3D)
         page.evaluate(PAGE_PROBE)
 
@@ -287,9 +300,10 @@ def bench_kind(kind: str, cfg: Any, runs_dir: Path, args: argparse.Namespace,
                     if state == "browser":
                         page = tab["page"]
                         probe0, u0 = page.evaluate(PROBE_READ), dash.scene_updates
+                    e0 = _evals(dash)
                     steps, secs, cores = _count(step, args.window, cpu)
                     w = Window(kind, pair, state, steps, secs, load=os.getloadavg()[0], cpu_train=cores["train"],
-                               cpu_server=cores["server"], cpu_browser=cores["browser"])
+                               cpu_server=cores["server"], cpu_browser=cores["browser"], evals=_evals(dash) - e0)
                     if state == "browser":
                         probe1 = page.evaluate(PROBE_READ)
                         page_s = (probe1["now"] - probe0["now"]) / 1000.0
@@ -307,6 +321,17 @@ def bench_kind(kind: str, cfg: Any, runs_dir: Path, args: argparse.Namespace,
         server.stop()
         worker.close()
     return out
+
+
+def _evals(dash: Any) -> int:
+    """Evaluations written to the current run's evaluations.jsonl so far."""
+    files = dash._files
+    if files is None:
+        return 0
+    try:
+        return sum(1 for _ in open(files.run_dir / "evaluations.jsonl"))
+    except OSError:
+        return 0
 
 
 def _ratios(windows: list[Window], kind: str) -> list[float]:
@@ -344,17 +369,24 @@ def write_report(windows: list[Window], path: Path, args: argparse.Namespace) ->
         "training thread or process, the server (the rest of the dashboard process), and the browser "
         "(chromium plus the Playwright driver).",
         "",
+        "In the browser windows the dashboard also evaluates the deterministic policy for the learning "
+        f"curve every {args.eval_interval:,} steps ({args.eval_episodes} episodes through the filter, in the "
+        "training thread, so their CPU counts against training) and flies the LQR ghost; 'evals' counts the "
+        "evaluations that fell in the window. Headless windows of the thread worker run without evaluations; "
+        "the process worker's child evaluates in both states.",
+        "",
         "| worker | pair | state | steps/s | scene pushes/s (server) | pose changes/s (in page) "
-        "| V(e) chart updates/s (in page) | load | CPU train | CPU server | CPU browser |",
-        "|---|---|---|---|---|---|---|---|---|---|---|",
+        "| V(e) chart updates/s (in page) | evals | load | CPU train | CPU server | CPU browser |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for w in windows:
         lines.append(f"| {w.kind} | {w.pair} | {w.state} | {w.steps_per_s:.1f} | {_f(w.scene_hz)} | "
-                     f"{_f(w.pose_hz)} | {_f(w.plot_hz)} | {w.load:.1f} | {w.cpu_train:.2f} | {w.cpu_server:.2f} "
-                     f"| {w.cpu_browser:.2f} |")
+                     f"{_f(w.pose_hz)} | {_f(w.plot_hz)} | {w.evals} | {w.load:.1f} | {w.cpu_train:.2f} "
+                     f"| {w.cpu_server:.2f} | {w.cpu_browser:.2f} |")
     lines += ["", "| worker | pairs | median ratio browser / headless | min | max | mean steps/s headless "
               "| mean steps/s browser | mean CPU server, headless → browser | mean CPU browser | "
-              "train steps per CPU-s, headless → browser |", "|---|---|---|---|---|---|---|---|---|---|"]
+              "train steps per CPU-s, headless → browser | ratio per CPU-s |",
+              "|---|---|---|---|---|---|---|---|---|---|---|"]
     for kind in dict.fromkeys(w.kind for w in windows):
         r = _ratios(windows, kind)
         if not r:
@@ -370,7 +402,8 @@ def write_report(windows: list[Window], path: Path, args: argparse.Namespace) ->
         lines.append(f"| {kind} | {len(r)} | **{statistics.median(r):.3f}** | {min(r):.3f} | {max(r):.3f} | "
                      f"{mean('steps_per_s', 'headless'):.1f} | {mean('steps_per_s', 'browser'):.1f} | "
                      f"{mean('cpu_server', 'headless'):.2f} → {mean('cpu_server', 'browser'):.2f} | "
-                     f"{mean('cpu_browser', 'browser'):.2f} | {per_cpu('headless'):.1f} → {per_cpu('browser'):.1f} |")
+                     f"{mean('cpu_browser', 'browser'):.2f} | {per_cpu('headless'):.1f} → {per_cpu('browser'):.1f} | "
+                     f"**{per_cpu('browser') / per_cpu('headless'):.3f}** |")
     text = "\n".join(lines) + "\n"
     path.parent.mkdir(parents=True, exist_ok=True)
     path.write_text(text)
@@ -399,6 +432,7 @@ def main(argv: list[str] | None = None) -> int:
 
     logging.basicConfig(level=logging.WARNING)
     cfg = bench_config(args.learning_starts)
+    args.eval_interval, args.eval_episodes = cfg.eval_interval, cfg.eval_episodes
     windows: list[Window] = []
     with tempfile.TemporaryDirectory(prefix="sacclf-dashbench-") as tmp:
         for kind in (k.strip() for k in args.kinds.split(",")):

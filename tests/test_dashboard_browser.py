@@ -1,11 +1,16 @@
 """The dashboard in a real browser: Debian's chromium, headless, driven by Playwright.
 
 The dashboard runs in this process (viser server, controller and the default training worker,
-on a free port) with real SAC-CLF training on the satellite (small networks). The test finds the
-eta0, omega_eta and beta controls in the page, changes eta0 by typing into its number box and
-checks the running filter holds the new value within 2 s; checks that a refused value snaps
-back in the page with the reason shown; that a second tab shows the same value; that the charts
-receive growing data and the satellite node moves; and takes a screenshot (into the test's temporary
+on a free port) with real SAC-CLF training on the satellite (small networks, an evaluation of
+the policy every 300 steps) behind an operator passcode. One browser session: the first tab
+unlocks with the passcode, finds the eta0, omega_eta and beta controls, changes eta0 by typing
+into its number box and checks the running filter holds the new value within 2 s; checks that a
+refused value snaps back with the reason shown; that the charts receive growing data and the
+satellite node moves; that the learning curve has at least two evaluation points and its two
+reference lines, and the eta0 change as a labelled marker; that a Kick raises V(e) in the chart
+and V then decays, with a kick marker; that the LQR ghost appears and disappears with its
+checkbox; that every chart's y axis has at least three tick labels; and that a second, locked
+tab sees the same value but its Kick is refused. It takes a screenshot (into the test's temporary
 directory; ``SACCLF_SCREENSHOT=docs/dashboard.png`` refreshes the README's picture).
 WebGL is software-rendered here, so the test checks function, not frame rate.
 """
@@ -25,6 +30,7 @@ sync_api = pytest.importorskip("playwright.sync_api")
 
 from _support import free_port  # noqa: E402
 
+from app.auth import AccessPolicy, OperatorGate  # noqa: E402
 from app.server import Dashboard, make_server  # noqa: E402
 from app.worker import DEFAULT_WORKER, make_worker, wait_for  # noqa: E402
 from sacclf_core.config import RunConfig  # noqa: E402
@@ -32,6 +38,7 @@ from sacclf_core.config import RunConfig  # noqa: E402
 pytestmark = pytest.mark.browser
 
 CHROMIUM = Path("/usr/bin/chromium")
+CODE = "browser-test-passcode"
 CHROMIUM_ARGS = ["--headless=new", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
                  "--disable-background-networking", "--disable-component-update", "--disable-sync"]
 #: where the screenshot goes when set (relative to the repository root), else the test's tmp_path
@@ -51,17 +58,64 @@ def _number_box(page: sync_api.Page, label: str) -> sync_api.Locator:
 
 
 def _charts(page: sync_api.Page) -> dict[str, dict]:
-    """Title -> {n: samples, last_x} of every uPlot chart in the page (viser's E2E testpoint)."""
+    """Title -> {n, last_x, data, axes} of every uPlot chart in the page (viser's E2E testpoint).
+
+    ``data``: the series as lists (NaN/null as None); ``axes``: per axis its side and the tick
+    labels uPlot drew (``_values``).
+    """
     return page.evaluate("""() => {
       const ups = (window.__viserTestpoints || {}).uplots || {};
       const out = {};
       for (const {chart} of Object.values(ups)) {
         const title = chart.root.querySelector('.u-title').textContent;
         const x = chart.data[0];
-        out[title] = {n: x.length, last_x: x[x.length - 1]};
+        out[title] = {n: x.length, last_x: x[x.length - 1],
+                      data: chart.data.map(s => Array.from(s, v => (v === null || Number.isNaN(v)) ? null : v)),
+                      axes: chart.axes.map(a => ({side: a.side, values: (a._values || []).map(String)}))};
       }
       return out;
     }""")
+
+
+LEARN = "Learning curve: deterministic policy through the filter (lower is better)"
+V_TITLE = "CLF value V(e) this episode"
+
+
+def _marker_labels(chart: dict) -> list[str]:
+    """Labels drawn on the top (marker) axes of a chart."""
+    return [v for a in chart["axes"] if a["side"] == 0 for v in a["values"]]
+
+
+def _kick_then_decay(chart: dict) -> bool:
+    """The V(e) series jumps up by 10x or more from one step to the next and then falls again."""
+    V = [v for v in chart["data"][1] if v is not None]
+    for i in range(1, len(V) - 5):
+        if V[i - 1] > 0 and V[i] > 10 * V[i - 1] and max(V[i:]) <= 1.5 * V[i] and V[-1] < 0.8 * max(V[i:i + 3]):
+            return True
+    return False
+
+
+def _node(page: sync_api.Page, name: str) -> dict | None:
+    """Visibility and pose of a scene node as the page holds them."""
+    return page.evaluate("""(name) => {
+      const tree = window.__viserSceneTree && window.__viserSceneTree.getState();
+      const node = tree && tree[name];
+      const pose = window.__viserMutable && window.__viserMutable.nodePoseData[name];
+      if (!node) return null;
+      return {visible: node.visibility !== false, wxyz: pose ? Array.from(pose.wxyz) : null};
+    }""", name)
+
+
+def _input(page: sync_api.Page, label: str) -> sync_api.Locator:
+    """The input element labelled ``label``."""
+    lab = page.locator("label").filter(has_text=re.compile(f"^{re.escape(label)}$"))
+    lab.wait_for(timeout=90_000)
+    return lab.locator("xpath=ancestor::div[contains(@class, 'mantine-Flex-root')][1]").locator("input").first
+
+
+def _kicks(dash: Dashboard) -> int:
+    path = Path(dash.worker.status().out_dir) / "events.jsonl"
+    return sum('"event": "kick"' in line for line in path.read_text().splitlines())
 
 
 def _satellite_pose(page: sync_api.Page) -> list[float] | None:
@@ -75,10 +129,12 @@ def _satellite_pose(page: sync_api.Page) -> list[float] | None:
 def dashboard(tmp_path: Path):
     config = RunConfig.for_env("satellite").with_overrides(
         ["total_steps=1000000", "env.horizon=200", "final_eval=false", "checkpoint_interval=0",
-         "save_replay_buffer=false", "sac.learning_starts=100", "sac.batch_size=64", "sac.net_arch=32,32"])
+         "save_replay_buffer=false", "sac.learning_starts=100", "sac.batch_size=64", "sac.net_arch=32,32",
+         "eval_interval=300", "eval_episodes=2"])
     server = make_server("127.0.0.1", free_port())
     worker = make_worker(DEFAULT_WORKER)
     dash = Dashboard(server, worker, config, tmp_path / "runs")
+    OperatorGate(dash, AccessPolicy(host="127.0.0.1", passcode=CODE))
     dash.start()
     try:
         yield dash, f"http://127.0.0.1:{server.get_port()}"
@@ -96,6 +152,11 @@ def test_dashboard_in_chromium(dashboard: tuple[Dashboard, str], tmp_path: Path)
         try:
             page = browser.new_page(viewport={"width": 1600, "height": 1100})
             page.goto(url)
+            # this tab unlocks with the operator passcode
+            _input(page, "passcode").fill(CODE)
+            page.get_by_role("button", name="Unlock").click()
+            sync_api.expect(page.get_by_text("unlocked: this tab may change the run")).to_be_visible(timeout=30_000)
+
             boxes = {name: _number_box(page, name) for name in ("eta0", "omega_eta", "beta")}
             for box in boxes.values():
                 sync_api.expect(box).to_be_visible()
@@ -103,22 +164,19 @@ def test_dashboard_in_chromium(dashboard: tuple[Dashboard, str], tmp_path: Path)
             assert wait_for(lambda: worker.status() is not None and worker.status().step > 20, 120)
 
             # the charts fill and keep growing; the satellite turns
-            page.wait_for_function("() => Object.keys((window.__viserTestpoints||{}).uplots||{}).length == 5",
+            page.wait_for_function("() => Object.keys((window.__viserTestpoints||{}).uplots||{}).length == 6",
                                    timeout=60_000)
-            v_title = "CLF value V(e) this episode"
-            assert wait_for(lambda: _charts(page)[v_title]["n"] > 5, 60), _charts(page)
+            assert wait_for(lambda: _charts(page)[V_TITLE]["n"] > 5, 60), _charts(page)
             first, pose0 = _charts(page), _satellite_pose(page)
-            assert wait_for(lambda: _charts(page)[v_title] != first[v_title] and _satellite_pose(page) != pose0, 30)
-            seen = _charts(page)[v_title]
-            assert seen["n"] > first[v_title]["n"] or seen["last_x"] < first[v_title]["last_x"]  # grew, or new episode
+            assert wait_for(lambda: _charts(page)[V_TITLE]["n"] != first[V_TITLE]["n"]
+                            and _satellite_pose(page) != pose0, 30)
             assert pose0 is not None and len(pose0) == 4
 
             # change eta0 in the page: the running filter has it within 2 s
             boxes["eta0"].fill("0.42")
             t0 = time.monotonic()
             assert wait_for(lambda: worker.filter_params().eta0 == 0.42, 2.0), worker.filter_params()
-            elapsed = time.monotonic() - t0
-            assert elapsed < 2.0
+            assert time.monotonic() - t0 < 2.0
             sync_api.expect(page.get_by_text("eta0 = 0.42 sent to the running filter")).to_be_visible()
 
             # a refused value says why and snaps back in the page
@@ -127,15 +185,62 @@ def test_dashboard_in_chromium(dashboard: tuple[Dashboard, str], tmp_path: Path)
             sync_api.expect(boxes["eta0"]).to_have_value("0.42", timeout=10_000)
             assert worker.filter_params().eta0 == 0.42
 
-            # a second tab sees the same run and the same value
+            # the learning curve: two evaluations or more, both reference lines, the eta0 change as a marker
+            def learning_ready() -> bool:
+                c = _charts(page)[LEARN]
+                evals = [v for v in c["data"][1] if v is not None]
+                lqr = [v for v in c["data"][3] if v is not None]
+                alone = [v for v in c["data"][4] if v is not None]
+                return len(evals) >= 2 and bool(lqr) and bool(alone) and "eta0 0.42" in _marker_labels(c)
+            assert wait_for(learning_ready, 180), _charts(page)[LEARN]
+            learn = _charts(page)[LEARN]
+            assert len({v for v in learn["data"][3] if v is not None}) == 1  # a horizontal line
+            assert all(v > 0 for v in learn["data"][1] if v is not None)
+
+            # a Kick raises V(e) in the chart and V decays afterwards; the kick is marked
+            kick_button = page.get_by_role("button", name="Kick")
+            seen = None
+            for _ in range(3):  # an episode may end right after a kick: kick again
+                before = _kicks(dash)
+                kick_button.click()
+                assert wait_for(lambda b=before: _kicks(dash) > b, 10), "the kick did not reach the run"
+                if wait_for(lambda: _kick_then_decay(_charts(page)[V_TITLE]) and "kick 0.5" in
+                            _marker_labels(_charts(page)[V_TITLE]), 8, period=0.05):
+                    seen = _charts(page)[V_TITLE]
+                    break
+            assert seen is not None, _charts(page)[V_TITLE]
+            sync_api.expect(page.get_by_text("kick of 0.5 rad/s sent")).to_be_visible()
+
+            # the LQR ghost appears beside the satellite and turns; then it is hidden again
+            ghost_box = _input(page, "LQR ghost")
+            assert _node(page, "/ghost")["visible"] is False
+            ghost_box.check()
+            assert wait_for(lambda: _node(page, "/ghost")["visible"] is True, 10)
+            g0 = _node(page, "/ghost/satellite")["wxyz"]
+            assert wait_for(lambda: _node(page, "/ghost/satellite")["wxyz"] != g0, 20)
+            ghost_box.uncheck()
+            assert wait_for(lambda: _node(page, "/ghost")["visible"] is False, 10)
+            assert dash.scene.ghost_root.visible is False
+
+            # every chart's y axis carries at least three tick labels
+            for title, chart in _charts(page).items():
+                left = [a for a in chart["axes"] if a["side"] == 3]
+                assert left and len([v for v in left[0]["values"] if v]) >= 3, (title, chart["axes"])
+
+            # a second tab sees the same run and value, but it is locked: its Kick is refused
             other = browser.new_page(viewport={"width": 1200, "height": 800})
             other.goto(url)
             sync_api.expect(_number_box(other, "eta0")).to_have_value("0.42", timeout=60_000)
+            before = _kicks(dash)
+            other.get_by_role("button", name="Kick").click()
+            sync_api.expect(other.get_by_text("kick was not changed").first).to_be_visible(timeout=10_000)
+            time.sleep(1.0)
+            assert _kicks(dash) == before
             other.close()
 
-            # the changes list and the status show the change
+            # the changes list shows the change
             sync_api.expect(page.get_by_text(re.compile(r"eta0\s*0\.1 → 0\.42"))).to_be_visible()
-            assert wait_for(lambda: len(_charts(page)["Episode cost J over episodes (lower is better)"]) > 0, 5)
+            ghost_box.check()  # the screenshot shows the ghost
             target = os.environ.get(SCREENSHOT_ENV)
             _screenshot(page, dash, ROOT / target if target else tmp_path / "dashboard.png")
         finally:
@@ -148,7 +253,7 @@ def _screenshot(page: sync_api.Page, dash: Dashboard, path: Path) -> None:
     for button in page.locator(".mantine-Notification-closeButton").all():
         if button.is_visible():
             button.click()
-    page.mouse.move(800, 990)  # keep the cursor off the charts
+    page.mouse.move(800, 1090)  # keep the cursor off the charts
     time.sleep(1.0)
     path.parent.mkdir(parents=True, exist_ok=True)
     page.screenshot(path=str(path))
