@@ -378,17 +378,17 @@ class LivePlots:
             t = a["t"]
             ref = decay_reference(t, a["V"], a["eta"])
             self.handles["V"].data = (t, a["V"], ref)
-            self._set_layout("V", nice_axis(np.concatenate([a["V"], ref[:1]]), ticks=4), None, ep_markers, {})
+            self._set_layout("V", nice_axis(np.concatenate([a["V"], ref[:1]]), ticks=5), None, ep_markers, {})
             eta0 = a["eta"] / (1.0 + a["k_eta"])  # eta = eta0 (1 + k_eta): the eta0 each step used
             self.handles["eta"].data = (t, a["eta"], eta0)
-            self._set_layout("eta", nice_axis(np.concatenate([a["eta"], eta0]), ticks=4), None, ep_markers, {})
+            self._set_layout("eta", nice_axis(np.concatenate([a["eta"], eta0]), ticks=5), None, ep_markers, {})
             cols: list[np.ndarray] = [t]
             nan = np.full_like(t, np.nan)
             for i in range(self._m):  # a trace of another system (just after a switch) gives NaN columns
                 cols.append(a["u_rl"][:, i] if i < a["u_rl"].shape[1] else nan)
                 cols.append(a["u"][:, i] if i < a["u"].shape[1] else nan)
             self.handles["u"].data = tuple(cols)
-            self._set_layout("u", nice_axis(np.concatenate(cols[1:]), ticks=4), None, ep_markers, {})
+            self._set_layout("u", nice_axis(np.concatenate(cols[1:]), ticks=5), None, ep_markers, {})
             self.handles["filter"].data = (t, a["intervened"], a["violated"], a["slack"])
             self._set_layout("filter", ((-0.05, 1.05), (0.0, 0.5, 1.0), ("0", "0.5", "1")),
                              ("slack ε", nice_axis(a["slack"], ticks=3), "slack"), ep_markers, {})
@@ -403,7 +403,7 @@ class LivePlots:
                 i = int(np.searchsorted(ends, mk.step))  # the episode the step fell in
                 cost_markers.append((float(ep[i]) if i < len(ep) else float(ep[-1]) + 1.0, mk.kind, mk.label))
             rate_ticks = ((0.0, 1.0), (0.0, 0.25, 0.5, 0.75, 1.0), ("0%", "25%", "50%", "75%", "100%"))
-            self._set_layout("cost", nice_axis(cost, ticks=4), ("viol. rate", rate_ticks, "rate"), tuple(cost_markers),
+            self._set_layout("cost", nice_axis(cost, ticks=5), ("viol. rate", rate_ticks, "rate"), tuple(cost_markers),
                              {"rate": {"range": (0.0, 1.0)}}, x_max=_round_up(float(ep[-1]) + 1.0))
         if learning is not None and self.handles:
             key = (learning.version, history.version)
@@ -457,5 +457,5 @@ class LivePlots:
             series = list(self.handles["learn"].series)
             series[5] = {**series[5], "label": f"run {lv.overlay_label}" if lv.overlay_label else "other run (none)"}
             self.handles["learn"].series = tuple(series)
-        self._set_layout("learn", nice_axis(np.concatenate(span), ticks=4), right, marks, scales,
+        self._set_layout("learn", nice_axis(np.concatenate(span), ticks=5), right, marks, scales,
                          x_max=_round_up(float(x[-1])))

@@ -402,6 +402,8 @@ class Dashboard:
                 if name == "ghost":
                     self.scene.set_ghost(bool(value))
                     self._ghost_episode = None  # fly it for the current episode
+                    if value and self.view["pace"] != PACE_OPTIONS[0]:
+                        self._fly_ghost()
                 elif name == "pace":
                     self._replay = None
                 elif name == "compare":
@@ -444,8 +446,9 @@ class Dashboard:
             moved = bool(tel.steps)
             self.trace.extend(tel.steps)
             self.history.extend(tel.episodes)
-            if moved and self.view["ghost"] and self.trace.episode != self._ghost_episode:
-                self._fly_ghost()
+            if (moved and self.view["ghost"] and self.view["pace"] == PACE_OPTIONS[0]
+                    and self.trace.episode != self._ghost_episode):
+                self._fly_ghost()  # (at real-time pace the replay flies it when it starts an episode)
             x, t, ep_x, v0 = self._scene_state(moved)
             with self.server.atomic():
                 if x is not None:

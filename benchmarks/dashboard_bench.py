@@ -350,8 +350,8 @@ def write_report(windows: list[Window], path: Path, args: argparse.Namespace) ->
         f"Command: `python benchmarks/dashboard_bench.py --pairs {args.pairs} --window {args.window:g} "
         f"--browser-priority {args.browser_priority}` (also `sacclf bench dashboard`).",
         f"Machine: {platform.machine()}, {os.cpu_count()} CPU(s), Python {platform.python_version()}, "
-        f"{time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())}. The machine was shared with other jobs "
-        "(load: 1-minute load average at the end of each window).",
+        f"{time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())}, niceness {os.nice(0)} (both states alike). "
+        "The machine was shared with other jobs (load: 1-minute load average at the end of each window).",
         "",
         f"One satellite SAC-CLF run per worker kind (default SAC network, learning_starts = "
         f"{args.learning_starts}); windows of {args.window:g} s alternate on that run between "

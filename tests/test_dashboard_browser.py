@@ -17,6 +17,7 @@ WebGL is software-rendered here, so the test checks function, not frame rate.
 
 from __future__ import annotations
 
+import json
 import os
 import re
 import time
@@ -86,12 +87,14 @@ def _marker_labels(chart: dict) -> list[str]:
     return [v for a in chart["axes"] if a["side"] == 0 for v in a["values"]]
 
 
-def _kick_then_decay(chart: dict) -> bool:
-    """The V(e) series jumps up by 10x or more from one step to the next and then falls again."""
-    V = [v for v in chart["data"][1] if v is not None]
+def _kick_then_decay(chart: dict, kick: dict) -> bool:
+    """The V(e) series steps up to the kick's V_after (from V below it) and then falls again."""
+    V = chart["data"][1]
     for i in range(1, len(V) - 5):
-        if V[i - 1] > 0 and V[i] > 10 * V[i - 1] and max(V[i:]) <= 1.5 * V[i] and V[-1] < 0.8 * max(V[i:i + 3]):
-            return True
+        if V[i] is not None and V[i - 1] is not None and abs(V[i] / kick["V_after"] - 1) < 1e-3 \
+                and V[i - 1] < 0.7 * V[i]:
+            after = [v for v in V[i:] if v is not None]
+            return len(after) > 5 and after[-1] < 0.8 * V[i]
     return False
 
 
@@ -113,9 +116,10 @@ def _input(page: sync_api.Page, label: str) -> sync_api.Locator:
     return lab.locator("xpath=ancestor::div[contains(@class, 'mantine-Flex-root')][1]").locator("input").first
 
 
-def _kicks(dash: Dashboard) -> int:
+def _kicks(dash: Dashboard) -> list[dict]:
+    """The kick events of the current run."""
     path = Path(dash.worker.status().out_dir) / "events.jsonl"
-    return sum('"event": "kick"' in line for line in path.read_text().splitlines())
+    return [json.loads(line) for line in path.read_text().splitlines() if '"event": "kick"' in line]
 
 
 def _satellite_pose(page: sync_api.Page) -> list[float] | None:
@@ -201,10 +205,12 @@ def test_dashboard_in_chromium(dashboard: tuple[Dashboard, str], tmp_path: Path)
             kick_button = page.get_by_role("button", name="Kick")
             seen = None
             for _ in range(3):  # an episode may end right after a kick: kick again
-                before = _kicks(dash)
+                before = len(_kicks(dash))
                 kick_button.click()
-                assert wait_for(lambda b=before: _kicks(dash) > b, 10), "the kick did not reach the run"
-                if wait_for(lambda: _kick_then_decay(_charts(page)[V_TITLE]) and "kick 0.5" in
+                assert wait_for(lambda b=before: len(_kicks(dash)) > b, 10), "the kick did not reach the run"
+                kick = _kicks(dash)[-1]
+                assert kick["V_after"] > kick["V_before"] and kick["size"] == 0.5
+                if wait_for(lambda k=kick: _kick_then_decay(_charts(page)[V_TITLE], k) and "kick 0.5" in
                             _marker_labels(_charts(page)[V_TITLE]), 8, period=0.05):
                     seen = _charts(page)[V_TITLE]
                     break
@@ -231,16 +237,31 @@ def test_dashboard_in_chromium(dashboard: tuple[Dashboard, str], tmp_path: Path)
             other = browser.new_page(viewport={"width": 1200, "height": 800})
             other.goto(url)
             sync_api.expect(_number_box(other, "eta0")).to_have_value("0.42", timeout=60_000)
-            before = _kicks(dash)
+            before = len(_kicks(dash))
             other.get_by_role("button", name="Kick").click()
             sync_api.expect(other.get_by_text("kick was not changed").first).to_be_visible(timeout=10_000)
             time.sleep(1.0)
-            assert _kicks(dash) == before
+            assert len(_kicks(dash)) == before
             other.close()
 
             # the changes list shows the change
             sync_api.expect(page.get_by_text(re.compile(r"eta0\s*0\.1 → 0\.42"))).to_be_visible()
+
+            # Reset: a new run, and the previous run's learning curve on the same axes to compare with
+            previous = Path(worker.status().out_dir).name
+            page.get_by_role("button", name="Reset").click()
+            assert wait_for(lambda: Path(worker.status().out_dir).name != previous, 60)
+
+            def overlaid() -> bool:
+                c = _charts(page)[LEARN]
+                return len([v for v in c["data"][5] if v is not None]) >= 2 and \
+                    len([v for v in c["data"][1] if v is not None]) >= 1
+            assert wait_for(overlaid, 120), _charts(page)[LEARN]
+            assert dash.learning.overlay_label == previous
+            boxes["beta"].fill("0.5")  # a marker in the new run, for the screenshot
+            assert wait_for(lambda: worker.filter_params().beta == 0.5, 5)
             ghost_box.check()  # the screenshot shows the ghost
+            kick_button.click()
             target = os.environ.get(SCREENSHOT_ENV)
             _screenshot(page, dash, ROOT / target if target else tmp_path / "dashboard.png")
         finally:
@@ -249,12 +270,13 @@ def test_dashboard_in_chromium(dashboard: tuple[Dashboard, str], tmp_path: Path)
 
 def _screenshot(page: sync_api.Page, dash: Dashboard, path: Path) -> None:
     """A screenshot at ``path``, once episodes have finished and the current one is half through."""
-    wait_for(lambda: dash.worker.status().episodes >= 2 and len(dash.trace) >= 120, 120)
+    wait_for(lambda: len(dash.learning.eval_steps) >= 3, 120)
     for button in page.locator(".mantine-Notification-closeButton").all():
         if button.is_visible():
             button.click()
     page.mouse.move(800, 1090)  # keep the cursor off the charts
-    time.sleep(1.0)
+    wait_for(lambda: 90 <= len(dash.trace) <= 130, 60, period=0.01)
+    time.sleep(0.3)
     path.parent.mkdir(parents=True, exist_ok=True)
     page.screenshot(path=str(path))
     assert path.stat().st_size > 50_000

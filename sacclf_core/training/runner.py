@@ -438,7 +438,9 @@ class Runner:
             x_after[:2] += delta
         x_after = self.system.normalize_state(x_after)
         base.state = x_after
-        loc["new_obs"][0] = base._obs()  # SB3 acts on (and stores as next observation) the kicked state
+        obs = base._obs()
+        observe = getattr(self.env, "_observe", None)  # the wrapper's own observation (e.g. the constraint)
+        loc["new_obs"][0] = observe(obs) if observe is not None else obs  # SB3 acts on, and stores, the kicked state
         V = [self.clf.V(self.system.error(x)) for x in (x_before, x_after)]
         self.record.event("kick", step, episode=self._episodes, t=float(base.steps * base.dt), size=request["size"],
                           delta=request["delta"], x_before=x_before.tolist(), x_after=x_after.tolist(),
