@@ -573,14 +573,18 @@ class Runner:
         fresh = exact is not None and exact["sb3"].get("_last_obs") is None
         base = self.env.base
         x = np.asarray(r["env_state"], dtype=np.float64)
-        if not fresh and x.shape == (self.system.n,) and np.all(np.isfinite(x)):
+        placed = not fresh and x.shape == (self.system.n,) and np.all(np.isfinite(x))
+        if placed:
             base.state = x
             base.steps = int(r["env_steps"])
-            obs = base._obs()[None, :]
-            self.model._last_obs = obs
-            self.model._last_original_obs = obs
             self._acc.__dict__.update(_acc_from_dict(r.get("accumulator")))
         self.filter.load_state_dict(f)
+        if placed:  # the observation of the restored state, as the training env forms it (format 2 overrides it)
+            obs = base._obs()
+            extend = getattr(self.env, "_observe", None)  # a wrapper that appends to the plant's observation
+            obs = (extend(obs) if callable(extend) else obs)[None, :]
+            self.model._last_obs = obs
+            self.model._last_original_obs = obs
         self.model._episode_num = self._episodes
         self._restore = None
         if exact is None:
