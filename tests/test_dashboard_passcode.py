@@ -56,8 +56,9 @@ def _stop(proc: subprocess.Popen[str]) -> str:
 
 
 def _tab(url: str) -> WsClient:
+    """A connected client once the shared controls and its own panel (Load a run) have arrived."""
     c = WsClient(url).connect()
-    assert c.wait_for(lambda: c.find("eta0") is not None and c.find("Kick") is not None, 60)
+    assert c.wait_for(lambda: all(c.find(x) is not None for x in ("eta0", "Kick", "Resume this run")), 60)
     return c
 
 
@@ -76,6 +77,7 @@ def test_beyond_loopback_the_printed_passcode_unlocks_one_tab_and_others_stay_re
             assert viewer.markdown_containing("Viewing only until unlocked")
             eta0 = operator.find("eta0")
             # the operator unlocks with the printed passcode and changes eta0: every tab sees it
+            assert operator.wait_for(lambda: operator.find("Unlock") is not None, 20)
             operator.set_value(operator.find("passcode"), code)
             operator.click(operator.find("Unlock"))
             assert operator.wait_for(lambda: operator.markdown_containing("unlocked: this tab may change"), 20)

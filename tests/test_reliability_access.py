@@ -189,7 +189,7 @@ def test_viewers_watch_and_only_the_unlocked_tab_changes_the_run(served, caplog:
     operator = _tab(url)
     operator_id = _client_id(dash, before)
     try:
-        assert viewer.markdown_containing("Viewing only until unlocked")
+        assert viewer.wait_for(lambda: viewer.markdown_containing("Viewing only until unlocked"), 10)
         eta0 = viewer.find("eta0")
         # a viewer's slider move is undone on every tab and changes nothing in the run
         viewer.set_value(eta0, 0.7)
@@ -241,7 +241,7 @@ def test_without_a_passcode_beyond_loopback_the_dashboard_is_read_only(served) -
     dash, gate, url = served
     tab = _tab(url)
     try:
-        assert tab.markdown_containing("Read-only dashboard")
+        assert tab.wait_for(lambda: tab.markdown_containing("Read-only dashboard"), 10)
         eta0 = tab.find("eta0")
         assert tab.prop(eta0, "disabled") is True
         assert tab.wait_for(lambda: tab.prop(tab.find("Pause"), "disabled") is True, 5)
