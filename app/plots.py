@@ -449,8 +449,8 @@ class LivePlots:
         span = [cols["eval"], cols["other"], data[3][:1], data[4][:1]]
         if lv.env == "nct":
             span.append(data[6][:1])
-        if len(train):
-            span.append(np.array([np.percentile(train, 90)]))
+        if len(train) and not np.isfinite(cols["eval"]).any():  # until the first evaluation
+            span.append(np.array([np.percentile(train, 90)]))  # (then the early episodes may run off the top)
         marks = tuple((float(mk.step), mk.kind, mk.label) for mk in lv.markers)
         if lv.overlay_label != self._overlay_label:
             self._overlay_label = lv.overlay_label

@@ -398,6 +398,10 @@ class Dashboard:
                 self.controls.pace.value = self.view["pace"]
                 return
             self.view[name] = value
+            handle = {"ghost": self.controls.ghost, "pace": self.controls.pace, "compare": self.controls.compare,
+                      "kick_size": self.controls.kick_size}[name]
+            if client is None and handle.value != value:  # a change made on the server: show it in the page
+                handle.value = value
             with self._data_lock:
                 if name == "ghost":
                     self.scene.set_ghost(bool(value))
