@@ -142,14 +142,13 @@ class EnvConfig(_Config):
     canonical_obs: bool = True
 
     def __post_init__(self) -> None:
-        check_choice("env.name", self.name, ENV_NAMES)
+        from sacclf_core.systems import system_class  # local: the systems import this module
+
+        presets = system_class(self.name, what="env.name").bias_presets  # built-in, registered or module:Class
         if not isinstance(self.canonical_obs, bool):
             raise ConfigError(f"env.canonical_obs must be true or false, got {self.canonical_obs!r}")
         if not isinstance(self.bias, str):
             raise ConfigError(f"env.bias must be a preset name, got {self.bias!r}")
-        from sacclf_core.systems import SYSTEMS  # local: the systems import this module
-
-        presets = SYSTEMS[self.name].bias_presets
         if self.bias not in presets:
             raise ConfigError(f"env.bias must be one of {', '.join(map(repr, presets))} for {self.name}, "
                               f"got {self.bias!r}")
@@ -367,10 +366,10 @@ class RunConfig(_Config):
     @classmethod
     def for_env(cls, name: str, **changes: Any) -> RunConfig:
         """A default run on ``name`` with the system's own horizon (200 NCT, 400 satellite steps)."""
-        from sacclf_core.systems import SYSTEMS
+        from sacclf_core.systems import system_class
 
-        check_choice("env.name", name, ENV_NAMES)
-        env = EnvConfig(name=name, horizon=SYSTEMS[name].default_horizon, dt=SYSTEMS[name].default_dt)
+        system = system_class(name, what="env.name")
+        env = EnvConfig(name=name, horizon=system.default_horizon, dt=system.default_dt)
         return cls(env=env, **changes)
 
     @classmethod
