@@ -30,7 +30,8 @@ def register(subparsers: Any) -> None:
         description="Simulate a baseline controller on the true plant (with the chosen bias), print the cost J "
                     "and optionally save a figure of the states, V(e), eta(t) and the commands.",
     )
-    p.add_argument("--env", choices=["nct", "satellite"], default="satellite", help="system (default satellite)")
+    p.add_argument("--env", default="satellite", metavar="SYSTEM",
+                   help="system: nct, satellite or a user's System subclass as module:Class (default satellite)")
     p.add_argument("--controller", choices=["lqr", "clf-qp", "random-filtered"], default="lqr",
                    help="lqr: u = sat(-K e); clf-qp: the filter on u_rl = 0; random-filtered: uniform random "
                         "proposals through the filter (default lqr)")
@@ -95,6 +96,19 @@ _LABELS = {
 }
 
 
+def _labels(ro: Any) -> tuple[list[str], list[str]]:
+    """State and input labels of a rollout's system: its ``state_labels`` / ``action_labels``, if any."""
+    if ro.env in _LABELS:
+        return _LABELS[ro.env]
+    from sacclf_core.systems import system_class
+
+    cls = system_class(ro.env)
+    n, m = ro.x.shape[1], ro.u.shape[1]
+    xl = list(getattr(cls, "state_labels", None) or [f"x{i + 1}" for i in range(n)])
+    ul = list(getattr(cls, "action_labels", None) or (["u"] if m == 1 else [f"u{j + 1}" for j in range(m)]))
+    return xl, ul
+
+
 def save_plot(ro: Any, path: Path, *, title: str) -> None:
     """A 4-panel figure of a :class:`~sacclf_core.evaluation.Rollout`: states, V(e), eta, u."""
     import matplotlib
@@ -103,7 +117,7 @@ def save_plot(ro: Any, path: Path, *, title: str) -> None:
     import matplotlib.pyplot as plt
     import numpy as np
 
-    xl, ul = _LABELS[ro.env]
+    xl, ul = _labels(ro)
     fig, axes = plt.subplots(4, 1, figsize=(10, 11), sharex=True, constrained_layout=True)
     fig.suptitle(title, fontsize=11)
     outside = {"loc": "upper left", "bbox_to_anchor": (1.01, 1.0), "fontsize": 8, "borderaxespad": 0.0}
@@ -122,7 +136,7 @@ def save_plot(ro: Any, path: Path, *, title: str) -> None:
         ax.legend(h1 + h2, l1 + l2, loc="upper left", bbox_to_anchor=(1.13, 1.0), fontsize=8, borderaxespad=0.0)
         ax.set_title("attitude error (scalar part q3 = sqrt(1 - |q_v|^2) not shown) and body rates")
     else:
-        for i in range(2):
+        for i in range(ro.x.shape[1]):
             ax.plot(ro.t, ro.x[:, i], label=xl[i])
         ax.set_ylabel("state [-]")
         ax.legend(**outside)
@@ -162,7 +176,7 @@ def save_plot(ro: Any, path: Path, *, title: str) -> None:
         if show_proposed:
             ax.plot(tu, ro.u_rl[:, j], ".", color=f"C{j}", alpha=0.35, markersize=2.5, label=f"{ul[j]} proposed")
         ax.step(tu, ro.u[:, j], where="post", color=f"C{j}", linewidth=0.9, label=f"{ul[j]} applied")
-    ax.set_ylabel("torque [N m]" if ro.env == "satellite" else "u [-]")
+    ax.set_ylabel({"satellite": "torque [N m]", "nct": "u [-]"}.get(ro.env, "u [input units]"))
     ax.set_xlabel("time [s]")
     ax.legend(**outside)
     ax.set_title("commands" + (" (dots: proposals before the filter)" if show_proposed else ""))

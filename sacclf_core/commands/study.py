@@ -40,6 +40,9 @@ def register(subparsers: Any) -> None:
                     "once per configuration, resumable; then PNG figures, CSV and Markdown tables.",
     )
     p.add_argument("name", choices=STUDY_CHOICES, help="which study")
+    p.add_argument("--env", action="append", metavar="SYSTEM",
+                   help="system to run the study on (repeatable): nct, satellite or a user's System subclass as "
+                        "module:Class (default nct and satellite; a user's system runs the NCT profile sizes)")
     p.add_argument("--profile", choices=("quick", "paper"), default="quick",
                    help="quick: minutes, tiny nets; paper: the sizes docs/RESULTS.md reports (default quick)")
     p.add_argument("--seeds", type=_int_in(1, 100), help="seeds per configuration (default: the profile's)")
@@ -71,7 +74,8 @@ def run(args: argparse.Namespace) -> int:
 
     backend = make_backend(args.backend, workers=args.workers, address=args.address)
     results = run_studies([args.name], args.profile, out_dir=out, seeds=args.seeds, workers=args.workers or 1,
-                          run=not args.render_only, progress=progress, backend=backend, retries=args.retries)
+                          run=not args.render_only, progress=progress, backend=backend, retries=args.retries,
+                          envs=args.env)
     missing = 0
     for name, res in results.items():
         missing += res.missing

@@ -28,7 +28,9 @@ def register(subparsers: Any) -> None:
         description="Train one run per parameter point and seed (on a local process pool or a Ray cluster), "
                     "resumable; then a CSV/Markdown table and figures over the swept parameters.",
     )
-    p.add_argument("--env", choices=("nct", "satellite"), default="nct", help="system (default nct)")
+    p.add_argument("--env", default="nct", metavar="SYSTEM",
+                   help="system: nct, satellite or a user's System subclass as module:Class (default nct; a user's "
+                        "system runs the NCT profile sizes)")
     p.add_argument("--profile", choices=("quick", "paper"), default="quick",
                    help="run sizes as for `sacclf study` (default quick: tiny nets, 300 steps)")
     p.add_argument("--grid", action="append", default=[], metavar="KEY=V1,V2,...",

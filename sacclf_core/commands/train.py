@@ -48,7 +48,9 @@ def register(subparsers: Any) -> None:
         description="Train SAC-CLF (SAC through the CLF-QP safety filter) or plain SAC, writing a run directory "
                     "(config.json, episodes.csv, steps.jsonl, events.jsonl, TensorBoard, checkpoints, summary.json).",
     )
-    p.add_argument("--env", choices=["nct", "satellite"], help="environment (required unless --config/--resume)")
+    p.add_argument("--env", metavar="SYSTEM",
+                   help="system: nct, satellite, or a user's System subclass by import path, e.g. "
+                        "mypkg.plants:Pendulum (required unless --config/--resume)")
     p.add_argument("--steps", type=_positive_int, help="total environment steps of the run")
     p.add_argument("--out", type=Path, help="run directory to create")
     p.add_argument("--config", type=Path, help="RunConfig JSON file (e.g. a run's config.json)")
@@ -74,11 +76,12 @@ def resolve_config(args: argparse.Namespace) -> Any:
         except json.JSONDecodeError as e:
             raise ConfigError(f"--config: {args.config} is not valid JSON: {e}") from None
         if isinstance(data, dict) and isinstance(data.get("env", {}), dict) and "horizon" not in data.get("env", {}):
-            from sacclf_core.systems import SYSTEMS
+            from sacclf_core.systems import system_class
 
             name = data.get("env", {}).get("name", "nct")
-            if name in SYSTEMS:  # the system's own horizon, as --env gives (an unknown name fails below)
-                data = {**data, "env": {**data.get("env", {}), "horizon": SYSTEMS[name].default_horizon}}
+            # the system's own horizon, as --env gives (an unknown name fails here, naming env.name)
+            data = {**data, "env": {**data.get("env", {}), "horizon": system_class(name, what="env.name")
+                                    .default_horizon}}
         cfg = RunConfig.from_dict(data)
         if args.env is not None and args.env != cfg.env.name:
             raise ConfigError(f"--env {args.env} disagrees with env.name={cfg.env.name!r} in {args.config}; "
@@ -86,7 +89,7 @@ def resolve_config(args: argparse.Namespace) -> Any:
     elif args.env is not None:
         cfg = RunConfig.for_env(args.env)
     else:
-        raise ConfigError("--env is required (nct or satellite) unless --config or --resume is given")
+        raise ConfigError("--env is required (nct, satellite or module:Class) unless --config or --resume is given")
     sets: list[str] = []
     if args.steps is not None:
         sets.append(f"total_steps={args.steps}")

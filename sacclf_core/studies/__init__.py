@@ -39,6 +39,7 @@ from typing import TYPE_CHECKING, Any
 from sacclf_core.errors import ConfigError
 from sacclf_core.studies.executor import Outcome, Task, execute, load_summary
 from sacclf_core.studies.spec import (
+    ENVS,
     PROFILES,
     STUDY_NAMES,
     Profile,
@@ -109,6 +110,7 @@ def run_studies(
     progress: Callable[[int, int, Task, Outcome], None] | None = None,
     backend: RunBackend | None = None,
     retries: int = 0,
+    envs: Sequence[str] | None = None,
 ) -> dict[str, StudyResult]:
     """Run the named studies (``"all"`` for every one) and write their figures and tables.
 
@@ -123,9 +125,11 @@ def run_studies(
         backend: where the runs execute (:mod:`sacclf_core.studies.backends`); default a local
             process pool with ``workers`` processes.
         retries: extra attempts of a failed run before it is reported as failed.
+        envs: the systems to run the studies on; default both built-in ones (a user's system by
+            its registered name or import path; it runs the NCT profile sizes).
 
     Raises:
-        ConfigError: unknown study or profile, bad seeds or workers.
+        ConfigError: unknown study, system or profile, bad seeds or workers.
     """
     chosen: list[str] = []
     for n in names:
@@ -135,7 +139,8 @@ def run_studies(
     if not isinstance(workers, int) or isinstance(workers, bool) or not 1 <= workers <= 64:
         raise ConfigError(f"workers must be an integer in [1, 64], got {workers!r}")
     out_dir = Path(out_dir)
-    studies = {n: build_study(n, n_seeds) for n in chosen}
+    env_names = ENVS if envs is None else tuple(envs)
+    studies = {n: build_study(n, n_seeds, env_names) for n in chosen}
     all_tasks: list[Task] = []
     keys: dict[str, dict[tuple[str, str], list[str]]] = {}
     for n, st in studies.items():

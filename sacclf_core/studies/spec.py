@@ -138,7 +138,7 @@ class RunSpec:
 
     Attributes:
         study: the study that lists it.
-        env: ``"nct"`` or ``"satellite"``.
+        env: ``"nct"``, ``"satellite"`` or a user's system (registered name or import path).
         variant: the label of its row in tables and its line in figures.
         seed: training seed.
         overrides: dotted ``key=value`` overrides on top of the profile's base configuration.
@@ -188,9 +188,27 @@ def _variants_clf_design(env: str) -> list[tuple[str, tuple[str, ...], bool]]:
     ]
 
 
+def adaptive_bias(env: str) -> str:
+    """The model-bias preset of the adaptive study on ``env``: :data:`ADAPTIVE_BIAS` for the
+    built-in systems, a user's system's first preset other than ``"none"``.
+
+    Raises:
+        ConfigError: the system has no bias preset (the adaptive study is about model bias).
+    """
+    if env in ADAPTIVE_BIAS:
+        return ADAPTIVE_BIAS[env]
+    from sacclf_core.systems import system_class
+
+    presets = [b for b in system_class(env, what="env").bias_presets if b != "none"]
+    if not presets:
+        raise ConfigError(f"the adaptive study needs a model-bias preset, and system {env!r} has only 'none'; "
+                          f"give the system bias_presets and a bias(x, u), or leave the adaptive study out")
+    return presets[0]
+
+
 def _variants_adaptive(env: str) -> list[tuple[str, tuple[str, ...], bool]]:
     strict, slight = (0.1, 0.01) if env == "nct" else (0.3, 0.03)
-    bias = f"env.bias={ADAPTIVE_BIAS[env]}"
+    bias = f"env.bias={adaptive_bias(env)}"
     out = []
     for level, eta0 in (("strict", strict), ("slight", slight)):
         for kind, omega in (("constant", 0.0), ("adaptive", 0.01)):
@@ -201,7 +219,7 @@ def _variants_adaptive(env: str) -> list[tuple[str, tuple[str, ...], bool]]:
 def _baselines_adaptive(env: str) -> list[tuple[str, str, tuple[str, ...]]]:
     """The CLF-QP on a zero reference under each adaptive-study setting, and with fast adaptation."""
     strict, slight = (0.1, 0.01) if env == "nct" else (0.3, 0.03)
-    bias = f"env.bias={ADAPTIVE_BIAS[env]}"
+    bias = f"env.bias={adaptive_bias(env)}"
     out = []
     for level, eta0 in (("strict", strict), ("slight", slight)):
         for kind, omega in (("constant", 0.0), ("adaptive", 0.01), (f"omega_eta={FAST_OMEGA:g}", FAST_OMEGA)):
@@ -252,19 +270,21 @@ _BUILDERS = {
 }
 
 
-def build_study(name: str, seeds: int) -> Study:
-    """The run specifications of study ``name`` for ``seeds`` seeds (0 .. seeds-1).
+def build_study(name: str, seeds: int, envs: tuple[str, ...] = ENVS) -> Study:
+    """The run specifications of study ``name`` for ``seeds`` seeds (0 .. seeds-1) on ``envs``
+    (default both built-in systems; a user's system by its name or import path).
 
     Raises:
-        ConfigError: unknown study or bad seed count.
+        ConfigError: unknown study or system, bad seed count.
     """
     check_choice("study", name, STUDY_NAMES)
     check_int("seeds", seeds, low=1, high=100)
+    envs = check_envs(envs)
     title, builder, base_builder = _BUILDERS[name]
     runs: list[RunSpec] = []
     variants: dict[str, tuple[str, ...]] = {}
     baselines: list[BaselineSpec] = []
-    for env in ENVS:
+    for env in envs:
         vs = builder(env)
         labels = [v[0] for v in vs]
         for label, overrides, use_filter in vs:
@@ -283,17 +303,37 @@ def build_study(name: str, seeds: int) -> Study:
 STUDY_RUN_SETTINGS = ("checkpoint_interval=0", "save_replay_buffer=false", "trace_decimate=1", "final_eval=false")
 
 
+def check_envs(envs: tuple[str, ...] | list[str]) -> tuple[str, ...]:
+    """``envs`` as a tuple of distinct known systems (built-in, registered or import paths).
+
+    Raises:
+        ConfigError: empty, repeated or unknown.
+    """
+    from sacclf_core.systems import system_class
+
+    envs = tuple(envs)
+    if not envs:
+        raise ConfigError("a study needs at least one system (env)")
+    if len(set(envs)) != len(envs):
+        raise ConfigError(f"each system may be listed once, got {list(envs)}")
+    for env in envs:
+        system_class(env, what="env")
+    return envs
+
+
 def profile_overrides(profile: Profile, env: str) -> list[str]:
-    """The profile's overrides for system ``env`` (steps, horizon, nets, evaluation)."""
+    """The profile's overrides for system ``env`` (steps, horizon, nets, evaluation); a user's
+    system runs the NCT sizes (steps, evaluation interval) with its own horizon."""
+    sized = env if env in profile.total_steps else "nct"
     out = [
-        f"total_steps={profile.total_steps[env]}",
-        f"eval_interval={profile.eval_interval[env]}",
+        f"total_steps={profile.total_steps[sized]}",
+        f"eval_interval={profile.eval_interval[sized]}",
         f"eval_episodes={profile.eval_episodes}",
         f"sac.net_arch={list(profile.net_arch)}",
         f"sac.learning_starts={profile.learning_starts}",
         *profile.sac,
     ]
-    h = profile.horizon[env]
+    h = profile.horizon.get(env)
     if h is not None:
         out.append(f"env.horizon={h}")
     return out

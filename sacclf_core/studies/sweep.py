@@ -54,7 +54,7 @@ import numpy as np
 from sacclf_core.errors import ConfigError
 from sacclf_core.studies.backends import RunBackend
 from sacclf_core.studies.executor import Outcome, Task, execute
-from sacclf_core.studies.spec import ENVS, STUDY_RUN_SETTINGS, RunSpec, Study, get_profile
+from sacclf_core.studies.spec import STUDY_RUN_SETTINGS, RunSpec, Study, check_envs, get_profile
 from sacclf_core.validation import check_choice, check_int
 
 log = logging.getLogger(__name__)
@@ -201,7 +201,7 @@ class SweepSpec:
     """What a sweep runs.
 
     Attributes:
-        env: ``"nct"`` or ``"satellite"``.
+        env: ``"nct"``, ``"satellite"`` or a user's system (registered name or import path).
         profile: run sizes, as for studies: ``"quick"`` or ``"paper"``.
         grid: grid dimensions (Cartesian product).
         ranges: random-search dimensions, drawn ``samples`` times.
@@ -224,7 +224,7 @@ class SweepSpec:
     _keys: tuple[str, ...] = field(default=(), init=False, repr=False)
 
     def __post_init__(self) -> None:
-        check_choice("env", self.env, ENVS)
+        check_envs((self.env,))
         get_profile(self.profile)
         check_int("samples", self.samples, low=0, high=MAX_POINTS)
         check_int("sample_seed", self.sample_seed, low=0, high=2**63 - 1)

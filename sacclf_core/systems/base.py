@@ -53,6 +53,9 @@ class ControlAffineSystem(ABC):
         bias_presets: names accepted by ``bias=``; ``"none"`` is always one.
         lqr_Q, lqr_R: the paper's LQR weights for this system.
         cost_R: (m, m) control weight of the running cost r = r_e(x) + u' R u.
+        kick_states: indices of the state entries a kick (:meth:`kick_state`) jumps; ``None``
+            jumps every entry.
+        kick_max: largest kick norm the dashboard and the runner accept, in ``kick_unit``.
     """
 
     name: str
@@ -62,6 +65,9 @@ class ControlAffineSystem(ABC):
     bias_presets: tuple[str, ...]
     default_dt: float
     default_horizon: int
+    kick_states: tuple[int, ...] | None = None
+    kick_max: float = 1.0
+    kick_unit: str = "state units"
 
     def __init__(self, *, bias: str = "none") -> None:
         if bias not in self.bias_presets:
@@ -125,6 +131,16 @@ class ControlAffineSystem(ABC):
         """The one representative of x's physical state that a policy observes (identity unless
         overridden: a state space with two coordinates for one state picks one of them)."""
         return x
+
+    def kick_indices(self) -> tuple[int, ...]:
+        """The state entries a kick jumps (:attr:`kick_states`, or all ``n``)."""
+        return tuple(range(self.n)) if self.kick_states is None else tuple(self.kick_states)
+
+    def kick_state(self, x: np.ndarray, delta: np.ndarray) -> np.ndarray:
+        """x with ``delta`` added to the :meth:`kick_indices` entries, back on the state manifold."""
+        x = np.array(x, dtype=np.float64)
+        x[list(self.kick_indices())] += np.asarray(delta, dtype=np.float64)
+        return self.normalize_state(x)
 
     def linearize(self, *, h: float = 1e-6) -> Linearization:
         """Linearise the nominal error dynamics at the desired state by central differences.

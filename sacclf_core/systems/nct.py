@@ -40,6 +40,8 @@ class NCT(ControlAffineSystem):
     bias_presets = ("none", "weak-actuator", "drift", "both")
     default_dt = 0.05
     default_horizon = 200
+    kick_states = (0, 1)
+    kick_max = 4.0
 
     def __init__(
         self,

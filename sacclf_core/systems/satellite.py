@@ -50,6 +50,9 @@ class Satellite(ControlAffineSystem):
     bias_presets = ("none", "inertia", "torque", "both")
     default_dt = 0.05
     default_horizon = 400
+    kick_states = (4, 5, 6)  # an angular-velocity impulse
+    kick_max = 2.0
+    kick_unit = "rad/s"
 
     def __init__(
         self,

@@ -82,8 +82,6 @@ class System(ControlAffineSystem):
     bias_presets: tuple[str, ...] = ("none",)
     default_dt = 0.05
     default_horizon = 200
-    kick_max = 1.0
-    kick_unit = "state units"
 
     def __init_subclass__(cls, **kwargs: Any) -> None:
         super().__init_subclass__(**kwargs)

@@ -391,13 +391,15 @@ class Runner:
         """Disturb the running episode: queue a jump of the plant state for the next step boundary.
 
         Satellite: an angular-velocity impulse of norm ``size`` rad/s in a random direction; NCT: a
-        jump of the state (x1, x2) of norm ``size`` in a random direction. The training thread adds
+        jump of the state (x1, x2) of norm ``size`` in a random direction; any system: a jump of
+        norm ``size`` of its ``kick_states`` entries (all of them by default, see
+        :meth:`~sacclf_core.systems.base.ControlAffineSystem.kick_state`). The training thread adds
         it after the current environment step (after the next one if the episode just ended), so
         the next action sees the disturbed state, and logs it as a ``kick`` event in
         ``events.jsonl`` (step, episode, t, delta, V before and after).
 
         Args:
-            size: norm of the jump, in (0, :data:`KICK_MAX`] for the run's system.
+            size: norm of the jump, in (0, ``kick_max``] of the run's system (:data:`KICK_MAX`).
             seed: seed of the direction (default: a fresh random one).
 
         Returns:
@@ -408,11 +410,11 @@ class Runner:
         """
         from sacclf_core.validation import check_real
 
-        env = self.config.env.name
-        unit = "rad/s" if env == "satellite" else "state units"
-        size = check_real(f"kick size [{unit}]", size, low=0.0, high=KICK_MAX[env], low_open=True)
+        system = self.system
+        size = check_real(f"kick size [{system.kick_unit}]", size, low=0.0, high=float(system.kick_max),
+                          low_open=True)
         rng = np.random.default_rng(seed)
-        direction = rng.normal(size=3 if env == "satellite" else 2)
+        direction = rng.normal(size=len(system.kick_indices()))
         delta = (size * direction / np.linalg.norm(direction)).tolist()
         request = {"size": float(size), "delta": delta}
         with self._lock:
@@ -430,13 +432,7 @@ class Runner:
             self._kick = None
         base = self.env.base
         x_before = np.asarray(base.state, dtype=np.float64).copy()
-        x_after = x_before.copy()
-        delta = np.asarray(request["delta"], dtype=np.float64)
-        if self.config.env.name == "satellite":
-            x_after[4:7] += delta
-        else:
-            x_after[:2] += delta
-        x_after = self.system.normalize_state(x_after)
+        x_after = self.system.kick_state(x_before, np.asarray(request["delta"], dtype=np.float64))
         base.state = x_after
         obs = base._obs()
         observe = getattr(self.env, "_observe", None)  # the wrapper's own observation (e.g. the constraint)
