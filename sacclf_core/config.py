@@ -193,23 +193,29 @@ class LearnConfig(_Config):
 
     Attributes:
         reward_scale: factor on the rewards SAC stores (the run's records keep the plant's
-            units). The per-step cost is 1e-3 to 1e-2 on both systems, so that with a scale of 1
-            SAC's entropy term outweighs the task. (0, 1e6].
-        proposal_penalty: c of the second transition that ``store_action="both"`` stores when
-            the filter changes the action, ``(s, a_proposed, r_scaled - c ||a_proposed -
-            a_applied||_2)``, in scaled reward per unit of normalised action. [0, 1e6].
+            units; the per-step cost is 1e-3 to 1e-2 on both systems). (0, 1e6].
+        proposal_penalty: c, in scaled reward per unit of normalised action, of the penalty on
+            the distance between the proposed and the applied action: in the filter-aware
+            critics (``filter_aware``), and in the second transition that
+            ``store_action="both"`` stores, ``(s, a_proposed, r_scaled - c ||a_proposed -
+            a_applied||_2)``. [0, 1e6].
         warmup: the ``sac.learning_starts`` random actions: ``"uniform"`` on the action box
             (SB3's), or ``"feasible"``, uniform on the part of the box that already meets the
             filter's CLF condition (rejection sampling against the exact condition; a state where
             ``warmup_tries`` draws all miss falls back to a uniform draw, which the filter moves).
             Plain SAC (no filter) always warms up uniformly.
         warmup_tries: draws per warm-up step before that fallback. [1, 10_000].
+        filter_aware: SAC's update sees the filter: the observation carries the CLF condition as
+            a quadratic in the normalised action, and the critics are evaluated at the action
+            projected on it, minus ``proposal_penalty`` times the projection's length (actor loss
+            and critic target; :mod:`sacclf_core.training.projection`). SAC-CLF runs only.
     """
 
-    reward_scale: float = 100.0
-    proposal_penalty: float = 1.0
+    reward_scale: float = 1.0
+    proposal_penalty: float = 10.0
     warmup: str = "feasible"
     warmup_tries: int = 512
+    filter_aware: bool = True
 
     def __post_init__(self) -> None:
         _set(self, "reward_scale", check_real("learn.reward_scale", self.reward_scale, low=0.0, high=1e6,
@@ -218,6 +224,8 @@ class LearnConfig(_Config):
                                                   high=1e6))
         check_choice("learn.warmup", self.warmup, WARMUPS)
         _set(self, "warmup_tries", check_int("learn.warmup_tries", self.warmup_tries, low=1, high=10_000))
+        if not isinstance(self.filter_aware, bool):
+            raise ConfigError(f"learn.filter_aware must be true or false, got {self.filter_aware!r}")
 
 
 @dataclass(frozen=True)
@@ -324,7 +332,7 @@ class RunConfig(_Config):
     sac: SacConfig = field(default_factory=SacConfig)
     learn: LearnConfig = field(default_factory=LearnConfig)
     use_filter: bool = True
-    store_action: str = "both"
+    store_action: str = "applied"
     seed: int = 0
     total_steps: int = 20_000
     eval_interval: int = 0
@@ -445,7 +453,7 @@ def _set(obj: object, name: str, value: Any) -> None:
 
 
 #: The learning mechanisms of a configuration file written before :class:`LearnConfig` existed: all off.
-LEGACY_LEARN = LearnConfig(reward_scale=1.0, warmup="uniform")
+LEGACY_LEARN = LearnConfig(reward_scale=1.0, warmup="uniform", filter_aware=False)
 
 #: What ``RunConfig.preset("paper")`` sets on top of the defaults.
 PAPER_OVERRIDES = (
@@ -453,6 +461,7 @@ PAPER_OVERRIDES = (
     "store_action=applied",
     "learn.reward_scale=1",
     "learn.warmup=uniform",
+    "learn.filter_aware=false",
     "env.canonical_obs=false",
     "sac.learning_rate=0.0003",
     "sac.learning_starts=1000",
@@ -471,16 +480,16 @@ __all__ = [
     "CLF_METHODS",
     "CONDITIONS",
     "ENV_NAMES",
+    "PAPER_OVERRIDES",
     "PREDICTORS",
+    "PRESETS",
     "STORE_ACTIONS",
+    "WARMUPS",
     "ClfConfig",
     "EnvConfig",
     "FilterParams",
     "LearnConfig",
-    "PAPER_OVERRIDES",
-    "PRESETS",
     "RunConfig",
-    "WARMUPS",
     "SacConfig",
     "field",
 ]

@@ -125,9 +125,9 @@ def test_canonical_observation_picks_the_quaternion_with_nonnegative_scalar_part
 def test_learn_config_refuses_bad_values_naming_the_field() -> None:
     with pytest.raises(ConfigError, match=r"learn.reward_scale must be in \(0, 1e\+06\], got 0"):
         RunConfig().with_overrides(["learn.reward_scale=0"])
-    with pytest.raises(ConfigError, match="learn.warmup must be one of 'uniform', 'feasible', got 'x'"):
+    with pytest.raises(ConfigError, match=r"learn\.warmup must be one of 'uniform', 'feasible', got 'x'"):
         RunConfig().with_overrides(["learn.warmup=x"])
-    with pytest.raises(ConfigError, match="env.canonical_obs must be true or false"):
+    with pytest.raises(ConfigError, match=r"env\.canonical_obs must be true or false"):
         RunConfig().with_overrides(["env.canonical_obs=2"])
 
 
@@ -149,7 +149,7 @@ def test_a_default_run_warms_up_inside_the_set_and_stays_safe(tmp_path: Path) ->
     cfg = RunConfig.for_env("nct").with_overrides(
         ["total_steps=160", "env.horizon=80", "final_eval=false", "checkpoint_interval=0", "trace_decimate=1", *TINY,
          "sac.learning_starts=120"])
-    assert cfg.learn.warmup == "feasible" and cfg.store_action == "both"
+    assert cfg.learn.warmup == "feasible" and cfg.learn.filter_aware
     summary = Runner(cfg, tmp_path / "run").run()
     steps = [json.loads(line) for line in (tmp_path / "run" / "steps.jsonl").read_text().splitlines()]
     warm = [s for s in steps if s["step"] <= 120]

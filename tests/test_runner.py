@@ -136,7 +136,8 @@ def test_checkpoint_kill_and_resume_continue_counter_k_eta_and_model(tmp_path: P
     saved = SACCLF.load(ckpt / "model.zip", device="cpu")
 
     runner = Runner(None, run, resume=True)      # what `sacclf train --resume RUN_DIR` builds
-    obs = np.random.default_rng(0).uniform(-1, 1, size=(16, 4)).astype(np.float32)
+    size = (16, runner.env.observation_space.shape[0])
+    obs = np.random.default_rng(0).uniform(-1, 1, size=size).astype(np.float32)
     np.testing.assert_array_equal(runner.model.predict(obs, deterministic=True)[0],
                                   saved.predict(obs, deterministic=True)[0])
     assert runner.model.num_timesteps == step and runner.status().step == step

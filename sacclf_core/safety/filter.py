@@ -413,6 +413,28 @@ class CLFQPFilter:
         E = e_x + (X - x) @ Je.T
         return np.einsum("ij,jk,ik->i", E, P, E) <= target
 
+    def condition_model(self, x: np.ndarray, u0: np.ndarray) -> QuadraticConstraint:
+        """The CLF condition at ``x`` as a quadratic in u, q(u) = u'Hu + 2h'u + c <= 0, built at ``u0``.
+
+        ``q`` is the condition the parameters select, at the current eta(t), in V/s as in the QP.
+        For ``"continuous"`` it is ``L_fV + L_gV u + eta V`` (H = 0, exact). For ``"sampled"`` it
+        is ``(V(e(x_pred(u))) - exp(-eta dt) V) / dt`` with the nominal RK4 prediction
+        linearised at ``u0`` (the filter's own first linearisation: exact at ``u0``, and its
+        quadratic part is the filter's H).
+        """
+        p = self._params
+        x = self._vector("x", x, self.system.n)
+        u0 = self._vector("u0", u0, self.system.m)
+        V, Lf, Lg, e_x, Je = self._lie(x)
+        eta = eta_of(self.k_eta, p.eta0)
+        m = self.system.m
+        if p.condition == "continuous":
+            return QuadraticConstraint(H=np.zeros((m, m)), h=0.5 * Lg, c=Lf + eta * V)
+        x_pred = self.system.step(x, u0, self.dt, nominal=True)
+        e_pred = e_x + Je @ (x_pred - x)
+        G = self._predict_jacobian(x, u0, Je, x_pred)
+        return self.sampled_constraint(e_pred - G @ u0, G, V, eta)
+
     def sample_feasible(self, x: np.ndarray, rng: np.random.Generator, tries: int = 64) -> np.ndarray | None:
         """A command drawn uniformly from the commands in the box that meet the CLF condition at ``x``.
 

@@ -22,6 +22,55 @@ from sacclf_core.config import FilterParams
 from sacclf_core.envs import ControlEnv
 from sacclf_core.safety.filter import CLFQPFilter
 
+#: bound of every entry of :func:`constraint_features`
+FEATURE_BOUND = 10.0
+
+
+def constraint_size(m: int) -> int:
+    """Entries of :func:`constraint_features` for m inputs: H's upper triangle, h, c."""
+    return m * (m + 1) // 2 + m + 1
+
+
+def constraint_features(filter: CLFQPFilter, base: ControlEnv) -> np.ndarray:
+    """The filter's CLF condition at the plant's state as a quadratic in the normalised action.
+
+    :meth:`CLFQPFilter.condition_model` at the box centre, written in the normalised action
+    a in [-1, 1]^m, is ``q(a) = a' H a + 2 h' a + c <= 0``. It is divided by |2h| (the
+    gradient's length at a = 0, which does not change the set), so that ``c`` is about the signed
+    distance of a = 0 from the boundary (positive: a = 0 breaks the condition) and ``2h`` a unit
+    normal; entries are clipped to ``FEATURE_BOUND``. Returns H's upper triangle (row by row), h
+    and c, (m(m+1)/2 + m + 1,) float32, like the observation. Where the condition does not depend
+    on the action, H = h = 0 and c = +-FEATURE_BOUND.
+    """
+    m = base.system.m
+    out = np.zeros(constraint_size(m))
+    if not np.all(np.isfinite(base.state)):  # a diverged plant: no condition to describe
+        out[-1] = FEATURE_BOUND
+        return out.astype(np.float32)
+    D = 0.5 * (base._high - base._low)  # du/da
+    center = base.physical_action(np.zeros(m))
+    with np.errstate(over="ignore", invalid="ignore"):
+        con = filter.condition_model(base.state, center)
+        H = D[:, None] * con.H * D[None, :]
+        h = D * (con.H @ center + con.h)
+        c = float(center @ con.H @ center + 2.0 * con.h @ center + con.c)
+    scale = 2.0 * float(np.linalg.norm(h))
+    if not (scale > 1e-12 and np.isfinite(scale) and np.isfinite(c) and np.all(np.isfinite(H))):
+        out[-1] = FEATURE_BOUND if c > 0 else -FEATURE_BOUND
+        return out.astype(np.float32)
+    out[:-(m + 1)] = H[np.triu_indices(m)] / scale
+    out[-(m + 1):-1] = h / scale
+    out[-1] = c / scale
+    return np.clip(out, -FEATURE_BOUND, FEATURE_BOUND).astype(np.float32)
+
+
+def with_constraint_space(space: gym.spaces.Box, m: int) -> gym.spaces.Box:
+    """``space`` extended by the entries of :func:`constraint_features`."""
+    k = constraint_size(m)
+    low = np.concatenate([space.low, np.full(k, -FEATURE_BOUND)]).astype(np.float32)
+    high = np.concatenate([space.high, np.full(k, FEATURE_BOUND)]).astype(np.float32)
+    return gym.spaces.Box(low, high, dtype=np.float32)
+
 
 class CLFFilterWrapper(gym.Wrapper):
     """Filter every action through a :class:`CLFQPFilter` before it reaches the plant.
@@ -40,6 +89,8 @@ class CLFFilterWrapper(gym.Wrapper):
         filter: the filter to use; built from ``clf`` and ``params`` when omitted.
         clf: CLF for a filter built here; default the LQR design of the env's system.
         params: filter parameters for a filter built here.
+        constraint_obs: append :func:`constraint_features` (the CLF condition as a quadratic in
+            the normalised action) to every observation.
     """
 
     def __init__(
@@ -49,6 +100,7 @@ class CLFFilterWrapper(gym.Wrapper):
         *,
         clf: QuadraticCLF | None = None,
         params: FilterParams | None = None,
+        constraint_obs: bool = False,
     ) -> None:
         super().__init__(env)
         base = env.unwrapped
@@ -62,10 +114,19 @@ class CLFFilterWrapper(gym.Wrapper):
                 base.system, clf or design_clf(base.system), params, dt=base.dt, nonfinite_proposal="fallback"
             )
         self.filter = filter
+        self.constraint_obs = bool(constraint_obs)
+        if self.constraint_obs:
+            self.observation_space = with_constraint_space(env.observation_space, base.system.m)
+
+    def _observe(self, obs: np.ndarray) -> np.ndarray:
+        if not self.constraint_obs:
+            return obs
+        return np.concatenate([obs, constraint_features(self.filter, self.base)])
 
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
         self.filter.reset()
-        return self.env.reset(seed=seed, options=options)
+        obs, info = self.env.reset(seed=seed, options=options)
+        return self._observe(obs), info
 
     def sample_feasible_action(self, rng: np.random.Generator, tries: int = 64) -> np.ndarray | None:
         """A normalised action drawn uniformly from those the filter would pass unchanged now.
@@ -82,6 +143,7 @@ class CLFFilterWrapper(gym.Wrapper):
         a_applied = self.base.normalized_action(res.u)
         obs, reward, terminated, truncated, info = self.env.step(a_applied)
         obs_res = self.filter.observe(info["x"]) if not terminated else None
+        obs = self._observe(obs)
         info["filter"] = {
             "action_proposed": a_rl.astype(np.float32),
             "action_applied": a_applied.astype(np.float32),

@@ -68,11 +68,12 @@ def traced_rollouts(controller: Any, config: Any, *, episodes: int, use_filter: 
         ``{"per_episode": {...columns...}, "mean": {...}, "trace": {...}}``.
     """
     from sacclf_core.systems.nct import NCT
-    from sacclf_core.training.envs import build_clf, build_env, build_system
+    from sacclf_core.training.envs import build_clf, build_env, build_system, observes_constraint
 
     system = build_system(config.env)
     clf = build_clf(system, config.clf)
-    env = build_env(system, clf, config.env, config.filter, use_filter=use_filter)
+    env = build_env(system, clf, config.env, config.filter, use_filter=use_filter,
+                    constraint_obs=observes_constraint(config))
     acc = EpisodeAccumulator()
     rows: list[dict[str, Any]] = []
     trace: dict[str, list[Any]] = {"t": [], "u_rl": [], "u": [], "V": [], "eta": []}

@@ -23,7 +23,7 @@ from sacclf_core.config import ClfConfig, EnvConfig, FilterParams
 from sacclf_core.envs import ControlEnv
 from sacclf_core.safety.adaptive import eta_of
 from sacclf_core.safety.filter import VIOLATION_ATOL, VIOLATION_RTOL, CLFQPFilter
-from sacclf_core.safety.wrapper import CLFFilterWrapper
+from sacclf_core.safety.wrapper import CLFFilterWrapper, constraint_features, with_constraint_space
 from sacclf_core.systems import ControlAffineSystem, make_system
 
 
@@ -36,17 +36,26 @@ class CLFMonitorWrapper(gym.Wrapper):
             changes an action here.
     """
 
-    def __init__(self, env: gym.Env, filter: CLFQPFilter) -> None:
+    def __init__(self, env: gym.Env, filter: CLFQPFilter, *, constraint_obs: bool = False) -> None:
         super().__init__(env)
         base = env.unwrapped
         if not isinstance(base, ControlEnv):
             raise TypeError(f"CLFMonitorWrapper requires a ControlEnv underneath, got {type(base).__name__}")
         self.base: ControlEnv = base
         self.filter = filter
+        self.constraint_obs = bool(constraint_obs)
+        if self.constraint_obs:
+            self.observation_space = with_constraint_space(env.observation_space, base.system.m)
+
+    def _observe(self, obs: np.ndarray) -> np.ndarray:
+        if not self.constraint_obs:
+            return obs
+        return np.concatenate([obs, constraint_features(self.filter, self.base)])
 
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
         self.filter.reset()
-        return self.env.reset(seed=seed, options=options)
+        obs, info = self.env.reset(seed=seed, options=options)
+        return self._observe(obs), info
 
     def step(self, action: np.ndarray):
         a = np.clip(np.asarray(action, dtype=np.float64), -1.0, 1.0)
@@ -61,6 +70,7 @@ class CLFMonitorWrapper(gym.Wrapper):
         else:
             q, v_next_pred = vdot + eta * V, math.nan
         obs, reward, terminated, truncated, info = self.env.step(a)
+        obs = self._observe(obs)
         if terminated:
             V_next, violated = math.nan, True
         else:
@@ -113,14 +123,27 @@ def build_env(
     params: FilterParams,
     *,
     use_filter: bool,
+    constraint_obs: bool = False,
 ) -> CLFFilterWrapper | CLFMonitorWrapper:
     """The environment a run trains or evaluates on: plant plus filter (or plus monitor).
 
-    The returned wrapper's ``filter`` attribute is the live :class:`CLFQPFilter`.
+    The returned wrapper's ``filter`` attribute is the live :class:`CLFQPFilter`. With
+    ``constraint_obs`` the observation ends with the CLF condition as a half-space of normalised
+    actions (:func:`~sacclf_core.safety.wrapper.constraint_features`); see
+    :func:`observes_constraint` for which runs use it.
     """
     base = ControlEnv(system, dt=env.dt, horizon=env.horizon, substeps=env.substeps, canonical_obs=env.canonical_obs)
     flt = CLFQPFilter(system, clf, params, dt=env.dt, nonfinite_proposal="fallback")
-    return CLFFilterWrapper(base, flt) if use_filter else CLFMonitorWrapper(base, flt)
+    if use_filter:
+        return CLFFilterWrapper(base, flt, constraint_obs=constraint_obs)
+    return CLFMonitorWrapper(base, flt, constraint_obs=constraint_obs)
 
 
-__all__ = ["CLFMonitorWrapper", "build_clf", "build_env", "build_system"]
+def observes_constraint(config: Any) -> bool:
+    """Whether the policy of run ``config`` observes the CLF condition: a filter-aware SAC-CLF run
+    (``learn.filter_aware`` with the filter). Its evaluations, with the filter or without it, then
+    build their environments with ``constraint_obs=True`` too, so that the policy can act."""
+    return bool(config.learn.filter_aware and config.use_filter)
+
+
+__all__ = ["CLFMonitorWrapper", "build_clf", "build_env", "build_system", "observes_constraint"]

@@ -21,7 +21,7 @@ from sacclf_core.evaluation import EnvController, policy_controller, state_feedb
 from sacclf_core.evaluation import rollout_episodes as _rollout_env
 from sacclf_core.systems import ControlAffineSystem
 from sacclf_core.telemetry import EpisodeRecord
-from sacclf_core.training.envs import build_env
+from sacclf_core.training.envs import build_env, observes_constraint
 from sacclf_core.validation import check_int
 
 #: Offset of evaluation seeds from the run seed (keeps them apart from training episodes).
@@ -42,12 +42,13 @@ def rollout_episodes(
     use_filter: bool,
     episodes: int,
     seed: int,
+    constraint_obs: bool = False,
 ) -> list[EpisodeRecord]:
     """Build the run's environment (filtered or monitored) and roll ``controller`` out on it.
 
     See :func:`sacclf_core.evaluation.rollout_episodes` for ``controller`` and the records.
     """
-    env = build_env(system, clf, env_cfg, params, use_filter=use_filter)
+    env = build_env(system, clf, env_cfg, params, use_filter=use_filter, constraint_obs=constraint_obs)
     return _rollout_env(controller, env, episodes=episodes, seed=seed)
 
 
@@ -82,7 +83,8 @@ def evaluate_policy(
     """
     seed = config.seed + EVAL_SEED_OFFSET if seed is None else seed
     return rollout_episodes(policy_controller(model), system, clf, config.env, params or config.filter,
-                            use_filter=use_filter, episodes=episodes, seed=seed)
+                            use_filter=use_filter, episodes=episodes, seed=seed,
+                            constraint_obs=observes_constraint(config))
 
 
 def evaluate_run(
@@ -149,5 +151,6 @@ def evaluate_run_dir(run_dir: str | Path, *, episodes: int, checkpoint: str | Pa
             "episodes": episodes, "params": params.to_dict(), "results": results}
 
 
-__all__ = ["EVAL_SEED_OFFSET", "SHARED_EVAL_SEED", "evaluate_policy", "evaluate_run", "evaluate_run_dir", "lqr_controller",
+__all__ = ["EVAL_SEED_OFFSET", "SHARED_EVAL_SEED", "evaluate_policy", "evaluate_run", "evaluate_run_dir",
+           "lqr_controller",
            "policy_controller", "rollout_episodes", "summarize"]

@@ -31,7 +31,8 @@ from sacclf_core.safety.guard import record_fallback
 from sacclf_core.telemetry import EpisodeAccumulator, EpisodeRecord, StepRecord, Telemetry
 from sacclf_core.training import resume_state as rs
 from sacclf_core.training.checkpoint import verify_checkpoint
-from sacclf_core.training.envs import build_clf, build_env, build_system
+from sacclf_core.training.envs import build_clf, build_env, build_system, observes_constraint
+from sacclf_core.training.projection import FilterAwarePolicy
 from sacclf_core.training.record import (
     RunRecord,
     latest_checkpoint,
@@ -200,7 +201,8 @@ class Runner:
         torch.set_num_threads(config.sac.torch_threads)
         self.system = build_system(config.env)
         self.clf = build_clf(self.system, config.clf)
-        self.env = build_env(self.system, self.clf, config.env, config.filter, use_filter=config.use_filter)
+        self.env = build_env(self.system, self.clf, config.env, config.filter, use_filter=config.use_filter,
+                             constraint_obs=observes_constraint(config))
         self.filter = self.env.filter
         self.vec_env = DummyVecEnv([lambda: self.env])
 
@@ -257,9 +259,14 @@ class Runner:
 
     def _new_model(self) -> SACCLF:
         cfg = self.config
-        return SACCLF("MlpPolicy", self.vec_env, store_action=cfg.store_action, seed=cfg.seed, verbose=0,
+        kwargs = self._sac_kwargs()
+        policy: Any = "MlpPolicy"
+        if observes_constraint(cfg):  # the update sees the filter (sacclf_core.training.projection)
+            policy = FilterAwarePolicy
+            kwargs["policy_kwargs"]["proposal_penalty"] = cfg.learn.proposal_penalty
+        return SACCLF(policy, self.vec_env, store_action=cfg.store_action, seed=cfg.seed, verbose=0,
                       reward_scale=cfg.learn.reward_scale, proposal_penalty=cfg.learn.proposal_penalty,
-                      warmup_sampler=self._warmup_sampler(), **self._sac_kwargs())
+                      warmup_sampler=self._warmup_sampler(), **kwargs)
 
     def _warmup_sampler(self) -> Any:
         """The SACCLF warm-up sampler of ``learn.warmup`` (None: SB3's uniform draws)."""

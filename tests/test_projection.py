@@ -1,0 +1,134 @@
+"""The filter inside SAC's update: the batched torch projection against its numpy reference and
+against the exact float64 filter, its implicit gradient, and the filter-aware critics."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch as th
+
+from sacclf_core.config import FilterParams, RunConfig
+from sacclf_core.safety.wrapper import constraint_size
+from sacclf_core.training import SACCLF, Runner, build_clf, build_env, build_system
+from sacclf_core.training.projection import FilterAwarePolicy, ProjectedCritic, project, project_np, unpack
+
+
+def _random_features(rng: np.random.Generator, m: int, n: int, curved: bool) -> np.ndarray:
+    out = []
+    for _ in range(n):
+        A = rng.normal(size=(m, m)) * 0.5
+        H = A @ A.T if curved else np.zeros((m, m))
+        h = rng.normal(size=m)
+        h /= 2.0 * np.linalg.norm(h)
+        out.append(np.concatenate([H[np.triu_indices(m)], h, [rng.normal() * 0.7]]))
+    return np.array(out)
+
+
+@pytest.mark.parametrize("m", [1, 3])
+@pytest.mark.parametrize("curved", [True, False])
+def test_torch_projection_matches_the_numpy_reference(m: int, curved: bool) -> None:
+    rng = np.random.default_rng(m + 10 * curved)
+    F = _random_features(rng, m, 400, curved)
+    A = rng.uniform(-1, 1, size=(400, m))
+    got = project(*unpack(th.tensor(F), m), th.tensor(A)).numpy()
+    want = np.array([project_np(f, a) for f, a in zip(F, A, strict=True)])
+    np.testing.assert_allclose(got, want, atol=1e-9)
+    moved = np.linalg.norm(want - A, axis=1) > 1e-6
+    assert 0.2 < moved.mean() < 0.95  # both active and inactive instances
+
+
+def test_the_projection_is_the_closest_point_of_the_condition() -> None:
+    rng = np.random.default_rng(3)
+    F = _random_features(rng, 3, 200, True)
+    A = rng.uniform(-1, 1, size=(200, 3)) * 0.3  # the box rarely binds
+    checked = 0
+    for f, a in zip(F, A, strict=True):
+        b = project_np(f, a)
+        H = np.zeros((3, 3))
+        H[np.triu_indices(3)] = f[:6]
+        H = H + np.triu(H, 1).T
+
+        def q(v: np.ndarray, H: np.ndarray = H, f: np.ndarray = f) -> float:
+            return float(v @ H @ v + 2 * f[6:9] @ v + f[9])
+
+        if q(a) <= 0:
+            np.testing.assert_allclose(b, a, atol=1e-12)
+            continue
+        if f[9] - f[6:9] @ np.linalg.solve(H, f[6:9]) > -0.05:  # the set {q <= 0} is empty or a speck
+            continue
+        if np.any(np.abs(b) >= 1.0):
+            continue
+        assert abs(q(b)) < 1e-8
+        # KKT: b - a is parallel to -grad q(b)
+        g = 2 * (H @ b + f[6:9])
+        cos = float((a - b) @ g) / (np.linalg.norm(a - b) * np.linalg.norm(g))
+        assert cos > 1 - 1e-8
+        checked += 1
+    assert checked > 40
+
+
+def test_the_projection_gradient_is_the_implicit_derivative() -> None:
+    rng = np.random.default_rng(5)
+    F = th.tensor(_random_features(rng, 3, 6, True))
+    A = th.tensor(rng.uniform(-0.3, 0.3, size=(6, 3)), requires_grad=True)
+    H, h, c = unpack(F, 3)
+    assert th.autograd.gradcheck(lambda a: project(H, h, c, a), (A,), eps=1e-6, atol=1e-5)
+
+
+@pytest.mark.parametrize("name", ["nct", "satellite"])
+@pytest.mark.parametrize("condition", ["sampled", "continuous"])
+def test_the_projection_of_the_observed_condition_is_close_to_the_exact_filter(name: str, condition: str) -> None:
+    cfg = RunConfig.for_env(name)
+    system = build_system(cfg.env)
+    env = build_env(system, build_clf(system, cfg.clf), cfg.env, FilterParams(condition=condition), use_filter=True,
+                    constraint_obs=True)
+    m, k = system.m, constraint_size(system.m)
+    assert env.observation_space.shape == (system.n + system.k + k,)
+    rng = np.random.default_rng(0)
+    errs = []
+    for i in range(80):
+        obs, _ = env.reset(seed=i)
+        for _ in range(int(rng.integers(0, 60))):
+            obs, *_ = env.step(rng.uniform(-0.3, 0.3, m))
+        assert env.observation_space.contains(obs)
+        a = rng.uniform(-1, 1, m)
+        res = env.filter.filter(env.base.state, env.base.physical_action(a))
+        env.filter.reset()
+        if res.intervened:
+            errs.append(np.linalg.norm(project_np(obs[-k:].astype(np.float64), a) - env.base.normalized_action(res.u)))
+    errs = np.array(errs)
+    assert len(errs) > 20
+    if condition == "continuous":  # exact: the condition is affine in u (float32 features)
+        assert np.median(errs) < 1e-5
+    else:  # the quadratic model of the prediction at the box centre
+        assert np.median(errs) < 5e-3 and np.percentile(errs, 75) < 3e-2
+
+
+def test_filter_aware_critics_see_the_projected_action_and_the_penalty(tmp_path: Path) -> None:
+    cfg = RunConfig.for_env("satellite").with_overrides(["total_steps=60", "env.horizon=30", "final_eval=false",
+                                                         "checkpoint_interval=0", "sac.learning_starts=20",
+                                                         "sac.batch_size=16", "sac.net_arch=8,8"])
+    assert cfg.learn.filter_aware
+    runner = Runner(cfg, tmp_path / "run")
+    runner.run()
+    model = runner.model
+    assert isinstance(model.policy, FilterAwarePolicy)
+    for critic in (model.critic, model.critic_target):
+        assert isinstance(critic, ProjectedCritic) and critic.penalty == cfg.learn.proposal_penalty
+    obs = th.tensor(model.replay_buffer.observations[:20, 0])
+    acts = th.rand(20, 3) * 2 - 1
+    with th.no_grad():
+        q1, _ = model.critic(obs, acts)
+        applied = model.critic.project(obs, acts)
+        base_q1, _ = super(ProjectedCritic, model.critic).forward(obs, applied)
+    gap = th.linalg.vector_norm(acts - applied, dim=-1, keepdim=True)
+    assert float(gap.max()) > 0.1
+    th.testing.assert_close(q1, base_q1 - cfg.learn.proposal_penalty * gap)
+    loaded = SACCLF.load(runner._last_checkpoint / "model.zip")
+    assert isinstance(loaded.critic, ProjectedCritic) and loaded.policy.proposal_penalty == cfg.learn.proposal_penalty
+    plain = RunConfig.for_env("satellite").with_overrides(["use_filter=false"])
+    system = build_system(plain.env)
+    env = build_env(system, build_clf(system, plain.clf), plain.env, plain.filter, use_filter=False)
+    assert env.observation_space.shape == (system.n + system.k,)
