@@ -4,6 +4,7 @@ Example::
 
     sacclf-dashboard                        # http://127.0.0.1:8080, satellite, default run
     sacclf-dashboard --env nct --port 9000
+    sacclf-dashboard --env examples.pendulum:Pendulum   # a user's System subclass by import path
     sacclf-dashboard --host 0.0.0.0         # listen beyond loopback (as the Docker image does): a
                                             # one-time operator passcode is printed at start-up
     sacclf-dashboard --host 0.0.0.0 --read-only   # a public screen: nobody can change the run
@@ -82,8 +83,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="address to listen on (default 127.0.0.1: this machine only; 0.0.0.0 for everyone)")
     p.add_argument("--port", type=_port, default=8080,
                    help="port to listen on; if taken, the next free one is used and printed (default 8080)")
-    p.add_argument("--env", choices=("satellite", "nct"), default=None,
-                   help="environment of the first run (default satellite, or the config file's)")
+    p.add_argument("--env", default=None, metavar="SYSTEM",
+                   help="system of the first run: satellite, nct or a user's System subclass as module:Class "
+                        "(default satellite, or the config file's)")
     p.add_argument("--config", type=Path, default=None, help="RunConfig JSON file (e.g. a run's config.json)")
     p.add_argument("--runs-dir", type=Path, default=Path("runs"), help="where run directories go (default runs/)")
     p.add_argument("--steps", type=int, default=None,

@@ -248,11 +248,14 @@ def generate_passcode() -> str:
     return secrets.token_urlsafe(12)
 
 
-def check_setting(name: str, value: Any) -> str | None:
-    """``None`` if ``value`` is one the run-setting widget ``name`` offers, else the reason."""
+def check_setting(name: str, value: Any, envs: tuple[str, ...] | None = None) -> str | None:
+    """``None`` if ``value`` is one the run-setting widget ``name`` offers, else the reason.
+
+    ``envs``: the environment dropdown's options (default the built-in systems)."""
     from app.controls import CLF_OPTIONS, ENV_OPTIONS
 
-    allowed: dict[str, tuple[Any, ...]] = {"env": ENV_OPTIONS, "clf": CLF_OPTIONS, "bias": (True, False)}
+    allowed: dict[str, tuple[Any, ...]] = {"env": ENV_OPTIONS if envs is None else tuple(envs), "clf": CLF_OPTIONS,
+                                           "bias": (True, False)}
     if name not in allowed:
         return f"unknown run setting {name!r}; allowed: {', '.join(allowed)}"
     if isinstance(value, bool) != (name == "bias") or value not in allowed[name]:
@@ -348,7 +351,8 @@ class OperatorGate:
         client_id = None if client is None else client.client_id
         if not self.policy.may_control(client_id):
             return self._deny(kind, name, client)
-        problem = check_setting(name, value) if kind == "setting" else None
+        problem = check_setting(name, value, tuple(self.dashboard.controls.env.options)) if kind == "setting" \
+            else None
         if problem is None:
             return True
         self._undo(kind, name)

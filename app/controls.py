@@ -67,8 +67,33 @@ class KickSpec:
 KICKS = {"satellite": KickSpec(0.05, 2.0, 0.05, 0.5, "rad/s"), "nct": KickSpec(0.1, 4.0, 0.1, 1.5, "state units")}
 
 
+def kick_spec(env: str) -> KickSpec:
+    """The kick slider of ``env``: :data:`KICKS` for the built-in systems; for any other, from its
+    ``kick_max`` and ``kick_unit`` (steps of 1/40 of the range, default a quarter of it)."""
+    if env in KICKS:
+        return KICKS[env]
+    from sacclf_core.systems import system_class
+
+    cls = system_class(env, what="env")
+    high = float(cls.kick_max)
+    return KickSpec(high / 40.0, high, high / 40.0, high / 4.0, str(cls.kick_unit))
+
+
 def kick_label(env: str) -> str:
-    return f"kick size [{KICKS[env].unit}]"
+    return f"kick size [{kick_spec(env).unit}]"
+
+
+def env_options(env: str | None = None) -> tuple[str, ...]:
+    """The environment dropdown's options: the built-in systems, and ``env`` (a user's system the
+    dashboard was started on) after them."""
+    return ENV_OPTIONS if env is None or env in ENV_OPTIONS else (*ENV_OPTIONS, env)
+
+
+def bias_presets(env: str) -> tuple[str, ...]:
+    """The model-bias presets of ``env`` other than ``"none"``."""
+    from sacclf_core.systems import system_class
+
+    return tuple(b for b in system_class(env, what="env").bias_presets if b != "none")
 
 
 class Controller(Protocol):
@@ -102,14 +127,15 @@ class Controls:
             "running filter at once."
         )
         with gui.add_folder("Run"):
-            self.env = gui.add_dropdown("environment", ENV_OPTIONS, initial_value=env,
+            self.env = gui.add_dropdown("environment", env_options(env), initial_value=env,
                                         hint="Switching starts a new run (the current one is checkpointed).")
             self.clf = gui.add_dropdown("CLF design", CLF_OPTIONS, initial_value=clf_method,
                                         hint="lqr: P from the Riccati equation; unit: P = I. Starts a new run.")
             self.bias = gui.add_checkbox("model bias", initial_value=bias,
                                          hint="The true plant differs from the filter's model (preset 'both': "
                                               "satellite inertia error + disturbance torque; NCT weak actuator + "
-                                              "drift). Starts a new run.")
+                                              "drift; another system: its first bias preset). Starts a new run.",
+                                         disabled=not bias_presets(env))
             self.buttons = {
                 "start": gui.add_button("Start", hint="Start a new run with the settings above."),
                 "pause": gui.add_button("Pause"),
@@ -125,10 +151,11 @@ class Controls:
                                                          hint=spec.hint)
             self.param_message = gui.add_markdown("")
         with gui.add_folder("Disturb the plant"):
-            spec = KICKS[env]
+            spec = kick_spec(env)
             self.kick_size = gui.add_slider(kick_label(env), spec.low, spec.high, spec.step, spec.default,
                                             hint="Satellite: angular-velocity impulse of this size in a random "
-                                                 "direction. NCT: jump of the state (x1, x2) of this size.")
+                                                 "direction. NCT: jump of the state (x1, x2) of this size. "
+                                                 "Another system: a jump of its state of this size.")
             self.kick = gui.add_button("Kick", hint="Disturb the running episode once; marked on the charts and "
                                                     "logged in events.jsonl.")
             self.kick_message = gui.add_markdown("")

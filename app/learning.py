@@ -34,6 +34,11 @@ log = logging.getLogger(__name__)
 METRIC_LABEL = {"satellite": "cost J = ∫ (|q_v|² + |ω|²) dt", "nct": "total cost J = ∫ (x'x + u²) dt"}
 
 
+def metric_label(env: str) -> str:
+    """The learning curve's y label for ``env``: any system but the satellite draws the total cost."""
+    return METRIC_LABEL.get(env, "total cost J = ∫ (r_e(x) + u'Ru) dt")
+
+
 def curve_metric(env: str, record: Any) -> float:
     """The learning-curve value of an evaluation (dict) or an episode record (``EpisodeRecord``)."""
     get = record.get if isinstance(record, dict) else lambda k, d=None: getattr(record, k, d)
@@ -288,12 +293,8 @@ class Ghost:
             return
         i = int(np.searchsorted(self.t, t - 1e-9))
         i = min(i, len(self.t) - 1)
-        x = self.x[i].copy()
-        if self.name == "satellite":
-            x[4:7] += delta
-        else:
-            x[:2] += delta
-        t_new, x_new = self._fly(float(self.t[i]), self.env.system.normalize_state(x))
+        x = self.env.system.kick_state(self.x[i], delta)  # the jump the runner made (kick_states entries)
+        t_new, x_new = self._fly(float(self.t[i]), x)
         self.t = np.concatenate([self.t[:i], t_new])
         self.x = np.concatenate([self.x[:i], x_new])
 
@@ -355,4 +356,4 @@ def _tick_label(p: float, step: float) -> str:
 
 
 __all__ = ["METRIC_LABEL", "Ghost", "Marker", "RunFiles", "curve_metric", "eval_seed", "list_runs", "marker_of_event",
-           "nice_axis", "reference_costs", "run_env", "write_references"]
+           "metric_label", "nice_axis", "reference_costs", "run_env", "write_references"]

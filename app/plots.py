@@ -193,7 +193,10 @@ TITLES = {
     "u": "Commands: proposed by SAC (dashed) vs applied after the filter (solid)",
     "cost": "Episode cost J over episodes (lower is better)",
     "filter": "Safety filter activity this episode",
+    "state": "State x(t) this episode",
 }
+#: line colours of the state chart (a system without a 3-D model), one per state, cycled
+STATE_COLORS = ("#1f77b4", "#ff7f0e", "#2ca02c", "#d62728", "#9467bd", "#8c564b", "#e377c2", "#17becf")
 
 
 def _marker_axis(kind: str, positions: tuple[float, ...], labels: tuple[str, ...]) -> uplot.Axis:
@@ -249,19 +252,22 @@ class LivePlots:
         self._u_unit = ""
         self._env = "satellite"
 
-    def configure(self, m: int, u_unit: str, container: Any, env: str = "satellite", episode_s: float = 10.0) -> None:
+    def configure(self, m: int, u_unit: str, container: Any, env: str = "satellite", episode_s: float = 10.0,
+                  state_labels: tuple[str, ...] | None = None) -> None:
         """Build the charts for an input dimension ``m`` with command unit ``u_unit``, in ``container``.
 
         ``episode_s`` is the episode's length in s: the per-episode charts span it, so an episode
-        fills them from left to right.
+        fills them from left to right. With ``state_labels`` (a system the scene has no 3-D model
+        for) a seventh chart shows the state x(t) over the episode, one line per label.
         """
-        from app.learning import METRIC_LABEL
+        from app.learning import metric_label
 
         for h in self.handles.values():
             h.remove()
         self.handles, self._sent, self._layout = {}, {}, {}
         self._m, self._u_unit, self._env = m, u_unit, env
         self._episode_s = float(episode_s)
+        self._n_state = 0 if state_labels is None else len(state_labels)
         self._overlay_label: str | None = None
         gui = self.server.gui
         empty2 = (np.zeros(1), np.full(1, np.nan))
@@ -282,8 +288,16 @@ class LivePlots:
             self.handles["learn"] = gui.add_uplot(
                 tuple([np.zeros(1)] + [np.full(1, np.nan)] * (len(learn_series) - 1)), tuple(learn_series),
                 title=TITLES["learn"], scales={**x_t, "ratio": {"auto": True}},
-                axes=(_axis("training steps"), _axis(METRIC_LABEL[env])), height=240,
+                axes=(_axis("training steps"), _axis(metric_label(env))), height=240,
             )
+            if state_labels is not None:
+                self.handles["state"] = gui.add_uplot(
+                    tuple([np.zeros(1)] + [np.full(1, np.nan)] * len(state_labels)),
+                    (_series("t [s]", "#000"), *(_series(label, STATE_COLORS[i % len(STATE_COLORS)], width=2)
+                                                 for i, label in enumerate(state_labels))),
+                    title=TITLES["state"], scales=x_t, axes=(_axis("time in episode [s]"), _axis("state x")),
+                    **common,
+                )
             self.handles["V"] = gui.add_uplot(
                 (np.zeros(1), np.ones(1), np.ones(1)),
                 (_series("t [s]", "#000"), _series("V(e)", "#1f77b4", width=2),
@@ -322,7 +336,8 @@ class LivePlots:
                 title=TITLES["filter"], scales={**x_t, "y": {"range": (-0.05, 1.05)}},
                 axes=(_axis("time in episode [s]"), _axis("0 / 1")), **common,
             )
-        self._y_labels = {"learn": METRIC_LABEL[env], "V": "V(e)", "eta": "η [1/s]", "u": f"u [{u_unit}]",
+        self._y_labels = {"learn": metric_label(env), "state": "state x", "V": "V(e)", "eta": "η [1/s]",
+                          "u": f"u [{u_unit}]",
                           "cost": "cost J", "filter": "0 / 1"}
 
     # ------------------------------------------------------------------ axes
@@ -389,6 +404,11 @@ class LivePlots:
                 cols.append(a["u"][:, i] if i < a["u"].shape[1] else nan)
             self.handles["u"].data = tuple(cols)
             self._set_layout("u", nice_axis(np.concatenate(cols[1:]), ticks=5), None, ep_markers, {})
+            if "state" in self.handles:
+                x = a["x"]
+                cols_x: list[np.ndarray] = [t] + [x[:, i] if i < x.shape[1] else nan for i in range(self._n_state)]
+                self.handles["state"].data = tuple(cols_x)
+                self._set_layout("state", nice_axis(np.concatenate(cols_x[1:]), ticks=5), None, ep_markers, {})
             self.handles["filter"].data = (t, a["intervened"], a["violated"], a["slack"])
             self._set_layout("filter", ((-0.05, 1.05), (0.0, 0.5, 1.0), ("0", "0.5", "1")),
                              ("slack ε", nice_axis(a["slack"], ticks=3), "slack"), ep_markers, {})

@@ -1,4 +1,4 @@
-"""The 3-D scene: the satellite at the training environment's attitude, or the NCT phase plane.
+"""The 3-D scene: the satellite at the training environment's attitude, or a phase plane.
 
 Satellite view: the bus, two solar panels on booms and the body axes (x red, y green, z blue),
 rotated by the attitude quaternion of the latest training step; the target attitude is drawn as
@@ -7,6 +7,11 @@ a faint fixed frame. The geometry comes from ``static/satellite.json``.
 NCT view: the phase plane (x1, x2) with the current episode's trajectory, the current state, and
 the CLF level set V(e) = V0 (the ellipse e' P e = V0 through the episode's first state, the
 "safe energy ball" the CLF constraint keeps the state inside).
+
+Any other two-state system gets the same phase plane, labelled with its ``state_labels``,
+centred on its desired state and scaled so that its initial states span about two scene units
+either way. A system with more states has no scene of its own (a note says so); its state is
+charted over the episode among the live plots instead.
 
 The ghost (optional, :meth:`Scene.set_ghost`): the plant flown by saturated LQR from the same
 start (see :class:`app.learning.Ghost`), drawn translucent beside the training satellite with
@@ -112,6 +117,10 @@ class Scene:
         self.server = server
         self.geometry = geometry or Geometry.load()
         self.env: str | None = None
+        #: what the scene draws: "satellite", "phase" (a two-state system) or "none"
+        self.view = "satellite"
+        self._center = np.zeros(2)
+        self._scale = np.ones(2)
         self._P = np.eye(2)
         self._v0 = float("nan")
         self.ghost_on = False
@@ -156,8 +165,8 @@ class Scene:
         self.phase = scene.add_frame("/phase", show_axes=False, visible=False)
         axes = np.array([[[-3, 0, 0], [3, 0, 0]], [[0, -3, 0], [0, 3, 0]]], dtype=np.float32) * _PHASE_SCALE
         scene.add_line_segments("/phase/axes", axes, (150, 150, 150), thickness=0.01)
-        scene.add_label("/phase/x1", "x1", position=(3.1 * _PHASE_SCALE, 0.0, 0.0))
-        scene.add_label("/phase/x2", "x2", position=(0.0, 3.1 * _PHASE_SCALE, 0.0))
+        self._axis_labels(("x1", "x2"))
+        self.no_model = scene.add_label("/no_model", "", position=(0.0, 0.0, 0.0), visible=False)
         self.level_set = scene.add_line_segments("/phase/level_set", polyline_segments(ellipse_points(np.eye(2), 1.0)),
                                                  (230, 120, 30), thickness=0.02)
         self.level_label = scene.add_label("/phase/level_label", "V(e) = V0", position=(1.0, 0.0, 0.0))
@@ -170,16 +179,46 @@ class Scene:
         self.ghost_label = scene.add_label("/phase/ghost_state/label", "LQR ghost", position=(0.08, 0.08, 0.0),
                                            visible=False)
 
+    def _axis_labels(self, labels: tuple[str, str]) -> None:
+        """(Re)draw the phase plane's axis labels (viser labels cannot change their text)."""
+        scene = self.server.scene
+        scene.add_label("/phase/x1", labels[0], position=(3.1 * _PHASE_SCALE, 0.0, 0.0))
+        scene.add_label("/phase/x2", labels[1], position=(0.0, 3.1 * _PHASE_SCALE, 0.0))
+
+    def _plane(self, x: np.ndarray) -> np.ndarray:
+        """Phase-plane coordinates (scene units) of states ``x`` (..., n)."""
+        return (np.asarray(x, dtype=np.float64)[..., :2] - self._center) * self._scale * _PHASE_SCALE
+
     # ------------------------------------------------------------------ updates
-    def show_env(self, env: str, P: np.ndarray | None = None) -> None:
-        """Show the view of ``env`` (``"satellite"`` or ``"nct"``); ``P`` is the NCT CLF matrix (2, 2)."""
+    def show_env(self, env: str, P: np.ndarray | None = None, *, view: str | None = None,
+                 labels: tuple[str, str] = ("x1", "x2"), center: Any = None, scale: Any = None,
+                 note: str = "") -> None:
+        """Show the view of ``env``.
+
+        Args:
+            env: the system's name.
+            P: the CLF matrix (2, 2) of a phase-plane view.
+            view: ``"satellite"``, ``"phase"`` or ``"none"``; default the satellite's for
+                ``"satellite"``, else the phase plane.
+            labels: the phase plane's axis labels.
+            center, scale: the phase plane shows ``(x - center) * scale`` (default 0 and 1).
+            note: the text shown instead of a scene when ``view="none"``.
+        """
         self.env = env
-        sat = env == "satellite"
+        self.view = view or ("satellite" if env == "satellite" else "phase")
+        sat = self.view == "satellite"
         for node in (self.satellite, self.target, self.grid):
             node.visible = sat
-        self.phase.visible = not sat
-        if not sat and P is not None:
-            self._P = np.asarray(P, dtype=np.float64)
+        self.phase.visible = self.view == "phase"
+        self.no_model.visible = self.view == "none"
+        if self.view == "none":
+            self.no_model = self.server.scene.add_label("/no_model", note, position=(0.0, 0.0, 0.0))
+        if self.view == "phase":
+            self._center = np.zeros(2) if center is None else np.asarray(center, dtype=np.float64)[:2]
+            self._scale = np.ones(2) if scale is None else np.asarray(scale, dtype=np.float64)[:2]
+            self._axis_labels(labels)
+            if P is not None:
+                self._P = np.asarray(P, dtype=np.float64)
         self._v0 = float("nan")
         if sat:
             self.server.scene.set_up_direction("+z")
@@ -189,7 +228,7 @@ class Scene:
         """Show or hide the ghost of the current view."""
         changed = self.ghost_on != bool(on)
         self.ghost_on = bool(on)
-        sat = self.env == "satellite"
+        sat = self.view == "satellite"
         self.ghost_root.visible = self.ghost_on and sat
         if changed and sat:  # frame both satellites (or the training one alone again)
             position, look_at = CAMERA_WITH_GHOST if self.ghost_on else CAMERA
@@ -197,18 +236,19 @@ class Scene:
             for client in self.server.get_clients().values():
                 client.camera.position, client.camera.look_at = position, look_at
         for node in (self.ghost_trajectory, self.ghost_marker, self.ghost_label):
-            node.visible = self.ghost_on and not sat
+            node.visible = self.ghost_on and self.view == "phase"
 
     def update_ghost(self, x: np.ndarray | None, path: np.ndarray | None) -> None:
         """Move the ghost to state ``x`` (n,); ``path`` (T, n): its states so far (NCT trajectory)."""
-        if x is None or not self.ghost_on:
+        if x is None or not self.ghost_on or self.view == "none":
             return
-        if self.env == "satellite":
+        if self.view == "satellite":
             self.ghost.wxyz = to_wxyz(x[:4])
             return
         if path is not None and len(path) > 0:
-            self.ghost_trajectory.points = polyline_segments(path[:, :2] * _PHASE_SCALE, z=0.008)
-        self.ghost_marker.position = (float(x[0]) * _PHASE_SCALE, float(x[1]) * _PHASE_SCALE, 0.02)
+            self.ghost_trajectory.points = polyline_segments(self._plane(path), z=0.008)
+        p = self._plane(x)
+        self.ghost_marker.position = (float(p[0]), float(p[1]), 0.02)
 
     def update(self, x_latest: np.ndarray | None, episode_x: np.ndarray | None, v0: float | None) -> None:
         """Move the scene to the latest state.
@@ -218,16 +258,17 @@ class Scene:
             episode_x: (T, n) the current episode's states so far (NCT trajectory).
             v0: V at the episode's first state (the NCT level set's level).
         """
-        if x_latest is None:
+        if x_latest is None or self.view == "none":
             return
-        if self.env == "satellite":
+        if self.view == "satellite":
             self.satellite.wxyz = to_wxyz(x_latest[:4])
             return
         if episode_x is not None and len(episode_x) > 0:
-            self.trajectory.points = polyline_segments(episode_x[:, :2] * _PHASE_SCALE, z=0.01)
-        self.state_marker.position = (float(x_latest[0]) * _PHASE_SCALE, float(x_latest[1]) * _PHASE_SCALE, 0.02)
+            self.trajectory.points = polyline_segments(self._plane(episode_x), z=0.01)
+        p = self._plane(x_latest)
+        self.state_marker.position = (float(p[0]), float(p[1]), 0.02)
         if v0 is not None and math.isfinite(v0) and v0 != self._v0:
             self._v0 = v0
-            pts = ellipse_points(self._P, v0) * _PHASE_SCALE
+            pts = ellipse_points(self._P, v0) * self._scale * _PHASE_SCALE  # e = x - center on the plane
             self.level_set.points = polyline_segments(pts)
             self.level_label.position = (float(pts[0, 0]) + 0.1, float(pts[0, 1]), 0.0)

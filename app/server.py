@@ -40,13 +40,14 @@ import viser
 from app.controls import (
     COMPARE_AUTO,
     COMPARE_NONE,
-    KICKS,
     PACE_OPTIONS,
     SLIDERS,
     Controls,
+    bias_presets,
     format_changes,
     format_status,
     kick_label,
+    kick_spec,
 )
 from app.learning import Ghost, RunFiles, list_runs, reference_costs, run_env, write_references
 from app.plots import EpisodeHistory, EpisodeTrace, LearningView, LivePlots
@@ -54,7 +55,7 @@ from app.scene import Scene
 from app.worker import ACTIVE_STATES, Worker, WorkerError
 from sacclf_core.config import FilterParams, RunConfig
 from sacclf_core.errors import SacClfError
-from sacclf_core.systems import SYSTEMS
+from sacclf_core.systems import system_class
 
 log = logging.getLogger(__name__)
 
@@ -73,14 +74,28 @@ def run_settings(config: RunConfig) -> dict[str, Any]:
 def apply_settings(config: RunConfig, *, env: str, clf: str, bias: bool, params: FilterParams) -> RunConfig:
     """``config`` with the GUI's settings and the current filter parameters.
 
-    Switching the environment takes that system's own horizon and dt.
+    Switching the environment takes that system's own horizon and dt. Model bias on is the
+    preset :data:`BIAS_ON` where the system has it, else its first preset other than ``"none"``
+    (a system with none stays unbiased).
     """
     env_cfg = config.env
     if env != env_cfg.name:
-        env_cfg = dataclasses.replace(env_cfg, name=env, horizon=SYSTEMS[env].default_horizon,
-                                      dt=SYSTEMS[env].default_dt)
-    env_cfg = dataclasses.replace(env_cfg, bias=BIAS_ON if bias else "none")
+        cls = system_class(env, what="env")
+        env_cfg = dataclasses.replace(env_cfg, name=env, horizon=cls.default_horizon, dt=cls.default_dt)
+    presets = bias_presets(env)
+    on = BIAS_ON if BIAS_ON in presets else (presets[0] if presets else "none")
+    env_cfg = dataclasses.replace(env_cfg, bias=on if bias else "none")
     return dataclasses.replace(config, env=env_cfg, clf=dataclasses.replace(config.clf, method=clf), filter=params)
+
+
+def phase_frame(system: Any, samples: int = 256) -> tuple[np.ndarray, np.ndarray]:
+    """Centre and per-axis scale of a two-state system's phase plane: x_d, and scene units per
+    state unit such that the farthest of ``samples`` initial states is 2 units from the centre."""
+    rng = np.random.default_rng(0)
+    center = np.asarray(system.x_desired, dtype=np.float64)[:2]
+    x0 = np.array([system.sample_initial_state(rng)[:2] for _ in range(samples)])
+    spread = np.max(np.abs(x0 - center), axis=0)
+    return center, 2.0 / np.where(spread > 1e-9, spread, 1.0)
 
 
 def make_server(host: str = "127.0.0.1", port: int = 8080) -> viser.ViserServer:
@@ -133,7 +148,7 @@ class Dashboard:
         if pace not in PACE_OPTIONS:
             raise SacClfError(f"pace must be one of {', '.join(map(repr, PACE_OPTIONS))}, got {pace!r}")
         self.view: dict[str, Any] = {"ghost": bool(ghost), "pace": pace, "compare": COMPARE_AUTO,
-                                     "kick_size": KICKS[config.env.name].default}
+                                     "kick_size": kick_spec(config.env.name).default}
         self.settings = run_settings(config)
         self.params = config.filter
         self._run_lock = threading.RLock()
@@ -250,17 +265,30 @@ class Dashboard:
         return config
 
     def _show_env(self, env: str) -> None:
-        system = SYSTEMS[env]()
-        P = None
-        if env == "nct":
+        system = system_class(env, what="env")()
+        builtin = env in ("satellite", "nct")
+        labels = None if builtin else tuple(getattr(system, "state_labels", None)
+                                            or (f"x{i + 1}" for i in range(system.n)))
+        if env == "satellite":
+            self.scene.show_env(env)
+        elif system.n == 2 and system.k == 2:  # a phase plane: NCT, or another two-state system
             from sacclf_core import design_clf
 
             P = design_clf(system, self.settings["clf"]).P
-        self.scene.show_env(env, P)
-        self.plots.configure(system.m, U_UNITS[env], self.plot_tab, env,
+            if builtin:
+                self.scene.show_env(env, P)
+            else:
+                assert labels is not None
+                center, scale = phase_frame(system)
+                self.scene.show_env(env, P, labels=(labels[0], labels[1]), center=center, scale=scale)
+        else:
+            self.scene.show_env(env, view="none", note=f"no 3-D model of {system.name} ({system.n} states): "
+                                                          f"its state x(t) is charted under Live plots")
+        self.plots.configure(system.m, U_UNITS.get(env, "–"), self.plot_tab, env,
                              episode_s=self.config.env.horizon * self.config.env.dt if self.config.env.name == env
-                             else system.default_horizon * system.default_dt)
-        spec = KICKS[env]
+                             else system.default_horizon * system.default_dt, state_labels=labels)
+        self.controls.bias.disabled = not bias_presets(env)
+        spec = kick_spec(env)
         slider = self.controls.kick_size
         slider.label, slider.min, slider.max, slider.step = kick_label(env), spec.low, spec.high, spec.step
         self.view["kick_size"] = spec.default
@@ -323,7 +351,7 @@ class Dashboard:
             if self.settings.get(name) == value:
                 return
             self.settings[name] = value
-            if name == "clf" and self.settings["env"] == "nct":
+            if name == "clf" and self.scene.view == "phase":
                 self._shown_env = None  # redraw the level set with the new P
             self._notify_all("New run", f"{name} = {value}: the current run is checkpointed and a new one starts.")
             self.start_run()
@@ -371,7 +399,7 @@ class Dashboard:
                 return None
         status = self.worker.status()
         step = 0 if status is None else int(status.step)
-        unit = KICKS[self.settings["env"]].unit
+        unit = kick_spec(self.settings["env"]).unit
         self.controls.kick_message.content = f"✓ kick of {size:g} {unit} sent (after step {step:,})"
         return request
 
@@ -383,7 +411,7 @@ class Dashboard:
             if self.view.get(name) == value:
                 return
             if name == "kick_size":
-                spec = KICKS[self.settings["env"]]
+                spec = kick_spec(self.settings["env"])
                 try:
                     size = float(value)
                     if not spec.low <= size <= spec.high:
@@ -475,7 +503,7 @@ class Dashboard:
     # ------------------------------------------------------------------ scene pace and ghost
     def _scene_state(self, moved: bool) -> tuple[Any, float | None, Any, float | None]:
         """(x, t, episode states so far, V0) the scene shows now; x is None when nothing moved."""
-        nct = self._shown_env == "nct"
+        nct = self.scene.view == "phase"  # the phase plane draws the episode's trajectory and level set
         if self.view["pace"] == PACE_OPTIONS[0]:
             if not moved:
                 return None, None, None, None

@@ -84,7 +84,7 @@ def run(args: argparse.Namespace) -> int:
     if args.plot is not None:
         filt = (f", {params.condition} CLF condition, eta0 = {args.eta0:g} 1/s, omega_eta = {args.omega_eta:g} 1/s, "
                 f"beta = {args.beta:g}") if filtered else ""
-        save_plot(ro, args.plot, title=f"{args.env}: {args.controller}, bias {args.bias}{filt}")
+        save_plot(ro, args.plot, title=f"{args.env}: {args.controller}, bias {args.bias}{filt}", system=system)
         print(f"  figure: {args.plot}")
     return 0
 
@@ -96,28 +96,27 @@ _LABELS = {
 }
 
 
-def _labels(ro: Any) -> tuple[list[str], list[str]]:
-    """State and input labels of a rollout's system: its ``state_labels`` / ``action_labels``, if any."""
+def _labels(ro: Any, system: Any) -> tuple[list[str], list[str]]:
+    """State and input labels of a rollout: the built-in systems', else the system's ``state_labels``
+    and ``action_labels`` (``x1 .. xn``, ``u1 .. um`` without them)."""
     if ro.env in _LABELS:
         return _LABELS[ro.env]
-    from sacclf_core.systems import system_class
-
-    cls = system_class(ro.env)
     n, m = ro.x.shape[1], ro.u.shape[1]
-    xl = list(getattr(cls, "state_labels", None) or [f"x{i + 1}" for i in range(n)])
-    ul = list(getattr(cls, "action_labels", None) or (["u"] if m == 1 else [f"u{j + 1}" for j in range(m)]))
+    xl = list(getattr(system, "state_labels", None) or [f"x{i + 1}" for i in range(n)])
+    ul = list(getattr(system, "action_labels", None) or (["u"] if m == 1 else [f"u{j + 1}" for j in range(m)]))
     return xl, ul
 
 
-def save_plot(ro: Any, path: Path, *, title: str) -> None:
-    """A 4-panel figure of a :class:`~sacclf_core.evaluation.Rollout`: states, V(e), eta, u."""
+def save_plot(ro: Any, path: Path, *, title: str, system: Any = None) -> None:
+    """A 4-panel figure of a :class:`~sacclf_core.evaluation.Rollout`: states, V(e), eta, u
+    (``system``: where the labels of a system other than the built-in ones come from)."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
     import numpy as np
 
-    xl, ul = _labels(ro)
+    xl, ul = _labels(ro, system)
     fig, axes = plt.subplots(4, 1, figsize=(10, 11), sharex=True, constrained_layout=True)
     fig.suptitle(title, fontsize=11)
     outside = {"loc": "upper left", "bbox_to_anchor": (1.01, 1.0), "fontsize": 8, "borderaxespad": 0.0}
