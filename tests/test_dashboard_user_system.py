@@ -1,0 +1,178 @@
+"""The dashboard in chromium on systems it has no 3-D model for, defined in a temporary module.
+
+A two-state system gets the phase plane (its own axis labels, its trajectory moving); a
+three-state one a state x(t) chart instead of a scene. On both, the charts fill, the eta0 slider
+reaches the running filter, and a Kick of the system's own size is applied and logged; the
+three-state run also resumes from its checkpoint in a second dashboard.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from pathlib import Path
+
+import pytest
+
+pytest.importorskip("stable_baselines3")
+pytest.importorskip("viser")
+sync_api = pytest.importorskip("playwright.sync_api")
+
+from _support import TINY, free_port, wait_until  # noqa: E402
+from test_dashboard_browser import CHROMIUM, CHROMIUM_ARGS, _charts, _node, _number_box  # noqa: E402
+
+from app.server import Dashboard, make_server  # noqa: E402
+from app.worker import make_worker, wait_for  # noqa: E402
+from sacclf_core.config import RunConfig  # noqa: E402
+
+pytestmark = pytest.mark.browser
+
+MODULE = '''
+import math
+import numpy as np
+from sacclf_core.systems import System
+
+
+class Swing(System):
+    desired_state = (0.0, 0.0)
+    action_low, action_high = (-6.0,), (6.0,)
+    state_labels = ("swing angle", "swing rate")
+    kick_max = 0.8
+
+    def f(self, x):
+        return [x[1], 9.81 * math.sin(x[0]) - 0.2 * x[1]]
+
+    def g(self, x):
+        return [[0.0], [1.0]]
+
+    def sample_initial_state(self, rng):
+        return rng.uniform(-0.3, 0.3, size=2)
+
+
+class Chain(System):
+    """Three integrators in a row, the last one driven."""
+
+    desired_state = (1.0, 0.0, 0.0)
+    action_low, action_high = (-2.0,), (2.0,)
+    state_labels = ("position", "velocity", "acceleration")
+
+    def f(self, x):
+        return [x[1], x[2], -x[2]]
+
+    def g(self, x):
+        return [[0.0], [0.0], [1.0]]
+
+    def sample_initial_state(self, rng):
+        return np.array([1.0, 0.0, 0.0]) + rng.uniform(-0.5, 0.5, size=3)
+'''
+STATE_TITLE = "State x(t) this episode"
+V_TITLE = "CLF value V(e) this episode"
+
+
+@pytest.fixture
+def module(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> str:
+    name = f"dashplants_{os.getpid()}"
+    (tmp_path / f"{name}.py").write_text(MODULE)
+    monkeypatch.syspath_prepend(str(tmp_path))
+    return name
+
+
+def _dashboard(config: RunConfig, runs: Path) -> Dashboard:
+    server = make_server("127.0.0.1", free_port())
+    return Dashboard(server, make_worker("thread"), config, runs)
+
+
+def _close(dash: Dashboard) -> None:
+    dash.shutdown()
+    dash.server.stop()
+    dash.worker.close()
+
+
+def _config(name: str) -> RunConfig:
+    return RunConfig.for_env(name).with_overrides(
+        [*TINY, "total_steps=1000000", "env.horizon=60", "final_eval=false", "checkpoint_interval=0",
+         "save_replay_buffer=false", "eval_interval=150", "eval_episodes=1"])
+
+
+def _kicks(dash: Dashboard) -> list[dict]:
+    path = Path(dash.worker.status().out_dir) / "events.jsonl"
+    return [json.loads(line) for line in path.read_text().splitlines() if '"event": "kick"' in line]
+
+
+def _kick_and_slider(page: sync_api.Page, dash: Dashboard, size: float) -> None:
+    """eta0 typed in the page reaches the filter; a Kick of ``size`` lands in the run."""
+    box = _number_box(page, "eta0")
+    box.fill("0.33")
+    assert wait_for(lambda: dash.worker.filter_params().eta0 == 0.33, 5.0), dash.worker.filter_params()
+    before = len(_kicks(dash))
+    page.get_by_role("button", name="Kick").click()
+    assert wait_until(lambda: len(_kicks(dash)) > before, 15), "the kick did not reach the run"
+    kick = _kicks(dash)[-1]
+    assert kick["size"] == pytest.approx(size)
+    assert abs(sum(d * d for d in kick["delta"]) ** 0.5 - size) < 1e-9
+
+
+def test_user_systems_in_chromium(module: str, tmp_path: Path) -> None:
+    if not CHROMIUM.exists():
+        pytest.skip(f"{CHROMIUM} not installed")
+    with sync_api.sync_playwright() as p:
+        browser = p.chromium.launch(executable_path=str(CHROMIUM), args=CHROMIUM_ARGS)
+        try:
+            # a two-state system: the phase plane with its own labels, the state moving on it
+            dash = _dashboard(_config(f"{module}:Swing"), tmp_path / "runs")
+            dash.start()
+            try:
+                page = browser.new_page(viewport={"width": 1400, "height": 1000})
+                page.goto(f"http://127.0.0.1:{dash.server.get_port()}")
+                assert dash.scene.view == "phase"
+                assert wait_until(lambda: (_node(page, "/phase") or {}).get("visible") is True, 60)
+                assert _node(page, "/satellite")["visible"] is False
+                assert page.evaluate("() => window.__viserSceneTree.getState()['/phase/x1'].message.props.text") \
+                    == "swing angle"
+                page.wait_for_function("() => Object.keys((window.__viserTestpoints||{}).uplots||{}).length == 7",
+                                       timeout=60_000)
+                assert wait_until(lambda: _charts(page)[V_TITLE]["n"] > 5, 90)
+                state = _charts(page)[STATE_TITLE]
+                assert len(state["data"]) == 3  # t and the two states
+                first = tuple(dash.scene.state_marker.position)
+                assert wait_until(lambda: tuple(dash.scene.state_marker.position) != first, 30)
+                sync_api.expect(page.get_by_text("kick size [state units]")).to_be_visible()
+                _kick_and_slider(page, dash, 0.2)  # the default: a quarter of kick_max = 0.8
+                page.close()
+            finally:
+                _close(dash)
+
+            # a three-state system: no scene, the state chart instead; stopped, then resumed
+            dash = _dashboard(_config(f"{module}:Chain"), tmp_path / "runs")
+            dash.start()
+            try:
+                page = browser.new_page(viewport={"width": 1400, "height": 1000})
+                page.goto(f"http://127.0.0.1:{dash.server.get_port()}")
+                assert dash.scene.view == "none"
+                assert wait_until(lambda: (_node(page, "/no_model") or {}).get("visible") is True, 60)
+                assert _node(page, "/phase")["visible"] is False and _node(page, "/satellite")["visible"] is False
+
+                def state_filled() -> bool:
+                    c = _charts(page).get(STATE_TITLE)
+                    return c is not None and len(c["data"]) == 4 and c["n"] > 5 and \
+                        any(v is not None and abs(v) > 0.4 for v in c["data"][1])
+                assert wait_until(state_filled, 90), _charts(page).get(STATE_TITLE)
+                _kick_and_slider(page, dash, 0.25)
+                run_dir = Path(dash.worker.status().out_dir)
+                page.close()
+            finally:
+                _close(dash)
+            step = json.loads((run_dir / "checkpoints" / "latest.json").read_text())["step"]
+            assert step > 0
+            config = RunConfig.from_dict(json.loads((run_dir / "config.json").read_text()))
+            assert config.env.name == f"{module}:Chain"
+            dash = _dashboard(config, tmp_path / "runs")
+            try:
+                dash.worker.start_run(config, run_dir, resume=True)
+                dash.start(start_training=False)
+                assert wait_for(lambda: dash.worker.status().step > step, 60)
+                assert wait_until(lambda: dash.scene_updates > 0 and len(dash.trace) > 0, 30)
+            finally:
+                _close(dash)
+        finally:
+            browser.close()
