@@ -128,6 +128,12 @@ def final_j(summary: dict[str, Any]) -> float:
     return float(np.mean([v for v in summary["final"]["per_episode"]["cost_J"] if v is not None]))
 
 
+def total_ratio(summary: dict[str, Any]) -> float:
+    """NCT: mean total cost (state + control) over mean J* = V*(x0), on the final evaluation's starts."""
+    pe = summary["final"]["per_episode"]
+    return float(np.mean(pe["J_total"]) / np.mean(pe["J_star"]))
+
+
 def baseline_j(summary: dict[str, Any], episodes: int | None = None) -> float:
     vals = summary["final"]["per_episode"]["cost_J"]
     return float(np.mean(vals[:episodes] if episodes else vals))
@@ -172,10 +178,9 @@ def reduce(out: Path, names: list[str], keys: dict, steps: dict[str, int]) -> di
                 "curves": [curve(s) for s in sums],
                 "load": [s.get("loadavg", {}).get("start") for s in sums],
             }
-            if env == "nct":
-                jstar = [float(np.mean(s["final"]["per_episode"]["J_star"])) for s in sums]
-                row["ratio_star"] = [f / js for f, js in zip(finals, jstar, strict=True)]
-                row["lqr_star"] = j_lqr / float(np.mean(lqr["final"]["per_episode"]["J_star"]))
+            if env == "nct":  # J* = V*(x0) is the optimum of the total cost (state + control)
+                row["ratio_star"] = [total_ratio(s) for s in sums]
+                row["lqr_star"] = total_ratio(lqr)
             env_rows.append(row)
         rows[env] = env_rows
     return rows
@@ -200,7 +205,9 @@ def render(rows: dict[str, Any], out_md: Path, fig: Path, argv: list[str], wall:
         f"the deterministic policy through the filter (plain SAC: without it); curves on {EVAL_EPISODES} shared "
         f"start states, final J on {FINAL_EPISODES}. J_LQR: saturated LQR on the same starts. "
         "'steps to 1.2 J_LQR': first evaluation at or below it, median (range) over seeds. "
-        "Violations and slack: measured over every training step from the first, warm-up included.",
+        "Violations and slack: measured over every training step from the first, warm-up included. "
+        "NCT's J* = V*(x0) is the optimum of the total cost (state plus control), so J_total / J* uses the "
+        "total cost of the same episodes.",
         "",
     ]
     if wall is not None:
@@ -214,10 +221,10 @@ def render(rows: dict[str, Any], out_md: Path, fig: Path, argv: list[str], wall:
                   f"J_LQR = {r0['J_LQR']:.3g} ({FINAL_EPISODES} starts), {r0['J_LQR5']:.3g} ({EVAL_EPISODES} starts); "
                   f"CLF-QP on a zero proposal: {r0['J_clfqp']:.3g}."
                   + (f" LQR J/J* = {r0['lqr_star']:.3f}." if env == "nct" else ""), ""]
-        head = ["variant", "seeds", *[f"J @ {c // 1000}k" for c in cps], "final J", "final J / J_LQR",
+        head = ["variant", "seeds", *[f"J @ {c / 1000:g}k" for c in cps], "final J", "final J / J_LQR",
                 "seeds <= J_LQR"]
         if env == "nct":
-            head.append("J / J* (final)")
+            head.append("J_total / J* (final)")
         head += ["steps to 1.2 J_LQR", "violations", "slack", "steps/s (median)"]
         lines += ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
         for r in env_rows:

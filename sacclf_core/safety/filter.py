@@ -438,18 +438,48 @@ class CLFQPFilter:
     def sample_feasible(self, x: np.ndarray, rng: np.random.Generator, tries: int = 64) -> np.ndarray | None:
         """A command drawn uniformly from the commands in the box that meet the CLF condition at ``x``.
 
-        Rejection sampling: ``tries`` uniform draws on the box, checked with :meth:`feasible_mask`;
-        the first that meets the condition is returned, or None when none does (the feasible set
-        is then smaller than about 1/tries of the box).
+        Rejection sampling against the condition's quadratic model q(u) = u'Hu + 2h'u + c
+        (:meth:`condition_model` at the box centre, cheap to evaluate on many draws): ``tries``
+        uniform draws on the box, and where none of them passes and H is positive definite (the
+        set is then an ellipsoid, which near the target can be a tiny part of the box), ``tries``
+        uniform draws on that ellipsoid that fall in the box. The draws the model accepts are
+        checked with the exact condition (:meth:`feasible_mask`) in their random order; the first
+        that meets it is returned, or None when none does.
         """
-        U = rng.uniform(self._lo, self._hi, size=(int(tries), self.system.m))
-        start, chunk = 0, 8
-        while start < len(U):  # check a few draws first (the set is often large), then more and more
-            ok = np.flatnonzero(self.feasible_mask(x, U[start:start + chunk]))
+        m, tries = self.system.m, int(tries)
+        con = self.condition_model(x, 0.5 * (self._lo + self._hi))
+
+        def accepted(U: np.ndarray) -> np.ndarray:
+            with np.errstate(over="ignore", invalid="ignore"):
+                q = np.einsum("ij,jk,ik->i", U, con.H, U) + 2.0 * (U @ con.h) + con.c
+            return U[q <= 0.0]
+
+        U = accepted(rng.uniform(self._lo, self._hi, size=(tries, m)))
+        if not len(U):
+            U = self._ellipsoid_draws(con, rng, tries)
+            U = accepted(U[np.all((U >= self._lo) & (U <= self._hi), axis=1)]) if U is not None else U
+        for start in range(0, 0 if U is None else len(U), 4):
+            ok = np.flatnonzero(self.feasible_mask(x, U[start:start + 4]))
             if ok.size:
                 return U[start + ok[0]].copy()
-            start, chunk = start + chunk, 2 * chunk
         return None
+
+    @staticmethod
+    def _ellipsoid_draws(con: QuadraticConstraint, rng: np.random.Generator, n: int) -> np.ndarray | None:
+        """n uniform draws on {u'Hu + 2h'u + c <= 0} when H is positive definite, else None."""
+        try:
+            L = np.linalg.cholesky(con.H)
+        except np.linalg.LinAlgError:
+            return None
+        center = -np.linalg.solve(con.H, con.h)
+        r2 = float(con.h @ -center) - con.c  # u'Hu + 2h'u + c = (u - center)'H(u - center) - r2
+        if not (r2 > 0.0 and math.isfinite(r2)):
+            return None
+        m = len(center)
+        z = rng.normal(size=(n, m))
+        z *= (rng.uniform(size=(n, 1)) ** (1.0 / m)) / np.linalg.norm(z, axis=1, keepdims=True)
+        # (u - center)'H(u - center) = r2 |z|^2 with u - center = sqrt(r2) L^-T z
+        return center + math.sqrt(r2) * np.linalg.solve(L.T, z.T).T
 
     # ----------------------------------------------------------------- sampled condition
     def error_near(self, x: np.ndarray, x_new: np.ndarray) -> np.ndarray:

@@ -7,7 +7,8 @@ committed ``summaries/*.json`` alone:
 * ``train``: per-episode training metrics as columns (``step`` at each episode's end, ``cost_J``,
   ``violation_rate``, ``slack_sum``, ``slack_rate``, ``intervention_rate``, ``smoothness``,
   ``total_variation``, ``eta_min``, ``eta_max``, ``length``, ``terminated``);
-* ``evals``: the periodic evaluations during training (``step``, ``cost_J``, ``violation_rate``);
+* ``evals``: the periodic evaluations during training (``step``, ``cost_J``, ``J_total`` (state plus
+  control cost, the reward's integral), ``violation_rate``, ``slack_rate``);
 * ``counts``: exact step counts of measured CLF violations, of steps where V rose at all
   (``rose``), and of slack over the first
   :data:`EARLY_STEPS` training steps and over the whole run (from ``steps.jsonl``, every step),
@@ -129,12 +130,13 @@ def read_run_record(run_dir: Path) -> dict[str, Any]:
     eps = read_episodes_csv(run_dir / "episodes.csv")
     train = {k: [(bool(getattr(e, k)) if k == "terminated" else _num(getattr(e, k))) for e in eps]
              for k in _TRAIN_COLUMNS}
-    evals: dict[str, list[Any]] = {"step": [], "cost_J": [], "violation_rate": [], "slack_rate": []}
+    evals: dict[str, list[Any]] = {"step": [], "cost_J": [], "J_total": [], "violation_rate": [], "slack_rate": []}
     path = run_dir / "evaluations.jsonl"
     if path.is_file():
         for line in path.read_text().splitlines():
             if line.strip():
                 d = json.loads(line)
+                d["J_total"] = None if d.get("return_") is None else -float(d["return_"])  # state + control
                 for k in evals:
                     evals[k].append(_num(d.get(k)))
     return {"train": train, "evals": evals, "counts": step_counts(run_dir / "steps.jsonl")}

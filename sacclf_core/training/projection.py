@@ -109,6 +109,10 @@ class ProjectedCritic(ContinuousCritic):
         super().__init__(*args, **kwargs)
         self.penalty = float(penalty)
         self.m = int(self.action_space.shape[0])
+        #: the replay buffer holds only applied actions (``store_action="applied"``): the critic
+        #: loss's call on them (actions without gradient while gradients are on) skips the
+        #: projection, which leaves an applied action where it is up to the model's error.
+        self.replay_feasible = False
 
     def project(self, obs: th.Tensor, actions: th.Tensor) -> th.Tensor:
         m = self.m
@@ -116,6 +120,8 @@ class ProjectedCritic(ContinuousCritic):
         return project(H, h, c, actions)
 
     def forward(self, obs: th.Tensor, actions: th.Tensor) -> tuple[th.Tensor, ...]:
+        if self.replay_feasible and th.is_grad_enabled() and not actions.requires_grad:
+            return super().forward(obs, actions)
         applied = self.project(obs, actions)
         qs = super().forward(obs, applied)
         if self.penalty == 0.0:

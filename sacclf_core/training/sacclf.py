@@ -74,6 +74,12 @@ class SACCLF(SAC):
         self.warmup_misses = 0
         super().__init__(*args, **kwargs)
 
+    def _setup_model(self) -> None:
+        super()._setup_model()
+        for critic in (self.critic, self.critic_target):
+            if hasattr(critic, "replay_feasible"):  # a filter-aware critic (sacclf_core.training.projection)
+                critic.replay_feasible = self.store_action == "applied"
+
     def _excluded_save_params(self) -> list[str]:
         return [*super()._excluded_save_params(), "warmup_sampler"]
 
