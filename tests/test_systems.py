@@ -13,7 +13,8 @@ from sacclf_core.systems.nct import NCT
 
 
 def test_make_system_refuses_unknown_names_and_overrides() -> None:
-    with pytest.raises(ConfigError, match=r"system must be one of 'nct', 'satellite'.* or an import path 'package.module:Class'.*got 'cartpole'"):
+    with pytest.raises(ConfigError, match=r"system must be one of 'nct', 'satellite'.* or an import path "
+                                          r"'package.module:Class'.*got 'cartpole'"):
         make_system("cartpole")
     with pytest.raises(ConfigError, match="invalid override for system 'nct'"):
         make_system("nct", mass=3.0)

@@ -457,7 +457,7 @@ class CLFQPFilter:
         U = accepted(rng.uniform(self._lo, self._hi, size=(tries, m)))
         if not len(U):
             U = self._ellipsoid_draws(con, rng, tries)
-            U = accepted(U[np.all((U >= self._lo) & (U <= self._hi), axis=1)]) if U is not None else U
+            U = accepted(U[np.all((self._lo <= U) & (self._hi >= U), axis=1)]) if U is not None else U
         for start in range(0, 0 if U is None else len(U), 4):
             ok = np.flatnonzero(self.feasible_mask(x, U[start:start + 4]))
             if ok.size:
