@@ -41,12 +41,12 @@ RESULTS = HERE / "results"
 DEFAULT_OUT = HERE / "results" / "learning"
 
 ENVS = ("nct", "satellite")
-STEPS = {"nct": 10_000, "satellite": 30_000}
-EVAL_EVERY = {"nct": 500, "satellite": 1_000}
+STEPS = {"nct": 10_000, "satellite": 10_000}
+EVAL_EVERY = {"nct": 500, "satellite": 500}
 EVAL_EPISODES = 5
 FINAL_EPISODES = 20
 #: the step budgets the table quotes J at (the last one is each system's budget)
-CHECKPOINTS = {"nct": (2_500, 5_000, 10_000), "satellite": (5_000, 10_000, 30_000)}
+CHECKPOINTS = {"nct": (2_500, 5_000, 10_000), "satellite": (2_500, 5_000, 10_000)}
 TABLE1 = ("filter.eta0=0.1", "filter.omega_eta=0", "filter.k_eps=100000000.0", "filter.beta=0")
 
 
@@ -57,13 +57,17 @@ def variants() -> dict[str, tuple[tuple[str, ...], bool, tuple[str, ...]]]:
     both = ENVS
     return {
         "ours": ((), True, both),
-        "- reward scale": (("learn.reward_scale=1",), True, both),
+        "plain SAC": ((), False, both),
+        "paper": (PAPER_OVERRIDES, True, both),
+        "- filter-aware update": (("learn.filter_aware=false",), True, both),
         "- proposal transition": (("store_action=applied",), True, both),
         "- feasible warm-up": (("learn.warmup=uniform",), True, both),
         "- canonical quaternion": (("env.canonical_obs=false",), True, ("satellite",)),
-        "plain SAC": ((), False, both),
-        "paper": (PAPER_OVERRIDES, True, both),
     }
+
+
+#: the rows every seed runs; the ablation rows ("- X") run ``--ablation-seeds``
+HEADLINE = ("ours", "plain SAC", "paper")
 
 
 def resolve(env: str, overrides: tuple[str, ...], use_filter: bool, seed: int, steps: int) -> dict[str, Any]:
@@ -77,7 +81,8 @@ def resolve(env: str, overrides: tuple[str, ...], use_filter: bool, seed: int, s
     return cfg.to_dict()
 
 
-def plan(names: list[str], seeds: int, steps: dict[str, int], extra: dict[str, tuple[str, ...]]) -> tuple[list, dict]:
+def plan(names: list[str], seeds: int, steps: dict[str, int], extra: dict[str, tuple[str, ...]],
+         ablation_seeds: int | None = None) -> tuple[list, dict]:
     """The tasks, and (env, variant) -> their keys; ``extra``: more variants given on the command line."""
     from sacclf_core.studies.executor import Task
     from sacclf_core.studies.spec import config_key
@@ -90,7 +95,8 @@ def plan(names: list[str], seeds: int, steps: dict[str, int], extra: dict[str, t
             overrides, use_filter, systems = table[name]
             if env not in systems:
                 continue
-            for seed in range(seeds):
+            n_seeds = seeds if name in HEADLINE or ablation_seeds is None else min(seeds, ablation_seeds)
+            for seed in range(n_seeds):
                 cfg = resolve(env, overrides, use_filter, seed, steps[env])
                 key = config_key({"config": cfg, "final_eval_episodes": FINAL_EPISODES, "kind": "train"})
                 tasks.append(Task(key=key, kind="train", config=cfg, eval_episodes=FINAL_EPISODES,
@@ -277,6 +283,8 @@ def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else argv
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--seeds", type=int, default=5)
+    p.add_argument("--ablation-seeds", type=int, default=None,
+                   help="seeds of the ablation rows ('- X'); default --seeds")
     p.add_argument("--workers", type=int, default=2)
     p.add_argument("--variants", default=",".join(variants()), help="comma list of variant names")
     p.add_argument("--extra", action="append", default=[], metavar="NAME=KEY=V;KEY=V",
@@ -300,7 +308,7 @@ def main(argv: list[str] | None = None) -> int:
     if unknown:
         p.error(f"unknown variant(s) {unknown}; known: {list(variants())}")
     names += [n for n in extra if n not in names]
-    tasks, keys = plan(names, a.seeds, steps, extra)
+    tasks, keys = plan(names, a.seeds, steps, extra, a.ablation_seeds)
     wall = None
     if not a.render_only:
         from sacclf_core.studies.backends import make_backend

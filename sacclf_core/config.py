@@ -233,7 +233,8 @@ class SacConfig(_Config):
     """Hyper-parameters of SAC (stable-baselines3) and of the torch it runs on.
 
     Attributes:
-        learning_rate: Adam step size of actor, critics and entropy coefficient. (0, 1].
+        learning_rate: Adam step size of actor, critics and entropy coefficient (default 1e-3,
+            measured faster than SB3's 3e-4 here; ``benchmarks/results/learning.md``). (0, 1].
         buffer_size: replay buffer capacity in transitions. [1, 10_000_000].
         learning_starts: uniformly random warm-up steps before gradient updates begin. [0, inf).
         batch_size: minibatch size of each gradient step. [1, 100_000].
@@ -242,13 +243,15 @@ class SacConfig(_Config):
         train_freq: environment steps between updates. [1, 100_000].
         gradient_steps: gradient steps per update. [1, 1000].
         ent_coef: entropy coefficient alpha; ``"auto"`` learns it (SB3's default), a number fixes it.
-        target_entropy: ``"auto"`` (-m) or a number.
+        target_entropy: ``"auto"`` (SB3's -m) or a number; default -3 nats (for one input a
+            narrower exploration than SB3's -1, which at 0.05 s steps mostly adds chattering; for
+            the satellite's three the same as ``"auto"``).
         net_arch: hidden layer widths of actor and critics, e.g. ``(64, 64)``.
         torch_threads: ``torch.set_num_threads`` for the run (process-wide). [1, 64].
         device: torch device, ``"cpu"`` or ``"cuda"``/``"auto"``.
     """
 
-    learning_rate: float = 3e-4
+    learning_rate: float = 1e-3
     buffer_size: int = 200_000
     learning_starts: int = 1000
     batch_size: int = 256
@@ -257,7 +260,7 @@ class SacConfig(_Config):
     train_freq: int = 1
     gradient_steps: int = 1
     ent_coef: str | float = "auto"
-    target_entropy: str | float = "auto"
+    target_entropy: str | float = -3.0
     net_arch: tuple[int, ...] = (64, 64)
     torch_threads: int = 1
     device: str = "cpu"
@@ -332,7 +335,7 @@ class RunConfig(_Config):
     sac: SacConfig = field(default_factory=SacConfig)
     learn: LearnConfig = field(default_factory=LearnConfig)
     use_filter: bool = True
-    store_action: str = "applied"
+    store_action: str = "both"
     seed: int = 0
     total_steps: int = 20_000
     eval_interval: int = 0
