@@ -366,9 +366,12 @@ class RunConfig(_Config):
 
     @classmethod
     def from_dict(cls, data: dict[str, Any], *, prefix: str = "") -> RunConfig:
-        """As :meth:`_Config.from_dict`; a configuration written before ``learn`` existed (no such
-        key) gets :data:`LEGACY_LEARN`, the mechanisms of the time, so that it resumes as it ran."""
-        if isinstance(data, dict) and not prefix and "learn" not in data:
+        """As :meth:`_Config.from_dict`; a complete configuration written before ``learn`` existed
+        (a run's ``config.json``: ``sac`` and ``store_action`` but no ``learn``) gets
+        :data:`LEGACY_LEARN` and the raw observation, the mechanisms of the time, so that it
+        resumes as it ran. A partial configuration without ``learn`` gets today's defaults."""
+        written_before = isinstance(data, dict) and "learn" not in data and "store_action" in data and "sac" in data
+        if written_before and not prefix:
             data = {**data, "learn": LEGACY_LEARN.to_dict()}
             if isinstance(data.get("env"), dict) and "canonical_obs" not in data["env"]:
                 data["env"] = {**data["env"], "canonical_obs": False}

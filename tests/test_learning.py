@@ -156,3 +156,14 @@ def test_a_default_run_warms_up_inside_the_set_and_stays_safe(tmp_path: Path) ->
     assert len(warm) == 120
     assert np.mean([s["intervened"] for s in warm]) < 0.1
     assert summary.violation_rate == 0.0 and summary.slack_rate == 0.0
+
+
+def test_train_cli_preset_paper_writes_the_papers_setup(tmp_path: Path) -> None:
+    from sacclf_core.cli import main as cli_main
+
+    out = tmp_path / "paper"
+    assert cli_main(["train", "--env", "nct", "--preset", "paper", "--steps", "30", "--out", str(out), "--quiet",
+                     "--set", "final_eval=false", "--set", "sac.learning_starts=10", "--set", "sac.batch_size=8"]) == 0
+    cfg = RunConfig.from_dict(json.loads((out / "config.json").read_text()))
+    assert cfg == RunConfig.preset("paper", "nct").with_overrides(
+        ["total_steps=30", "final_eval=false", "sac.learning_starts=10", "sac.batch_size=8"])

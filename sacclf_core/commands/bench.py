@@ -1,4 +1,4 @@
-"""``sacclf bench filter|train|dashboard|sweep|sampled``: run one of the repository's benchmark scripts.
+"""``sacclf bench filter|train|dashboard|sweep|sampled|learning``: run one of the repository's benchmark scripts.
 
 The scripts live in ``benchmarks/`` at the top of the repository (beside ``sacclf_core/``); each
 writes its table to ``benchmarks/results/<name>.md``. Options after the benchmark's name go to
@@ -28,6 +28,7 @@ BENCHMARKS: dict[str, str] = {
     "dashboard": "dashboard_bench.py",
     "sweep": "sweep_bench.py",
     "sampled": "sampled_bench.py",
+    "learning": "learning_bench.py",
 }
 
 
@@ -41,7 +42,8 @@ def benchmarks_dir() -> Path:
 def register(subparsers: Any) -> None:
     p = subparsers.add_parser(
         "bench",
-        help="run a benchmark (filter, train, dashboard, sweep, sampled) and write benchmarks/results/<name>.md",
+        help="run a benchmark (filter, train, dashboard, sweep, sampled, learning) and write "
+             "benchmarks/results/<name>.md",
         description="Run one of the benchmark scripts under benchmarks/; options after the name go to the script.",
     )
     p.add_argument("name", choices=sorted(BENCHMARKS), help="which benchmark")

@@ -56,6 +56,9 @@ def register(subparsers: Any) -> None:
     p.add_argument("--config", type=Path, help="RunConfig JSON file (e.g. a run's config.json)")
     p.add_argument("--seed", type=_seed, help="seed of torch, numpy and the environment")
     p.add_argument("--no-filter", action="store_true", help="plain SAC: no CLF-QP filter")
+    p.add_argument("--preset", choices=("default", "paper"), default="default",
+                   help="'paper': the paper's QP and SAC as the paper ran it, every learning mechanism off "
+                        "(applied before --set)")
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
                    help="override a config value, e.g. filter.eta0=0.3 or sac.net_arch=64,64 (repeatable)")
     p.add_argument("--resume", type=Path, metavar="RUN_DIR", help="continue RUN_DIR from its last checkpoint")
@@ -90,6 +93,10 @@ def resolve_config(args: argparse.Namespace) -> Any:
         cfg = RunConfig.for_env(args.env)
     else:
         raise ConfigError("--env is required (nct, satellite or module:Class) unless --config or --resume is given")
+    if args.preset == "paper":
+        from sacclf_core.config import PAPER_OVERRIDES
+
+        cfg = cfg.with_overrides(PAPER_OVERRIDES)
     sets: list[str] = []
     if args.steps is not None:
         sets.append(f"total_steps={args.steps}")
