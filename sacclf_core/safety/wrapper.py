@@ -72,7 +72,30 @@ def with_constraint_space(space: gym.spaces.Box, m: int) -> gym.spaces.Box:
     return gym.spaces.Box(low, high, dtype=np.float32)
 
 
-class CLFFilterWrapper(gym.Wrapper):
+class ConstraintObservation(gym.Wrapper):
+    """What both run wrappers share: the plant (``base``), the live ``filter``, and the optional
+    :func:`constraint_features` appended to every observation (``constraint_obs``)."""
+
+    base: ControlEnv
+    filter: CLFQPFilter
+
+    def _setup_observation(self, constraint_obs: bool) -> None:
+        self.constraint_obs = bool(constraint_obs)
+        if self.constraint_obs:
+            self.observation_space = with_constraint_space(self.env.observation_space, self.base.system.m)
+
+    def _observe(self, obs: np.ndarray) -> np.ndarray:
+        if not self.constraint_obs:
+            return obs
+        return np.concatenate([obs, constraint_features(self.filter, self.base)])
+
+    def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
+        self.filter.reset()
+        obs, info = self.env.reset(seed=seed, options=options)
+        return self._observe(obs), info
+
+
+class CLFFilterWrapper(ConstraintObservation):
     """Filter every action through a :class:`CLFQPFilter` before it reaches the plant.
 
     The proposed action (normalised) is scaled to physical units, filtered, and the filtered
@@ -114,19 +137,7 @@ class CLFFilterWrapper(gym.Wrapper):
                 base.system, clf or design_clf(base.system), params, dt=base.dt, nonfinite_proposal="fallback"
             )
         self.filter = filter
-        self.constraint_obs = bool(constraint_obs)
-        if self.constraint_obs:
-            self.observation_space = with_constraint_space(env.observation_space, base.system.m)
-
-    def _observe(self, obs: np.ndarray) -> np.ndarray:
-        if not self.constraint_obs:
-            return obs
-        return np.concatenate([obs, constraint_features(self.filter, self.base)])
-
-    def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
-        self.filter.reset()
-        obs, info = self.env.reset(seed=seed, options=options)
-        return self._observe(obs), info
+        self._setup_observation(constraint_obs)
 
     def sample_feasible_action(self, rng: np.random.Generator, tries: int = 64) -> np.ndarray | None:
         """A normalised action drawn uniformly from those the filter would pass unchanged now.

@@ -23,11 +23,11 @@ from sacclf_core.config import ClfConfig, EnvConfig, FilterParams
 from sacclf_core.envs import ControlEnv
 from sacclf_core.safety.adaptive import eta_of
 from sacclf_core.safety.filter import VIOLATION_ATOL, VIOLATION_RTOL, CLFQPFilter
-from sacclf_core.safety.wrapper import CLFFilterWrapper, constraint_features, with_constraint_space
+from sacclf_core.safety.wrapper import CLFFilterWrapper, ConstraintObservation
 from sacclf_core.systems import ControlAffineSystem, make_system
 
 
-class CLFMonitorWrapper(gym.Wrapper):
+class CLFMonitorWrapper(ConstraintObservation):
     """Apply the proposed action unchanged and report the CLF quantities of the step.
 
     Args:
@@ -43,19 +43,7 @@ class CLFMonitorWrapper(gym.Wrapper):
             raise TypeError(f"CLFMonitorWrapper requires a ControlEnv underneath, got {type(base).__name__}")
         self.base: ControlEnv = base
         self.filter = filter
-        self.constraint_obs = bool(constraint_obs)
-        if self.constraint_obs:
-            self.observation_space = with_constraint_space(env.observation_space, base.system.m)
-
-    def _observe(self, obs: np.ndarray) -> np.ndarray:
-        if not self.constraint_obs:
-            return obs
-        return np.concatenate([obs, constraint_features(self.filter, self.base)])
-
-    def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
-        self.filter.reset()
-        obs, info = self.env.reset(seed=seed, options=options)
-        return self._observe(obs), info
+        self._setup_observation(constraint_obs)
 
     def step(self, action: np.ndarray):
         a = np.clip(np.asarray(action, dtype=np.float64), -1.0, 1.0)
