@@ -203,7 +203,7 @@ def render(rows: dict[str, Any], out_md: Path, fig: Path, argv: list[str], wall:
     lines = [
         "# Learning through the filter: each mechanism on and off",
         "",
-        f"`python benchmarks/learning_bench.py {' '.join(argv)}`".replace("  ", " "),
+        f"`python benchmarks/learning_bench.py {' '.join(a for a in argv if a != '--render-only')}`".replace("  ", " "),
         "(`sacclf bench learning` runs the same script). Summaries: "
         f"`{DEFAULT_OUT.relative_to(HERE.parent)}/summaries/`; redraw with `--render-only`.",
         "",
@@ -211,6 +211,8 @@ def render(rows: dict[str, Any], out_md: Path, fig: Path, argv: list[str], wall:
         f"the deterministic policy through the filter (plain SAC: without it); curves on {EVAL_EPISODES} shared "
         f"start states, final J on {FINAL_EPISODES}. J_LQR: saturated LQR on the same starts. "
         "'steps to 1.2 J_LQR': first evaluation at or below it, median (range) over seeds. "
+        "The ablation rows ('- X': the default with one mechanism off) run `--ablation-seeds` seeds. "
+        "Steps/s are of runs sharing the machine (indicative; `sacclf bench train` measures speed). "
         "Violations and slack: measured over every training step from the first, warm-up included. "
         "NCT's J* = V*(x0) is the optimum of the total cost (state plus control), so J_total / J* uses the "
         "total cost of the same episodes.",
