@@ -6,12 +6,14 @@ Public contract (the dashboard and the studies rely on these names; extend, do n
 
     from sacclf_core.config import RunConfig, SacConfig   # frozen, validated, to_dict/from_dict, JSON round-trip
     cfg = RunConfig.for_env("nct", total_steps=20_000)  # env: EnvConfig, clf: ClfConfig, filter: FilterParams,
-                                                        # sac: SacConfig, use_filter=True,
-                                                        # store_action="applied"|"proposed", seed=0, total_steps,
+                                                        # sac: SacConfig, learn: LearnConfig, use_filter=True,
+                                                        # store_action="both"|"applied"|"proposed", seed=0,
+                                                        # total_steps,
                                                         # eval_interval, eval_episodes, checkpoint_interval,
                                                         # telemetry_decimate, trace_decimate, save_replay_buffer,
                                                         # final_eval
     cfg = cfg.with_overrides(["filter.eta0=0.3", "sac.learning_rate=1e-3"])   # ConfigError on bad key/value
+    cfg = RunConfig.preset("paper", "nct")              # the paper's QP and SAC, every learning mechanism off
 
     from sacclf_core.training import Runner, RunStatus, RunSummary, SACCLF
     runner = Runner(cfg, out_dir, telemetry=None, resume=False, overwrite=False)
