@@ -84,8 +84,7 @@ def resolve(env: str, overrides: tuple[str, ...], use_filter: bool, seed: int, s
 def plan(names: list[str], seeds: int, steps: dict[str, int], extra: dict[str, tuple[str, ...]],
          ablation_seeds: int | None = None) -> tuple[list, dict]:
     """The tasks, and (env, variant) -> their keys; ``extra``: more variants given on the command line."""
-    from sacclf_core.studies.executor import Task
-    from sacclf_core.studies.spec import config_key
+    from sacclf_core.studies import baseline_task, train_task
 
     table = variants()
     table.update({k: (v, True, ENVS) for k, v in extra.items()})
@@ -97,18 +96,15 @@ def plan(names: list[str], seeds: int, steps: dict[str, int], extra: dict[str, t
                 continue
             n_seeds = seeds if name in HEADLINE or ablation_seeds is None else min(seeds, ablation_seeds)
             for seed in range(n_seeds):
-                cfg = resolve(env, overrides, use_filter, seed, steps[env])
-                key = config_key({"config": cfg, "final_eval_episodes": FINAL_EPISODES, "kind": "train"})
-                tasks.append(Task(key=key, kind="train", config=cfg, eval_episodes=FINAL_EPISODES,
-                                  name=f"{env}/{name}/seed{seed}", order=(seed, ENVS.index(env))))
-                keys.setdefault((env, name), []).append(key)
+                task = train_task(resolve(env, overrides, use_filter, seed, steps[env]), eval_episodes=FINAL_EPISODES,
+                                  name=f"{env}/{name}/seed{seed}", order=(seed, ENVS.index(env)))
+                tasks.append(task)
+                keys.setdefault((env, name), []).append(task.key)
         base = resolve(env, (), True, 0, steps[env])
         for ctrl in ("lqr", "clf-qp"):
-            key = config_key({"config": base["env"], "clf": base["clf"], "filter": base["filter"],
-                              "controller": ctrl, "final_eval_episodes": FINAL_EPISODES})
-            tasks.append(Task(key=key, kind="baseline", config=base, controller=ctrl, eval_episodes=FINAL_EPISODES,
-                              name=f"{env}/{ctrl}", order=(-1.0, 0.0)))
-            keys[(env, ctrl)] = [key]
+            task = baseline_task(base, ctrl, eval_episodes=FINAL_EPISODES, name=f"{env}/{ctrl}")
+            tasks.append(task)
+            keys[(env, ctrl)] = [task.key]
     return tasks, keys
 
 

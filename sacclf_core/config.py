@@ -201,7 +201,8 @@ class LearnConfig(_Config):
             a_applied||_2)``. [0, 1e6].
         warmup: the ``sac.learning_starts`` random actions: ``"uniform"`` on the action box
             (SB3's), or ``"feasible"``, uniform on the part of the box that already meets the
-            filter's CLF condition (rejection sampling against the exact condition; a state where
+            filter's CLF condition (:meth:`CLFQPFilter.sample_feasible`: draws screened by the
+            condition's quadratic model, checked against the exact condition; a state where
             ``warmup_tries`` draws all miss falls back to a uniform draw, which the filter moves).
             Plain SAC (no filter) always warms up uniformly.
         warmup_tries: draws per warm-up step before that fallback. [1, 10_000].
@@ -375,7 +376,7 @@ class RunConfig(_Config):
             data = {**data, "learn": LEGACY_LEARN.to_dict()}
             if isinstance(data.get("env"), dict) and "canonical_obs" not in data["env"]:
                 data["env"] = {**data["env"], "canonical_obs": False}
-        return super().from_dict.__func__(cls, data, prefix=prefix)  # type: ignore[attr-defined]
+        return super().from_dict(data, prefix=prefix)
 
     @classmethod
     def for_env(cls, name: str, **changes: Any) -> RunConfig:

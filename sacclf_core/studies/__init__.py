@@ -76,26 +76,42 @@ class StudyResult:
 TIERS = {"safety": 0.0, "clf-design": 0.0, "smoothing": 0.25, "adaptive": 0.5}
 
 
+def train_task(config: dict[str, Any], *, eval_episodes: int, name: str, order: tuple[float, ...]) -> Task:
+    """The task that trains resolved ``config`` and evaluates it on ``eval_episodes`` shared starts.
+
+    Its key is the hash of everything that decides the result, so that equal runs of any study,
+    sweep or benchmark share one summary.
+    """
+    key = config_key({"config": config, "final_eval_episodes": eval_episodes, "kind": "train"})
+    return Task(key=key, kind="train", config=config, eval_episodes=eval_episodes, name=name, order=order)
+
+
+def baseline_task(config: dict[str, Any], controller: str, *, eval_episodes: int, name: str) -> Task:
+    """The task that evaluates the untrained ``controller`` (``"lqr"``/``"clf-qp"``) under ``config``;
+    keyed by the plant, CLF and filter only (training settings do not change a baseline)."""
+    key = config_key({"config": config["env"], "clf": config["clf"], "filter": config["filter"],
+                      "controller": controller, "final_eval_episodes": eval_episodes})
+    return Task(key=key, kind="baseline", config=config, controller=controller, eval_episodes=eval_episodes,
+                name=name, order=(-1.0, 0.0))
+
+
 def study_tasks(study: Study, profile: Profile) -> tuple[list[Task], dict[tuple[str, str], list[str]]]:
     """The tasks of ``study`` and, per (env, variant), the keys of its runs."""
     tasks: list[Task] = []
     keys: dict[tuple[str, str], list[str]] = {}
     for spec in study.runs:
-        cfg = resolve(spec, profile).to_dict()
-        key = config_key({"config": cfg, "final_eval_episodes": profile.final_eval_episodes, "kind": "train"})
-        tasks.append(Task(key=key, kind="train", config=cfg, eval_episodes=profile.final_eval_episodes,
-                          name=f"{spec.env}/{spec.variant}/seed{spec.seed}",
-                          order=(spec.seed + TIERS.get(study.name, 0.0), TIERS.get(study.name, 0.0))))
-        keys.setdefault((spec.env, spec.variant), []).append(key)
+        tier = TIERS.get(study.name, 0.0)
+        task = train_task(resolve(spec, profile).to_dict(), eval_episodes=profile.final_eval_episodes,
+                          name=f"{spec.env}/{spec.variant}/seed{spec.seed}", order=(spec.seed + tier, tier))
+        tasks.append(task)
+        keys.setdefault((spec.env, spec.variant), []).append(task.key)
     for b in study.baselines:
         from sacclf_core.studies.spec import RunSpec
 
         cfg = resolve(RunSpec(study.name, b.env, b.variant, 0, b.overrides), profile).to_dict()
-        key = config_key({"config": cfg["env"], "clf": cfg["clf"], "filter": cfg["filter"],
-                          "controller": b.controller, "final_eval_episodes": profile.final_eval_episodes})
-        tasks.append(Task(key=key, kind="baseline", config=cfg, controller=b.controller,
-                          eval_episodes=profile.final_eval_episodes, name=f"{b.env}/{b.variant}", order=(-1.0, 0.0)))
-        keys.setdefault((b.env, b.variant), []).append(key)
+        task = baseline_task(cfg, b.controller, eval_episodes=profile.final_eval_episodes, name=f"{b.env}/{b.variant}")
+        tasks.append(task)
+        keys.setdefault((b.env, b.variant), []).append(task.key)
     return tasks, keys
 
 
@@ -266,4 +282,5 @@ def _write_manifest(out_dir: Path, prof: Profile, seeds: int, names: list[str], 
     path.write_text(json.dumps(data, indent=1))
 
 
-__all__ = ["PROFILES", "STUDY_NAMES", "StudyResult", "render_study", "run_studies", "study_tasks"]
+__all__ = ["PROFILES", "STUDY_NAMES", "StudyResult", "baseline_task", "render_study", "run_studies", "study_tasks",
+           "train_task"]

@@ -116,8 +116,8 @@ def build_env(
     """The environment a run trains or evaluates on: plant plus filter (or plus monitor).
 
     The returned wrapper's ``filter`` attribute is the live :class:`CLFQPFilter`. With
-    ``constraint_obs`` the observation ends with the CLF condition as a half-space of normalised
-    actions (:func:`~sacclf_core.safety.wrapper.constraint_features`); see
+    ``constraint_obs`` the observation ends with the CLF condition as a quadratic in the normalised
+    action (:func:`~sacclf_core.safety.wrapper.constraint_features`); see
     :func:`observes_constraint` for which runs use it.
     """
     base = ControlEnv(system, dt=env.dt, horizon=env.horizon, substeps=env.substeps, canonical_obs=env.canonical_obs)

@@ -27,6 +27,8 @@ import torch as th
 from stable_baselines3.common.policies import ContinuousCritic
 from stable_baselines3.sac.policies import SACPolicy
 
+from sacclf_core.safety.wrapper import constraint_size
+
 #: Newton steps on the projection's multiplier (exact in one for the continuous condition).
 PROJECTION_STEPS = 8
 
@@ -115,8 +117,7 @@ class ProjectedCritic(ContinuousCritic):
         self.replay_feasible = False
 
     def project(self, obs: th.Tensor, actions: th.Tensor) -> th.Tensor:
-        m = self.m
-        H, h, c = unpack(obs[..., -(m * (m + 1) // 2 + m + 1):], m)
+        H, h, c = unpack(obs[..., -constraint_size(self.m):], self.m)
         return project(H, h, c, actions)
 
     def forward(self, obs: th.Tensor, actions: th.Tensor) -> tuple[th.Tensor, ...]:

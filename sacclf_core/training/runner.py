@@ -265,8 +265,7 @@ class Runner:
             policy = FilterAwarePolicy
             kwargs["policy_kwargs"]["proposal_penalty"] = cfg.learn.proposal_penalty
         return SACCLF(policy, self.vec_env, store_action=cfg.store_action, seed=cfg.seed, verbose=0,
-                      reward_scale=cfg.learn.reward_scale, proposal_penalty=cfg.learn.proposal_penalty,
-                      warmup_sampler=self._warmup_sampler(), **kwargs)
+                      reward_scale=cfg.learn.reward_scale, proposal_penalty=cfg.learn.proposal_penalty, **kwargs)
 
     def _warmup_sampler(self) -> Any:
         """The SACCLF warm-up sampler of ``learn.warmup`` (None: SB3's uniform draws)."""
