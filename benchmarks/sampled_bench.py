@@ -11,7 +11,7 @@ sources, and counts per step what the measured V did:
   conditions.
 
 A step "rose" when V(e_{k+1}) > V(e_k); it "violated" when V(e_{k+1}) > V(e_k) exp(-eta dt)
-+ VIOLATION_RTOL V(e_k) + VIOLATION_ATOL (ARCHITECTURE decision 7), counted over feasible
++ VIOLATION_RTOL V(e_k) + VIOLATION_ATOL (docs/ARCHITECTURE.md, decision 7), counted over feasible
 steps (the QP needed no slack). The result is a markdown file (default
 ``benchmarks/results/sampled.md``); every number in it is measured in this one run.
 

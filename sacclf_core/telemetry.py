@@ -53,7 +53,7 @@ class StepRecord:
         u: (m,) command applied to the plant, physical units.
         slack: CLF slack of the applied command (0 when Vdot_pred <= -eta V held).
         intervened: the filter changed the command because of the CLF constraint.
-        violated: the measured V broke the discrete decay rate (ARCHITECTURE decision 7).
+        violated: the measured V broke the discrete decay rate (docs/ARCHITECTURE.md, decision 7).
         reward: the step's reward (minus its integrated cost).
         V_next: V(e) measured after the step.
     """

@@ -38,7 +38,7 @@ def test_random_proposals_keep_the_predicted_decrease_and_V_falls(name, seed) ->
     assert sum(r["intervened"] for r in recs) > 0.2 * len(recs)  # random proposals do need the filter
     V = np.array([r["V"] for r in recs] + [recs[-1]["V_next"]])
     # Over the episode V goes down, although single steps may see it rise: on NCT V rises on about
-    # a third of the steps and spikes above V[0] on some seeds (ARCHITECTURE decision 7: the
+    # a third of the steps and spikes above V[0] on some seeds (docs/ARCHITECTURE.md, decision 7: the
     # constraint holds at the start of each step only), so the claim is about the level V settles at.
     assert V[-1] < 0.5 * V[0]
     assert np.median(V[len(V) // 2 :]) < 0.5 * V[0]

@@ -93,7 +93,7 @@ from sacclf_core.safety.guard import (
 from sacclf_core.safety.qp import SAMPLED_SOLVERS, SOLVERS, QPSolution, QuadraticConstraint
 from sacclf_core.systems.base import ControlAffineSystem
 
-#: Tolerances of the measured CLF-violation test (ARCHITECTURE decision 7): a step violates
+#: Tolerances of the measured CLF-violation test (docs/ARCHITECTURE.md, decision 7): a step violates
 #: when V(e_{k+1}) > V(e_k) exp(-eta dt) + VIOLATION_RTOL V(e_k) + VIOLATION_ATOL.
 VIOLATION_RTOL = 1e-3
 VIOLATION_ATOL = 1e-8

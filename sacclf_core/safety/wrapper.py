@@ -102,7 +102,7 @@ class CLFFilterWrapper(ConstraintObservation):
     command is applied exactly (as a float64 normalised action). ``info["filter"]`` reports:
     ``action_proposed`` / ``action_applied`` (normalised, float32), ``u_rl`` / ``u`` (physical),
     ``slack``, ``eta``, ``k_eta``, ``V``, ``V_next``, ``vdot_pred``, ``intervened``,
-    ``violated`` (measured, ARCHITECTURE decision 7), ``rose``, ``solve_time``, ``condition``
+    ``violated`` (measured, docs/ARCHITECTURE.md decision 7), ``rose``, ``solve_time``, ``condition``
     (``"continuous"`` or ``"sampled"``, the CLF condition the filter enforced), ``fallback`` and
     ``fallback_reason`` (``None`` and ``""`` unless the step took a fallback of
     :mod:`sacclf_core.safety.guard`).

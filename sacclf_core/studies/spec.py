@@ -5,7 +5,7 @@ resolves, with a :class:`Profile`, to a :class:`~sacclf_core.config.RunConfig`; 
 resolved configurations are equal share one key (:func:`run_key`) and are run once, however many
 studies list them.
 
-The paper's hyper-parameter tables, with ARCHITECTURE.md decision 4 applied (in Table 2's
+The paper's hyper-parameter tables, with docs/ARCHITECTURE.md decision 4 applied (in Table 2's
 satellite rows and in Table 3 the labels are swapped in the paper: *adaptive* means
 ``omega_eta > 0`` and *dampened* means ``beta > 0``):
 
