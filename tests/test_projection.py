@@ -11,7 +11,7 @@ import torch as th
 
 from sacclf_core.config import FilterParams, RunConfig
 from sacclf_core.safety.wrapper import constraint_size
-from sacclf_core.training import SACCLF, Runner, build_clf, build_env, build_system
+from sacclf_core.training import SACCLF, Runner, build_clf, build_env, build_system, projection
 from sacclf_core.training.projection import FilterAwarePolicy, ProjectedCritic, project, project_np, unpack
 
 
@@ -37,6 +37,24 @@ def test_torch_projection_matches_the_numpy_reference(m: int, curved: bool) -> N
     np.testing.assert_allclose(got, want, atol=1e-9)
     moved = np.linalg.norm(want - A, axis=1) > 1e-6
     assert 0.2 < moved.mean() < 0.95  # both active and inactive instances
+
+
+@pytest.mark.parametrize("m", [1, 2, 3])
+def test_the_compiled_kernel_matches_the_numpy_path(m: int) -> None:
+    assert projection._solve_rows is not None, "numba is a dependency: the compiled projection must load"
+    rng = np.random.default_rng(20 + m)
+    n = 2000
+    A = rng.normal(size=(n, m, m))
+    H = 0.5 * (A + A.transpose(0, 2, 1)) * rng.uniform(0, 1, size=(n, 1, 1))  # indefinite too
+    H[: n // 4] = 0.0  # the continuous condition's half-spaces
+    h, c, a = rng.normal(size=(n, m)), rng.normal(size=(n, 1)), rng.uniform(-1.5, 1.5, size=(n, m))
+    fast = projection._solve(H, h, c, a, 9, compiled=True)
+    slow = projection._solve(H, h, c, a, 9, compiled=False)
+    finite = np.isfinite(slow[0]).all(-1) & (np.abs(slow[0]) < 1e6).all(-1)
+    assert finite.mean() > 0.95
+    np.testing.assert_array_equal(fast[4], slow[4])
+    for got, want in zip(fast[:4], slow[:4], strict=True):
+        np.testing.assert_allclose(got[finite], want[finite], rtol=1e-9, atol=1e-9)
 
 
 def test_the_projection_is_the_closest_point_of_the_condition() -> None:

@@ -8,8 +8,10 @@ The critics of :class:`FilterAwarePolicy` evaluate
 .. math::  Q'(s, a) = Q(s, \Pi_s(a)) - c_p \, \lVert a - \Pi_s(a) \rVert,
 
 where :math:`\Pi_s(a)` is the closest point of :math:`\{q \le 0\}` to a, clipped to the box
-(:func:`project`: Newton's method on the multiplier in H's eigenbasis, :data:`PROJECTION_STEPS`
-steps; for H = 0 the first step is exact).
+(:func:`project`: Newton's method on the multiplier, at most :data:`PROJECTION_STEPS` + 1 steps;
+for H = 0 the first step is exact). The solve runs in float64 in a numba kernel, one row at a time
+(:func:`_solve_rows`), with the batched numpy eigenbasis form (:func:`_solve_numpy`) as its
+reference and fallback; the backward pass is the implicit derivative in closed form.
 So SAC's actor loss and its critic target see the action the filter would apply, not the
 proposal, and Q is only asked about actions inside the feasible set, where the replay buffer's
 applied actions lie. The environment's float64 filter, which stays the safety guarantee, solves
@@ -43,39 +45,171 @@ def unpack(features: th.Tensor, m: int) -> tuple[th.Tensor, th.Tensor, th.Tensor
     return H, features[..., k:k + m], features[..., k + m:]
 
 
-def _secular(w: th.Tensor, at: th.Tensor, ht: th.Tensor, c: th.Tensor, lam: th.Tensor):
-    """In H's eigenbasis: the minimiser b(lambda) of ||b - a||^2 + lambda q(b), phi = q(b), dphi/dlambda."""
+def _newton(w: np.ndarray, at: np.ndarray, ht: np.ndarray, c: np.ndarray, steps: int) -> np.ndarray:
+    """lambda >= 0 at the root of phi(lambda) = q(b(lambda)) for a batch, in H's eigenbasis (float64).
+
+    ``b(lambda) = (a - lambda h) / (1 + lambda w)`` componentwise; rows whose proposal meets the
+    condition keep lambda = 0, the others take Newton steps until phi <= 0 or ``steps`` are spent
+    (the batched form of :func:`project_np`'s loop)."""
+    lam = np.zeros_like(c)
+    for _ in range(steps):
+        d = 1.0 + lam * w
+        r = at - lam * ht
+        bt = r / d
+        phi = (w * bt * bt).sum(-1, keepdims=True) + 2.0 * (ht * bt).sum(-1, keepdims=True) + c
+        out = phi > 0.0
+        if not out.any():
+            break
+        dphi = 2.0 * ((w * bt + ht) * (-(ht * d + r * w) / (d * d))).sum(-1, keepdims=True)
+        lam = np.where(out, lam - phi / np.minimum(dphi, -1e-12), lam)
+    return lam
+
+
+def _solve_numpy(H: np.ndarray, h: np.ndarray, c: np.ndarray, a: np.ndarray, steps: int):
+    """The batched projection in numpy float64: b (unclipped), M^-1, M^-1 n, n' M^-1 n, active.
+
+    The reference and fallback of the compiled :func:`_solve_rows`; M = I + lambda H, n = H b + h."""
+    w, U = np.linalg.eigh(H)
+    ht = np.einsum("bji,bj->bi", U, h)
+    at = np.einsum("bji,bj->bi", U, a)
+    lam = _newton(w, at, ht, c, steps)
     d = 1.0 + lam * w
-    r = at - lam * ht
-    bt = r / d
-    phi = (w * bt * bt).sum(-1, keepdim=True) + 2.0 * (ht * bt).sum(-1, keepdim=True) + c
-    dbt = -(ht * d + r * w) / (d * d)
-    dphi = 2.0 * ((w * bt + ht) * dbt).sum(-1, keepdim=True)
-    return bt, phi, dphi
+    bt = (at - lam * ht) / d
+    mn = (w * bt + ht) / d
+    minv = np.einsum("bij,bj,bkj->bik", U, 1.0 / d, U)
+    return (np.einsum("bij,bj->bi", U, bt), minv, np.einsum("bij,bj->bi", U, mn),
+            (mn * mn * d).sum(-1, keepdims=True), (lam > 0.0)[:, 0])
+
+
+def _solve_rows_py(H, h, c, a, steps, b, minv, mn, nmn, active):  # pragma: no cover - compiled by numba
+    """One row at a time, what :func:`_solve_numpy` computes, without an eigendecomposition.
+
+    Newton's method on lambda with M = I + lambda H inverted by Gauss-Jordan elimination (m is a
+    handful of inputs); written in plain loops for numba."""
+    n_rows, m = a.shape
+    M = np.empty((m, 2 * m))
+    r = np.empty(m)
+    n = np.empty(m)
+    for i in range(n_rows):
+        q = c[i, 0]
+        for j in range(m):
+            q += 2.0 * h[i, j] * a[i, j]
+            for k in range(m):
+                q += a[i, j] * H[i, j, k] * a[i, k]
+        lam = 0.0
+        active[i] = q > 0.0
+        for it in range(steps + 1 if active[i] else 1):
+            for j in range(m):  # [I + lambda H | I] -> [I | M^-1]
+                for k in range(m):
+                    M[j, k] = lam * H[i, j, k] + (1.0 if j == k else 0.0)
+                    M[j, m + k] = 1.0 if j == k else 0.0
+            for j in range(m):
+                p = j
+                for k in range(j + 1, m):
+                    if abs(M[k, j]) > abs(M[p, j]):
+                        p = k
+                if p != j:
+                    for k in range(2 * m):
+                        M[j, k], M[p, k] = M[p, k], M[j, k]
+                piv = M[j, j]
+                for k in range(2 * m):
+                    M[j, k] /= piv
+                for k2 in range(m):
+                    if k2 != j:
+                        f = M[k2, j]
+                        for k in range(2 * m):
+                            M[k2, k] -= f * M[j, k]
+            for j in range(m):
+                r[j] = a[i, j] - lam * h[i, j]
+            phi = c[i, 0]
+            for j in range(m):
+                s = 0.0
+                for k in range(m):
+                    s += M[j, m + k] * r[k]
+                b[i, j] = s
+            for j in range(m):
+                s = h[i, j]
+                for k in range(m):
+                    s += H[i, j, k] * b[i, k]
+                n[j] = s
+                phi += b[i, j] * (s + h[i, j])  # b'Hb + 2h'b = b'(Hb + h) + h'b
+            nn = 0.0
+            for j in range(m):
+                s = 0.0
+                for k in range(m):
+                    minv[i, j, k] = M[j, m + k]
+                    s += M[j, m + k] * n[k]
+                mn[i, j] = s
+                nn += n[j] * s
+            nmn[i, 0] = nn
+            if it == steps or not phi > 0.0:
+                break
+            lam -= phi / min(-2.0 * nn, -1e-12)  # dphi/dlambda = 2 n' db/dlambda = -2 n' M^-1 n
+        active[i] = lam > 0.0
+
+
+try:
+    import numba
+
+    _solve_rows = numba.njit(cache=True, nogil=True)(_solve_rows_py)
+except ImportError:  # pragma: no cover - numba is a dependency; this keeps a broken install usable
+    _solve_rows = None
+
+
+def _solve(H: np.ndarray, h: np.ndarray, c: np.ndarray, a: np.ndarray, steps: int, compiled: bool | None = None):
+    """:func:`_solve_numpy`'s results, by the compiled kernel where numba is present."""
+    if compiled is False or _solve_rows is None:
+        return _solve_numpy(H, h, c, a, steps)
+    n_rows, m = a.shape
+    b, mn = np.empty((n_rows, m)), np.empty((n_rows, m))
+    minv, nmn = np.empty((n_rows, m, m)), np.empty((n_rows, 1))
+    active = np.empty(n_rows, dtype=np.bool_)
+    _solve_rows(np.ascontiguousarray(H), np.ascontiguousarray(h), np.ascontiguousarray(c),
+                np.ascontiguousarray(a), steps, b, minv, mn, nmn, active)
+    return b, minv, mn, nmn, active
+
+
+def warm_up() -> None:
+    """Compile (or load from numba's cache) the projection kernel now rather than in a first update."""
+    _solve(np.zeros((1, 1, 1)), np.ones((1, 1)), np.ones((1, 1)), np.zeros((1, 1)), 1)
+
+
+class _Projection(th.autograd.Function):
+    """:func:`project` as one autograd node: float64 forward (:func:`_solve`), implicit derivative backward.
+
+    On the active rows b = M^-1 (a - lambda h) with M = I + lambda H and q(b) = 0, so with the
+    normal n = H b + h the Jacobian is db/da = M^-1 - M^-1 n n' M^-1 / (n' M^-1 n) (symmetric);
+    elsewhere it is I. The box clip passes the gradient where b is inside [-1, 1]. H, h and c are
+    read from observations and get no gradient.
+    """
+
+    @staticmethod
+    def forward(ctx: Any, H: th.Tensor, h: th.Tensor, c: th.Tensor, actions: th.Tensor, steps: int) -> th.Tensor:
+        as64 = lambda t: t.detach().cpu().numpy().astype(np.float64)  # noqa: E731
+        b, minv, mn, nmn, active = _solve(as64(H), as64(h), as64(c), as64(actions), steps)
+        keep = active[:, None] & (nmn > 0.0)
+        ctx.saved = (minv, mn, mn / np.where(keep, nmn, np.inf), keep, np.abs(b) <= 1.0)
+        return th.as_tensor(np.clip(b, -1.0, 1.0), dtype=actions.dtype, device=actions.device)
+
+    @staticmethod
+    def backward(ctx: Any, grad: th.Tensor):  # type: ignore[override]
+        minv, mn, mn_over_nmn, keep, inside = ctx.saved
+        g = grad.detach().cpu().numpy().astype(np.float64) * inside
+        jg = np.einsum("bij,bj->bi", minv, g) - (g * mn).sum(-1, keepdims=True) * mn_over_nmn
+        out = np.where(keep, jg, g)
+        return None, None, None, th.as_tensor(out, dtype=grad.dtype, device=grad.device), None
 
 
 def project(H: th.Tensor, h: th.Tensor, c: th.Tensor, actions: th.Tensor, steps: int = PROJECTION_STEPS) -> th.Tensor:
     """:math:`\\Pi_s(a)` for a batch: H (B, m, m), h (B, m), c (B, 1), actions (B, m) -> (B, m).
 
     The closest point of {q <= 0} is b(lambda) = (I + lambda H)^-1 (a - lambda h) at the root of
-    phi(lambda) = q(b(lambda)); lambda is found by Newton's method in H's eigenbasis without
-    gradients, then one more Newton step is taken with them, which gives lambda's implicit
-    derivative with respect to a (the value does not move at the root). The result is clipped
-    to the box.
+    phi(lambda) = q(b(lambda)); lambda is found by Newton's method in H's eigenbasis (at most
+    ``steps`` + 1 steps, in float64), and the result is clipped to the box. Its gradient with
+    respect to the actions is the implicit derivative at the root (:class:`_Projection`); H, h
+    and c get none.
     """
-    with th.no_grad():
-        w, U = th.linalg.eigh(H)
-        ht = (U.transpose(-1, -2) @ h.unsqueeze(-1)).squeeze(-1)
-    at = (U.transpose(-1, -2) @ actions.unsqueeze(-1)).squeeze(-1)
-    with th.no_grad():
-        lam = th.zeros_like(c)
-        for _ in range(steps):
-            _, phi, dphi = _secular(w, at, ht, c, lam)
-            lam = th.where(phi > 0, lam - phi / dphi.clamp_max(-1e-12), lam)
-    _, phi, dphi = _secular(w, at, ht, c, lam)
-    lam = th.where(lam > 0, lam - phi / dphi.detach().clamp_max(-1e-12), lam)
-    bt = (at - lam * ht) / (1.0 + lam * w)
-    return th.clamp((U @ bt.unsqueeze(-1)).squeeze(-1), -1.0, 1.0)
+    return _Projection.apply(H, h, c, actions, steps + 1)
 
 
 def project_np(features: np.ndarray, action: np.ndarray, steps: int = PROJECTION_STEPS) -> np.ndarray:
@@ -145,6 +279,7 @@ class FilterAwarePolicy(SACPolicy):
 
     def __init__(self, *args: Any, proposal_penalty: float = 1.0, **kwargs: Any) -> None:
         self.proposal_penalty = float(proposal_penalty)
+        warm_up()  # compile the kernel (or load numba's cache) at set-up, not in the first update
         super().__init__(*args, **kwargs)
 
     def make_critic(self, features_extractor: Any = None) -> ProjectedCritic:
@@ -155,4 +290,4 @@ class FilterAwarePolicy(SACPolicy):
         return {**super()._get_constructor_parameters(), "proposal_penalty": self.proposal_penalty}
 
 
-__all__ = ["PROJECTION_STEPS", "FilterAwarePolicy", "ProjectedCritic", "project", "project_np", "unpack"]
+__all__ = ["PROJECTION_STEPS", "FilterAwarePolicy", "ProjectedCritic", "project", "project_np", "unpack", "warm_up"]
