@@ -1,6 +1,6 @@
 """CLF-QP solvers side by side: latency, failures and distance from the exact solution.
 
-All solvers get the same random instances of the filter's QP (see ``sacclf_core.safety.qp``)
+All solvers get the same random instances of the filter's QP (see ``sacclf_core.safety.affine``)
 
     min_{u in box, eps >= 0}  w ||u - u_bar||^2 + K_eps eps   s.t.  a'u + b <= eps,   K_eps = 1e8,
 
@@ -9,8 +9,8 @@ with 3 inputs (satellite-like box [-0.5, 0.5]^3 scaled per axis) and 1 input (NC
 b chosen so that some box point satisfies the CLF inequality ("feasible") or none does
 ("infeasible"). The solvers:
 
-* ``exact``: :func:`sacclf_core.safety.qp.solve_exact` (closed form);
-* ``proxsuite posed``: :func:`sacclf_core.safety.qp.solve_proxsuite` (projection posed to converge);
+* ``exact``: :func:`sacclf_core.safety.affine.solve_exact` (closed form);
+* ``proxsuite posed``: :func:`sacclf_core.safety.affine.solve_proxsuite` (projection posed to converge);
 * ``proxsuite@1e8``, ``osqp@1e8``, ``clarabel@1e8``: the QP above handed to the solver as it
   stands (variables [u, eps], linear penalty 1e8 on eps) through ``qpsolvers.solve_problem``, at
   tolerances 1e-8 (proxsuite eps_abs; OSQP eps_abs/eps_rel; Clarabel its defaults, which are
@@ -131,7 +131,7 @@ def bench_solvers(
     instances: list[Instance], exact_repeats: int, slow_instances: int
 ) -> tuple[dict[str, Stats], dict[str, dict[str, Stats]]]:
     from sacclf_core.errors import SolverError
-    from sacclf_core.safety.qp import solve_exact, solve_proxsuite
+    from sacclf_core.safety.affine import solve_exact, solve_proxsuite
 
     def exact(inst: Instance) -> np.ndarray:
         return solve_exact(inst.u_bar, inst.a, inst.b, inst.lo, inst.hi, weight=inst.weight, k_eps=K_EPS).u

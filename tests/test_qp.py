@@ -1,6 +1,6 @@
 """The CLF-QP solvers: exact closed form against proxsuite, KKT conditions, box, slack.
 
-The QP (see :mod:`sacclf_core.safety.qp`) is
+The QP (see :mod:`sacclf_core.safety.affine`) is
 min w ||u - u_bar||^2 + K max(0, a'u + b) over the box, with multiplier lambda in [0, K] on the
 CLF inequality.
 """
@@ -14,7 +14,7 @@ from conftest import QPInstance, random_instance
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from sacclf_core.safety.qp import min_violation, solve_exact, solve_proxsuite
+from sacclf_core.safety.affine import min_violation, solve_exact, solve_proxsuite
 
 TOL = 1e-6
 
@@ -142,7 +142,7 @@ def test_degenerate_lgv_makes_the_penalty_inexact_and_the_exact_solver_says_so()
     The finite-K QP's minimiser then keeps a small slack although a safe box point exists; the
     exact solver returns that minimiser (lambda = K, slack > 0), while the proxsuite backend,
     posed as the K -> infinity (lexicographic) problem, returns the safe point. This is the one
-    case where the two backends differ; it is documented in sacclf_core.safety.qp.
+    case where the two backends differ; it is documented in sacclf_core.safety.affine.
     """
     inst = QPInstance(np.array([0.0]), np.array([1e-9]), 5e-9, np.array([-10.0]), np.array([10.0]), 1.0)
     assert inst.c_min() < 0  # u <= -5 satisfies the CLF inequality

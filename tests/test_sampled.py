@@ -1,8 +1,8 @@
 """The sampled-data CLF condition: its quadratic constraint, exact solver, cross-check, filter.
 
 The sampled condition asks V(e(x_pred(u))) <= exp(-eta dt) V(e(x)) + eps dt over the held step
-(see :mod:`sacclf_core.safety.filter`); the exact solver works on the one-dimensional dual of
-min w ||u - u_bar||^2 + K max(0, q(u)) over the box (see :mod:`sacclf_core.safety.qp`).
+(see :mod:`sacclf_core.safety.condition`); the exact solver works on the one-dimensional dual of
+min w ||u - u_bar||^2 + K max(0, q(u)) over the box (see :mod:`sacclf_core.safety.sampled`).
 """
 
 from __future__ import annotations
@@ -18,14 +18,16 @@ from hypothesis import strategies as st
 
 from sacclf_core import CLFQPFilter, FilterParams, design_clf, make_system
 from sacclf_core.errors import ConfigError
-from sacclf_core.safety.filter import SAMPLED_UTOL
-from sacclf_core.safety.qp import (
+from sacclf_core.safety import sampled
+from sacclf_core.safety.condition import SAMPLED_UTOL, SampledCondition
+from sacclf_core.safety.sampled import (
     QuadraticConstraint,
     _q_tolerance,
     box_qp,
     solve_sampled_exact,
     solve_sampled_qpsolvers,
 )
+from sacclf_core.safety.sampled_reference import box_minimiser, solve_sampled_reference
 from sacclf_core.safety.wrapper import CLFFilterWrapper
 
 AGREE = 1e-6
@@ -77,7 +79,7 @@ def _filter_instances(rng: np.random.Generator, n: int) -> list[tuple]:
             eta = rng.uniform(0.05, 2.0)
             u_ref = rng.uniform(system.action_low, system.action_high)
             e_ref = flt.error_near(x, system.step(x, u_ref, flt.dt, nominal=True))
-            G = flt._predict_jacobian(x, u_ref)
+            G = flt.sampled.predict_jacobian(x, u_ref)
             con = flt.sampled_constraint(e_ref - G @ u_ref, G, V, eta)
             assert e.shape == (system.k,)
             out.append((rng.uniform(system.action_low, system.action_high), con,
@@ -114,18 +116,30 @@ def test_exact_agrees_with_proxsuite_cross_check_on_1000_instances(instances: li
     assert min(kinds.values()) >= 100, kinds
 
 
+def test_exact_agrees_with_the_numpy_reference(instances: list[tuple]) -> None:
+    """The fast list-based solver against the plain numpy oracle (active sets tried one by one,
+    the multiplier bisected) on a third of the instances, every regime included."""
+    kinds = {"inactive": 0, "active": 0, "slack": 0}
+    for u_bar, con, lo, hi, w in instances[::3]:
+        ex = solve_sampled_exact(u_bar, con, lo, hi, weight=w)
+        u, slack, lam = solve_sampled_reference(u_bar, con, lo, hi, weight=w)
+        assert float(np.max(np.abs(ex.u - u))) <= AGREE, (u_bar, con, lo, hi, w, ex, u)
+        assert ex.slack == pytest.approx(slack, abs=AGREE)
+        assert (ex.multiplier > 0.0) == (lam > 0.0)
+        kinds["slack" if slack > 0 else "active" if lam > 0 else "inactive"] += 1
+    assert min(kinds.values()) >= 30, kinds
+
+
 def test_exact_takes_both_paths_and_a_multiplier_hint_changes_nothing(instances: list[tuple]) -> None:
     """The interior (secular-equation) path and the active-set path both run on the instances,
     and a guess of the multiplier, good or bad, gives the same solution as none."""
-    from sacclf_core.safety import qp
-
     rng = np.random.default_rng(11)
     paths = {"interior": 0, "active set": 0}
     for u_bar, con, lo, hi, w in instances[::3]:
         ref = solve_sampled_exact(u_bar, con, lo, hi, weight=w)
         if ref.multiplier == 0.0 or ref.slack > 0.0:
             continue
-        inner = qp._Inner(u_bar.tolist(), con, lo.tolist(), hi.tolist(), w)
+        inner = sampled._Inner(u_bar.tolist(), con, lo.tolist(), hi.tolist(), w)
         took = inner.interior_root(0.0, 1e8, _q_tolerance(con, lo, hi)) is not None
         paths["interior" if took else "active set"] += 1
         for lam0 in (ref.multiplier * (1 + 1e-6), ref.multiplier * rng.uniform(0.01, 100.0)):
@@ -241,17 +255,7 @@ def test_box_qp_matches_enumeration_of_active_sets() -> None:
         r = rng.normal(size=m) * 3
         lo, hi = -rng.uniform(0.1, 1, size=m), rng.uniform(0.1, 1, size=m)
         u = box_qp(Q, r, lo, hi, rng.uniform(lo, hi))
-        best, best_val = None, math.inf
-        for pattern in itertools.product((-1, 0, 1), repeat=m):
-            v = np.where(np.array(pattern) == -1, lo, hi).astype(float)
-            free = np.array(pattern) == 0
-            if np.any(free):
-                fixed = ~free
-                v[free] = np.linalg.solve(Q[np.ix_(free, free)], r[free] - Q[np.ix_(free, fixed)] @ v[fixed])
-            if np.all(v >= lo - 1e-12) and np.all(v <= hi + 1e-12):
-                val = float(v @ Q @ v - 2 * r @ v)
-                if val < best_val:
-                    best, best_val = v, val
+        best = box_minimiser(Q, r, lo, hi)
         np.testing.assert_allclose(u, best, atol=1e-10)
 
 
@@ -332,7 +336,7 @@ def test_euler_predictor_does_not_hold_the_rate_on_nct() -> None:
 def test_early_end_of_the_chord_iteration_costs_nothing_that_matters(
     name: str, monkeypatch: pytest.MonkeyPatch
 ) -> None:
-    """The iteration may end before the command stops moving (CLFQPFilter._settle); against the fully
+    """The iteration may end before the command stops moving (SampledCondition._settle); against the fully
     converged fixed point the command still meets the exact prediction's condition and lies as near
     to the proposal, within a few times the iteration's tolerance (SAMPLED_UTOL of the box width)."""
     system = make_system(name)
@@ -352,7 +356,7 @@ def test_early_end_of_the_chord_iteration_costs_nothing_that_matters(
 
     tol = SAMPLED_UTOL * float(np.max(system.action_high - system.action_low))
     fast = run()
-    monkeypatch.setattr(CLFQPFilter, "_settle", lambda self, *args: None)
+    monkeypatch.setattr(SampledCondition, "_settle", lambda self, *args: None)
     converged = run()
     settled = 0
     for (_, u_rl, _), a, b in zip(cases, fast, converged, strict=True):

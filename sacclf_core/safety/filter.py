@@ -1,58 +1,12 @@
-r"""The CLF-QP safety filter: CLF + QP + eta(t) adaptation + vibration dampening.
+r"""The CLF-QP safety filter: the stateful shell around the two CLF conditions.
 
-Two CLF conditions (``FilterParams.condition``); slack, actuator box, beta smoothing and the
-eta(t) adaptation are the same for both.
-
-``"continuous"`` (the paper's QP) constrains the derivative at the start of the step,
-
-.. math::  L_f V(x) + L_g V(x)\, u + \eta V(e(x)) \le \varepsilon .
-
-``"sampled"`` (the default) constrains what the held command does over the step,
-
-.. math::  q(u) = \frac{V(e(\hat x_{k+1}(u))) - e^{-\eta \Delta t} V(e(x_k))}{\Delta t} \le \varepsilon ,
-
-divided by :math:`\Delta t` so that the slack keeps the units (V/s) and the meaning of
-:math:`K_\varepsilon`, and so that :math:`q \to L_fV + L_gV u + \eta V` as
-:math:`\Delta t \to 0`. With an affine prediction :math:`e(\hat x_{k+1}) = e_0 + G u`,
-:math:`q` is the convex quadratic :math:`u^\top H u + 2 h^\top u + c` with
-:math:`H = G^\top P G / \Delta t \succeq 0`, solved exactly on its one-dimensional dual by
-:func:`~sacclf_core.safety.qp.solve_sampled_exact`. The error on the predicted state is taken
-on the current state's branch (:meth:`CLFQPFilter.error_near`; for the satellite the sign of
-q3 now), so that the prediction stays smooth in u.
-
-Which prediction. ``predictor="euler"``, :math:`\hat x = x + \Delta t (f + g u)`, makes e
-affine in u at once, but it misses the O(dt^2) effect of u on the states u does not drive
-directly (x1 of NCT, the satellite's quaternion), and that is exactly where the continuous
-condition leaks. Measured at dt = 0.05 s with random proposals on the nominal plants (3
-episodes, ``benchmarks/results/sampled.md`` has the full table): the measured V broke the
-discrete rate on 36% (NCT) and 61% (satellite) of feasible steps under the continuous
-condition, 45% and 51% under the Euler prediction, and on none under ``predictor="rk4"``. The
-RK4 predictor is the nominal one-step RK4 map the adaptation law and the violation test use:
-it is linearised in u at the clipped proposal (forward differences, ``G``), the quadratic is
-solved, and the offset is re-evaluated at the solution with the same ``G`` (a chord iteration)
-until the command moves by less than ``SAMPLED_UTOL`` of the box width, at most
-``SAMPLED_MAX_ITER`` times. At that fixed point the prediction is exact at u whatever the error
-in ``G``, so the constraint holds for the model the plant is measured against; a model bias
-remains the adaptation law's job, as for the continuous condition. The iteration also ends as
-soon as the exact prediction at the last solution lies within that tolerance of the constraint
-(:meth:`CLFQPFilter._settle`; on its unsafe side the command is first moved onto the
-constraint by a Newton step checked with one more prediction): on 1,500 random cases per
-system the command then lay at most 1.03 tolerances farther from the proposal than the
-converged fixed point's, and the solves per intervening step fell from 2.8 to 2.1 (NCT) and
-1.4 (satellite). No extra margin is needed on the nominal plants: the remaining gap is the
-iteration's tolerance, far below the violation test's ``VIOLATION_RTOL``.
-
-Why the default is ``"sampled"``: the product promises that V decreases during learning, and
-only the sampled condition keeps that promise for the measured V at the envs' control period
-(0 violations at dt = 0.05, 0.01 and 0.002 s, where the continuous one breaks it on 20-60% of
-the steps with random proposals and on up to 6% with a trained SAC policy). The price is filter
-time: with the nominal step integrated on floats and the list-based solver of
-:mod:`sacclf_core.safety.qp`, the sampled condition costs 0.16-0.20 ms a step with the
-environment alone (0.02-0.04 ms for the continuous one) and about 0.3 ms inside training, where
-its code runs cold after each network update: SAC-CLF trains at 0.94-0.97x of plain SAC with it
-and at 0.98-1.03x with the continuous condition (``benchmarks/results/train.md``, two runs). The cost J of
-one trained policy changes by at most 7% (ratios in ``benchmarks/results/sampled.md``).
-``condition="continuous"`` reproduces the paper.
+:class:`CLFQPFilter` holds what changes during a run (the live :class:`FilterParams`, eta(t)'s
+gain ``k_eta``, ``u_prev`` for the beta smoothing, the fallback counts) and, each step, forms
+u_bar, lets the condition the parameters select (:mod:`sacclf_core.safety.condition`) build and
+solve its QP, applies the fallbacks of :mod:`sacclf_core.safety.guard`, and in :meth:`observe`
+adapts eta(t) and measures the violation (:func:`sacclf_core.safety.report.violates`).
+Decisions 1, 3 and 7 of docs/ARCHITECTURE.md say why the QP is solved exactly, how eta(t) moves
+and why the sampled condition is the default.
 
 Example:
     >>> import numpy as np
@@ -72,8 +26,6 @@ from __future__ import annotations
 
 import math
 import threading
-import time
-from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -82,27 +34,25 @@ from sacclf_core.clf import QuadraticCLF
 from sacclf_core.config import FilterParams
 from sacclf_core.errors import FilterError, SolverError
 from sacclf_core.safety.adaptive import adapt_k_eta, eta_of
+from sacclf_core.safety.condition import (
+    SAMPLED_MAX_ITER,
+    SAMPLED_UTOL,
+    ConditionSolve,
+    ContinuousCondition,
+    Linearisation,
+    SampledCondition,
+)
 from sacclf_core.safety.guard import (
     FallbackCounter,
     NonFiniteError,
     box_margins,
-    check_solution,
+    check_into_box,
     safe_command,
     sanitize_proposal,
 )
-from sacclf_core.safety.qp import SAMPLED_SOLVERS, SOLVERS, QPSolution, QuadraticConstraint
+from sacclf_core.safety.report import VIOLATION_ATOL, VIOLATION_RTOL, violates
+from sacclf_core.safety.sampled import QuadraticConstraint
 from sacclf_core.systems.base import ControlAffineSystem
-
-#: Tolerances of the measured CLF-violation test (docs/ARCHITECTURE.md, decision 7): a step violates
-#: when V(e_{k+1}) > V(e_k) exp(-eta dt) + VIOLATION_RTOL V(e_k) + VIOLATION_ATOL.
-VIOLATION_RTOL = 1e-3
-VIOLATION_ATOL = 1e-8
-
-#: The sampled condition with the ``"rk4"`` predictor re-linearises the nominal step at the last
-#: solution until the command moves by less than SAMPLED_UTOL times the box width, at most
-#: SAMPLED_MAX_ITER times.
-SAMPLED_MAX_ITER = 8
-SAMPLED_UTOL = 1e-6
 
 
 @dataclass(frozen=True)
@@ -176,6 +126,16 @@ class ObserveResult:
     eta: float
 
 
+
+@dataclass(frozen=True)
+class _Guarded:
+    """A condition's solve after the fallbacks: the solve, and the fallback taken (None) and why."""
+
+    solve: ConditionSolve
+    fallback: str | None = None
+    reason: str = ""
+
+
 class CLFQPFilter:
     """Minimally modify a proposed command so that the CLF decreases at rate eta(t).
 
@@ -218,10 +178,9 @@ class CLFQPFilter:
         self._lo = np.asarray(system.action_low, dtype=np.float64)
         self._hi = np.asarray(system.action_high, dtype=np.float64)
         self._margins = box_margins(self._lo, self._hi)
-        self._lo_l, self._hi_l = self._lo.tolist(), self._hi.tolist()
-        #: forward-difference steps of the sensitivity, and the chord tolerance, in the box's units
-        self._fd_steps = [1e-7 * max(float(w), 1e-12) for w in (self._hi - self._lo).tolist()]
-        self._utol = SAMPLED_UTOL * float(np.max(self._hi - self._lo))
+        #: the two CLF conditions; :attr:`params` selects which one a step enforces
+        self.continuous = ContinuousCondition(self._lo, self._hi)
+        self.sampled = SampledCondition(system, clf.P, self.dt, self._lo, self._hi)
         self.k_eta = 0.0
         self.u_prev = np.clip(np.zeros(system.m), self._lo, self._hi)
         # (x, u, V, eta, nominal prediction of the next state under u or None) of the last filter()
@@ -282,17 +241,14 @@ class CLFQPFilter:
 
     def lie_derivatives(self, x: np.ndarray) -> tuple[float, float, np.ndarray]:
         """(V, L_fV, L_gV) at x; L_gV is (m,)."""
-        V, Lf, Lg, _, _ = self._lie(x)
-        return V, Lf, Lg
+        lin = self._linearise(x)
+        return lin.V, lin.Lf, lin.Lg
 
-    def _lie(self, x: np.ndarray) -> tuple[float, float, np.ndarray, np.ndarray, np.ndarray]:
-        """(V, L_fV, L_gV, e(x), de/dx(x))."""
-        sys = self.system
-        e, Je = sys.error(x), sys.error_jacobian(x)
-        grad_e = self._P2 @ e
-        V = 0.5 * float(grad_e @ e)
-        grad_x = grad_e @ Je
-        return V, float(grad_x @ sys.f(x)), grad_x @ sys.g(x), e, Je
+    def _linearise(self, x: np.ndarray) -> Linearisation:
+        return Linearisation.at(self.system, self._P2, x)
+
+    def _condition(self, p: FilterParams) -> ContinuousCondition | SampledCondition:
+        return self.continuous if p.condition == "continuous" else self.sampled
 
     def filter(self, x: np.ndarray, u_rl: np.ndarray) -> FilterResult:
         """Filter the proposed command ``u_rl`` at state ``x`` (both physical units).
@@ -311,15 +267,17 @@ class CLFQPFilter:
         x = self._vector("x", x, self.system.n)
         u_rl = self._vector("u_rl", u_rl, self.system.m, finite=self.nonfinite_proposal == "raise")
         u_rl, replaced = sanitize_proposal(u_rl, self.u_prev)
-        V, Lf, Lg, e_x, Je = self._lie(x)
+        lin = self._linearise(x)
+        V, Lf, Lg = lin.V, lin.Lf, lin.Lg
         if not (math.isfinite(V) and math.isfinite(Lf) and np.all(np.isfinite(Lg))):
             raise NonFiniteError(f"the CLF Lie derivatives are not finite at x={x.tolist()}")
         k_eta = self.k_eta
         eta = eta_of(k_eta, p.eta0)
         weight = 1.0 + p.beta
         u_bar = (u_rl + p.beta * self.u_prev) / weight if p.beta > 0.0 else u_rl
-        sol, v_next_pred, x_pred, iterations, fallback, reason = self._solve(x, V, Lf, Lg, eta, u_bar, weight, p,
-                                                                             e_x, Je)
+        guarded = self._solve(lin, eta, u_bar, weight, p)
+        res, fallback, reason = guarded.solve, guarded.fallback, guarded.reason
+        sol = res.solution
         if replaced:
             self.fallbacks.add("nonfinite_proposal")
             if fallback is None:
@@ -329,7 +287,7 @@ class CLFQPFilter:
         u = sol.u
         with self._lock:
             self.u_prev = u
-            self._last = (x, u, V, eta, x_pred)
+            self._last = (x, u, V, eta, res.x_pred)
         return FilterResult(
             u=u,
             u_rl=u_rl,
@@ -344,47 +302,41 @@ class CLFQPFilter:
             backend=sol.backend,
             solve_time=sol.solve_time,
             condition=p.condition,
-            v_next_pred=v_next_pred,
-            iterations=iterations,
+            v_next_pred=res.v_next_pred,
+            iterations=res.iterations,
             fallback=fallback,
             fallback_reason=reason,
         )
 
-    def _solve(
-        self, x: np.ndarray, V: float, Lf: float, Lg: np.ndarray, eta: float, u_bar: np.ndarray, weight: float,
-        p: FilterParams, e_x: np.ndarray, Je: np.ndarray,
-    ) -> tuple[QPSolution, float, np.ndarray | None, int, str | None, str]:
-        """The QP with the fallbacks of :mod:`sacclf_core.safety.guard`.
-
-        Returns:
-            (solution inside the box, V at the prediction or NaN, the nominal prediction of the
-            next state under the solution's u or None, solves, fallback or None, reason).
-        """
+    def _solve(self, lin: Linearisation, eta: float, u_bar: np.ndarray, weight: float, p: FilterParams) -> _Guarded:
+        """The QP with the fallbacks of :mod:`sacclf_core.safety.guard`; the command is inside the box."""
         lo, hi, reason = self._lo, self._hi, ""
         kind: str | None = None
         backends = [p.backend] if p.backend == "exact" else [p.backend, "exact"]
         if p.condition == "sampled":
             for backend in backends:
                 try:
-                    sol, v_next_pred, x_pred, iterations = self._solve_sampled(
-                        x, V, eta, u_bar, weight, p if backend == p.backend else p.replace(backend=backend), e_x, Je)
-                    checked = check_solution(sol, lo, hi, self._margins)
-                    if checked.u is not sol.u:  # moved into the box by rounding: predict again in observe()
-                        x_pred = None
-                    return checked, v_next_pred, x_pred, iterations, kind, reason
+                    res = self.sampled.solve(lin, eta, u_bar, weight, backend=backend, predictor=p.predictor,
+                                             k_eps=p.k_eps)
+                    checked = check_into_box(res.solution, lo, hi, self._margins)
+                    # a command moved into the box by rounding: observe() predicts again
+                    x_pred = None if checked.clipped else res.x_pred
+                    return _Guarded(ConditionSolve(checked.solution, res.v_next_pred, x_pred, res.iterations),
+                                    kind, reason)
                 except (SolverError, np.linalg.LinAlgError, OverflowError, ValueError) as e:
                     reason += f"{backend} (sampled): {type(e).__name__}: {e}; "
                     kind = "backend_failed"
             kind, backends = "sampled_failed", ["exact"]
-        b = Lf + eta * V
         for backend in backends:
             try:
-                sol = SOLVERS[backend](u_bar, Lg, b, lo, hi, weight=weight, k_eps=p.k_eps)
-                return check_solution(sol, lo, hi, self._margins), math.nan, None, 1, kind, reason
+                res = self.continuous.solve(lin, eta, u_bar, weight, backend=backend, k_eps=p.k_eps)
+                return _Guarded(ConditionSolve(check_into_box(res.solution, lo, hi, self._margins).solution), kind,
+                                reason)
             except (SolverError, OverflowError, ValueError, ZeroDivisionError) as e:
                 reason += f"{backend}: {type(e).__name__}: {e}; "
                 kind = "backend_failed"
-        return safe_command(Lg, b, u_bar, lo, hi), math.nan, None, 1, "safe_command", reason
+        return _Guarded(ConditionSolve(safe_command(lin.Lg, lin.Lf + eta * lin.V, u_bar, lo, hi)), "safe_command",
+                        reason)
 
     # ----------------------------------------------------------------- the feasible set
     def meets_condition(self, x: np.ndarray, u: np.ndarray) -> bool:
@@ -400,18 +352,9 @@ class CLFQPFilter:
     def feasible_mask(self, x: np.ndarray, U: np.ndarray) -> np.ndarray:
         """:meth:`meets_condition` for each row of ``U`` (N, m) at one state ``x``; (N,) bool."""
         p = self._params
-        x = self._vector("x", x, self.system.n)
-        V, Lf, Lg, e_x, Je = self._lie(x)
+        lin = self._linearise(self._vector("x", x, self.system.n))
         eta = eta_of(self.k_eta, p.eta0)
-        U = np.asarray(U, dtype=np.float64)
-        if p.condition == "continuous":
-            return Lf + U @ Lg + eta * V <= 0.0
-        sys, dt, P = self.system, self.dt, self.clf.P
-        target = math.exp(-eta * dt) * V
-        xl = x.tolist()
-        X = np.array([sys.nominal_step_floats(xl, u, dt) for u in U.tolist()])
-        E = e_x + (X - x) @ Je.T
-        return np.einsum("ij,jk,ik->i", E, P, E) <= target
+        return self._condition(p).feasible_mask(lin, eta, np.asarray(U, dtype=np.float64))
 
     def condition_model(self, x: np.ndarray, u0: np.ndarray) -> QuadraticConstraint:
         """The CLF condition at ``x`` as a quadratic in u, q(u) = u'Hu + 2h'u + c <= 0, built at ``u0``.
@@ -425,15 +368,24 @@ class CLFQPFilter:
         p = self._params
         x = self._vector("x", x, self.system.n)
         u0 = self._vector("u0", u0, self.system.m)
-        V, Lf, Lg, e_x, Je = self._lie(x)
+        lin = self._linearise(x)
         eta = eta_of(self.k_eta, p.eta0)
-        m = self.system.m
         if p.condition == "continuous":
-            return QuadraticConstraint(H=np.zeros((m, m)), h=0.5 * Lg, c=Lf + eta * V)
-        x_pred = self.system.step(x, u0, self.dt, nominal=True)
-        e_pred = e_x + Je @ (x_pred - x)
-        G = self._predict_jacobian(x, u0, Je, x_pred)
-        return self.sampled_constraint(e_pred - G @ u0, G, V, eta)
+            return self.continuous.constraint(lin, eta)
+        return self.sampled.constraint(lin, eta, u0)
+
+    def measure(self, x: np.ndarray, u: np.ndarray) -> tuple[float, float, float, float, float]:
+        """What the CLF says about command ``u`` at ``x`` without filtering it (the monitor's view).
+
+        Returns:
+            (V, vdot_pred = L_fV + L_gV u, eta, q(u) of the selected condition, V at its
+            prediction of the next state or NaN for ``"continuous"``).
+        """
+        p = self._params
+        lin = self._linearise(x)
+        eta = eta_of(self.k_eta, p.eta0)
+        q, v_next_pred = self._condition(p).measure(lin, eta, u, p.predictor)
+        return lin.V, lin.Lf + float(lin.Lg @ u), eta, q, v_next_pred
 
     def sample_feasible(self, x: np.ndarray, rng: np.random.Generator, tries: int = 64) -> np.ndarray | None:
         """A command drawn uniformly from the commands in the box that meet the CLF condition at ``x``.
@@ -483,159 +435,15 @@ class CLFQPFilter:
 
     # ----------------------------------------------------------------- sampled condition
     def error_near(self, x: np.ndarray, x_new: np.ndarray) -> np.ndarray:
-        """e(x_new) on the branch of x: e(x) + (de/dx)(x) (x_new - x), (k,).
-
-        Exact for both systems, whose error is affine in x on each branch (the satellite's sign
-        s = sign(q3) is taken from ``x``), so that the prediction stays smooth in u.
-        """
-        return self.system.error(x) + self.system.error_jacobian(x) @ (x_new - x)
+        """e(x_new) on the branch of x (:meth:`SampledCondition.error_near`)."""
+        return self.sampled.error_near(x, x_new)
 
     def sampled_constraint(
         self, e0: np.ndarray, G: np.ndarray, V: float, eta: float, *, like: QuadraticConstraint | None = None,
         PG: np.ndarray | None = None,
     ) -> QuadraticConstraint:
-        r"""The sampled condition for the affine prediction e_pred(u) = e0 + G u.
-
-        .. math::  q(u) = \frac{(e_0 + G u)^\top P (e_0 + G u) - e^{-\eta \Delta t} V}{\Delta t}
-
-        Args:
-            e0: (k,) the prediction's offset.
-            G: (k, m) its sensitivity to u.
-            V: V(e(x)) now.
-            eta: the decay rate in 1/s.
-            like: a constraint built by this method with the same ``G``: its H (and what the
-                solver derived from it) is reused, only h and c are computed.
-            PG: ``P @ G``, if known.
-        """
-        P, dt = self.clf.P, self.dt
-        if PG is None:
-            PG = P @ G
-        h = (e0 @ PG) / dt
-        c = (float(e0 @ P @ e0) - math.exp(-eta * dt) * V) / dt
-        if like is not None:
-            return like.with_linear(h, c)
-        return QuadraticConstraint(H=(G.T @ PG) / dt, h=h, c=c)
-
-    def _predict_jacobian(self, x: np.ndarray, u: np.ndarray, Je: np.ndarray | None = None,
-                          x_u: np.ndarray | None = None) -> np.ndarray:
-        """d e_pred / d u of the nominal RK4 step at u by forward differences, (k, m).
-
-        ``Je`` is the error's Jacobian at x (the error is affine in the state on x's branch) and
-        ``x_u`` the step at u, if known. Forward differences on the float RK4 cost m steps; they
-        were measured cheaper than differentiating the RK4 stages (a pass with three Jacobians
-        of f on arrays) for both systems, and their ~1e-7 relative error only slows the chord
-        iteration below, whose fixed point does not depend on G.
-        """
-        sys, dt = self.system, self.dt
-        Je = sys.error_jacobian(x) if Je is None else Je
-        xl, ul = x.tolist(), u.tolist()
-        base = (sys.step(x, u, dt, nominal=True) if x_u is None else x_u).tolist()
-        cols = []
-        for j, du in enumerate(self._fd_steps):
-            u_j = list(ul)
-            u_j[j] += du
-            cols.append([(a - b) / du for a, b in zip(sys.nominal_step_floats(xl, u_j, dt), base, strict=True)])
-        return Je @ np.array(cols).T
-
-    def _solve_sampled(
-        self, x: np.ndarray, V: float, eta: float, u_bar: np.ndarray, weight: float, p: FilterParams,
-        e_x: np.ndarray, Je: np.ndarray,
-    ) -> tuple[QPSolution, float, np.ndarray, int]:
-        """Solve the sampled condition (``e_x``, ``Je``: the error and its Jacobian at x).
-
-        Returns:
-            (solution, V at the nominal prediction, that prediction of the next state, solves).
-        """
-        t0 = time.perf_counter()
-        solve = SAMPLED_SOLVERS[p.backend]
-        sys, dt, P = self.system, self.dt, self.clf.P
-
-        def err(x_new: np.ndarray) -> np.ndarray:  # error_near(x, x_new), with e(x) and de/dx(x) known
-            return e_x + Je @ (x_new - x)
-
-        if p.predictor == "euler":
-            G = dt * (Je @ sys.g(x))
-            sol = solve(u_bar, self.sampled_constraint(e_x + dt * (Je @ sys.f(x)), G, V, eta),
-                        self._lo, self._hi, weight=weight, k_eps=p.k_eps)
-            iterations = 1
-            x_pred = sys.step(x, sol.u, dt, nominal=True)
-            e_pred = err(x_pred)
-        else:
-            target = math.exp(-eta * dt) * V
-            u_ref = np.array([min(max(v, a), b)
-                              for v, a, b in zip(u_bar.tolist(), self._lo_l, self._hi_l, strict=True)])
-            x_pred = sys.step(x, u_ref, dt, nominal=True)
-            e_pred = err(x_pred)
-            v_ref = float(e_pred @ P @ e_pred)
-            if v_ref <= target:
-                # The clipped proposal already meets the condition: it is the solution (lambda = 0),
-                # whatever the sensitivity, so skip the linearisation.
-                sol = QPSolution(u_ref, 0.0, 0.0, "exact" if p.backend == "exact" else "proxsuite",
-                                 time.perf_counter() - t0)
-                return sol, v_ref, x_pred, 1
-            tol = self._utol
-            G = self._predict_jacobian(x, u_ref, Je, x_pred)
-            PG = P @ G
-            hint: dict[str, float] = {}
-            con: QuadraticConstraint | None = None
-            for iterations in range(1, SAMPLED_MAX_ITER + 1):  # noqa: B007 (reported)
-                con = self.sampled_constraint(e_pred - G @ u_ref, G, V, eta, like=con, PG=PG)
-                sol = solve(u_bar, con, self._lo, self._hi, weight=weight, k_eps=p.k_eps, **hint)
-                # Chord step: new offset at the new command, same sensitivity G. At a fixed point
-                # the prediction is exact at u, whatever the error in G. (Re-linearising G at each
-                # command, a Newton step, was measured: no fewer solves, more time.)
-                x_pred = sys.step(x, sol.u, dt, nominal=True)
-                e_pred = err(x_pred)
-                u_l = sol.u.tolist()
-                if max(abs(a - b) for a, b in zip(u_l, u_ref.tolist(), strict=True)) <= tol:
-                    break
-                if 0.0 < sol.multiplier < p.k_eps:
-                    settled = self._settle(x, sol.u, u_l, x_pred, e_pred, PG, target, tol, err)
-                    if settled is not None:
-                        u_s, x_pred, e_pred = settled
-                        if u_s is not sol.u:
-                            sol = QPSolution(u_s, sol.slack, sol.multiplier, sol.backend, sol.solve_time)
-                        break
-                if p.backend == "exact" and sol.multiplier > 0.0:
-                    hint = {"lam0": sol.multiplier}  # the next problem's multiplier is close
-                u_ref = sol.u
-        v_next_pred = float(e_pred @ P @ e_pred)
-        sol = QPSolution(sol.u, sol.slack, sol.multiplier, sol.backend, time.perf_counter() - t0)
-        return sol, v_next_pred, x_pred, iterations
-
-    def _settle(
-        self, x: np.ndarray, u: np.ndarray, u_l: list[float], x_pred: np.ndarray, e_pred: np.ndarray, PG: np.ndarray,
-        target: float, tol: float, err: Callable[[np.ndarray], np.ndarray],
-    ) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
-        """End the chord iteration at ``u`` if the next solve would move it by less than ``tol``.
-
-        At a solution on the constraint, the exact prediction's V(e_pred) tells how far the next
-        solve would move: (V - target) over the gradient of V in the free coordinates, to first
-        order. On the safe side (V <= target) the command is kept. On the unsafe side the command
-        is moved onto the constraint along that gradient (a Newton step on the constraint alone,
-        aimed 0.1 % past it; its length is below ``tol``, the iteration's own resolution), and
-        kept if the exact prediction there meets the condition.
-
-        Returns:
-            (command, its nominal prediction, the prediction's error), or None to iterate on.
-        """
-        excess = float(e_pred @ self.clf.P @ e_pred) - target
-        # dV(e_pred)/du in the chord's linearisation, on the coordinates off the box bounds
-        grad = [2.0 * g if a < v < b else 0.0
-                for g, v, a, b in zip((e_pred @ PG).tolist(), u_l, self._lo_l, self._hi_l, strict=True)]
-        g2 = sum(g * g for g in grad)
-        if not g2 > 0.0 or abs(excess) > tol * math.sqrt(g2):
-            return None
-        if excess <= 0.0:
-            return u, x_pred, e_pred
-        step = (1.0 + 1e-3) * excess / g2
-        u_s = np.array([min(max(v - step * g, a), b) for v, g, a, b in zip(u_l, grad, self._lo_l, self._hi_l,
-                                                                            strict=True)])
-        x_s = self.system.step(x, u_s, self.dt, nominal=True)
-        e_s = err(x_s)
-        if float(e_s @ self.clf.P @ e_s) > target:
-            return None
-        return u_s, x_s, e_s
+        """The sampled condition for the affine prediction e0 + G u (:meth:`SampledCondition.affine_constraint`)."""
+        return self.sampled.affine_constraint(e0, G, V, eta, like=like, PG=PG)
 
     def observe(self, x_next: np.ndarray) -> ObserveResult:
         """Feed the state the plant reached after the last :meth:`filter`; updates k_eta.
@@ -660,9 +468,8 @@ class CLFQPFilter:
         with self._lock:
             self.k_eta = k_new
             self._last = None
-        bound = V * math.exp(-eta * self.dt) + VIOLATION_RTOL * V + VIOLATION_ATOL
         return ObserveResult(
-            V=V, V_next=V_next, V_pred=V_pred, mismatch=mismatch, violated=V_next > bound,
+            V=V, V_next=V_next, V_pred=V_pred, mismatch=mismatch, violated=violates(V, V_next, eta, self.dt),
             rose=V_next > V, k_eta=k_new, eta=eta_of(k_new, p.eta0),
         )
 
@@ -677,3 +484,14 @@ class CLFQPFilter:
         if finite and not math.isfinite(sum(arr.tolist())) and not np.all(np.isfinite(arr)):
             raise NonFiniteError(f"{name} must be finite (no NaN or inf), got {arr.tolist()}")
         return arr
+
+
+__all__ = [
+    "SAMPLED_MAX_ITER",
+    "SAMPLED_UTOL",
+    "VIOLATION_ATOL",
+    "VIOLATION_RTOL",
+    "CLFQPFilter",
+    "FilterResult",
+    "ObserveResult",
+]

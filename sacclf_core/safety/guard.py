@@ -49,12 +49,13 @@ import math
 import sys
 import threading
 from collections import Counter
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 
 from sacclf_core.errors import FilterError, SolverError
-from sacclf_core.safety.qp import QPSolution
+from sacclf_core.safety.affine import QPSolution
 
 #: fallback kinds, in the order the filter may take them.
 FALLBACKS = ("nonfinite_proposal", "backend_failed", "sampled_failed", "safe_command")
@@ -87,8 +88,21 @@ def box_margins(lo: np.ndarray, hi: np.ndarray) -> tuple[list[float], list[float
     return (lo - tol).tolist(), (hi + tol).tolist(), lo.tolist(), hi.tolist()
 
 
-def check_solution(sol: QPSolution, lo: np.ndarray, hi: np.ndarray,
-                   margins: tuple[list[float], list[float], list[float], list[float]] | None = None) -> QPSolution:
+@dataclass(frozen=True)
+class BoxCheck:
+    """What :func:`check_into_box` found.
+
+    Attributes:
+        solution: the solver's answer, with ``u`` exactly inside the box.
+        clipped: ``u`` lay outside the box by rounding and was clipped into it.
+    """
+
+    solution: QPSolution
+    clipped: bool
+
+
+def check_into_box(sol: QPSolution, lo: np.ndarray, hi: np.ndarray,
+                   margins: tuple[list[float], list[float], list[float], list[float]] | None = None) -> BoxCheck:
     """``sol``, clipped exactly into the box if it lay within rounding of it, if it is usable.
 
     Args:
@@ -111,9 +125,16 @@ def check_solution(sol: QPSolution, lo: np.ndarray, hi: np.ndarray,
     if not (0.0 <= sol.slack < math.inf and math.isfinite(sol.multiplier)):
         raise SolverError(f"{sol.backend} returned slack {sol.slack!r}, multiplier {sol.multiplier!r}")
     if all(a <= v <= b for v, a, b in zip(ul, lo_l, hi_l, strict=True)):
-        return sol
-    return QPSolution(np.minimum(np.maximum(u, lo), hi), float(sol.slack), float(sol.multiplier), sol.backend,
-                      sol.solve_time)
+        return BoxCheck(sol, clipped=False)
+    clipped = QPSolution(np.minimum(np.maximum(u, lo), hi), float(sol.slack), float(sol.multiplier), sol.backend,
+                         sol.solve_time)
+    return BoxCheck(clipped, clipped=True)
+
+
+def check_solution(sol: QPSolution, lo: np.ndarray, hi: np.ndarray,
+                   margins: tuple[list[float], list[float], list[float], list[float]] | None = None) -> QPSolution:
+    """The solution of :func:`check_into_box` (raises what it raises)."""
+    return check_into_box(sol, lo, hi, margins).solution
 
 
 def safe_command(a: np.ndarray, b: float, u_bar: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> QPSolution:
@@ -167,13 +188,14 @@ class FallbackCounter:
             return sum(self._counts.values())
 
 
-def record_fallback(record: Any, step: int, report: dict[str, Any], counts: FallbackCounter) -> bool:
+def record_fallback(record: Any, step: int, report: Any, counts: FallbackCounter) -> bool:
     """Write a ``filter_fallback`` event for the step's filter report, rate-limited.
 
     Args:
         record: has ``event(kind, step, **data)`` (the run's :class:`RunRecord`).
         step: environment step.
-        report: ``info["filter"]`` of the step (with ``fallback`` and ``fallback_reason``).
+        report: ``info["filter"]`` of the step, a :class:`~sacclf_core.safety.report.StepReport` or a
+            mapping with ``fallback`` and ``fallback_reason``.
         counts: the filter's counter (its count for this kind decides whether to write).
 
     Returns:
@@ -193,9 +215,11 @@ def record_fallback(record: Any, step: int, report: dict[str, Any], counts: Fall
 __all__ = [
     "BOX_RTOL",
     "FALLBACKS",
+    "BoxCheck",
     "FallbackCounter",
     "NonFiniteError",
     "box_margins",
+    "check_into_box",
     "check_solution",
     "record_fallback",
     "safe_command",
