@@ -32,7 +32,7 @@ def test_torch_projection_matches_the_numpy_reference(m: int, curved: bool) -> N
     rng = np.random.default_rng(m + 10 * curved)
     F = _random_features(rng, m, 400, curved)
     A = rng.uniform(-1, 1, size=(400, m))
-    got = project(*unpack(th.tensor(F), m), th.tensor(A)).numpy()
+    got = project(th.tensor(F), th.tensor(A)).numpy()
     want = np.array([project_np(f, a) for f, a in zip(F, A, strict=True)])
     np.testing.assert_allclose(got, want, atol=1e-9)
     moved = np.linalg.norm(want - A, axis=1) > 1e-6
@@ -48,13 +48,19 @@ def test_the_compiled_kernel_matches_the_numpy_path(m: int) -> None:
     H = 0.5 * (A + A.transpose(0, 2, 1)) * rng.uniform(0, 1, size=(n, 1, 1))  # indefinite too
     H[: n // 4] = 0.0  # the continuous condition's half-spaces
     h, c, a = rng.normal(size=(n, m)), rng.normal(size=(n, 1)), rng.uniform(-1.5, 1.5, size=(n, m))
-    fast = projection._solve(H, h, c, a, 9, compiled=True)
-    slow = projection._solve(H, h, c, a, 9, compiled=False)
-    finite = np.isfinite(slow[0]).all(-1) & (np.abs(slow[0]) < 1e6).all(-1)
-    assert finite.mean() > 0.95
-    np.testing.assert_array_equal(fast[4], slow[4])
-    for got, want in zip(fast[:4], slow[:4], strict=True):
+    F = np.concatenate([H[:, *np.triu_indices(m)], h, c], axis=1)
+    np.testing.assert_array_equal(np.concatenate(unpack(F, m)[1:], axis=1), F[:, -(m + 1):])
+    np.testing.assert_array_equal(unpack(F, m)[0], H)
+    fast = projection._solve(F, a, 9, compiled=True)
+    slow = projection._solve(F, a, 9, compiled=False)
+    finite = (np.abs(slow[3]) < 1e6).all((1, 2)) & (np.abs(slow[5]) < 1e6).all(1)  # not near-singular M
+    assert finite.mean() > 0.9 and 0.2 < slow[2].mean() < 0.8
+    np.testing.assert_array_equal(fast[2], slow[2])
+    for got, want in zip(fast, slow, strict=True):
         np.testing.assert_allclose(got[finite], want[finite], rtol=1e-9, atol=1e-9)
+    g = rng.normal(size=(n, m))
+    np.testing.assert_allclose(projection._vjp(g.copy(), fast[1:], compiled=True)[finite],
+                               projection._vjp(g.copy(), slow[1:], compiled=False)[finite], rtol=1e-9, atol=1e-9)
 
 
 def test_the_projection_is_the_closest_point_of_the_condition() -> None:
@@ -91,8 +97,7 @@ def test_the_projection_gradient_is_the_implicit_derivative() -> None:
     rng = np.random.default_rng(5)
     F = th.tensor(_random_features(rng, 3, 6, True))
     A = th.tensor(rng.uniform(-0.3, 0.3, size=(6, 3)), requires_grad=True)
-    H, h, c = unpack(F, 3)
-    assert th.autograd.gradcheck(lambda a: project(H, h, c, a), (A,), eps=1e-6, atol=1e-5)
+    assert th.autograd.gradcheck(lambda a: project(F, a), (A,), eps=1e-6, atol=1e-5)
 
 
 @pytest.mark.parametrize("name", ["nct", "satellite"])

@@ -35,14 +35,15 @@ from sacclf_core.safety.wrapper import constraint_size
 PROJECTION_STEPS = 8
 
 
-def unpack(features: th.Tensor, m: int) -> tuple[th.Tensor, th.Tensor, th.Tensor]:
-    """(B, m(m+1)/2 + m + 1) features -> H (B, m, m) symmetric, h (B, m), c (B, 1)."""
+def unpack(features: np.ndarray, m: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(B, m(m+1)/2 + m + 1) features -> H (B, m, m) symmetric, h (B, m), c (B, 1), float64."""
+    F = np.asarray(features, dtype=np.float64)
     k = m * (m + 1) // 2
     rows, cols = np.triu_indices(m)
-    H = features.new_zeros((*features.shape[:-1], m, m))
-    H[..., rows, cols] = features[..., :k]
-    H[..., cols, rows] = features[..., :k]
-    return H, features[..., k:k + m], features[..., k + m:]
+    H = np.zeros((*F.shape[:-1], m, m))
+    H[..., rows, cols] = F[..., :k]
+    H[..., cols, rows] = F[..., :k]
+    return H, F[..., k:k + m], F[..., k + m:]
 
 
 def _newton(w: np.ndarray, at: np.ndarray, ht: np.ndarray, c: np.ndarray, steps: int) -> np.ndarray:
@@ -65,43 +66,62 @@ def _newton(w: np.ndarray, at: np.ndarray, ht: np.ndarray, c: np.ndarray, steps:
     return lam
 
 
-def _solve_numpy(H: np.ndarray, h: np.ndarray, c: np.ndarray, a: np.ndarray, steps: int):
-    """The batched projection in numpy float64: b (unclipped), M^-1, M^-1 n, n' M^-1 n, active.
+def _solve_numpy(F: np.ndarray, a: np.ndarray, steps: int):
+    """The batched projection in numpy float64, the reference and fallback of :func:`_solve_rows`.
 
-    The reference and fallback of the compiled :func:`_solve_rows`; M = I + lambda H, n = H b + h."""
+    Returns what the backward pass needs: the clipped result, where it is inside the box, the rows
+    whose constraint is active (``keep``), and on those M^-1, M^-1 n and M^-1 n / (n' M^-1 n)
+    with M = I + lambda H and n = H b + h (zero elsewhere)."""
+    H, h, c = unpack(F, a.shape[-1])
     w, U = np.linalg.eigh(H)
     ht = np.einsum("bji,bj->bi", U, h)
     at = np.einsum("bji,bj->bi", U, a)
     lam = _newton(w, at, ht, c, steps)
     d = 1.0 + lam * w
     bt = (at - lam * ht) / d
-    mn = (w * bt + ht) / d
-    minv = np.einsum("bij,bj,bkj->bik", U, 1.0 / d, U)
-    return (np.einsum("bij,bj->bi", U, bt), minv, np.einsum("bij,bj->bi", U, mn),
-            (mn * mn * d).sum(-1, keepdims=True), (lam > 0.0)[:, 0])
+    mnt = (w * bt + ht) / d
+    b = np.einsum("bij,bj->bi", U, bt)
+    nmn = (mnt * mnt * d).sum(-1, keepdims=True)
+    keep = (lam > 0.0) & (nmn > 0.0)
+    minv = np.where(keep[:, :, None], np.einsum("bij,bj,bkj->bik", U, 1.0 / d, U), 0.0)
+    mn = np.where(keep, np.einsum("bij,bj->bi", U, mnt), 0.0)
+    return np.clip(b, -1.0, 1.0), np.abs(b) <= 1.0, keep, minv, mn, mn / np.where(keep, nmn, np.inf)
 
 
-def _solve_rows_py(H, h, c, a, steps, b, minv, mn, nmn, active):  # pragma: no cover - compiled by numba
-    """One row at a time, what :func:`_solve_numpy` computes, without an eigendecomposition.
+def _solve_rows_py(F, a, steps, out, inside, keep, minv, mn, mn_s):  # pragma: no cover - numba
+    """One row at a time, what :func:`_solve_numpy` returns, without an eigendecomposition.
 
-    Newton's method on lambda with M = I + lambda H inverted by Gauss-Jordan elimination (m is a
-    handful of inputs); written in plain loops for numba."""
+    Reads each row's H, h, c from its packed features; Newton's method on lambda with
+    M = I + lambda H inverted by Gauss-Jordan elimination (m is a handful of inputs). Plain loops,
+    for numba."""
     n_rows, m = a.shape
+    H = np.empty((m, m))
+    h = np.empty(m)
     M = np.empty((m, 2 * m))
     r = np.empty(m)
     n = np.empty(m)
+    b = np.empty(m)
     for i in range(n_rows):
-        q = c[i, 0]
+        idx = 0
         for j in range(m):
-            q += 2.0 * h[i, j] * a[i, j]
+            for k in range(j, m):
+                H[j, k] = H[k, j] = F[i, idx]
+                idx += 1
+        for j in range(m):
+            h[j] = F[i, idx + j]
+        c = F[i, idx + m] + 0.0
+        q = c
+        for j in range(m):
+            b[j] = a[i, j]
+            q += 2.0 * h[j] * a[i, j]
             for k in range(m):
-                q += a[i, j] * H[i, j, k] * a[i, k]
+                q += a[i, j] * H[j, k] * a[i, k]
         lam = 0.0
-        active[i] = q > 0.0
-        for it in range(steps + 1 if active[i] else 1):
+        nn = 0.0
+        for it in range(steps + 1 if q > 0.0 else 0):
             for j in range(m):  # [I + lambda H | I] -> [I | M^-1]
                 for k in range(m):
-                    M[j, k] = lam * H[i, j, k] + (1.0 if j == k else 0.0)
+                    M[j, k] = lam * H[j, k] + (1.0 if j == k else 0.0)
                     M[j, m + k] = 1.0 if j == k else 0.0
             for j in range(m):
                 p = j
@@ -120,58 +140,97 @@ def _solve_rows_py(H, h, c, a, steps, b, minv, mn, nmn, active):  # pragma: no c
                         for k in range(2 * m):
                             M[k2, k] -= f * M[j, k]
             for j in range(m):
-                r[j] = a[i, j] - lam * h[i, j]
-            phi = c[i, 0]
+                r[j] = a[i, j] - lam * h[j]
+            phi = c
             for j in range(m):
                 s = 0.0
                 for k in range(m):
                     s += M[j, m + k] * r[k]
-                b[i, j] = s
+                b[j] = s
             for j in range(m):
-                s = h[i, j]
+                s = h[j]
                 for k in range(m):
-                    s += H[i, j, k] * b[i, k]
+                    s += H[j, k] * b[k]
                 n[j] = s
-                phi += b[i, j] * (s + h[i, j])  # b'Hb + 2h'b = b'(Hb + h) + h'b
+                phi += b[j] * (s + h[j])  # b'Hb + 2h'b = b'(Hb + h) + h'b
             nn = 0.0
             for j in range(m):
                 s = 0.0
                 for k in range(m):
-                    minv[i, j, k] = M[j, m + k]
                     s += M[j, m + k] * n[k]
                 mn[i, j] = s
                 nn += n[j] * s
-            nmn[i, 0] = nn
             if it == steps or not phi > 0.0:
                 break
             lam -= phi / min(-2.0 * nn, -1e-12)  # dphi/dlambda = 2 n' db/dlambda = -2 n' M^-1 n
-        active[i] = lam > 0.0
+        keep[i] = lam > 0.0 and nn > 0.0
+        for j in range(m):
+            inside[i, j] = abs(b[j]) <= 1.0
+            out[i, j] = min(max(b[j], -1.0), 1.0)
+            mn_s[i, j] = mn[i, j] / nn if keep[i] else 0.0
+            if not keep[i]:
+                mn[i, j] = 0.0
+            for k in range(m):
+                minv[i, j, k] = M[j, m + k] if keep[i] else 0.0
+
+
+def _vjp_rows_py(g, inside, keep, minv, mn, mn_s, out):  # pragma: no cover - numba
+    """The backward pass row by row: g masked by the box, then J g = M^-1 g - (g . M^-1 n) M^-1 n / (n' M^-1 n)."""
+    n_rows, m = g.shape
+    for i in range(n_rows):
+        dot = 0.0
+        for j in range(m):
+            g[i, j] = g[i, j] if inside[i, j] else 0.0
+            dot += g[i, j] * mn[i, j]
+        for j in range(m):
+            if keep[i]:
+                s = -dot * mn_s[i, j]
+                for k in range(m):
+                    s += minv[i, j, k] * g[i, k]
+                out[i, j] = s
+            else:
+                out[i, j] = g[i, j]
+
+
+def _vjp_numpy(g, inside, keep, minv, mn, mn_s):
+    g = g * inside
+    jg = np.einsum("bij,bj->bi", minv, g) - (g * mn).sum(-1, keepdims=True) * mn_s
+    return np.where(keep, jg, g)
 
 
 try:
     import numba
 
     _solve_rows = numba.njit(cache=True, nogil=True)(_solve_rows_py)
+    _vjp_rows = numba.njit(cache=True, nogil=True)(_vjp_rows_py)
 except ImportError:  # pragma: no cover - numba is a dependency; this keeps a broken install usable
-    _solve_rows = None
+    _solve_rows = _vjp_rows = None
 
 
-def _solve(H: np.ndarray, h: np.ndarray, c: np.ndarray, a: np.ndarray, steps: int, compiled: bool | None = None):
+def _solve(F: np.ndarray, a: np.ndarray, steps: int, compiled: bool | None = None):
     """:func:`_solve_numpy`'s results, by the compiled kernel where numba is present."""
     if compiled is False or _solve_rows is None:
-        return _solve_numpy(H, h, c, a, steps)
+        return _solve_numpy(F, np.asarray(a, dtype=np.float64), steps)
     n_rows, m = a.shape
-    b, mn = np.empty((n_rows, m)), np.empty((n_rows, m))
-    minv, nmn = np.empty((n_rows, m, m)), np.empty((n_rows, 1))
-    active = np.empty(n_rows, dtype=np.bool_)
-    _solve_rows(np.ascontiguousarray(H), np.ascontiguousarray(h), np.ascontiguousarray(c),
-                np.ascontiguousarray(a), steps, b, minv, mn, nmn, active)
-    return b, minv, mn, nmn, active
+    res = (np.empty((n_rows, m)), np.empty((n_rows, m), dtype=np.bool_), np.empty((n_rows, 1), dtype=np.bool_),
+           np.empty((n_rows, m, m)), np.empty((n_rows, m)), np.empty((n_rows, m)))
+    _solve_rows(np.ascontiguousarray(F), np.ascontiguousarray(a, dtype=np.float64), steps, res[0], res[1],
+                res[2][:, 0], *res[3:])
+    return res
+
+
+def _vjp(g: np.ndarray, saved: tuple, compiled: bool | None = None) -> np.ndarray:
+    if compiled is False or _vjp_rows is None:
+        return _vjp_numpy(g, *saved)
+    out = np.empty_like(g)
+    _vjp_rows(g, saved[0], saved[1][:, 0], *saved[2:], out)
+    return out
 
 
 def warm_up() -> None:
-    """Compile (or load from numba's cache) the projection kernel now rather than in a first update."""
-    _solve(np.zeros((1, 1, 1)), np.ones((1, 1)), np.ones((1, 1)), np.zeros((1, 1)), 1)
+    """Compile (or load from numba's cache) the projection kernels now rather than in a first update."""
+    _, *saved = _solve(np.array([[1.0, 1.0, 1.0]], dtype=np.float32), np.zeros((1, 1)), 1)
+    _vjp(np.ones((1, 1)), tuple(saved))
 
 
 class _Projection(th.autograd.Function):
@@ -179,37 +238,32 @@ class _Projection(th.autograd.Function):
 
     On the active rows b = M^-1 (a - lambda h) with M = I + lambda H and q(b) = 0, so with the
     normal n = H b + h the Jacobian is db/da = M^-1 - M^-1 n n' M^-1 / (n' M^-1 n) (symmetric);
-    elsewhere it is I. The box clip passes the gradient where b is inside [-1, 1]. H, h and c are
-    read from observations and get no gradient.
+    elsewhere it is I. The box clip passes the gradient where b is inside [-1, 1]. The features
+    are read from observations and get no gradient.
     """
 
     @staticmethod
-    def forward(ctx: Any, H: th.Tensor, h: th.Tensor, c: th.Tensor, actions: th.Tensor, steps: int) -> th.Tensor:
-        as64 = lambda t: t.detach().cpu().numpy().astype(np.float64)  # noqa: E731
-        b, minv, mn, nmn, active = _solve(as64(H), as64(h), as64(c), as64(actions), steps)
-        keep = active[:, None] & (nmn > 0.0)
-        ctx.saved = (minv, mn, mn / np.where(keep, nmn, np.inf), keep, np.abs(b) <= 1.0)
-        return th.as_tensor(np.clip(b, -1.0, 1.0), dtype=actions.dtype, device=actions.device)
+    def forward(ctx: Any, features: th.Tensor, actions: th.Tensor, steps: int) -> th.Tensor:
+        out, *saved = _solve(features.detach().cpu().numpy(), actions.detach().cpu().numpy(), steps)
+        ctx.saved = tuple(saved)
+        return th.as_tensor(out, dtype=actions.dtype, device=actions.device)
 
     @staticmethod
     def backward(ctx: Any, grad: th.Tensor):  # type: ignore[override]
-        minv, mn, mn_over_nmn, keep, inside = ctx.saved
-        g = grad.detach().cpu().numpy().astype(np.float64) * inside
-        jg = np.einsum("bij,bj->bi", minv, g) - (g * mn).sum(-1, keepdims=True) * mn_over_nmn
-        out = np.where(keep, jg, g)
-        return None, None, None, th.as_tensor(out, dtype=grad.dtype, device=grad.device), None
+        g = grad.detach().cpu().numpy().astype(np.float64)  # a copy: the kernel masks it in place
+        return None, th.as_tensor(_vjp(g, ctx.saved), dtype=grad.dtype, device=grad.device), None
 
 
-def project(H: th.Tensor, h: th.Tensor, c: th.Tensor, actions: th.Tensor, steps: int = PROJECTION_STEPS) -> th.Tensor:
-    """:math:`\\Pi_s(a)` for a batch: H (B, m, m), h (B, m), c (B, 1), actions (B, m) -> (B, m).
+def project(features: th.Tensor, actions: th.Tensor, steps: int = PROJECTION_STEPS) -> th.Tensor:
+    """:math:`\\Pi_s(a)` for a batch: features (B, m(m+1)/2 + m + 1) as :func:`unpack` reads them,
+    actions (B, m) -> (B, m).
 
     The closest point of {q <= 0} is b(lambda) = (I + lambda H)^-1 (a - lambda h) at the root of
-    phi(lambda) = q(b(lambda)); lambda is found by Newton's method in H's eigenbasis (at most
-    ``steps`` + 1 steps, in float64), and the result is clipped to the box. Its gradient with
-    respect to the actions is the implicit derivative at the root (:class:`_Projection`); H, h
-    and c get none.
+    phi(lambda) = q(b(lambda)); lambda is found by Newton's method (at most ``steps`` + 1 steps,
+    in float64), and the result is clipped to the box. Its gradient with respect to the actions
+    is the implicit derivative at the root (:class:`_Projection`); the features get none.
     """
-    return _Projection.apply(H, h, c, actions, steps + 1)
+    return _Projection.apply(features, actions, steps + 1)
 
 
 def project_np(features: np.ndarray, action: np.ndarray, steps: int = PROJECTION_STEPS) -> np.ndarray:
@@ -251,8 +305,7 @@ class ProjectedCritic(ContinuousCritic):
         self.replay_feasible = False
 
     def project(self, obs: th.Tensor, actions: th.Tensor) -> th.Tensor:
-        H, h, c = unpack(obs[..., -constraint_size(self.m):], self.m)
-        return project(H, h, c, actions)
+        return project(obs[..., -constraint_size(self.m):], actions)
 
     def forward(self, obs: th.Tensor, actions: th.Tensor) -> tuple[th.Tensor, ...]:
         if self.replay_feasible and th.is_grad_enabled() and not actions.requires_grad:
