@@ -74,7 +74,7 @@ def diagnose(run_dir: Path, episodes: int = 3) -> dict[str, float]:
             obs_before = obs
             obs, _, term, trunc, info = env.step(a_rl)
             done = term or trunc
-            a_app = float(info["filter"]["action_applied"][0])
+            a_app = float(info["filter"].action_applied[0])
             q_rl, q_app, q_star = _q(model, obs_before, np.array([np.clip(a_rl[0], -1, 1), a_app, a_star]))
             k = int(np.argmin(np.abs(GRID - np.clip(a_rl[0], -1, 1))))
             if i == 0 and base.steps % 50 == 1:
@@ -82,7 +82,7 @@ def diagnose(run_dir: Path, episodes: int = 3) -> dict[str, float]:
                 lo, hi = (ok.min(), ok.max()) if ok.size else (math.nan, math.nan)
                 print(f"  t={(base.steps - 1) * base.dt:4.2f} s x=({x[0]:+.3f}, {x[1]:+.3f}) feasible a in "
                       f"[{lo:+.3f}, {hi:+.3f}] a*={a_star:+.3f} a_rl={a_rl[0]:+.3f} a_applied={a_app:+.3f}")
-            rows["intervened"].append(float(info["filter"]["intervened"]))
+            rows["intervened"].append(float(info["filter"].intervened))
             rows["da"].append(abs(a_app - float(a_rl[0])))
             rows["sat"].append(float(abs(a_rl[0]) > 0.95))
             rows["outside"].append(float(not feas[k]))

@@ -103,10 +103,10 @@ def run_cell(
             f = info["filter"]
             J += info["cost"]
             tally.steps += 1
-            tally.solve_time += f["solve_time"]
-            tally.solve_times.append(f["solve_time"])
-            tally.rose += bool(f["rose"])
-            if f["slack"] > 0.0:
+            tally.solve_time += f.solve_time
+            tally.solve_times.append(f.solve_time)
+            tally.rose += bool(f.rose)
+            if f.slack > 0.0:
                 tally.slack_steps += 1
             else:
                 tally.feasible += 1

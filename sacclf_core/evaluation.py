@@ -198,7 +198,7 @@ def rollout_episodes(controller: EnvController, env: gym.Env, *, episodes: int, 
         controller: see :data:`EnvController`.
         env: an environment reporting ``info["filter"]`` every step, i.e.
             :class:`~sacclf_core.safety.wrapper.CLFFilterWrapper` (filtered) or
-            ``sacclf_core.training.envs.CLFMonitorWrapper`` (unfiltered, measured only).
+            :class:`~sacclf_core.safety.monitor.CLFMonitorWrapper` (unfiltered, measured only).
         episodes: number of episodes. [1, 1_000_000].
         seed: episode i starts from ``env.reset(seed=seed + i)``, so controllers evaluated with the
             same seed see the same initial states.
@@ -222,9 +222,7 @@ def rollout_episodes(controller: EnvController, env: gym.Env, *, episodes: int, 
                 raise ConfigError("rollout_episodes needs an env that reports info['filter'] "
                                   "(CLFFilterWrapper or CLFMonitorWrapper)")
             step += 1
-            acc.add(state_cost=info["state_cost"], reward=reward, u=f["u"], slack=f["slack"],
-                    intervened=f["intervened"], violated=f["violated"], eta=f["eta"], solve_time=f["solve_time"],
-                    V_next=f["V_next"])
+            acc.add_report(f, state_cost=info["state_cost"], reward=reward)
         out.append(acc.finish(episode=i, step=step, terminated=terminated))
     return out
 

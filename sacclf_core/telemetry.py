@@ -33,6 +33,7 @@ from typing import Any
 
 import numpy as np
 
+from sacclf_core.safety.report import StepReport
 from sacclf_core.validation import check_int
 
 
@@ -79,6 +80,16 @@ class StepRecord:
         """A record of zeros with the given sizes (for tests and placeholders)."""
         return cls(step=step, episode=0, t=0.0, x=np.zeros(n), e=np.zeros(k), V=0.0, eta=0.0, k_eta=0.0,
                    u_rl=np.zeros(m), u=np.zeros(m), slack=0.0, intervened=False, violated=False)
+
+    @classmethod
+    def of(cls, report: StepReport, info: dict[str, Any], *, step: int, episode: int, reward: float) -> StepRecord:
+        """The record of one step from its filter report and the plant's ``info`` (``t``, ``x``, ``e``)."""
+        return cls(
+            step=step, episode=episode, t=float(info["t"]), x=info["x"], e=info["e"], V=float(report.V),
+            eta=float(report.eta), k_eta=float(report.k_eta), u_rl=np.asarray(report.u_rl), u=np.asarray(report.u),
+            slack=float(report.slack), intervened=bool(report.intervened), violated=bool(report.violated),
+            reward=reward, V_next=float(report.V_next),
+        )
 
     def to_dict(self) -> dict[str, Any]:
         """JSON-ready dictionary (arrays as lists, non-finite floats as None)."""
@@ -190,6 +201,11 @@ class EpisodeAccumulator:
         self.eta_max = max(self.eta_max, float(eta))
         self.solve_time += float(solve_time)
         self.final_V = float(V_next)
+
+    def add_report(self, report: StepReport, *, state_cost: float, reward: float) -> None:
+        """Add one step from its filter report (``info["filter"]``)."""
+        self.add(state_cost=state_cost, reward=reward, u=report.u, slack=report.slack, intervened=report.intervened,
+                 violated=report.violated, eta=report.eta, solve_time=report.solve_time, V_next=report.V_next)
 
     def finish(self, *, episode: int, step: int, terminated: bool = False) -> EpisodeRecord:
         """The record of the episode so far; call :meth:`reset` before the next one."""

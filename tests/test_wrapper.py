@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 import sacclf_core  # noqa: F401  (registers the environments)
-from sacclf_core import CLFFilterWrapper, ControlEnv, FilterParams
+from sacclf_core import CLFFilterWrapper, ControlEnv, FilterParams, design_clf, make_system
 
 
 def _episode(name: str, *, bias: str = "none", omega_eta: float = 0.0, seed: int = 1,
@@ -20,7 +20,7 @@ def _episode(name: str, *, bias: str = "none", omega_eta: float = 0.0, seed: int
     records = []
     while True:
         _, _, terminated, truncated, info = env.step(env.action_space.sample())
-        records.append(info["filter"] | {"x": info["x"], "terminated": terminated})
+        records.append(info["filter"].as_dict() | {"x": info["x"], "terminated": terminated})
         if terminated or truncated:
             return records
 
@@ -92,3 +92,25 @@ def test_wrapped_env_passes_sb3_check_env() -> None:
 def test_wrapper_refuses_foreign_envs() -> None:
     with pytest.raises(TypeError, match="CLFFilterWrapper requires a ControlEnv underneath, got PendulumEnv"):
         CLFFilterWrapper(gymnasium.make("Pendulum-v1"))
+
+
+@pytest.mark.parametrize("use_filter", [True, False])
+def test_both_wrappers_report_one_typed_step_report(use_filter: bool) -> None:
+    """The filter wrapper and the monitor put the same StepReport in info["filter"]; its violation
+    flag is the rule of sacclf_core.safety.report.violates; item access still works."""
+    from sacclf_core.config import EnvConfig
+    from sacclf_core.safety.report import StepReport, violates
+    from sacclf_core.training.envs import build_env
+
+    system = make_system("nct")
+    env = build_env(system, design_clf(system), EnvConfig(name="nct"), FilterParams(), use_filter=use_filter)
+    env.reset(seed=3)
+    for _ in range(20):
+        _, _, terminated, _, info = env.step(env.action_space.sample())
+        r = info["filter"]
+        assert isinstance(r, StepReport)
+        assert r["u"] is r.u and r.get("missing") is None and set(r) == set(r.as_dict())
+        if not terminated:
+            assert r.violated == violates(r.V, r.V_next, r.eta, env.base.dt)
+        assert r.intervened is False or use_filter
+        assert np.isfinite(r.v_next_pred)  # the default condition is sampled: both predict

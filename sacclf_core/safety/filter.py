@@ -128,6 +128,29 @@ class ObserveResult:
 
 
 @dataclass(frozen=True)
+class Measurement:
+    """What :meth:`CLFQPFilter.measure` found for one command, unfiltered.
+
+    Attributes:
+        V: V(e(x)).
+        vdot_pred: L_fV + L_gV u.
+        eta: eta(t) now, 1/s.
+        k_eta: the adaptation gain now.
+        q: the selected condition's value at u (V/s; positive: the slack the QP would grant).
+        v_next_pred: V at the condition's prediction of the next state (NaN for ``"continuous"``).
+        condition: the condition the parameters select.
+    """
+
+    V: float
+    vdot_pred: float
+    eta: float
+    k_eta: float
+    q: float
+    v_next_pred: float
+    condition: str
+
+
+@dataclass(frozen=True)
 class _Guarded:
     """A condition's solve after the fallbacks: the solve, and the fallback taken (None) and why."""
 
@@ -374,18 +397,15 @@ class CLFQPFilter:
             return self.continuous.constraint(lin, eta)
         return self.sampled.constraint(lin, eta, u0)
 
-    def measure(self, x: np.ndarray, u: np.ndarray) -> tuple[float, float, float, float, float]:
-        """What the CLF says about command ``u`` at ``x`` without filtering it (the monitor's view).
-
-        Returns:
-            (V, vdot_pred = L_fV + L_gV u, eta, q(u) of the selected condition, V at its
-            prediction of the next state or NaN for ``"continuous"``).
-        """
+    def measure(self, x: np.ndarray, u: np.ndarray) -> Measurement:
+        """What the CLF says about command ``u`` at ``x`` without filtering it (the monitor's view)."""
         p = self._params
         lin = self._linearise(x)
-        eta = eta_of(self.k_eta, p.eta0)
+        k_eta = self.k_eta
+        eta = eta_of(k_eta, p.eta0)
         q, v_next_pred = self._condition(p).measure(lin, eta, u, p.predictor)
-        return lin.V, lin.Lf + float(lin.Lg @ u), eta, q, v_next_pred
+        return Measurement(V=lin.V, vdot_pred=lin.Lf + float(lin.Lg @ u), eta=eta, k_eta=k_eta, q=q,
+                           v_next_pred=v_next_pred, condition=p.condition)
 
     def sample_feasible(self, x: np.ndarray, rng: np.random.Generator, tries: int = 64) -> np.ndarray | None:
         """A command drawn uniformly from the commands in the box that meet the CLF condition at ``x``.
@@ -493,5 +513,6 @@ __all__ = [
     "VIOLATION_RTOL",
     "CLFQPFilter",
     "FilterResult",
+    "Measurement",
     "ObserveResult",
 ]

@@ -1,4 +1,4 @@
-"""A gym wrapper that puts the CLF-QP filter between an agent and an environment.
+"""A gym wrapper that puts the CLF-QP filter between an agent and an environment, and the condition features.
 
 Example:
     >>> import gymnasium, sacclf_core
@@ -6,12 +6,14 @@ Example:
     >>> env = CLFFilterWrapper(gymnasium.make("sacclf/NCT-v0"))
     >>> _ = env.reset(seed=0)
     >>> _, _, _, _, info = env.step(env.action_space.sample())
-    >>> sorted(info["filter"])[:3]
-    ['V', 'V_next', 'action_applied']
+    >>> report = info["filter"]  # a StepReport
+    >>> bool(report.violated), report.condition
+    (False, 'sampled')
 """
 
 from __future__ import annotations
 
+import math
 from typing import Any
 
 import gymnasium as gym
@@ -21,6 +23,7 @@ from sacclf_core.clf import QuadraticCLF, design_clf
 from sacclf_core.config import FilterParams
 from sacclf_core.envs import ControlEnv
 from sacclf_core.safety.filter import CLFQPFilter
+from sacclf_core.safety.report import StepReport
 
 #: bound of every entry of :func:`constraint_features`
 FEATURE_BOUND = 10.0
@@ -99,13 +102,8 @@ class CLFFilterWrapper(ConstraintObservation):
     """Filter every action through a :class:`CLFQPFilter` before it reaches the plant.
 
     The proposed action (normalised) is scaled to physical units, filtered, and the filtered
-    command is applied exactly (as a float64 normalised action). ``info["filter"]`` reports:
-    ``action_proposed`` / ``action_applied`` (normalised, float32), ``u_rl`` / ``u`` (physical),
-    ``slack``, ``eta``, ``k_eta``, ``V``, ``V_next``, ``vdot_pred``, ``intervened``,
-    ``violated`` (measured, docs/ARCHITECTURE.md decision 7), ``rose``, ``solve_time``, ``condition``
-    (``"continuous"`` or ``"sampled"``, the CLF condition the filter enforced), ``fallback`` and
-    ``fallback_reason`` (``None`` and ``""`` unless the step took a fallback of
-    :mod:`sacclf_core.safety.guard`).
+    command is applied exactly (as a float64 normalised action). ``info["filter"]`` is the step's
+    :class:`~sacclf_core.safety.report.StepReport`.
 
     Args:
         env: an environment whose ``unwrapped`` is a :class:`ControlEnv`.
@@ -155,23 +153,12 @@ class CLFFilterWrapper(ConstraintObservation):
         obs, reward, terminated, truncated, info = self.env.step(a_applied)
         obs_res = self.filter.observe(info["x"]) if not terminated else None
         obs = self._observe(obs)
-        info["filter"] = {
-            "action_proposed": a_rl.astype(np.float32),
-            "action_applied": a_applied.astype(np.float32),
-            "u_rl": res.u_rl,
-            "u": res.u,
-            "slack": res.slack,
-            "eta": res.eta,
-            "k_eta": res.k_eta,
-            "V": res.V,
-            "V_next": obs_res.V_next if obs_res else float("nan"),
-            "vdot_pred": res.vdot_pred,
-            "intervened": res.intervened,
-            "violated": bool(obs_res.violated) if obs_res else True,
-            "rose": bool(obs_res.rose) if obs_res else True,
-            "solve_time": res.solve_time,
-            "condition": res.condition,
-            "fallback": res.fallback,
-            "fallback_reason": res.fallback_reason,
-        }
+        info["filter"] = StepReport(
+            action_proposed=a_rl.astype(np.float32), action_applied=a_applied.astype(np.float32), u_rl=res.u_rl,
+            u=res.u, slack=res.slack, eta=res.eta, k_eta=res.k_eta, V=res.V,
+            V_next=obs_res.V_next if obs_res else math.nan, vdot_pred=res.vdot_pred, intervened=res.intervened,
+            violated=bool(obs_res.violated) if obs_res else True, rose=bool(obs_res.rose) if obs_res else True,
+            solve_time=res.solve_time, condition=res.condition, v_next_pred=res.v_next_pred, fallback=res.fallback,
+            fallback_reason=res.fallback_reason,
+        )
         return obs, reward, terminated, truncated, info

@@ -87,16 +87,14 @@ def traced_rollouts(controller: Any, config: Any, *, episodes: int, use_filter: 
         while not (terminated or truncated):
             obs, reward, terminated, truncated, info = env.step(controller(obs, env))
             f = info["filter"]
-            acc.add(state_cost=info["state_cost"], reward=reward, u=f["u"], slack=f["slack"],
-                    intervened=f["intervened"], violated=f["violated"], eta=f["eta"],
-                    solve_time=f["solve_time"], V_next=f["V_next"])
+            acc.add_report(f, state_cost=info["state_cost"], reward=reward)
             j_total += float(info["cost"])
             if i == 0:
                 trace["t"].append(round(float(info["t"]), 6))
-                trace["u_rl"].append(np.round(np.asarray(f["u_rl"], dtype=np.float64), 6).tolist())
-                trace["u"].append(np.round(np.asarray(f["u"], dtype=np.float64), 6).tolist())
-                trace["V"].append(_num(f["V"]))
-                trace["eta"].append(_num(f["eta"]))
+                trace["u_rl"].append(np.round(np.asarray(f.u_rl, dtype=np.float64), 6).tolist())
+                trace["u"].append(np.round(np.asarray(f.u, dtype=np.float64), 6).tolist())
+                trace["V"].append(_num(f.V))
+                trace["eta"].append(_num(f.eta))
         rec = acc.finish(episode=i, step=0, terminated=terminated)
         row = _episode_row(rec)
         row["J_total"] = _num(j_total)

@@ -28,6 +28,7 @@ from stable_baselines3.common.vec_env import DummyVecEnv
 from sacclf_core.config import FilterParams, RunConfig
 from sacclf_core.errors import ConfigError, SacClfError
 from sacclf_core.safety.guard import record_fallback
+from sacclf_core.safety.report import StepReport
 from sacclf_core.telemetry import EpisodeAccumulator, EpisodeRecord, StepRecord, Telemetry
 from sacclf_core.training import resume_state as rs
 from sacclf_core.training.checkpoint import verify_checkpoint
@@ -634,24 +635,17 @@ class Runner:
     def _on_env_step(self, loc: dict[str, Any]) -> bool:
         info = loc["infos"][0]
         done = bool(loc["dones"][0])
-        flt = info["filter"]
+        flt: StepReport = info["filter"]
         step = int(self.model.num_timesteps)
+        reward = float(loc["rewards"][0])
         terminated = done and not info.get("TimeLimit.truncated", False)
-        if flt.get("fallback"):  # a documented filter fallback (sacclf_core.safety.guard) -> events.jsonl
+        if flt.fallback:  # a documented filter fallback (sacclf_core.safety.guard) -> events.jsonl
             record_fallback(self.record, step, flt, self.filter.fallbacks)
-        self._acc.add(state_cost=info["state_cost"], reward=float(loc["rewards"][0]), u=flt["u"],
-                      slack=flt["slack"], intervened=flt["intervened"], violated=flt["violated"], eta=flt["eta"],
-                      solve_time=flt["solve_time"], V_next=flt["V_next"])
+        self._acc.add_report(flt, state_cost=info["state_cost"], reward=reward)
         tel, cfg = self.telemetry, self.config
         want_tel, want_trace = tel.wants(step), step % cfg.trace_decimate == 0
         if want_tel or want_trace:
-            rec = StepRecord(
-                step=step, episode=self._episodes, t=float(info["t"]), x=info["x"],
-                e=info["e"], V=float(flt["V"]), eta=float(flt["eta"]), k_eta=float(flt["k_eta"]),
-                u_rl=np.asarray(flt["u_rl"]), u=np.asarray(flt["u"]), slack=float(flt["slack"]),
-                intervened=bool(flt["intervened"]), violated=bool(flt["violated"]),
-                reward=float(loc["rewards"][0]), V_next=float(flt["V_next"]),
-            )
+            rec = StepRecord.of(flt, info, step=step, episode=self._episodes, reward=reward)
             if want_tel:
                 tel.push_step(rec)
             if want_trace:
@@ -665,8 +659,8 @@ class Runner:
             self._log_episode(ep)
         with self._lock:
             self._step = step
-            self._violations += bool(flt["violated"])
-            self._slack_steps += bool(flt["slack"] > 0.0)
+            self._violations += bool(flt.violated)
+            self._slack_steps += bool(flt.slack > 0.0)
             if ep is not None:
                 self._episodes += 1
                 self._last_cost = ep.cost_J
