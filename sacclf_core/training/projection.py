@@ -33,6 +33,10 @@ from sacclf_core.safety.wrapper import constraint_size
 
 #: Newton steps on the projection's multiplier (exact in one for the continuous condition).
 PROJECTION_STEPS = 8
+#: Newton stops once q(b) <= this: from lambda = 0 the iterates approach the root from the side
+#: where q > 0 (q(b(lambda)) is convex and falling in lambda), so without a tolerance every row
+#: would spend all its steps; q is normalised to about a distance in the action box.
+PHI_TOL = 1e-10
 
 
 def unpack(features: np.ndarray, m: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -58,7 +62,7 @@ def _newton(w: np.ndarray, at: np.ndarray, ht: np.ndarray, c: np.ndarray, steps:
         r = at - lam * ht
         bt = r / d
         phi = (w * bt * bt).sum(-1, keepdims=True) + 2.0 * (ht * bt).sum(-1, keepdims=True) + c
-        out = phi > 0.0
+        out = phi > PHI_TOL
         if not out.any():
             break
         dphi = 2.0 * ((w * bt + ht) * (-(ht * d + r * w) / (d * d))).sum(-1, keepdims=True)
@@ -160,7 +164,7 @@ def _solve_rows_py(F, a, steps, out, inside, keep, minv, mn, mn_s):  # pragma: n
                     s += M[j, m + k] * n[k]
                 mn[i, j] = s
                 nn += n[j] * s
-            if it == steps or not phi > 0.0:
+            if it == steps or not phi > PHI_TOL:
                 break
             lam -= phi / min(-2.0 * nn, -1e-12)  # dphi/dlambda = 2 n' db/dlambda = -2 n' M^-1 n
         keep[i] = lam > 0.0 and nn > 0.0
@@ -281,7 +285,7 @@ def project_np(features: np.ndarray, action: np.ndarray, steps: int = PROJECTION
         d = 1.0 + lam * w
         bt = (at - lam * ht) / d
         phi = float(w @ bt**2 + 2.0 * ht @ bt + c)
-        if phi <= 0.0:
+        if phi <= PHI_TOL:
             break
         dphi = float(2.0 * (w * bt + ht) @ (-(ht * d + (at - lam * ht) * w) / d**2))
         lam -= phi / min(dphi, -1e-12)
