@@ -36,6 +36,7 @@ from gymnasium import spaces
 
 from sacclf_core.errors import ConfigError
 from sacclf_core.systems import ControlAffineSystem, make_system
+from sacclf_core.systems.user import ENV_IDS as ENV_IDS  # re-exported: the gymnasium ids
 from sacclf_core.validation import check_int, check_real, check_vector
 
 OBS_LIMIT = 100.0
@@ -192,9 +193,6 @@ class SatelliteEnv(ControlEnv):
 
     def __init__(self, **kwargs: Any) -> None:
         super().__init__("satellite", **kwargs)
-
-
-ENV_IDS = {"nct": "sacclf/NCT-v0", "satellite": "sacclf/Satellite-v0"}
 
 
 def register_envs() -> None:

@@ -1,12 +1,12 @@
 """Where the runs of a study or a sweep execute: a local process pool (the default) or Ray.
 
-A backend takes :class:`~sacclf_core.studies.executor.Task` objects with :meth:`RunBackend.submit`
-and hands back one :class:`~sacclf_core.studies.executor.Outcome` per submission from
+A backend takes :class:`~sacclf_core.studies.tasks.Task` objects with :meth:`RunBackend.submit`
+and hands back one :class:`~sacclf_core.studies.tasks.Outcome` per submission from
 :meth:`RunBackend.next_completed`, in completion order. What to run (finished runs are skipped),
 bounded retries of failed runs and progress reports are the same for every backend and live in
 :func:`run_all`, which :func:`~sacclf_core.studies.executor.execute` calls.
 
-Both backends run the same function, :func:`~sacclf_core.studies.executor.run_task`, in a fresh
+Both backends run the same function, :func:`~sacclf_core.studies.tasks.run_task`, in a fresh
 worker process limited to one torch/BLAS thread, so a configuration and seed give the same
 per-run summary on either (only the measured wall times differ).
 
@@ -55,12 +55,12 @@ from pathlib import Path
 from typing import Any
 
 from sacclf_core.errors import ConfigError, SacClfError
-from sacclf_core.studies.executor import (
+from sacclf_core.studies.tasks import (
     Outcome,
     Task,
-    _init_worker,
-    _init_worker_env_only,
-    _report,
+    init_worker,
+    init_worker_env_only,
+    report_outcome,
     run_task,
     summary_path,
     write_summary,
@@ -165,11 +165,11 @@ class LocalBackend(RunBackend):
 
     def _new_pool(self) -> cf.ProcessPoolExecutor:
         ctx = multiprocessing.get_context("spawn")
-        return cf.ProcessPoolExecutor(max_workers=self._workers, mp_context=ctx, initializer=_init_worker)
+        return cf.ProcessPoolExecutor(max_workers=self._workers, mp_context=ctx, initializer=init_worker)
 
     def start(self) -> None:
         if self._workers == 1:
-            _init_worker_env_only()
+            init_worker_env_only()
         elif self._pool is None:
             self._pool = self._new_pool()
 
@@ -238,7 +238,7 @@ def ray_worker_task(task: Task) -> tuple[Outcome, dict[str, Any] | None, bytes |
         The outcome, the summary (``None`` if the run failed) and the run record directory as
         gzipped tar bytes (``None`` for baselines, which have none).
     """
-    _init_worker()
+    init_worker()
     with tempfile.TemporaryDirectory(prefix="sacclf-ray-") as tmp:
         outcome = run_task(task, tmp)
         if outcome.status != "done":
@@ -462,7 +462,7 @@ def run_all(
             outcomes.append(o)
             if o.status == "failed" and n > 1:
                 log.error("task %s (%s): %d attempts failed; giving up on it", task.key, task.name, n)
-            _report(o, task, len(outcomes), total, progress)
+            report_outcome(o, task, len(outcomes), total, progress)
     return outcomes
 
 

@@ -322,12 +322,14 @@ def _qualified(cls: type) -> str:
     return f"{cls.__module__}:{cls.__qualname__}"
 
 
+#: system name -> its gymnasium id (the built-in systems, then every system registered this session)
+ENV_IDS = {"nct": "sacclf/NCT-v0", "satellite": "sacclf/Satellite-v0"}
+
+
 def gym_id(name: str) -> str:
     """The gymnasium id of system ``name``: ``sacclf/NCT-v0`` and ``sacclf/Satellite-v0`` for the
     built-in systems, ``sacclf/<name>-v0`` for a registered name, ``sacclf/<Class>-v0`` for an
     import path (``sacclf/<module>.<Class>-v0`` when that class name is taken)."""
-    from sacclf_core.envs import ENV_IDS
-
     if name in ENV_IDS:
         return ENV_IDS[name]
     if is_import_path(name):
@@ -341,18 +343,12 @@ def gym_id(name: str) -> str:
 def _register_gym_id(name: str) -> None:
     import gymnasium as gym
 
-    from sacclf_core.envs import ENV_IDS
-
     env_id = gym_id(name)
     ENV_IDS[name] = env_id
     if env_id not in gym.registry:
-        gym.register(id=env_id, entry_point=functools.partial(_make_env, name), disable_env_checker=False)
-
-
-def _make_env(name: str, **kwargs: Any) -> Any:
-    from sacclf_core.envs import ControlEnv
-
-    return ControlEnv(name, **kwargs)
+        # by name, so that the systems need not import the environment that stands above them
+        gym.register(id=env_id, entry_point="sacclf_core.envs:ControlEnv", kwargs={"system": name},
+                     disable_env_checker=False)
 
 
 # ===================================================================== checks
@@ -428,4 +424,5 @@ def check_system(system: ControlAffineSystem, *, label: str | None = None) -> No
                           f"(A = {np.round(lin.A, 4).tolist()}, B = {np.round(lin.B, 4).tolist()})") from None
 
 
-__all__ = ["REGISTRY", "System", "check_system", "gym_id", "is_import_path", "register_system", "system_class"]
+__all__ = ["ENV_IDS", "REGISTRY", "System", "check_system", "gym_id", "is_import_path", "register_system",
+           "system_class"]

@@ -1,0 +1,174 @@
+"""The unit of work of a study: a :class:`Task`, its :class:`Outcome`, its summary file, and
+:func:`run_task`, which a run backend executes in a worker process.
+
+Shared by :mod:`sacclf_core.studies.backends` (where tasks run) and
+:mod:`sacclf_core.studies.executor` (which tasks run), so that neither imports the other's
+internals.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import os
+import time
+import traceback
+from collections.abc import Callable, Iterable
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+log = logging.getLogger(__name__)
+
+SUMMARY_VERSION = 1
+
+
+@dataclass(frozen=True)
+class Task:
+    """One unit of work: a training run or a baseline evaluation.
+
+    Attributes:
+        key: the dedup key (hash of everything that determines the result).
+        kind: ``"train"`` or ``"baseline"``.
+        config: the resolved RunConfig as a dictionary.
+        controller: for baselines, ``"lqr"`` or ``"clf-qp"``.
+        eval_episodes: episodes of the final evaluation (fixed start states of the system).
+        name: a readable name for logs.
+        order: tasks run in increasing ``order`` (see ``sacclf_core.studies.TIERS``), so that an
+            interrupted run of several studies has the most important ones with whole seeds.
+    """
+
+    key: str
+    kind: str
+    config: dict[str, Any]
+    controller: str | None = None
+    eval_episodes: int = 5
+    name: str = ""
+    order: tuple[float, ...] = ()
+
+
+@dataclass(frozen=True)
+class Outcome:
+    """What happened to a task in this invocation."""
+
+    key: str
+    status: str  # "done" | "skipped" | "failed"
+    wall_time: float = 0.0
+    error: str = ""
+    attempts: int = 1  # runs of the task in this invocation (retries + 1 when it failed every time)
+
+
+def summary_path(out_dir: Path, key: str) -> Path:
+    return out_dir / "summaries" / f"{key}.json"
+
+
+def load_summary(out_dir: Path, key: str) -> dict[str, Any] | None:
+    """The summary of a finished task, or ``None`` when it is missing or unreadable."""
+    path = summary_path(out_dir, key)
+    if not path.is_file():
+        return None
+    try:
+        data = json.loads(path.read_text())
+    except json.JSONDecodeError:
+        log.warning("ignoring unreadable summary %s (the run will be repeated)", path)
+        return None
+    return data if data.get("version") == SUMMARY_VERSION and data.get("key") == key else None
+
+
+def write_summary(out_dir: Path, key: str, data: dict[str, Any]) -> Path:
+    """Write a summary through a temporary file and a rename, so it is never half-written."""
+    path = summary_path(out_dir, key)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    tmp.write_text(json.dumps(data, indent=1, allow_nan=False, default=_jsonable))
+    os.replace(tmp, path)
+    return path
+
+
+def _jsonable(o: Any) -> Any:
+    if hasattr(o, "tolist"):
+        return o.tolist()
+    raise TypeError(f"not JSON serialisable: {type(o).__name__}")
+
+
+def unique_tasks(tasks: Iterable[Task]) -> list[Task]:
+    """Tasks with duplicate keys removed; of duplicates, the one with the smallest ``order`` is kept."""
+    seen: dict[str, Task] = {}
+    for t in tasks:
+        if t.key not in seen or t.order < seen[t.key].order:
+            seen[t.key] = t
+    return list(seen.values())
+
+
+def init_worker() -> None:
+    """Per-process setup: one thread for torch and BLAS, quiet logs."""
+    for var in ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS"):
+        os.environ[var] = "1"
+    try:
+        import torch
+
+        torch.set_num_threads(1)
+    except ImportError:  # baselines need no torch
+        pass
+    logging.basicConfig(level=logging.WARNING)
+
+
+def run_task(task: Task, out_dir: str) -> Outcome:
+    """Execute one task and write its summary (runs in a worker process).
+
+    Failures are caught and returned, so one bad run does not stop a study.
+    """
+    from sacclf_core.studies import summarize
+
+    out = Path(out_dir)
+    t0 = time.perf_counter()
+    try:
+        if task.kind == "train":
+            summary = summarize.train_and_summarize(task, out / "runs" / task.key)
+        elif task.kind == "baseline":
+            summary = summarize.baseline_summary(task)
+        else:
+            raise ValueError(f"task kind must be 'train' or 'baseline', got {task.kind!r}")
+    except Exception as e:
+        return Outcome(task.key, "failed", time.perf_counter() - t0, f"{type(e).__name__}: {e}\n"
+                       + traceback.format_exc(limit=8))
+    wall = time.perf_counter() - t0
+    summary.update(version=SUMMARY_VERSION, key=task.key, kind=task.kind, name=task.name,
+                   task_wall_time_s=wall)
+    write_summary(out, task.key, summary)
+    return Outcome(task.key, "done", wall)
+
+
+def init_worker_env_only() -> None:
+    """Per-process setup when the environment (not the pool) is configured: one torch thread."""
+    try:
+        import torch
+
+        torch.set_num_threads(1)
+    except ImportError:
+        pass
+
+
+def report_outcome(o: Outcome, t: Task, done: int, total: int, progress: Callable[..., None] | None) -> None:
+    """Log a finished task and pass it to ``progress``."""
+    if o.status == "failed":
+        log.error("task %s (%s) failed: %s", t.key, t.name, o.error)
+    else:
+        log.info("[%d/%d] %s (%s) finished in %.1f s", done, total, t.name, t.key, o.wall_time)
+    if progress is not None:
+        progress(done, total, t, o)
+
+
+__all__ = [
+    "SUMMARY_VERSION",
+    "Outcome",
+    "Task",
+    "init_worker",
+    "init_worker_env_only",
+    "load_summary",
+    "report_outcome",
+    "run_task",
+    "summary_path",
+    "unique_tasks",
+    "write_summary",
+]

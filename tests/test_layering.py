@@ -1,0 +1,147 @@
+"""The package's shape: no import cycle in sacclf_core or app, and the layers import downwards only.
+
+The graph is read from the source with :mod:`ast`: an edge a -> b for every ``import b`` or
+``from b import ...`` in module a at import time (module level, including ``if`` and ``try``
+blocks, but not inside functions and not under ``if TYPE_CHECKING``). ``from pkg import x`` is
+an edge to the submodule ``pkg.x`` when that is a module and to ``pkg`` (its ``__init__``)
+otherwise; the parent packages Python imports first are not edges.
+"""
+
+from __future__ import annotations
+
+import ast
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parent.parent
+PACKAGES = ("sacclf_core", "app")
+
+
+def _modules() -> dict[str, Path]:
+    out = {}
+    for pkg in PACKAGES:
+        for path in sorted((ROOT / pkg).rglob("*.py")):
+            parts = list(path.relative_to(ROOT).with_suffix("").parts)
+            if parts[-1] == "__init__":
+                parts = parts[:-1]
+            out[".".join(parts)] = path
+    return out
+
+
+def _is_type_checking(test: ast.expr) -> bool:
+    return (isinstance(test, ast.Name) and test.id == "TYPE_CHECKING") or (
+        isinstance(test, ast.Attribute) and test.attr == "TYPE_CHECKING")
+
+
+def _import_time_nodes(body: list[ast.stmt]):
+    for node in body:
+        if isinstance(node, (ast.Import, ast.ImportFrom)):
+            yield node
+        elif isinstance(node, ast.If):
+            if not _is_type_checking(node.test):
+                yield from _import_time_nodes(node.body)
+            yield from _import_time_nodes(node.orelse)
+        elif isinstance(node, ast.Try):
+            for block in (node.body, node.orelse, node.finalbody, *[h.body for h in node.handlers]):
+                yield from _import_time_nodes(block)
+        elif isinstance(node, ast.With):
+            yield from _import_time_nodes(node.body)
+
+
+def _every_import(tree: ast.Module):
+    for node in ast.walk(tree):
+        if isinstance(node, (ast.Import, ast.ImportFrom)):
+            yield node
+
+
+def import_graph(*, deferred: bool = False) -> dict[str, set[str]]:
+    """module -> the modules of sacclf_core and app it imports when it is imported (``deferred``:
+    or at any time, counting the imports inside functions and under ``TYPE_CHECKING`` too)."""
+    mods = _modules()
+    graph: dict[str, set[str]] = {m: set() for m in mods}
+    for mod, path in mods.items():
+        is_pkg = path.name == "__init__.py"
+        tree = ast.parse(path.read_text())
+        for node in _every_import(tree) if deferred else _import_time_nodes(tree.body):
+            targets: list[str] = []
+            if isinstance(node, ast.Import):
+                targets = [a.name for a in node.names]
+            else:
+                if node.level:
+                    base = mod.split(".") if is_pkg else mod.split(".")[:-1]
+                    base = base[: len(base) - node.level + 1]
+                    src = ".".join(base + ([node.module] if node.module else []))
+                else:
+                    src = node.module or ""
+                # ``from pkg import submodule`` needs the submodule; any other name, the module ``src``
+                targets = [f"{src}.{a.name}" if f"{src}.{a.name}" in mods else src for a in node.names]
+            for t in targets:
+                while t and t not in mods:  # a name inside a module: the module
+                    t = t.rpartition(".")[0]
+                if t and t != mod:
+                    graph[mod].add(t)
+    return graph
+
+
+def find_cycle(graph: dict[str, set[str]]) -> list[str] | None:
+    """One cycle of ``graph`` as a list of modules (first = last), or None."""
+    state: dict[str, int] = {}
+    stack: list[str] = []
+
+    def visit(n: str) -> list[str] | None:
+        state[n] = 1
+        stack.append(n)
+        for m in sorted(graph[n]):
+            if state.get(m) == 1:
+                return [*stack[stack.index(m):], m]
+            if m not in state and (c := visit(m)) is not None:
+                return c
+        stack.pop()
+        state[n] = 2
+        return None
+
+    for n in sorted(graph):
+        if n not in state and (c := visit(n)) is not None:
+            return c
+    return None
+
+
+def test_the_import_graph_is_read() -> None:
+    g = import_graph()
+    assert "sacclf_core.safety.filter" in g["sacclf_core.safety.wrapper"]
+    assert "sacclf_core.studies.tasks" in g["sacclf_core.studies.backends"]
+
+
+def test_no_import_cycle_in_sacclf_core_or_app() -> None:
+    """A package importing its own submodules (``__init__`` re-exports) is a parent edge, not a
+    cycle, unless a submodule imports the package back at import time."""
+    assert find_cycle(import_graph()) is None, find_cycle(import_graph())
+
+
+def test_no_cycle_even_through_deferred_imports() -> None:
+    """Imports inside functions (kept there to defer torch, gymnasium or Ray) do not close a cycle
+    either: no module reaches back to one that needs it."""
+    assert find_cycle(import_graph(deferred=True)) is None, find_cycle(import_graph(deferred=True))
+
+
+def test_find_cycle_finds_one() -> None:
+    assert find_cycle({"a": {"b"}, "b": {"c"}, "c": {"a"}}) == ["a", "b", "c", "a"]
+    assert find_cycle({"a": {"b"}, "b": set()}) is None
+
+
+LAYERS = ["systems", "envs", "clf", "safety", "training", "studies"]
+
+
+def test_layers_import_downwards() -> None:
+    """safety does not import training or studies; training does not import studies; nothing in
+    sacclf_core imports app (docs/ARCHITECTURE.md, data flow)."""
+    g = import_graph()
+    for mod, deps in g.items():
+        if not mod.startswith("sacclf_core."):
+            continue
+        assert not any(d == "app" or d.startswith("app.") for d in deps), (mod, deps)
+        layer = mod.split(".")[1]
+        if layer not in LAYERS:
+            continue
+        above = LAYERS[LAYERS.index(layer) + 1:]
+        bad = [d for d in deps if d.split(".")[1:2] and d.split(".")[1] in above]
+        assert not bad, (mod, bad)
