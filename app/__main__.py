@@ -154,7 +154,7 @@ def _passcode(flag: str | None) -> str | None:
     """The operator passcode from ``--passcode`` or, failing that, ``SACCLF_PASSCODE`` (validated)."""
     import os
 
-    from app.auth import PASSCODE_ENV, check_passcode
+    from app.access import PASSCODE_ENV, check_passcode
 
     if flag is not None:
         return check_passcode(flag, "--passcode")
@@ -169,7 +169,7 @@ def serve(config: RunConfig, *, host: str, port: int, runs_dir: Path, worker_kin
     Listening beyond loopback with no passcode and without ``read_only``, it generates a
     one-time operator passcode and prints it (once, on standard output).
     """
-    from app.auth import generate_passcode, is_loopback
+    from app.access import generate_passcode, is_loopback
     from app.controls import PACE_OPTIONS
     from app.server import Dashboard, make_server
     from app.worker import DEFAULT_WORKER, make_worker
@@ -187,7 +187,8 @@ def serve(config: RunConfig, *, host: str, port: int, runs_dir: Path, worker_kin
     try:
         dashboard = Dashboard(server, worker, config, runs_dir, eval_every=eval_every, ghost=ghost,
                               pace=PACE_OPTIONS[1] if real_time else PACE_OPTIONS[0])
-        from app.auth import AccessPolicy, OperatorGate
+        from app.access import AccessPolicy
+        from app.gate import OperatorGate
 
         generated = passcode is None and not read_only and not is_loopback(host)
         if generated:

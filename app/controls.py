@@ -191,7 +191,7 @@ class Controls:
             self.events.connect(handle, lambda v, client, name=name: controller.on_view(name, v, client))
         self._last_status = ""
         self._last_changes = ""
-        #: set by :class:`app.auth.OperatorGate` on a read-only dashboard: every button stays disabled.
+        #: set by :class:`app.gate.OperatorGate` on a read-only dashboard: every button stays disabled.
         self.read_only = False
 
     # ------------------------------------------------------------------ rendering

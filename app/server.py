@@ -169,7 +169,7 @@ class Dashboard:
         self.scene_updates = 0
         self.plot_updates = 0
         self._tick_times: list[float] = []
-        #: who may change the run; set by :class:`app.auth.OperatorGate` (None: everyone).
+        #: who may change the run; set by :class:`app.gate.OperatorGate` (None: everyone).
         self.gate: Any = None
         self.learning = LearningView(env=config.env.name)
         self._files: RunFiles | None = None
@@ -257,6 +257,42 @@ class Dashboard:
                 return None
             log.info("started a run in %s", out_dir)
             return out_dir
+
+    def resume_run(self, run_dir: Path) -> None:
+        """Stop the current run (with a checkpoint) and continue ``run_dir`` from its latest checkpoint.
+
+        The dashboard's settings, sliders and configuration become the resumed run's.
+
+        Raises:
+            SacClfError: the run cannot be resumed (no checkpoint, unreadable checkpoint, ...); the
+                current run has then been stopped and nothing else is running.
+        """
+        from sacclf_core.training.record import load_config_dict
+
+        config = RunConfig.from_dict(load_config_dict(run_dir))
+        with self._run_lock:
+            status = self.worker.status()
+            if status is not None and status.state in ACTIVE_STATES:
+                self.worker.stop()
+            try:
+                self.worker.start_run(config, run_dir, resume=True)
+            except (SacClfError, OSError) as e:
+                self._start_error = f"cannot resume {run_dir.name}: {e}"
+                raise SacClfError(self._start_error) from e
+            self.config, self.params = config, config.filter
+            self.settings = run_settings(config)
+            with self._data_lock:
+                self.changes = []
+                self._start_error = None
+            if self.settings["env"] != self._shown_env:
+                self._show_env(self.settings["env"])
+            c = self.controls
+            for name, slider in c.sliders.items():
+                value = float(getattr(config.filter, name))
+                if slider.min <= value <= slider.max:  # (a value off the slider stays as the run has it)
+                    slider.value = value
+            c.env.value, c.clf.value, c.bias.value = self.settings["env"], self.settings["clf"], self.settings["bias"]
+        log.info("resumed run %s from the GUI", run_dir)
 
     def with_evaluations(self, config: RunConfig) -> RunConfig:
         """``config`` with the dashboard's evaluation interval if it sets none."""

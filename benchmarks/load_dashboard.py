@@ -2,7 +2,7 @@
 
 The dashboard runs in this process exactly as ``sacclf-dashboard`` runs it (viser server on
 127.0.0.1 only, the default process worker, real SAC-CLF training on NCT with small networks);
-tabs are websocket clients speaking viser's protocol (:mod:`app.wsclient`), each a real viser
+tabs are websocket clients speaking viser's protocol (``tests/_wsclient.py``), each a real viser
 client that receives and decodes every frame. Every phase is bounded in count and time and stops
 by itself.
 
@@ -49,6 +49,7 @@ from typing import Any
 
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(ROOT / "tests"))  # the websocket client of viser's protocol, tests/_wsclient.py
 
 PHASES = ("tabs", "cycles", "sliders", "soak")
 TINY = ["sac.learning_starts=100", "sac.batch_size=64", "sac.net_arch=32,32", "sac.buffer_size=20000",
@@ -106,7 +107,8 @@ class Served:
 
 def serve(runs_dir: Path, worker_kind: str | None = None, extra: list[str] | None = None) -> Served:
     """Start a dashboard on 127.0.0.1 with real training and wait for its first steps."""
-    from app.auth import AccessPolicy, OperatorGate
+    from app.access import AccessPolicy
+    from app.gate import OperatorGate
     from app.server import Dashboard, make_server
     from app.worker import DEFAULT_WORKER, make_worker, wait_for
     from sacclf_core.config import RunConfig
@@ -127,7 +129,7 @@ def serve(runs_dir: Path, worker_kind: str | None = None, extra: list[str] | Non
 
 
 def tab(s: Served, timeout: float = 30.0) -> Any:
-    from app.wsclient import WsClient
+    from _wsclient import WsClient
 
     c = WsClient(s.url).connect()
     if not c.wait_for(lambda: c.find("eta0") is not None, timeout):
@@ -307,7 +309,7 @@ def report(results: dict[str, dict[str, Any]], args: argparse.Namespace, served_
              f"`python benchmarks/load_dashboard.py {' '.join(sys.argv[1:])}` on {platform.node()} "
              f"({os.cpu_count()} CPUs, shared with other work), {time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())}.",
              "Server on 127.0.0.1, process worker, real SAC-CLF training on NCT (32x32 networks); tabs are "
-             "websocket clients of viser's protocol that decode every frame (`app/wsclient.py`). "
+             "websocket clients of viser's protocol that decode every frame (`tests/_wsclient.py`). "
              "Resident memory from /proc (server process, which also runs the clients; training process).", ""]
     lines += served_notes
     if "tabs" in results:

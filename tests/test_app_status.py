@@ -7,8 +7,6 @@ from pathlib import Path
 
 import pytest
 
-pytest.importorskip("viser")
-
 from app.controls import format_status
 from sacclf_core import FilterParams
 from sacclf_core.training import RunStatus

@@ -17,16 +17,12 @@ from pathlib import Path
 from typing import Any
 
 import pytest
+from _support import TINY, free_port, read_dashboard_url
 
-pytest.importorskip("stable_baselines3")
-viser = pytest.importorskip("viser")
-
-from _support import TINY, free_port, read_dashboard_url  # noqa: E402
-
-from app.server import Dashboard, make_server  # noqa: E402
-from app.worker import ProcessWorker, ThreadWorker, Worker, WorkerError, default_runner_factory, wait_for  # noqa: E402
-from sacclf_core.config import RunConfig  # noqa: E402
-from sacclf_core.errors import ConfigError  # noqa: E402
+from app.server import Dashboard, make_server
+from app.worker import ProcessWorker, ThreadWorker, Worker, WorkerError, default_runner_factory, wait_for
+from sacclf_core.config import RunConfig
+from sacclf_core.errors import ConfigError
 
 ROOT = Path(__file__).resolve().parent.parent
 CRASH_AT = 120

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import re
+
 import numpy as np
 import pytest
 
@@ -96,4 +98,4 @@ def test_simulate_prints_the_cost_and_saves_the_figure(tmp_path, capsys) -> None
 )
 def test_simulate_reports_bad_options(argv, match, capsys) -> None:
     assert main(["simulate", "--seconds", "1", *argv]) == 2
-    assert pytest.importorskip("re").search(match, capsys.readouterr().err)
+    assert re.search(match, capsys.readouterr().err)

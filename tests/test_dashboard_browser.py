@@ -24,17 +24,14 @@ import time
 from pathlib import Path
 
 import pytest
+from _support import free_port
+from playwright import sync_api
 
-pytest.importorskip("stable_baselines3")
-viser = pytest.importorskip("viser")
-sync_api = pytest.importorskip("playwright.sync_api")
-
-from _support import free_port  # noqa: E402
-
-from app.auth import AccessPolicy, OperatorGate  # noqa: E402
-from app.server import Dashboard, make_server  # noqa: E402
-from app.worker import DEFAULT_WORKER, make_worker, wait_for  # noqa: E402
-from sacclf_core.config import RunConfig  # noqa: E402
+from app.access import AccessPolicy
+from app.gate import OperatorGate
+from app.server import Dashboard, make_server
+from app.worker import DEFAULT_WORKER, make_worker, wait_for
+from sacclf_core.config import RunConfig
 
 pytestmark = pytest.mark.browser
 
@@ -47,7 +44,7 @@ SCREENSHOT_ENV = "SACCLF_SCREENSHOT"
 ROOT = Path(__file__).resolve().parent.parent
 
 if not CHROMIUM.exists():
-    pytest.skip(f"{CHROMIUM} not installed (scripts/setup.sh installs it)", allow_module_level=True)
+    pytest.fail(f"{CHROMIUM} not installed (scripts/setup.sh installs it)", pytrace=False)
 
 
 def _number_box(page: sync_api.Page, label: str) -> sync_api.Locator:

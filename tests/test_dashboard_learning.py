@@ -10,9 +10,6 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-
-pytest.importorskip("stable_baselines3")
-
 from _support import TINY
 
 from app.learning import Ghost, RunFiles, curve_metric, marker_of_event, nice_axis, reference_costs

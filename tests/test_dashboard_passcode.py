@@ -1,7 +1,7 @@
 """``sacclf-dashboard --host 0.0.0.0`` without a passcode: a one-time operator passcode, Jupyter-style.
 
 The real command runs in a subprocess (real training, NCT, tiny networks); two websocket clients
-(what a browser tab does on the wire, :mod:`app.wsclient`) connect. The passcode printed at
+(what a browser tab does on the wire, ``tests/_wsclient.py``) connect. The passcode printed at
 start-up unlocks the first; the second, which never entered it, stays read-only: its slider
 move is undone and its Kick is refused. ``--read-only`` still gives today's public screen.
 """
@@ -17,16 +17,14 @@ import sys
 from pathlib import Path
 
 import pytest
-
-pytest.importorskip("stable_baselines3")
-pytest.importorskip("viser")
-
 from _support import TINY, free_port, read_dashboard_url, wait_until
+from _wsclient import WsClient
 
-from app.wsclient import WsClient
 from sacclf_core.config import RunConfig
 
 EXE = Path(sys.executable).parent / "sacclf-dashboard"
+if not EXE.exists():
+    pytest.fail(f"{EXE}: the sacclf-dashboard console script is not installed (pip install -e .)", pytrace=False)
 
 
 def _start(tmp_path: Path, *extra: str) -> tuple[subprocess.Popen[str], list[str], str]:
@@ -62,7 +60,6 @@ def _tab(url: str) -> WsClient:
     return c
 
 
-@pytest.mark.skipif(not EXE.exists(), reason="sacclf-dashboard console script not installed")
 def test_beyond_loopback_the_printed_passcode_unlocks_one_tab_and_others_stay_read_only(tmp_path: Path) -> None:
     proc, lines, url = _start(tmp_path)
     try:
@@ -108,7 +105,6 @@ def test_beyond_loopback_the_printed_passcode_unlocks_one_tab_and_others_stay_re
     assert ("".join(lines) + out).count(code) == 1, "the passcode is printed once, and nowhere else"
 
 
-@pytest.mark.skipif(not EXE.exists(), reason="sacclf-dashboard console script not installed")
 def test_read_only_flag_keeps_the_public_screen(tmp_path: Path) -> None:
     proc, lines, url = _start(tmp_path, "--read-only", "--no-start")
     try:

@@ -13,17 +13,13 @@ import os
 from pathlib import Path
 
 import pytest
+from _support import TINY, free_port, wait_until
+from playwright import sync_api
+from test_dashboard_browser import CHROMIUM, CHROMIUM_ARGS, _charts, _node, _number_box
 
-pytest.importorskip("stable_baselines3")
-pytest.importorskip("viser")
-sync_api = pytest.importorskip("playwright.sync_api")
-
-from _support import TINY, free_port, wait_until  # noqa: E402
-from test_dashboard_browser import CHROMIUM, CHROMIUM_ARGS, _charts, _node, _number_box  # noqa: E402
-
-from app.server import Dashboard, make_server  # noqa: E402
-from app.worker import make_worker, wait_for  # noqa: E402
-from sacclf_core.config import RunConfig  # noqa: E402
+from app.server import Dashboard, make_server
+from app.worker import make_worker, wait_for
+from sacclf_core.config import RunConfig
 
 pytestmark = pytest.mark.browser
 
@@ -114,7 +110,7 @@ def _kick_and_slider(page: sync_api.Page, dash: Dashboard, size: float) -> None:
 
 def test_user_systems_in_chromium(module: str, tmp_path: Path) -> None:
     if not CHROMIUM.exists():
-        pytest.skip(f"{CHROMIUM} not installed")
+        pytest.fail(f"{CHROMIUM} not installed (scripts/setup.sh installs it)", pytrace=False)
     with sync_api.sync_playwright() as p:
         browser = p.chromium.launch(executable_path=str(CHROMIUM), args=CHROMIUM_ARGS)
         try:

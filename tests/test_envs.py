@@ -22,8 +22,9 @@ def test_gymnasium_env_checker_passes(env_id) -> None:
 
 @pytest.mark.parametrize("env_id", IDS)
 def test_sb3_check_env_passes(env_id) -> None:
-    sb3_env_checker = pytest.importorskip("stable_baselines3.common.env_checker")
     import warnings
+
+    from stable_baselines3.common import env_checker as sb3_env_checker
 
     with warnings.catch_warnings():
         warnings.simplefilter("error")  # SB3 warns about anything it would have to work around

@@ -110,7 +110,8 @@ def test_slack_is_zero_exactly_when_some_box_point_satisfies_the_clf(qp_instance
 def test_exact_is_exact_for_small_finite_k_eps() -> None:
     """With K small the penalty saturates (lambda* = K) often; a generic QP solver on the naive
     pose [u, eps] is well conditioned there and must find the same minimiser."""
-    qpsolvers = pytest.importorskip("qpsolvers")
+    import qpsolvers
+
     rng = np.random.default_rng(7)
     saturated = 0
     for n in range(300):

@@ -2,7 +2,7 @@
 
 The dashboard runs in this process (viser server on a free loopback port, the thread worker,
 real SAC-CLF training on NCT with tiny networks). Browser tabs are websocket clients speaking
-viser's protocol (:mod:`app.wsclient`), so each is a separate viser client with its own id, as a
+viser's protocol (``tests/_wsclient.py``), so each is a separate viser client with its own id, as a
 browser tab is. A policy built for ``host="0.0.0.0"`` makes the server behave as it does beyond
 loopback while it listens on 127.0.0.1 only.
 """
@@ -17,24 +17,14 @@ import sys
 from pathlib import Path
 
 import pytest
-
-pytest.importorskip("stable_baselines3")
-pytest.importorskip("viser")
-
 from _support import TINY, free_port
+from _wsclient import WsClient
 
-from app.auth import (
-    AccessDeniedError,
-    AccessPolicy,
-    OperatorGate,
-    PathRefusedError,
-    check_passcode,
-    is_loopback,
-    resolve_run_path,
-)
+from app.access import AccessDeniedError, AccessPolicy, check_passcode, is_loopback
+from app.checks import PathRefusedError, resolve_run_path
+from app.gate import OperatorGate
 from app.server import Dashboard, make_server
 from app.worker import ThreadWorker, wait_for
-from app.wsclient import WsClient
 from sacclf_core.config import RunConfig
 from sacclf_core.errors import ConfigError
 
@@ -92,7 +82,7 @@ def test_unlock_is_per_client_and_wrong_attempts_lock_out() -> None:
 
 
 def test_reconnecting_does_not_buy_more_attempts() -> None:
-    from app.auth import GLOBAL_FAILURES
+    from app.access import GLOBAL_FAILURES
 
     now = [0.0]
     policy = AccessPolicy(host="0.0.0.0", passcode=CODE, max_failures=5, lockout_s=60.0, clock=lambda: now[0])

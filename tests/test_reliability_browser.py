@@ -12,17 +12,14 @@ import re
 from pathlib import Path
 
 import pytest
+from _support import free_port
+from playwright import sync_api
 
-pytest.importorskip("stable_baselines3")
-pytest.importorskip("viser")
-sync_api = pytest.importorskip("playwright.sync_api")
-
-from _support import free_port  # noqa: E402
-
-from app.auth import AccessPolicy, OperatorGate  # noqa: E402
-from app.server import Dashboard, make_server  # noqa: E402
-from app.worker import ThreadWorker, wait_for  # noqa: E402
-from sacclf_core.config import RunConfig  # noqa: E402
+from app.access import AccessPolicy
+from app.gate import OperatorGate
+from app.server import Dashboard, make_server
+from app.worker import ThreadWorker, wait_for
+from sacclf_core.config import RunConfig
 
 pytestmark = [pytest.mark.browser, pytest.mark.slow]
 
@@ -32,7 +29,7 @@ CHROMIUM_ARGS = ["--headless=new", "--no-sandbox", "--disable-gpu", "--disable-q
 CODE = "stage-door-7731"
 
 if not CHROMIUM.exists():
-    pytest.skip(f"{CHROMIUM} not installed", allow_module_level=True)
+    pytest.fail(f"{CHROMIUM} not installed (scripts/setup.sh installs it)", pytrace=False)
 
 
 def _input(page: sync_api.Page, label: str, css: str) -> sync_api.Locator:

@@ -138,12 +138,12 @@ def test_the_real_processes_exit_2_with_one_line(tmp_path: Path) -> None:
 
 # --------------------------------------------------------------------------- the dashboard's controls
 def test_bad_gui_values_are_refused_and_the_running_run_does_not_change(tmp_path: Path) -> None:
-    pytest.importorskip("stable_baselines3")
-    pytest.importorskip("viser")
-    from app.auth import AccessPolicy, OperatorGate
+    from _wsclient import WsClient
+
+    from app.access import AccessPolicy
+    from app.gate import OperatorGate
     from app.server import Dashboard, make_server
     from app.worker import ThreadWorker, wait_for
-    from app.wsclient import WsClient
 
     port = free_port()
     cfg = RunConfig.for_env("nct").with_overrides(

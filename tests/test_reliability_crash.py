@@ -22,8 +22,6 @@ from pathlib import Path
 import pytest
 from _support import wait_until
 
-pytest.importorskip("stable_baselines3")
-
 from sacclf_core.cli import main as cli_main
 from sacclf_core.config import RunConfig
 from sacclf_core.training import Runner

@@ -11,9 +11,6 @@ from pathlib import Path
 
 import pytest
 
-pytest.importorskip("stable_baselines3")
-pytest.importorskip("viser")
-
 ROOT = Path(__file__).resolve().parent.parent
 _spec = importlib.util.spec_from_file_location("load_dashboard", ROOT / "benchmarks" / "load_dashboard.py")
 load = importlib.util.module_from_spec(_spec)

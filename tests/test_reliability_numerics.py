@@ -212,7 +212,6 @@ def test_every_fallback_kind_is_documented() -> None:
 
 # ------------------------------------------------------------------------------ counted and recorded
 def test_a_training_run_records_each_fallback_in_events_jsonl(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
-    pytest.importorskip("stable_baselines3")
     from sacclf_core.config import RunConfig
     from sacclf_core.training import Runner
 

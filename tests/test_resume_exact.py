@@ -32,11 +32,8 @@ from typing import Any
 
 import numpy as np
 import pytest
-from _support import TINY, wait_until
-
-pytest.importorskip("stable_baselines3")
-
 import torch
+from _support import TINY, wait_until
 
 from sacclf_core.cli import main as cli_main
 from sacclf_core.config import RunConfig

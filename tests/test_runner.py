@@ -12,9 +12,6 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-
-pytest.importorskip("stable_baselines3")
-
 from _support import TINY
 
 from sacclf_core.cli import main as cli_main

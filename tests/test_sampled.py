@@ -150,7 +150,6 @@ def test_exact_takes_both_paths_and_a_multiplier_hint_changes_nothing(instances:
 
 
 def test_exact_agrees_with_clarabel_cross_check(instances: list[tuple]) -> None:
-    pytest.importorskip("clarabel")
     for u_bar, con, lo, hi, w in instances[::12]:
         ex = solve_sampled_exact(u_bar, con, lo, hi, weight=w)
         cx = solve_sampled_qpsolvers(u_bar, con, lo, hi, weight=w, solver="clarabel", tol=1e-10)

@@ -100,7 +100,7 @@ def test_ray_backend_without_ray_says_how_to_install(monkeypatch: pytest.MonkeyP
 
 
 def test_ray_address_is_checked_before_ray_waits_on_it(capsys: pytest.CaptureFixture[str], tmp_path: Path) -> None:
-    pytest.importorskip("ray")
+    import ray  # noqa: F401  (the Ray backend is tested, so Ray must be installed)
     with pytest.raises(ConfigError, match=r"address must be 'auto' or HOST:PORT .*got 'headnode'"):
         make_backend("ray", address="headnode")
     with socket.socket() as s:  # a port on this machine that nothing listens on
@@ -149,7 +149,8 @@ def test_local_sweep_writes_records_summaries_table_and_figures(local_sweep: Pat
 def test_failed_run_is_retried_reported_and_the_rest_resumes(local_sweep: Path, tmp_path: Path,
                                                              capsys: pytest.CaptureFixture[str]) -> None:
     """A run that fails on its worker (a torch device this CPU build lacks) is tried 1 + retries times."""
-    torch = pytest.importorskip("torch")
+    import torch
+
     if torch.backends.mps.is_available():
         pytest.skip("this machine has an MPS device, so the run would not fail")
     args = ["sweep", "--grid", "sac.device=cpu,mps", "--set", "total_steps=200", "--retries", "2",
@@ -180,7 +181,8 @@ def test_failed_run_is_retried_reported_and_the_rest_resumes(local_sweep: Path, 
 @pytest.fixture(scope="module")
 def ray_local(tmp_path_factory: pytest.TempPathFactory) -> Any:
     """A local Ray instance with 2 CPUs, no dashboard, its session files in a temporary directory."""
-    ray = pytest.importorskip("ray")
+    import ray
+
     if ray.is_initialized():
         ray.shutdown()
     ray.init(address="local", num_cpus=2, include_dashboard=False, _temp_dir=str(tmp_path_factory.mktemp("ray")),

@@ -8,9 +8,6 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-
-pytest.importorskip("stable_baselines3")
-
 from _support import TINY
 from stable_baselines3.common.callbacks import BaseCallback
 

@@ -84,7 +84,8 @@ def test_wrapped_env_passes_sb3_check_env() -> None:
     """SB3's checker on the wrapped envs. (gymnasium's checker compares the infos of two seeded
     steps for equality; the wrapper's info carries the QP's wall-clock solve time, so it cannot
     pass that one. The unwrapped envs pass it: tests/test_envs.py.)"""
-    sb3 = pytest.importorskip("stable_baselines3.common.env_checker")
+    from stable_baselines3.common import env_checker as sb3
+
     for env_id in ("sacclf/NCT-v0", "sacclf/Satellite-v0"):
         sb3.check_env(CLFFilterWrapper(gymnasium.make(env_id).unwrapped))
 

@@ -1,4 +1,4 @@
-"""A small client of viser's websocket protocol, for the reliability tests and load scripts.
+"""A small client of viser's websocket protocol, for the dashboard tests and the load benchmark (not shipped).
 
 It does what a browser tab does on the wire, without a browser: connects with the
 ``viser-v<version>`` subprotocol, decodes every frame the server sends (zstd-compressed msgpack
