@@ -213,8 +213,8 @@ def reference_costs(config: Any, *, episodes: int | None = None) -> dict[str, An
     """
     from sacclf_core.baselines import LQRController, ZeroController
     from sacclf_core.evaluation import state_feedback_controller, summarize
-    from sacclf_core.training.envs import build_clf, build_env, build_system
-    from sacclf_core.training.evaluate import rollout_episodes
+    from sacclf_core.training.build import build_clf, build_env, build_system
+    from sacclf_core.training.evaluate import evaluate_controller
 
     n = int(episodes or config.eval_episodes)
     seed = eval_seed(config)
@@ -223,7 +223,7 @@ def reference_costs(config: Any, *, episodes: int | None = None) -> dict[str, An
     env_name = config.env.name
 
     def run(ctrl: Any, use_filter: bool) -> float:
-        recs = rollout_episodes(state_feedback_controller(ctrl), system, clf, config.env, config.filter,
+        recs = evaluate_controller(state_feedback_controller(ctrl), system, clf, config.env, config.filter,
                                 use_filter=use_filter, episodes=n, seed=seed)
         return curve_metric(env_name, summarize(recs))
 
@@ -259,7 +259,7 @@ class Ghost:
     def __init__(self, config: Any) -> None:
         from sacclf_core.baselines import LQRController
         from sacclf_core.envs import ControlEnv
-        from sacclf_core.training.envs import build_clf, build_system
+        from sacclf_core.training.build import build_clf, build_system
 
         system = build_system(config.env)
         self.env = ControlEnv(system, dt=config.env.dt, horizon=10**9)

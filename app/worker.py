@@ -60,7 +60,7 @@ class WorkerError(SacClfError):
 
 
 @dataclass(frozen=True)
-class Telemetry:
+class TelemetryBatch:
     """What :meth:`Worker.read` returns: records new since the previous read, oldest first.
 
     Attributes:
@@ -134,8 +134,8 @@ class Worker(ABC):
         """The current run's ``RunStatus`` (``None`` before the first run)."""
 
     @abstractmethod
-    def read(self) -> Telemetry:
-        """Telemetry recorded since the previous call."""
+    def read(self) -> TelemetryBatch:
+        """The telemetry recorded since the previous call."""
 
     @abstractmethod
     def close(self) -> None:
@@ -221,14 +221,14 @@ class ThreadWorker(Worker):
         runner = self._runner
         return None if runner is None else runner.status()
 
-    def read(self) -> Telemetry:
+    def read(self) -> TelemetryBatch:
         with self._lock:
             runner = self._runner
             if runner is None:
-                return Telemetry([], [], self._run_id)
+                return TelemetryBatch([], [], self._run_id)
             self._step_cursor, steps = runner.telemetry.read_steps(self._step_cursor)
             self._episode_cursor, episodes = runner.telemetry.read_episodes(self._episode_cursor)
-            return Telemetry(list(steps), list(episodes), self._run_id)
+            return TelemetryBatch(list(steps), list(episodes), self._run_id)
 
     def close(self) -> None:
         with self._lock:
@@ -401,11 +401,11 @@ class ProcessWorker(Worker):
             status = _replace_state(status, "failed", self._dead_message)
         return status
 
-    def read(self) -> Telemetry:
+    def read(self) -> TelemetryBatch:
         with self._data_lock:
             steps, self._steps = self._steps, []
             episodes, self._episodes = self._episodes, []
-            return Telemetry(steps, episodes, self._run_id)
+            return TelemetryBatch(steps, episodes, self._run_id)
 
     def close(self) -> None:
         proc = self._proc

@@ -30,7 +30,7 @@ import torch
 from sacclf_core.config import RunConfig
 from sacclf_core.safety.adaptive import eta_of
 from sacclf_core.systems.nct import NCT
-from sacclf_core.training.envs import build_clf, build_env, build_system
+from sacclf_core.training.build import build_clf, build_env, build_system
 from sacclf_core.training.evaluate import EVAL_SEED_OFFSET
 from sacclf_core.training.record import latest_checkpoint, load_config_dict
 from sacclf_core.training.sacclf import SACCLF

@@ -16,8 +16,8 @@ from sacclf_core.errors import ConfigError
 from sacclf_core.studies import run_studies, study_tasks
 from sacclf_core.studies.analysis import TABLE_COLUMNS, binned_curve, eval_curve
 from sacclf_core.studies.executor import load_summary
+from sacclf_core.studies.runs import step_counts, training_trace
 from sacclf_core.studies.spec import build_study, get_profile, resolve, run_key
-from sacclf_core.studies.summarize import step_counts, training_trace
 
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
 QUICK = get_profile("quick")

@@ -101,7 +101,7 @@ def test_both_wrappers_report_one_typed_step_report(use_filter: bool) -> None:
     flag is the rule of sacclf_core.safety.report.violates; item access still works."""
     from sacclf_core.config import EnvConfig
     from sacclf_core.safety.report import StepReport, violates
-    from sacclf_core.training.envs import build_env
+    from sacclf_core.training.build import build_env
 
     system = make_system("nct")
     env = build_env(system, design_clf(system), EnvConfig(name="nct"), FilterParams(), use_filter=use_filter)

@@ -203,7 +203,7 @@ def _refresh_counts(out_dir: Path, summary: dict[str, Any]) -> dict[str, Any]:
     if counts is None or ("rose" in counts and "train_trace" in summary) or not steps.is_file():
         return summary
     from sacclf_core.studies.executor import write_summary
-    from sacclf_core.studies.summarize import step_counts, training_trace
+    from sacclf_core.studies.runs import step_counts, training_trace
 
     summary["counts"] = step_counts(steps)
     summary["train_trace"] = training_trace(steps, int(summary["config"]["total_steps"]) // 2)

@@ -1,6 +1,6 @@
 """Aggregate run summaries over seeds: learning curves (mean, std) and the final-metric tables.
 
-All functions here are pure: they take summaries (dicts, see :mod:`sacclf_core.studies.summarize`)
+All functions here are pure: they take summaries (dicts, see :mod:`sacclf_core.studies.runs`)
 and return numbers; drawing and file formats live in :mod:`sacclf_core.studies.figures` and
 :mod:`sacclf_core.studies.report`.
 """

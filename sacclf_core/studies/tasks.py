@@ -118,15 +118,15 @@ def run_task(task: Task, out_dir: str) -> Outcome:
 
     Failures are caught and returned, so one bad run does not stop a study.
     """
-    from sacclf_core.studies import summarize
+    from sacclf_core.studies import runs
 
     out = Path(out_dir)
     t0 = time.perf_counter()
     try:
         if task.kind == "train":
-            summary = summarize.train_and_summarize(task, out / "runs" / task.key)
+            summary = runs.train_and_summarize(task, out / "runs" / task.key)
         elif task.kind == "baseline":
-            summary = summarize.baseline_summary(task)
+            summary = runs.baseline_summary(task)
         else:
             raise ValueError(f"task kind must be 'train' or 'baseline', got {task.kind!r}")
     except Exception as e:

@@ -42,7 +42,7 @@ Public contract (the dashboard and the studies rely on these names; extend, do n
     #                intervention_rate, smoothness (mean |du|), total_variation, eta_min, eta_max,
     #                solve_time_mean, slack_rate, terminated, final_V
 
-    from sacclf_core.training.evaluate import evaluate_run, evaluate_policy, rollout_episodes, summarize
+    from sacclf_core.training.evaluate import evaluate_run, evaluate_policy, evaluate_controller, summarize
 
 Run directory (see :mod:`sacclf_core.training.record`): ``config.json``, ``episodes.csv``,
 ``steps.jsonl``, ``events.jsonl``, ``evaluations.jsonl``, ``tb/part<N>/`` (TensorBoard keys
@@ -52,7 +52,8 @@ Run directory (see :mod:`sacclf_core.training.record`): ``config.json``, ``episo
 :mod:`sacclf_core.training.resume_state`).
 """
 
-from sacclf_core.training.envs import CLFMonitorWrapper, build_clf, build_env, build_system
+from sacclf_core.safety.monitor import CLFMonitorWrapper
+from sacclf_core.training.build import build_clf, build_env, build_system
 from sacclf_core.training.runner import STATES, Runner, RunStatus, RunSummary
 from sacclf_core.training.sacclf import SACCLF
 

@@ -17,11 +17,16 @@ from sacclf_core.baselines import LQRController, ZeroController
 from sacclf_core.clf import QuadraticCLF
 from sacclf_core.config import EnvConfig, FilterParams, RunConfig
 from sacclf_core.errors import ConfigError
-from sacclf_core.evaluation import EnvController, policy_controller, state_feedback_controller, summarize
-from sacclf_core.evaluation import rollout_episodes as _rollout_env
+from sacclf_core.evaluation import (
+    EnvController,
+    policy_controller,
+    rollout_episodes,
+    state_feedback_controller,
+    summarize,
+)
 from sacclf_core.systems import ControlAffineSystem
 from sacclf_core.telemetry import EpisodeRecord
-from sacclf_core.training.envs import build_env, observes_constraint
+from sacclf_core.training.build import build_env, observes_constraint
 from sacclf_core.validation import check_int
 
 #: Offset of evaluation seeds from the run seed (keeps them apart from training episodes).
@@ -32,7 +37,7 @@ EVAL_SEED_OFFSET = 1_000_000
 SHARED_EVAL_SEED = 7_000_000
 
 
-def rollout_episodes(
+def evaluate_controller(
     controller: EnvController,
     system: ControlAffineSystem,
     clf: QuadraticCLF,
@@ -49,7 +54,7 @@ def rollout_episodes(
     See :func:`sacclf_core.evaluation.rollout_episodes` for ``controller`` and the records.
     """
     env = build_env(system, clf, env_cfg, params, use_filter=use_filter, constraint_obs=constraint_obs)
-    return _rollout_env(controller, env, episodes=episodes, seed=seed)
+    return rollout_episodes(controller, env, episodes=episodes, seed=seed)
 
 
 def lqr_controller(clf: QuadraticCLF) -> EnvController:
@@ -82,7 +87,7 @@ def evaluate_policy(
     :data:`EVAL_SEED_OFFSET`.
     """
     seed = config.seed + EVAL_SEED_OFFSET if seed is None else seed
-    return rollout_episodes(policy_controller(model), system, clf, config.env, params or config.filter,
+    return evaluate_controller(policy_controller(model), system, clf, config.env, params or config.filter,
                             use_filter=use_filter, episodes=episodes, seed=seed,
                             constraint_obs=observes_constraint(config))
 
@@ -110,9 +115,9 @@ def evaluate_run(
                                                      use_filter=True, params=params)),
         "policy_unfiltered": summarize(evaluate_policy(model, system, clf, config, episodes=episodes,
                                                        use_filter=False, params=params)),
-        "lqr": summarize(rollout_episodes(state_feedback_controller(LQRController(system, clf)), system, clf,
+        "lqr": summarize(evaluate_controller(state_feedback_controller(LQRController(system, clf)), system, clf,
                                           config.env, params, use_filter=False, episodes=episodes, seed=seed)),
-        "clf_qp": summarize(rollout_episodes(state_feedback_controller(ZeroController(system)), system, clf,
+        "clf_qp": summarize(evaluate_controller(state_feedback_controller(ZeroController(system)), system, clf,
                                              config.env, params, use_filter=True, episodes=episodes, seed=seed)),
     }
 
@@ -126,7 +131,7 @@ def evaluate_run_dir(run_dir: str | Path, *, episodes: int, checkpoint: str | Pa
     Raises:
         ConfigError: not a run directory, or no checkpoint.
     """
-    from sacclf_core.training.envs import build_clf, build_system
+    from sacclf_core.training.build import build_clf, build_system
     from sacclf_core.training.record import latest_checkpoint, load_config_dict
     from sacclf_core.training.sacclf import SACCLF
 
@@ -151,6 +156,5 @@ def evaluate_run_dir(run_dir: str | Path, *, episodes: int, checkpoint: str | Pa
             "episodes": episodes, "params": params.to_dict(), "results": results}
 
 
-__all__ = ["EVAL_SEED_OFFSET", "SHARED_EVAL_SEED", "evaluate_policy", "evaluate_run", "evaluate_run_dir",
-           "lqr_controller",
-           "policy_controller", "rollout_episodes", "summarize"]
+__all__ = ["EVAL_SEED_OFFSET", "SHARED_EVAL_SEED", "evaluate_controller", "evaluate_policy", "evaluate_run",
+           "evaluate_run_dir", "lqr_controller", "policy_controller", "summarize"]

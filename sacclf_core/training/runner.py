@@ -31,8 +31,8 @@ from sacclf_core.safety.guard import record_fallback
 from sacclf_core.safety.report import StepReport
 from sacclf_core.telemetry import EpisodeAccumulator, EpisodeRecord, StepRecord, Telemetry
 from sacclf_core.training import resume_state as rs
+from sacclf_core.training.build import build_clf, build_env, build_system, observes_constraint
 from sacclf_core.training.checkpoint import verify_checkpoint
-from sacclf_core.training.envs import build_clf, build_env, build_system, observes_constraint
 from sacclf_core.training.projection import FilterAwarePolicy
 from sacclf_core.training.record import (
     RunRecord,

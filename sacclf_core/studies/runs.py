@@ -69,7 +69,7 @@ def traced_rollouts(controller: Any, config: Any, *, episodes: int, use_filter: 
         ``{"per_episode": {...columns...}, "mean": {...}, "trace": {...}}``.
     """
     from sacclf_core.systems.nct import NCT
-    from sacclf_core.training.envs import build_clf, build_env, build_system, observes_constraint
+    from sacclf_core.training.build import build_clf, build_env, build_system, observes_constraint
 
     system = build_system(config.env)
     clf = build_clf(system, config.clf)
@@ -247,7 +247,7 @@ def baseline_summary(task: Any) -> dict[str, Any]:
     from sacclf_core.baselines import LQRController, ZeroController
     from sacclf_core.config import RunConfig
     from sacclf_core.evaluation import state_feedback_controller
-    from sacclf_core.training.envs import build_clf, build_system
+    from sacclf_core.training.build import build_clf, build_system
 
     config = RunConfig.from_dict(task.config)
     system = build_system(config.env)
