@@ -155,20 +155,9 @@ def rollout(
     V = np.array([float(ei @ clf.P @ ei) if np.all(np.isfinite(ei)) else np.nan for ei in es[: done + 1]])
     flt = controller.filter if isinstance(controller, FilteredController) else None
     return Rollout(
-        env=sys.name,
-        controller=controller.name,
-        dt=base.dt,
-        t=base.dt * np.arange(done + 1),
-        x=xs[: done + 1],
-        e=es[: done + 1],
-        u=us[:done],
-        u_rl=urls[:done],
-        V=V,
-        eta=eta[:done],
-        slack=slack[:done],
-        state_cost=sc[:done],
-        control_cost=cc[:done],
-        terminated=bool(terminated),
+        env=sys.name, controller=controller.name, dt=base.dt, t=base.dt * np.arange(done + 1), x=xs[: done + 1],
+        e=es[: done + 1], u=us[:done], u_rl=urls[:done], V=V, eta=eta[:done], slack=slack[:done],
+        state_cost=sc[:done], control_cost=cc[:done], terminated=bool(terminated),
         eta0=flt.params.eta0 if flt is not None else math.nan,
     )
 

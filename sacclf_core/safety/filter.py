@@ -45,6 +45,7 @@ from sacclf_core.safety.condition import (
 from sacclf_core.safety.guard import (
     FallbackCounter,
     NonFiniteError,
+    as_vector,
     box_margins,
     check_into_box,
     safe_command,
@@ -287,8 +288,8 @@ class CLFQPFilter:
                 or ``u_rl`` is not finite and ``nonfinite_proposal="raise"``.
         """
         p = self._params
-        x = self._vector("x", x, self.system.n)
-        u_rl = self._vector("u_rl", u_rl, self.system.m, finite=self.nonfinite_proposal == "raise")
+        x = as_vector("x", x, self.system.n)
+        u_rl = as_vector("u_rl", u_rl, self.system.m, finite=self.nonfinite_proposal == "raise")
         u_rl, replaced = sanitize_proposal(u_rl, self.u_prev)
         lin = self._linearise(x)
         V, Lf, Lg = lin.V, lin.Lf, lin.Lg
@@ -375,7 +376,7 @@ class CLFQPFilter:
     def feasible_mask(self, x: np.ndarray, U: np.ndarray) -> np.ndarray:
         """:meth:`meets_condition` for each row of ``U`` (N, m) at one state ``x``; (N,) bool."""
         p = self._params
-        lin = self._linearise(self._vector("x", x, self.system.n))
+        lin = self._linearise(as_vector("x", x, self.system.n))
         eta = eta_of(self.k_eta, p.eta0)
         return self._condition(p).feasible_mask(lin, eta, np.asarray(U, dtype=np.float64))
 
@@ -389,8 +390,8 @@ class CLFQPFilter:
         quadratic part is the filter's H).
         """
         p = self._params
-        x = self._vector("x", x, self.system.n)
-        u0 = self._vector("u0", u0, self.system.m)
+        x = as_vector("x", x, self.system.n)
+        u0 = as_vector("u0", u0, self.system.m)
         lin = self._linearise(x)
         eta = eta_of(self.k_eta, p.eta0)
         if p.condition == "continuous":
@@ -428,30 +429,13 @@ class CLFQPFilter:
 
         U = accepted(rng.uniform(self._lo, self._hi, size=(tries, m)))
         if not len(U):
-            U = self._ellipsoid_draws(con, rng, tries)
+            U = con.ellipsoid_draws(rng, tries)
             U = accepted(U[np.all((self._lo <= U) & (self._hi >= U), axis=1)]) if U is not None else U
         for start in range(0, 0 if U is None else len(U), 4):
             ok = np.flatnonzero(self.feasible_mask(x, U[start:start + 4]))
             if ok.size:
                 return U[start + ok[0]].copy()
         return None
-
-    @staticmethod
-    def _ellipsoid_draws(con: QuadraticConstraint, rng: np.random.Generator, n: int) -> np.ndarray | None:
-        """n uniform draws on {u'Hu + 2h'u + c <= 0} when H is positive definite, else None."""
-        try:
-            L = np.linalg.cholesky(con.H)
-        except np.linalg.LinAlgError:
-            return None
-        center = -np.linalg.solve(con.H, con.h)
-        r2 = float(con.h @ -center) - con.c  # u'Hu + 2h'u + c = (u - center)'H(u - center) - r2
-        if not (r2 > 0.0 and math.isfinite(r2)):
-            return None
-        m = len(center)
-        z = rng.normal(size=(n, m))
-        z *= (rng.uniform(size=(n, 1)) ** (1.0 / m)) / np.linalg.norm(z, axis=1, keepdims=True)
-        # (u - center)'H(u - center) = r2 |z|^2 with u - center = sqrt(r2) L^-T z
-        return center + math.sqrt(r2) * np.linalg.solve(L.T, z.T).T
 
     # ----------------------------------------------------------------- sampled condition
     def error_near(self, x: np.ndarray, x_new: np.ndarray) -> np.ndarray:
@@ -473,7 +457,7 @@ class CLFQPFilter:
         """
         if self._last is None:
             raise FilterError("observe() needs a filter() call first in this episode")
-        x_next = self._vector("x_next", x_next, self.system.n)
+        x_next = as_vector("x_next", x_next, self.system.n)
         x, u, V, eta, x_pred = self._last
         p = self._params
         if x_pred is None:
@@ -492,18 +476,6 @@ class CLFQPFilter:
             V=V, V_next=V_next, V_pred=V_pred, mismatch=mismatch, violated=violates(V, V_next, eta, self.dt),
             rose=V_next > V, k_eta=k_new, eta=eta_of(k_new, p.eta0),
         )
-
-    @staticmethod
-    def _vector(name: str, value: np.ndarray, size: int, *, finite: bool = True) -> np.ndarray:
-        try:
-            arr = np.asarray(value, dtype=np.float64)
-        except (TypeError, ValueError) as e:
-            raise FilterError(f"{name} must be a real vector of shape ({size},), got {value!r}") from e
-        if arr.shape != (size,):
-            raise FilterError(f"{name} must have shape ({size},), got shape {arr.shape}")
-        if finite and not math.isfinite(sum(arr.tolist())) and not np.all(np.isfinite(arr)):
-            raise NonFiniteError(f"{name} must be finite (no NaN or inf), got {arr.tolist()}")
-        return arr
 
 
 __all__ = [

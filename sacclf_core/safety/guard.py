@@ -70,6 +70,24 @@ class NonFiniteError(FilterError):
     """The state, or V and its Lie derivatives there, are not finite: no command can be certified."""
 
 
+def as_vector(name: str, value: np.ndarray, size: int, *, finite: bool = True) -> np.ndarray:
+    """``value`` as a float64 vector of shape (size,), finite unless ``finite=False``.
+
+    Raises:
+        FilterError: not a real vector of that shape.
+        NonFiniteError: NaN or inf entries (when ``finite``).
+    """
+    try:
+        arr = np.asarray(value, dtype=np.float64)
+    except (TypeError, ValueError) as e:
+        raise FilterError(f"{name} must be a real vector of shape ({size},), got {value!r}") from e
+    if arr.shape != (size,):
+        raise FilterError(f"{name} must have shape ({size},), got shape {arr.shape}")
+    if finite and not math.isfinite(sum(arr.tolist())) and not np.all(np.isfinite(arr)):
+        raise NonFiniteError(f"{name} must be finite (no NaN or inf), got {arr.tolist()}")
+    return arr
+
+
 def sanitize_proposal(u_rl: np.ndarray, u_safe: np.ndarray) -> tuple[np.ndarray, bool]:
     """``u_rl`` with its NaN / inf entries replaced by ``u_safe``'s; and whether any was.
 
@@ -218,6 +236,7 @@ __all__ = [
     "BoxCheck",
     "FallbackCounter",
     "NonFiniteError",
+    "as_vector",
     "box_margins",
     "check_into_box",
     "check_solution",

@@ -53,6 +53,22 @@ class QuadraticConstraint:
         """What the exact solver needs of H, computed once and shared by :meth:`with_linear`."""
         return Curvature(self.H)
 
+    def ellipsoid_draws(self, rng: np.random.Generator, n: int) -> np.ndarray | None:
+        """n uniform draws on {u'Hu + 2h'u + c <= 0} when H is positive definite, else None."""
+        try:
+            L = np.linalg.cholesky(self.H)
+        except np.linalg.LinAlgError:
+            return None
+        center = -np.linalg.solve(self.H, self.h)
+        r2 = float(self.h @ -center) - self.c  # u'Hu + 2h'u + c = (u - center)'H(u - center) - r2
+        if not (r2 > 0.0 and math.isfinite(r2)):
+            return None
+        m = len(center)
+        z = rng.normal(size=(n, m))
+        z *= (rng.uniform(size=(n, 1)) ** (1.0 / m)) / np.linalg.norm(z, axis=1, keepdims=True)
+        # (u - center)'H(u - center) = r2 |z|^2 with u - center = sqrt(r2) L^-T z
+        return center + math.sqrt(r2) * np.linalg.solve(L.T, z.T).T
+
     def with_linear(self, h: np.ndarray, c: float) -> QuadraticConstraint:
         """The constraint with the same H and new h, c (the filter's re-linearisations)."""
         new = QuadraticConstraint(self.H, h, c)
