@@ -16,10 +16,10 @@ only talks to this interface, so it does not care where training runs.
   seconds. The child ignores SIGINT: on Ctrl-C the terminal signals the whole process group, and
   the server, not the child, decides how the run ends (checkpoint, then stop).
 
-``benchmarks/dashboard_bench.py`` measures the two side by side; :data:`DEFAULT_WORKER` is the
-kind that measured better with a browser connected: the thread (the server's own work costs
-about 0.04 of a core, so the GIL it takes from training is small, while the process worker's
-child pickles and sends every telemetry record under the training interpreter's GIL).
+:data:`DEFAULT_WORKER` is the thread: the server's own work takes little of the GIL from
+training, while the process worker's child pickles and sends every telemetry record under the
+training interpreter's GIL. ``benchmarks/dashboard_bench.py`` measures the two side by side
+(``benchmarks/results/dashboard.md``).
 """
 
 from __future__ import annotations
