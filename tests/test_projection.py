@@ -12,7 +12,14 @@ import torch as th
 from sacclf_core.config import FilterParams, RunConfig
 from sacclf_core.safety.wrapper import constraint_size
 from sacclf_core.training import SACCLF, Runner, build_clf, build_env, build_system, projection
-from sacclf_core.training.projection import FilterAwarePolicy, ProjectedCritic, project, project_np, unpack
+from sacclf_core.training.projection import (
+    FilterAwarePolicy,
+    ProjectedCritic,
+    project,
+    project_np,
+    project_with_gap,
+    unpack,
+)
 
 
 def _random_features(rng: np.random.Generator, m: int, n: int, curved: bool) -> np.ndarray:
@@ -53,14 +60,14 @@ def test_the_compiled_kernel_matches_the_numpy_path(m: int) -> None:
     np.testing.assert_array_equal(unpack(F, m)[0], H)
     fast = projection._solve(F, a, 9, compiled=True)
     slow = projection._solve(F, a, 9, compiled=False)
-    finite = (np.abs(slow[3]) < 1e6).all((1, 2)) & (np.abs(slow[5]) < 1e6).all(1)  # not near-singular M
-    assert finite.mean() > 0.9 and 0.2 < slow[2].mean() < 0.8
-    np.testing.assert_array_equal(fast[2], slow[2])
+    finite = (np.abs(slow[4]) < 1e6).all((1, 2)) & (np.abs(slow[6]) < 1e6).all(1)  # not near-singular M
+    assert finite.mean() > 0.9 and 0.2 < slow[3].mean() < 0.8
+    np.testing.assert_array_equal(fast[3], slow[3])
     for got, want in zip(fast, slow, strict=True):
         np.testing.assert_allclose(got[finite], want[finite], rtol=1e-9, atol=1e-9)
-    g = rng.normal(size=(n, m))
-    np.testing.assert_allclose(projection._vjp(g.copy(), fast[1:], compiled=True)[finite],
-                               projection._vjp(g.copy(), slow[1:], compiled=False)[finite], rtol=1e-9, atol=1e-9)
+    g, g_gap = rng.normal(size=(n, m)), rng.normal(size=(n, 1))
+    np.testing.assert_allclose(projection._vjp(g, g_gap, fast[2:], compiled=True)[finite],
+                               projection._vjp(g, g_gap, slow[2:], compiled=False)[finite], rtol=1e-9, atol=1e-9)
 
 
 def test_the_projection_is_the_closest_point_of_the_condition() -> None:
@@ -97,7 +104,9 @@ def test_the_projection_gradient_is_the_implicit_derivative() -> None:
     rng = np.random.default_rng(5)
     F = th.tensor(_random_features(rng, 3, 6, True))
     A = th.tensor(rng.uniform(-0.3, 0.3, size=(6, 3)), requires_grad=True)
-    assert th.autograd.gradcheck(lambda a: project(F, a), (A,), eps=1e-6, atol=1e-5)
+    assert th.autograd.gradcheck(lambda a: project_with_gap(F, a), (A,), eps=1e-6, atol=1e-5)
+    b, gap = project_with_gap(F, A)
+    th.testing.assert_close(gap, th.linalg.vector_norm(A - b, dim=-1, keepdim=True))
 
 
 @pytest.mark.parametrize("name", ["nct", "satellite"])

@@ -73,9 +73,10 @@ def _newton(w: np.ndarray, at: np.ndarray, ht: np.ndarray, c: np.ndarray, steps:
 def _solve_numpy(F: np.ndarray, a: np.ndarray, steps: int):
     """The batched projection in numpy float64, the reference and fallback of :func:`_solve_rows`.
 
-    Returns what the backward pass needs: the clipped result, where it is inside the box, the rows
-    whose constraint is active (``keep``), and on those M^-1, M^-1 n and M^-1 n / (n' M^-1 n)
-    with M = I + lambda H and n = H b + h (zero elsewhere)."""
+    Returns the clipped result, its distance ``gap`` from the action, and what the backward pass
+    needs: where the result is inside the box, the rows whose constraint is active (``keep``),
+    on those M^-1, M^-1 n and M^-1 n / (n' M^-1 n) with M = I + lambda H and n = H b + h (zero
+    elsewhere), and the unit vector u from the result to the action (zero where they meet)."""
     H, h, c = unpack(F, a.shape[-1])
     w, U = np.linalg.eigh(H)
     ht = np.einsum("bji,bj->bi", U, h)
@@ -84,15 +85,18 @@ def _solve_numpy(F: np.ndarray, a: np.ndarray, steps: int):
     d = 1.0 + lam * w
     bt = (at - lam * ht) / d
     mnt = (w * bt + ht) / d
-    b = np.einsum("bij,bj->bi", U, bt)
+    b = np.where(lam > 0.0, np.einsum("bij,bj->bi", U, bt), a)  # an untouched row exactly (no rotation error)
     nmn = (mnt * mnt * d).sum(-1, keepdims=True)
     keep = (lam > 0.0) & (nmn > 0.0)
     minv = np.where(keep[:, :, None], np.einsum("bij,bj,bkj->bik", U, 1.0 / d, U), 0.0)
     mn = np.where(keep, np.einsum("bij,bj->bi", U, mnt), 0.0)
-    return np.clip(b, -1.0, 1.0), np.abs(b) <= 1.0, keep, minv, mn, mn / np.where(keep, nmn, np.inf)
+    out = np.clip(b, -1.0, 1.0)
+    gap = np.linalg.norm(a - out, axis=-1, keepdims=True)
+    u = (a - out) / np.where(gap > 0.0, gap, np.inf)
+    return out, gap, np.abs(b) <= 1.0, keep, minv, mn, mn / np.where(keep, nmn, np.inf), u
 
 
-def _solve_rows_py(F, a, steps, out, inside, keep, minv, mn, mn_s):  # pragma: no cover - numba
+def _solve_rows_py(F, a, steps, out, gap, inside, keep, minv, mn, mn_s, u):  # pragma: no cover - numba
     """One row at a time, what :func:`_solve_numpy` returns, without an eigendecomposition.
 
     Reads each row's H, h, c from its packed features; Newton's method on lambda with
@@ -168,38 +172,49 @@ def _solve_rows_py(F, a, steps, out, inside, keep, minv, mn, mn_s):  # pragma: n
                 break
             lam -= phi / min(-2.0 * nn, -1e-12)  # dphi/dlambda = 2 n' db/dlambda = -2 n' M^-1 n
         keep[i] = lam > 0.0 and nn > 0.0
+        dist = 0.0
         for j in range(m):
             inside[i, j] = abs(b[j]) <= 1.0
-            out[i, j] = min(max(b[j], -1.0), 1.0)
+            b[j] = min(max(b[j], -1.0), 1.0)
+            out[i, j] = b[j]
+            r[j] = a[i, j] - b[j]
+            dist += r[j] * r[j]
             mn_s[i, j] = mn[i, j] / nn if keep[i] else 0.0
             if not keep[i]:
                 mn[i, j] = 0.0
             for k in range(m):
                 minv[i, j, k] = M[j, m + k] if keep[i] else 0.0
+        dist = np.sqrt(dist)
+        gap[i, 0] = dist
+        for j in range(m):
+            u[i, j] = r[j] / dist if dist > 0.0 else 0.0
 
 
-def _vjp_rows_py(g, inside, keep, minv, mn, mn_s, out):  # pragma: no cover - numba
-    """The backward pass row by row: g masked by the box, then J g = M^-1 g - (g . M^-1 n) M^-1 n / (n' M^-1 n)."""
+def _vjp_rows_py(g, g_gap, inside, keep, minv, mn, mn_s, u, out):  # pragma: no cover - numba
+    """The backward pass row by row, for the result and its gap.
+
+    With v = g - g_gap u masked by the box, the gradient is J v + g_gap u, where
+    J v = M^-1 v - (v . M^-1 n) M^-1 n / (n' M^-1 n) on active rows and v elsewhere."""
     n_rows, m = g.shape
+    v = np.empty(m)
     for i in range(n_rows):
         dot = 0.0
         for j in range(m):
-            g[i, j] = g[i, j] if inside[i, j] else 0.0
-            dot += g[i, j] * mn[i, j]
+            v[j] = g[i, j] - g_gap[i, 0] * u[i, j] if inside[i, j] else 0.0
+            dot += v[j] * mn[i, j]
         for j in range(m):
+            s = v[j]
             if keep[i]:
                 s = -dot * mn_s[i, j]
                 for k in range(m):
-                    s += minv[i, j, k] * g[i, k]
-                out[i, j] = s
-            else:
-                out[i, j] = g[i, j]
+                    s += minv[i, j, k] * v[k]
+            out[i, j] = s + g_gap[i, 0] * u[i, j]
 
 
-def _vjp_numpy(g, inside, keep, minv, mn, mn_s):
-    g = g * inside
-    jg = np.einsum("bij,bj->bi", minv, g) - (g * mn).sum(-1, keepdims=True) * mn_s
-    return np.where(keep, jg, g)
+def _vjp_numpy(g, g_gap, inside, keep, minv, mn, mn_s, u):
+    v = (g - g_gap * u) * inside
+    jv = np.einsum("bij,bj->bi", minv, v) - (v * mn).sum(-1, keepdims=True) * mn_s
+    return np.where(keep, jv, v) + g_gap * u
 
 
 try:
@@ -212,50 +227,65 @@ except ImportError:  # pragma: no cover - numba is a dependency; this keeps a br
 
 
 def _solve(F: np.ndarray, a: np.ndarray, steps: int, compiled: bool | None = None):
-    """:func:`_solve_numpy`'s results, by the compiled kernel where numba is present."""
+    """:func:`_solve_numpy`'s results, by the compiled kernel where numba is present; the result and
+    its gap in the actions' dtype."""
     if compiled is False or _solve_rows is None:
-        return _solve_numpy(F, np.asarray(a, dtype=np.float64), steps)
+        out, gap, *rest = _solve_numpy(F, np.asarray(a, dtype=np.float64), steps)
+        return (out.astype(a.dtype), gap.astype(a.dtype), *rest)
     n_rows, m = a.shape
-    res = (np.empty((n_rows, m)), np.empty((n_rows, m), dtype=np.bool_), np.empty((n_rows, 1), dtype=np.bool_),
-           np.empty((n_rows, m, m)), np.empty((n_rows, m)), np.empty((n_rows, m)))
-    _solve_rows(np.ascontiguousarray(F), np.ascontiguousarray(a, dtype=np.float64), steps, res[0], res[1],
-                res[2][:, 0], *res[3:])
+    res = (np.empty((n_rows, m), dtype=a.dtype), np.empty((n_rows, 1), dtype=a.dtype),
+           np.empty((n_rows, m), dtype=np.bool_), np.empty((n_rows, 1), dtype=np.bool_),
+           np.empty((n_rows, m, m)), np.empty((n_rows, m)), np.empty((n_rows, m)), np.empty((n_rows, m)))
+    _solve_rows(np.ascontiguousarray(F), np.ascontiguousarray(a, dtype=np.float64), steps, res[0], res[1], res[2],
+                res[3][:, 0], *res[4:])
     return res
 
 
-def _vjp(g: np.ndarray, saved: tuple, compiled: bool | None = None) -> np.ndarray:
+def _vjp(g: np.ndarray, g_gap: np.ndarray, saved: tuple, compiled: bool | None = None) -> np.ndarray:
+    """The actions' gradient from those of the result (g) and of its gap, as float64."""
     if compiled is False or _vjp_rows is None:
-        return _vjp_numpy(g, *saved)
-    out = np.empty_like(g)
-    _vjp_rows(g, saved[0], saved[1][:, 0], *saved[2:], out)
+        return _vjp_numpy(g, g_gap, *saved)
+    out = np.empty(g.shape)
+    _vjp_rows(np.ascontiguousarray(g, dtype=np.float64), np.ascontiguousarray(g_gap, dtype=np.float64),
+              saved[0], saved[1][:, 0], *saved[2:], out)
     return out
 
 
 def warm_up() -> None:
     """Compile (or load from numba's cache) the projection kernels now rather than in a first update."""
-    _, *saved = _solve(np.array([[1.0, 1.0, 1.0]], dtype=np.float32), np.zeros((1, 1)), 1)
-    _vjp(np.ones((1, 1)), tuple(saved))
+    for dtype in (np.float32, np.float64):
+        _, _, *saved = _solve(np.array([[1.0, 1.0, 1.0]], dtype=np.float32), np.zeros((1, 1), dtype=dtype), 1)
+        _vjp(np.ones((1, 1), dtype=dtype), np.ones((1, 1), dtype=dtype), tuple(saved))
 
 
 class _Projection(th.autograd.Function):
-    """:func:`project` as one autograd node: float64 forward (:func:`_solve`), implicit derivative backward.
+    """:func:`project_with_gap` as one autograd node: float64 forward (:func:`_solve`), the implicit
+    derivative backward.
 
     On the active rows b = M^-1 (a - lambda h) with M = I + lambda H and q(b) = 0, so with the
     normal n = H b + h the Jacobian is db/da = M^-1 - M^-1 n n' M^-1 / (n' M^-1 n) (symmetric);
-    elsewhere it is I. The box clip passes the gradient where b is inside [-1, 1]. The features
-    are read from observations and get no gradient.
+    elsewhere it is I. The box clip passes the gradient where b is inside [-1, 1]; the gap
+    |a - b| adds u' (I - db/da) with u its unit direction. The features are read from
+    observations and get no gradient.
     """
 
     @staticmethod
-    def forward(ctx: Any, features: th.Tensor, actions: th.Tensor, steps: int) -> th.Tensor:
-        out, *saved = _solve(features.detach().cpu().numpy(), actions.detach().cpu().numpy(), steps)
+    def forward(ctx: Any, features: th.Tensor, actions: th.Tensor, steps: int) -> tuple[th.Tensor, th.Tensor]:
+        out, gap, *saved = _solve(features.detach().cpu().numpy(), actions.detach().cpu().numpy(), steps)
         ctx.saved = tuple(saved)
-        return th.as_tensor(out, dtype=actions.dtype, device=actions.device)
+        return th.from_numpy(out).to(actions.device), th.from_numpy(gap).to(actions.device)
 
     @staticmethod
-    def backward(ctx: Any, grad: th.Tensor):  # type: ignore[override]
-        g = grad.detach().cpu().numpy().astype(np.float64)  # a copy: the kernel masks it in place
-        return None, th.as_tensor(_vjp(g, ctx.saved), dtype=grad.dtype, device=grad.device), None
+    def backward(ctx: Any, grad: th.Tensor, grad_gap: th.Tensor):  # type: ignore[override]
+        g = _vjp(grad.detach().cpu().numpy(), grad_gap.detach().cpu().numpy(), ctx.saved)
+        return None, th.from_numpy(g).to(dtype=grad.dtype, device=grad.device), None
+
+
+def project_with_gap(features: th.Tensor, actions: th.Tensor,
+                     steps: int = PROJECTION_STEPS) -> tuple[th.Tensor, th.Tensor]:
+    """:func:`project`'s result and its distance from the actions, (B, m) and (B, 1), both
+    differentiable with respect to the actions."""
+    return _Projection.apply(features, actions, steps + 1)
 
 
 def project(features: th.Tensor, actions: th.Tensor, steps: int = PROJECTION_STEPS) -> th.Tensor:
@@ -267,7 +297,7 @@ def project(features: th.Tensor, actions: th.Tensor, steps: int = PROJECTION_STE
     in float64), and the result is clipped to the box. Its gradient with respect to the actions
     is the implicit derivative at the root (:class:`_Projection`); the features get none.
     """
-    return _Projection.apply(features, actions, steps + 1)
+    return project_with_gap(features, actions, steps)[0]
 
 
 def project_np(features: np.ndarray, action: np.ndarray, steps: int = PROJECTION_STEPS) -> np.ndarray:
@@ -314,12 +344,12 @@ class ProjectedCritic(ContinuousCritic):
     def forward(self, obs: th.Tensor, actions: th.Tensor) -> tuple[th.Tensor, ...]:
         if self.replay_feasible and th.is_grad_enabled() and not actions.requires_grad:
             return super().forward(obs, actions)
-        applied = self.project(obs, actions)
+        applied, gap = project_with_gap(obs[..., -constraint_size(self.m):], actions)
         qs = super().forward(obs, applied)
         if self.penalty == 0.0:
             return qs
-        gap = th.linalg.vector_norm(actions - applied, dim=-1, keepdim=True)
-        return tuple(q - self.penalty * gap for q in qs)
+        penalty = self.penalty * gap
+        return tuple(q - penalty for q in qs)
 
     def q1_forward(self, obs: th.Tensor, actions: th.Tensor) -> th.Tensor:
         return self.forward(obs, actions)[0]
@@ -347,4 +377,7 @@ class FilterAwarePolicy(SACPolicy):
         return {**super()._get_constructor_parameters(), "proposal_penalty": self.proposal_penalty}
 
 
-__all__ = ["PROJECTION_STEPS", "FilterAwarePolicy", "ProjectedCritic", "project", "project_np", "unpack", "warm_up"]
+__all__ = [
+    "PHI_TOL", "PROJECTION_STEPS", "FilterAwarePolicy", "ProjectedCritic", "project", "project_np", "project_with_gap",
+    "unpack", "warm_up",
+]
