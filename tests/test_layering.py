@@ -145,3 +145,28 @@ def test_layers_import_downwards() -> None:
         above = LAYERS[LAYERS.index(layer) + 1:]
         bad = [d for d in deps if d.split(".")[1:2] and d.split(".")[1] in above]
         assert not bad, (mod, bad)
+
+
+#: what docs/ARCHITECTURE.md ("Why some files are long") lists as longer than the limits, and why
+LONG_MODULES = {"sacclf_core/training/runner.py", "sacclf_core/config.py"}
+LONG_FUNCTIONS = {"sacclf_core/training/projection.py::_solve_rows_py"}
+
+
+def test_functions_and_modules_are_short_or_listed_in_the_architecture_doc() -> None:
+    """No function in sacclf_core over 80 lines, no module over 500, unless docs/ARCHITECTURE.md
+    says why (and this test lists it)."""
+    doc = (ROOT / "docs" / "ARCHITECTURE.md").read_text()
+    too_long = []
+    for path in sorted((ROOT / "sacclf_core").rglob("*.py")):
+        rel = path.relative_to(ROOT).as_posix()
+        src = path.read_text()
+        if src.count("\n") > 500 and rel not in LONG_MODULES:
+            too_long.append(f"{rel}: {src.count(chr(10))} lines")
+        for node in ast.walk(ast.parse(src)):
+            if isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef)):
+                n = node.end_lineno - node.lineno + 1
+                if n > 80 and f"{rel}::{node.name}" not in LONG_FUNCTIONS:
+                    too_long.append(f"{rel}::{node.name}: {n} lines")
+    assert not too_long, too_long
+    for name in (*LONG_MODULES, *LONG_FUNCTIONS):
+        assert name.removeprefix("sacclf_core/").split("::")[0] in doc, name
