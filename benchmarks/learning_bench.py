@@ -14,8 +14,9 @@ Protocol (the same for every variant):
   the final figure); "steps to 1.2 J_LQR" is the first evaluation at or below 1.2 J_LQR.
 
 Variants: ``ours`` is the project's default configuration; each ``- X`` row is ``ours`` with one
-mechanism switched off; ``plain SAC`` is ``ours`` without the filter (every other improvement
-kept); ``paper`` is ``RunConfig.preset("paper")`` (the paper's QP and SAC as the paper ran it).
+mechanism switched off (``+ X``: on where the default has it off); ``plain SAC`` is ``ours``
+without the filter (every other improvement kept); ``paper`` is ``RunConfig.preset("paper")``
+(the paper's QP and SAC as the paper ran it).
 
 Usage::
 
@@ -41,25 +42,29 @@ RESULTS = HERE / "results"
 DEFAULT_OUT = HERE / "results" / "learning"
 
 ENVS = ("nct", "satellite")
-STEPS = {"nct": 10_000, "satellite": 10_000}
+STEPS = {"nct": 10_000, "satellite": 30_000}
 EVAL_EVERY = {"nct": 500, "satellite": 500}
 EVAL_EPISODES = 5
 FINAL_EPISODES = 20
 #: the step budgets the table quotes J at (the last one is each system's budget)
-CHECKPOINTS = {"nct": (2_500, 5_000, 10_000), "satellite": (2_500, 5_000, 10_000)}
+CHECKPOINTS = {"nct": (2_500, 5_000, 10_000), "satellite": (2_500, 5_000, 10_000, 30_000)}
+#: NCT's J_total / J* is also quoted at this step (on the curves' start states)
+NCT_STAR_AT = 5_000
 TABLE1 = ("filter.eta0=0.1", "filter.omega_eta=0", "filter.k_eps=100000000.0", "filter.beta=0")
 
 
 def variants() -> dict[str, tuple[tuple[str, ...], bool, tuple[str, ...]]]:
     """name -> (overrides on the defaults, use_filter, systems it applies to)."""
-    from sacclf_core.config import PAPER_OVERRIDES
+    from sacclf_core.config import PAPER_OVERRIDES, RunConfig
 
     both = ENVS
+    aware = tuple(e for e in ENVS if RunConfig.for_env(e).learn.filter_aware)  # its default is on
     return {
         "ours": ((), True, both),
         "plain SAC": ((), False, both),
         "paper": (PAPER_OVERRIDES, True, both),
-        "- filter-aware update": (("learn.filter_aware=false",), True, both),
+        "- filter-aware update": (("learn.filter_aware=false",), True, aware),
+        "+ filter-aware update": (("learn.filter_aware=true",), True, tuple(e for e in ENVS if e not in aware)),
         "- proposal transition": (("store_action=applied",), True, both),
         "- feasible warm-up": (("learn.warmup=uniform",), True, both),
         "- canonical quaternion": (("env.canonical_obs=false",), True, ("satellite",)),
@@ -82,21 +87,27 @@ def resolve(env: str, overrides: tuple[str, ...], use_filter: bool, seed: int, s
 
 
 def plan(names: list[str], seeds: int, steps: dict[str, int], extra: dict[str, tuple[str, ...]],
-         ablation_seeds: int | None = None) -> tuple[list, dict]:
-    """The tasks, and (env, variant) -> their keys; ``extra``: more variants given on the command line."""
+         ablation_seeds: int | None = None, envs: tuple[str, ...] = ENVS,
+         ablation_steps: dict[str, int] | None = None) -> tuple[list, dict]:
+    """The tasks, and (env, variant) -> their keys; ``extra``: more variants given on the command line.
+
+    The ablation rows (not in :data:`HEADLINE`) run ``ablation_seeds`` seeds for
+    ``ablation_steps[env]`` steps where given."""
     from sacclf_core.studies import baseline_task, train_task
 
     table = variants()
     table.update({k: (v, True, ENVS) for k, v in extra.items()})
     tasks, keys = [], {}
-    for env in ENVS:
+    for env in envs:
         for name in names:
             overrides, use_filter, systems = table[name]
             if env not in systems:
                 continue
-            n_seeds = seeds if name in HEADLINE or ablation_seeds is None else min(seeds, ablation_seeds)
+            headline = name in HEADLINE
+            n_seeds = seeds if headline or ablation_seeds is None else min(seeds, ablation_seeds)
+            budget = steps[env] if headline or not ablation_steps else ablation_steps.get(env, steps[env])
             for seed in range(n_seeds):
-                task = train_task(resolve(env, overrides, use_filter, seed, steps[env]), eval_episodes=FINAL_EPISODES,
+                task = train_task(resolve(env, overrides, use_filter, seed, budget), eval_episodes=FINAL_EPISODES,
                                   name=f"{env}/{name}/seed{seed}", order=(seed, ENVS.index(env)))
                 tasks.append(task)
                 keys.setdefault((env, name), []).append(task.key)
@@ -136,6 +147,13 @@ def total_ratio(summary: dict[str, Any]) -> float:
     return float(np.mean(pe["J_total"]) / np.mean(pe["J_star"]))
 
 
+def total_ratio_at(summary: dict[str, Any], step: int, j_star5: float) -> float:
+    """NCT: the evaluation's mean total cost at ``step`` over mean J* on the same (curve) starts."""
+    ev = summary["evals"]
+    hit = [i for i, s in enumerate(ev["step"]) if s == step]
+    return float(ev["J_total"][hit[0]]) / j_star5 if hit and ev.get("J_total") else math.nan
+
+
 def baseline_j(summary: dict[str, Any], episodes: int | None = None) -> float:
     vals = summary["final"]["per_episode"]["cost_J"]
     return float(np.mean(vals[:episodes] if episodes else vals))
@@ -155,6 +173,8 @@ def reduce(out: Path, names: list[str], keys: dict, steps: dict[str, int]) -> di
 
     rows: dict[str, list[dict[str, Any]]] = {}
     for env in ENVS:
+        if (env, "lqr") not in keys:
+            continue
         lqr, cq = (load_summary(out, keys[(env, c)][0]) for c in ("lqr", "clf-qp"))
         if lqr is None or cq is None:
             continue
@@ -167,7 +187,8 @@ def reduce(out: Path, names: list[str], keys: dict, steps: dict[str, int]) -> di
             finals = [final_j(s) for s in sums]
             counts = [s["counts"] for s in sums]
             row = {
-                "variant": name, "seeds": len(sums), "final": finals, "J_LQR": j_lqr, "J_LQR5": j_lqr5,
+                "variant": name, "seeds": len(sums), "budget": int(sums[0]["config"]["total_steps"]),
+                "final": finals, "J_LQR": j_lqr, "J_LQR5": j_lqr5,
                 "J_clfqp": j_cq,
                 "at": {c: [j_at(s, c) for s in sums] for c in CHECKPOINTS[env] if c <= steps[env]},
                 "to_1.2": [steps_to(s, 1.2 * j_lqr5) for s in sums],
@@ -181,7 +202,9 @@ def reduce(out: Path, names: list[str], keys: dict, steps: dict[str, int]) -> di
                 "load": [s.get("loadavg", {}).get("start") for s in sums],
             }
             if env == "nct":  # J* = V*(x0) is the optimum of the total cost (state + control)
+                j_star5 = float(np.mean(lqr["final"]["per_episode"]["J_star"][:EVAL_EPISODES]))
                 row["ratio_star"] = [total_ratio(s) for s in sums]
+                row["ratio_star_at"] = [total_ratio_at(s, NCT_STAR_AT, j_star5) for s in sums]
                 row["lqr_star"] = total_ratio(lqr)
             env_rows.append(row)
         rows[env] = env_rows
@@ -195,7 +218,7 @@ def ms(values: list[float]) -> str:
     return f"{np.nanmean(v):.3g} ± {np.nanstd(v):.2g}"
 
 
-def render(rows: dict[str, Any], out_md: Path, fig: Path, argv: list[str], wall: float | None) -> None:
+def render(rows: dict[str, Any], out_md: Path, fig: Path, argv: list[str], log: list[dict[str, Any]]) -> None:
     lines = [
         "# Learning through the filter: each mechanism on and off",
         "",
@@ -214,8 +237,12 @@ def render(rows: dict[str, Any], out_md: Path, fig: Path, argv: list[str], wall:
         "total cost of the same episodes.",
         "",
     ]
-    if wall is not None:
-        lines += [f"Wall time of this invocation: {wall / 60:.1f} min.", ""]
+    if log:
+        lines += ["Invocations that trained (from `invocations.jsonl` beside the summaries):", ""]
+        lines += [f"- {e['start']} to {e['end']} UTC: {e['ran']} tasks run ({e['skipped']} already done) in "
+                  f"{e['wall_s'] / 60:.0f} min on {e['workers']} workers, load average {e['load'][0]:.1f} at the "
+                  f"start and {e['load'][1]:.1f} at the end" for e in log]
+        lines.append("")
     for env, env_rows in rows.items():
         if not env_rows:
             continue
@@ -225,17 +252,18 @@ def render(rows: dict[str, Any], out_md: Path, fig: Path, argv: list[str], wall:
                   f"J_LQR = {r0['J_LQR']:.3g} ({FINAL_EPISODES} starts), {r0['J_LQR5']:.3g} ({EVAL_EPISODES} starts); "
                   f"CLF-QP on a zero proposal: {r0['J_clfqp']:.3g}."
                   + (f" LQR J/J* = {r0['lqr_star']:.3f}." if env == "nct" else ""), ""]
-        head = ["variant", "seeds", *[f"J @ {c / 1000:g}k" for c in cps], "final J", "final J / J_LQR",
+        head = ["variant", "seeds", "steps", *[f"J @ {c / 1000:g}k" for c in cps], "final J", "final J / J_LQR",
                 "seeds <= J_LQR"]
         if env == "nct":
-            head.append("J_total / J* (final)")
+            head += [f"J_total / J* @ {NCT_STAR_AT / 1000:g}k", "J_total / J* (final)"]
         head += ["steps to 1.2 J_LQR", "violations", "slack", "steps/s (median)"]
         lines += ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
         for r in env_rows:
-            cells = [r["variant"], str(r["seeds"]), *[ms(r["at"][c]) for c in cps], ms(r["final"]),
+            cells = [r["variant"], str(r["seeds"]), f"{r['budget']:,}", *[ms(r["at"][c]) for c in cps], ms(r["final"]),
                      ms([f / r["J_LQR"] for f in r["final"]]), f"{r['le_lqr']}/{r['seeds']}"]
             if env == "nct":
-                cells.append(ms(r["ratio_star"]) + f" ({sum(x <= 1.10 for x in r['ratio_star'])}/{r['seeds']} <= 1.10)")
+                cells += [ms(x) + f" ({sum(v <= 1.10 for v in x)}/{r['seeds']} <= 1.10)"
+                          for x in (r["ratio_star_at"], r["ratio_star"])]
             cells += [fmt_steps(r["to_1.2"]), f"{100 * r['violations']:.2f} %", f"{100 * r['slack']:.2f} %",
                       f"{r['sps']:.0f}"]
             lines.append("| " + " | ".join(cells) + " |")
@@ -288,15 +316,19 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--extra", action="append", default=[], metavar="NAME=KEY=V;KEY=V",
                    help="a further SAC-CLF variant: its name and ';'-separated overrides")
     p.add_argument("--steps", action="append", default=[], metavar="ENV=N", help="step budget per system")
+    p.add_argument("--ablation-steps", action="append", default=[], metavar="ENV=N",
+                   help="step budget of the ablation rows per system; default --steps")
+    p.add_argument("--envs", default=",".join(ENVS), help="comma list of the systems to run")
     p.add_argument("--out", type=Path, default=DEFAULT_OUT, help="summaries and run records")
     p.add_argument("--results", type=Path, default=RESULTS / "learning.md", help="the table to write")
     p.add_argument("--backend", choices=("local", "ray"), default="local")
     p.add_argument("--render-only", action="store_true")
     a = p.parse_args(argv)
-    steps = dict(STEPS)
-    for item in a.steps:
-        env, _, n = item.partition("=")
-        steps[env] = int(n)
+    steps, ablation_steps = dict(STEPS), {}
+    for items, into in ((a.steps, steps), (a.ablation_steps, ablation_steps)):
+        for item in items:
+            env, _, n = item.partition("=")
+            into[env] = int(n)
     extra = {}
     for item in a.extra:
         name, _, ov = item.partition("=")
@@ -306,23 +338,40 @@ def main(argv: list[str] | None = None) -> int:
     if unknown:
         p.error(f"unknown variant(s) {unknown}; known: {list(variants())}")
     names += [n for n in extra if n not in names]
-    tasks, keys = plan(names, a.seeds, steps, extra, a.ablation_seeds)
-    wall = None
+    envs = tuple(e for e in a.envs.split(",") if e)
+    if unknown_envs := [e for e in envs if e not in ENVS]:
+        p.error(f"unknown system(s) {unknown_envs} in --envs; known: {list(ENVS)}")
+    tasks, keys = plan(names, a.seeds, steps, extra, a.ablation_seeds, envs, ablation_steps)
+    log_path = a.out / "invocations.jsonl"
     if not a.render_only:
+        import datetime
+        import os
+
         from sacclf_core.studies.backends import make_backend
         from sacclf_core.studies.executor import execute
 
-        t0 = time.perf_counter()
+        t0, load0 = time.perf_counter(), os.getloadavg()[0]
+        start = datetime.datetime.now(datetime.UTC).strftime("%Y-%m-%d %H:%M")
+        statuses: list[str] = []
 
         def progress(done: int, total: int, task: Any, outcome: Any) -> None:
+            statuses.append(outcome.status)
             print(f"[{done}/{total}] {task.name}: {outcome.status} ({outcome.wall_time:.0f} s)", flush=True)
 
         backend = make_backend(a.backend, workers=a.workers)
         execute(tasks, a.out, workers=a.workers, progress=progress, backend=backend, retries=1)
-        wall = time.perf_counter() - t0
+        skipped = sum(s == "skipped" for s in statuses)
+        if len(statuses) > skipped:
+            entry = {"start": start, "end": datetime.datetime.now(datetime.UTC).strftime("%Y-%m-%d %H:%M"),
+                     "wall_s": time.perf_counter() - t0, "ran": len(statuses) - skipped, "skipped": skipped,
+                     "workers": a.workers, "load": [load0, os.getloadavg()[0]]}
+            a.out.mkdir(parents=True, exist_ok=True)
+            with log_path.open("a") as f:
+                f.write(json.dumps(entry) + "\n")
+    log = [json.loads(line) for line in log_path.read_text().splitlines()] if log_path.exists() else []
     rows = reduce(a.out, names, keys, steps)
     a.results.parent.mkdir(parents=True, exist_ok=True)
-    render(rows, a.results, a.results.with_name(a.results.stem + "_curves.png"), argv, wall)
+    render(rows, a.results, a.results.with_name(a.results.stem + "_curves.png"), argv, log)
     print(a.results.read_text())
     return 0
 

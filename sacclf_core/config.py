@@ -210,6 +210,7 @@ class LearnConfig(_Config):
             a quadratic in the normalised action, and the critics are evaluated at the action
             projected on it, minus ``proposal_penalty`` times the projection's length (actor loss
             and critic target; :mod:`sacclf_core.training.projection`). SAC-CLF runs only.
+            :meth:`RunConfig.for_env` turns it off for single-input systems.
     """
 
     reward_scale: float = 1.0
@@ -370,21 +371,36 @@ class RunConfig(_Config):
         """As :meth:`_Config.from_dict`; a complete configuration written before ``learn`` existed
         (a run's ``config.json``: ``sac`` and ``store_action`` but no ``learn``) gets
         :data:`LEGACY_LEARN` and the raw observation, the mechanisms of the time, so that it
-        resumes as it ran. A partial configuration without ``learn`` gets today's defaults."""
+        resumes as it ran. A partial configuration without ``learn.filter_aware`` gets its
+        system's default (:meth:`for_env`)."""
         written_before = isinstance(data, dict) and "learn" not in data and "store_action" in data and "sac" in data
         if written_before and not prefix:
             data = {**data, "learn": LEGACY_LEARN.to_dict()}
             if isinstance(data.get("env"), dict) and "canonical_obs" not in data["env"]:
                 data["env"] = {**data["env"], "canonical_obs": False}
+        elif isinstance(data, dict) and not prefix and "filter_aware" not in (learn := data.get("learn") or {}):
+            env = data.get("env") if isinstance(data.get("env"), dict) else {}
+            try:
+                default = cls.for_env(env.get("name", EnvConfig.name)).learn.filter_aware
+            except ConfigError:
+                default = None  # an unknown system: super() reports it
+            if default is not None and isinstance(learn, dict):
+                data = {**data, "learn": {**learn, "filter_aware": default}}
         return super().from_dict(data, prefix=prefix)
 
     @classmethod
     def for_env(cls, name: str, **changes: Any) -> RunConfig:
-        """A default run on ``name`` with the system's own horizon (200 NCT, 400 satellite steps)."""
+        """A default run on ``name`` with the system's own horizon (200 NCT, 400 satellite steps).
+
+        ``learn.filter_aware`` is on for systems with more than one input only: with one input
+        the projected action has no gradient wherever the constraint is active (it sits on the
+        boundary whatever the proposal), so the filter-aware critics add no direction to the
+        actor's update, and on NCT they learned worse (``benchmarks/results/learning.md``)."""
         from sacclf_core.systems import system_class
 
         system = system_class(name, what="env.name")
         env = EnvConfig(name=name, horizon=system.default_horizon, dt=system.default_dt)
+        changes.setdefault("learn", LearnConfig(filter_aware=getattr(system, "m", None) != 1))
         return cls(env=env, **changes)
 
     @classmethod

@@ -145,11 +145,22 @@ def test_paper_preset_switches_every_mechanism_off_and_old_configs_keep_theirs()
     assert loaded.learn == LEGACY_LEARN and not loaded.env.canonical_obs
 
 
+def test_the_filter_aware_update_is_on_by_default_for_several_inputs_only() -> None:
+    assert RunConfig.for_env("satellite").learn.filter_aware
+    assert not RunConfig.for_env("nct").learn.filter_aware
+    assert not RunConfig.for_env("examples.pendulum:Pendulum").learn.filter_aware
+    # a partial configuration gets its system's default; an explicit value is kept
+    assert not RunConfig.from_dict({"env": {"name": "nct"}, "learn": {"warmup": "uniform"}}).learn.filter_aware
+    assert RunConfig.from_dict({"env": {"name": "satellite"}}).learn.filter_aware
+    assert RunConfig.from_dict({"env": {"name": "nct"}, "learn": {"filter_aware": True}}).learn.filter_aware
+    assert RunConfig.for_env("nct").with_overrides(["learn.filter_aware=true"]).learn.filter_aware
+
+
 def test_a_default_run_warms_up_inside_the_set_and_stays_safe(tmp_path: Path) -> None:
     cfg = RunConfig.for_env("nct").with_overrides(
         ["total_steps=160", "env.horizon=80", "final_eval=false", "checkpoint_interval=0", "trace_decimate=1", *TINY,
          "sac.learning_starts=120"])
-    assert cfg.learn.warmup == "feasible" and cfg.learn.filter_aware
+    assert cfg.learn.warmup == "feasible" and not cfg.learn.filter_aware  # one input: see below
     summary = Runner(cfg, tmp_path / "run").run()
     steps = [json.loads(line) for line in (tmp_path / "run" / "steps.jsonl").read_text().splitlines()]
     warm = [s for s in steps if s["step"] <= 120]
