@@ -159,3 +159,63 @@ def test_invalid_inputs_name_the_input_and_what_was_wrong() -> None:
         CLFQPFilter(sys, design_clf(make_system("nct")))
     with pytest.raises(FilterError, match=r"dt must be in \(0, inf\) s, got -0.1"):
         CLFQPFilter(sys, design_clf(sys), dt=-0.1)
+
+
+# --------------------------------------------------------------------------- the condition objects
+def test_each_condition_builds_and_solves_its_constraint(system, clf, rng) -> None:
+    """The filter's two conditions are objects: each builds its constraint (the one
+    condition_model reports) and solves it with a named result; the filter's command is that
+    solution and its x_pred is the prediction observe() uses."""
+    from sacclf_core.safety.condition import ConditionSolve, Linearisation
+
+    for condition in ("continuous", "sampled"):
+        flt = CLFQPFilter(system, clf, FilterParams(eta0=0.5, condition=condition))
+        cond = flt.continuous if condition == "continuous" else flt.sampled
+        assert cond.name == condition
+        for _ in range(20):
+            x = system.sample_initial_state(rng)
+            u_rl = _random_proposal(system, rng)
+            lin = Linearisation.at(system, 2.0 * clf.P, x)
+            eta = flt.params.eta0  # k_eta = 0 after construction
+            kwargs = {"backend": "exact", "k_eps": flt.params.k_eps}
+            if condition == "sampled":
+                kwargs["predictor"] = "rk4"
+            res = cond.solve(lin, eta, u_rl, 1.0, **kwargs)
+            assert isinstance(res, ConditionSolve) and res.iterations >= 1
+            assert (res.x_pred is None) == (condition == "continuous")
+            assert np.isnan(res.v_next_pred) == (condition == "continuous")
+            out = flt.filter(x, u_rl)
+            flt.reset()
+            np.testing.assert_array_equal(out.u, res.solution.u)
+            assert out.iterations == res.iterations and out.slack == res.solution.slack
+            con = flt.condition_model(x, u_rl)
+            built = cond.constraint(lin, eta) if condition == "continuous" else cond.constraint(lin, eta, u_rl)
+            np.testing.assert_array_equal(con.H, built.H)
+            np.testing.assert_array_equal(con.h, built.h)
+            assert con.c == built.c
+
+
+def test_a_command_clipped_into_the_box_is_predicted_again(system, clf, monkeypatch) -> None:
+    """When rounding left the sampled solution just outside the box, the guard clips it and
+    says so (BoxCheck.clipped); the filter then drops the prediction, so observe() predicts at
+    the clipped command instead of trusting one made for the unclipped one."""
+    from sacclf_core.safety import guard
+    from sacclf_core.safety.affine import QPSolution
+
+    flt = CLFQPFilter(system, clf, FilterParams(eta0=0.5, condition="sampled"))
+    lo, hi = flt._lo, flt._hi
+    over = QPSolution(hi + 1e-12 * (hi - lo), 0.0, 1.0, "exact", 0.0)
+    checked = guard.check_into_box(over, lo, hi)
+    assert checked.clipped and np.all(checked.solution.u <= hi)
+    inside = QPSolution(0.5 * (lo + hi), 0.0, 0.0, "exact", 0.0)
+    assert guard.check_into_box(inside, lo, hi).clipped is False
+    assert guard.check_into_box(inside, lo, hi).solution is inside
+
+    def solve(self, lin, eta, u_bar, weight, **kw):  # a solver answer a rounding step outside the box
+        from sacclf_core.safety.condition import ConditionSolve
+        return ConditionSolve(over, 0.1, np.full(system.n, 7.0), 1)
+
+    monkeypatch.setattr(type(flt.sampled), "solve", solve)
+    x = system.sample_initial_state(np.random.default_rng(0))
+    flt.filter(x, hi)
+    assert flt._last is not None and flt._last[4] is None  # observe() will predict at the clipped u
