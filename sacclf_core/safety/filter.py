@@ -171,7 +171,8 @@ class CLFQPFilter:
 
     The filter is used once per control step: :meth:`filter` with the state and the proposed
     command, then :meth:`observe` with the state the plant reached. :meth:`reset` starts an
-    episode (``u_prev`` and ``k_eta`` back to zero).
+    episode (``u_prev`` and ``k_eta`` back to zero). :attr:`continuous` and :attr:`sampled` are
+    the two conditions (:mod:`sacclf_core.safety.condition`); ``params.condition`` picks one.
     """
 
     def __init__(
