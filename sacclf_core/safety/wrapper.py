@@ -25,8 +25,8 @@ from sacclf_core.envs import ControlEnv
 from sacclf_core.safety.filter import CLFQPFilter
 from sacclf_core.safety.report import StepReport
 
-#: bound of every entry of :func:`constraint_features`
-FEATURE_BOUND = 10.0
+#: bound of every entry of :func:`constraint_features` (its coefficients have unit length)
+FEATURE_BOUND = 1.0
 
 
 def constraint_size(m: int) -> int:
@@ -38,17 +38,19 @@ def constraint_features(filter: CLFQPFilter, base: ControlEnv) -> np.ndarray:
     """The filter's CLF condition at the plant's state as a quadratic in the normalised action.
 
     :meth:`CLFQPFilter.condition_model` at the box centre, written in the normalised action
-    a in [-1, 1]^m, is ``q(a) = a' H a + 2 h' a + c <= 0``. It is divided by |2h| (the
-    gradient's length at a = 0, which does not change the set), so that ``c`` is about the signed
-    distance of a = 0 from the boundary (positive: a = 0 breaks the condition) and ``2h`` a unit
-    normal; entries are clipped to ``FEATURE_BOUND``. Returns H's upper triangle (row by row), h
-    and c, (m(m+1)/2 + m + 1,) float32, like the observation. Where the condition does not depend
-    on the action, H = h = 0 and c = +-FEATURE_BOUND.
+    a in [-1, 1]^m, is ``q(a) = a' H a + 2 h' a + c <= 0``. It is divided by the length of its
+    coefficients, sqrt(|H|_F^2 + |2h|^2 + c^2), which does not change the set and keeps every
+    entry in [-1, 1] and continuous in the state. (Dividing by |2h| alone, the gradient at a = 0,
+    made H/|2h| grow without bound near the target, where h vanishes and H does not: the policy
+    network then saw large, fast-changing inputs at small errors, and its command chattered.)
+    Returns H's upper triangle (row by row), h and c, (m(m+1)/2 + m + 1,) float32, like the
+    observation. Where the condition has no coefficients to describe (a diverged plant, non-finite
+    or all-zero coefficients), H = h = 0 and c = +1 (a = 0 breaks it) or -1.
     """
     m = base.system.m
     out = np.zeros(constraint_size(m))
     if not np.all(np.isfinite(base.state)):  # a diverged plant: no condition to describe
-        out[-1] = FEATURE_BOUND
+        out[-1] = 1.0
         return out.astype(np.float32)
     D = 0.5 * (base._high - base._low)  # du/da
     center = base.physical_action(np.zeros(m))
@@ -57,14 +59,14 @@ def constraint_features(filter: CLFQPFilter, base: ControlEnv) -> np.ndarray:
         H = D[:, None] * con.H * D[None, :]
         h = D * (con.H @ center + con.h)
         c = float(center @ con.H @ center + 2.0 * con.h @ center + con.c)
-    scale = 2.0 * float(np.linalg.norm(h))
-    if not (scale > 1e-12 and np.isfinite(scale) and np.isfinite(c) and np.all(np.isfinite(H))):
-        out[-1] = FEATURE_BOUND if c > 0 else -FEATURE_BOUND
+        scale = float(np.sqrt(np.sum(H * H) + 4.0 * (h @ h) + c * c))
+    if not (scale > 1e-300 and np.isfinite(scale)):
+        out[-1] = 1.0 if c > 0 else -1.0
         return out.astype(np.float32)
     out[:-(m + 1)] = H[np.triu_indices(m)] / scale
     out[-(m + 1):-1] = h / scale
     out[-1] = c / scale
-    return np.clip(out, -FEATURE_BOUND, FEATURE_BOUND).astype(np.float32)
+    return out.astype(np.float32)
 
 
 def with_constraint_space(space: gym.spaces.Box, m: int) -> gym.spaces.Box:
