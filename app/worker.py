@@ -79,7 +79,9 @@ def default_runner_factory(config: Any, out_dir: Path, *, resume: bool = False, 
     """Build the real :class:`~sacclf_core.training.Runner` (imports torch and SB3)."""
     from sacclf_core.training import Runner
 
-    return Runner(config, out_dir, resume=resume, overwrite=overwrite)
+    if resume:
+        return Runner.from_checkpoint(out_dir, config=config)
+    return Runner(config, out_dir, overwrite=overwrite)
 
 
 class Worker(ABC):

@@ -202,6 +202,26 @@ class EpisodeAccumulator:
         self.solve_time += float(solve_time)
         self.final_V = float(V_next)
 
+    def state_dict(self) -> dict[str, Any]:
+        """The episode collected so far, JSON-ready (non-finite floats as None), for checkpoints."""
+        d = {k: v for k, v in self.__dict__.items() if k != "_u_prev"}
+        d["_u_prev"] = None if self._u_prev is None else self._u_prev.tolist()
+        return {k: (None if isinstance(v, float) and not math.isfinite(v) else v) for k, v in d.items()} | {
+            "eta_min": self.eta_min if math.isfinite(self.eta_min) else None,
+            "eta_max": self.eta_max if math.isfinite(self.eta_max) else None,
+        }
+
+    def load_state_dict(self, d: dict[str, Any] | None) -> None:
+        """Continue the episode :meth:`state_dict` saved (None or empty: keep the current one)."""
+        if not d:
+            return
+        out = dict(d)
+        out["_u_prev"] = None if d.get("_u_prev") is None else np.asarray(d["_u_prev"], dtype=np.float64)
+        out["eta_min"] = math.inf if d.get("eta_min") is None else d["eta_min"]
+        out["eta_max"] = -math.inf if d.get("eta_max") is None else d["eta_max"]
+        out["final_V"] = math.nan if d.get("final_V") is None else d["final_V"]
+        self.__dict__.update(out)
+
     def add_report(self, report: StepReport, *, state_cost: float, reward: float) -> None:
         """Add one step from its filter report (``info["filter"]``)."""
         self.add(state_cost=state_cost, reward=reward, u=report.u, slack=report.slack, intervened=report.intervened,

@@ -2,7 +2,8 @@
 
 The graph is read from the source with :mod:`ast`: an edge a -> b for every ``import b`` or
 ``from b import ...`` in module a at import time (module level, including ``if`` and ``try``
-blocks, but not inside functions and not under ``if TYPE_CHECKING``). ``from pkg import x`` is
+blocks, but not inside functions and not under ``if TYPE_CHECKING``; the deferred graph adds
+the imports inside functions). ``from pkg import x`` is
 an edge to the submodule ``pkg.x`` when that is a module and to ``pkg`` (its ``__init__``)
 otherwise; the parent packages Python imports first are not edges.
 """
@@ -47,15 +48,22 @@ def _import_time_nodes(body: list[ast.stmt]):
             yield from _import_time_nodes(node.body)
 
 
-def _every_import(tree: ast.Module):
-    for node in ast.walk(tree):
-        if isinstance(node, (ast.Import, ast.ImportFrom)):
-            yield node
+def _every_import(node: ast.AST):
+    """Every import that can run, in functions too (not those under ``if TYPE_CHECKING``)."""
+    for child in ast.iter_child_nodes(node):
+        if isinstance(child, (ast.Import, ast.ImportFrom)):
+            yield child
+        elif isinstance(child, ast.If) and _is_type_checking(child.test):
+            for other in child.orelse:
+                yield from _every_import(other) if not isinstance(other, (ast.Import, ast.ImportFrom)) else [other]
+        else:
+            yield from _every_import(child)
 
 
 def import_graph(*, deferred: bool = False) -> dict[str, set[str]]:
     """module -> the modules of sacclf_core and app it imports when it is imported (``deferred``:
-    or at any time, counting the imports inside functions and under ``TYPE_CHECKING`` too)."""
+    or at any time, counting the imports inside functions too; never those only a type checker
+    runs)."""
     mods = _modules()
     graph: dict[str, set[str]] = {m: set() for m in mods}
     for mod, path in mods.items():

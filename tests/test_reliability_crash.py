@@ -96,10 +96,9 @@ def test_resume_after_sigkill_loses_at_most_one_checkpoint_interval(tmp_path: Pa
     seen = _trace_steps(run)[-1]
     ckpt_step = verify_checkpoint(latest_checkpoint(run))["step"]
     assert seen - interval < ckpt_step <= seen
-    runner = Runner(None, run, resume=True)
+    runner = Runner.from_checkpoint(run)
     assert runner.status().step == ckpt_step
-    runner.record.close()
-    runner.model.logger.close()
+    assert runner.record is None  # building the runner wrote nothing
 
 
 # --------------------------------------------------------------------------- damaged checkpoints

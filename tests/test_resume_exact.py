@@ -152,16 +152,30 @@ def differs(a: Path, b: Path) -> bool:
 # --------------------------------------------------------------------------- stopping a run
 def stop_at(cfg: RunConfig, out: Path, k: int) -> Runner:
     """Train ``cfg`` in ``out`` and stop it at step ``k`` (as ``runner.stop()`` from a signal would)."""
+    from stable_baselines3.common.callbacks import BaseCallback
+
+    from sacclf_core.training import runner as runner_module
+
     runner = Runner(cfg, out)
-    report = runner._on_env_step
 
-    def on_step(loc: dict[str, Any]) -> bool:
-        if runner.model.num_timesteps == k:
-            runner.stop()
-        return report(loc)
+    class StopAt(BaseCallback):  # first in the run loop, so the step is recorded, then the run stops
+        def _on_step(self) -> bool:
+            if runner.model.num_timesteps == k:
+                runner.stop()
+            return True
 
-    runner._on_env_step = on_step  # type: ignore[method-assign]
-    result = runner.run()
+    build = runner_module.run_loop
+
+    def run_loop(r: Runner) -> Any:
+        loop = build(r)
+        loop.callbacks.insert(0, StopAt())
+        return loop
+
+    runner_module.run_loop = run_loop
+    try:
+        result = runner.run()
+    finally:
+        runner_module.run_loop = build
     assert result.stopped and result.steps == k
     return runner
 

@@ -54,8 +54,26 @@ def test_existing_run_dir_is_refused_unless_overwrite_or_resume(tmp_path: Path) 
     with pytest.raises(ConfigError, match=r"refusing to overwrite .*not a run directory"):
         Runner(tiny_config(10), run, overwrite=True)
     (run / "config.json").write_text("{}")
-    Runner(tiny_config(10), run, overwrite=True)
+    runner = Runner(tiny_config(10), run, overwrite=True)
+    assert (run / "something").exists(), "building a runner writes nothing"
+    runner.save_checkpoint()  # the first write prepares the run directory
     assert not (run / "something").exists() and (run / "config.json").is_file()
+
+
+def test_building_a_runner_writes_nothing_and_its_loop_is_composed_of_callbacks(tmp_path: Path) -> None:
+    from sacclf_core.training import callbacks
+
+    run = tmp_path / "run"
+    runner = Runner(tiny_config(20), run)
+    assert not run.exists() and runner.record is None and runner.status().state == "created"
+    loop = callbacks.run_loop(runner)
+    assert [type(c).__name__ for c in loop.callbacks] == [
+        "ResumeRestore", "StepRecorder", "LiveControls", "PeriodicEvaluation", "Checkpoints", "PauseAndStop"]
+    summary = runner.run()
+    assert summary.steps == 20 and (run / "config.json").is_file() and (run / "summary.json").is_file()
+    resumed = Runner.from_checkpoint(run, config=tiny_config(30))
+    assert resumed.config.total_steps == 30 and resumed.record is None
+    assert resumed.run().steps == 30
 
 
 def test_live_filter_params_take_effect_on_the_next_step_and_are_logged(tmp_path: Path) -> None:
@@ -132,14 +150,13 @@ def test_checkpoint_kill_and_resume_continue_counter_k_eta_and_model(tmp_path: P
     assert k_eta != 0.0                          # the biased plant moved the adaptation
     saved = SACCLF.load(ckpt / "model.zip", device="cpu")
 
-    runner = Runner(None, run, resume=True)      # what `sacclf train --resume RUN_DIR` builds
+    runner = Runner.from_checkpoint(run)         # what `sacclf train --resume RUN_DIR` builds
     size = (16, runner.env.observation_space.shape[0])
     obs = np.random.default_rng(0).uniform(-1, 1, size=size).astype(np.float32)
     np.testing.assert_array_equal(runner.model.predict(obs, deterministic=True)[0],
                                   saved.predict(obs, deterministic=True)[0])
     assert runner.model.num_timesteps == step and runner.status().step == step
-    runner.record.close()
-    runner.model.logger.close()
+    assert runner.record is None                 # building it opened and wrote nothing
 
     assert cli_main(["train", "--resume", str(run), "--steps", str(step + 60), "--quiet"]) == 0
     trace = _steps(run)

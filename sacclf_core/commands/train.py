@@ -121,7 +121,7 @@ def run(args: argparse.Namespace) -> int:
         cfg = RunConfig.from_dict(load_config_dict(Path(args.resume)))
         if args.steps is not None:
             cfg = cfg.with_overrides([f"total_steps={args.steps}"])
-        runner = Runner(cfg, args.resume, resume=True)
+        runner = Runner.from_checkpoint(args.resume, config=cfg)
     else:
         if args.out is None:
             raise ConfigError("--out DIR is required (the run directory to create)")

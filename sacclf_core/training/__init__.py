@@ -16,7 +16,8 @@ Public contract (the dashboard and the studies rely on these names; extend, do n
     cfg = RunConfig.preset("paper", "nct")              # the paper's QP and SAC, every learning mechanism off
 
     from sacclf_core.training import Runner, RunStatus, RunSummary, SACCLF
-    runner = Runner(cfg, out_dir, telemetry=None, resume=False, overwrite=False)
+    runner = Runner(cfg, out_dir, telemetry=None, resume=False, overwrite=False)   # writes nothing yet
+    runner = Runner.from_checkpoint(out_dir, config=None, telemetry=None)   # = resume=True
     runner.run() -> RunSummary     # blocking, in the caller's thread
     runner.start()                 # run() in a background thread; runner.join(timeout) -> bool (ended)
     runner.pause(); runner.resume(); runner.stop()   # stop() ends at the next env step, writes a checkpoint

@@ -63,12 +63,13 @@ def _clean(v: Any) -> Any:
     return v
 
 
-def prepare_run_dir(out_dir: Path, *, resume: bool, overwrite: bool) -> None:
-    """Check and create ``out_dir``.
+def check_run_dir(out_dir: Path, *, resume: bool, overwrite: bool) -> None:
+    """Whether ``out_dir`` may become (or continue) a run directory; reads, writes nothing.
 
     Raises:
         ConfigError: the directory holds files and neither ``resume`` nor ``overwrite`` is set;
-            ``resume`` without a checkpoint there; both flags at once.
+            ``resume`` without a checkpoint there; ``overwrite`` of a directory that is not a run;
+            both flags at once.
     """
     if resume and overwrite:
         raise ConfigError("resume and overwrite exclude each other; choose one")
@@ -83,10 +84,17 @@ def prepare_run_dir(out_dir: Path, *, resume: bool, overwrite: bool) -> None:
     if exists and not overwrite:
         raise ConfigError(f"run directory {out_dir} already exists; pass overwrite (--overwrite) to replace it "
                           f"or resume (--resume {out_dir}) to continue it")
-    if exists and overwrite:
-        if not (out_dir / "config.json").is_file():
-            raise ConfigError(f"refusing to overwrite {out_dir}: it holds files but is not a run directory "
-                              f"(no config.json)")
+    if exists and overwrite and not (out_dir / "config.json").is_file():
+        raise ConfigError(f"refusing to overwrite {out_dir}: it holds files but is not a run directory "
+                          f"(no config.json)")
+
+
+def prepare_run_dir(out_dir: Path, *, resume: bool, overwrite: bool) -> None:
+    """Check ``out_dir`` (:func:`check_run_dir`), then create it (emptied first with ``overwrite``)."""
+    check_run_dir(out_dir, resume=resume, overwrite=overwrite)
+    if resume:
+        return
+    if overwrite and out_dir.is_dir() and any(out_dir.iterdir()):
         shutil.rmtree(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
 

@@ -21,21 +21,20 @@ from typing import Any
 
 import numpy as np
 import torch
-from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.logger import configure
 from stable_baselines3.common.vec_env import DummyVecEnv
 
 from sacclf_core.config import FilterParams, RunConfig
 from sacclf_core.errors import ConfigError, SacClfError
-from sacclf_core.safety.guard import record_fallback
-from sacclf_core.safety.report import StepReport
-from sacclf_core.telemetry import EpisodeAccumulator, EpisodeRecord, StepRecord, Telemetry
+from sacclf_core.telemetry import EpisodeAccumulator, StepRecord, Telemetry
 from sacclf_core.training import resume_state as rs
 from sacclf_core.training.build import build_clf, build_env, build_system, observes_constraint
+from sacclf_core.training.callbacks import run_loop
 from sacclf_core.training.checkpoint import verify_checkpoint
 from sacclf_core.training.projection import FilterAwarePolicy
 from sacclf_core.training.record import (
     RunRecord,
+    check_run_dir,
     latest_checkpoint,
     load_config_dict,
     prepare_run_dir,
@@ -131,29 +130,6 @@ class RunSummary:
         return d
 
 
-class _RunnerCallback(BaseCallback):
-    """Per-step work of the runner inside SB3's loop: telemetry, metrics, pause/stop, checkpoints."""
-
-    def __init__(self, runner: Runner) -> None:
-        super().__init__(verbose=0)
-        self.runner = runner
-
-    def _on_training_start(self) -> None:
-        self.runner._on_training_start()
-
-    def _on_step(self) -> bool:
-        # A checkpoint written while this step is reported (interval, stop, pause, request) saves
-        # the step as pending: SB3 stores its transition and trains only after this returns.
-        self.runner._step_locals = self.locals
-        try:
-            return self.runner._on_env_step(self.locals)
-        finally:
-            self.runner._step_locals = None
-
-    def _on_rollout_end(self) -> None:
-        self.runner._on_rollout_end()
-
-
 class Runner:
     """Build, run, pause, steer and checkpoint one SAC-CLF (or plain SAC) training run.
 
@@ -164,6 +140,11 @@ class Runner:
         telemetry: a stream to push into; a new one (``config.telemetry_decimate``) otherwise.
         resume: continue the run in ``out_dir`` from its latest checkpoint.
         overwrite: replace an existing ``out_dir``.
+
+    Building a runner builds the plant, the filter and the model and writes nothing: the run
+    directory is prepared when the run starts (:meth:`run`, :meth:`start`, or a first
+    :meth:`save_checkpoint` or parameter change). :meth:`from_checkpoint` builds the runner that
+    continues a run (``resume=True`` is the same).
 
     Raises:
         ConfigError: ``out_dir`` exists without ``resume``/``overwrite``, or ``resume`` finds no
@@ -185,7 +166,8 @@ class Runner:
         overwrite: bool = False,
     ) -> None:
         self.out_dir = Path(out_dir)
-        prepare_run_dir(self.out_dir, resume=resume, overwrite=overwrite)
+        check_run_dir(self.out_dir, resume=resume, overwrite=overwrite)
+        self._overwrite = overwrite
         stored = RunConfig.from_dict(load_config_dict(self.out_dir)) if resume else None
         if config is None:
             if stored is None:
@@ -235,18 +217,51 @@ class Runner:
         self._last_checkpoint: Path | None = None
         self._ckpt_request: threading.Event | None = None
         self._train_ident: int | None = None
+        self._open_lock = threading.Lock()
+        #: the run record; opened, with the run directory, when the run starts (see :meth:`_open`)
+        self.record: RunRecord | None = None
 
-        write_json_atomic(self.out_dir / "config.json", config.to_dict())
-        if self._resumed_from is not None:
-            step = json.loads((self._resumed_from / "runner.json").read_text())["step"]
-            truncate_after(self.out_dir, int(step))
-        self.record = RunRecord(self.out_dir, trace_decimate=config.trace_decimate)
         self.model = self._load_model() if resume else self._new_model()
         self.model.warmup_sampler = self._warmup_sampler()  # not saved with the model: it holds the env
-        self._segment = len(list((self.out_dir / "tb").glob("part*"))) if (self.out_dir / "tb").exists() else 0
-        self.model.set_logger(configure(str(self.out_dir / "tb" / f"part{self._segment}"), ["tensorboard", "csv"]))
-        if resume:
-            self.telemetry.extend_episodes(read_episodes_csv(self.out_dir / "episodes.csv")[-1000:])
+
+    @classmethod
+    def from_checkpoint(cls, out_dir: str | Path, *, config: RunConfig | None = None,
+                        telemetry: Telemetry | None = None) -> Runner:
+        """The run in ``out_dir``, to continue from its latest checkpoint (``sacclf train --resume``).
+
+        Reads the run's ``config.json`` (unless ``config`` is given, e.g. with a new
+        ``total_steps``), verifies the checkpoint and loads its model and replay buffer; like
+        ``Runner(...)``, it writes nothing before the run starts.
+
+        Raises:
+            ConfigError: ``out_dir`` holds no complete checkpoint.
+            CheckpointError: the checkpoint is damaged.
+        """
+        return cls(config, out_dir, telemetry=telemetry, resume=True)
+
+    def _open(self) -> None:
+        """Prepare the run directory and open the run record, once, before the run's first write.
+
+        A new run's directory is created (emptied first with ``overwrite``); a resumed run's
+        records are cut back to its checkpoint. Then ``config.json``, the record and the
+        TensorBoard segment (``tb/part<N>``) are set up.
+        """
+        with self._open_lock:
+            if self.record is not None:
+                return
+            resumed = self._resumed_from is not None
+            prepare_run_dir(self.out_dir, resume=resumed, overwrite=self._overwrite)
+            write_json_atomic(self.out_dir / "config.json", self.config.to_dict())
+            if resumed:
+                step = json.loads((self._resumed_from / "runner.json").read_text())["step"]
+                truncate_after(self.out_dir, int(step))
+            record = RunRecord(self.out_dir, trace_decimate=self.config.trace_decimate)
+            tb = self.out_dir / "tb"
+            self._segment = len(list(tb.glob("part*"))) if tb.exists() else 0
+            self.model.set_logger(configure(str(tb / f"part{self._segment}"), ["tensorboard", "csv"]))
+            if resumed:
+                self.telemetry.extend_episodes(read_episodes_csv(self.out_dir / "episodes.csv")[-1000:])
+            self.record = record
 
     # ------------------------------------------------------------------ construction
     def _sac_kwargs(self) -> dict[str, Any]:
@@ -277,7 +292,7 @@ class Runner:
 
     def _load_model(self) -> SACCLF:
         ckpt = self._resumed_from
-        assert ckpt is not None  # checked by prepare_run_dir
+        assert ckpt is not None  # checked by check_run_dir
         model = SACCLF.load(ckpt / "model.zip", env=self.vec_env, device=self.config.sac.device)
         state = json.loads((ckpt / "runner.json").read_text())
         buffer = ckpt / "replay_buffer.pkl"
@@ -321,6 +336,7 @@ class Runner:
             if self._state != "created":
                 raise SacClfError(f"run() needs a new runner, this one is {self._state!r}")
             self._state = "running"
+        self._open_or_fail()
         return self._run()
 
     def start(self) -> threading.Thread:
@@ -329,6 +345,7 @@ class Runner:
             if self._state != "created":
                 raise SacClfError(f"start() needs a new runner, this one is {self._state!r}")
             self._state = "running"
+        self._open_or_fail()  # in the caller's thread: a run directory that cannot be prepared raises here
         self._thread = threading.Thread(target=self._run_quietly, name="sacclf-runner", daemon=True)
         self._thread.start()
         with self._lock:
@@ -430,26 +447,6 @@ class Runner:
             self._kick = request
         return dict(request)
 
-    def _apply_kick(self, step: int, loc: dict[str, Any]) -> None:
-        """Add a queued :meth:`kick` to the plant state (training thread, between two env steps)."""
-        with self._lock:
-            request = self._kick
-            if request is None or bool(loc["dones"][0]):  # just reset: kick the new episode's next step
-                return
-            self._kick = None
-        base = self.env.base
-        x_before = np.asarray(base.state, dtype=np.float64).copy()
-        x_after = self.system.kick_state(x_before, np.asarray(request["delta"], dtype=np.float64))
-        base.state = x_after
-        obs = base._obs()
-        observe = getattr(self.env, "_observe", None)  # the wrapper's own observation (e.g. the constraint)
-        loc["new_obs"][0] = observe(obs) if observe is not None else obs  # SB3 acts on, and stores, the kicked state
-        V = [self.clf.V(self.system.error(x)) for x in (x_before, x_after)]
-        self.record.event("kick", step, episode=self._episodes, t=float(base.steps * base.dt), size=request["size"],
-                          delta=request["delta"], x_before=x_before.tolist(), x_after=x_after.tolist(),
-                          V_before=V[0], V_after=V[1])
-        log.info("kick of size %g after step %d: V %.4g -> %.4g", request["size"], step, V[0], V[1])
-
     def save_checkpoint(self) -> Path:
         """Write a checkpoint now and return its directory.
 
@@ -466,6 +463,7 @@ class Runner:
                 raise SacClfError("the training thread did not write the requested checkpoint within 120 s")
             assert self._last_checkpoint is not None
             return self._last_checkpoint
+        self._open()
         return self._write_checkpoint()
 
     def status(self) -> RunStatus:
@@ -498,6 +496,16 @@ class Runner:
         return self._summary
 
     # ------------------------------------------------------------------ the loop
+    def _open_or_fail(self) -> None:
+        try:
+            self._open()
+        except BaseException as e:
+            with self._lock:
+                self._state = "failed"
+                self._error = f"{type(e).__name__}: {e}"
+            self._done.set()
+            raise
+
     def _run_quietly(self) -> None:
         try:
             self._run()
@@ -517,7 +525,7 @@ class Runner:
         try:
             remaining = cfg.total_steps - self.model.num_timesteps
             if remaining > 0 and not self._stop.is_set():
-                self.model.learn(total_timesteps=remaining, callback=_RunnerCallback(self), log_interval=1,
+                self.model.learn(total_timesteps=remaining, callback=run_loop(self), log_interval=1,
                                  reset_num_timesteps=False, progress_bar=False)
             else:  # nothing to train (or stopped before the start): the checkpoint written below is still the run's
                 self._on_training_start()
@@ -580,7 +588,7 @@ class Runner:
         if placed:
             base.state = x
             base.steps = int(r["env_steps"])
-            self._acc.__dict__.update(_acc_from_dict(r.get("accumulator")))
+            self._acc.load_state_dict(r.get("accumulator"))
         self.filter.load_state_dict(f)
         if placed:  # the observation of the restored state, as the training env forms it (format 2 overrides it)
             obs = base._obs()
@@ -632,75 +640,6 @@ class Runner:
         freq = self._train_freq or rs.train_freq_tuple(self.model.train_freq)
         return {"steps": steps, "episodes": episodes}, rs.rollout_done(freq, steps, episodes)
 
-    def _on_env_step(self, loc: dict[str, Any]) -> bool:
-        info = loc["infos"][0]
-        done = bool(loc["dones"][0])
-        flt: StepReport = info["filter"]
-        step = int(self.model.num_timesteps)
-        reward = float(loc["rewards"][0])
-        terminated = done and not info.get("TimeLimit.truncated", False)
-        if flt.fallback:  # a documented filter fallback (sacclf_core.safety.guard) -> events.jsonl
-            record_fallback(self.record, step, flt, self.filter.fallbacks)
-        self._acc.add_report(flt, state_cost=info["state_cost"], reward=reward)
-        tel, cfg = self.telemetry, self.config
-        want_tel, want_trace = tel.wants(step), step % cfg.trace_decimate == 0
-        if want_tel or want_trace:
-            rec = StepRecord.of(flt, info, step=step, episode=self._episodes, reward=reward)
-            if want_tel:
-                tel.push_step(rec)
-            if want_trace:
-                self.record.step(rec)
-        ep: EpisodeRecord | None = None
-        if done:
-            ep = self._acc.finish(episode=self._episodes, step=step, terminated=terminated)
-            self._acc.reset()
-            tel.push_episode(ep)
-            self.record.episode(ep)
-            self._log_episode(ep)
-        with self._lock:
-            self._step = step
-            self._violations += bool(flt.violated)
-            self._slack_steps += bool(flt.slack > 0.0)
-            if ep is not None:
-                self._episodes += 1
-                self._last_cost = ep.cost_J
-            if step % 32 == 0 or len(self._rate) < 2:
-                self._rate.append((time.monotonic(), step))
-        self._apply_pending()
-        if self._kick is not None:
-            self._apply_kick(step, loc)
-        if cfg.eval_interval and step % cfg.eval_interval == 0:
-            self._periodic_eval(step)
-        req = self._ckpt_request
-        if (cfg.checkpoint_interval and step % cfg.checkpoint_interval == 0) or req is not None:
-            self._write_checkpoint()
-            if req is not None:
-                self._ckpt_request = None
-                req.set()
-        if not self._run_event.is_set() and not self._stop.is_set():
-            self._hold(step)
-        if self._stop.is_set() and step < cfg.total_steps:
-            self._write_checkpoint()
-            self.record.event("stop", step)
-            return False
-        return True  # a stop at the last step lets SB3 finish it (transition, update) like any run
-
-    def _hold(self, step: int) -> None:
-        self.record.event("pause", step)
-        log.info("paused at step %d", step)
-        while not self._run_event.wait(0.05):
-            self._apply_pending()
-            req = self._ckpt_request
-            if req is not None:
-                self._write_checkpoint()
-                self._ckpt_request = None
-                req.set()
-        self._apply_pending()
-        self._rate.clear()
-        if not self._stop.is_set():
-            self.record.event("resume", step)
-            log.info("resumed at step %d", step)
-
     def _apply_pending(self) -> None:
         with self._lock:
             new, self._pending = self._pending, None
@@ -711,37 +650,11 @@ class Runner:
         self._log_params(old, new)
 
     def _log_params(self, old: FilterParams, new: FilterParams) -> None:
+        self._open()
         o, n = old.to_dict(), new.to_dict()
         changed = {k: [o[k], n[k]] for k in n if o[k] != n[k]}
         self.record.event("set_filter_params", self._step, old=o, new=n, changed=changed)
         log.info("filter parameters changed after step %d: %s", self._step, changed)
-
-    def _log_episode(self, ep: EpisodeRecord) -> None:
-        lg = self.model.logger
-        lg.record("rollout/cost_J", ep.cost_J)
-        lg.record("rollout/return", ep.return_)
-        lg.record("rollout/ep_len", ep.length)
-        lg.record("clf/violation_rate", ep.violation_rate)
-        lg.record("clf/slack_sum", ep.slack_sum)
-        lg.record("clf/slack_rate", ep.slack_rate)
-        lg.record("clf/intervention_rate", ep.intervention_rate)
-        lg.record("clf/eta_min", ep.eta_min)
-        lg.record("clf/eta_max", ep.eta_max)
-        lg.record("clf/solve_time_mean", ep.solve_time_mean)
-        lg.record("control/smoothness", ep.smoothness)
-        lg.record("control/total_variation", ep.total_variation)
-
-    def _periodic_eval(self, step: int) -> None:
-        from sacclf_core.training.evaluate import SHARED_EVAL_SEED, evaluate_policy, summarize
-
-        t0, c0 = time.monotonic(), time.thread_time()
-        recs = evaluate_policy(self.model, self.system, self.clf, self.config, episodes=self.config.eval_episodes,
-                               use_filter=self.config.use_filter, params=self.filter.params, seed=SHARED_EVAL_SEED)
-        mean = summarize(recs)
-        timing = {"eval_seconds": time.monotonic() - t0, "eval_cpu_seconds": time.thread_time() - c0}
-        self.record.evaluation(step, {"use_filter": self.config.use_filter, **mean, **timing})
-        for k in ("cost_J", "return_", "violation_rate", "slack_rate"):
-            self.model.logger.record(f"eval/{k}", mean[k])
 
     # ------------------------------------------------------------------ checkpoints
     def _write_checkpoint(self) -> Path:
@@ -780,7 +693,7 @@ class Runner:
                 "slack_steps": self._slack_steps,
                 "last_cost": None if math.isnan(self._last_cost) else self._last_cost,
                 "env_state": self.env.base.state.tolist(), "env_steps": int(self.env.base.steps),
-                "accumulator": _acc_to_dict(self._acc),
+                "accumulator": self._acc.state_dict(),
             }
         write_json_atomic(tmp / "runner.json", state)
         shutil.rmtree(final, ignore_errors=True)
@@ -796,26 +709,6 @@ class Runner:
         tel = self.telemetry
         _, recent = tel.read_steps(max(tel.steps_pushed - self.env.base.horizon, 0))
         return [r for r in recent if r.episode == self._episodes]
-
-
-def _acc_to_dict(acc: EpisodeAccumulator) -> dict[str, Any]:
-    d = {k: v for k, v in acc.__dict__.items() if k != "_u_prev"}
-    d["_u_prev"] = None if acc._u_prev is None else acc._u_prev.tolist()
-    return {k: (None if isinstance(v, float) and not math.isfinite(v) else v) for k, v in d.items()} | {
-        "eta_min": acc.eta_min if math.isfinite(acc.eta_min) else None,
-        "eta_max": acc.eta_max if math.isfinite(acc.eta_max) else None,
-    }
-
-
-def _acc_from_dict(d: dict[str, Any] | None) -> dict[str, Any]:
-    if not d:
-        return {}
-    out = dict(d)
-    out["_u_prev"] = None if d.get("_u_prev") is None else np.asarray(d["_u_prev"], dtype=np.float64)
-    out["eta_min"] = math.inf if d.get("eta_min") is None else d["eta_min"]
-    out["eta_max"] = -math.inf if d.get("eta_max") is None else d["eta_max"]
-    out["final_V"] = math.nan if d.get("final_V") is None else d["final_V"]
-    return out
 
 
 __all__ = ["KICK_MAX", "STATES", "RunStatus", "RunSummary", "Runner"]

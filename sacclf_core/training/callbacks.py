@@ -1,0 +1,252 @@
+"""The run loop as SB3 callbacks: each job of a training step in its own callback.
+
+:func:`run_loop` composes them, in this order, after every environment step SB3 takes:
+
+1. :class:`ResumeRestore`: at the start, put a resumed run back where its checkpoint left it;
+   after each rollout, give SB3 its configured ``train_freq`` back.
+2. :class:`StepRecorder`: fallback events, the episode metrics, telemetry, the trace, the run's
+   counters.
+3. :class:`LiveControls`: filter parameters set from another thread, and a queued kick.
+4. :class:`PeriodicEvaluation`: the policy's evaluation every ``eval_interval`` steps.
+5. :class:`Checkpoints`: every ``checkpoint_interval`` steps, or when another thread asks.
+6. :class:`PauseAndStop`: hold while paused; end the run (with a checkpoint) when stopped.
+
+The callbacks share the :class:`~sacclf_core.training.runner.Runner`'s state (its counters,
+record, filter and locks), which the control methods of the runner change from other threads.
+A checkpoint written while a step is being reported saves that step as pending: SB3 stores its
+transition and trains only after the callbacks return (:mod:`~sacclf_core.training.resume_state`).
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+from stable_baselines3.common.callbacks import BaseCallback, CallbackList
+
+from sacclf_core.safety.guard import record_fallback
+from sacclf_core.safety.report import StepReport
+from sacclf_core.telemetry import EpisodeRecord, StepRecord
+
+if TYPE_CHECKING:
+    from sacclf_core.training.runner import Runner
+
+log = logging.getLogger(__name__)
+
+
+class RunnerCallback(BaseCallback):
+    """One job of the runner's step; ``runner`` holds the state it reads and changes."""
+
+    def __init__(self, runner: Runner) -> None:
+        super().__init__(verbose=0)
+        self.runner = runner
+
+    def _on_step(self) -> bool:
+        return True
+
+
+class ResumeRestore(RunnerCallback):
+    """A resumed run's state at the start; the configured ``train_freq`` after the first rollout."""
+
+    def _on_training_start(self) -> None:
+        self.runner._on_training_start()
+
+    def _on_rollout_end(self) -> None:
+        self.runner._on_rollout_end()
+
+
+class StepRecorder(RunnerCallback):
+    """What the step was: fallback events, episode metrics, telemetry, trace and counters."""
+
+    def _on_step(self) -> bool:
+        r, loc = self.runner, self.locals
+        info = loc["infos"][0]
+        done = bool(loc["dones"][0])
+        flt: StepReport = info["filter"]
+        step = int(r.model.num_timesteps)
+        reward = float(loc["rewards"][0])
+        terminated = done and not info.get("TimeLimit.truncated", False)
+        if flt.fallback:  # a documented filter fallback (sacclf_core.safety.guard) -> events.jsonl
+            record_fallback(r.record, step, flt, r.filter.fallbacks)
+        r._acc.add_report(flt, state_cost=info["state_cost"], reward=reward)
+        tel, cfg = r.telemetry, r.config
+        want_tel, want_trace = tel.wants(step), step % cfg.trace_decimate == 0
+        if want_tel or want_trace:
+            rec = StepRecord.of(flt, info, step=step, episode=r._episodes, reward=reward)
+            if want_tel:
+                tel.push_step(rec)
+            if want_trace:
+                r.record.step(rec)
+        ep: EpisodeRecord | None = None
+        if done:
+            ep = r._acc.finish(episode=r._episodes, step=step, terminated=terminated)
+            r._acc.reset()
+            tel.push_episode(ep)
+            r.record.episode(ep)
+            self._log_episode(ep)
+        with r._lock:
+            r._step = step
+            r._violations += bool(flt.violated)
+            r._slack_steps += bool(flt.slack > 0.0)
+            if ep is not None:
+                r._episodes += 1
+                r._last_cost = ep.cost_J
+            if step % 32 == 0 or len(r._rate) < 2:
+                r._rate.append((time.monotonic(), step))
+        return True
+
+    def _log_episode(self, ep: EpisodeRecord) -> None:
+        lg = self.runner.model.logger
+        lg.record("rollout/cost_J", ep.cost_J)
+        lg.record("rollout/return", ep.return_)
+        lg.record("rollout/ep_len", ep.length)
+        lg.record("clf/violation_rate", ep.violation_rate)
+        lg.record("clf/slack_sum", ep.slack_sum)
+        lg.record("clf/slack_rate", ep.slack_rate)
+        lg.record("clf/intervention_rate", ep.intervention_rate)
+        lg.record("clf/eta_min", ep.eta_min)
+        lg.record("clf/eta_max", ep.eta_max)
+        lg.record("clf/solve_time_mean", ep.solve_time_mean)
+        lg.record("control/smoothness", ep.smoothness)
+        lg.record("control/total_variation", ep.total_variation)
+
+
+class LiveControls(RunnerCallback):
+    """Filter parameters set during the run take effect; a queued kick disturbs the plant."""
+
+    def _on_step(self) -> bool:
+        r = self.runner
+        r._apply_pending()
+        if r._kick is not None:
+            self._apply_kick(int(r.model.num_timesteps), self.locals)
+        return True
+
+    def _apply_kick(self, step: int, loc: dict[str, Any]) -> None:
+        """Add a queued :meth:`~sacclf_core.training.runner.Runner.kick` to the plant state (between two steps)."""
+        r = self.runner
+        with r._lock:
+            request = r._kick
+            if request is None or bool(loc["dones"][0]):  # just reset: kick the new episode's next step
+                return
+            r._kick = None
+        base = r.env.base
+        x_before = np.asarray(base.state, dtype=np.float64).copy()
+        x_after = r.system.kick_state(x_before, np.asarray(request["delta"], dtype=np.float64))
+        base.state = x_after
+        obs = base._obs()
+        observe = getattr(r.env, "_observe", None)  # the wrapper's own observation (e.g. the constraint)
+        loc["new_obs"][0] = observe(obs) if observe is not None else obs  # SB3 acts on, and stores, the kicked state
+        V = [r.clf.V(r.system.error(x)) for x in (x_before, x_after)]
+        r.record.event("kick", step, episode=r._episodes, t=float(base.steps * base.dt), size=request["size"],
+                       delta=request["delta"], x_before=x_before.tolist(), x_after=x_after.tolist(),
+                       V_before=V[0], V_after=V[1])
+        log.info("kick of size %g after step %d: V %.4g -> %.4g", request["size"], step, V[0], V[1])
+
+
+class PeriodicEvaluation(RunnerCallback):
+    """The deterministic policy on the shared start states every ``eval_interval`` steps (``evaluations.jsonl``)."""
+
+    def _on_step(self) -> bool:
+        r = self.runner
+        step = int(r.model.num_timesteps)
+        if r.config.eval_interval and step % r.config.eval_interval == 0:
+            self._evaluate(step)
+        return True
+
+    def _evaluate(self, step: int) -> None:
+        from sacclf_core.training.evaluate import SHARED_EVAL_SEED, evaluate_policy, summarize
+
+        r = self.runner
+        t0, c0 = time.monotonic(), time.thread_time()
+        recs = evaluate_policy(r.model, r.system, r.clf, r.config, episodes=r.config.eval_episodes,
+                               use_filter=r.config.use_filter, params=r.filter.params, seed=SHARED_EVAL_SEED)
+        mean = summarize(recs)
+        timing = {"eval_seconds": time.monotonic() - t0, "eval_cpu_seconds": time.thread_time() - c0}
+        r.record.evaluation(step, {"use_filter": r.config.use_filter, **mean, **timing})
+        for k in ("cost_J", "return_", "violation_rate", "slack_rate"):
+            r.model.logger.record(f"eval/{k}", mean[k])
+
+
+class Checkpoints(RunnerCallback):
+    """A checkpoint every ``checkpoint_interval`` steps, and one whenever another thread requests it."""
+
+    def _on_step(self) -> bool:
+        r = self.runner
+        step = int(r.model.num_timesteps)
+        req = r._ckpt_request
+        if (r.config.checkpoint_interval and step % r.config.checkpoint_interval == 0) or req is not None:
+            r._write_checkpoint()
+            if req is not None:
+                r._ckpt_request = None
+                req.set()
+        return True
+
+
+class PauseAndStop(RunnerCallback):
+    """Hold between two steps while paused (still serving parameter changes and checkpoint
+    requests); end the run after a stop, with a checkpoint."""
+
+    def _on_step(self) -> bool:
+        r = self.runner
+        step = int(r.model.num_timesteps)
+        if not r._run_event.is_set() and not r._stop.is_set():
+            self._hold(step)
+        if r._stop.is_set() and step < r.config.total_steps:
+            r._write_checkpoint()
+            r.record.event("stop", step)
+            return False
+        return True  # a stop at the last step lets SB3 finish it (transition, update) like any run
+
+    def _hold(self, step: int) -> None:
+        r = self.runner
+        r.record.event("pause", step)
+        log.info("paused at step %d", step)
+        while not r._run_event.wait(0.05):
+            r._apply_pending()
+            req = r._ckpt_request
+            if req is not None:
+                r._write_checkpoint()
+                r._ckpt_request = None
+                req.set()
+        r._apply_pending()
+        r._rate.clear()
+        if not r._stop.is_set():
+            r.record.event("resume", step)
+            log.info("resumed at step %d", step)
+
+
+class RunLoop(CallbackList):
+    """The callbacks of :func:`run_loop`; while they run, the runner sees SB3's locals of the step
+    (a checkpoint saves the step SB3 has taken but not yet stored)."""
+
+    def __init__(self, runner: Runner, callbacks: list[BaseCallback]) -> None:
+        super().__init__(callbacks)
+        self.runner = runner
+
+    def _on_step(self) -> bool:
+        self.runner._step_locals = self.locals
+        try:
+            return super()._on_step()
+        finally:
+            self.runner._step_locals = None
+
+
+def run_loop(runner: Runner) -> RunLoop:
+    """Every callback of a run, in the order of the module's list."""
+    jobs = (ResumeRestore, StepRecorder, LiveControls, PeriodicEvaluation, Checkpoints, PauseAndStop)
+    return RunLoop(runner, [job(runner) for job in jobs])
+
+
+__all__ = [
+    "Checkpoints",
+    "LiveControls",
+    "PauseAndStop",
+    "PeriodicEvaluation",
+    "ResumeRestore",
+    "RunLoop",
+    "RunnerCallback",
+    "StepRecorder",
+    "run_loop",
+]
