@@ -11,11 +11,9 @@ import dataclasses
 import json
 import logging
 import math
-import shutil
 import threading
 import time
 from collections import deque
-from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -26,8 +24,8 @@ from stable_baselines3.common.vec_env import DummyVecEnv
 
 from sacclf_core.config import FilterParams, RunConfig
 from sacclf_core.errors import ConfigError, SacClfError
-from sacclf_core.telemetry import EpisodeAccumulator, StepRecord, Telemetry
-from sacclf_core.training import resume_state as rs
+from sacclf_core.telemetry import EpisodeAccumulator, Telemetry
+from sacclf_core.training import save_restore
 from sacclf_core.training.build import build_clf, build_env, build_system, observes_constraint
 from sacclf_core.training.callbacks import run_loop
 from sacclf_core.training.checkpoint import verify_checkpoint
@@ -38,96 +36,18 @@ from sacclf_core.training.record import (
     latest_checkpoint,
     load_config_dict,
     prepare_run_dir,
-    prune_checkpoints,
     read_episodes_csv,
     truncate_after,
     write_json_atomic,
 )
 from sacclf_core.training.sacclf import SACCLF
+from sacclf_core.training.status import RunStatus, RunSummary
 
 log = logging.getLogger(__name__)
 
 STATES = ("created", "running", "paused", "stopping", "finished", "failed")
 #: largest kick :meth:`Runner.kick` accepts: satellite angular-velocity impulse in rad/s, NCT state jump.
 KICK_MAX = {"satellite": 2.0, "nct": 4.0}
-
-
-@dataclass(frozen=True)
-class RunStatus:
-    """A snapshot of a run, safe to read from any thread.
-
-    Attributes:
-        state: one of ``"created"``, ``"running"``, ``"paused"``, ``"stopping"``, ``"finished"``,
-            ``"failed"``.
-        step: environment steps done (over all resumed segments).
-        total_steps: steps the run is configured for.
-        episodes: training episodes finished.
-        steps_per_s: recent training speed, env steps per second (0 when not running).
-        last_cost: cost J of the last finished episode (NaN before the first).
-        violation_rate: fraction of training steps so far whose measured V broke the decay rate.
-        params: the filter parameters the next step uses.
-        error: message of the failure when ``state == "failed"``.
-        out_dir: the run directory.
-        slack_rate: fraction of training steps so far that needed CLF slack.
-        elapsed: wall time of this segment, s.
-        use_filter: SAC-CLF (True) or plain SAC (False).
-    """
-
-    state: str
-    step: int
-    total_steps: int
-    episodes: int
-    steps_per_s: float
-    last_cost: float
-    violation_rate: float
-    params: FilterParams
-    error: str | None
-    out_dir: Path
-    slack_rate: float = 0.0
-    elapsed: float = 0.0
-    use_filter: bool = True
-
-    @property
-    def eta_s(self) -> float:
-        """Estimated seconds left (inf when the speed is unknown)."""
-        left = max(self.total_steps - self.step, 0)
-        return left / self.steps_per_s if self.steps_per_s > 0 else (0.0 if left == 0 else math.inf)
-
-
-@dataclass(frozen=True)
-class RunSummary:
-    """What a finished (or stopped) run reports; also written to ``summary.json``.
-
-    Attributes:
-        out_dir: the run directory.
-        state: final state (``"finished"`` or ``"failed"``).
-        stopped: the run was stopped before ``total_steps``.
-        steps, episodes: counters at the end.
-        wall_time: wall time of this segment, s.
-        steps_per_s: mean env steps per second of this segment.
-        violation_rate, slack_rate: over all training steps.
-        checkpoint: the last checkpoint written.
-        evaluation: controller name -> mean metrics (see :func:`sacclf_core.evaluation.summarize`),
-            empty when the final evaluation was skipped.
-    """
-
-    out_dir: Path
-    state: str
-    stopped: bool
-    steps: int
-    episodes: int
-    wall_time: float
-    steps_per_s: float
-    violation_rate: float
-    slack_rate: float
-    checkpoint: Path | None
-    evaluation: dict[str, dict[str, float]] = field(default_factory=dict)
-
-    def to_dict(self) -> dict[str, Any]:
-        d = dataclasses.asdict(self)
-        d["out_dir"] = str(self.out_dir)
-        d["checkpoint"] = None if self.checkpoint is None else str(self.checkpoint)
-        return d
 
 
 class Runner:
@@ -289,40 +209,6 @@ class Runner:
             return None
         env, tries = self.env, self.config.learn.warmup_tries
         return lambda i, rng: env.sample_feasible_action(rng, tries)
-
-    def _load_model(self) -> SACCLF:
-        ckpt = self._resumed_from
-        assert ckpt is not None  # checked by check_run_dir
-        model = SACCLF.load(ckpt / "model.zip", env=self.vec_env, device=self.config.sac.device)
-        state = json.loads((ckpt / "runner.json").read_text())
-        buffer = ckpt / "replay_buffer.pkl"
-        if buffer.is_file():
-            model.load_replay_buffer(buffer)
-        else:
-            model.learning_starts = state["step"] + self.config.sac.batch_size
-            log.warning("checkpoint %s has no replay buffer; refilling %d steps before updates resume",
-                        ckpt, self.config.sac.batch_size)
-        self._restore = {"runner": state, "filter": json.loads((ckpt / "filter.json").read_text()),
-                         "exact": None, "approximate": None}
-        fmt = int(state.get("format", 1))
-        if fmt >= 2:
-            self._restore["exact"] = rs.read_resume_state(ckpt / rs.RESUME_STATE)
-        else:
-            self._restore["approximate"] = (
-                f"checkpoint {ckpt} is in format 1 (written before random-number states, SB3's counters and "
-                f"the pending step were saved); the run resumes from its model, buffer, plant and filter state, "
-                f"but its continuation is approximate, not the one the uninterrupted run takes")
-            log.warning("%s", self._restore["approximate"])
-        if not buffer.is_file():
-            self._restore["approximate"] = self._restore["approximate"] or (
-                f"checkpoint {ckpt} has no replay buffer; the continuation is approximate")
-        self._step = int(state["step"])
-        self._episodes = int(state["episodes"])
-        self._violations = int(state["violations"])
-        self._slack_steps = int(state["slack_steps"])
-        self._last_cost = float(state["last_cost"]) if state["last_cost"] is not None else math.nan
-        self._step_at_start = self._step
-        return model
 
     # ------------------------------------------------------------------ control (any thread)
     def run(self) -> RunSummary:
@@ -521,7 +407,7 @@ class Runner:
         self.record.event("resume_run" if self._resumed_from else "start", self._step,
                           total_steps=cfg.total_steps, use_filter=cfg.use_filter, store_action=cfg.store_action,
                           checkpoint=str(self._resumed_from) if self._resumed_from else None,
-                          **self._resume_event_data())
+                          **save_restore.resume_event_data(self))
         try:
             remaining = cfg.total_steps - self.model.num_timesteps
             if remaining > 0 and not self._stop.is_set():
@@ -568,78 +454,6 @@ class Runner:
             self._run_event.set()
         return summary
 
-    def _on_training_start(self) -> None:
-        """Put the run back where the checkpoint left it (resume only).
-
-        SB3's ``learn`` has reset the environment and reseeded everything by now; this undoes
-        that. A format-2 checkpoint (:mod:`~sacclf_core.training.resume_state`) then also gets its
-        random streams, SB3 counters, rollout progress and pending step back, so the run goes on
-        exactly; a format-1 one only gets the plant, the filter and the counters.
-        """
-        if self._restore is None:
-            return
-        r, f, exact = self._restore["runner"], self._restore["filter"], self._restore["exact"]
-        # a checkpoint saved before the first step: keep the episode SB3 has just started (the plant
-        # state in runner.json is the constructor's placeholder)
-        fresh = exact is not None and exact["sb3"].get("_last_obs") is None
-        base = self.env.base
-        x = np.asarray(r["env_state"], dtype=np.float64)
-        placed = not fresh and x.shape == (self.system.n,) and np.all(np.isfinite(x))
-        if placed:
-            base.state = x
-            base.steps = int(r["env_steps"])
-            self._acc.load_state_dict(r.get("accumulator"))
-        self.filter.load_state_dict(f)
-        if placed:  # the observation of the restored state, as the training env forms it (format 2 overrides it)
-            obs = base._obs()
-            extend = getattr(self.env, "_observe", None)  # a wrapper that appends to the plant's observation
-            obs = (extend(obs) if callable(extend) else obs)[None, :]
-            self.model._last_obs = obs
-            self.model._last_original_obs = obs
-        self.model._episode_num = self._episodes
-        self._restore = None
-        if exact is None:
-            return
-        model = self.model
-        rs.restore_sb3(model, exact["sb3"])
-        rs.restore_rng(model, self.env, exact["rng"])
-        self.filter.fallbacks.restore(exact["fallbacks"])
-        with self._lock:
-            self._kick = exact.get("kick")
-        for rec in exact["telemetry"]:
-            self.telemetry.push_step(rec)
-        freq = tuple(exact["train_freq"])
-        model.train_freq = rs.remaining_train_freq(freq, 0, 0)  # the configured one (a save may hold a shortened one)
-        pending, rollout = exact["pending"], exact["rollout"]
-        if pending is not None:
-            rs.finish_pending_step(model, pending)
-            rollout = {"steps": 0, "episodes": 0} if pending["rollout_done"] else pending["rollout"]
-        if rollout["steps"] or rollout["episodes"]:  # the first rollout completes the interrupted one
-            self._train_freq = freq
-            self._rollout_offset = (int(rollout["steps"]), int(rollout["episodes"]))
-            model.train_freq = rs.remaining_train_freq(freq, *self._rollout_offset)
-
-    def _on_rollout_end(self) -> None:
-        """A rollout completed: the next one has the configured ``train_freq`` again."""
-        if self._train_freq is not None:
-            self.model.train_freq = rs.remaining_train_freq(self._train_freq, 0, 0)
-            self._train_freq = None
-        self._rollout_offset = (0, 0)
-
-    def _resume_event_data(self) -> dict[str, Any]:
-        if self._resumed_from is None or self._restore is None:
-            return {}
-        why = self._restore["approximate"]
-        return {"exact": why is None, **({"approximate": why} if why else {})}
-
-    def _rollout_progress(self, loc: dict[str, Any]) -> tuple[dict[str, int], bool]:
-        """Steps and episodes of the current rollout (with the reported step), and whether it ends there."""
-        done = sum(bool(d) for d in loc["dones"])
-        steps = self._rollout_offset[0] + int(loc["num_collected_steps"])
-        episodes = self._rollout_offset[1] + int(loc["num_collected_episodes"]) + done
-        freq = self._train_freq or rs.train_freq_tuple(self.model.train_freq)
-        return {"steps": steps, "episodes": episodes}, rs.rollout_done(freq, steps, episodes)
-
     def _apply_pending(self) -> None:
         with self._lock:
             new, self._pending = self._pending, None
@@ -656,59 +470,18 @@ class Runner:
         self.record.event("set_filter_params", self._step, old=o, new=n, changed=changed)
         log.info("filter parameters changed after step %d: %s", self._step, changed)
 
-    # ------------------------------------------------------------------ checkpoints
-    def _write_checkpoint(self) -> Path:
-        root = self.out_dir / "checkpoints"
-        root.mkdir(exist_ok=True)
-        step = int(self.model.num_timesteps)
-        final = root / f"step_{step:010d}"
-        tmp = root / f".tmp_step_{step:010d}"
-        shutil.rmtree(tmp, ignore_errors=True)
-        tmp.mkdir()
-        self.record.flush()  # the traces up to this step are on disk before the checkpoint that names them
-        model = self.model
-        freq = self._train_freq or rs.train_freq_tuple(model.train_freq)
-        shortened, model.train_freq = model.train_freq, rs.remaining_train_freq(freq, 0, 0)
-        try:
-            model.save(tmp / "model.zip")
-        finally:
-            model.train_freq = shortened
-        if self.config.save_replay_buffer:
-            model.save_replay_buffer(tmp / "replay_buffer.pkl")
-        write_json_atomic(tmp / "filter.json", self.filter.state_dict())
-        loc = self._step_locals
-        pending, rollout = None, {"steps": 0, "episodes": 0}
-        if loc is not None:
-            rollout, ends = self._rollout_progress(loc)
-            pending = rs.capture_pending(loc, rollout, ends)
-        rs.write_resume_state(tmp / rs.RESUME_STATE, {
-            "format": rs.CHECKPOINT_FORMAT, "rng": rs.capture_rng(model, self.env), "sb3": rs.capture_sb3(model),
-            "train_freq": freq, "rollout": rollout, "pending": pending, "fallbacks": self.filter.fallbacks.as_dict(),
-            "telemetry": self._episode_telemetry(), "kick": self._kick,  # a kick queued for the next step
-        })
-        with self._lock:
-            state = {
-                "format": rs.CHECKPOINT_FORMAT,
-                "step": step, "episodes": self._episodes, "violations": self._violations,
-                "slack_steps": self._slack_steps,
-                "last_cost": None if math.isnan(self._last_cost) else self._last_cost,
-                "env_state": self.env.base.state.tolist(), "env_steps": int(self.env.base.steps),
-                "accumulator": self._acc.state_dict(),
-            }
-        write_json_atomic(tmp / "runner.json", state)
-        shutil.rmtree(final, ignore_errors=True)
-        tmp.rename(final)
-        write_json_atomic(root / "latest.json", {"dir": final.name, "step": step})
-        prune_checkpoints(root, final)
-        self._last_checkpoint = final
-        self.record.event("checkpoint", step, path=str(final.relative_to(self.out_dir)))
-        return final
+    # ------------------------------------------------------------------ checkpoints (see save_restore.py)
+    def _load_model(self) -> SACCLF:
+        return save_restore.load_model(self)
 
-    def _episode_telemetry(self) -> list[StepRecord]:
-        """The telemetry step records of the episode in progress (a resumed dashboard redraws them)."""
-        tel = self.telemetry
-        _, recent = tel.read_steps(max(tel.steps_pushed - self.env.base.horizon, 0))
-        return [r for r in recent if r.episode == self._episodes]
+    def _on_training_start(self) -> None:
+        save_restore.restore_at_start(self)
+
+    def _on_rollout_end(self) -> None:
+        save_restore.after_rollout(self)
+
+    def _write_checkpoint(self) -> Path:
+        return save_restore.write_checkpoint(self)
 
 
 __all__ = ["KICK_MAX", "STATES", "RunStatus", "RunSummary", "Runner"]
