@@ -34,7 +34,16 @@ def constraint_size(m: int) -> int:
     return m * (m + 1) // 2 + m + 1
 
 
-def constraint_features(filter: CLFQPFilter, base: ControlEnv) -> np.ndarray:
+FeatureTerms = tuple[np.ndarray, np.ndarray, tuple[np.ndarray, np.ndarray]]
+
+
+def feature_terms(base: ControlEnv) -> FeatureTerms:
+    """What :func:`constraint_features` needs of the action box: du/da, the box centre, H's upper triangle."""
+    m = base.system.m
+    return 0.5 * (base._high - base._low), base.physical_action(np.zeros(m)), np.triu_indices(m)
+
+
+def constraint_features(filter: CLFQPFilter, base: ControlEnv, terms: FeatureTerms | None = None) -> np.ndarray:
     """The filter's CLF condition at the plant's state as a quadratic in the normalised action.
 
     :meth:`CLFQPFilter.condition_model` at the box centre, written in the normalised action
@@ -48,25 +57,26 @@ def constraint_features(filter: CLFQPFilter, base: ControlEnv) -> np.ndarray:
     or all-zero coefficients), H = h = 0 and c = +1 (a = 0 breaks it) or -1.
     """
     m = base.system.m
-    out = np.zeros(constraint_size(m))
+    out = np.zeros(constraint_size(m), dtype=np.float32)
     if not np.all(np.isfinite(base.state)):  # a diverged plant: no condition to describe
         out[-1] = 1.0
-        return out.astype(np.float32)
-    D = 0.5 * (base._high - base._low)  # du/da
-    center = base.physical_action(np.zeros(m))
+        return out
+    D, center, upper = feature_terms(base) if terms is None else terms  # du/da, the box centre
     with np.errstate(over="ignore", invalid="ignore"):
         con = filter.condition_model(base.state, center)
-        H = D[:, None] * con.H * D[None, :]
-        h = D * (con.H @ center + con.h)
-        c = float(center @ con.H @ center + 2.0 * con.h @ center + con.c)
-        scale = float(np.sqrt(np.sum(H * H) + 4.0 * (h @ h) + c * c))
+        Hc = con.H @ center
+        H = con.H * np.outer(D, D)
+        h = D * (Hc + con.h)
+        c = float(center @ (Hc + 2.0 * con.h) + con.c)
+        scale = float(np.sqrt(np.vdot(H, H) + 4.0 * (h @ h) + c * c))
     if not (scale > 1e-300 and np.isfinite(scale)):
         out[-1] = 1.0 if c > 0 else -1.0
-        return out.astype(np.float32)
-    out[:-(m + 1)] = H[np.triu_indices(m)] / scale
-    out[-(m + 1):-1] = h / scale
-    out[-1] = c / scale
-    return out.astype(np.float32)
+        return out
+    out[:-(m + 1)] = H[upper]
+    out[-(m + 1):-1] = h
+    out[-1] = c
+    out /= scale
+    return out
 
 
 def with_constraint_space(space: gym.spaces.Box, m: int) -> gym.spaces.Box:
@@ -88,11 +98,12 @@ class ConstraintObservation(gym.Wrapper):
         self.constraint_obs = bool(constraint_obs)
         if self.constraint_obs:
             self.observation_space = with_constraint_space(self.env.observation_space, self.base.system.m)
+            self._feature_terms = feature_terms(self.base)
 
     def _observe(self, obs: np.ndarray) -> np.ndarray:
         if not self.constraint_obs:
             return obs
-        return np.concatenate([obs, constraint_features(self.filter, self.base)])
+        return np.concatenate([obs, constraint_features(self.filter, self.base, self._feature_terms)])
 
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
         self.filter.reset()
