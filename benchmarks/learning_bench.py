@@ -88,11 +88,12 @@ def resolve(env: str, overrides: tuple[str, ...], use_filter: bool, seed: int, s
 
 def plan(names: list[str], seeds: int, steps: dict[str, int], extra: dict[str, tuple[str, ...]],
          ablation_seeds: int | None = None, envs: tuple[str, ...] = ENVS,
-         ablation_steps: dict[str, int] | None = None) -> tuple[list, dict]:
+         ablation_steps: dict[str, int] | None = None,
+         variant_steps: dict[tuple[str, str], int] | None = None) -> tuple[list, dict]:
     """The tasks, and (env, variant) -> their keys; ``extra``: more variants given on the command line.
 
     The ablation rows (not in :data:`HEADLINE`) run ``ablation_seeds`` seeds for
-    ``ablation_steps[env]`` steps where given."""
+    ``ablation_steps[env]`` steps where given; ``variant_steps[(name, env)]`` overrides both."""
     from sacclf_core.studies import baseline_task, train_task
 
     table = variants()
@@ -106,6 +107,7 @@ def plan(names: list[str], seeds: int, steps: dict[str, int], extra: dict[str, t
             headline = name in HEADLINE
             n_seeds = seeds if headline or ablation_seeds is None else min(seeds, ablation_seeds)
             budget = steps[env] if headline or not ablation_steps else ablation_steps.get(env, steps[env])
+            budget = (variant_steps or {}).get((name, env), budget)
             for seed in range(n_seeds):
                 task = train_task(resolve(env, overrides, use_filter, seed, budget), eval_episodes=FINAL_EPISODES,
                                   name=f"{env}/{name}/seed{seed}", order=(seed, ENVS.index(env)))
@@ -318,6 +320,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--steps", action="append", default=[], metavar="ENV=N", help="step budget per system")
     p.add_argument("--ablation-steps", action="append", default=[], metavar="ENV=N",
                    help="step budget of the ablation rows per system; default --steps")
+    p.add_argument("--variant-steps", action="append", default=[], metavar="NAME:ENV=N",
+                   help="step budget of one variant on one system, e.g. 'paper:satellite=10000'")
     p.add_argument("--envs", default=",".join(ENVS), help="comma list of the systems to run")
     p.add_argument("--out", type=Path, default=DEFAULT_OUT, help="summaries and run records")
     p.add_argument("--results", type=Path, default=RESULTS / "learning.md", help="the table to write")
@@ -338,10 +342,15 @@ def main(argv: list[str] | None = None) -> int:
     if unknown:
         p.error(f"unknown variant(s) {unknown}; known: {list(variants())}")
     names += [n for n in extra if n not in names]
+    variant_steps = {}
+    for item in a.variant_steps:
+        name, _, rest = item.rpartition(":")
+        env, _, n = rest.partition("=")
+        variant_steps[(name, env)] = int(n)
     envs = tuple(e for e in a.envs.split(",") if e)
     if unknown_envs := [e for e in envs if e not in ENVS]:
         p.error(f"unknown system(s) {unknown_envs} in --envs; known: {list(ENVS)}")
-    tasks, keys = plan(names, a.seeds, steps, extra, a.ablation_seeds, envs, ablation_steps)
+    tasks, keys = plan(names, a.seeds, steps, extra, a.ablation_seeds, envs, ablation_steps, variant_steps)
     log_path = a.out / "invocations.jsonl"
     if not a.render_only:
         import datetime
