@@ -222,3 +222,47 @@ def test_ray_sweep_gives_the_local_summaries(ray_local: Any, local_sweep: Path, 
     assert main(["sweep", "--grid", "filter.beta=0,1", "--set", "total_steps=200", "--backend", "ray",
                  "--workers", "2", "--out", str(tmp_path)]) == 0
     assert "2 finished run(s) skipped" in capsys.readouterr().out
+
+
+def test_a_pool_worker_exits_when_its_driver_is_killed(tmp_path: Path) -> None:
+    """A sweep driver killed by a signal must not leave workers writing into run directories."""
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    pids = tmp_path / "workers.txt"
+    driver = tmp_path / "driver.py"
+    driver.write_text(
+        "import concurrent.futures as cf, multiprocessing, os, sys, time\n"
+        "from sacclf_core.studies.tasks import init_worker\n"
+        "if __name__ == '__main__':\n"
+        "    ex = cf.ProcessPoolExecutor(1, mp_context=multiprocessing.get_context('spawn'), initializer=init_worker,\n"
+        "                                initargs=(os.getpid(),))\n"
+        "    ex.submit(time.sleep, 120)\n"
+        "    while not ex._processes:\n"
+        "        time.sleep(0.05)\n"
+        "    open(sys.argv[1], 'w').write(' '.join(map(str, ex._processes)))\n"
+        "    time.sleep(120)\n")
+    proc = subprocess.Popen([sys.executable, str(driver), str(pids)])
+    try:
+        deadline = time.monotonic() + 60
+        while not (pids.exists() and pids.read_text()) and time.monotonic() < deadline:
+            time.sleep(0.1)
+        worker = int(pids.read_text().split()[0])
+        time.sleep(1.0)  # the worker may still be starting: it is given the driver's pid
+        os.kill(worker, 0)  # alive
+        proc.send_signal(signal.SIGKILL)
+        proc.wait(timeout=10)
+        deadline = time.monotonic() + 15
+        while time.monotonic() < deadline:
+            try:
+                os.kill(worker, 0)
+            except ProcessLookupError:
+                return
+            time.sleep(0.2)
+        os.kill(worker, signal.SIGKILL)
+        raise AssertionError(f"pool worker {worker} outlived its killed driver by 15 s")
+    finally:
+        proc.kill()

@@ -165,7 +165,8 @@ class LocalBackend(RunBackend):
 
     def _new_pool(self) -> cf.ProcessPoolExecutor:
         ctx = multiprocessing.get_context("spawn")
-        return cf.ProcessPoolExecutor(max_workers=self._workers, mp_context=ctx, initializer=init_worker)
+        return cf.ProcessPoolExecutor(max_workers=self._workers, mp_context=ctx, initializer=init_worker,
+                                      initargs=(os.getpid(),))
 
     def start(self) -> None:
         if self._workers == 1:

@@ -100,8 +100,38 @@ def unique_tasks(tasks: Iterable[Task]) -> list[Task]:
     return list(seen.values())
 
 
-def init_worker() -> None:
-    """Per-process setup: one thread for torch and BLAS, quiet logs."""
+#: how often a pool worker checks that the driver that started it is still alive (s)
+ORPHAN_POLL_S = 1.0
+
+
+def exit_with_parent(parent: int | None = None, poll_s: float = ORPHAN_POLL_S) -> None:
+    """End this process soon after its parent dies (a daemon thread polls the parent's pid).
+
+    ``parent`` is the pid the driver passed to its workers (default: the current parent), so that
+    a driver that dies while the worker is still starting is noticed too.
+
+    A pool worker otherwise outlives a driver stopped by SIGTERM or SIGKILL and goes on writing
+    into its run directory, which the next invocation of the same sweep wipes and restarts: two
+    processes then write one run. Exit status 1; the run is restarted from step 0 by the next
+    invocation, as any interrupted run is.
+    """
+    import threading
+
+    parent = os.getppid() if parent is None else int(parent)
+
+    def watch() -> None:
+        while True:
+            time.sleep(poll_s)
+            if os.getppid() != parent:
+                os._exit(1)
+
+    threading.Thread(target=watch, name="exit-with-parent", daemon=True).start()
+
+
+def init_worker(driver: int | None = None) -> None:
+    """Per-process setup: one thread for torch and BLAS, quiet logs, exit when the driver (pid
+    ``driver``, default the parent) dies."""
+    exit_with_parent(driver)
     for var in ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS"):
         os.environ[var] = "1"
     try:
