@@ -12,7 +12,7 @@ command saturates.
 
 Train it (from the repository root)::
 
-    sacclf train --env examples.pendulum:Pendulum --steps 3000 --out runs/pendulum
+    sacclf train --env examples.pendulum:Pendulum --steps 5000 --out runs/pendulum
 """
 
 from __future__ import annotations

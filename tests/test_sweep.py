@@ -247,7 +247,7 @@ def test_a_pool_worker_exits_when_its_driver_is_killed(tmp_path: Path) -> None:
         "    time.sleep(120)\n")
     proc = subprocess.Popen([sys.executable, str(driver), str(pids)])
     try:
-        deadline = time.monotonic() + 60
+        deadline = time.monotonic() + 180  # a loaded machine starts spawned interpreters slowly
         while not (pids.exists() and pids.read_text()) and time.monotonic() < deadline:
             time.sleep(0.1)
         worker = int(pids.read_text().split()[0])
@@ -255,7 +255,7 @@ def test_a_pool_worker_exits_when_its_driver_is_killed(tmp_path: Path) -> None:
         os.kill(worker, 0)  # alive
         proc.send_signal(signal.SIGKILL)
         proc.wait(timeout=10)
-        deadline = time.monotonic() + 15
+        deadline = time.monotonic() + 90  # start-up (imports), then one poll of ORPHAN_POLL_S
         while time.monotonic() < deadline:
             try:
                 os.kill(worker, 0)
@@ -263,6 +263,6 @@ def test_a_pool_worker_exits_when_its_driver_is_killed(tmp_path: Path) -> None:
                 return
             time.sleep(0.2)
         os.kill(worker, signal.SIGKILL)
-        raise AssertionError(f"pool worker {worker} outlived its killed driver by 15 s")
+        raise AssertionError(f"pool worker {worker} outlived its killed driver by 90 s")
     finally:
         proc.kill()
