@@ -361,18 +361,16 @@ def main(argv: list[str] | None = None) -> int:
 
         t0, load0 = time.perf_counter(), os.getloadavg()[0]
         start = datetime.datetime.now(datetime.UTC).strftime("%Y-%m-%d %H:%M")
-        statuses: list[str] = []
 
         def progress(done: int, total: int, task: Any, outcome: Any) -> None:
-            statuses.append(outcome.status)
             print(f"[{done}/{total}] {task.name}: {outcome.status} ({outcome.wall_time:.0f} s)", flush=True)
 
         backend = make_backend(a.backend, workers=a.workers)
-        execute(tasks, a.out, workers=a.workers, progress=progress, backend=backend, retries=1)
-        skipped = sum(s == "skipped" for s in statuses)
-        if len(statuses) > skipped:
+        outcomes = execute(tasks, a.out, workers=a.workers, progress=progress, backend=backend, retries=1)
+        skipped = sum(o.status == "skipped" for o in outcomes)  # finished before; progress sees only the run ones
+        if len(outcomes) > skipped:
             entry = {"start": start, "end": datetime.datetime.now(datetime.UTC).strftime("%Y-%m-%d %H:%M"),
-                     "wall_s": time.perf_counter() - t0, "ran": len(statuses) - skipped, "skipped": skipped,
+                     "wall_s": time.perf_counter() - t0, "ran": len(outcomes) - skipped, "skipped": skipped,
                      "workers": a.workers, "load": [load0, os.getloadavg()[0]]}
             a.out.mkdir(parents=True, exist_ok=True)
             with log_path.open("a") as f:
