@@ -252,10 +252,11 @@ def _vjp(g: np.ndarray, g_gap: np.ndarray, saved: tuple, compiled: bool | None =
 
 
 def warm_up() -> None:
-    """Compile (or load from numba's cache) the projection kernels now rather than in a first update."""
-    for dtype in (np.float32, np.float64):
-        _, _, *saved = _solve(np.array([[1.0, 1.0, 1.0]], dtype=np.float32), np.zeros((1, 1), dtype=dtype), 1)
-        _vjp(np.ones((1, 1), dtype=dtype), np.ones((1, 1), dtype=dtype), tuple(saved))
+    """Compile (or load from numba's cache) the projection kernels now rather than in a first update.
+
+    Only the float32 variant SB3's networks use; other dtypes compile on first use."""
+    _, _, *saved = _solve(np.array([[1.0, 1.0, 1.0]], dtype=np.float32), np.zeros((1, 1), dtype=np.float32), 1)
+    _vjp(np.ones((1, 1), dtype=np.float32), np.ones((1, 1), dtype=np.float32), tuple(saved))
 
 
 class _Projection(th.autograd.Function):
@@ -302,12 +303,8 @@ def project(features: th.Tensor, actions: th.Tensor, steps: int = PROJECTION_STE
 
 def project_np(features: np.ndarray, action: np.ndarray, steps: int = PROJECTION_STEPS) -> np.ndarray:
     """:func:`project` for one state from its features, in numpy float64 (the tests' reference)."""
-    m = len(action)
-    k = m * (m + 1) // 2
-    H = np.zeros((m, m))
-    H[np.triu_indices(m)] = features[:k]
-    H = H + np.triu(H, 1).T
-    h, c = np.asarray(features[k:k + m], dtype=np.float64), float(features[k + m])
+    H, h, c = unpack(features, len(action))
+    c = float(c[0])
     a = np.asarray(action, dtype=np.float64)
     w, U = np.linalg.eigh(H)
     at, ht, lam = U.T @ a, U.T @ h, 0.0
