@@ -59,6 +59,7 @@ def variants() -> dict[str, tuple[tuple[str, ...], bool, tuple[str, ...]]]:
 
     both = ENVS
     aware = tuple(e for e in ENVS if RunConfig.for_env(e).learn.filter_aware)  # its default is on
+    decays = tuple(e for e in ENVS if RunConfig.for_env(e).learn.lr_decay)
     return {
         "ours": ((), True, both),
         "plain SAC": ((), False, both),
@@ -68,6 +69,8 @@ def variants() -> dict[str, tuple[tuple[str, ...], bool, tuple[str, ...]]]:
         "- proposal transition": (("store_action=applied",), True, both),
         "- feasible warm-up": (("learn.warmup=uniform",), True, both),
         "- canonical quaternion": (("env.canonical_obs=false",), True, ("satellite",)),
+        "- lr decay": (("learn.lr_decay=0",), True, decays),
+        "+ lr decay": (("learn.lr_decay=1",), True, tuple(e for e in ENVS if e not in decays)),
     }
 
 

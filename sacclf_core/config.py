@@ -211,6 +211,11 @@ class LearnConfig(_Config):
             projected on it, minus ``proposal_penalty`` times the projection's length (actor loss
             and critic target; :mod:`sacclf_core.training.projection`). SAC-CLF runs only.
             :meth:`RunConfig.for_env` turns it off for single-input systems.
+        lr_decay: the learning rate of actor, critics and entropy coefficient falls linearly over
+            the run, from ``sac.learning_rate`` at the first step to ``(1 - lr_decay)`` times it
+            at ``total_steps`` (SB3's progress through ``learn``; a resumed run continues the same
+            line). 0 keeps it constant, 1 ends at zero, so that the final policy settles instead
+            of moving with the last minibatches. [0, 1].
     """
 
     reward_scale: float = 1.0
@@ -218,8 +223,10 @@ class LearnConfig(_Config):
     warmup: str = "feasible"
     warmup_tries: int = 512
     filter_aware: bool = True
+    lr_decay: float = 0.0
 
     def __post_init__(self) -> None:
+        _set(self, "lr_decay", check_real("learn.lr_decay", self.lr_decay, low=0.0, high=1.0))
         _set(self, "reward_scale", check_real("learn.reward_scale", self.reward_scale, low=0.0, high=1e6,
                                               low_open=True))
         _set(self, "proposal_penalty", check_real("learn.proposal_penalty", self.proposal_penalty, low=0.0,
@@ -478,6 +485,23 @@ def _set(obj: object, name: str, value: Any) -> None:
 #: The learning mechanisms of a configuration file written before :class:`LearnConfig` existed: all off.
 LEGACY_LEARN = LearnConfig(reward_scale=1.0, warmup="uniform", filter_aware=False)
 
+#: Fields added after run keys were first written, with the value at which they change nothing:
+#: :func:`key_view` leaves them out there, so that a run's key (and its committed summary) stays
+#: valid across the addition.
+NEUTRAL_LATE_FIELDS: dict[tuple[str, str], Any] = {("learn", "lr_decay"): 0.0}
+
+
+def key_view(config: dict[str, Any]) -> dict[str, Any]:
+    """``config`` (a :meth:`RunConfig.to_dict`) without the :data:`NEUTRAL_LATE_FIELDS` at their
+    neutral value: what run keys hash."""
+    out = dict(config)
+    for (section, name), neutral in NEUTRAL_LATE_FIELDS.items():
+        part = out.get(section)
+        if isinstance(part, dict) and name in part and part[name] == neutral:
+            out[section] = {k: v for k, v in part.items() if k != name}
+    return out
+
+
 #: What ``RunConfig.preset("paper")`` sets on top of the defaults.
 PAPER_OVERRIDES = (
     "filter.condition=continuous",
@@ -485,6 +509,7 @@ PAPER_OVERRIDES = (
     "learn.reward_scale=1",
     "learn.warmup=uniform",
     "learn.filter_aware=false",
+    "learn.lr_decay=0",
     "env.canonical_obs=false",
     "sac.learning_rate=0.0003",
     "sac.learning_starts=1000",
@@ -503,6 +528,7 @@ __all__ = [
     "CLF_METHODS",
     "CONDITIONS",
     "ENV_NAMES",
+    "NEUTRAL_LATE_FIELDS",
     "PAPER_OVERRIDES",
     "PREDICTORS",
     "PRESETS",
@@ -515,4 +541,5 @@ __all__ = [
     "RunConfig",
     "SacConfig",
     "field",
+    "key_view",
 ]

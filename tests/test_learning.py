@@ -129,6 +129,49 @@ def test_learn_config_refuses_bad_values_naming_the_field() -> None:
         RunConfig().with_overrides(["learn.warmup=x"])
     with pytest.raises(ConfigError, match=r"env\.canonical_obs must be true or false"):
         RunConfig().with_overrides(["env.canonical_obs=2"])
+    with pytest.raises(ConfigError, match=r"learn\.lr_decay must be in \[0, 1\], got 1\.5"):
+        RunConfig().with_overrides(["learn.lr_decay=1.5"])
+
+
+def _logged_rates(run: Path, segment: int) -> list[tuple[int, float]]:
+    import csv
+
+    with (run / "tb" / f"part{segment}" / "progress.csv").open() as f:
+        return [(int(r["time/total_timesteps"]), float(r["train/learning_rate"])) for r in csv.DictReader(f)
+                if r.get("train/learning_rate")]
+
+
+def test_lr_decay_lowers_the_rate_along_the_run_and_a_resume_continues_the_line(tmp_path: Path) -> None:
+    cfg = RunConfig.for_env("nct").with_overrides(
+        ["total_steps=100", "env.horizon=25", "final_eval=false", "checkpoint_interval=50", *TINY,
+         "sac.learning_rate=0.001", "learn.lr_decay=0.8", "sac.learning_starts=10"])
+    first = Runner(cfg.with_overrides(["total_steps=50"]), tmp_path / "run")
+    first.run()
+    # the rate SB3 logs at step t is the one its last update used: 1 - (t - 1) / total of the way
+    logged = _logged_rates(tmp_path / "run", 0)
+    assert [t for t, _ in logged] == [25, 50]
+    assert all(lr == pytest.approx(1e-3 * (1 - 0.8 * (t - 1) / 50)) for t, lr in logged)
+    model = first.model
+    assert all(o.param_groups[0]["lr"] == pytest.approx(2e-4)  # actor, critics and alpha: all at the end
+               for o in (model.actor.optimizer, model.critic.optimizer, model.ent_coef_optimizer))
+    Runner.from_checkpoint(tmp_path / "run", config=cfg).run()  # extended to 100 steps
+    logged = _logged_rates(tmp_path / "run", 1)
+    assert [t for t, _ in logged] == [75, 100]
+    assert all(lr == pytest.approx(1e-3 * (1 - 0.8 * (t - 1) / 100)) for t, lr in logged)  # not restarted
+    Runner(cfg.with_overrides(["learn.lr_decay=0", "total_steps=50"]), tmp_path / "plain").run()
+    assert [lr for _, lr in _logged_rates(tmp_path / "plain", 0)] == [1e-3, 1e-3]
+
+
+def test_a_late_field_at_its_neutral_value_leaves_the_run_key_as_it_was() -> None:
+    from sacclf_core.config import key_view
+    from sacclf_core.studies import train_task
+
+    cfg = RunConfig.for_env("satellite").to_dict()
+    before = {**cfg, "learn": {k: v for k, v in cfg["learn"].items() if k != "lr_decay"}}  # as written before
+    task = lambda c: train_task(c, eval_episodes=20, name="x", order=(0,))  # noqa: E731
+    assert key_view(cfg) == before and task(cfg).key == task(before).key
+    decayed = RunConfig.for_env("satellite").with_overrides(["learn.lr_decay=1"]).to_dict()
+    assert task(decayed).key != task(cfg).key
 
 
 def test_paper_preset_switches_every_mechanism_off_and_old_configs_keep_theirs() -> None:

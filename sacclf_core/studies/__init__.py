@@ -36,6 +36,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
+from sacclf_core.config import key_view
 from sacclf_core.errors import ConfigError
 from sacclf_core.studies.executor import Outcome, Task, execute, load_summary
 from sacclf_core.studies.spec import (
@@ -82,7 +83,7 @@ def train_task(config: dict[str, Any], *, eval_episodes: int, name: str, order: 
     Its key is the hash of everything that decides the result, so that equal runs of any study,
     sweep or benchmark share one summary.
     """
-    key = config_key({"config": config, "final_eval_episodes": eval_episodes, "kind": "train"})
+    key = config_key({"config": key_view(config), "final_eval_episodes": eval_episodes, "kind": "train"})
     return Task(key=key, kind="train", config=config, eval_episodes=eval_episodes, name=name, order=order)
 
 

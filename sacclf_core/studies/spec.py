@@ -357,7 +357,9 @@ def config_key(config_dict: dict[str, Any]) -> str:
 
 def run_key(spec: RunSpec, profile: Profile) -> str:
     """The dedup key of ``spec`` under ``profile``: runs with equal keys are run once."""
-    return config_key(resolve(spec, profile).to_dict())
+    from sacclf_core.config import key_view
+
+    return config_key(key_view(resolve(spec, profile).to_dict()))
 
 
 def check_study_name(name: str) -> tuple[str, ...]:

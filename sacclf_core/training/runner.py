@@ -20,6 +20,7 @@ from typing import Any
 import numpy as np
 import torch
 from stable_baselines3.common.logger import configure
+from stable_baselines3.common.utils import LinearSchedule
 from stable_baselines3.common.vec_env import DummyVecEnv
 
 from sacclf_core.config import FilterParams, RunConfig
@@ -185,9 +186,11 @@ class Runner:
 
     # ------------------------------------------------------------------ construction
     def _sac_kwargs(self) -> dict[str, Any]:
-        s = self.config.sac
+        s, decay = self.config.sac, self.config.learn.lr_decay
+        # SB3 evaluates the schedule at its progress remaining, 1 - num_timesteps / total_timesteps
+        rate = LinearSchedule(s.learning_rate, s.learning_rate * (1.0 - decay), 1.0) if decay else s.learning_rate
         return dict(
-            learning_rate=s.learning_rate, buffer_size=s.buffer_size, learning_starts=s.learning_starts,
+            learning_rate=rate, buffer_size=s.buffer_size, learning_starts=s.learning_starts,
             batch_size=s.batch_size, tau=s.tau, gamma=s.gamma, train_freq=s.train_freq,
             gradient_steps=s.gradient_steps, ent_coef=s.ent_coef, target_entropy=s.target_entropy,
             policy_kwargs={"net_arch": list(s.net_arch)}, device=s.device,
