@@ -165,11 +165,12 @@ def test_invalid_inputs_name_the_input_and_what_was_wrong() -> None:
 def test_each_condition_builds_and_solves_its_constraint(system, clf, rng) -> None:
     """The filter's two conditions are objects: each builds its constraint (the one
     condition_model reports) and solves it with a named result; the filter's command is that
-    solution and its x_pred is the prediction observe() uses."""
+    solution and its x_pred is the prediction observe() uses (the Python path, whose step the
+    conditions are; tests/test_kernel.py holds the compiled step to it)."""
     from sacclf_core.safety.condition import ConditionSolve, Linearisation
 
     for condition in ("continuous", "sampled"):
-        flt = CLFQPFilter(system, clf, FilterParams(eta0=0.5, condition=condition))
+        flt = CLFQPFilter(system, clf, FilterParams(eta0=0.5, condition=condition), compiled=False)
         cond = flt.continuous if condition == "continuous" else flt.sampled
         assert cond.name == condition
         for _ in range(20):
@@ -198,11 +199,12 @@ def test_each_condition_builds_and_solves_its_constraint(system, clf, rng) -> No
 def test_a_command_clipped_into_the_box_is_predicted_again(system, clf, monkeypatch) -> None:
     """When rounding left the sampled solution just outside the box, the guard clips it and
     says so (BoxCheck.clipped); the filter then drops the prediction, so observe() predicts at
-    the clipped command instead of trusting one made for the unclipped one."""
+    the clipped command instead of trusting one made for the unclipped one (the Python path, whose
+    solve is patched here; tests/test_kernel.py checks the kernel's clip)."""
     from sacclf_core.safety import guard
     from sacclf_core.safety.affine import QPSolution
 
-    flt = CLFQPFilter(system, clf, FilterParams(eta0=0.5, condition="sampled"))
+    flt = CLFQPFilter(system, clf, FilterParams(eta0=0.5, condition="sampled"), compiled=False)
     lo, hi = flt._lo, flt._hi
     over = QPSolution(hi + 1e-12 * (hi - lo), 0.0, 1.0, "exact", 0.0)
     checked = guard.check_into_box(over, lo, hi)

@@ -156,7 +156,7 @@ def test_layers_import_downwards() -> None:
 
 
 #: what docs/ARCHITECTURE.md ("Why some files are long") lists as longer than the limits, and why
-LONG_MODULES = {"sacclf_core/config.py"}
+LONG_MODULES = {"sacclf_core/config.py", "sacclf_core/safety/kernel.py"}
 LONG_FUNCTIONS = {"sacclf_core/training/projection.py::_solve_rows_py"}
 
 

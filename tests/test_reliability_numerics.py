@@ -189,7 +189,11 @@ def test_proxsuite_failure_falls_back_to_the_exact_solver(condition: str, monkey
 
 
 def test_a_failing_sampled_solve_falls_back_to_the_continuous_closed_form(monkeypatch: pytest.MonkeyPatch) -> None:
-    flt = _filter("satellite", condition="sampled")
+    """On the Python path (the patched solver is Python's); the kernel's failures hand their step to
+    this path (tests/test_kernel.py)."""
+    sys = make_system("satellite")
+    flt = CLFQPFilter(sys, design_clf(sys), FilterParams(condition="sampled"), nonfinite_proposal="fallback",
+                      compiled=False)
     x, u_rl = _x0("satellite"), np.array([0.4, -0.4, 0.4])
     reference = _filter("satellite", condition="continuous").filter(x, u_rl)
 

@@ -346,10 +346,10 @@ def test_early_end_of_the_chord_iteration_costs_nothing_that_matters(
         x = system.sample_initial_state(rng)
         cases.append((x, rng.uniform(system.action_low, system.action_high), rng.uniform(0.05, 2.0)))
 
-    def run() -> list:
+    def run() -> list:  # the Python path, whose _settle is patched below
         out = []
         for x, u_rl, eta0 in cases:
-            flt = CLFQPFilter(system, clf, FilterParams(condition="sampled", eta0=eta0))
+            flt = CLFQPFilter(system, clf, FilterParams(condition="sampled", eta0=eta0), compiled=False)
             out.append(flt.filter(x, u_rl))
         return out
 

@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import math
 import threading
+import time
 from dataclasses import dataclass
 
 import numpy as np
@@ -34,6 +35,7 @@ from sacclf_core.clf import QuadraticCLF
 from sacclf_core.config import FilterParams
 from sacclf_core.errors import FilterError, SolverError
 from sacclf_core.safety.adaptive import adapt_k_eta, eta_of
+from sacclf_core.safety.compiled import kernel_for
 from sacclf_core.safety.condition import (
     SAMPLED_MAX_ITER,
     SAMPLED_UTOL,
@@ -51,104 +53,13 @@ from sacclf_core.safety.guard import (
     safe_command,
     sanitize_proposal,
 )
+from sacclf_core.safety.kernel import N_OUT, OK
 from sacclf_core.safety.report import VIOLATION_ATOL, VIOLATION_RTOL, violates
+from sacclf_core.safety.results import FilterResult, Measurement, ObserveResult
 from sacclf_core.safety.sampled import QuadraticConstraint
 from sacclf_core.systems.base import ControlAffineSystem
 
-
-@dataclass(frozen=True)
-class FilterResult:
-    """What one call of :meth:`CLFQPFilter.filter` decided.
-
-    Attributes:
-        u: (m,) applied command, physical units, inside the actuator box.
-        u_rl: (m,) proposed command, physical units.
-        slack: CLF slack epsilon >= 0.
-        eta: the decay rate eta(t) the constraint used, 1/s.
-        k_eta: the adaptation gain at this step.
-        V: V(e(x)).
-        vdot_pred: predicted Vdot = L_fV + L_gV u at the applied command.
-        vdot_rl: predicted Vdot at the proposed command.
-        intervened: the CLF constraint was active (the QP moved the command beyond smoothing).
-        multiplier: the CLF constraint's multiplier lambda.
-        backend: the QP solver used.
-        solve_time: QP wall time in s (for the sampled condition: all linearisations and solves).
-        condition: ``"continuous"`` or ``"sampled"``, the CLF condition the QP enforced.
-        v_next_pred: V at the nominal RK4 prediction of the next state under ``u`` (sampled
-            condition; NaN for the continuous one, which does not predict over the step).
-        iterations: QP solves this step took (re-linearisations of the sampled condition).
-        fallback: ``None``, or the fallback this step took (``"nonfinite_proposal"``,
-            ``"backend_failed"``, ``"sampled_failed"``, ``"safe_command"``; see
-            :mod:`sacclf_core.safety.guard`).
-        fallback_reason: what failed, when ``fallback`` is set.
-    """
-
-    u: np.ndarray
-    u_rl: np.ndarray
-    slack: float
-    eta: float
-    k_eta: float
-    V: float
-    vdot_pred: float
-    vdot_rl: float
-    intervened: bool
-    multiplier: float
-    backend: str
-    solve_time: float
-    condition: str = "continuous"
-    v_next_pred: float = math.nan
-    iterations: int = 1
-    fallback: str | None = None
-    fallback_reason: str = ""
-
-
-@dataclass(frozen=True)
-class ObserveResult:
-    """What :meth:`CLFQPFilter.observe` measured over the step just taken.
-
-    Attributes:
-        V: V at the start of the step.
-        V_next: V measured at the new state.
-        V_pred: V at the nominal model's prediction of the new state.
-        mismatch: (V_next - V_pred) / dt.
-        violated: the measured V broke the discrete rate (see ``VIOLATION_RTOL``).
-        rose: V_next > V.
-        k_eta: the gain after the update.
-        eta: eta0 (1 + k_eta) after the update.
-    """
-
-    V: float
-    V_next: float
-    V_pred: float
-    mismatch: float
-    violated: bool
-    rose: bool
-    k_eta: float
-    eta: float
-
-
-
-@dataclass(frozen=True)
-class Measurement:
-    """What :meth:`CLFQPFilter.measure` found for one command, unfiltered.
-
-    Attributes:
-        V: V(e(x)).
-        vdot_pred: L_fV + L_gV u.
-        eta: eta(t) now, 1/s.
-        k_eta: the adaptation gain now.
-        q: the selected condition's value at u (V/s; positive: the slack the QP would grant).
-        v_next_pred: V at the condition's prediction of the next state (NaN for ``"continuous"``).
-        condition: the condition the parameters select.
-    """
-
-    V: float
-    vdot_pred: float
-    eta: float
-    k_eta: float
-    q: float
-    v_next_pred: float
-    condition: str
+_clock = time.perf_counter
 
 
 @dataclass(frozen=True)
@@ -173,6 +84,15 @@ class CLFQPFilter:
     command, then :meth:`observe` with the state the plant reached. :meth:`reset` starts an
     episode (``u_prev`` and ``k_eta`` back to zero). :attr:`continuous` and :attr:`sampled` are
     the two conditions (:mod:`sacclf_core.safety.condition`); ``params.condition`` picks one.
+
+    With ``compiled=True`` (the default) and a system that has a compiled model
+    (:meth:`~sacclf_core.systems.base.ControlAffineSystem.compiled_model`: NCT and the satellite),
+    the exact backend's step runs in the compiled kernel of :mod:`sacclf_core.safety.kernel`
+    (built, and compiled or loaded from numba's cache, here); the Python path below it is the
+    reference, takes every other case (the ``"proxsuite"`` backend, the Euler predictor, user
+    systems) and redoes any step the kernel hands back, so the fallbacks are those of the Python
+    path. ``compiled=False`` runs the Python path only. :meth:`filter_batch` filters many states
+    at once.
     """
 
     def __init__(
@@ -183,6 +103,7 @@ class CLFQPFilter:
         *,
         dt: float | None = None,
         nonfinite_proposal: str = "raise",
+        compiled: bool = True,
     ) -> None:
         if nonfinite_proposal not in ("raise", "fallback"):
             raise FilterError(f"nonfinite_proposal must be 'raise' or 'fallback', got {nonfinite_proposal!r}")
@@ -212,6 +133,9 @@ class CLFQPFilter:
         self._last: tuple[np.ndarray, np.ndarray, float, float, np.ndarray | None] | None = None
         #: how many times each fallback of :mod:`sacclf_core.safety.guard` was taken.
         self.fallbacks = FallbackCounter()
+        #: the compiled step (:mod:`sacclf_core.safety.compiled`), or None: the Python path only
+        self.kernel = kernel_for(system, clf.P, self.dt, self._lo, self._hi, self.sampled._fd_steps,
+                                 self.sampled._utol) if compiled else None
 
     # ----------------------------------------------------------------- parameters
     @property
@@ -292,6 +216,40 @@ class CLFQPFilter:
         x = as_vector("x", x, self.system.n)
         u_rl = as_vector("u_rl", u_rl, self.system.m, finite=self.nonfinite_proposal == "raise")
         u_rl, replaced = sanitize_proposal(u_rl, self.u_prev)
+        if self.kernel is not None and p.backend == "exact" and (p.condition == "continuous" or p.predictor == "rk4"):
+            res = self._filter_compiled(x, u_rl, replaced, p)
+            if res is not None:
+                return res
+        return self._filter_python(x, u_rl, replaced, p)
+
+    def _filter_compiled(self, x: np.ndarray, u_rl: np.ndarray, replaced: bool, p: FilterParams) -> FilterResult | None:
+        """:meth:`_filter_python`'s result from the kernel, or None when the kernel hands the step back."""
+        x = x if x.flags.c_contiguous else x.copy()
+        u_rl = u_rl if u_rl.flags.c_contiguous else u_rl.copy()
+        k_eta, sampled = self.k_eta, p.condition == "sampled"
+        t0 = _clock()
+        out = self.kernel.one(x, u_rl, self.u_prev, k_eta, p.eta0, p.beta, p.k_eps, sampled)  # type: ignore[union-attr]
+        solve_time = _clock() - t0
+        status, iterations, clipped, slack, lam, V, _lf, vdot, vdot_rl, v_next, eta = out[:N_OUT].tolist()
+        if status != OK:
+            return None
+        m = self.system.m
+        u = out[N_OUT:N_OUT + m].copy()
+        x_pred = out[N_OUT + m:].copy() if sampled and not clipped else None
+        fallback, reason = None, ""
+        if replaced:
+            self.fallbacks.add("nonfinite_proposal")
+            fallback, reason = "nonfinite_proposal", "the proposed command had NaN or inf entries (u_prev used)"
+        with self._lock:
+            self.u_prev = u
+            self._last = (x, u, V, eta, x_pred)
+        return FilterResult(u=u, u_rl=u_rl, slack=slack, eta=eta, k_eta=k_eta, V=V, vdot_pred=vdot, vdot_rl=vdot_rl,
+                            intervened=lam > 0.0, multiplier=lam, backend="exact", solve_time=solve_time,
+                            condition=p.condition, v_next_pred=v_next, iterations=int(iterations), fallback=fallback,
+                            fallback_reason=reason)
+
+    def _filter_python(self, x: np.ndarray, u_rl: np.ndarray, replaced: bool, p: FilterParams) -> FilterResult:
+        """The step in Python: the reference, and the path of every case the kernel does not take."""
         lin = self._linearise(x)
         V, Lf, Lg = lin.V, lin.Lf, lin.Lg
         if not (math.isfinite(V) and math.isfinite(Lf) and np.all(np.isfinite(Lg))):

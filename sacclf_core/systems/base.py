@@ -39,6 +39,28 @@ class Linearization:
     B: np.ndarray
 
 
+@dataclass(frozen=True)
+class CompiledModel:
+    """A system's nominal model as the filter's compiled kernel knows it (:meth:`ControlAffineSystem.compiled_model`).
+
+    The kernel (:mod:`sacclf_core.safety.kernel`) compiles the nominal vector field, the error
+    and its Jacobian, the state normalisation and the input matrix of each model it names; a
+    system points to one of them and gives its parameters.
+
+    Attributes:
+        kind: the model's name in ``sacclf_core.safety.kernel.MODELS`` (``"nct"``, ``"satellite"``).
+        params: the model's parameters as floats (the satellite's inertia J; none for NCT).
+    """
+
+    kind: str
+    params: tuple[float, ...] = ()
+
+
+#: the methods a compiled model stands in for: a subclass that overrides one of them is not the model
+COMPILED_METHODS = ("f", "g", "nominal_floats", "nominal_dynamics", "error", "error_jacobian", "normalize_floats",
+                    "nominal_step_floats", "step")
+
+
 class ControlAffineSystem(ABC):
     """A control-affine system with a known nominal model and an optional true-model bias.
 
@@ -109,6 +131,22 @@ class ControlAffineSystem(ABC):
         if self.bias_name != "none":
             xdot = xdot + self.bias(x, u)
         return xdot
+
+    def compiled_model(self) -> CompiledModel | None:
+        """The compiled form of this system's nominal model, or None (the default) for none.
+
+        With a model, the safety filter runs its whole step in a compiled kernel
+        (:mod:`sacclf_core.safety.kernel`); without one it runs the Python path, which stays the
+        reference. NCT and the satellite return theirs; a subclass of either that overrides one
+        of :data:`COMPILED_METHODS` gets None, since the compiled model would no longer be its
+        model (see :meth:`_is_model_of`).
+        """
+        return None
+
+    def _is_model_of(self, cls: type) -> bool:
+        """Whether this object's :data:`COMPILED_METHODS` are those of ``cls`` (no override in a subclass)."""
+        own = type(self)
+        return all(getattr(own, name) is getattr(cls, name) for name in COMPILED_METHODS)
 
     # ----------------------------------------------------------------- error state
     @abstractmethod

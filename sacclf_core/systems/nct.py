@@ -26,7 +26,7 @@ import math
 
 import numpy as np
 
-from sacclf_core.systems.base import ControlAffineSystem
+from sacclf_core.systems.base import CompiledModel, ControlAffineSystem
 from sacclf_core.validation import check_real
 
 
@@ -87,6 +87,10 @@ class NCT(ControlAffineSystem):
         if self.bias_name in ("drift", "both"):
             d[1] += self.drift * float(x[1])
         return d
+
+    def compiled_model(self) -> CompiledModel | None:
+        """The kernel's ``"nct"`` model (it has no parameters: u_max is the filter's box)."""
+        return CompiledModel("nct") if self._is_model_of(NCT) else None
 
     def error(self, x: np.ndarray) -> np.ndarray:
         return np.asarray(x, dtype=np.float64)

@@ -34,7 +34,7 @@ import math
 import numpy as np
 
 from sacclf_core.errors import ConfigError
-from sacclf_core.systems.base import ControlAffineSystem
+from sacclf_core.systems.base import CompiledModel, ControlAffineSystem
 from sacclf_core.validation import check_real, check_vector
 
 PAPER_INERTIA = (1.233, 0.163, 1.127)
@@ -141,6 +141,10 @@ class Satellite(ControlAffineSystem):
         return list(x)
 
     # ----------------------------------------------------------------- error state
+    def compiled_model(self) -> CompiledModel | None:
+        """The kernel's ``"satellite"`` model with this nominal inertia J."""
+        return CompiledModel("satellite", self._J) if self._is_model_of(Satellite) else None
+
     def canonical_state(self, x: np.ndarray) -> np.ndarray:
         """x with the quaternion of non-negative scalar part (q and -q are one attitude)."""
         if float(x[3]) >= 0.0:

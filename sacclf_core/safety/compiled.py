@@ -1,0 +1,102 @@
+"""The filter's side of the compiled kernel: one filter's constants, its calls and the warm-up.
+
+:class:`FilterKernel` packs what a :class:`~sacclf_core.safety.filter.CLFQPFilter` holds fixed
+(the model and its parameters, P, dt, the box and its rounding margins, the chord's tolerance and
+difference steps) into the constants array of :mod:`sacclf_core.safety.kernel` once, and calls
+the kernel for one step (:meth:`FilterKernel.one`), a batch (:meth:`FilterKernel.rows`) or the
+values V(e(x)) of states (:meth:`FilterKernel.values`). :func:`kernel_for` builds one when the
+system has a compiled model and numba is present, else returns None (the Python path).
+
+Warm-up: numba compiles the kernel on its first call, about 10-30 s, and writes it to its
+on-disk cache next to ``kernel.py`` (``__pycache__``); a later process loads it from there in
+well under a second. :func:`kernel_for` makes that first call with a dummy step of the filter's
+own model (:meth:`FilterKernel.warm_up`), so the cost lands when the filter is built, never in a
+first training step.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from sacclf_core.safety import kernel as _k
+from sacclf_core.safety.guard import box_margins
+from sacclf_core.systems.base import ControlAffineSystem
+
+
+class FilterKernel:
+    """The compiled step for one filter's constants.
+
+    Args:
+        kind: the compiled model's code (``sacclf_core.safety.kernel.MODELS``).
+        params: the model's parameters.
+        n, m, k: state, input and error dimensions.
+        P: (k, k) the CLF's matrix.
+        dt: the control period in s.
+        lo, hi: (m,) the actuator box.
+        fd_steps: (m,) the sampled condition's forward-difference steps.
+        utol: the chord iteration's tolerance on the command.
+    """
+
+    def __init__(self, kind: int, params: tuple[float, ...], n: int, m: int, k: int, P: np.ndarray, dt: float,
+                 lo: np.ndarray, hi: np.ndarray, fd_steps: list[float], utol: float) -> None:
+        lo_ok, hi_ok, _, _ = box_margins(lo, hi)
+        head = [float(kind), n, m, k, dt, utol, len(params), 0.0]
+        self.C = np.array(head + lo.tolist() + hi.tolist() + lo_ok + hi_ok + list(fd_steps)
+                          + np.asarray(P, dtype=np.float64).ravel().tolist() + list(params), dtype=np.float64)
+        self.n, self.m, self.k = n, m, k
+        #: entries of an output row: the scalars of ``kernel.OUT_FIELDS``, u (m), x_pred (n)
+        self.width = _k.N_OUT + m + n
+        self._out = np.empty(self.width)
+
+    def one(self, x: np.ndarray, u_rl: np.ndarray, u_prev: np.ndarray, k_eta: float, eta0: float, beta: float,
+            k_eps: float, sampled: bool) -> np.ndarray:
+        """One step; the output row (a buffer reused by the next call: copy what you keep).
+
+        ``x``, ``u_rl`` and ``u_prev`` must be C-contiguous float64 vectors."""
+        out = self._out
+        _k.filter_one(self.C, x, u_rl, u_prev, float(k_eta), float(eta0), float(beta), float(k_eps), bool(sampled),
+                      out)
+        return out
+
+    def rows(self, X: np.ndarray, U_rl: np.ndarray, U_prev: np.ndarray, K_eta: np.ndarray, eta0: float, beta: float,
+             k_eps: float, sampled: bool) -> np.ndarray:
+        """A step for each row: X (N, n), U_rl and U_prev (N, m), K_eta (N,) -> (N, width)."""
+        out = np.empty((X.shape[0], self.width))
+        _k.filter_rows(self.C, X, U_rl, U_prev, K_eta, float(eta0), float(beta), float(k_eps), bool(sampled), out)
+        return out
+
+    def values(self, X: np.ndarray) -> np.ndarray:
+        """V(e(x)) for each row of X (N, n), (N,)."""
+        out = np.empty(X.shape[0])
+        _k.values(self.C, X, out)
+        return out
+
+    def warm_up(self, x: np.ndarray) -> None:
+        """Compile (or load from numba's cache) every entry point now, with one step at ``x``."""
+        m = self.m
+        u, X = np.zeros(m), x[None, :].copy()
+        for sampled in (False, True):
+            self.one(x, u, u, 0.0, 0.1, 0.0, 1e8, sampled)
+            self.rows(X, u[None, :].copy(), u[None, :].copy(), np.zeros(1), 0.1, 0.0, 1e8, sampled)
+        self.values(X)
+
+
+def kernel_for(system: ControlAffineSystem, P: np.ndarray, dt: float, lo: np.ndarray, hi: np.ndarray,
+               fd_steps: list[float], utol: float) -> FilterKernel | None:
+    """The warmed-up kernel for a filter on ``system``, or None (no compiled model, or no numba)."""
+    model = system.compiled_model()
+    if model is None or not _k.AVAILABLE:
+        return None
+    if model.kind not in _k.MODELS:
+        raise ValueError(f"compiled_model().kind must be one of {sorted(_k.MODELS)}, got {model.kind!r}")
+    params = tuple(float(v) for v in model.params)
+    if not all(map(math.isfinite, params)):
+        raise ValueError(f"compiled_model().params must be finite, got {params}")
+    kern = FilterKernel(_k.MODELS[model.kind], params, system.n, system.m, system.k, P, dt, lo, hi, fd_steps, utol)
+    kern.warm_up(np.asarray(system.x_desired, dtype=np.float64))
+    return kern
+
+
+__all__ = ["FilterKernel", "kernel_for"]

@@ -1,0 +1,910 @@
+r"""The filter's whole step compiled with numba, for the systems that give a compiled model.
+
+One call of :func:`filter_one` (or one row of :func:`filter_rows`) does what
+:meth:`~sacclf_core.safety.filter.CLFQPFilter.filter` does in Python between its input checks and
+its result: the linearisation (V, L_fV, L_gV, e, de/dx), u_bar, and the solve of the selected
+condition with the exact backend,
+
+* ``"continuous"``: the breakpoint walk of :func:`sacclf_core.safety.affine.solve_exact`;
+* ``"sampled"`` with the RK4 predictor: the clipped proposal's check, the forward-difference
+  sensitivity G, the chord iteration with the exact dual solve of
+  :func:`sacclf_core.safety.sampled.solve_sampled_exact` (Jacobi eigenbasis, secular-equation
+  root, safeguarded Newton on the bracket, active-set box QP) and the settle step of
+  :meth:`~sacclf_core.safety.condition.SampledCondition._settle`,
+
+followed by the box check of :func:`sacclf_core.safety.guard.check_into_box`. Each function
+mirrors the Python one it names, statement for statement and in the same order of operations,
+so that the two agree to rounding (``tests/test_kernel.py`` holds them to 1e-9). The Python path
+stays the reference: a row whose status is not ``OK`` (a solver failure, a value the kernel does
+not trust, see :data:`LARGE`) is done again in Python, which raises or takes its fallback
+exactly as before.
+
+The plant's nominal model is one of the compiled models below, chosen by the ``kind`` code of
+:meth:`~sacclf_core.systems.base.ControlAffineSystem.compiled_model`: ``NCT`` and ``SATELLITE``.
+A system without one (every user system) uses the Python path.
+
+Everything numba compiles is in this one module on purpose: numba's on-disk cache keys a
+compiled function by the source file that defines it, so a kernel that called compiled code of
+another file could run that code stale after the other file changed.
+
+Layout of the constants ``C`` (float64, built by :mod:`sacclf_core.safety.compiled`):
+``[kind, n, m, k, dt, utol, n_params, 0, lo (m), hi (m), lo_ok (m), hi_ok (m), fd steps (m),
+P (k*k, row-major), params]``; of each output row (:data:`OUT_FIELDS`): ``[status, iterations,
+clipped, slack, multiplier, V, L_fV, vdot at u, vdot at u_rl, v_next_pred, eta, u (m),
+x_pred (n)]``.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+try:
+    import numba
+
+    _jit = numba.njit(cache=True, nogil=True)
+    AVAILABLE = True
+except ImportError:  # pragma: no cover - numba is a dependency; without it the Python path runs
+    def _jit(fn):  # type: ignore[no-redef]
+        return fn
+
+    AVAILABLE = False
+
+#: compiled models (the ``kind`` of :class:`~sacclf_core.systems.base.CompiledModel`)
+NCT, SATELLITE = 1, 2
+MODELS = {"nct": NCT, "satellite": SATELLITE}
+#: row statuses: done; left to the Python path
+OK, PYTHON = 0, 1
+#: the kernel hands a row to the Python path when a value it works with exceeds this in magnitude:
+#: there, Python's float operations can raise OverflowError (its fallbacks), numba's cannot.
+LARGE = 1e100
+#: the output row's scalar fields, then u (m) and x_pred (n)
+OUT_FIELDS = ("status", "iterations", "clipped", "slack", "multiplier", "V", "Lf", "vdot_pred", "vdot_rl",
+              "v_next_pred", "eta")
+N_OUT = len(OUT_FIELDS)
+HEAD = 8  # entries of C before lo
+EPS = 2.220446049250313e-16  # sys.float_info.epsilon
+SAMPLED_MAX_ITER = 8  # as sacclf_core.safety.condition (a test checks that they agree)
+
+
+@_jit
+def _clip(v, a, b):
+    """min(max(v, a), b) with Python's semantics (NaN passes through)."""
+    t = a if a > v else v
+    return b if b < t else t
+
+
+# ----------------------------------------------------------------------------- compiled models
+@_jit
+def _rhs(kind, mp, x, u, out):
+    """f(x) + g(x) u of the model, as its ``nominal_floats``."""
+    if kind == NCT:
+        x1, x2 = x[0], x[1]
+        c = math.cos(2.0 * x1) + 2.0
+        out[0] = -x1 + x2
+        out[1] = -0.5 * x1 - 0.5 * x2 * (1.0 - c * c) + c * u[0]
+    else:
+        q0, q1, q2, q3, wx, wy, wz = x[0], x[1], x[2], x[3], x[4], x[5], x[6]
+        J0, J1, J2 = mp[0], mp[1], mp[2]
+        h0, h1, h2 = J0 * wx, J1 * wy, J2 * wz
+        out[0] = 0.5 * (q3 * wx + q1 * wz - q2 * wy)
+        out[1] = 0.5 * (q3 * wy + q2 * wx - q0 * wz)
+        out[2] = 0.5 * (q3 * wz + q0 * wy - q1 * wx)
+        out[3] = -0.5 * (q0 * wx + q1 * wy + q2 * wz)
+        out[4] = (u[0] - (wy * h2 - wz * h1)) / J0
+        out[5] = (u[1] - (wz * h0 - wx * h2)) / J1
+        out[6] = (u[2] - (wx * h1 - wy * h0)) / J2
+
+
+@_jit
+def _input_matrix(kind, mp, x, g):
+    """g(x), (n, m)."""
+    g[:, :] = 0.0
+    if kind == NCT:
+        g[1, 0] = math.cos(2.0 * x[0]) + 2.0
+    else:
+        for i in range(3):
+            g[4 + i, i] = 1.0 / mp[i]
+
+
+@_jit
+def _error(kind, x, e, Je):
+    """e(x) (k,) and de/dx (k, n), as the systems' ``error`` and ``error_jacobian``."""
+    Je[:, :] = 0.0
+    if kind == NCT:
+        e[0], e[1] = x[0], x[1]
+        Je[0, 0] = Je[1, 1] = 1.0
+    else:
+        s = 1.0 if x[3] >= 0.0 else -1.0
+        for i in range(3):
+            e[i] = s * x[i]
+            e[3 + i] = x[4 + i]
+            Je[i, i] = s
+            Je[3 + i, 4 + i] = 1.0
+
+
+@_jit
+def _normalize(kind, x):
+    """The model's ``normalize_floats``, in place (the satellite's unit quaternion)."""
+    if kind == SATELLITE:
+        norm = math.sqrt(x[0] * x[0] + x[1] * x[1] + x[2] * x[2] + x[3] * x[3])
+        if norm > 0.0 and math.isfinite(norm):
+            for i in range(4):
+                x[i] = x[i] / norm
+
+
+@_jit
+def _step(kind, mp, x, u, dt, out):
+    """One nominal RK4 step of ``dt`` with u held, then :func:`_normalize` (``rk4_floats``)."""
+    n = x.shape[0]
+    k1, k2, k3, k4, y = np.empty(n), np.empty(n), np.empty(n), np.empty(n), np.empty(n)
+    h2, h6 = 0.5 * dt, dt / 6.0
+    _rhs(kind, mp, x, u, k1)
+    for i in range(n):
+        y[i] = x[i] + h2 * k1[i]
+    _rhs(kind, mp, y, u, k2)
+    for i in range(n):
+        y[i] = x[i] + h2 * k2[i]
+    _rhs(kind, mp, y, u, k3)
+    for i in range(n):
+        y[i] = x[i] + dt * k3[i]
+    _rhs(kind, mp, y, u, k4)
+    for i in range(n):
+        out[i] = x[i] + h6 * (k1[i] + 2.0 * k2[i] + 2.0 * k3[i] + k4[i])
+    _normalize(kind, out)
+
+
+@_jit
+def _err_near(e_x, Je, x, x_new, out):
+    """e(x) + de/dx (x_new - x), the error on x's branch."""
+    k, n = Je.shape
+    for i in range(k):
+        s = 0.0
+        for j in range(n):
+            s += Je[i, j] * (x_new[j] - x[j])
+        out[i] = e_x[i] + s
+
+
+@_jit
+def _quad(P, e):
+    """(e'P) e."""
+    k = e.shape[0]
+    q = 0.0
+    for j in range(k):
+        s = 0.0
+        for i in range(k):
+            s += e[i] * P[i, j]
+        q += s * e[j]
+    return q
+
+
+# ----------------------------------------------------------------------------- small linear algebra
+@_jit
+def _cholesky(A, nA, L):
+    """Lower Cholesky factor of A[:nA, :nA] into L (``_linalg.cholesky``); False if not positive definite."""
+    for i in range(nA):
+        for j in range(nA):
+            L[i, j] = 0.0
+    for i in range(nA):
+        for j in range(i + 1):
+            s = A[i, j]
+            for k in range(j):
+                s -= L[i, k] * L[j, k]
+            if i == j:
+                if not s > 0.0:
+                    return False
+                L[i, i] = math.sqrt(s)
+            else:
+                L[i, j] = s / L[j, j]
+    return True
+
+
+@_jit
+def _forward(L, nA, b, y):
+    """Solve L y = b (first nA entries)."""
+    for i in range(nA):
+        s = b[i]
+        for k in range(i):
+            s -= L[i, k] * y[k]
+        y[i] = s / L[i, i]
+
+
+@_jit
+def _cho_solve(L, nA, b, x):
+    """Solve (L L') x = b."""
+    _forward(L, nA, b, x)
+    for i in range(nA - 1, -1, -1):
+        s = x[i]
+        for k in range(i + 1, nA):
+            s -= L[k, i] * x[k]
+        x[i] = s / L[i, i]
+
+
+@_jit
+def _jacobi_eigh(H, d, V):
+    """Eigenvalues d and eigenvectors (columns of V) of symmetric H by cyclic Jacobi (``_linalg.jacobi_eigh``)."""
+    n = H.shape[0]
+    A = H.copy()
+    for i in range(n):
+        for j in range(n):
+            V[i, j] = 1.0 if i == j else 0.0
+    size2 = 0.0
+    for i in range(n):
+        for j in range(n):
+            size2 += A[i, j] * A[i, j]
+    for _ in range(50):
+        off2 = 0.0
+        for p in range(n):
+            for q in range(p + 1, n):
+                off2 += A[p, q] * A[p, q]
+        if off2 <= 1e-30 * size2:
+            break
+        for p in range(n - 1):
+            for q in range(p + 1, n):
+                apq = A[p, q]
+                if apq == 0.0:
+                    continue
+                theta = (A[q, q] - A[p, p]) / (2.0 * apq)
+                t = (1.0 if theta >= 0.0 else -1.0) / (abs(theta) + math.sqrt(theta * theta + 1.0))
+                c = 1.0 / math.sqrt(t * t + 1.0)
+                sn = t * c
+                for r in range(n):
+                    akp, akq = A[r, p], A[r, q]
+                    A[r, p], A[r, q] = c * akp - sn * akq, sn * akp + c * akq
+                for r in range(n):
+                    apk, aqk = A[p, r], A[q, r]
+                    A[p, r], A[q, r] = c * apk - sn * aqk, sn * apk + c * aqk
+                A[p, q] = A[q, p] = 0.0
+                for r in range(n):
+                    vkp, vkq = V[r, p], V[r, q]
+                    V[r, p], V[r, q] = c * vkp - sn * vkq, sn * vkp + c * vkq
+    for i in range(n):
+        d[i] = A[i, i]
+
+
+@_jit
+def _box_qp(Q, r, lo, hi, u_start, u, free, L):
+    """``_linalg.box_qp_lists``: u, the free coordinates and the Cholesky factor of Q_FF.
+
+    Returns (ok, n_free); not ok when Q_FF is not positive definite or 100 iterations end it."""
+    m = r.shape[0]
+    ws = np.empty(m, dtype=np.int64)
+    Qf, rhs, sol, step = np.empty((m, m)), np.empty(m), np.empty(m), np.empty(m)
+    rmax = qmax = umax = 0.0
+    for i in range(m):
+        u[i] = _clip(u_start[i], lo[i], hi[i])
+        ws[i] = -1 if (lo[i] >= hi[i] or u[i] <= lo[i]) else (1 if u[i] >= hi[i] else 0)
+        rmax = max(rmax, abs(r[i]))
+        umax = max(umax, abs(u[i]))
+        for j in range(m):
+            qmax = max(qmax, abs(Q[i, j]))
+    gscale = 1e-13 * (1.0 + rmax + qmax * umax)
+    for _ in range(100):
+        nf = 0
+        for i in range(m):
+            if ws[i] == 0:
+                free[nf] = i
+                nf += 1
+        if nf > 0:
+            for a in range(nf):
+                i = free[a]
+                s = r[i]
+                for j in range(m):
+                    if ws[j] != 0:
+                        s -= Q[i, j] * u[j]
+                rhs[a] = s
+                for b in range(nf):
+                    Qf[a, b] = Q[i, free[b]]
+            if not _cholesky(Qf, nf, L):
+                return False, nf
+            _cho_solve(L, nf, rhs, sol)
+            alpha, block, lower = 1.0, -1, False
+            for a in range(nf):
+                i = free[a]
+                p = sol[a] - u[i]
+                step[a] = p
+                if p < 0.0 and u[i] + p < lo[i]:
+                    t = (lo[i] - u[i]) / p
+                    if t < alpha:
+                        alpha, block, lower = t, i, True
+                elif p > 0.0 and u[i] + p > hi[i]:
+                    t = (hi[i] - u[i]) / p
+                    if t < alpha:
+                        alpha, block, lower = t, i, False
+            for a in range(nf):
+                i = free[a]
+                u[i] = _clip(u[i] + alpha * step[a], lo[i], hi[i])
+            if block >= 0:
+                ws[block] = -1 if lower else 1
+                u[block] = lo[block] if lower else hi[block]
+                continue
+        j_min, mult_min = -1, 0.0
+        for i in range(m):
+            if ws[i] != 0 and lo[i] < hi[i]:
+                grad = -r[i]
+                for j in range(m):
+                    grad += Q[i, j] * u[j]
+                mult = grad if ws[i] < 0 else -grad
+                if mult < mult_min:
+                    j_min, mult_min = i, mult
+        if j_min < 0 or mult_min >= -gscale:
+            return True, nf
+        ws[j_min] = 0
+    return False, 0
+
+
+# ----------------------------------------------------------------------------- the sampled QP's dual
+@_jit
+def _value(H, h, c, u):
+    """q(u) = u'Hu + 2h'u + c (``_Inner.value``)."""
+    m = u.shape[0]
+    q = c
+    for i in range(m):
+        s = 2.0 * h[i]
+        for j in range(m):
+            s += H[i, j] * u[j]
+        q += u[i] * s
+    return q
+
+
+@_jit
+def _curvature(H, d, V):
+    """What ``Curvature(H)`` holds: d (and V when H is not diagonal); returns (diagonal, pd, abs_sum)."""
+    m = H.shape[0]
+    diagonal = True
+    abs_sum = 0.0
+    for i in range(m):
+        d[i] = H[i, i]
+        for j in range(m):
+            abs_sum += abs(H[i, j])
+            if i != j and H[i, j] != 0.0:
+                diagonal = False
+    if not math.isfinite(abs_sum):
+        return diagonal, False, abs_sum
+    if not diagonal:
+        _jacobi_eigh(H, d, V)
+        for i in range(m):
+            d[i] = 0.0 if d[i] < 0.0 else d[i]  # Python's max(d, 0.0)
+    top, low = d[0], d[0]
+    for i in range(1, m):
+        top = d[i] if d[i] > top else top
+        low = d[i] if d[i] < low else low
+    return diagonal, top > 0.0 and low > 1e-12 * top, abs_sum
+
+
+@_jit
+def _inner(lam, ub, H, h, c, diagonal, lo, hi, w, last, u):
+    """u(lambda) into u (and last), as ``_Inner.__call__``; returns (ok, q(u), dq/dlambda)."""
+    m = ub.shape[0]
+    dq = 0.0
+    if lam == 0.0:
+        for i in range(m):
+            u[i] = _clip(ub[i], lo[i], hi[i])
+        for i in range(m):
+            if u[i] == ub[i]:
+                grad = h[i]
+                for j in range(m):
+                    grad += H[i, j] * u[j]
+                dq -= 2.0 * grad * grad / w
+    elif diagonal:
+        for i in range(m):
+            den = w + lam * H[i, i]
+            u_free = (w * ub[i] - lam * h[i]) / den
+            u[i] = _clip(u_free, lo[i], hi[i])
+            if lo[i] < u_free < hi[i]:
+                grad = H[i, i] * u[i] + h[i]
+                dq -= 2.0 * grad * grad / den
+    else:
+        M, r, L, y = np.empty((m, m)), np.empty(m), np.empty((m, m)), np.empty(m)
+        for i in range(m):
+            r[i] = w * ub[i] - lam * h[i]
+            for j in range(m):
+                M[i, j] = lam * H[i, j]
+            M[i, i] += w
+        if not _cholesky(M, m, L):
+            return False, 0.0, 0.0
+        _cho_solve(L, m, r, u)
+        inside = True
+        for i in range(m):
+            s = 0.0
+            for j in range(m):
+                s += H[i, j] * u[j]
+            r[i] = s + h[i]  # Hu + h, reusing r
+            inside = inside and lo[i] < u[i] < hi[i]
+        _forward(L, m, r, y)
+        for i in range(m):
+            dq += y[i] * y[i]
+        dq = -2.0 * dq
+        if not inside:
+            for i in range(m):
+                r[i] = w * ub[i] - lam * h[i]
+            free = np.empty(m, dtype=np.int64)
+            ok, nf = _box_qp(M, r, lo, hi, last, u, free, L)
+            if not ok:
+                return False, 0.0, 0.0
+            dq = 0.0
+            if nf > 0:
+                g = np.empty(nf)
+                for a in range(nf):
+                    i = free[a]
+                    s = 0.0
+                    for j in range(m):
+                        s += H[i, j] * u[j]
+                    g[a] = s + h[i]
+                _forward(L, nf, g, y)
+                for a in range(nf):
+                    dq += y[a] * y[a]
+                dq = -2.0 * dq
+    for i in range(m):
+        last[i] = u[i]
+    return True, _value(H, h, c, u), dq
+
+
+@_jit
+def _interior_root(lam, k_eps, tol, ub_e, h_e, d, V, diagonal, rho2, w, lo, hi, H, h, c, u):
+    """``_Inner.interior_root``: the root where u(lambda) is off the box bounds, into u.
+
+    Returns (status, found, lambda); status ``PYTHON`` where Python's ``**`` would overflow."""
+    m = ub_e.shape[0]
+    if not rho2 > 0.0:
+        return OK, False, lam
+    zc, t2, z = np.empty(m), np.empty(m), np.empty(m)
+    for i in range(m):
+        zc[i] = -h_e[i] / d[i]
+        diff = ub_e[i] - zc[i]
+        if not abs(diff) < LARGE:
+            return PYTHON, False, lam
+        t2[i] = d[i] * w * w * diff ** 2
+    inv_rho = 1.0 / math.sqrt(rho2)
+    converged = False
+    for _ in range(60):
+        s2 = ds2 = 0.0
+        for i in range(m):
+            r = 1.0 / (w + lam * d[i])
+            s2 += t2[i] * r * r
+            ds2 -= 2.0 * d[i] * t2[i] * r * r * r
+        if abs(s2 - rho2) <= tol:
+            converged = True
+            break
+        if not ds2 < 0.0:
+            return OK, False, lam
+        s = math.sqrt(s2)
+        lam_new = lam + (1.0 / s - inv_rho) * 2.0 * s2 * s / ds2
+        lam_new = lam_new if lam_new > 0.0 else 0.0
+        if lam_new >= k_eps:
+            return OK, False, lam
+        if lam_new == lam:
+            converged = True
+            break
+        lam = lam_new
+    if not converged:
+        return OK, False, lam
+    for i in range(m):
+        z[i] = zc[i] + w * (ub_e[i] - zc[i]) / (w + lam * d[i])
+    for i in range(m):
+        if diagonal:
+            u[i] = z[i]
+        else:
+            s = 0.0
+            for j in range(m):
+                s += V[i, j] * z[j]
+            u[i] = s
+    for i in range(m):
+        if not lo[i] < u[i] < hi[i]:
+            return OK, False, lam
+    return OK, abs(_value(H, h, c, u)) <= tol, lam
+
+
+@_jit
+def _newton(lam, q, dq, rho2):
+    """``_Inner.newton``: the Newton step for the root of q(u(lambda)) (NaN when there is none)."""
+    if not dq < 0.0:
+        return math.nan
+    if rho2 > 0.0 and q + rho2 > 0.0:
+        s2 = q + rho2
+        s = math.sqrt(s2)
+        return lam + (1.0 / s - 1.0 / math.sqrt(rho2)) * 2.0 * s2 * s / dq
+    return lam - q / dq
+
+
+@_jit
+def _bracketed_root(start, k_eps, tol, rho2, ub, H, h, c, diagonal, lo, hi, w, last, u):
+    """``_bracketed_root``: into u; returns (ok, slack, lambda)."""
+    m = ub.shape[0]
+    u_b = np.empty(m)
+    lam = start
+    ok, q, dq = _inner(lam, ub, H, h, c, diagonal, lo, hi, w, last, u)
+    if not ok:
+        return False, 0.0, 0.0
+    a, b, lam_b, b_known = 0.0, k_eps, k_eps, False
+    u_b[:] = u
+    for _ in range(200):
+        if math.isnan(q):
+            return False, 0.0, 0.0
+        if abs(q) <= tol:
+            return True, 0.0, lam
+        if q > 0.0:
+            a = lam
+        else:
+            b, lam_b, b_known = lam, lam, True
+            u_b[:] = u
+        if b - a <= 4.0 * EPS * b:
+            break
+        cand = _newton(lam, q, dq, rho2)
+        if not a < cand < b:
+            if not b_known:
+                ok, q_k, _ = _inner(k_eps, ub, H, h, c, diagonal, lo, hi, w, last, u_b)
+                if not ok or math.isnan(q_k):
+                    return False, 0.0, 0.0
+                if q_k > 0.0:
+                    u[:] = u_b
+                    return True, q_k, k_eps
+                b_known = True
+            lo_end = 1e-9 * b if 1e-9 * b > a else a
+            cand = math.sqrt(lo_end * b) if b > 4.0 * a else 0.5 * (a + b)
+        lam = cand
+        ok, q, dq = _inner(lam, ub, H, h, c, diagonal, lo, hi, w, last, u)
+        if not ok:
+            return False, 0.0, 0.0
+    if not b_known:
+        ok, q_k, _ = _inner(k_eps, ub, H, h, c, diagonal, lo, hi, w, last, u_b)
+        if not ok or math.isnan(q_k):
+            return False, 0.0, 0.0
+        if q_k > 0.0:
+            u[:] = u_b
+            return True, q_k, k_eps
+    u[:] = u_b
+    return True, 0.0, lam_b
+
+
+@_jit
+def _solve_sampled(ub, H, h, c, diagonal, pd, abs_sum, d, V, lo, hi, w, k_eps, lam0, u):
+    """``solve_sampled_exact`` (H's curvature given): u into ``u``; returns (status, slack, lambda).
+
+    ``lam0`` < 0 means no guess."""
+    m = ub.shape[0]
+    if not math.isfinite(c) or not math.isfinite(abs_sum):
+        return PYTHON, 0.0, 0.0
+    for i in range(m):
+        if not math.isfinite(h[i]):
+            return PYTHON, 0.0, 0.0
+    last, ub_e, h_e = np.empty(m), np.empty(m), np.empty(m)
+    for i in range(m):
+        last[i] = _clip(ub[i], lo[i], hi[i])
+        u[i] = last[i]
+    if diagonal:
+        ub_e[:] = ub
+        h_e[:] = h
+    else:
+        for i in range(m):
+            s = t = 0.0
+            for j in range(m):
+                s += V[j, i] * ub[j]
+                t += V[j, i] * h[j]
+            ub_e[i], h_e[i] = s, t
+    rho2 = -1.0  # None
+    if pd:
+        rho2 = 0.0
+        for i in range(m):
+            rho2 += h_e[i] * h_e[i] / d[i]
+        rho2 -= c
+    if not _value(H, h, c, u) > 0.0:
+        return OK, 0.0, 0.0
+    span, hsum = 0.0, 0.0
+    for i in range(m):
+        span = max(span, max(abs(lo[i]), abs(hi[i])))
+        hsum += abs(h[i])
+    tol = 1e-13 * (abs(c) + 2.0 * hsum * span + abs_sum * span * span + 1e-300)
+    if not math.isfinite(tol):
+        return PYTHON, 0.0, 0.0
+    has_start = 0.0 < lam0 < k_eps
+    status, found, lam = _interior_root(lam0 if has_start else 0.0, k_eps, tol, ub_e, h_e, d, V, diagonal,
+                                        rho2 if pd else -1.0, w, lo, hi, H, h, c, u)
+    if status != OK:
+        return status, 0.0, 0.0
+    if found:
+        return OK, 0.0, lam
+    ok, slack, lam = _bracketed_root(lam0 if has_start else 0.0, k_eps, tol, rho2 if pd else -1.0, ub, H, h, c,
+                                     diagonal, lo, hi, w, last, u)
+    return (OK if ok else PYTHON), slack, lam
+
+
+# ----------------------------------------------------------------------------- the two conditions
+@_jit
+def _solve_affine(ub, a, b, lo, hi, w, k_eps, u):
+    """``solve_exact`` (the continuous condition): u into ``u``; returns (slack, lambda)."""
+    m = ub.shape[0]
+    s = 2.0 * w
+    dot = 0.0
+    for i in range(m):
+        u[i] = _clip(ub[i], lo[i], hi[i])
+        dot += a[i] * u[i]
+    if b + dot <= 0.0:
+        return 0.0, 0.0
+    c0 = b + dot
+    bps = np.empty(2 * m + 1)
+    nb = 0
+    for i in range(m):
+        if a[i] != 0.0:
+            t_lo = s * (ub[i] - lo[i]) / a[i]
+            t_hi = s * (ub[i] - hi[i]) / a[i]
+            if 0.0 < t_lo < k_eps:
+                bps[nb] = t_lo
+                nb += 1
+            if 0.0 < t_hi < k_eps:
+                bps[nb] = t_hi
+                nb += 1
+    for i in range(1, nb):  # insertion sort, ascending
+        t = bps[i]
+        j = i - 1
+        while j >= 0 and bps[j] > t:
+            bps[j + 1] = bps[j]
+            j -= 1
+        bps[j + 1] = t
+    bps[nb] = k_eps
+    lam_prev, c_prev, lam, found = 0.0, c0, k_eps, False
+    for q in range(nb + 1):
+        t = bps[q]
+        c_t = b
+        for i in range(m):
+            c_t += a[i] * _clip(ub[i] - t * a[i] / s, lo[i], hi[i])
+        if c_t <= 0.0:
+            lam = lam_prev + c_prev * (t - lam_prev) / (c_prev - c_t)
+            found = True
+            break
+        lam_prev, c_prev = t, c_t
+    dot = 0.0
+    for i in range(m):
+        u[i] = _clip(ub[i] - lam * a[i] / s, lo[i], hi[i])
+        dot += a[i] * u[i]
+    if found:
+        return 0.0, lam
+    viol = b + dot
+    return (viol if viol > 0.0 else 0.0), lam
+
+
+@_jit
+def _settle(kind, mp, P, dt, x, e_x, Je, u, e_pred, PG, target, tol, lo, hi, u_s, x_s, e_s):
+    """``SampledCondition._settle``: 0 iterate on, 1 keep u, 2 moved to u_s (x_s, e_s its prediction)."""
+    k, m = PG.shape
+    excess = _quad(P, e_pred) - target
+    grad = np.empty(m)
+    g2 = 0.0
+    for j in range(m):
+        s = 0.0
+        for i in range(k):
+            s += e_pred[i] * PG[i, j]
+        grad[j] = 2.0 * s if lo[j] < u[j] < hi[j] else 0.0
+        g2 += grad[j] * grad[j]
+    if not g2 > 0.0 or abs(excess) > tol * math.sqrt(g2):
+        return 0
+    if excess <= 0.0:
+        return 1
+    step = (1.0 + 1e-3) * excess / g2
+    for j in range(m):
+        u_s[j] = _clip(u[j] - step * grad[j], lo[j], hi[j])
+    _step(kind, mp, x, u_s, dt, x_s)
+    _err_near(e_x, Je, x, x_s, e_s)
+    if _quad(P, e_s) > target:
+        return 0
+    return 2
+
+
+@_jit
+def _sensitivity(kind, mp, P, dt, fd, x, Je, u_ref, x_pred, G, PG, H):
+    """G = de_pred/du at u_ref by forward differences (``SampledCondition.predict_jacobian``),
+    PG = P G and H = G'PG / dt into the arrays; False where H exceeds :data:`LARGE`."""
+    k, n = Je.shape
+    m = u_ref.shape[0]
+    cols, u_j, x_j = np.empty((n, m)), np.empty(m), np.empty(n)
+    for j in range(m):
+        u_j[:] = u_ref
+        u_j[j] += fd[j]
+        _step(kind, mp, x, u_j, dt, x_j)
+        for i in range(n):
+            cols[i, j] = (x_j[i] - x_pred[i]) / fd[j]
+    for i in range(k):
+        for j in range(m):
+            s = 0.0
+            for r in range(n):
+                s += Je[i, r] * cols[r, j]
+            G[i, j] = s
+    for i in range(k):
+        for j in range(m):
+            s = 0.0
+            for r in range(k):
+                s += P[i, r] * G[r, j]
+            PG[i, j] = s
+    for i in range(m):
+        for j in range(m):
+            s = 0.0
+            for r in range(k):
+                s += G[r, i] * PG[r, j]
+            H[i, j] = s / dt
+            if not abs(H[i, j]) < LARGE:
+                return False
+    return True
+
+
+@_jit
+def _sampled(kind, mp, P, dt, utol, fd, x, e_x, Je, V, eta, ub, w, k_eps, lo, hi, u, x_pred):
+    """``SampledCondition._solve_rk4``: u and x_pred into the arrays; returns
+    (status, iterations, slack, lambda, v_next_pred)."""
+    k, n = Je.shape
+    m = ub.shape[0]
+    decay = math.exp(-eta * dt)
+    target = decay * V
+    u_ref, e_pred, e0 = np.empty(m), np.empty(k), np.empty(k)
+    for j in range(m):
+        u_ref[j] = _clip(ub[j], lo[j], hi[j])
+    _step(kind, mp, x, u_ref, dt, x_pred)
+    _err_near(e_x, Je, x, x_pred, e_pred)
+    v_ref = _quad(P, e_pred)
+    if v_ref <= target:
+        u[:] = u_ref
+        return OK, 1, 0.0, 0.0, v_ref
+    G, PG, H = np.empty((k, m)), np.empty((k, m)), np.empty((m, m))
+    if not _sensitivity(kind, mp, P, dt, fd, x, Je, u_ref, x_pred, G, PG, H):
+        return PYTHON, 0, 0.0, 0.0, 0.0
+    d, V_eig = np.empty(m), np.empty((m, m))
+    diagonal, pd, abs_sum = _curvature(H, d, V_eig)
+    h, u_s, x_s, e_s = np.empty(m), np.empty(m), np.empty(n), np.empty(k)
+    hint, slack, lam, iterations = -1.0, 0.0, 0.0, 0
+    for it in range(1, SAMPLED_MAX_ITER + 1):
+        iterations = it
+        for i in range(k):
+            s = 0.0
+            for j in range(m):
+                s += G[i, j] * u_ref[j]
+            e0[i] = e_pred[i] - s
+        for j in range(m):
+            s = 0.0
+            for i in range(k):
+                s += e0[i] * PG[i, j]
+            h[j] = s / dt
+        c = (_quad(P, e0) - decay * V) / dt
+        if not abs(c) < LARGE:
+            return PYTHON, 0, 0.0, 0.0, 0.0
+        status, slack, lam = _solve_sampled(ub, H, h, c, diagonal, pd, abs_sum, d, V_eig, lo, hi, w, k_eps, hint, u)
+        if status != OK:
+            return status, 0, 0.0, 0.0, 0.0
+        _step(kind, mp, x, u, dt, x_pred)
+        _err_near(e_x, Je, x, x_pred, e_pred)
+        moved = 0.0
+        for j in range(m):
+            moved = max(moved, abs(u[j] - u_ref[j]))
+        if moved <= utol:
+            break
+        if 0.0 < lam < k_eps:
+            settled = _settle(kind, mp, P, dt, x, e_x, Je, u, e_pred, PG, target, utol, lo, hi, u_s, x_s, e_s)
+            if settled == 2:
+                u[:] = u_s
+                x_pred[:] = x_s
+                e_pred[:] = e_s
+            if settled != 0:
+                break
+        if lam > 0.0:
+            hint = lam
+        u_ref[:] = u
+    return OK, iterations, slack, lam, _quad(P, e_pred)
+
+
+@_jit
+def _linearise(kind, mp, P, x, e, Je, Lg):
+    """``Linearisation.at``: e, de/dx and L_gV into the arrays; returns (V, L_fV, whether a value
+    is beyond :data:`LARGE` or not finite)."""
+    k, n = Je.shape
+    m = Lg.shape[0]
+    f, g, zero, grad_e, grad_x = np.empty(n), np.empty((n, m)), np.zeros(m), np.empty(k), np.empty(n)
+    _error(kind, x, e, Je)
+    _rhs(kind, mp, x, zero, f)
+    _input_matrix(kind, mp, x, g)
+    V = 0.0
+    for i in range(k):
+        s = 0.0
+        for j in range(k):
+            s += 2.0 * P[i, j] * e[j]
+        grad_e[i] = s
+        V += s * e[i]
+    V = 0.5 * V
+    Lf = 0.0
+    for j in range(n):
+        s = 0.0
+        for i in range(k):
+            s += grad_e[i] * Je[i, j]
+        grad_x[j] = s
+        Lf += s * f[j]
+    big = not (abs(V) < LARGE and abs(Lf) < LARGE)
+    for j in range(m):
+        s = 0.0
+        for i in range(n):
+            s += grad_x[i] * g[i, j]
+        Lg[j] = s
+        big = big or not abs(s) < LARGE
+    for i in range(n):
+        big = big or not abs(x[i]) < LARGE
+    return V, Lf, big
+
+
+# ----------------------------------------------------------------------------- one row, many rows
+@_jit
+def _row(C, x, u_rl, u_prev, k_eta, eta0, beta, k_eps, sampled, out):
+    """One filter step into ``out`` (:data:`OUT_FIELDS`, u, x_pred): what ``CLFQPFilter.filter``
+    computes between its input checks and its result."""
+    kind, n, m, k = int(C[0]), int(C[1]), int(C[2]), int(C[3])
+    dt, utol, n_par = C[4], C[5], int(C[6])
+    o = HEAD
+    lo, hi, lo_ok, hi_ok, fd = C[o:o + m], C[o + m:o + 2 * m], C[o + 2 * m:o + 3 * m], C[o + 3 * m:o + 4 * m], \
+        C[o + 4 * m:o + 5 * m]
+    o += 5 * m
+    P = C[o:o + k * k].copy().reshape((k, k))
+    mp = C[o + k * k:o + k * k + n_par]
+    u, x_pred = out[N_OUT:N_OUT + m], out[N_OUT + m:N_OUT + m + n]
+    out[:N_OUT] = 0.0
+    x_pred[:] = math.nan
+    e, Je, Lg = np.empty(k), np.empty((k, n)), np.empty(m)
+    V, Lf, big = _linearise(kind, mp, P, x, e, Je, Lg)
+    if big:
+        out[0] = PYTHON
+        return
+    eta = eta0 * (1.0 + k_eta)
+    w = 1.0 + beta
+    ub = np.empty(m)
+    for j in range(m):
+        ub[j] = (u_rl[j] + beta * u_prev[j]) / w if beta > 0.0 else u_rl[j]
+    iterations, v_next = 1, math.nan
+    if sampled:
+        status, iterations, slack, lam, v_next = _sampled(kind, mp, P, dt, utol, fd, x, e, Je, V, eta, ub, w, k_eps,
+                                                           lo, hi, u, x_pred)
+        if status != OK:
+            out[0] = status
+            return
+    else:
+        slack, lam = _solve_affine(ub, Lg, Lf + eta * V, lo, hi, w, k_eps, u)
+    # check_into_box
+    if not (0.0 <= slack < math.inf and math.isfinite(lam)):
+        out[0] = PYTHON
+        return
+    clipped = False
+    for j in range(m):
+        if not lo_ok[j] <= u[j] <= hi_ok[j]:
+            out[0] = PYTHON
+            return
+        if not lo[j] <= u[j] <= hi[j]:
+            clipped = True
+    if clipped:
+        for j in range(m):
+            u[j] = min(max(u[j], lo[j]), hi[j])
+        x_pred[:] = math.nan
+    du = dr = 0.0
+    for j in range(m):
+        du += Lg[j] * u[j]
+        dr += Lg[j] * u_rl[j]
+    out[1], out[2], out[3], out[4], out[5] = iterations, 1.0 if clipped else 0.0, slack, lam, V
+    out[6], out[7], out[8], out[9], out[10] = Lf, Lf + du, Lf + dr, v_next, eta
+
+
+@_jit
+def filter_one(C, x, u_rl, u_prev, k_eta, eta0, beta, k_eps, sampled, out):
+    """One step (:func:`_row`) into the row ``out``."""
+    _row(C, x, u_rl, u_prev, k_eta, eta0, beta, k_eps, sampled, out)
+
+
+@_jit
+def filter_rows(C, X, U_rl, U_prev, K_eta, eta0, beta, k_eps, sampled, OUT):
+    """:func:`_row` for each row of X (N, n), U_rl and U_prev (N, m), K_eta (N,) into OUT (N, width)."""
+    for i in range(X.shape[0]):
+        _row(C, X[i], U_rl[i], U_prev[i], K_eta[i], eta0, beta, k_eps, sampled, OUT[i])
+
+
+@_jit
+def values(C, X, out):
+    """V(e(x)) = e'Pe for each row of X (N, n) into out (N,) (``CLFQPFilter.value``)."""
+    kind, n, m, k = int(C[0]), int(C[1]), int(C[2]), int(C[3])
+    o = HEAD + 5 * m
+    P = C[o:o + k * k].copy().reshape((k, k))
+    e, Je = np.empty(k), np.empty((k, n))
+    for r in range(X.shape[0]):
+        _error(kind, X[r], e, Je)
+        out[r] = _quad(P, e)
