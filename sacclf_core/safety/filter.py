@@ -35,6 +35,7 @@ from sacclf_core.clf import QuadraticCLF
 from sacclf_core.config import FilterParams
 from sacclf_core.errors import FilterError, SolverError
 from sacclf_core.safety.adaptive import adapt_k_eta, eta_of
+from sacclf_core.safety.batch import filter_batch
 from sacclf_core.safety.compiled import kernel_for
 from sacclf_core.safety.condition import (
     SAMPLED_MAX_ITER,
@@ -55,11 +56,23 @@ from sacclf_core.safety.guard import (
 )
 from sacclf_core.safety.kernel import N_OUT, OK
 from sacclf_core.safety.report import VIOLATION_ATOL, VIOLATION_RTOL, violates
-from sacclf_core.safety.results import FilterResult, Measurement, ObserveResult
+from sacclf_core.safety.results import BatchResult, FilterResult, Measurement, ObserveResult
 from sacclf_core.safety.sampled import QuadraticConstraint
 from sacclf_core.systems.base import ControlAffineSystem
 
 _clock = time.perf_counter
+
+
+def _plain(a: np.ndarray) -> np.ndarray:
+    """``a`` if it is a C-contiguous, writeable float64 array, else such a copy (what the kernel was
+    compiled for: another layout would compile another specialisation in the middle of a run)."""
+    flags = a.flags
+    if flags.c_contiguous and flags.writeable and a.dtype == _F64:
+        return a
+    return np.array(a, dtype=np.float64)
+
+
+_F64 = np.dtype(np.float64)
 
 
 @dataclass(frozen=True)
@@ -133,6 +146,7 @@ class CLFQPFilter:
         self._last: tuple[np.ndarray, np.ndarray, float, float, np.ndarray | None] | None = None
         #: how many times each fallback of :mod:`sacclf_core.safety.guard` was taken.
         self.fallbacks = FallbackCounter()
+        self._shape_x, self._shape_u = (system.n,), (system.m,)
         #: the compiled step (:mod:`sacclf_core.safety.compiled`), or None: the Python path only
         self.kernel = kernel_for(system, clf.P, self.dt, self._lo, self._hi, self.sampled._fd_steps,
                                  self.sampled._utol) if compiled else None
@@ -213,51 +227,82 @@ class CLFQPFilter:
                 or ``u_rl`` is not finite and ``nonfinite_proposal="raise"``.
         """
         p = self._params
+        if self.kernel is not None and self.kernel_takes(p):
+            res = self._filter_compiled(x, u_rl, p)
+            if res is not None:
+                return res
         x = as_vector("x", x, self.system.n)
         u_rl = as_vector("u_rl", u_rl, self.system.m, finite=self.nonfinite_proposal == "raise")
         u_rl, replaced = sanitize_proposal(u_rl, self.u_prev)
-        if self.kernel is not None and p.backend == "exact" and (p.condition == "continuous" or p.predictor == "rk4"):
-            res = self._filter_compiled(x, u_rl, replaced, p)
-            if res is not None:
-                return res
         return self._filter_python(x, u_rl, replaced, p)
 
-    def _filter_compiled(self, x: np.ndarray, u_rl: np.ndarray, replaced: bool, p: FilterParams) -> FilterResult | None:
-        """:meth:`_filter_python`'s result from the kernel, or None when the kernel hands the step back."""
-        x = x if x.flags.c_contiguous else x.copy()
-        u_rl = u_rl if u_rl.flags.c_contiguous else u_rl.copy()
+    @staticmethod
+    def kernel_takes(p: FilterParams) -> bool:
+        """Whether the compiled kernel does the step for ``p``: the exact backend, and the RK4
+        predictor for the sampled condition."""
+        return p.backend == "exact" and (p.condition == "continuous" or p.predictor == "rk4")
+
+    def filter_batch(self, X: np.ndarray, U_rl: np.ndarray, *, u_prev: np.ndarray | None = None,
+                     k_eta: np.ndarray | float | None = None) -> BatchResult:
+        """Filter N proposals ``U_rl`` (N, m) at N states ``X`` (N, n), row i as :meth:`filter` would
+        with ``u_prev[i]`` and ``k_eta[i]`` as this filter's episode state.
+
+        Stateless: each row's ``u_prev`` (default: the reset value) and ``k_eta`` (default 0) are
+        given, and the filter's own episode state is not read or changed; see
+        :mod:`sacclf_core.safety.batch`. Raises as :func:`~sacclf_core.safety.batch.filter_batch`.
+        """
+        return filter_batch(self, X, U_rl, u_prev=u_prev, k_eta=k_eta)
+
+    def _filter_compiled(self, x: np.ndarray, u_rl: np.ndarray, p: FilterParams) -> FilterResult | None:
+        """:meth:`_filter_python`'s result from the kernel, or None for the Python path to do the step.
+
+        The checks here are only those the kernel needs (float64 vectors of the right shapes); the
+        kernel hands back any step with a value that is not finite or beyond ``kernel.LARGE`` (in
+        x, u_rl or u_prev too), so that the Python path's checks raise or sanitise as before."""
+        try:
+            x, u_rl = _plain(np.asarray(x, dtype=np.float64)), _plain(np.asarray(u_rl, dtype=np.float64))
+        except (TypeError, ValueError):
+            return None
+        if x.shape != self._shape_x or u_rl.shape != self._shape_u:
+            return None
         k_eta, sampled = self.k_eta, p.condition == "sampled"
         t0 = _clock()
-        out = self.kernel.one(x, u_rl, self.u_prev, k_eta, p.eta0, p.beta, p.k_eps, sampled)  # type: ignore[union-attr]
+        out = self.kernel.one(x, u_rl, _plain(self.u_prev), k_eta, p.eta0, p.beta, p.k_eps,  # type: ignore[union-attr]
+                              sampled)
         solve_time = _clock() - t0
         status, iterations, clipped, slack, lam, V, _lf, vdot, vdot_rl, v_next, eta = out[:N_OUT].tolist()
         if status != OK:
             return None
-        m = self.system.m
+        m = self._shape_u[0]
         u = out[N_OUT:N_OUT + m].copy()
         x_pred = out[N_OUT + m:].copy() if sampled and not clipped else None
-        fallback, reason = None, ""
-        if replaced:
-            self.fallbacks.add("nonfinite_proposal")
-            fallback, reason = "nonfinite_proposal", "the proposed command had NaN or inf entries (u_prev used)"
         with self._lock:
             self.u_prev = u
             self._last = (x, u, V, eta, x_pred)
-        return FilterResult(u=u, u_rl=u_rl, slack=slack, eta=eta, k_eta=k_eta, V=V, vdot_pred=vdot, vdot_rl=vdot_rl,
-                            intervened=lam > 0.0, multiplier=lam, backend="exact", solve_time=solve_time,
-                            condition=p.condition, v_next_pred=v_next, iterations=int(iterations), fallback=fallback,
-                            fallback_reason=reason)
+        return FilterResult.of(u, u_rl, slack, eta, k_eta, V, vdot, vdot_rl, lam > 0.0, lam, "exact", solve_time,
+                               p.condition, v_next, int(iterations), None, "")
 
     def _filter_python(self, x: np.ndarray, u_rl: np.ndarray, replaced: bool, p: FilterParams) -> FilterResult:
         """The step in Python: the reference, and the path of every case the kernel does not take."""
+        res, x_pred = self.step_python(x, u_rl, replaced, p, self.u_prev, self.k_eta)
+        with self._lock:
+            self.u_prev = res.u
+            self._last = (x, res.u, res.V, res.eta, x_pred)
+        return res
+
+    def step_python(self, x: np.ndarray, u_rl: np.ndarray, replaced: bool, p: FilterParams, u_prev: np.ndarray,
+                    k_eta: float) -> tuple[FilterResult, np.ndarray | None]:
+        """The Python step from ``u_prev`` and ``k_eta``, changing no episode state (fallbacks are
+        counted); the result and the prediction ``observe()`` would use (None: predict again).
+
+        ``x`` and ``u_rl`` are checked vectors (``u_rl`` sanitised, ``replaced`` saying whether it was)."""
         lin = self._linearise(x)
         V, Lf, Lg = lin.V, lin.Lf, lin.Lg
         if not (math.isfinite(V) and math.isfinite(Lf) and np.all(np.isfinite(Lg))):
             raise NonFiniteError(f"the CLF Lie derivatives are not finite at x={x.tolist()}")
-        k_eta = self.k_eta
         eta = eta_of(k_eta, p.eta0)
         weight = 1.0 + p.beta
-        u_bar = (u_rl + p.beta * self.u_prev) / weight if p.beta > 0.0 else u_rl
+        u_bar = (u_rl + p.beta * u_prev) / weight if p.beta > 0.0 else u_rl
         guarded = self._solve(lin, eta, u_bar, weight, p)
         res, fallback, reason = guarded.solve, guarded.fallback, guarded.reason
         sol = res.solution
@@ -268,9 +313,6 @@ class CLFQPFilter:
         if fallback is not None and fallback != "nonfinite_proposal":
             self.fallbacks.add(fallback)
         u = sol.u
-        with self._lock:
-            self.u_prev = u
-            self._last = (x, u, V, eta, res.x_pred)
         return FilterResult(
             u=u,
             u_rl=u_rl,
@@ -289,7 +331,7 @@ class CLFQPFilter:
             iterations=res.iterations,
             fallback=fallback,
             fallback_reason=reason,
-        )
+        ), res.x_pred
 
     def _solve(self, lin: Linearisation, eta: float, u_bar: np.ndarray, weight: float, p: FilterParams) -> _Guarded:
         """The QP with the fallbacks of :mod:`sacclf_core.safety.guard`; the command is inside the box."""
@@ -442,6 +484,7 @@ __all__ = [
     "SAMPLED_UTOL",
     "VIOLATION_ATOL",
     "VIOLATION_RTOL",
+    "BatchResult",
     "CLFQPFilter",
     "FilterResult",
     "Measurement",

@@ -56,8 +56,10 @@ NCT, SATELLITE = 1, 2
 MODELS = {"nct": NCT, "satellite": SATELLITE}
 #: row statuses: done; left to the Python path
 OK, PYTHON = 0, 1
-#: the kernel hands a row to the Python path when a value it works with exceeds this in magnitude:
-#: there, Python's float operations can raise OverflowError (its fallbacks), numba's cannot.
+#: the kernel hands a row to the Python path when a value it works with (the state, the proposal,
+#: u_prev, V and its Lie derivatives, the sampled QP's data) is not finite or exceeds this in
+#: magnitude: there the Python path's checks raise or sanitise, and its float operations can raise
+#: OverflowError (its fallbacks) where numba's cannot.
 LARGE = 1e100
 #: the output row's scalar fields, then u (m) and x_pred (n)
 OUT_FIELDS = ("status", "iterations", "clipped", "slack", "multiplier", "V", "Lf", "vdot_pred", "vdot_rl",
@@ -135,10 +137,10 @@ def _normalize(kind, x):
 
 
 @_jit
-def _step(kind, mp, x, u, dt, out):
-    """One nominal RK4 step of ``dt`` with u held, then :func:`_normalize` (``rk4_floats``)."""
+def _step(kind, mp, x, u, dt, out, S):
+    """One nominal RK4 step of ``dt`` with u held, then :func:`_normalize` (``rk4_floats``); S (5, n) scratch."""
     n = x.shape[0]
-    k1, k2, k3, k4, y = np.empty(n), np.empty(n), np.empty(n), np.empty(n), np.empty(n)
+    k1, k2, k3, k4, y = S[0], S[1], S[2], S[3], S[4]
     h2, h6 = 0.5 * dt, dt / 6.0
     _rhs(kind, mp, x, u, k1)
     for i in range(n):
@@ -222,10 +224,11 @@ def _cho_solve(L, nA, b, x):
 
 
 @_jit
-def _jacobi_eigh(H, d, V):
-    """Eigenvalues d and eigenvectors (columns of V) of symmetric H by cyclic Jacobi (``_linalg.jacobi_eigh``)."""
+def _jacobi_eigh(H, d, V, A):
+    """Eigenvalues d and eigenvectors (columns of V) of symmetric H by cyclic Jacobi (``_linalg.jacobi_eigh``);
+    A (n, n) scratch."""
     n = H.shape[0]
-    A = H.copy()
+    A[:, :] = H
     for i in range(n):
         for j in range(n):
             V[i, j] = 1.0 if i == j else 0.0
@@ -264,13 +267,12 @@ def _jacobi_eigh(H, d, V):
 
 
 @_jit
-def _box_qp(Q, r, lo, hi, u_start, u, free, L):
-    """``_linalg.box_qp_lists``: u, the free coordinates and the Cholesky factor of Q_FF.
+def _box_qp(Q, r, lo, hi, u_start, u, free, L, ws, Qf, rhs, sol, step):
+    """``_linalg.box_qp_lists``: u, the free coordinates and the Cholesky factor of Q_FF (ws, Qf,
+    rhs, sol, step: scratch).
 
     Returns (ok, n_free); not ok when Q_FF is not positive definite or 100 iterations end it."""
     m = r.shape[0]
-    ws = np.empty(m, dtype=np.int64)
-    Qf, rhs, sol, step = np.empty((m, m)), np.empty(m), np.empty(m), np.empty(m)
     rmax = qmax = umax = 0.0
     for i in range(m):
         u[i] = _clip(u_start[i], lo[i], hi[i])
@@ -349,7 +351,7 @@ def _value(H, h, c, u):
 
 
 @_jit
-def _curvature(H, d, V):
+def _curvature(H, d, V, A):
     """What ``Curvature(H)`` holds: d (and V when H is not diagonal); returns (diagonal, pd, abs_sum)."""
     m = H.shape[0]
     diagonal = True
@@ -363,7 +365,7 @@ def _curvature(H, d, V):
     if not math.isfinite(abs_sum):
         return diagonal, False, abs_sum
     if not diagonal:
-        _jacobi_eigh(H, d, V)
+        _jacobi_eigh(H, d, V, A)
         for i in range(m):
             d[i] = 0.0 if d[i] < 0.0 else d[i]  # Python's max(d, 0.0)
     top, low = d[0], d[0]
@@ -374,8 +376,10 @@ def _curvature(H, d, V):
 
 
 @_jit
-def _inner(lam, ub, H, h, c, diagonal, lo, hi, w, last, u):
-    """u(lambda) into u (and last), as ``_Inner.__call__``; returns (ok, q(u), dq/dlambda)."""
+def _inner(lam, ub, H, h, c, diagonal, lo, hi, w, last, u, Wm, Wmm, Wi):
+    """u(lambda) into u (and last), as ``_Inner.__call__``; returns (ok, q(u), dq/dlambda).
+
+    Scratch: rows 0-5 of Wm (m), 0-2 of Wmm (m, m), Wi (2, m)."""
     m = ub.shape[0]
     dq = 0.0
     if lam == 0.0:
@@ -396,7 +400,7 @@ def _inner(lam, ub, H, h, c, diagonal, lo, hi, w, last, u):
                 grad = H[i, i] * u[i] + h[i]
                 dq -= 2.0 * grad * grad / den
     else:
-        M, r, L, y = np.empty((m, m)), np.empty(m), np.empty((m, m)), np.empty(m)
+        M, r, L, y = Wmm[0], Wm[0], Wmm[1], Wm[1]
         for i in range(m):
             r[i] = w * ub[i] - lam * h[i]
             for j in range(m):
@@ -419,13 +423,13 @@ def _inner(lam, ub, H, h, c, diagonal, lo, hi, w, last, u):
         if not inside:
             for i in range(m):
                 r[i] = w * ub[i] - lam * h[i]
-            free = np.empty(m, dtype=np.int64)
-            ok, nf = _box_qp(M, r, lo, hi, last, u, free, L)
+            free = Wi[1]
+            ok, nf = _box_qp(M, r, lo, hi, last, u, free, L, Wi[0], Wmm[2], Wm[2], Wm[3], Wm[4])
             if not ok:
                 return False, 0.0, 0.0
             dq = 0.0
             if nf > 0:
-                g = np.empty(nf)
+                g = Wm[5]
                 for a in range(nf):
                     i = free[a]
                     s = 0.0
@@ -442,14 +446,15 @@ def _inner(lam, ub, H, h, c, diagonal, lo, hi, w, last, u):
 
 
 @_jit
-def _interior_root(lam, k_eps, tol, ub_e, h_e, d, V, diagonal, rho2, w, lo, hi, H, h, c, u):
+def _interior_root(lam, k_eps, tol, ub_e, h_e, d, V, diagonal, rho2, w, lo, hi, H, h, c, u, Wm):
     """``_Inner.interior_root``: the root where u(lambda) is off the box bounds, into u.
 
-    Returns (status, found, lambda); status ``PYTHON`` where Python's ``**`` would overflow."""
+    Returns (status, found, lambda); status ``PYTHON`` where Python's ``**`` would overflow. Scratch:
+    rows 6-8 of Wm."""
     m = ub_e.shape[0]
     if not rho2 > 0.0:
         return OK, False, lam
-    zc, t2, z = np.empty(m), np.empty(m), np.empty(m)
+    zc, t2, z = Wm[6], Wm[7], Wm[8]
     for i in range(m):
         zc[i] = -h_e[i] / d[i]
         diff = ub_e[i] - zc[i]
@@ -509,12 +514,11 @@ def _newton(lam, q, dq, rho2):
 
 
 @_jit
-def _bracketed_root(start, k_eps, tol, rho2, ub, H, h, c, diagonal, lo, hi, w, last, u):
-    """``_bracketed_root``: into u; returns (ok, slack, lambda)."""
-    m = ub.shape[0]
-    u_b = np.empty(m)
+def _bracketed_root(start, k_eps, tol, rho2, ub, H, h, c, diagonal, lo, hi, w, last, u, Wm, Wmm, Wi):
+    """``_bracketed_root``: into u; returns (ok, slack, lambda). Scratch: rows 0-5 and 9 of Wm."""
+    u_b = Wm[9]
     lam = start
-    ok, q, dq = _inner(lam, ub, H, h, c, diagonal, lo, hi, w, last, u)
+    ok, q, dq = _inner(lam, ub, H, h, c, diagonal, lo, hi, w, last, u, Wm, Wmm, Wi)
     if not ok:
         return False, 0.0, 0.0
     a, b, lam_b, b_known = 0.0, k_eps, k_eps, False
@@ -534,7 +538,7 @@ def _bracketed_root(start, k_eps, tol, rho2, ub, H, h, c, diagonal, lo, hi, w, l
         cand = _newton(lam, q, dq, rho2)
         if not a < cand < b:
             if not b_known:
-                ok, q_k, _ = _inner(k_eps, ub, H, h, c, diagonal, lo, hi, w, last, u_b)
+                ok, q_k, _ = _inner(k_eps, ub, H, h, c, diagonal, lo, hi, w, last, u_b, Wm, Wmm, Wi)
                 if not ok or math.isnan(q_k):
                     return False, 0.0, 0.0
                 if q_k > 0.0:
@@ -544,11 +548,11 @@ def _bracketed_root(start, k_eps, tol, rho2, ub, H, h, c, diagonal, lo, hi, w, l
             lo_end = 1e-9 * b if 1e-9 * b > a else a
             cand = math.sqrt(lo_end * b) if b > 4.0 * a else 0.5 * (a + b)
         lam = cand
-        ok, q, dq = _inner(lam, ub, H, h, c, diagonal, lo, hi, w, last, u)
+        ok, q, dq = _inner(lam, ub, H, h, c, diagonal, lo, hi, w, last, u, Wm, Wmm, Wi)
         if not ok:
             return False, 0.0, 0.0
     if not b_known:
-        ok, q_k, _ = _inner(k_eps, ub, H, h, c, diagonal, lo, hi, w, last, u_b)
+        ok, q_k, _ = _inner(k_eps, ub, H, h, c, diagonal, lo, hi, w, last, u_b, Wm, Wmm, Wi)
         if not ok or math.isnan(q_k):
             return False, 0.0, 0.0
         if q_k > 0.0:
@@ -559,17 +563,17 @@ def _bracketed_root(start, k_eps, tol, rho2, ub, H, h, c, diagonal, lo, hi, w, l
 
 
 @_jit
-def _solve_sampled(ub, H, h, c, diagonal, pd, abs_sum, d, V, lo, hi, w, k_eps, lam0, u):
+def _solve_sampled(ub, H, h, c, diagonal, pd, abs_sum, d, V, lo, hi, w, k_eps, lam0, u, Wm, Wmm, Wi):
     """``solve_sampled_exact`` (H's curvature given): u into ``u``; returns (status, slack, lambda).
 
-    ``lam0`` < 0 means no guess."""
+    ``lam0`` < 0 means no guess. Scratch: rows 0-12 of Wm, 0-2 of Wmm, Wi."""
     m = ub.shape[0]
     if not math.isfinite(c) or not math.isfinite(abs_sum):
         return PYTHON, 0.0, 0.0
     for i in range(m):
         if not math.isfinite(h[i]):
             return PYTHON, 0.0, 0.0
-    last, ub_e, h_e = np.empty(m), np.empty(m), np.empty(m)
+    last, ub_e, h_e = Wm[10], Wm[11], Wm[12]
     for i in range(m):
         last[i] = _clip(ub[i], lo[i], hi[i])
         u[i] = last[i]
@@ -600,20 +604,20 @@ def _solve_sampled(ub, H, h, c, diagonal, pd, abs_sum, d, V, lo, hi, w, k_eps, l
         return PYTHON, 0.0, 0.0
     has_start = 0.0 < lam0 < k_eps
     status, found, lam = _interior_root(lam0 if has_start else 0.0, k_eps, tol, ub_e, h_e, d, V, diagonal,
-                                        rho2 if pd else -1.0, w, lo, hi, H, h, c, u)
+                                        rho2 if pd else -1.0, w, lo, hi, H, h, c, u, Wm)
     if status != OK:
         return status, 0.0, 0.0
     if found:
         return OK, 0.0, lam
     ok, slack, lam = _bracketed_root(lam0 if has_start else 0.0, k_eps, tol, rho2 if pd else -1.0, ub, H, h, c,
-                                     diagonal, lo, hi, w, last, u)
+                                     diagonal, lo, hi, w, last, u, Wm, Wmm, Wi)
     return (OK if ok else PYTHON), slack, lam
 
 
 # ----------------------------------------------------------------------------- the two conditions
 @_jit
-def _solve_affine(ub, a, b, lo, hi, w, k_eps, u):
-    """``solve_exact`` (the continuous condition): u into ``u``; returns (slack, lambda)."""
+def _solve_affine(ub, a, b, lo, hi, w, k_eps, u, bps):
+    """``solve_exact`` (the continuous condition): u into ``u``; returns (slack, lambda). bps: (2m + 1) scratch."""
     m = ub.shape[0]
     s = 2.0 * w
     dot = 0.0
@@ -623,7 +627,6 @@ def _solve_affine(ub, a, b, lo, hi, w, k_eps, u):
     if b + dot <= 0.0:
         return 0.0, 0.0
     c0 = b + dot
-    bps = np.empty(2 * m + 1)
     nb = 0
     for i in range(m):
         if a[i] != 0.0:
@@ -665,11 +668,10 @@ def _solve_affine(ub, a, b, lo, hi, w, k_eps, u):
 
 
 @_jit
-def _settle(kind, mp, P, dt, x, e_x, Je, u, e_pred, PG, target, tol, lo, hi, u_s, x_s, e_s):
+def _settle(kind, mp, P, dt, x, e_x, Je, u, e_pred, PG, target, tol, lo, hi, u_s, x_s, e_s, grad, S):
     """``SampledCondition._settle``: 0 iterate on, 1 keep u, 2 moved to u_s (x_s, e_s its prediction)."""
     k, m = PG.shape
     excess = _quad(P, e_pred) - target
-    grad = np.empty(m)
     g2 = 0.0
     for j in range(m):
         s = 0.0
@@ -684,7 +686,7 @@ def _settle(kind, mp, P, dt, x, e_x, Je, u, e_pred, PG, target, tol, lo, hi, u_s
     step = (1.0 + 1e-3) * excess / g2
     for j in range(m):
         u_s[j] = _clip(u[j] - step * grad[j], lo[j], hi[j])
-    _step(kind, mp, x, u_s, dt, x_s)
+    _step(kind, mp, x, u_s, dt, x_s, S)
     _err_near(e_x, Je, x, x_s, e_s)
     if _quad(P, e_s) > target:
         return 0
@@ -692,16 +694,15 @@ def _settle(kind, mp, P, dt, x, e_x, Je, u, e_pred, PG, target, tol, lo, hi, u_s
 
 
 @_jit
-def _sensitivity(kind, mp, P, dt, fd, x, Je, u_ref, x_pred, G, PG, H):
+def _sensitivity(kind, mp, P, dt, fd, x, Je, u_ref, x_pred, G, PG, H, cols, u_j, x_j, S):
     """G = de_pred/du at u_ref by forward differences (``SampledCondition.predict_jacobian``),
     PG = P G and H = G'PG / dt into the arrays; False where H exceeds :data:`LARGE`."""
     k, n = Je.shape
     m = u_ref.shape[0]
-    cols, u_j, x_j = np.empty((n, m)), np.empty(m), np.empty(n)
     for j in range(m):
         u_j[:] = u_ref
         u_j[j] += fd[j]
-        _step(kind, mp, x, u_j, dt, x_j)
+        _step(kind, mp, x, u_j, dt, x_j, S)
         for i in range(n):
             cols[i, j] = (x_j[i] - x_pred[i]) / fd[j]
     for i in range(k):
@@ -728,28 +729,30 @@ def _sensitivity(kind, mp, P, dt, fd, x, Je, u_ref, x_pred, G, PG, H):
 
 
 @_jit
-def _sampled(kind, mp, P, dt, utol, fd, x, e_x, Je, V, eta, ub, w, k_eps, lo, hi, u, x_pred):
+def _sampled(kind, mp, P, dt, utol, fd, x, e_x, Je, V, eta, ub, w, k_eps, lo, hi, u, x_pred, W):
     """``SampledCondition._solve_rk4``: u and x_pred into the arrays; returns
-    (status, iterations, slack, lambda, v_next_pred)."""
-    k, n = Je.shape
+    (status, iterations, slack, lambda, v_next_pred). W: the workspace (:func:`workspace`)."""
+    k = Je.shape[0]
     m = ub.shape[0]
+    Sn, Sk, Sm, Smm, Si, Snm, Skm, _, _ = W
+    S = Sn[0:5]
     decay = math.exp(-eta * dt)
     target = decay * V
-    u_ref, e_pred, e0 = np.empty(m), np.empty(k), np.empty(k)
+    u_ref, e_pred, e0 = Sm[16], Sk[1], Sk[2]
     for j in range(m):
         u_ref[j] = _clip(ub[j], lo[j], hi[j])
-    _step(kind, mp, x, u_ref, dt, x_pred)
+    _step(kind, mp, x, u_ref, dt, x_pred, S)
     _err_near(e_x, Je, x, x_pred, e_pred)
     v_ref = _quad(P, e_pred)
     if v_ref <= target:
         u[:] = u_ref
         return OK, 1, 0.0, 0.0, v_ref
-    G, PG, H = np.empty((k, m)), np.empty((k, m)), np.empty((m, m))
-    if not _sensitivity(kind, mp, P, dt, fd, x, Je, u_ref, x_pred, G, PG, H):
+    G, PG, H = Skm[0], Skm[1], Smm[4]
+    if not _sensitivity(kind, mp, P, dt, fd, x, Je, u_ref, x_pred, G, PG, H, Snm[1], Sm[17], Sn[5], S):
         return PYTHON, 0, 0.0, 0.0, 0.0
-    d, V_eig = np.empty(m), np.empty((m, m))
-    diagonal, pd, abs_sum = _curvature(H, d, V_eig)
-    h, u_s, x_s, e_s = np.empty(m), np.empty(m), np.empty(n), np.empty(k)
+    d, V_eig = Sm[20], Smm[5]
+    diagonal, pd, abs_sum = _curvature(H, d, V_eig, Smm[3])
+    h, u_s, x_s, e_s = Sm[19], Sm[18], Sn[6], Sk[3]
     hint, slack, lam, iterations = -1.0, 0.0, 0.0, 0
     for it in range(1, SAMPLED_MAX_ITER + 1):
         iterations = it
@@ -766,10 +769,11 @@ def _sampled(kind, mp, P, dt, utol, fd, x, e_x, Je, V, eta, ub, w, k_eps, lo, hi
         c = (_quad(P, e0) - decay * V) / dt
         if not abs(c) < LARGE:
             return PYTHON, 0, 0.0, 0.0, 0.0
-        status, slack, lam = _solve_sampled(ub, H, h, c, diagonal, pd, abs_sum, d, V_eig, lo, hi, w, k_eps, hint, u)
+        status, slack, lam = _solve_sampled(ub, H, h, c, diagonal, pd, abs_sum, d, V_eig, lo, hi, w, k_eps, hint, u,
+                                            Sm, Smm, Si)
         if status != OK:
             return status, 0, 0.0, 0.0, 0.0
-        _step(kind, mp, x, u, dt, x_pred)
+        _step(kind, mp, x, u, dt, x_pred, S)
         _err_near(e_x, Je, x, x_pred, e_pred)
         moved = 0.0
         for j in range(m):
@@ -777,7 +781,8 @@ def _sampled(kind, mp, P, dt, utol, fd, x, e_x, Je, V, eta, ub, w, k_eps, lo, hi
         if moved <= utol:
             break
         if 0.0 < lam < k_eps:
-            settled = _settle(kind, mp, P, dt, x, e_x, Je, u, e_pred, PG, target, utol, lo, hi, u_s, x_s, e_s)
+            settled = _settle(kind, mp, P, dt, x, e_x, Je, u, e_pred, PG, target, utol, lo, hi, u_s, x_s, e_s,
+                              Sm[21], S)
             if settled == 2:
                 u[:] = u_s
                 x_pred[:] = x_s
@@ -791,12 +796,14 @@ def _sampled(kind, mp, P, dt, utol, fd, x, e_x, Je, V, eta, ub, w, k_eps, lo, hi
 
 
 @_jit
-def _linearise(kind, mp, P, x, e, Je, Lg):
+def _linearise(kind, mp, P, x, e, Je, Lg, W):
     """``Linearisation.at``: e, de/dx and L_gV into the arrays; returns (V, L_fV, whether a value
     is beyond :data:`LARGE` or not finite)."""
     k, n = Je.shape
     m = Lg.shape[0]
-    f, g, zero, grad_e, grad_x = np.empty(n), np.empty((n, m)), np.zeros(m), np.empty(k), np.empty(n)
+    Sn, Sk, Sm, _, _, Snm, _, _, _ = W
+    f, g, zero, grad_e, grad_x = Sn[7], Snm[0], Sm[15], Sk[4], Sn[8]
+    zero[:] = 0.0
     _error(kind, x, e, Je)
     _rhs(kind, mp, x, zero, f)
     _input_matrix(kind, mp, x, g)
@@ -827,41 +834,64 @@ def _linearise(kind, mp, P, x, e, Je, Lg):
     return V, Lf, big
 
 
+@_jit
+def _beyond(a):
+    """Whether an entry of ``a`` is not finite or beyond :data:`LARGE` in magnitude."""
+    out = False
+    for i in range(a.shape[0]):  # a loop rather than any() over a generator, which numba does not compile
+        out = out or not abs(a[i]) < LARGE
+    return out
+
+
 # ----------------------------------------------------------------------------- one row, many rows
 @_jit
-def _row(C, x, u_rl, u_prev, k_eta, eta0, beta, k_eps, sampled, out):
+def workspace(C):
+    """The scratch arrays of :func:`_row` for the constants C, allocated once per call or batch:
+    (S_n (10, n), S_k (6, k), S_m (24, m), S_mm (6, m, m), S_i (2, m) int, S_nm (2, n, m),
+    S_km (2, k, m), de/dx (k, n), breakpoints (2m + 1)) and P (k, k). Each function takes fixed rows of them."""
+    n, m, k = int(C[1]), int(C[2]), int(C[3])
+    o = HEAD + 5 * m
+    P = np.empty((k, k))
+    for i in range(k):
+        for j in range(k):
+            P[i, j] = C[o + i * k + j]
+    return (np.empty((10, n)), np.empty((6, k)), np.empty((24, m)), np.empty((6, m, m)), np.zeros((2, m), np.int64),
+            np.empty((2, n, m)), np.empty((2, k, m)), np.empty((k, n)), np.empty(2 * m + 1)), P
+
+
+@_jit
+def _row(C, P, W, x, u_rl, u_prev, k_eta, eta0, beta, k_eps, sampled, out):
     """One filter step into ``out`` (:data:`OUT_FIELDS`, u, x_pred): what ``CLFQPFilter.filter``
-    computes between its input checks and its result."""
+    computes between its input checks and its result. P and W from :func:`workspace`."""
     kind, n, m, k = int(C[0]), int(C[1]), int(C[2]), int(C[3])
     dt, utol, n_par = C[4], C[5], int(C[6])
     o = HEAD
     lo, hi, lo_ok, hi_ok, fd = C[o:o + m], C[o + m:o + 2 * m], C[o + 2 * m:o + 3 * m], C[o + 3 * m:o + 4 * m], \
         C[o + 4 * m:o + 5 * m]
     o += 5 * m
-    P = C[o:o + k * k].copy().reshape((k, k))
     mp = C[o + k * k:o + k * k + n_par]
     u, x_pred = out[N_OUT:N_OUT + m], out[N_OUT + m:N_OUT + m + n]
     out[:N_OUT] = 0.0
     x_pred[:] = math.nan
-    e, Je, Lg = np.empty(k), np.empty((k, n)), np.empty(m)
-    V, Lf, big = _linearise(kind, mp, P, x, e, Je, Lg)
-    if big:
+    e, Je, Lg = W[1][0], W[7], W[2][13]
+    V, Lf, big = _linearise(kind, mp, P, x, e, Je, Lg, W)
+    if big or _beyond(u_rl) or _beyond(u_prev):
         out[0] = PYTHON
         return
     eta = eta0 * (1.0 + k_eta)
     w = 1.0 + beta
-    ub = np.empty(m)
+    ub = W[2][14]
     for j in range(m):
         ub[j] = (u_rl[j] + beta * u_prev[j]) / w if beta > 0.0 else u_rl[j]
     iterations, v_next = 1, math.nan
     if sampled:
         status, iterations, slack, lam, v_next = _sampled(kind, mp, P, dt, utol, fd, x, e, Je, V, eta, ub, w, k_eps,
-                                                           lo, hi, u, x_pred)
+                                                           lo, hi, u, x_pred, W)
         if status != OK:
             out[0] = status
             return
     else:
-        slack, lam = _solve_affine(ub, Lg, Lf + eta * V, lo, hi, w, k_eps, u)
+        slack, lam = _solve_affine(ub, Lg, Lf + eta * V, lo, hi, w, k_eps, u, W[8])
     # check_into_box
     if not (0.0 <= slack < math.inf and math.isfinite(lam)):
         out[0] = PYTHON
@@ -888,14 +918,16 @@ def _row(C, x, u_rl, u_prev, k_eta, eta0, beta, k_eps, sampled, out):
 @_jit
 def filter_one(C, x, u_rl, u_prev, k_eta, eta0, beta, k_eps, sampled, out):
     """One step (:func:`_row`) into the row ``out``."""
-    _row(C, x, u_rl, u_prev, k_eta, eta0, beta, k_eps, sampled, out)
+    W, P = workspace(C)
+    _row(C, P, W, x, u_rl, u_prev, k_eta, eta0, beta, k_eps, sampled, out)
 
 
 @_jit
 def filter_rows(C, X, U_rl, U_prev, K_eta, eta0, beta, k_eps, sampled, OUT):
     """:func:`_row` for each row of X (N, n), U_rl and U_prev (N, m), K_eta (N,) into OUT (N, width)."""
+    W, P = workspace(C)
     for i in range(X.shape[0]):
-        _row(C, X[i], U_rl[i], U_prev[i], K_eta[i], eta0, beta, k_eps, sampled, OUT[i])
+        _row(C, P, W, X[i], U_rl[i], U_prev[i], K_eta[i], eta0, beta, k_eps, sampled, OUT[i])
 
 
 @_jit

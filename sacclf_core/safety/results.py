@@ -55,6 +55,20 @@ class FilterResult:
     fallback: str | None = None
     fallback_reason: str = ""
 
+    @classmethod
+    def of(cls, u: np.ndarray, u_rl: np.ndarray, slack: float, eta: float, k_eta: float, V: float, vdot_pred: float,
+           vdot_rl: float, intervened: bool, multiplier: float, backend: str, solve_time: float, condition: str,
+           v_next_pred: float, iterations: int, fallback: str | None, fallback_reason: str) -> FilterResult:
+        """The result with these fields, in their order: the same object as the constructor's, built
+        without the frozen dataclass's per-field ``object.__setattr__`` (a few us, the compiled
+        filter step's budget)."""
+        res = object.__new__(cls)
+        res.__dict__.update(u=u, u_rl=u_rl, slack=slack, eta=eta, k_eta=k_eta, V=V, vdot_pred=vdot_pred,
+                            vdot_rl=vdot_rl, intervened=intervened, multiplier=multiplier, backend=backend,
+                            solve_time=solve_time, condition=condition, v_next_pred=v_next_pred,
+                            iterations=iterations, fallback=fallback, fallback_reason=fallback_reason)
+        return res
+
 
 @dataclass(frozen=True)
 class ObserveResult:

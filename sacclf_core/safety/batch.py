@@ -1,0 +1,129 @@
+"""The filter over a batch: N states and N proposals at once, each row as one ``filter()`` call.
+
+:func:`filter_batch` (``CLFQPFilter.filter_batch``) is stateless. Each row brings its own
+episode state, ``u_prev`` (the last command applied in that row's episode, for the beta
+smoothing) and ``k_eta`` (that episode's eta(t) gain); the filter's own ``u_prev``, ``k_eta`` and
+pending ``observe()`` are neither read nor changed. Row i's result is what ``filter()`` returns
+on a filter whose ``u_prev`` and ``k_eta`` are row i's, number for number: the rows run the same
+compiled step (:func:`sacclf_core.safety.kernel.filter_rows`, one call for the batch), and a row
+the kernel hands back runs the same Python step (``CLFQPFilter.step_python``). A vectorised
+environment keeps one ``u_prev`` row and one ``k_eta`` per environment: after the step it takes
+``result.u`` as the next ``u_prev``, and updates ``k_eta`` from ``result.x_pred`` and the state
+reached (:func:`sacclf_core.safety.adaptive.adapt_k_eta`, as ``observe()`` does).
+"""
+
+from __future__ import annotations
+
+import time
+from typing import TYPE_CHECKING
+
+import numpy as np
+
+from sacclf_core.config import FilterParams
+from sacclf_core.errors import FilterError
+from sacclf_core.safety.guard import NonFiniteError, sanitize_proposal
+from sacclf_core.safety.kernel import N_OUT, OK, OUT_FIELDS, PYTHON
+from sacclf_core.safety.results import BatchResult
+
+if TYPE_CHECKING:
+    from sacclf_core.safety.filter import CLFQPFilter
+
+_COL = {name: i for i, name in enumerate(OUT_FIELDS)}
+
+
+def _matrix(name: str, value: object, rows: int | None, cols: int) -> np.ndarray:
+    """``value`` as a C-contiguous float64 (rows, cols) array (rows None: any number)."""
+    try:
+        arr = np.array(value, dtype=np.float64, order="C")
+    except (TypeError, ValueError) as e:
+        raise FilterError(f"{name} must be a real array of shape (N, {cols}), got {value!r}") from e
+    if arr.ndim != 2 or arr.shape[1] != cols or (rows is not None and arr.shape[0] != rows):
+        want = f"({'N' if rows is None else rows}, {cols})"
+        raise FilterError(f"{name} must have shape {want}, got shape {arr.shape}")
+    return arr
+
+
+def _rows_in(flt: CLFQPFilter, X: object, U_rl: object, u_prev: object | None,
+             k_eta: object | None) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """The checked inputs: X (N, n) finite, U_rl (N, m), u_prev (N, m) finite, k_eta (N,) finite."""
+    n, m = flt.system.n, flt.system.m
+    X = _matrix("X", X, None, n)
+    N = X.shape[0]
+    U = _matrix("U_rl", U_rl, N, m)
+    if u_prev is None:
+        U_prev = np.tile(np.clip(np.zeros(m), flt._lo, flt._hi), (N, 1))
+    else:
+        U_prev = _matrix("u_prev", u_prev, N, m)
+    K = np.zeros(N) if k_eta is None else np.array(np.broadcast_to(np.asarray(k_eta, dtype=np.float64), (N,)))
+    bad = ~np.isfinite(X).all(axis=1)
+    if bad.any():
+        i = int(np.flatnonzero(bad)[0])
+        raise NonFiniteError(f"X must be finite (no NaN or inf), got row {i}: {X[i].tolist()}")
+    if not (np.isfinite(U_prev).all() and np.isfinite(K).all()):
+        raise FilterError("u_prev and k_eta must be finite")
+    if flt.nonfinite_proposal == "raise" and not np.isfinite(U).all():
+        i = int(np.flatnonzero(~np.isfinite(U).all(axis=1))[0])
+        raise NonFiniteError(f"u_rl must be finite (no NaN or inf), got row {i}: {U[i].tolist()}")
+    return X, U, U_prev, K
+
+
+def filter_batch(flt: CLFQPFilter, X: object, U_rl: object, *, u_prev: object | None = None,
+                 k_eta: object | None = None) -> BatchResult:
+    """Filter N proposals at N states with the filter's current parameters (see the module's doc).
+
+    Args:
+        flt: the filter (its system, CLF, box, parameters and fallback counts).
+        X: (N, n) states.
+        U_rl: (N, m) proposed commands, physical units.
+        u_prev: (N, m) each row's last applied command; default the value ``reset()`` gives,
+            zero clipped into the box.
+        k_eta: (N,) each row's adaptation gain, or one value for all; default 0.
+
+    Raises:
+        FilterError: a shape is wrong, or u_prev or k_eta is not finite.
+        NonFiniteError: a state is not finite, or a proposal is not and the filter was built with
+            ``nonfinite_proposal="raise"`` (as ``filter()`` raises).
+    """
+    X, U, U_prev, K = _rows_in(flt, X, U_rl, u_prev, k_eta)
+    N, n, m = X.shape[0], flt.system.n, flt.system.m
+    p = flt.params
+    t0 = time.perf_counter()
+    if flt.kernel is not None and flt.kernel_takes(p):
+        OUT = flt.kernel.rows(X, U, U_prev, K, p.eta0, p.beta, p.k_eps, p.condition == "sampled")
+    else:
+        OUT = np.empty((N, N_OUT + m + n))
+        OUT[:, 0] = PYTHON  # every row in Python
+    backend: list[str] = ["exact"] * N
+    fallback: list[str | None] = [None] * N
+    reason: list[str] = [""] * N
+    U_out = U.copy()
+    for i in np.flatnonzero(OUT[:, 0] != OK).tolist():
+        backend[i], fallback[i], reason[i] = _python_row(flt, p, i, X[i], U[i], U_prev[i], float(K[i]), OUT[i], U_out)
+    solve_time = time.perf_counter() - t0
+    col = OUT.T
+    lam = col[_COL["multiplier"]].copy()
+    return BatchResult(
+        u=OUT[:, N_OUT:N_OUT + m].copy(), u_rl=U_out, slack=col[_COL["slack"]].copy(), multiplier=lam,
+        eta=col[_COL["eta"]].copy(), k_eta=K, V=col[_COL["V"]].copy(), vdot_pred=col[_COL["vdot_pred"]].copy(),
+        vdot_rl=col[_COL["vdot_rl"]].copy(), intervened=lam > 0.0, v_next_pred=col[_COL["v_next_pred"]].copy(),
+        iterations=col[_COL["iterations"]].astype(np.int64), x_pred=OUT[:, N_OUT + m:].copy(), backend=tuple(backend),
+        fallback=tuple(fallback), fallback_reason=tuple(reason), condition=p.condition, solve_time=solve_time,
+    )
+
+
+def _python_row(flt: CLFQPFilter, p: FilterParams, i: int, x: np.ndarray, u_rl: np.ndarray, u_prev: np.ndarray,
+                k_eta: float, out: np.ndarray, U_out: np.ndarray) -> tuple[str, str | None, str]:
+    """Row i by ``CLFQPFilter.step_python`` into ``out`` (the kernel's row layout) and ``U_out``;
+    returns its backend, fallback and the fallback's reason."""
+    u_rl, replaced = sanitize_proposal(u_rl, u_prev)
+    res, x_pred = flt.step_python(x, u_rl, replaced, p, u_prev, k_eta)
+    m = u_rl.shape[0]
+    out[:N_OUT] = [OK, res.iterations, 0.0, res.slack, res.multiplier, res.V, 0.0, res.vdot_pred, res.vdot_rl,
+                   res.v_next_pred, res.eta]
+    out[N_OUT:N_OUT + m] = res.u
+    out[N_OUT + m:] = np.nan if x_pred is None else x_pred
+    U_out[i] = res.u_rl
+    return res.backend, res.fallback, res.fallback_reason
+
+
+__all__ = ["filter_batch"]
