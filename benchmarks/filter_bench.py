@@ -21,8 +21,11 @@ b chosen so that some box point satisfies the CLF inequality ("feasible") or non
 A call fails when the solver raises, reports no solution or returns non-finite values. Latency is
 wall time around the call (including qpsolvers' overhead), so every number is a side-by-side
 measurement from one run on one machine; the ratios are what carries over to other machines.
-A last table times a whole ``CLFQPFilter.filter()`` call (Lie derivatives, QP, result) on random
-states and proposals of the satellite and NCT.
+The last tables time a whole ``CLFQPFilter.filter()`` call (input checks, Lie derivatives, QP,
+result) on random states and proposals of the satellite and NCT, by the compiled kernel
+(``sacclf_core/safety/kernel.py``, the default) and by the Python path (``compiled=False``) side by
+side, calls interleaved; and ``CLFQPFilter.filter_batch`` on batches of 1,024 rows, in results
+per second on one core.
 
 Usage::
 
@@ -35,6 +38,7 @@ from __future__ import annotations
 
 import argparse
 import math
+import os
 import platform
 import sys
 import time
@@ -184,23 +188,69 @@ def bench_solvers(
     return total, groups
 
 
-def bench_filter(name: str, condition: str, calls: int, rng: np.random.Generator) -> Stats:
+@dataclass
+class FilterCase:
+    """One system, condition and beta: the whole filter() call by both paths, and the batch."""
+
+    name: str
+    condition: str
+    beta: float
+    compiled: Stats
+    python: Stats
+    batch_times: list[float] = field(default_factory=list)
+    batch: int = 1024
+
+    def rate(self) -> float:
+        """filter_batch results per second (median over the repeats)."""
+        return self.batch / float(np.median(self.batch_times)) if self.batch_times else math.nan
+
+
+def first_construction() -> float:
+    """Seconds the first CLFQPFilter of this process takes to build (its kernel compiled or loaded)."""
+    from sacclf_core import CLFQPFilter, design_clf, make_system
+
+    sys_ = make_system("nct")
+    clf = design_clf(sys_)
+    t0 = time.perf_counter()
+    CLFQPFilter(sys_, clf)
+    return time.perf_counter() - t0
+
+
+def bench_filter(name: str, condition: str, beta: float, calls: int, batch_repeats: int,
+                 rng: np.random.Generator) -> FilterCase:
+    """filter() by the kernel and by the Python path on the same random calls, interleaved; then
+    filter_batch on ``batch_repeats`` batches of 1,024 rows (u_prev and k_eta random per row)."""
     from sacclf_core import CLFQPFilter, FilterParams, design_clf, make_system
 
     sys_ = make_system(name)
-    flt = CLFQPFilter(sys_, design_clf(sys_), FilterParams(eta0=0.1, condition=condition))
+    clf = design_clf(sys_)
+    params = FilterParams(eta0=0.1, condition=condition, beta=beta)
+    fast, ref = CLFQPFilter(sys_, clf, params), CLFQPFilter(sys_, clf, params, compiled=False)
     xs = [sys_.sample_initial_state(rng) for _ in range(calls)]
     us = [rng.uniform(sys_.action_low, sys_.action_high) for _ in range(calls)]
-    st = Stats(f"{name}, {condition}")
+    label = f"{name}, {condition}, beta {beta:g}"
+    case = FilterCase(name, condition, beta, Stats(label + ", compiled"), Stats(label + ", python"))
     for x, u in zip(xs[:50], us[:50], strict=True):  # warm-up
-        flt.filter(x, u)
+        fast.filter(x, u)
+        ref.filter(x, u)
     clock = time.perf_counter
     for x, u in zip(xs, us, strict=True):
+        for flt, st in ((fast, case.compiled), (ref, case.python)):
+            t0 = clock()
+            flt.filter(x, u)
+            st.times.append(clock() - t0)
+            st.calls += 1
+    N = case.batch
+    X = np.array([sys_.sample_initial_state(rng) for _ in range(N)])
+    U = rng.uniform(sys_.action_low, sys_.action_high, size=(N, sys_.m))
+    U_prev = rng.uniform(sys_.action_low, sys_.action_high, size=(N, sys_.m))
+    K = rng.uniform(-0.5, 1.0, size=N)
+    fast.filter_batch(X, U, u_prev=U_prev, k_eta=K)
+    for _ in range(batch_repeats):
         t0 = clock()
-        flt.filter(x, u)
-        st.times.append(clock() - t0)
-        st.calls += 1
-    return st
+        fast.filter_batch(X, U, u_prev=U_prev, k_eta=K)
+        case.batch_times.append(clock() - t0)
+    return case
 
 
 def _us(t: float) -> str:
@@ -219,8 +269,6 @@ def machine() -> str:
                 break
     except OSError:
         pass
-    import os
-
     import clarabel
     import osqp
     import proxsuite
@@ -232,18 +280,48 @@ def machine() -> str:
             f"Python {platform.python_version()}; {versions}")
 
 
-def report(total: dict[str, Stats], groups: dict[str, dict[str, Stats]], filt: list[Stats], args: argparse.Namespace,
-           n_instances: int, wall: float) -> str:
+def filter_tables(filt: list[FilterCase], first: float) -> list[str]:
+    """The whole-call table (compiled and Python side by side) and the batched table."""
+    lines = ["", "## A whole `CLFQPFilter.filter()` call (eta0 = 0.1, exact backend): compiled and Python", "",
+             "Random states (`sample_initial_state`) and uniform proposals, the same calls to both paths, "
+             "interleaved. *compiled*: the default, the step in `sacclf_core/safety/kernel.py`; *python*: "
+             "`CLFQPFilter(..., compiled=False)`, the reference (and the path of user systems). *continuous* is "
+             "the paper's QP (Vdot <= -eta V); *sampled* (the `FilterParams` default) linearises the RK4 step and "
+             "solves a quadratic constraint, 1-3 times a step. beta 1: the smoothing towards u_prev is on "
+             "(u_prev = the last call's command).", "",
+             "| system, condition, beta | calls | compiled median [us] | compiled p95 [us] | python median [us] | "
+             "python p95 [us] | python / compiled |",
+             "| --- | ---: | ---: | ---: | ---: | ---: | ---: |"]
+    for c in filt:
+        lines.append(f"| {c.name}, {c.condition}, {c.beta:g} | {c.compiled.calls} | {_us(c.compiled.median())} | "
+                     f"{_us(c.compiled.p95())} | {_us(c.python.median())} | {_us(c.python.p95())} | "
+                     f"{c.python.median() / c.compiled.median():.1f}x |")
+    lines += ["", f"The first `CLFQPFilter` of this process took {first:.2f} s to build: its kernel loaded from "
+              "numba's on-disk cache (a machine without the cache compiles it there once, see README).", "",
+              "## `CLFQPFilter.filter_batch`: 1,024 rows a call, one core", "",
+              "Random states, proposals, u_prev and k_eta per row; median over the repeats. *one at a time*: "
+              "1 / the median compiled `filter()` call above.", "",
+              "| system, condition, beta | results / s | us per row | one at a time [results / s] |",
+              "| --- | ---: | ---: | ---: |"]
+    for c in filt:
+        lines.append(f"| {c.name}, {c.condition}, {c.beta:g} | {c.rate():,.0f} | {1e6 / c.rate():.2f} | "
+                     f"{1.0 / c.compiled.median():,.0f} |")
+    return lines
+
+
+def report(total: dict[str, Stats], groups: dict[str, dict[str, Stats]], filt: list[FilterCase], first: float,
+           args: argparse.Namespace, n_instances: int, wall: float, load: str) -> str:
     exact_med = total["exact"].median()
     lines = [
         "# CLF-QP filter benchmark",
         "",
         f"Command: `sacclf bench filter --instances {args.instances} --exact-repeats {args.exact_repeats} "
         f"--slow-instances {args.slow_instances} "
-        f"--filter-calls {args.filter_calls} --seed {args.seed}` (equivalently `python benchmarks/filter_bench.py`); "
+        f"--filter-calls {args.filter_calls} --batch-repeats {args.batch_repeats} --seed {args.seed}` "
+        "(equivalently `python benchmarks/filter_bench.py`); "
         f"{n_instances} instances, {wall:.0f} s wall.",
         "",
-        f"Machine: {machine()}. The machine was shared with other jobs while this ran; the ratios, measured "
+        f"Machine: {machine()}. Load average when the run started: {load}. The ratios, measured "
         "side by side with the solvers interleaved instance by instance, are what carries over.",
         "",
         "K_eps = 1e8 throughout. *@1e8* = the QP handed to the solver as it stands (variables [u, eps], linear "
@@ -273,13 +351,7 @@ def report(total: dict[str, Stats], groups: dict[str, dict[str, Stats]], filt: l
         cells = [f"{_us(per[n].median())}; {per[n].failures} fail; {per[n].max_diff:.1g}" if per[n].calls else "-"
                  for n in names]
         lines.append(f"| {group} | " + " | ".join(cells) + " |")
-    lines += ["", "## A whole `CLFQPFilter.filter()` call (eta0 = 0.1, beta = 0, exact backend)", "",
-              "Random states (`sample_initial_state`) and uniform proposals. *continuous* is the paper's QP "
-              "(Vdot <= -eta V, the one the solvers above solve); *sampled* (the current `FilterParams` default) "
-              "linearises the RK4 step and solves a quadratic constraint, 1-3 times a step.", "",
-              "| system, condition | calls | median [us] | p95 [us] |", "| --- | ---: | ---: | ---: |"]
-    for st in filt:
-        lines.append(f"| {st.name} | {st.calls} | {_us(st.median())} | {_us(st.p95())} |")
+    lines += filter_tables(filt, first)
     sat3 = {g: per for g, per in groups.items() if g.startswith("m=3")}
     ex3 = float(np.median([t for per in sat3.values() for t in per["exact"].times]))
     fail3 = sum(per["exact"].failures for per in sat3.values())
@@ -291,13 +363,24 @@ def report(total: dict[str, Stats], groups: dict[str, dict[str, Stats]], filt: l
             return f"{name}: not run"
         return (f"{float(np.median(times)) / ex3:,.0f}x faster than {name} (which failed on {fails} of "
                 f"{len(times)} 3-input instances)")
+    def med(name: str, condition: str, beta: float | None = None) -> str:
+        cs = [c for c in filt if c.name == name and c.condition == condition and (beta is None or c.beta == beta)]
+        return ", ".join(f"{_us(c.compiled.median())} us (beta {c.beta:g})" for c in cs)
+
+    def rate(condition: str) -> str:
+        return ", ".join(f"{c.name} {c.rate():,.0f}/s (beta {c.beta:g})" for c in filt if c.condition == condition)
+
     lines += [
         "",
-        "## Against the targets (3 torques)",
+        "## Against the targets",
         "",
-        f"- exact solve median: {_us(ex3)} us (target <= 20 us);",
-        f"- whole filter() median on the satellite, continuous condition: {_us(filt[0].median())} us "
-        f"(target <= 50 us; the sampled condition: {_us(filt[1].median())} us);",
+        f"- exact solve median (3 torques): {_us(ex3)} us (target <= 20 us);",
+        f"- whole compiled filter() median, sampled condition: satellite {med('satellite', 'sampled')}; NCT "
+        f"{med('nct', 'sampled')} (target <= 30 us);",
+        f"- whole compiled filter() median, continuous condition: satellite {med('satellite', 'continuous')}; NCT "
+        f"{med('nct', 'continuous')} (target <= 15 us);",
+        f"- filter_batch at 1,024 rows, continuous: {rate('continuous')} (target >= 1,000,000/s); sampled: "
+        f"{rate('sampled')} (target >= 200,000/s);",
         f"- exact: {vs('proxsuite@1e8')}, {vs('proxsuite@1e8, max_iter 1000')} (target >= 1000x); "
         f"exact failures: {fail3}.",
         "",
@@ -314,19 +397,25 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--slow-instances", type=int, default=3,
                     help="instances per case for ProxQP at its default max_iter (default 3; up to ~50 s a call; "
                          "0 skips that row)")
-    ap.add_argument("--filter-calls", type=int, default=3000, help="timed filter() calls per system")
+    ap.add_argument("--filter-calls", type=int, default=3000,
+                    help="timed filter() calls per system, condition and beta and path (sampled: a tenth)")
+    ap.add_argument("--batch-repeats", type=int, default=30, help="timed filter_batch calls of 1,024 rows per case")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--out", type=Path, default=DEFAULT_OUT, help=f"markdown report (default {DEFAULT_OUT})")
     args = ap.parse_args(argv)
-    if args.instances < 1 or args.exact_repeats < 1 or args.filter_calls < 1 or args.slow_instances < 0:
-        ap.error("--instances, --exact-repeats and --filter-calls must be >= 1, --slow-instances >= 0")
+    if (args.instances < 1 or args.exact_repeats < 1 or args.filter_calls < 1 or args.slow_instances < 0
+            or args.batch_repeats < 1):
+        ap.error("--instances, --exact-repeats, --filter-calls and --batch-repeats must be >= 1, --slow-instances >= 0")
     rng = np.random.default_rng(args.seed)
+    load = " ".join(f"{v:.2f}" for v in os.getloadavg())
     t0 = time.perf_counter()
+    first = first_construction()
     instances = make_instances(rng, args.instances)
     total, groups = bench_solvers(instances, args.exact_repeats, min(args.slow_instances, args.instances))
-    calls = {"continuous": args.filter_calls, "sampled": max(1, args.filter_calls // 10)}  # sampled: ~100x slower
-    filt = [bench_filter(name, cond, calls[cond], rng) for name in ("satellite", "nct") for cond in calls]
-    text = report(total, groups, filt, args, len(instances), time.perf_counter() - t0)
+    calls = {"continuous": args.filter_calls, "sampled": max(1, args.filter_calls // 10)}  # python sampled: slow
+    filt = [bench_filter(name, cond, beta, calls[cond], args.batch_repeats, rng)
+            for name in ("satellite", "nct") for cond in calls for beta in (0.0, 1.0)]
+    text = report(total, groups, filt, first, args, len(instances), time.perf_counter() - t0, load)
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(text)
     print(text)

@@ -24,7 +24,7 @@ def test_filter_benchmark_writes_its_table(tmp_path, capsys) -> None:
     out = tmp_path / "filter.md"
     # --slow-instances 0: ProxQP at its default max_iter can take ~50 s on one instance
     rc = main(["bench", "filter", "--instances", "1", "--exact-repeats", "1", "--filter-calls", "10",
-               "--slow-instances", "0", "--out", str(out)])
+               "--slow-instances", "0", "--batch-repeats", "1", "--out", str(out)])
     assert rc == 0
     text = out.read_text()
     calls = {"exact": 8, "proxsuite posed": 24, "proxsuite@1e8, max_iter 1000": 8, "osqp@1e8": 8, "clarabel@1e8": 8}
@@ -32,7 +32,9 @@ def test_filter_benchmark_writes_its_table(tmp_path, capsys) -> None:
         assert f"| {solver} | {n} | " in text
     assert "| proxsuite@1e8 | 0 | - | - | - | not run |" in text
     assert "| exact | 8 | " in text and "0 (0.0 %) | 0 of 8 | 0 |" in text  # exact: no failures, its own reference
-    assert "| satellite, continuous | 10 | " in text
+    assert "| satellite, continuous, 0 | 10 | " in text and "| nct, sampled, 1 | 1 | " in text  # compiled and python
+    assert text.count("x |") >= 8  # the python / compiled ratio of each case
+    assert "| satellite, sampled, 1 | " in text.split("## `CLFQPFilter.filter_batch`")[1]  # the batched table
 
 
 def test_unknown_benchmark_is_refused(capsys) -> None:

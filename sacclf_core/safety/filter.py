@@ -55,6 +55,7 @@ from sacclf_core.safety.guard import (
     sanitize_proposal,
 )
 from sacclf_core.safety.kernel import N_OUT, OK
+from sacclf_core.safety.kernel import filter_one as _filter_one
 from sacclf_core.safety.report import VIOLATION_ATOL, VIOLATION_RTOL, violates
 from sacclf_core.safety.results import BatchResult, FilterResult, Measurement, ObserveResult
 from sacclf_core.safety.sampled import QuadraticConstraint
@@ -260,15 +261,16 @@ class CLFQPFilter:
         kernel hands back any step with a value that is not finite or beyond ``kernel.LARGE`` (in
         x, u_rl or u_prev too), so that the Python path's checks raise or sanitise as before."""
         try:
-            x, u_rl = _plain(np.asarray(x, dtype=np.float64)), _plain(np.asarray(u_rl, dtype=np.float64))
+            x, u_rl = np.asarray(x, dtype=np.float64), np.asarray(u_rl, dtype=np.float64)
         except (TypeError, ValueError):
             return None
         if x.shape != self._shape_x or u_rl.shape != self._shape_u:
             return None
-        k_eta, sampled = self.k_eta, p.condition == "sampled"
+        x, u_rl, u_prev = _plain(x), _plain(u_rl), _plain(self.u_prev)
+        k_eta, sampled, kern = self.k_eta, p.condition == "sampled", self.kernel
+        out = kern._out  # type: ignore[union-attr]
         t0 = _clock()
-        out = self.kernel.one(x, u_rl, _plain(self.u_prev), k_eta, p.eta0, p.beta, p.k_eps,  # type: ignore[union-attr]
-                              sampled)
+        _filter_one(kern.C, x, u_rl, u_prev, float(k_eta), p.eta0, p.beta, p.k_eps, sampled, out)  # type: ignore[union-attr]
         solve_time = _clock() - t0
         status, iterations, clipped, slack, lam, V, _lf, vdot, vdot_rl, v_next, eta = out[:N_OUT].tolist()
         if status != OK:
