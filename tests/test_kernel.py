@@ -14,7 +14,7 @@ import pytest
 
 from sacclf_core import CLFQPFilter, FilterParams, design_clf, make_system
 from sacclf_core.safety import condition, kernel
-from sacclf_core.safety.compiled import FilterKernel
+from sacclf_core.safety import filter as filter_module
 from sacclf_core.systems import System
 from sacclf_core.systems.nct import NCT
 
@@ -117,9 +117,10 @@ def test_a_step_the_kernel_hands_back_takes_the_python_paths_fallbacks(monkeypat
         raise SolverError("box QP active-set method did not finish in 100 iterations")
 
     monkeypatch.setitem(qp.SAMPLED_SOLVERS, "exact", fails)
-    handed_back = np.zeros(fast.kernel.width)
-    handed_back[0] = kernel.PYTHON
-    monkeypatch.setattr(FilterKernel, "one", lambda self, *args: handed_back)
+    def hands_back(*args: object) -> None:  # the kernel's answer for a step it leaves to Python
+        args[-1][0] = kernel.PYTHON  # type: ignore[index]
+
+    monkeypatch.setattr(filter_module, "_filter_one", hands_back)
     res = fast.filter(x, u_rl)
     assert res.fallback == "sampled_failed" and "did not finish" in res.fallback_reason
     np.testing.assert_allclose(res.u, expected.u, atol=1e-12)
