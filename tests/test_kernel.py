@@ -187,3 +187,23 @@ def test_user_systems_and_changed_built_in_models_have_no_compiled_model() -> No
 
 def test_the_kernel_iterates_as_often_as_the_python_condition() -> None:
     assert kernel.SAMPLED_MAX_ITER == condition.SAMPLED_MAX_ITER
+
+
+@pytest.mark.parametrize("name", ["nct", "satellite"])
+@pytest.mark.parametrize("cond", ["continuous", "sampled"])
+def test_the_condition_model_and_the_measurement_agree_with_the_python_path(name: str, cond: str) -> None:
+    """What the constraint features of the observation (condition_model) and the monitor
+    (measure) read, compiled, against the Python path."""
+    system, fast, ref = _pair(name)
+    rng = np.random.default_rng(11)
+    for x, u, u0, _, eta0, k_eta in _instances(system, rng, 100):
+        for flt in (fast, ref):
+            flt.params = FilterParams(condition=cond, eta0=eta0)
+            flt.k_eta = k_eta
+        a, b = fast.condition_model(x, u0), ref.condition_model(x, u0)
+        for got, want in ((a.H, b.H), (a.h, b.h), (np.array([a.c]), np.array([b.c]))):
+            np.testing.assert_allclose(got, want, rtol=TOL, atol=TOL * max(1.0, float(np.max(np.abs(want)))))
+        ma, mb = fast.measure(x, u), ref.measure(x, u)
+        for field in ("V", "vdot_pred", "q", "v_next_pred", "eta", "k_eta"):
+            assert _close(getattr(ma, field), getattr(mb, field)), (field, getattr(ma, field), getattr(mb, field))
+        assert ma.condition == mb.condition

@@ -3,8 +3,10 @@
 :class:`FilterKernel` packs what a :class:`~sacclf_core.safety.filter.CLFQPFilter` holds fixed
 (the model and its parameters, P, dt, the box and its rounding margins, the chord's tolerance and
 difference steps) into the constants array of :mod:`sacclf_core.safety.kernel` once, and calls
-the kernel for one step (:meth:`FilterKernel.one`), a batch (:meth:`FilterKernel.rows`) or the
-values V(e(x)) of states (:meth:`FilterKernel.values`). :func:`kernel_for` builds one when the
+the kernel for one step (:meth:`FilterKernel.one`), a batch (:meth:`FilterKernel.rows`), the
+condition as a quadratic in u (:meth:`FilterKernel.condition_model`, what the constraint features
+of the observation are made of), an unfiltered measurement (:meth:`FilterKernel.measure`, the
+monitor's) or the values V(e(x)) of states (:meth:`FilterKernel.values`). :func:`kernel_for` builds one when the
 system has a compiled model and numba is present, else returns None (the Python path).
 
 Warm-up: numba compiles the kernel on its first call, about 10-30 s, and writes it to its
@@ -22,7 +24,19 @@ import numpy as np
 
 from sacclf_core.safety import kernel as _k
 from sacclf_core.safety.guard import box_margins
+from sacclf_core.safety.sampled import QuadraticConstraint
 from sacclf_core.systems.base import ControlAffineSystem
+
+_F64 = np.dtype(np.float64)
+
+
+def plain(a: np.ndarray) -> np.ndarray:
+    """``a`` if it is a C-contiguous, writeable float64 array, else such a copy: what the kernel is
+    compiled for (another layout or dtype would compile another specialisation in the middle of a run)."""
+    flags = a.flags
+    if flags.c_contiguous and flags.writeable and a.dtype == _F64:
+        return a
+    return np.array(a, dtype=np.float64)
 
 
 class FilterKernel:
@@ -67,6 +81,26 @@ class FilterKernel:
         _k.filter_rows(self.C, X, U_rl, U_prev, K_eta, float(eta0), float(beta), float(k_eps), bool(sampled), out)
         return out
 
+    def condition_model(self, x: np.ndarray, u0: np.ndarray, k_eta: float, eta0: float,
+                        sampled: bool) -> QuadraticConstraint | None:
+        """``CLFQPFilter.condition_model`` compiled, or None for the Python path to build it."""
+        m = self.m
+        out = np.empty(2 + m + m * m)
+        _k.condition_model(self.C, x, u0, float(k_eta), float(eta0), bool(sampled), out)
+        if out[0] != _k.OK:
+            return None
+        return QuadraticConstraint(H=out[2 + m:].reshape(m, m).copy(), h=out[2:2 + m].copy(), c=float(out[1]))
+
+    def measure(self, x: np.ndarray, u: np.ndarray, k_eta: float, eta0: float,
+                sampled: bool) -> tuple[float, float, float, float] | None:
+        """``CLFQPFilter.measure``'s (V, vdot at u, q(u), v_next_pred) compiled (RK4 predictor), or None."""
+        out = np.empty(5)
+        _k.measure(self.C, x, u, float(k_eta), float(eta0), bool(sampled), out)
+        if out[0] != _k.OK:
+            return None
+        _, V, vdot, q, v_next = out.tolist()
+        return V, vdot, q, v_next
+
     def values(self, X: np.ndarray) -> np.ndarray:
         """V(e(x)) for each row of X (N, n), (N,)."""
         out = np.empty(X.shape[0])
@@ -80,6 +114,8 @@ class FilterKernel:
         for sampled in (False, True):
             self.one(x, u, u, 0.0, 0.1, 0.0, 1e8, sampled)
             self.rows(X, u[None, :].copy(), u[None, :].copy(), np.zeros(1), 0.1, 0.0, 1e8, sampled)
+            self.condition_model(x, u, 0.0, 0.1, sampled)
+            self.measure(x, u, 0.0, 0.1, sampled)
         self.values(X)
 
 
@@ -99,4 +135,4 @@ def kernel_for(system: ControlAffineSystem, P: np.ndarray, dt: float, lo: np.nda
     return kern
 
 
-__all__ = ["FilterKernel", "kernel_for"]
+__all__ = ["FilterKernel", "kernel_for", "plain"]

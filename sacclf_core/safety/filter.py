@@ -37,6 +37,7 @@ from sacclf_core.errors import FilterError, SolverError
 from sacclf_core.safety.adaptive import adapt_k_eta, eta_of
 from sacclf_core.safety.batch import filter_batch
 from sacclf_core.safety.compiled import kernel_for
+from sacclf_core.safety.compiled import plain as _plain
 from sacclf_core.safety.condition import (
     SAMPLED_MAX_ITER,
     SAMPLED_UTOL,
@@ -64,16 +65,6 @@ from sacclf_core.systems.base import ControlAffineSystem
 _clock = time.perf_counter
 
 
-def _plain(a: np.ndarray) -> np.ndarray:
-    """``a`` if it is a C-contiguous, writeable float64 array, else such a copy (what the kernel was
-    compiled for: another layout would compile another specialisation in the middle of a run)."""
-    flags = a.flags
-    if flags.c_contiguous and flags.writeable and a.dtype == _F64:
-        return a
-    return np.array(a, dtype=np.float64)
-
-
-_F64 = np.dtype(np.float64)
 
 
 @dataclass(frozen=True)
@@ -395,6 +386,9 @@ class CLFQPFilter:
         p = self._params
         x = as_vector("x", x, self.system.n)
         u0 = as_vector("u0", u0, self.system.m)
+        if self.kernel is not None and (con := self.kernel.condition_model(_plain(x), _plain(u0), self.k_eta, p.eta0,
+                                                                           p.condition == "sampled")) is not None:
+            return con
         lin = self._linearise(x)
         eta = eta_of(self.k_eta, p.eta0)
         if p.condition == "continuous":
@@ -403,10 +397,15 @@ class CLFQPFilter:
 
     def measure(self, x: np.ndarray, u: np.ndarray) -> Measurement:
         """What the CLF says about command ``u`` at ``x`` without filtering it (the monitor's view)."""
-        p = self._params
-        lin = self._linearise(x)
-        k_eta = self.k_eta
+        p, k_eta = self._params, self.k_eta
         eta = eta_of(k_eta, p.eta0)
+        if self.kernel is not None and (p.condition == "continuous" or p.predictor == "rk4"):
+            xa, ua = np.asarray(x, dtype=np.float64), np.asarray(u, dtype=np.float64)
+            if xa.shape == self._shape_x and ua.shape == self._shape_u and (got := self.kernel.measure(
+                    _plain(xa), _plain(ua), k_eta, p.eta0, p.condition == "sampled")) is not None:
+                return Measurement(V=got[0], vdot_pred=got[1], eta=eta, k_eta=k_eta, q=got[2], v_next_pred=got[3],
+                                   condition=p.condition)
+        lin = self._linearise(x)
         q, v_next_pred = self._condition(p).measure(lin, eta, u, p.predictor)
         return Measurement(V=lin.V, vdot_pred=lin.Lf + float(lin.Lg @ u), eta=eta, k_eta=k_eta, q=q,
                            v_next_pred=v_next_pred, condition=p.condition)

@@ -940,3 +940,76 @@ def values(C, X, out):
     for r in range(X.shape[0]):
         _error(kind, X[r], e, Je)
         out[r] = _quad(P, e)
+
+
+@_jit
+def condition_model(C, x, u0, k_eta, eta0, sampled, out):
+    """``CLFQPFilter.condition_model``: q(u) = u'Hu + 2h'u + c at ``x``, the sampled condition's built
+    at ``u0`` (``SampledCondition.constraint``), into out = [status, c, h (m), H (m*m, row-major)]."""
+    W, P = workspace(C)
+    kind, m, k = int(C[0]), int(C[2]), int(C[3])
+    dt, n_par = C[4], int(C[6])
+    o = HEAD + 5 * m
+    mp, fd = C[o + k * k:o + k * k + n_par], C[HEAD + 4 * m:HEAD + 5 * m]
+    Sn, Sk, Sm, _, _, Snm, Skm, Je, _ = W
+    e, Lg = Sk[0], Sm[13]
+    V, Lf, big = _linearise(kind, mp, P, x, e, Je, Lg, W)
+    out[:] = 0.0
+    if big or _beyond(u0):
+        out[0] = PYTHON
+        return
+    eta = eta0 * (1.0 + k_eta)
+    h, H = out[2:2 + m], out[2 + m:2 + m + m * m].reshape((m, m))
+    if not sampled:
+        for j in range(m):
+            h[j] = 0.5 * Lg[j]
+        out[1] = Lf + eta * V
+        return
+    x_pred, e_pred, e0 = Sn[9], Sk[1], Sk[2]
+    _step(kind, mp, x, u0, dt, x_pred, Sn[0:5])
+    _err_near(e, Je, x, x_pred, e_pred)
+    G, PG = Skm[0], Skm[1]
+    if not _sensitivity(kind, mp, P, dt, fd, x, Je, u0, x_pred, G, PG, H, Snm[1], Sm[17], Sn[5], Sn[0:5]):
+        out[0] = PYTHON
+        return
+    for i in range(k):
+        s = 0.0
+        for j in range(m):
+            s += G[i, j] * u0[j]
+        e0[i] = e_pred[i] - s
+    for j in range(m):
+        s = 0.0
+        for i in range(k):
+            s += e0[i] * PG[i, j]
+        h[j] = s / dt
+    out[1] = (_quad(P, e0) - math.exp(-eta * dt) * V) / dt
+
+
+@_jit
+def measure(C, x, u, k_eta, eta0, sampled, out):
+    """``CLFQPFilter.measure`` (RK4 predictor): out = [status, V, vdot at u, q(u), v_next_pred]."""
+    W, P = workspace(C)
+    kind, m, k = int(C[0]), int(C[2]), int(C[3])
+    dt, n_par = C[4], int(C[6])
+    o = HEAD + 5 * m
+    mp = C[o + k * k:o + k * k + n_par]
+    Sn, Sk, Sm, _, _, _, _, Je, _ = W
+    e, Lg = Sk[0], Sm[13]
+    V, Lf, big = _linearise(kind, mp, P, x, e, Je, Lg, W)
+    out[:] = 0.0
+    if big or _beyond(u):
+        out[0] = PYTHON
+        return
+    eta = eta0 * (1.0 + k_eta)
+    du = 0.0
+    for j in range(m):
+        du += Lg[j] * u[j]
+    out[1], out[2] = V, Lf + du
+    if not sampled:
+        out[3], out[4] = Lf + du + eta * V, math.nan
+        return
+    x_pred, e_pred = Sn[9], Sk[1]
+    _step(kind, mp, x, u, dt, x_pred, Sn[0:5])
+    _err_near(e, Je, x, x_pred, e_pred)
+    v_pred = _quad(P, e_pred)
+    out[3], out[4] = (v_pred - math.exp(-eta * dt) * V) / dt, v_pred
