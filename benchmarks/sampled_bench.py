@@ -91,7 +91,11 @@ def run_cell(
     system = make_system(system_name)
     duration = system.default_horizon * system.default_dt
     horizon = round(duration / dt)
-    env = CLFFilterWrapper(ControlEnv(system, dt=dt, horizon=horizon), clf=design_clf(system), params=params)
+    # a trained policy acts on the observation it was trained on (canonical state, and the CLF
+    # condition's features when its run was filter-aware)
+    constraint_obs, canonical = (False, False) if policy is None else (policy.constraint_obs, policy.canonical_obs)
+    env = CLFFilterWrapper(ControlEnv(system, dt=dt, horizon=horizon, canonical_obs=canonical),
+                           clf=design_clf(system), params=params, constraint_obs=constraint_obs)
     env.action_space.seed(seed)
     tally = Tally(solve_times=[], costs=[])
     for ep in range(episodes):
@@ -140,7 +144,9 @@ def interleaved_solve_times(system_name: str, n: int, seed: int) -> dict[str, fl
 
 
 def train_policy(system_name: str, params: FilterParams, steps: int, seed: int) -> Any:
-    """Train SB3 SAC through the project's runner with the filter ``params``; returns the model."""
+    """Train SB3 SAC through the project's runner with the filter ``params``; returns the model, with
+    ``constraint_obs`` and ``canonical_obs`` set to what its observation was."""
+    from sacclf_core.training.build import observes_constraint
     from sacclf_core.training.runner import Runner
 
     sac = SacConfig(learning_starts=min(500, steps // 2), batch_size=128, net_arch=(64, 64))
@@ -153,7 +159,9 @@ def train_policy(system_name: str, params: FilterParams, steps: int, seed: int) 
         runner.run()
         log.info("trained %s / %s for %d steps in %.0f s", system_name, params.condition, steps,
                  time.perf_counter() - t0)
-        return runner.model
+        model = runner.model
+        model.constraint_obs, model.canonical_obs = observes_constraint(cfg), cfg.env.canonical_obs
+        return model
 
 
 def fmt(v: float, digits: int = 2) -> str:

@@ -5,15 +5,17 @@
 difference steps) into the constants array of :mod:`sacclf_core.safety.kernel` once, and calls
 the kernel for one step (:meth:`FilterKernel.one`), a batch (:meth:`FilterKernel.rows`), the
 condition as a quadratic in u (:meth:`FilterKernel.condition_model`, what the constraint features
-of the observation are made of), an unfiltered measurement (:meth:`FilterKernel.measure`, the
-monitor's) or the values V(e(x)) of states (:meth:`FilterKernel.values`). :func:`kernel_for` builds one when the
-system has a compiled model and numba is present, else returns None (the Python path).
+of the observation are made of), or an unfiltered measurement (:meth:`FilterKernel.measure`, the
+monitor's). :func:`kernel_for` builds one when the system has a compiled model and numba is
+present, else returns None (the Python path).
 
-Warm-up: numba compiles the kernel on its first call, about 10-30 s, and writes it to its
-on-disk cache next to ``kernel.py`` (``__pycache__``); a later process loads it from there in
-well under a second. :func:`kernel_for` makes that first call with a dummy step of the filter's
-own model (:meth:`FilterKernel.warm_up`), so the cost lands when the filter is built, never in a
-first training step.
+Warm-up: numba compiles the kernel on its first call, which takes tens of seconds, and writes it
+to its on-disk cache next to ``kernel.py`` (``__pycache__``, keyed by that file's modification
+time and size, so a fresh checkout or an edit of the file compiles once more); a later process
+loads it from there in under a second. :func:`kernel_for` makes every entry point's first call
+with a dummy step at the system's desired state (:meth:`FilterKernel.warm_up`), so the cost
+lands when the first filter of a process is built, never in a first training step
+(``benchmarks/results/filter.md`` gives the measured build time).
 """
 
 from __future__ import annotations
@@ -101,12 +103,6 @@ class FilterKernel:
         _, V, vdot, q, v_next = out.tolist()
         return V, vdot, q, v_next
 
-    def values(self, X: np.ndarray) -> np.ndarray:
-        """V(e(x)) for each row of X (N, n), (N,)."""
-        out = np.empty(X.shape[0])
-        _k.values(self.C, X, out)
-        return out
-
     def warm_up(self, x: np.ndarray) -> None:
         """Compile (or load from numba's cache) every entry point now, with one step at ``x``."""
         m = self.m
@@ -116,7 +112,6 @@ class FilterKernel:
             self.rows(X, u[None, :].copy(), u[None, :].copy(), np.zeros(1), 0.1, 0.0, 1e8, sampled)
             self.condition_model(x, u, 0.0, 0.1, sampled)
             self.measure(x, u, 0.0, 0.1, sampled)
-        self.values(X)
 
 
 def kernel_for(system: ControlAffineSystem, P: np.ndarray, dt: float, lo: np.ndarray, hi: np.ndarray,

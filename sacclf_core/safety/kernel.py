@@ -12,7 +12,10 @@ condition with the exact backend,
   root, safeguarded Newton on the bracket, active-set box QP) and the settle step of
   :meth:`~sacclf_core.safety.condition.SampledCondition._settle`,
 
-followed by the box check of :func:`sacclf_core.safety.guard.check_into_box`. Each function
+followed by the box check of :func:`sacclf_core.safety.guard.check_into_box`. The other entry
+points are ``CLFQPFilter.condition_model`` (:func:`condition_model`, what the observation's
+constraint features are made of) and ``CLFQPFilter.measure`` (:func:`measure`, the monitor's
+view). Each function
 mirrors the Python one it names, statement for statement and in the same order of operations,
 so that the two agree to rounding (``tests/test_kernel.py`` holds them to 1e-9). The Python path
 stays the reference: a row whose status is not ``OK`` (a solver failure, a value the kernel does
@@ -928,18 +931,6 @@ def filter_rows(C, X, U_rl, U_prev, K_eta, eta0, beta, k_eps, sampled, OUT):
     W, P = workspace(C)
     for i in range(X.shape[0]):
         _row(C, P, W, X[i], U_rl[i], U_prev[i], K_eta[i], eta0, beta, k_eps, sampled, OUT[i])
-
-
-@_jit
-def values(C, X, out):
-    """V(e(x)) = e'Pe for each row of X (N, n) into out (N,) (``CLFQPFilter.value``)."""
-    kind, n, m, k = int(C[0]), int(C[1]), int(C[2]), int(C[3])
-    o = HEAD + 5 * m
-    P = C[o:o + k * k].copy().reshape((k, k))
-    e, Je = np.empty(k), np.empty((k, n))
-    for r in range(X.shape[0]):
-        _error(kind, X[r], e, Je)
-        out[r] = _quad(P, e)
 
 
 @_jit
