@@ -64,14 +64,13 @@ class FilterKernel:
         self.n, self.m, self.k = n, m, k
         #: entries of an output row: the scalars of ``kernel.OUT_FIELDS``, u (m), x_pred (n)
         self.width = _k.N_OUT + m + n
-        self._out = np.empty(self.width)
 
     def one(self, x: np.ndarray, u_rl: np.ndarray, u_prev: np.ndarray, k_eta: float, eta0: float, beta: float,
             k_eps: float, sampled: bool) -> np.ndarray:
-        """One step; the output row (a buffer reused by the next call: copy what you keep).
+        """One step; the output row (:data:`sacclf_core.safety.kernel.OUT_FIELDS`, u, x_pred).
 
-        ``x``, ``u_rl`` and ``u_prev`` must be C-contiguous float64 vectors."""
-        out = self._out
+        ``x``, ``u_rl`` and ``u_prev`` must be C-contiguous float64 vectors (:func:`plain`)."""
+        out = np.empty(self.width)
         _k.filter_one(self.C, x, u_rl, u_prev, float(k_eta), float(eta0), float(beta), float(k_eps), bool(sampled),
                       out)
         return out

@@ -259,7 +259,7 @@ class CLFQPFilter:
             return None
         x, u_rl, u_prev = _plain(x), _plain(u_rl), _plain(self.u_prev)
         k_eta, sampled, kern = self.k_eta, p.condition == "sampled", self.kernel
-        out = kern._out  # type: ignore[union-attr]
+        out = np.empty(kern.width)  # type: ignore[union-attr]  # per call: the kernel runs without the GIL
         t0 = _clock()
         _filter_one(kern.C, x, u_rl, u_prev, float(k_eta), p.eta0, p.beta, p.k_eps, sampled, out)  # type: ignore[union-attr]
         solve_time = _clock() - t0
