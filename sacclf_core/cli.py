@@ -49,9 +49,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     except SacClfError as e:
         print(f"sacclf {args.command}: error: {e}", file=sys.stderr)
         return 2
-    except KeyboardInterrupt:
-        print(f"sacclf {args.command}: interrupted", file=sys.stderr)
-        return 130
+    except KeyboardInterrupt as e:  # Ctrl-C, or SIGTERM during a study or sweep (RunsStopped says what was kept)
+        print(f"sacclf {args.command}: {str(e) or 'interrupted'}", file=sys.stderr)
+        return int(getattr(e, "exit_status", 130))
 
 
 if __name__ == "__main__":

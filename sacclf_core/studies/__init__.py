@@ -38,7 +38,8 @@ from typing import TYPE_CHECKING, Any
 
 from sacclf_core.config import key_view
 from sacclf_core.errors import ConfigError
-from sacclf_core.studies.executor import Outcome, Task, execute, load_summary
+from sacclf_core.studies.backends import ClusterLostError
+from sacclf_core.studies.executor import Outcome, RunsStopped, Task, execute, load_summary
 from sacclf_core.studies.spec import (
     ENVS,
     PROFILES,
@@ -169,8 +170,13 @@ def run_studies(
     if run:
         os.environ.setdefault("OMP_NUM_THREADS", "1")
         os.environ.setdefault("MKL_NUM_THREADS", "1")
-        outcomes = execute(all_tasks, out_dir, workers=workers, progress=progress, backend=backend,
-                           retries=retries)
+        try:
+            outcomes = execute(all_tasks, out_dir, workers=workers, progress=progress, backend=backend,
+                               retries=retries)
+        except (RunsStopped, ClusterLostError) as e:  # recorded, then the caller is told
+            _write_manifest(out_dir, prof, n_seeds, chosen, workers, time.perf_counter() - t0, e.outcomes, run,
+                            stopped=str(e))
+            raise
     wall = time.perf_counter() - t0
     results = {n: render_study(st, keys[n], out_dir) for n, st in studies.items()}
     _write_manifest(out_dir, prof, n_seeds, chosen, workers, wall, outcomes, run)
@@ -258,7 +264,7 @@ def render_study(study: Study, keys: dict[tuple[str, str], list[str]], out_dir: 
 
 
 def _write_manifest(out_dir: Path, prof: Profile, seeds: int, names: list[str], workers: int, wall: float,
-                    outcomes: list[Outcome], ran: bool) -> None:
+                    outcomes: list[Outcome], ran: bool, stopped: str = "") -> None:
     path = out_dir / "manifest.json"
     old: dict[str, Any] = {}
     if path.is_file():
@@ -272,6 +278,8 @@ def _write_manifest(out_dir: Path, prof: Profile, seeds: int, names: list[str], 
         "studies": names, "seeds": seeds, "workers": workers, "ran": ran, "wall_time_s": round(wall, 1),
         "done": sum(o.status == "done" for o in outcomes), "skipped": sum(o.status == "skipped" for o in outcomes),
         "failed": sum(o.status == "failed" for o in outcomes),
+        "retries": sum(len(o.retried) for o in outcomes), "restarted": sum(o.restarted for o in outcomes),
+        "stopped": stopped,
     })
     data = {
         "profile": {k: (list(v) if isinstance(v, tuple) else v) for k, v in prof.__dict__.items()},

@@ -4,28 +4,29 @@ A backend takes :class:`~sacclf_core.studies.tasks.Task` objects with :meth:`Run
 and hands back one :class:`~sacclf_core.studies.tasks.Outcome` per submission from
 :meth:`RunBackend.next_completed`, in completion order. What to run (finished runs are skipped),
 bounded retries of failed runs and progress reports are the same for every backend and live in
-:func:`run_all`, which :func:`~sacclf_core.studies.executor.execute` calls.
+:func:`~sacclf_core.studies.executor.run_all`.
 
 Both backends run the same function, :func:`~sacclf_core.studies.tasks.run_task`, in a fresh
 worker process limited to one torch/BLAS thread, so a configuration and seed give the same
 per-run summary on either (only the measured wall times differ).
 
 ``LocalBackend(workers)``
-    ``workers`` spawned processes on this machine (:class:`concurrent.futures.ProcessPoolExecutor`);
-    ``workers=1`` runs the tasks in this process.
+    ``workers`` spawned processes on this machine, each the one worker of its own
+    :class:`concurrent.futures.ProcessPoolExecutor`, so that a worker that dies (killed, out of
+    memory) costs only the run it was running; ``workers=1`` runs the tasks in this process.
 ``RayBackend(address, workers)``
     Ray core tasks (``@ray.remote``, one CPU each) on a local Ray instance or a running cluster.
     The worker runs the task in a temporary directory of its own node and returns the summary and
     the gzipped run record; the driver writes both under the output directory. So a cluster needs
     no shared file system, only the same ``sacclf`` installed on every node. ``workers`` bounds
-    the tasks in flight (default: the cluster's CPUs).
+    the tasks in flight (default: the cluster's CPUs). A node that dies costs the runs in flight
+    on it: they come back ``"failed"`` (``worker lost: ...``) and are retried elsewhere. A lost
+    head (the cluster itself) raises :class:`ClusterLostError` within :data:`HEAD_LOST_S` seconds,
+    before Ray's own 60-second timeout ends the driver without a word about the sweep.
 
-Ray core tasks rather than Ray Tune: the runs of a sweep are independent and deterministic, the
-points are known before the first run starts, and the studies already have their resume files
-(``summaries/<key>.json``), tables and figures. Tune would add its own trial directories,
-experiment state and restore logic beside ours, a reporting call inside the training loop, and
-``ray[tune]`` (pandas, pyarrow); what it adds in return, adaptive search and early stopping of
-trials, is not used by a grid or random sweep. Ray is imported only inside :class:`RayBackend`.
+Ray core tasks rather than Ray Tune (README, "Sweeps"): the runs are independent and known in
+advance, and the studies already have their resume files, tables and figures. Ray is imported
+only inside :class:`RayBackend`.
 
 Example:
     >>> from pathlib import Path
@@ -50,7 +51,6 @@ import tarfile
 import tempfile
 import time
 from abc import ABC, abstractmethod
-from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -60,7 +60,6 @@ from sacclf_core.studies.tasks import (
     Task,
     init_worker,
     init_worker_env_only,
-    report_outcome,
     run_task,
     summary_path,
     write_summary,
@@ -69,13 +68,27 @@ from sacclf_core.studies.tasks import (
 log = logging.getLogger(__name__)
 
 BACKEND_NAMES = ("local", "ray")
-#: Retries of a failed run allowed by :func:`run_all` (so at most ``MAX_RETRIES + 1`` attempts).
-MAX_RETRIES = 10
+#: How often the Ray backend checks, while it waits, that the cluster's head still answers (s).
+HEAD_POLL_S = 2.0
+#: How long the head may stop answering before the cluster counts as lost (s).
+HEAD_LOST_S = 6.0
 RAY_INSTALL_HINT = "the Ray backend needs Ray, an optional extra: pip install '.[ray]' (or: pip install 'ray>=2.9')"
 
 
 class BackendError(SacClfError):
     """A backend could not start (Ray missing, cluster unreachable)."""
+
+
+class ClusterLostError(BackendError):
+    """The cluster went away while runs were in flight (its head stopped answering).
+
+    ``outcomes`` holds the outcomes of the runs that ended before (filled in by
+    :func:`~sacclf_core.studies.executor.run_all`).
+    """
+
+    def __init__(self, message: str, outcomes: list[Outcome] | None = None) -> None:
+        super().__init__(message)
+        self.outcomes = list(outcomes or [])
 
 
 class RunBackend(ABC):
@@ -142,18 +155,21 @@ def _check_workers(workers: int, name: str = "workers") -> int:
 class LocalBackend(RunBackend):
     """``workers`` spawned processes on this machine; ``workers=1`` runs tasks in this process.
 
-    A worker process that dies (killed, out of memory) breaks a process pool for every task in
-    it; those tasks come back ``"failed"`` and the pool is built anew for the next submission,
-    so retries run.
+    Each worker is the single process of its own pool (a slot), and a slot runs one task at a
+    time; tasks wait in this process until a slot is free. A worker that dies (killed, out of
+    memory) breaks only its own pool: its task comes back ``"failed"`` (``worker lost: ...``),
+    the dead process is reaped, and the slot gets a new process for its next task; the tasks on
+    the other slots go on. :meth:`close` with tasks still running (a stopped driver) terminates
+    the workers instead of waiting for their runs.
     """
 
     name = "local"
 
     def __init__(self, workers: int = 1) -> None:
         self._workers = _check_workers(workers)
-        self._pool: cf.ProcessPoolExecutor | None = None
-        self._futures: dict[cf.Future[Outcome], Task] = {}
-        self._serial: collections.deque[tuple[Task, Path]] = collections.deque()
+        self._slots: list[cf.ProcessPoolExecutor | None] = [None] * self._workers
+        self._running: dict[cf.Future[Outcome], tuple[int, Task]] = {}
+        self._queue: collections.deque[tuple[Task, Path]] = collections.deque()
 
     @property
     def workers(self) -> int:
@@ -161,56 +177,78 @@ class LocalBackend(RunBackend):
 
     @property
     def pending(self) -> int:
-        return len(self._futures) + len(self._serial)
-
-    def _new_pool(self) -> cf.ProcessPoolExecutor:
-        ctx = multiprocessing.get_context("spawn")
-        return cf.ProcessPoolExecutor(max_workers=self._workers, mp_context=ctx, initializer=init_worker,
-                                      initargs=(os.getpid(),))
+        return len(self._running) + len(self._queue)
 
     def start(self) -> None:
         if self._workers == 1:
             init_worker_env_only()
-        elif self._pool is None:
-            self._pool = self._new_pool()
+
+    def _pool(self, slot: int) -> cf.ProcessPoolExecutor:
+        pool = self._slots[slot]
+        if pool is None:
+            pool = self._slots[slot] = cf.ProcessPoolExecutor(
+                max_workers=1, mp_context=multiprocessing.get_context("spawn"), initializer=init_worker,
+                initargs=(os.getpid(),))
+        return pool
+
+    def _drop(self, slot: int, *, terminate: bool = False) -> None:
+        """Shut slot ``slot``'s pool down and wait for its process (terminated first if asked)."""
+        pool, self._slots[slot] = self._slots[slot], None
+        if pool is None:
+            return
+        if terminate:
+            stop = getattr(pool, "terminate_workers", None)  # Python >= 3.14
+            if stop is not None:
+                stop()
+            else:
+                for proc in list((getattr(pool, "_processes", None) or {}).values()):
+                    proc.terminate()
+        pool.shutdown(wait=True, cancel_futures=True)
 
     def close(self) -> None:
-        self._serial.clear()
-        if self._pool is not None:
-            for f in self._futures:
-                f.cancel()
-            self._pool.shutdown(wait=True, cancel_futures=True)
-            self._pool = None
-        self._futures.clear()
+        self._queue.clear()
+        busy = {slot for slot, _ in self._running.values()}
+        self._running.clear()
+        for slot in range(self._workers):
+            self._drop(slot, terminate=slot in busy)
 
     def submit(self, task: Task, out_dir: Path) -> None:
-        if self._workers == 1:
-            self._serial.append((task, out_dir))
-            return
         self.start()
-        assert self._pool is not None
-        try:
-            fut = self._pool.submit(run_task, task, str(out_dir))
-        except cf.process.BrokenProcessPool:
-            log.warning("the process pool broke (a worker died); starting a new one")
-            self._pool.shutdown(wait=False, cancel_futures=True)
-            self._pool = self._new_pool()
-            fut = self._pool.submit(run_task, task, str(out_dir))
-        self._futures[fut] = task
+        self._queue.append((task, out_dir))
+
+    def _fill(self) -> None:
+        busy = {slot for slot, _ in self._running.values()}
+        for slot in (s for s in range(self._workers) if s not in busy):
+            if not self._queue:
+                return
+            task, out_dir = self._queue.popleft()
+            try:
+                fut = self._pool(slot).submit(run_task, task, str(out_dir))
+            except cf.process.BrokenProcessPool:  # its process died while idle
+                self._drop(slot)
+                fut = self._pool(slot).submit(run_task, task, str(out_dir))
+            self._running[fut] = (slot, task)
 
     def next_completed(self) -> tuple[Task, Outcome]:
-        if self._serial:
-            task, out_dir = self._serial.popleft()
+        if self._workers == 1 and self._queue:
+            task, out_dir = self._queue.popleft()
             return task, run_task(task, str(out_dir))
-        if not self._futures:
+        self._fill()
+        if not self._running:
             raise RuntimeError("next_completed() with no task pending")
-        done, _ = cf.wait(self._futures, return_when=cf.FIRST_COMPLETED)
+        done, _ = cf.wait(self._running, return_when=cf.FIRST_COMPLETED)
         fut = next(iter(done))
-        task = self._futures.pop(fut)
+        slot, task = self._running.pop(fut)
         try:
-            return task, fut.result()
-        except Exception as e:  # the worker process died, or the task could not be sent
-            return task, Outcome(task.key, "failed", 0.0, f"worker failed: {type(e).__name__}: {e}")
+            outcome = fut.result()
+        except cf.process.BrokenProcessPool as e:  # the worker process died
+            self._drop(slot)
+            log.warning("the worker process of task %s (%s) died; its slot gets a new process", task.key, task.name)
+            outcome = Outcome(task.key, "failed", 0.0, f"worker lost: its process died ({e})")
+        except Exception as e:  # the task could not be sent or its result not received
+            outcome = Outcome(task.key, "failed", 0.0, f"worker failed: {type(e).__name__}: {e}")
+        self._fill()
+        return task, outcome
 
 
 # ----------------------------------------------------------------------------- Ray
@@ -306,6 +344,8 @@ class RayBackend(RunBackend):
         self._cluster: dict[str, Any] = {}  # CPUs and live nodes, as seen when the backend started
         self._queue: collections.deque[tuple[Task, Path]] = collections.deque()
         self._inflight: dict[Any, tuple[Task, Path, float]] = {}
+        self._head = ""  # HOST:PORT of the cluster's GCS, probed while waiting
+        self._lost = False
 
     @property
     def workers(self) -> int:
@@ -342,16 +382,18 @@ class RayBackend(RunBackend):
         self._remote = ray.remote(num_cpus=1, max_retries=0)(ray_worker_task)
         self._cluster = {"cluster_cpus": ray.cluster_resources().get("CPU"),
                          "nodes": sum(1 for n in ray.nodes() if n.get("Alive"))}
+        self._head = str(ray.get_runtime_context().gcs_address or "")
         log.info("Ray backend: %d task(s) in flight on %s", self._workers, self._cluster)
 
     def close(self) -> None:
         if self._ray is None:
             return
-        for ref in self._inflight:
-            self._ray.cancel(ref, force=True)
+        if not self._lost:  # with the head gone a cancel would wait for it
+            for ref in self._inflight:
+                self._ray.cancel(ref, force=True)
         self._inflight.clear()
         self._queue.clear()
-        if self._owned:
+        if self._owned or self._lost:  # disconnect now: Ray would otherwise end the process later
             self._ray.shutdown()
         self._ray = self._remote = None
         self._owned = False
@@ -373,14 +415,20 @@ class RayBackend(RunBackend):
     def next_completed(self) -> tuple[Task, Outcome]:
         if not self._inflight:
             raise RuntimeError("next_completed() with no task pending")
-        ready, _ = self._ray.wait(list(self._inflight), num_returns=1)
+        ready: list[Any] = []
+        while not ready:
+            ready, _ = self._ray.wait(list(self._inflight), num_returns=1, timeout=HEAD_POLL_S)
+            if not ready:
+                self._check_head()
         ref = ready[0]
         task, out_dir, t0 = self._inflight.pop(ref)
         try:
             outcome, summary, record = self._ray.get(ref)
         except Exception as e:  # worker crashed, node lost, task could not be unpickled
+            self._check_head()  # a run lost with the head is the cluster's loss, not the run's
+            what = "lost" if _is_lost(e) else "failed"
             outcome = Outcome(task.key, "failed", time.perf_counter() - t0,
-                              f"worker failed: {type(e).__name__}: {e}")
+                              f"worker {what}: {type(e).__name__}: {e}")
             summary = record = None
         if outcome.status == "done" and summary is not None:
             if record is not None:
@@ -388,6 +436,37 @@ class RayBackend(RunBackend):
             write_summary(out_dir, task.key, summary)  # last: a summary marks the run finished
         self._fill()
         return task, outcome
+
+    def _check_head(self) -> None:
+        """Return if the cluster's head answers within :data:`HEAD_LOST_S` s.
+
+        Raises:
+            ClusterLostError: it does not (the message names the address and how to resume).
+        """
+        if not self._head:
+            return
+        host, _, port = self._head.rpartition(":")
+        deadline = time.monotonic() + HEAD_LOST_S
+        while True:
+            try:
+                socket.create_connection((host.strip("[]"), int(port)), timeout=min(2.0, HEAD_LOST_S)).close()
+                return
+            except OSError as e:
+                if time.monotonic() >= deadline:
+                    self._lost = True
+                    raise ClusterLostError(f"lost the Ray cluster: its head at {self._head} has not answered for "
+                                      f"{HEAD_LOST_S:g} s ({e}); the {len(self._inflight) + len(self._queue)} "
+                                      "run(s) queued or in flight on it are abandoned") from e
+                time.sleep(0.5)
+
+
+def _is_lost(e: BaseException) -> bool:
+    """Whether a Ray error means the worker, its node or the result was lost (not the run's own error)."""
+    import ray.exceptions as rex
+
+    lost = tuple(getattr(rex, n) for n in ("NodeDiedError", "WorkerCrashedError", "ObjectLostError",
+                                           "LocalRayletDiedError", "RaySystemError") if hasattr(rex, n))
+    return isinstance(e, lost)
 
 
 # ----------------------------------------------------------------------------- selection
@@ -414,58 +493,5 @@ def make_backend(name: str, *, workers: int | None = None, address: str | None =
     return RayBackend(address=address, workers=workers)
 
 
-def run_all(
-    backend: RunBackend,
-    todo: list[Task],
-    out_dir: Path,
-    *,
-    retries: int = 0,
-    progress: Callable[[int, int, Task, Outcome], None] | None = None,
-) -> list[Outcome]:
-    """Run ``todo`` on ``backend``, retrying each failed task up to ``retries`` times.
-
-    A task that still fails is reported (logged, and ``"failed"`` in the result with its last
-    error and ``attempts``); the other tasks go on.
-
-    Args:
-        backend: where to run (started and stopped here).
-        todo: tasks without a summary.
-        out_dir: the output directory.
-        retries: extra attempts of a failed task, in [0, :data:`MAX_RETRIES`].
-        progress: called as ``progress(done, total, task, outcome)`` once per task, after its
-            last attempt.
-
-    Returns:
-        One outcome per task, in completion order.
-    """
-    if not isinstance(retries, int) or isinstance(retries, bool) or not 0 <= retries <= MAX_RETRIES:
-        raise ConfigError(f"retries must be an integer in [0, {MAX_RETRIES}], got {retries!r}")
-    attempts: dict[str, int] = {}
-    outcomes: list[Outcome] = []
-    total = len(todo)
-    with backend:
-        for t in todo:
-            attempts[t.key] = 1
-            backend.submit(t, out_dir)
-        while backend.pending:
-            task, o = backend.next_completed()
-            n = attempts[task.key]
-            if o.status == "failed" and n <= retries:
-                log.warning("task %s (%s) failed on attempt %d of %d, retrying: %s", task.key, task.name, n,
-                            retries + 1, o.error.splitlines()[0] if o.error else "")
-                attempts[task.key] = n + 1
-                stale = out_dir / "runs" / task.key
-                if stale.exists():
-                    shutil.rmtree(stale)
-                backend.submit(task, out_dir)
-                continue
-            o = Outcome(o.key, o.status, o.wall_time, o.error, attempts=n)
-            outcomes.append(o)
-            if o.status == "failed" and n > 1:
-                log.error("task %s (%s): %d attempts failed; giving up on it", task.key, task.name, n)
-            report_outcome(o, task, len(outcomes), total, progress)
-    return outcomes
-
-
-__all__ = ["BACKEND_NAMES", "RAY_INSTALL_HINT", "BackendError", "LocalBackend", "RayBackend", "RunBackend",
-           "make_backend", "ray_worker_task", "run_all"]
+__all__ = ["BACKEND_NAMES", "RAY_INSTALL_HINT", "BackendError", "ClusterLostError", "LocalBackend", "RayBackend",
+           "RunBackend", "make_backend", "ray_worker_task"]

@@ -52,9 +52,10 @@ from typing import Any
 import numpy as np
 
 from sacclf_core.errors import ConfigError
-from sacclf_core.studies.backends import RunBackend
-from sacclf_core.studies.executor import Outcome, Task, execute
+from sacclf_core.studies.backends import ClusterLostError, RunBackend
+from sacclf_core.studies.executor import Outcome, RunsStopped, Task, execute
 from sacclf_core.studies.spec import STUDY_RUN_SETTINGS, RunSpec, Study, check_envs, get_profile
+from sacclf_core.studies.tasks import first_line
 from sacclf_core.validation import check_choice, check_int
 
 log = logging.getLogger(__name__)
@@ -364,7 +365,12 @@ def run_sweep(
     if run:
         os.environ.setdefault("OMP_NUM_THREADS", "1")
         os.environ.setdefault("MKL_NUM_THREADS", "1")
-        outcomes = execute(tasks, out_dir, backend=backend, retries=retries, progress=progress)
+        try:
+            outcomes = execute(tasks, out_dir, backend=backend, retries=retries, progress=progress)
+        except (RunsStopped, ClusterLostError) as e:  # the invocation is recorded, then the caller is told
+            _write_manifest(out_dir, spec, points, keys, backend, e.outcomes, tasks, time.perf_counter() - t0, run,
+                            stopped=str(e))
+            raise
     wall = time.perf_counter() - t0
     res = render_study(study, keys, out_dir)
     by_key = {t.key: t for t in tasks}
@@ -375,7 +381,7 @@ def run_sweep(
     if rows_by_label and spec.keys:
         figures.append(parameter_figure(points, [rows_by_label.get(lb) for lb in labels],
                                         out_dir / SWEEP_NAME / "sweep_params.png", title=study.title))
-    manifest = _write_manifest(out_dir, spec, points, keys, backend, outcomes, failed, wall, run)
+    manifest = _write_manifest(out_dir, spec, points, keys, backend, outcomes, tasks, wall, run)
     return SweepResult(rows=res.rows, points=points, figures=figures, tables=res.tables, manifest=manifest,
                        outcomes=outcomes, failed=failed, missing=res.missing)
 
@@ -443,7 +449,14 @@ def parameter_figure(points: Sequence[dict[str, Any]], rows: Sequence[dict[str, 
 
 def _write_manifest(out_dir: Path, spec: SweepSpec, points: list[dict[str, Any]],
                     keys: dict[tuple[str, str], list[str]], backend: RunBackend | None, outcomes: list[Outcome],
-                    failed: list[tuple[Task, Outcome]], wall: float, ran: bool) -> Path:
+                    tasks: list[Task], wall: float, ran: bool, stopped: str = "") -> Path:
+    """Append this invocation to ``sweep/sweep.json``: where it ran, and what happened to each run.
+
+    ``planned``: the sweep's runs; ``done`` / ``skipped``: counts; ``retries``: attempts run again
+    after a failure or a lost worker, with the runs in ``retried`` (attempts and each retried
+    error); ``restarted``: runs an earlier invocation left unfinished; ``failed``: runs that failed
+    every attempt; ``stopped``: why the invocation ended early ("" when it did not).
+    """
     path = out_dir / SWEEP_NAME / "sweep.json"
     history: list[dict[str, Any]] = []
     if path.is_file():
@@ -455,19 +468,27 @@ def _write_manifest(out_dir: Path, spec: SweepSpec, points: list[dict[str, Any]]
         where = backend.describe() if backend is not None else {"backend": "local", "workers": 1}
     except RuntimeError:
         where = {"backend": getattr(backend, "name", "?")}
+    names = {t.key: t.name for t in tasks}
     history.append({
         "time_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()), "ran": ran, "wall_time_s": round(wall, 1),
-        **where,
+        **where, "planned": len(names),
         "done": sum(o.status == "done" for o in outcomes), "skipped": sum(o.status == "skipped" for o in outcomes),
-        "failed": [{"key": t.key, "name": t.name, "attempts": o.attempts,
-                    "error": (o.error.splitlines() or [""])[0]} for t, o in failed],
+        "retries": sum(len(o.retried) for o in outcomes),
+        "retried": [{"key": o.key, "name": names.get(o.key, ""), "attempts": o.attempts, "status": o.status,
+                     "errors": list(o.retried)} for o in outcomes if o.retried],
+        "restarted": [{"key": o.key, "name": names.get(o.key, "")} for o in outcomes if o.restarted],
+        "failed": [{"key": o.key, "name": names.get(o.key, ""), "attempts": o.attempts, "error": first_line(o.error)}
+                   for o in outcomes if o.status == "failed"],
+        "stopped": stopped,
     })
     data = {"spec": spec.to_dict(),
             "points": [{"label": point_label(p), "values": p, "keys": keys.get((spec.env, point_label(p)), [])}
                        for p in points],
             "invocations": history}
     path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text(json.dumps(data, indent=1, default=str))
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    tmp.write_text(json.dumps(data, indent=1, default=str))
+    os.replace(tmp, path)
     return path
 
 

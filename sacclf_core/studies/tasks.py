@@ -49,13 +49,31 @@ class Task:
 
 @dataclass(frozen=True)
 class Outcome:
-    """What happened to a task in this invocation."""
+    """What happened to a task in this invocation.
+
+    Attributes:
+        key: the task's key.
+        status: ``"done"``, ``"skipped"`` (its summary was there) or ``"failed"``.
+        wall_time: seconds of its last attempt.
+        error: the last attempt's error (``"failed"`` only).
+        attempts: runs of the task in this invocation (retries + 1).
+        retried: the first line of the error of each attempt that failed and was run again.
+        restarted: an earlier invocation left the run unfinished (a run directory without a
+            summary) and this one started it again from step 0.
+    """
 
     key: str
-    status: str  # "done" | "skipped" | "failed"
+    status: str
     wall_time: float = 0.0
     error: str = ""
-    attempts: int = 1  # runs of the task in this invocation (retries + 1 when it failed every time)
+    attempts: int = 1
+    retried: tuple[str, ...] = ()
+    restarted: bool = False
+
+
+def first_line(text: str) -> str:
+    """The first line of an error message (``""`` for none)."""
+    return (text.splitlines() or [""])[0]
 
 
 def summary_path(out_dir: Path, key: str) -> Path:
@@ -128,9 +146,17 @@ def exit_with_parent(parent: int | None = None, poll_s: float = ORPHAN_POLL_S) -
     threading.Thread(target=watch, name="exit-with-parent", daemon=True).start()
 
 
+_worker_ready = False
+
+
 def init_worker(driver: int | None = None) -> None:
     """Per-process setup: one thread for torch and BLAS, quiet logs, exit when the driver (pid
-    ``driver``, default the parent) dies."""
+    ``driver``, default the parent) dies. Only the first call in a process does anything (a Ray
+    worker calls it before each task it runs)."""
+    global _worker_ready
+    if _worker_ready:
+        return
+    _worker_ready = True
     exit_with_parent(driver)
     for var in ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS"):
         os.environ[var] = "1"
@@ -193,6 +219,7 @@ __all__ = [
     "SUMMARY_VERSION",
     "Outcome",
     "Task",
+    "first_line",
     "init_worker",
     "init_worker_env_only",
     "load_summary",
