@@ -26,6 +26,7 @@ from __future__ import annotations
 import argparse
 import logging
 import math
+import os
 import platform
 import statistics
 import sys
@@ -221,8 +222,9 @@ def write_markdown(
         "",
         f"Command: `{cmd.strip()}` ({elapsed / 60:.1f} min, {platform.processor() or platform.machine()}, "
         f"python {platform.python_version()}). Nominal plants (no bias), eta0 = 0.1, omega_eta = 0, "
-        f"beta = 0, K_eps = 1e8, exact solvers. {args.episodes} episode(s) per cell of the env's default "
-        "duration (NCT 10 s, satellite 20 s).",
+        f"beta = 0, K_eps = 1e8, exact solvers (the compiled filter step for both systems). {args.episodes} "
+        "episode(s) per cell of the env's default duration (NCT 10 s, satellite 20 s). Load average at the "
+        f"end: {' '.join(f'{v:.2f}' for v in os.getloadavg())}.",
         "",
         "* rose: share of steps with V(e_{k+1}) > V(e_k).",
         f"* violated: share of feasible steps (no slack) with V(e_{{k+1}}) > V(e_k) exp(-eta dt) + "
