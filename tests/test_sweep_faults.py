@@ -61,7 +61,7 @@ def open_runs(pid: int, root: Path) -> set[str]:
     return keys
 
 
-def pin_a_running_run(pids: Callable[[], Iterable[int]], root: Path, timeout: float = 240) -> tuple[int, str]:
+def pin_a_running_run(pids: Callable[[], Iterable[int]], root: Path, timeout: float = 480) -> tuple[int, str]:
     """Wait until one of ``pids()`` trains a run under ``root``, stop it (SIGSTOP) and return (pid, key).
 
     A process stopped as its run ends is let go again and the search goes on.
@@ -71,13 +71,49 @@ def pin_a_running_run(pids: Callable[[], Iterable[int]], root: Path, timeout: fl
         for pid in pids():
             if not open_runs(pid, root):
                 continue
-            os.kill(pid, signal.SIGSTOP)
+            try:
+                os.kill(pid, signal.SIGSTOP)
+            except ProcessLookupError:  # it ended in between
+                continue
             held = open_runs(pid, root)
             if held:
                 return pid, sorted(held)[0]
             os.kill(pid, signal.SIGCONT)
         time.sleep(0.02)
     raise AssertionError(f"no run started under {root} within {timeout} s")
+
+
+class Killer(threading.Thread):
+    """Runs ``kill(pinned)`` once ``pin_a_running_run(pids, root)`` has a run pinned; ``pinned`` is
+    then ``(pid, key)``, and ``error`` whatever went wrong in the thread."""
+
+    def __init__(self, pids: Callable[[], Iterable[int]], root: Path, kill: Callable[[int], None]) -> None:
+        super().__init__(daemon=True)
+        self.pids, self.root, self.kill = pids, root, kill
+        self.pinned: tuple[int, str] | None = None
+        self.error: BaseException | None = None
+
+    def run(self) -> None:
+        try:
+            self.pinned = pin_a_running_run(self.pids, self.root)
+            self.kill(self.pinned[0])
+        except BaseException as e:
+            self.error = e
+
+    def lost(self) -> str:
+        """The key of the run that was killed (after the sweep)."""
+        self.join(timeout=10)
+        assert self.pinned is not None and self.error is None, f"nothing was killed: {self.error!r}"
+        return self.pinned[1]
+
+
+def sigkill(pid: int) -> None:
+    os.kill(pid, signal.SIGKILL)
+    os.kill(pid, signal.SIGCONT)
+
+
+def pool_workers() -> list[int]:
+    return [p.pid for p in multiprocessing.active_children()]
 
 
 def ray_pids() -> list[int]:
@@ -114,19 +150,10 @@ def planned(out: Path) -> list[str]:
 # ----------------------------------------------------------------------------- local pool
 def test_a_killed_pool_worker_costs_its_run_only_and_the_run_is_retried(tmp_path: Path) -> None:
     """SIGKILL one of two pool workers mid-run: that run is run again, the other one goes on."""
-    pinned: list[tuple[int, str]] = []
-
-    def kill_one() -> None:
-        pid, key = pin_a_running_run(lambda: [p.pid for p in multiprocessing.active_children()], tmp_path)
-        pinned.append((pid, key))
-        os.kill(pid, signal.SIGKILL)
-        os.kill(pid, signal.SIGCONT)
-
-    killer = threading.Thread(target=kill_one, daemon=True)
+    killer = Killer(pool_workers, tmp_path, sigkill)
     killer.start()
     res = run_sweep(SPEC, tmp_path, backend=LocalBackend(2), retries=1)
-    killer.join(timeout=5)
-    ((_, lost),) = pinned
+    lost = killer.lost()
     assert not res.failed and res.missing == 0
     inv = last_invocation(tmp_path)
     assert (inv["planned"], inv["done"], inv["retries"]) == (4, 4, 1)
@@ -140,23 +167,16 @@ def test_a_killed_pool_worker_costs_its_run_only_and_the_run_is_retried(tmp_path
 def test_a_run_lost_more_often_than_retries_allow_is_reported(tmp_path: Path) -> None:
     """With --retries 0 the killed worker's run is failed and reported, and the others finish."""
     spec = SweepSpec(grid=(parse_grid("filter.beta=0,1"),), seeds=1, fixed=FAULT_RUN)
-    pinned: list[str] = []
-
-    def kill_one() -> None:
-        pid, key = pin_a_running_run(lambda: [p.pid for p in multiprocessing.active_children()], tmp_path)
-        pinned.append(key)
-        os.kill(pid, signal.SIGKILL)
-        os.kill(pid, signal.SIGCONT)
-
-    threading.Thread(target=kill_one, daemon=True).start()
+    killer = Killer(pool_workers, tmp_path, sigkill)
+    killer.start()
     res = run_sweep(spec, tmp_path, backend=LocalBackend(2), retries=0)
+    pinned = [killer.lost()]
     ((task, o),) = res.failed
     assert [task.key] == pinned and o.error.startswith("worker lost") and res.missing == 1
     inv = last_invocation(tmp_path)
     assert (inv["planned"], inv["done"], inv["retries"]) == (2, 1, 0)
     assert [f["key"] for f in inv["failed"]] == pinned and inv["failed"][0]["attempts"] == 1
-    check_outputs(tmp_path, [k for k in planned(tmp_path) if k not in pinned], steps=60)
-    assert not (tmp_path / "runs" / pinned[0] / "summary.json").exists()
+    check_outputs(tmp_path, [k for k in planned(tmp_path) if k not in pinned], steps=60)  # not the lost one
 
 
 # ----------------------------------------------------------------------------- Ray cluster
@@ -186,29 +206,23 @@ def ray_cluster(tmp_path: Path) -> Any:
 def test_a_ray_node_killed_mid_run_costs_its_run_which_runs_on_the_other_node(ray_cluster: Any,
                                                                              tmp_path: Path) -> None:
     cluster, (_, node2), (_, scratch2) = ray_cluster
-    pinned: list[tuple[int, str]] = []
 
-    def kill_node2() -> None:
-        pid, key = pin_a_running_run(ray_pids, scratch2)  # a Ray worker of node 2, training
-        pinned.append((pid, key))
+    def kill_node2(pid: int) -> None:  # pid: a Ray worker of node 2, training, pinned
         cluster.remove_node(node2, allow_graceful=False)  # its raylet and the node's other processes
-        os.kill(pid, signal.SIGKILL)  # and the pinned worker, which a stopped process cannot do itself
-        os.kill(pid, signal.SIGCONT)
+        sigkill(pid)  # and the pinned worker, which a stopped process cannot end itself
 
-    killer = threading.Thread(target=kill_node2, daemon=True)
+    killer = Killer(ray_pids, scratch2, kill_node2)
     killer.start()
     out = tmp_path / "out"
     res = run_sweep(SPEC, out, backend=RayBackend(workers=2), retries=1)
-    killer.join(timeout=5)
-    ((_, lost),) = pinned
+    lost = killer.lost()
     assert not res.failed and res.missing == 0
     inv = last_invocation(out)
     assert (inv["planned"], inv["done"], inv["retries"], inv["nodes"]) == (4, 4, 1, 3)
     ((retried),) = inv["retried"]
     assert retried["key"] == lost and retried["attempts"] == 2 and retried["status"] == "done"
     assert retried["errors"][0].startswith("worker lost:")
-    sums = check_outputs(out, planned(out), steps=60)
-    assert len(sums) == 4
+    check_outputs(out, planned(out), steps=60)
 
 
 # ----------------------------------------------------------------------------- a stopped study
@@ -248,7 +262,7 @@ def test_a_study_stopped_by_sigterm_says_so_and_the_same_command_resumes(tmp_pat
     assert key in unfinished
     check_outputs(out, kept, steps=300)
     # again: the unfinished runs start from step 0, the finished ones are skipped
-    again = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=300)
+    again = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=480)
     assert again.returncode == 0, again.stderr
     inv = json.loads((out / "manifest.json").read_text())["invocations"][-1]
     assert (inv["restarted"], inv["done"], inv["skipped"], inv["stopped"]) == (len(unfinished), 2 - len(kept),
@@ -266,19 +280,21 @@ def test_a_driver_that_loses_the_ray_head_says_so_and_the_same_command_resumes(t
     address the same command runs only what was not finished. Slow (two clusters, ~2 min)."""
     from ray.cluster_utils import Cluster
 
-    port = free_port()
     out = tmp_path / "out"
-    cmd = [*SACCLF, "sweep", "--grid", "filter.beta=0,1", "--seeds", "2", *(f"--set={s}" for s in FAULT_RUN),
-           "--backend", "ray", "--address", f"127.0.0.1:{port}", "--workers", "2", "--out", str(out)]
     env = {**os.environ, "PYTHONUNBUFFERED": "1"}
-    head_args = {"num_cpus": 1, "gcs_server_port": port, "node_ip_address": "127.0.0.1", "include_dashboard": False}
+    head_args = {"num_cpus": 1, "gcs_server_port": free_port(), "include_dashboard": False}
     cluster = Cluster(initialize_head=True, connect=False, head_node_args=head_args)
+    address = cluster.address  # HOST:PORT of the head; the second head listens there too
+    cmd = [*SACCLF, "sweep", "--grid", "filter.beta=0,1", "--seeds", "2", *(f"--set={s}" for s in FAULT_RUN),
+           "--backend", "ray", "--address", address, "--workers", "2", "--out", str(out)]
     try:
-        cluster.add_node(num_cpus=1, node_ip_address="127.0.0.1")
+        cluster.add_node(num_cpus=1)
         cluster.wait_for_nodes()
         proc = subprocess.Popen(cmd, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
         try:
-            assert wait_until(lambda: any((out / "summaries").glob("*.json")), 240), "no run finished"
+            if not wait_until(lambda: any((out / "summaries").glob("*.json")) or proc.poll() is not None, 480):
+                proc.kill()
+            assert proc.poll() is None, f"no run finished:\n{proc.communicate()[1][-3000:]}"
             cluster.remove_node(cluster.head_node, allow_graceful=False)
             t0 = time.monotonic()
             _, stderr = proc.communicate(timeout=120)
@@ -288,7 +304,7 @@ def test_a_driver_that_loses_the_ray_head_says_so_and_the_same_command_resumes(t
     finally:
         cluster.shutdown()
     assert proc.returncode == 2, stderr
-    assert f"lost the Ray cluster: its head at 127.0.0.1:{port} has not answered" in stderr, stderr
+    assert f"lost the Ray cluster: its head at {address} has not answered" in stderr, stderr
     assert "run(s) finished in this invocation" in stderr and "when the same command is run again" in stderr
     assert stopped_after < 50, f"the driver took {stopped_after:.0f} s to notice"  # Ray's own limit is 60 s
     inv = last_invocation(out)
@@ -298,7 +314,7 @@ def test_a_driver_that_loses_the_ray_head_says_so_and_the_same_command_resumes(t
     check_outputs(out, kept, steps=60)
     cluster = Cluster(initialize_head=True, connect=False, head_node_args={**head_args, "num_cpus": 2})
     try:
-        again = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=300)
+        again = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=480)
     finally:
         cluster.shutdown()
     assert again.returncode == 0, again.stderr

@@ -454,9 +454,10 @@ class RayBackend(RunBackend):
             except OSError as e:
                 if time.monotonic() >= deadline:
                     self._lost = True
-                    raise ClusterLostError(f"lost the Ray cluster: its head at {self._head} has not answered for "
-                                      f"{HEAD_LOST_S:g} s ({e}); the {len(self._inflight) + len(self._queue)} "
-                                      "run(s) queued or in flight on it are abandoned") from e
+                    raise ClusterLostError(
+                        f"lost the Ray cluster: its head at {self._head} has not answered for {HEAD_LOST_S:g} s "
+                        f"({e}); {len(self._inflight) + len(self._queue)} run(s) queued or in flight there are "
+                        f"abandoned; start the head again (`ray start --head --port={port}` on {host})") from e
                 time.sleep(0.5)
 
 
