@@ -35,8 +35,7 @@ _F64 = np.dtype(np.float64)
 def plain(a: np.ndarray) -> np.ndarray:
     """``a`` if it is a C-contiguous, writeable float64 array, else such a copy: what the kernel is
     compiled for (another layout or dtype would compile another specialisation in the middle of a run)."""
-    flags = a.flags
-    if flags.c_contiguous and flags.writeable and a.dtype == _F64:
+    if a.flags.carray and a.dtype == _F64:  # carray: C-contiguous, aligned and writeable
         return a
     return np.array(a, dtype=np.float64)
 

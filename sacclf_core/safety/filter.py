@@ -257,7 +257,10 @@ class CLFQPFilter:
             return None
         if x.shape != self._shape_x or u_rl.shape != self._shape_u:
             return None
-        x, u_rl, u_prev = _plain(x), _plain(u_rl), _plain(self.u_prev)
+        # C-contiguous, aligned, writeable (the dtype is float64 already): what the kernel was compiled for
+        x = x if x.flags.carray else np.array(x)
+        u_rl = u_rl if u_rl.flags.carray else np.array(u_rl)
+        u_prev = _plain(self.u_prev)
         k_eta, sampled, kern = self.k_eta, p.condition == "sampled", self.kernel
         out = np.empty(kern.width)  # type: ignore[union-attr]  # per call: the kernel runs without the GIL
         t0 = _clock()
@@ -267,8 +270,8 @@ class CLFQPFilter:
         if status != OK:
             return None
         m = self._shape_u[0]
-        u = out[N_OUT:N_OUT + m].copy()
-        x_pred = out[N_OUT + m:].copy() if sampled and not clipped else None
+        u = out[N_OUT:N_OUT + m]  # views of this call's own output row
+        x_pred = out[N_OUT + m:] if sampled and not clipped else None
         with self._lock:
             self.u_prev = u
             self._last = (x, u, V, eta, x_pred)

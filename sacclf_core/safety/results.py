@@ -63,10 +63,11 @@ class FilterResult:
         without the frozen dataclass's per-field ``object.__setattr__`` (a few us, the compiled
         filter step's budget)."""
         res = object.__new__(cls)
-        res.__dict__.update(u=u, u_rl=u_rl, slack=slack, eta=eta, k_eta=k_eta, V=V, vdot_pred=vdot_pred,
-                            vdot_rl=vdot_rl, intervened=intervened, multiplier=multiplier, backend=backend,
-                            solve_time=solve_time, condition=condition, v_next_pred=v_next_pred,
-                            iterations=iterations, fallback=fallback, fallback_reason=fallback_reason)
+        object.__setattr__(res, "__dict__", {
+            "u": u, "u_rl": u_rl, "slack": slack, "eta": eta, "k_eta": k_eta, "V": V, "vdot_pred": vdot_pred,
+            "vdot_rl": vdot_rl, "intervened": intervened, "multiplier": multiplier, "backend": backend,
+            "solve_time": solve_time, "condition": condition, "v_next_pred": v_next_pred, "iterations": iterations,
+            "fallback": fallback, "fallback_reason": fallback_reason})
         return res
 
 
