@@ -71,6 +71,7 @@ def variants() -> dict[str, tuple[tuple[str, ...], bool, tuple[str, ...]]]:
         "- canonical quaternion": (("env.canonical_obs=false",), True, ("satellite",)),
         "- lr decay": (("learn.lr_decay=0",), True, decays),
         "+ lr decay": (("learn.lr_decay=1",), True, tuple(e for e in ENVS if e not in decays)),
+        "+ 2 gradient steps": (("sac.gradient_steps=2",), True, both),
     }
 
 
