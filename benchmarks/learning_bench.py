@@ -247,7 +247,8 @@ def render(rows: dict[str, Any], out_md: Path, fig: Path, argv: list[str], log: 
         lines += ["Invocations that trained (from `invocations.jsonl` beside the summaries):", ""]
         lines += [f"- {e['start']} to {e['end']} UTC: {e['ran']} tasks run ({e['skipped']} already done) in "
                   f"{e['wall_s'] / 60:.0f} min on {e['workers']} workers, load average {e['load'][0]:.1f} at the "
-                  f"start and {e['load'][1]:.1f} at the end" for e in log]
+                  f"start and {e['load'][1]:.1f} at the end" + (f"; {e['stopped']}" if e.get("stopped") else "")
+                  for e in log]
         lines.append("")
     for env, env_rows in rows.items():
         if not env_rows:
