@@ -61,42 +61,47 @@ def open_runs(pid: int, root: Path) -> set[str]:
     return keys
 
 
-def pin_a_running_run(pids: Callable[[], Iterable[int]], root: Path, timeout: float = 480) -> tuple[int, str]:
-    """Wait until one of ``pids()`` trains a run under ``root``, stop it (SIGSTOP) and return (pid, key).
+def pin_a_running_run(pids: Callable[[], Iterable[int]], roots: Iterable[Path],
+                      timeout: float = 480) -> tuple[int, str, Path]:
+    """Wait until one of ``pids()`` trains a run under one of ``roots``, stop it (SIGSTOP) and
+    return (pid, run key, that root).
 
     A process stopped as its run ends is let go again and the search goes on.
     """
+    roots = list(roots)
     deadline = time.monotonic() + timeout
     while time.monotonic() < deadline:
         for pid in pids():
-            if not open_runs(pid, root):
-                continue
-            try:
-                os.kill(pid, signal.SIGSTOP)
-            except ProcessLookupError:  # it ended in between
-                continue
-            held = open_runs(pid, root)
-            if held:
-                return pid, sorted(held)[0]
-            os.kill(pid, signal.SIGCONT)
+            for root in roots:
+                if not open_runs(pid, root):
+                    continue
+                try:
+                    os.kill(pid, signal.SIGSTOP)
+                except ProcessLookupError:  # it ended in between
+                    continue
+                held = open_runs(pid, root)
+                if held:
+                    return pid, sorted(held)[0], root
+                os.kill(pid, signal.SIGCONT)
         time.sleep(0.02)
-    raise AssertionError(f"no run started under {root} within {timeout} s")
+    raise AssertionError(f"no run started under {roots} within {timeout} s")
 
 
 class Killer(threading.Thread):
-    """Runs ``kill(pinned)`` once ``pin_a_running_run(pids, root)`` has a run pinned; ``pinned`` is
-    then ``(pid, key)``, and ``error`` whatever went wrong in the thread."""
+    """Runs ``kill(pid, root)`` once ``pin_a_running_run(pids, roots)`` has a run pinned; ``pinned``
+    is then ``(pid, key, root)``, and ``error`` whatever went wrong in the thread."""
 
-    def __init__(self, pids: Callable[[], Iterable[int]], root: Path, kill: Callable[[int], None]) -> None:
+    def __init__(self, pids: Callable[[], Iterable[int]], roots: Iterable[Path],
+                 kill: Callable[[int, Path], None]) -> None:
         super().__init__(daemon=True)
-        self.pids, self.root, self.kill = pids, root, kill
-        self.pinned: tuple[int, str] | None = None
+        self.pids, self.roots, self.kill = pids, list(roots), kill
+        self.pinned: tuple[int, str, Path] | None = None
         self.error: BaseException | None = None
 
     def run(self) -> None:
         try:
-            self.pinned = pin_a_running_run(self.pids, self.root)
-            self.kill(self.pinned[0])
+            self.pinned = pin_a_running_run(self.pids, self.roots)
+            self.kill(self.pinned[0], self.pinned[2])
         except BaseException as e:
             self.error = e
 
@@ -107,7 +112,7 @@ class Killer(threading.Thread):
         return self.pinned[1]
 
 
-def sigkill(pid: int) -> None:
+def sigkill(pid: int, root: Path | None = None) -> None:
     os.kill(pid, signal.SIGKILL)
     os.kill(pid, signal.SIGCONT)
 
@@ -117,7 +122,8 @@ def pool_workers() -> list[int]:
 
 
 def ray_pids() -> list[int]:
-    return [int(p) for p in os.listdir("/proc") if p.isdigit()]
+    """Every process but this one (the Ray workers are children of the nodes' raylets)."""
+    return [int(p) for p in os.listdir("/proc") if p.isdigit() and int(p) != os.getpid()]
 
 
 def check_outputs(out: Path, keys: Iterable[str], steps: int) -> dict[str, dict[str, Any]]:
@@ -150,7 +156,7 @@ def planned(out: Path) -> list[str]:
 # ----------------------------------------------------------------------------- local pool
 def test_a_killed_pool_worker_costs_its_run_only_and_the_run_is_retried(tmp_path: Path) -> None:
     """SIGKILL one of two pool workers mid-run: that run is run again, the other one goes on."""
-    killer = Killer(pool_workers, tmp_path, sigkill)
+    killer = Killer(pool_workers, [tmp_path], sigkill)
     killer.start()
     res = run_sweep(SPEC, tmp_path, backend=LocalBackend(2), retries=1)
     lost = killer.lost()
@@ -167,7 +173,7 @@ def test_a_killed_pool_worker_costs_its_run_only_and_the_run_is_retried(tmp_path
 def test_a_run_lost_more_often_than_retries_allow_is_reported(tmp_path: Path) -> None:
     """With --retries 0 the killed worker's run is failed and reported, and the others finish."""
     spec = SweepSpec(grid=(parse_grid("filter.beta=0,1"),), seeds=1, fixed=FAULT_RUN)
-    killer = Killer(pool_workers, tmp_path, sigkill)
+    killer = Killer(pool_workers, [tmp_path], sigkill)
     killer.start()
     res = run_sweep(spec, tmp_path, backend=LocalBackend(2), retries=0)
     pinned = [killer.lost()]
@@ -203,15 +209,16 @@ def ray_cluster(tmp_path: Path) -> Any:
         cluster.shutdown()
 
 
-def test_a_ray_node_killed_mid_run_costs_its_run_which_runs_on_the_other_node(ray_cluster: Any,
-                                                                             tmp_path: Path) -> None:
-    cluster, (_, node2), (_, scratch2) = ray_cluster
+def test_a_ray_node_killed_mid_run_costs_its_run_which_runs_on_the_other_one(ray_cluster: Any,
+                                                                            tmp_path: Path) -> None:
+    """Kill the node (raylet and all) under a run in flight: that run is retried on the other node."""
+    cluster, nodes, scratch = ray_cluster
 
-    def kill_node2(pid: int) -> None:  # pid: a Ray worker of node 2, training, pinned
-        cluster.remove_node(node2, allow_graceful=False)  # its raylet and the node's other processes
+    def kill_node(pid: int, root: Path) -> None:  # pid: a Ray worker training in root, pinned
+        cluster.remove_node(nodes[scratch.index(root)], allow_graceful=False)  # its raylet and the rest
         sigkill(pid)  # and the pinned worker, which a stopped process cannot end itself
 
-    killer = Killer(ray_pids, scratch2, kill_node2)
+    killer = Killer(ray_pids, scratch, kill_node)
     killer.start()
     out = tmp_path / "out"
     res = run_sweep(SPEC, out, backend=RayBackend(workers=2), retries=1)
@@ -241,7 +248,7 @@ def test_a_study_stopped_by_sigterm_says_so_and_the_same_command_resumes(tmp_pat
     proc = subprocess.Popen(cmd, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
         workers: list[int] = []
-        pid, key = pin_a_running_run(lambda: _children(proc.pid), out)  # a run in flight, held there
+        pid, key, _ = pin_a_running_run(lambda: _children(proc.pid), [out])  # a run in flight, held there
         workers = _children(proc.pid)
         for w in workers:
             if w != pid:
