@@ -2,11 +2,33 @@
 
 from __future__ import annotations
 
+import math
 import re
 import socket
 import subprocess
 import time
 from collections.abc import Callable
+
+from sacclf_core.systems import System
+
+
+class Pendulum(System):
+    """A user system as a newcomer writes one (a damped pendulum, upright target): no compiled
+    model, so the filter runs its Python path."""
+
+    name = "pendulum"
+    desired_state = (0.0, 0.0)
+    action_low, action_high = (-2.0,), (2.0,)
+
+    def f(self, x):
+        return [x[1], 9.81 * math.sin(x[0]) - 0.1 * x[1]]
+
+    def g(self, x):
+        return [[0.0], [1.0]]
+
+    def sample_initial_state(self, rng):
+        return rng.uniform(-0.5, 0.5, size=2)
+
 
 #: SAC overrides for real but tiny training runs: updates start after 40 steps on 8x8 networks.
 TINY = ["sac.learning_starts=40", "sac.batch_size=32", "sac.net_arch=8,8", "sac.buffer_size=5000"]

@@ -6,10 +6,10 @@ import math
 
 import numpy as np
 import pytest
+from _support import Pendulum
 
 from sacclf_core import CLFQPFilter, FilterError, FilterParams, design_clf, make_system
 from sacclf_core.safety.guard import NonFiniteError
-from sacclf_core.systems import System
 
 SCALARS = ("slack", "multiplier", "eta", "k_eta", "V", "vdot_pred", "vdot_rl", "v_next_pred", "iterations",
            "intervened", "backend", "fallback", "fallback_reason", "condition")
@@ -68,20 +68,6 @@ def test_each_row_is_what_filter_returns(name: str, cond: str, beta: float) -> N
 
 
 def test_the_python_path_and_user_systems_batch_the_same_way() -> None:
-    class Pendulum(System):
-        name = "pendulum"
-        desired_state = (0.0, 0.0)
-        action_low, action_high = (-2.0,), (2.0,)
-
-        def f(self, x):
-            return [x[1], 9.81 * math.sin(x[0]) - 0.1 * x[1]]
-
-        def g(self, x):
-            return [[0.0], [1.0]]
-
-        def sample_initial_state(self, rng):
-            return rng.uniform(-0.5, 0.5, size=2)
-
     rng = np.random.default_rng(5)
     for system, compiled in ((Pendulum(), True), (make_system("satellite"), False)):
         flt = CLFQPFilter(system, design_clf(system), FilterParams(beta=1.0), nonfinite_proposal="fallback",

@@ -11,11 +11,11 @@ import math
 
 import numpy as np
 import pytest
+from _support import Pendulum
 
 from sacclf_core import CLFQPFilter, FilterParams, design_clf, make_system
 from sacclf_core.safety import condition, kernel
 from sacclf_core.safety import filter as filter_module
-from sacclf_core.systems import System
 from sacclf_core.systems.nct import NCT
 
 TOL = 1e-9
@@ -156,20 +156,6 @@ def test_the_other_backend_and_predictor_run_in_python() -> None:
 
 
 def test_user_systems_and_changed_built_in_models_have_no_compiled_model() -> None:
-    class Pendulum(System):
-        name = "pendulum"
-        desired_state = (0.0, 0.0)
-        action_low, action_high = (-2.0,), (2.0,)
-
-        def f(self, x):
-            return [x[1], 9.81 * math.sin(x[0]) - 0.1 * x[1]]
-
-        def g(self, x):
-            return [[0.0], [1.0]]
-
-        def sample_initial_state(self, rng):
-            return rng.uniform(-0.5, 0.5, size=2)
-
     class StiffNCT(NCT):
         def nominal_floats(self, x, u):
             x1, x2 = x
