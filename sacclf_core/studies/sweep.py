@@ -55,7 +55,7 @@ from sacclf_core.errors import ConfigError
 from sacclf_core.studies.backends import ClusterLostError, RunBackend
 from sacclf_core.studies.executor import Outcome, RunsStopped, Task, execute
 from sacclf_core.studies.spec import STUDY_RUN_SETTINGS, RunSpec, Study, check_envs, get_profile
-from sacclf_core.studies.tasks import first_line
+from sacclf_core.studies.tasks import first_line, write_text_atomic
 from sacclf_core.validation import check_choice, check_int
 
 log = logging.getLogger(__name__)
@@ -486,9 +486,7 @@ def _write_manifest(out_dir: Path, spec: SweepSpec, points: list[dict[str, Any]]
                        for p in points],
             "invocations": history}
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    tmp.write_text(json.dumps(data, indent=1, default=str))
-    os.replace(tmp, path)
+    write_text_atomic(path, json.dumps(data, indent=1, default=str))
     return path
 
 

@@ -93,13 +93,19 @@ def load_summary(out_dir: Path, key: str) -> dict[str, Any] | None:
     return data if data.get("version") == SUMMARY_VERSION and data.get("key") == key else None
 
 
+def write_text_atomic(path: Path, text: str) -> None:
+    """Write ``text`` to ``path`` through a temporary file of this process and a rename, so that a
+    reader never sees it half-written (and two processes never share the temporary file)."""
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    tmp.write_text(text)
+    os.replace(tmp, path)
+
+
 def write_summary(out_dir: Path, key: str, data: dict[str, Any]) -> Path:
-    """Write a summary through a temporary file and a rename, so it is never half-written."""
+    """Write a summary with :func:`write_text_atomic`, so it is never half-written."""
     path = summary_path(out_dir, key)
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    tmp.write_text(json.dumps(data, indent=1, allow_nan=False, default=_jsonable))
-    os.replace(tmp, path)
+    write_text_atomic(path, json.dumps(data, indent=1, allow_nan=False, default=_jsonable))
     return path
 
 
@@ -228,4 +234,5 @@ __all__ = [
     "summary_path",
     "unique_tasks",
     "write_summary",
+    "write_text_atomic",
 ]
