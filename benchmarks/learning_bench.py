@@ -50,6 +50,8 @@ FINAL_EPISODES = 20
 CHECKPOINTS = {"nct": (2_500, 5_000, 10_000), "satellite": (2_500, 5_000, 10_000, 30_000)}
 #: NCT's J_total / J* is also quoted at this step (on the curves' start states)
 NCT_STAR_AT = 5_000
+#: steps between the evaluations of policy selection (``learn.select_every``) in its variants
+SELECT_EVERY = 500
 TABLE1 = ("filter.eta0=0.1", "filter.omega_eta=0", "filter.k_eps=100000000.0", "filter.beta=0")
 
 
@@ -72,11 +74,13 @@ def variants() -> dict[str, tuple[tuple[str, ...], bool, tuple[str, ...]]]:
         "- lr decay": (("learn.lr_decay=0",), True, decays),
         "+ lr decay": (("learn.lr_decay=1",), True, tuple(e for e in ENVS if e not in decays)),
         "+ 2 gradient steps": (("sac.gradient_steps=2",), True, both),
+        "+ policy selection": ((f"learn.select_every={SELECT_EVERY}",), True, both),
+        "plain SAC + policy selection": ((f"learn.select_every={SELECT_EVERY}",), False, both),
     }
 
 
 #: the rows every seed runs; the ablation rows ("- X") run ``--ablation-seeds``
-HEADLINE = ("ours", "plain SAC", "paper")
+HEADLINE = ("ours", "plain SAC", "paper", "+ policy selection", "plain SAC + policy selection")
 
 
 def resolve(env: str, overrides: tuple[str, ...], use_filter: bool, seed: int, steps: int) -> dict[str, Any]:

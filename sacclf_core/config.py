@@ -216,6 +216,13 @@ class LearnConfig(_Config):
             at ``total_steps`` (SB3's progress through ``learn``; a resumed run continues the same
             line). 0 keeps it constant, 1 ends at zero, so that the final policy settles instead
             of moving with the last minibatches. [0, 1].
+        select_every: steps between the evaluations of policy selection
+            (:mod:`sacclf_core.training.selection`): the deterministic policy runs
+            ``select_episodes`` episodes from start states of its own, as the run is configured
+            (through the filter for SAC-CLF), and the run's final policy is the one with the highest
+            mean return. Training itself is unchanged. 0 turns it off (the final policy is the
+            last). [0, inf).
+        select_episodes: episodes per selection evaluation. [1, 1000].
     """
 
     reward_scale: float = 1.0
@@ -224,8 +231,12 @@ class LearnConfig(_Config):
     warmup_tries: int = 512
     filter_aware: bool = True
     lr_decay: float = 0.0
+    select_every: int = 0
+    select_episodes: int = 5
 
     def __post_init__(self) -> None:
+        _set(self, "select_every", check_int("learn.select_every", self.select_every, low=0))
+        _set(self, "select_episodes", check_int("learn.select_episodes", self.select_episodes, low=1, high=1000))
         _set(self, "lr_decay", check_real("learn.lr_decay", self.lr_decay, low=0.0, high=1.0))
         _set(self, "reward_scale", check_real("learn.reward_scale", self.reward_scale, low=0.0, high=1e6,
                                               low_open=True))
@@ -488,7 +499,11 @@ LEGACY_LEARN = LearnConfig(reward_scale=1.0, warmup="uniform", filter_aware=Fals
 #: Fields added after run keys were first written, with the value at which they change nothing:
 #: :func:`key_view` leaves them out there, so that a run's key (and its committed summary) stays
 #: valid across the addition.
-NEUTRAL_LATE_FIELDS: dict[tuple[str, str], Any] = {("learn", "lr_decay"): 0.0}
+NEUTRAL_LATE_FIELDS: dict[tuple[str, str], Any] = {
+    ("learn", "lr_decay"): 0.0,
+    ("learn", "select_every"): 0,
+    ("learn", "select_episodes"): 5,
+}
 
 
 def key_view(config: dict[str, Any]) -> dict[str, Any]:
@@ -510,6 +525,7 @@ PAPER_OVERRIDES = (
     "learn.warmup=uniform",
     "learn.filter_aware=false",
     "learn.lr_decay=0",
+    "learn.select_every=0",
     "env.canonical_obs=false",
     "sac.learning_rate=0.0003",
     "sac.learning_starts=1000",

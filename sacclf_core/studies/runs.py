@@ -227,6 +227,13 @@ def train_and_summarize(task: Any, run_dir: Path) -> dict[str, Any]:
                                 use_filter=False)
         alone.pop("trace")
         out["final_unfiltered"] = alone
+    if result.selection is not None:  # final is the selected policy; the last one, on the same starts
+        out["selection"] = result.selection
+        runner.restore_last_policy()
+        last = traced_rollouts(policy_controller(runner.model), config, episodes=task.eval_episodes,
+                               use_filter=config.use_filter)
+        last.pop("trace")
+        out["final_last"] = last
     return out
 
 

@@ -169,6 +169,30 @@ class PeriodicEvaluation(RunnerCallback):
             r.model.logger.record(f"eval/{k}", mean[k])
 
 
+class PolicySelectionEvaluation(RunnerCallback):
+    """Every ``learn.select_every`` steps, the deterministic policy on the selection's own start
+    states; the best actor so far is kept (:mod:`sacclf_core.training.selection`)."""
+
+    def _on_step(self) -> bool:
+        r = self.runner
+        every = r.config.learn.select_every
+        step = int(r.model.num_timesteps)
+        if every and step % every == 0:
+            self._select(step)
+        return True
+
+    def _select(self, step: int) -> None:
+        from sacclf_core.training.evaluate import evaluate_policy, summarize
+        from sacclf_core.training.selection import SELECT_SEED
+
+        r = self.runner
+        recs = evaluate_policy(r.model, r.system, r.clf, r.config, episodes=r.config.learn.select_episodes,
+                               use_filter=r.config.use_filter, params=r.filter.params, seed=SELECT_SEED)
+        score = float(summarize(recs)["return_"])
+        if r.selection.consider(step, score, r.model.actor):
+            r.record.event("policy_selected", step, score=score)
+
+
 class Checkpoints(RunnerCallback):
     """A checkpoint every ``checkpoint_interval`` steps, and one whenever another thread requests it."""
 
@@ -235,7 +259,8 @@ class RunLoop(CallbackList):
 
 def run_loop(runner: Runner) -> RunLoop:
     """Every callback of a run, in the order of the module's list."""
-    jobs = (ResumeRestore, StepRecorder, LiveControls, PeriodicEvaluation, Checkpoints, PauseAndStop)
+    jobs = (ResumeRestore, StepRecorder, LiveControls, PeriodicEvaluation, PolicySelectionEvaluation, Checkpoints,
+            PauseAndStop)
     return RunLoop(runner, [job(runner) for job in jobs])
 
 
@@ -244,6 +269,7 @@ __all__ = [
     "LiveControls",
     "PauseAndStop",
     "PeriodicEvaluation",
+    "PolicySelectionEvaluation",
     "ResumeRestore",
     "RunLoop",
     "RunnerCallback",

@@ -125,8 +125,12 @@ def evaluate_run(
 def evaluate_run_dir(run_dir: str | Path, *, episodes: int, checkpoint: str | Path | None = None) -> dict[str, Any]:
     """Load a run directory's latest (or the given) checkpoint and run :func:`evaluate_run` on it.
 
+    A checkpoint with a policy selection (:mod:`sacclf_core.training.selection`) is evaluated with
+    its selected policy, as the run's own final evaluation is.
+
     Returns:
-        ``{"run_dir", "checkpoint", "step", "episodes", "results": {controller: metrics}}``.
+        ``{"run_dir", "checkpoint", "step", "episodes", "selection", "results": {controller: metrics}}``;
+        ``selection`` is the selected policy's step and score, or None.
 
     Raises:
         ConfigError: not a run directory, or no checkpoint.
@@ -134,6 +138,7 @@ def evaluate_run_dir(run_dir: str | Path, *, episodes: int, checkpoint: str | Pa
     from sacclf_core.training.build import build_clf, build_system
     from sacclf_core.training.record import latest_checkpoint, load_config_dict
     from sacclf_core.training.sacclf import SACCLF
+    from sacclf_core.training.selection import apply_checkpoint_selection
 
     run_dir = Path(run_dir)
     config = RunConfig.from_dict(load_config_dict(run_dir))
@@ -143,6 +148,7 @@ def evaluate_run_dir(run_dir: str | Path, *, episodes: int, checkpoint: str | Pa
         raise ConfigError(f"no checkpoint with a model.zip in {run_dir} (looked for {where})")
     check_int("episodes", episodes, low=1, high=100_000)
     model = SACCLF.load(ckpt / "model.zip", device=config.sac.device)
+    selected = apply_checkpoint_selection(model.actor, ckpt)
     system = build_system(config.env)
     clf = build_clf(system, config.clf)
     params = config.filter
@@ -153,7 +159,7 @@ def evaluate_run_dir(run_dir: str | Path, *, episodes: int, checkpoint: str | Pa
             params = FilterParams.from_dict(stored)
     results = evaluate_run(model, system, clf, config, episodes=episodes, params=params)
     return {"run_dir": str(run_dir), "checkpoint": str(ckpt), "step": int(model.num_timesteps),
-            "episodes": episodes, "params": params.to_dict(), "results": results}
+            "episodes": episodes, "params": params.to_dict(), "selection": selected, "results": results}
 
 
 __all__ = ["EVAL_SEED_OFFSET", "SHARED_EVAL_SEED", "evaluate_controller", "evaluate_policy", "evaluate_run",

@@ -42,6 +42,7 @@ from sacclf_core.training.record import (
     write_json_atomic,
 )
 from sacclf_core.training.sacclf import SACCLF
+from sacclf_core.training.selection import PolicySelection
 from sacclf_core.training.status import RunStatus, RunSummary
 
 log = logging.getLogger(__name__)
@@ -121,6 +122,8 @@ class Runner:
         self._error: str | None = None
         self._thread: threading.Thread | None = None
         self._summary: RunSummary | None = None
+        self.selection = PolicySelection()
+        self._last_actor: dict[str, Any] | None = None
         self._step = 0
         self._episodes = 0
         self._violations = 0
@@ -421,6 +424,7 @@ class Runner:
             stopped = self._stop.is_set() and self._step < cfg.total_steps
             if not stopped:
                 self._write_checkpoint()
+                self._select_final_policy()
             evaluation = {}
             if cfg.final_eval and not stopped:
                 from sacclf_core.training.evaluate import evaluate_run
@@ -437,6 +441,23 @@ class Runner:
             raise
         return self._finish(stopped=stopped, evaluation=evaluation, state="finished")
 
+    def _select_final_policy(self) -> None:
+        """With policy selection, the model's actor becomes the selected one (the checkpoint keeps the last)."""
+        if not self.selection.has_choice:
+            return
+        self._last_actor = self.selection.apply(self.model.actor)
+        chosen = self.selection.to_dict()
+        self.record.event("final_policy", self._step, selected_step=chosen["step"], score=chosen["score"],
+                          evaluations=chosen["evaluations"])
+        log.info("final policy: the one of step %s (mean return %.4g on the selection starts)",
+                 self.selection.step, self.selection.score)
+
+    def restore_last_policy(self) -> None:
+        """Give the model back the actor of the run's last step (after a selection replaced it)."""
+        if self._last_actor is not None:
+            self.model.actor.load_state_dict(self._last_actor)
+            self._last_actor = None
+
     def _finish(self, *, stopped: bool, evaluation: dict[str, Any], state: str) -> RunSummary:
         wall = time.monotonic() - self._t_start
         n = max(self._step, 1)
@@ -445,6 +466,7 @@ class Runner:
             wall_time=wall, steps_per_s=(self._step - self._step_at_start) / wall if wall > 0 else 0.0,
             violation_rate=self._violations / n, slack_rate=self._slack_steps / n,
             checkpoint=self._last_checkpoint, evaluation=evaluation,
+            selection=self.selection.to_dict() if self.selection.has_choice else None,
         )
         self._summary = summary
         write_json_atomic(self.out_dir / "summary.json", {"config": self.config.to_dict(), **summary.to_dict()})

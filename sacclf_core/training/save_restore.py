@@ -23,6 +23,7 @@ from sacclf_core.telemetry import StepRecord
 from sacclf_core.training import resume_state as rs
 from sacclf_core.training.record import prune_checkpoints, write_json_atomic
 from sacclf_core.training.sacclf import SACCLF
+from sacclf_core.training.selection import SELECTION_FILE, PolicySelection
 
 if TYPE_CHECKING:
     from sacclf_core.training.runner import Runner
@@ -57,6 +58,8 @@ def load_model(runner: Runner) -> SACCLF:
     if not buffer.is_file():
         runner._restore["approximate"] = runner._restore["approximate"] or (
             f"checkpoint {ckpt} has no replay buffer; the continuation is approximate")
+    if (ckpt / SELECTION_FILE).is_file():
+        runner.selection = PolicySelection.load(ckpt / SELECTION_FILE)
     runner._step = int(state["step"])
     runner._episodes = int(state["episodes"])
     runner._violations = int(state["violations"])
@@ -161,6 +164,8 @@ def write_checkpoint(runner: Runner) -> Path:
     if runner.config.save_replay_buffer:
         model.save_replay_buffer(tmp / "replay_buffer.pkl")
     write_json_atomic(tmp / "filter.json", runner.filter.state_dict())
+    if runner.selection.history:
+        runner.selection.save(tmp / SELECTION_FILE)
     loc = runner._step_locals
     pending, rollout = None, {"steps": 0, "episodes": 0}
     if loc is not None:

@@ -68,6 +68,8 @@ class RunSummary:
         checkpoint: the last checkpoint written.
         evaluation: controller name -> mean metrics (see :func:`sacclf_core.evaluation.summarize`),
             empty when the final evaluation was skipped.
+        selection: with policy selection, the step and mean return of the final policy
+            (:meth:`~sacclf_core.training.selection.PolicySelection.to_dict`); None without.
     """
 
     out_dir: Path
@@ -81,6 +83,7 @@ class RunSummary:
     slack_rate: float
     checkpoint: Path | None
     evaluation: dict[str, dict[str, float]] = field(default_factory=dict)
+    selection: dict[str, Any] | None = None
 
     def to_dict(self) -> dict[str, Any]:
         d = dataclasses.asdict(self)
