@@ -1,0 +1,92 @@
+"""Policy selection: the final policy is the best one the run evaluated, and nothing else changes."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+import torch
+from _support import TINY
+
+from sacclf_core.config import RunConfig
+from sacclf_core.errors import ConfigError
+from sacclf_core.training import SACCLF, Runner
+from sacclf_core.training.evaluate import evaluate_policy, evaluate_run_dir, summarize
+from sacclf_core.training.selection import SELECT_SEED, SELECTION_FILE
+
+BASE = ["total_steps=120", "env.horizon=25", "final_eval=false", "checkpoint_interval=60", *TINY,
+        "sac.learning_starts=10", "learn.select_episodes=2"]
+
+
+def _config(*more: str) -> RunConfig:
+    return RunConfig.for_env("nct").with_overrides([*BASE, *more])
+
+
+def _actor(path: Path) -> dict[str, torch.Tensor]:
+    return SACCLF.load(path / "model.zip", device="cpu").actor.state_dict()
+
+
+def _same(a: dict[str, torch.Tensor], b: dict[str, torch.Tensor]) -> bool:
+    return a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
+
+
+def _selection_return(runner: Runner) -> float:
+    recs = evaluate_policy(runner.model, runner.system, runner.clf, runner.config,
+                           episodes=runner.config.learn.select_episodes, use_filter=True, seed=SELECT_SEED)
+    return float(summarize(recs)["return_"])
+
+
+def test_the_final_policy_is_the_best_evaluated_one_and_training_is_unchanged(tmp_path: Path) -> None:
+    plain = Runner(_config(), tmp_path / "plain")
+    plain.run()
+    chosen = Runner(_config("learn.select_every=30"), tmp_path / "chosen")
+    summary = chosen.run()
+
+    history = chosen.selection.history
+    assert [s for s, _ in history] == [30, 60, 90, 120]
+    best_step, best_score = max(history, key=lambda h: h[1])
+    assert summary.selection == {"step": best_step, "score": best_score, "evaluations": 4}
+    # the model's actor is the kept one: it scores the recorded return again on the same starts
+    assert _selection_return(chosen) == pytest.approx(best_score, rel=1e-9)
+    # the checkpoint holds the last weights, the same as the run without selection (training unchanged)
+    ckpt = tmp_path / "chosen" / "checkpoints" / "step_0000000120"
+    assert (ckpt / SELECTION_FILE).is_file()
+    assert _same(_actor(ckpt), _actor(tmp_path / "plain" / "checkpoints" / "step_0000000120"))
+    assert _same(_actor(ckpt), plain.model.actor.state_dict())
+    chosen.restore_last_policy()
+    assert _same(chosen.model.actor.state_dict(), plain.model.actor.state_dict())
+    # the run says which policy it ended with; an evaluation of the run directory uses the same one
+    events = [json.loads(line) for line in (tmp_path / "chosen" / "events.jsonl").read_text().splitlines()]
+    final = [e for e in events if e["event"] == "final_policy"]
+    assert len(final) == 1 and final[0]["selected_step"] == best_step
+    assert evaluate_run_dir(tmp_path / "chosen", episodes=1)["selection"]["step"] == best_step
+    assert evaluate_run_dir(tmp_path / "plain", episodes=1)["selection"] is None
+
+
+def test_a_resumed_run_carries_its_selection_on(tmp_path: Path) -> None:
+    whole = Runner(_config("learn.select_every=30"), tmp_path / "whole")
+    whole.run()
+    Runner(_config("learn.select_every=30", "total_steps=60"), tmp_path / "parts").run()
+    extended = Runner.from_checkpoint(tmp_path / "parts", config=_config("learn.select_every=30"))
+    extended.run()
+    assert [s for s, _ in extended.selection.history] == [30, 60, 90, 120]
+    assert [v for _, v in extended.selection.history] == pytest.approx([v for _, v in whole.selection.history],
+                                                                        rel=1e-9)
+    assert extended.selection.step == whole.selection.step
+    assert _same(extended.model.actor.state_dict(), whole.model.actor.state_dict())
+
+
+def test_selection_settings_are_checked_and_off_leaves_the_run_key_as_it_was() -> None:
+    from sacclf_core.studies import train_task
+
+    with pytest.raises(ConfigError, match=r"learn\.select_every must be .*got -1"):
+        RunConfig().with_overrides(["learn.select_every=-1"])
+    with pytest.raises(ConfigError, match=r"learn\.select_episodes must be an integer in \[1, 1000\], got 0"):
+        RunConfig().with_overrides(["learn.select_episodes=0"])
+    off = RunConfig.for_env("nct").with_overrides(["learn.select_every=0"]).to_dict()
+    before = {**off, "learn": {k: v for k, v in off["learn"].items() if not k.startswith("select_")}}
+    task = lambda c: train_task(c, eval_episodes=20, name="x", order=(0,))  # noqa: E731
+    assert task(off).key == task(before).key  # as the run was keyed before selection existed
+    on = RunConfig.for_env("nct").with_overrides(["learn.select_every=500"]).to_dict()
+    assert task(on).key != task(off).key
