@@ -147,13 +147,14 @@ def steps_to(summary: dict[str, Any], level: float) -> float:
     return float(s[hit[0]]) if hit.size else math.inf
 
 
-def final_j(summary: dict[str, Any]) -> float:
-    return float(np.mean([v for v in summary["final"]["per_episode"]["cost_J"] if v is not None]))
+def final_j(summary: dict[str, Any], final: str = "final") -> float:
+    """Mean J of the final evaluation: of the run's final policy, or (``final_last``) of its last one."""
+    return float(np.mean([v for v in summary[final]["per_episode"]["cost_J"] if v is not None]))
 
 
-def total_ratio(summary: dict[str, Any]) -> float:
+def total_ratio(summary: dict[str, Any], final: str = "final") -> float:
     """NCT: mean total cost (state + control) over mean J* = V*(x0), on the final evaluation's starts."""
-    pe = summary["final"]["per_episode"]
+    pe = summary[final]["per_episode"]
     return float(np.mean(pe["J_total"]) / np.mean(pe["J_star"]))
 
 
@@ -178,6 +179,37 @@ def fmt_steps(values: list[float]) -> str:
     return f"{med:,.0f} ({rng})" if math.isfinite(med) else f"never ({rng})"
 
 
+def table_row(env: str, name: str, sums: list[dict[str, Any]], final: str, lqr: dict[str, Any], j_lqr: float,
+              j_lqr5: float, j_cq: float, steps: dict[str, int]) -> dict[str, Any]:
+    """One row of the table: ``sums`` (one summary per seed) with the final J of ``final``."""
+    finals = [final_j(s, final) for s in sums]
+    counts = [s["counts"] for s in sums]
+    row = {
+        "variant": name, "seeds": len(sums), "budget": int(sums[0]["config"]["total_steps"]),
+        "final": finals, "J_LQR": j_lqr, "J_LQR5": j_lqr5,
+        "J_clfqp": j_cq,
+        "at": {c: [j_at(s, c) for s in sums] for c in CHECKPOINTS[env] if c <= steps[env]},
+        "to_1.2": [steps_to(s, 1.2 * j_lqr5) for s in sums],
+        "le_lqr": sum(f <= j_lqr for f in finals),
+        "violations": sum(c["violations"] for c in counts) / max(sum(c["steps"] for c in counts), 1),
+        "slack": sum(c["slack_steps"] for c in counts) / max(sum(c["steps"] for c in counts), 1),
+        "early_violations": sum(c["early_violations"] for c in counts),
+        "early_steps": sum(c["early_steps"] for c in counts),
+        "sps": float(np.median([s["steps_per_s"] for s in sums])),
+        "curves": [curve(s) for s in sums],
+        "load": [s.get("loadavg", {}).get("start") for s in sums],
+    }
+    if env == "nct":  # J* = V*(x0) is the optimum of the total cost (state + control)
+        j_star5 = float(np.mean(lqr["final"]["per_episode"]["J_star"][:EVAL_EPISODES]))
+        row["ratio_star"] = [total_ratio(s, final) for s in sums]
+        row["ratio_star_at"] = [total_ratio_at(s, NCT_STAR_AT, j_star5) for s in sums]
+        row["lqr_star"] = total_ratio(lqr)
+    selected = [s["selection"]["step"] for s in sums if s.get("selection") and final == "final"]
+    if selected:
+        row["selected_steps"] = selected
+    return row
+
+
 def reduce(out: Path, names: list[str], keys: dict, steps: dict[str, int]) -> dict[str, Any]:
     from sacclf_core.studies.executor import load_summary
 
@@ -194,29 +226,10 @@ def reduce(out: Path, names: list[str], keys: dict, steps: dict[str, int]) -> di
             sums = [s for k in keys.get((env, name), []) if (s := load_summary(out, k)) is not None]
             if not sums:
                 continue
-            finals = [final_j(s) for s in sums]
-            counts = [s["counts"] for s in sums]
-            row = {
-                "variant": name, "seeds": len(sums), "budget": int(sums[0]["config"]["total_steps"]),
-                "final": finals, "J_LQR": j_lqr, "J_LQR5": j_lqr5,
-                "J_clfqp": j_cq,
-                "at": {c: [j_at(s, c) for s in sums] for c in CHECKPOINTS[env] if c <= steps[env]},
-                "to_1.2": [steps_to(s, 1.2 * j_lqr5) for s in sums],
-                "le_lqr": sum(f <= j_lqr for f in finals),
-                "violations": sum(c["violations"] for c in counts) / max(sum(c["steps"] for c in counts), 1),
-                "slack": sum(c["slack_steps"] for c in counts) / max(sum(c["steps"] for c in counts), 1),
-                "early_violations": sum(c["early_violations"] for c in counts),
-                "early_steps": sum(c["early_steps"] for c in counts),
-                "sps": float(np.median([s["steps_per_s"] for s in sums])),
-                "curves": [curve(s) for s in sums],
-                "load": [s.get("loadavg", {}).get("start") for s in sums],
-            }
-            if env == "nct":  # J* = V*(x0) is the optimum of the total cost (state + control)
-                j_star5 = float(np.mean(lqr["final"]["per_episode"]["J_star"][:EVAL_EPISODES]))
-                row["ratio_star"] = [total_ratio(s) for s in sums]
-                row["ratio_star_at"] = [total_ratio_at(s, NCT_STAR_AT, j_star5) for s in sums]
-                row["lqr_star"] = total_ratio(lqr)
-            env_rows.append(row)
+            # a run with policy selection also reports its last policy (same training, same starts)
+            for final, label in (("final", name), ("final_last", f"{name}, last policy")):
+                if all(final in s for s in sums):
+                    env_rows.append(table_row(env, label, sums, final, lqr, j_lqr, j_lqr5, j_cq, steps))
         rows[env] = env_rows
     return rows
 
@@ -278,6 +291,10 @@ def render(rows: dict[str, Any], out_md: Path, fig: Path, argv: list[str], log: 
             cells += [fmt_steps(r["to_1.2"]), f"{100 * r['violations']:.2f} %", f"{100 * r['slack']:.2f} %",
                       f"{r['sps']:.0f}"]
             lines.append("| " + " | ".join(cells) + " |")
+        lines.append("")
+        lines += [f"- {r['variant']}: final policy from step " + ", ".join(f"{s:,}" for s in r["selected_steps"])
+                  + " (seeds in order; the best of its selection evaluations)." for r in env_rows
+                  if r.get("selected_steps")]
         lines.append("")
     lines += [f"![learning curves]({fig.name})", ""]
     out_md.write_text("\n".join(lines))
