@@ -123,7 +123,6 @@ class Runner:
         self._thread: threading.Thread | None = None
         self._summary: RunSummary | None = None
         self.selection = PolicySelection()
-        self._last_actor: dict[str, Any] | None = None
         self._step = 0
         self._episodes = 0
         self._violations = 0
@@ -424,7 +423,7 @@ class Runner:
             stopped = self._stop.is_set() and self._step < cfg.total_steps
             if not stopped:
                 self._write_checkpoint()
-                self._select_final_policy()
+                self.selection.finish_run(self.model.actor, self.record, self._step)
             evaluation = {}
             if cfg.final_eval and not stopped:
                 from sacclf_core.training.evaluate import evaluate_run
@@ -441,22 +440,9 @@ class Runner:
             raise
         return self._finish(stopped=stopped, evaluation=evaluation, state="finished")
 
-    def _select_final_policy(self) -> None:
-        """With policy selection, the model's actor becomes the selected one (the checkpoint keeps the last)."""
-        if not self.selection.has_choice:
-            return
-        self._last_actor = self.selection.apply(self.model.actor)
-        chosen = self.selection.to_dict()
-        self.record.event("final_policy", self._step, selected_step=chosen["step"], score=chosen["score"],
-                          evaluations=chosen["evaluations"])
-        log.info("final policy: the one of step %s (mean return %.4g on the selection starts)",
-                 self.selection.step, self.selection.score)
-
     def restore_last_policy(self) -> None:
-        """Give the model back the actor of the run's last step (after a selection replaced it)."""
-        if self._last_actor is not None:
-            self.model.actor.load_state_dict(self._last_actor)
-            self._last_actor = None
+        """Give the model back the actor of the run's last step (after policy selection replaced it)."""
+        self.selection.restore_last(self.model.actor)
 
     def _finish(self, *, stopped: bool, evaluation: dict[str, Any], state: str) -> RunSummary:
         wall = time.monotonic() - self._t_start

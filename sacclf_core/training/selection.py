@@ -16,11 +16,14 @@ selection beside them in ``selection.pt``).
 from __future__ import annotations
 
 import copy
+import logging
 import math
 from pathlib import Path
 from typing import Any
 
 import torch
+
+log = logging.getLogger(__name__)
 
 #: Seed of the selection's start states (episode i from ``reset(seed=SELECT_SEED + i)``); apart
 #: from the shared evaluation starts (7,000,000 + i) and the run-seeded ones (seed + 1,000,000 + i).
@@ -43,6 +46,7 @@ class PolicySelection:
         self.score = -math.inf
         self.history: list[tuple[int, float]] = []
         self._actor: dict[str, torch.Tensor] | None = None
+        self._last: dict[str, torch.Tensor] | None = None
 
     def consider(self, step: int, score: float, actor: torch.nn.Module) -> bool:
         """Record an evaluation; keep a copy of ``actor`` if it is the best so far. Returns whether it is."""
@@ -64,6 +68,20 @@ class PolicySelection:
         last = copy.deepcopy(actor.state_dict())
         actor.load_state_dict(self._actor)
         return last
+
+    def finish_run(self, actor: torch.nn.Module, record: Any, step: int) -> None:
+        """At the end of a run: ``actor`` takes the kept weights (if any), and the run's record says so."""
+        if self._actor is None:
+            return
+        self._last = self.apply(actor)
+        record.event("final_policy", step, selected_step=self.step, score=self.score, evaluations=len(self.history))
+        log.info("final policy: the one of step %s (mean return %.4g on the selection starts)", self.step, self.score)
+
+    def restore_last(self, actor: torch.nn.Module) -> None:
+        """Undo :meth:`finish_run`: ``actor`` gets back the weights of the run's last step."""
+        if self._last is not None:
+            actor.load_state_dict(self._last)
+            self._last = None
 
     def to_dict(self) -> dict[str, Any]:
         """What the run's summary and events report (no weights)."""
