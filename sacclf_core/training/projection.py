@@ -37,6 +37,9 @@ PROJECTION_STEPS = 8
 #: where q > 0 (q(b(lambda)) is convex and falling in lambda), so without a tolerance every row
 #: would spend all its steps; q is normalised to about a distance in the action box.
 PHI_TOL = 1e-10
+#: H counts as positive definite (the condition an ellipsoid) above this smallest eigenvalue or
+#: Cholesky pivot; the set's size R then sets Newton's step (:func:`_newton_step`).
+PD_TOL = 1e-9
 
 
 def unpack(features: np.ndarray, m: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -57,6 +60,8 @@ def _newton(w: np.ndarray, at: np.ndarray, ht: np.ndarray, c: np.ndarray, steps:
     condition keep lambda = 0, the others take Newton steps until phi <= 0 or ``steps`` are spent
     (the batched form of :func:`project_np`'s loop)."""
     lam = np.zeros_like(c)
+    convex = (w > PD_TOL).all(-1, keepdims=True)
+    R = np.where(convex, (ht * ht / np.where(convex, w, 1.0)).sum(-1, keepdims=True) - c, -1.0)
     for _ in range(steps):
         d = 1.0 + lam * w
         r = at - lam * ht
@@ -65,9 +70,22 @@ def _newton(w: np.ndarray, at: np.ndarray, ht: np.ndarray, c: np.ndarray, steps:
         out = phi > PHI_TOL
         if not out.any():
             break
-        dphi = 2.0 * ((w * bt + ht) * (-(ht * d + r * w) / (d * d))).sum(-1, keepdims=True)
-        lam = np.where(out, lam - phi / np.minimum(dphi, -1e-12), lam)
+        dphi = np.minimum(2.0 * ((w * bt + ht) * (-(ht * d + r * w) / (d * d))).sum(-1, keepdims=True), -1e-12)
+        lam = np.where(out, lam + _newton_step(phi, dphi, R), lam)
     return lam
+
+
+def _newton_step(phi, dphi, R):
+    """The step in lambda from phi > 0 and its slope dphi < 0: Newton's on 1/sqrt(phi + R) - 1/sqrt(R)
+    where the condition is an ellipsoid (R > 0), on phi itself elsewhere.
+
+    With z = -H^-1 h the centre, q(b) = (b - z)' H (b - z) - R with R = h' H^-1 h - c, and
+    phi + R = |(I/H + lambda I)^-1 g|^2 for some g: the trust-region secular function, whose inverse
+    square root is concave in lambda. Newton's method on it converges in a few steps from lambda = 0
+    and never passes the root; on phi, a convex rational function, it needs many more when the
+    root lies far beyond 1 / max(H)'s eigenvalues (a proposal far from a small set)."""
+    f = phi + np.maximum(R, 0.0)
+    return np.where(R > 0.0, 2.0 * f * (1.0 - np.sqrt(f / np.where(R > 0.0, R, 1.0))) / dphi, -phi / dphi)
 
 
 def _solve_numpy(F: np.ndarray, a: np.ndarray, steps: int):
@@ -126,6 +144,30 @@ def _solve_rows_py(F, a, steps, out, gap, inside, keep, minv, mn, mn_s, u):  # p
                 q += a[i, j] * H[j, k] * a[i, k]
         lam = 0.0
         nn = 0.0
+        R = -1.0  # h' H^-1 h - c where H is positive definite (Cholesky H = L L', L in M's first columns)
+        if q > 0.0:
+            R = 0.0
+            for j in range(m):
+                s = H[j, j]
+                for k in range(j):
+                    s -= M[j, k] * M[j, k]
+                if not s > PD_TOL:
+                    R = -1.0
+                    break
+                M[j, j] = np.sqrt(s)
+                for k2 in range(j + 1, m):
+                    s2 = H[k2, j]
+                    for k in range(j):
+                        s2 -= M[k2, k] * M[j, k]
+                    M[k2, j] = s2 / M[j, j]
+            if R == 0.0:  # |L^-1 h|^2 - c
+                for j in range(m):
+                    s = h[j]
+                    for k in range(j):
+                        s -= M[j, k] * r[k]
+                    r[j] = s / M[j, j]
+                    R += r[j] * r[j]
+                R -= c
         for it in range(steps + 1 if q > 0.0 else 0):
             for j in range(m):  # [I + lambda H | I] -> [I | M^-1]
                 for k in range(m):
@@ -170,7 +212,12 @@ def _solve_rows_py(F, a, steps, out, gap, inside, keep, minv, mn, mn_s, u):  # p
                 nn += n[j] * s
             if it == steps or not phi > PHI_TOL:
                 break
-            lam -= phi / min(-2.0 * nn, -1e-12)  # dphi/dlambda = 2 n' db/dlambda = -2 n' M^-1 n
+            dphi = min(-2.0 * nn, -1e-12)  # dphi/dlambda = 2 n' db/dlambda = -2 n' M^-1 n
+            if R > 0.0:  # as _newton_step
+                f = phi + R
+                lam += 2.0 * f * (1.0 - np.sqrt(f / R)) / dphi
+            else:
+                lam -= phi / dphi
         keep[i] = lam > 0.0 and nn > 0.0
         dist = 0.0
         for j in range(m):
@@ -308,14 +355,15 @@ def project_np(features: np.ndarray, action: np.ndarray, steps: int = PROJECTION
     a = np.asarray(action, dtype=np.float64)
     w, U = np.linalg.eigh(H)
     at, ht, lam = U.T @ a, U.T @ h, 0.0
+    R = float(ht @ (ht / w) - c) if (w > PD_TOL).all() else -1.0
     for _ in range(steps + 1):  # as project(): its steps, then the step that carries the gradient
         d = 1.0 + lam * w
         bt = (at - lam * ht) / d
         phi = float(w @ bt**2 + 2.0 * ht @ bt + c)
         if phi <= PHI_TOL:
             break
-        dphi = float(2.0 * (w * bt + ht) @ (-(ht * d + (at - lam * ht) * w) / d**2))
-        lam -= phi / min(dphi, -1e-12)
+        dphi = min(float(2.0 * (w * bt + ht) @ (-(ht * d + (at - lam * ht) * w) / d**2)), -1e-12)
+        lam += float(_newton_step(np.array(phi), np.array(dphi), np.array(R)))
     return np.clip(U @ ((at - lam * ht) / (1.0 + lam * w)), -1.0, 1.0)
 
 
