@@ -494,7 +494,7 @@ def _set(obj: object, name: str, value: Any) -> None:
 
 
 #: The learning mechanisms of a configuration file written before :class:`LearnConfig` existed: all off.
-LEGACY_LEARN = LearnConfig(reward_scale=1.0, warmup="uniform", filter_aware=False)
+LEGACY_LEARN = LearnConfig(reward_scale=1.0, warmup="uniform", filter_aware=False, select_every=0)
 
 #: Fields added after run keys were first written, with the value at which they change nothing:
 #: :func:`key_view` leaves them out there, so that a run's key (and its committed summary) stays

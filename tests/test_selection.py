@@ -90,3 +90,11 @@ def test_selection_settings_are_checked_and_off_leaves_the_run_key_as_it_was() -
     assert task(off).key == task(before).key  # as the run was keyed before selection existed
     on = RunConfig.for_env("nct").with_overrides(["learn.select_every=500"]).to_dict()
     assert task(on).key != task(off).key
+
+
+def test_the_last_policy_is_a_candidate_even_off_the_selection_grid(tmp_path: Path) -> None:
+    runner = Runner(_config("learn.select_every=50"), tmp_path / "run")  # 120 steps: evaluated at 50, 100, 120
+    runner.run()
+    assert [s for s, _ in runner.selection.history] == [50, 100, 120]
+    stored = torch.load(tmp_path / "run" / "checkpoints" / "step_0000000120" / SELECTION_FILE, weights_only=True)
+    assert [s for s, _ in stored["history"]] == [50, 100, 120]  # the checkpoint knows the end's evaluation

@@ -182,15 +182,27 @@ class PolicySelectionEvaluation(RunnerCallback):
         return True
 
     def _select(self, step: int) -> None:
-        from sacclf_core.training.evaluate import evaluate_policy, summarize
-        from sacclf_core.training.selection import SELECT_SEED
+        consider_policy(self.runner, step)
 
-        r = self.runner
-        recs = evaluate_policy(r.model, r.system, r.clf, r.config, episodes=r.config.learn.select_episodes,
-                               use_filter=r.config.use_filter, params=r.filter.params, seed=SELECT_SEED)
-        score = float(summarize(recs)["return_"])
-        if r.selection.consider(step, score, r.model.actor):
-            r.record.event("policy_selected", step, score=score)
+
+def consider_policy(r: Runner, step: int) -> None:
+    """Evaluate the model's deterministic policy on the selection starts; keep it if it is the best."""
+    from sacclf_core.training.evaluate import evaluate_policy, summarize
+    from sacclf_core.training.selection import SELECT_SEED
+
+    recs = evaluate_policy(r.model, r.system, r.clf, r.config, episodes=r.config.learn.select_episodes,
+                           use_filter=r.config.use_filter, params=r.filter.params, seed=SELECT_SEED)
+    score = float(summarize(recs)["return_"])
+    if r.selection.consider(step, score, r.model.actor):
+        r.record.event("policy_selected", step, score=score)
+
+
+def consider_last_policy(r: Runner) -> None:
+    """At the end of a run with policy selection: the last policy is a candidate too, evaluated
+    unless the run's last step already was."""
+    step = int(r.model.num_timesteps)
+    if r.config.learn.select_every and not (r.selection.history and r.selection.history[-1][0] == step):
+        consider_policy(r, step)
 
 
 class Checkpoints(RunnerCallback):
@@ -274,5 +286,7 @@ __all__ = [
     "RunLoop",
     "RunnerCallback",
     "StepRecorder",
+    "consider_last_policy",
+    "consider_policy",
     "run_loop",
 ]

@@ -28,7 +28,7 @@ from sacclf_core.errors import ConfigError, SacClfError
 from sacclf_core.telemetry import EpisodeAccumulator, Telemetry
 from sacclf_core.training import save_restore
 from sacclf_core.training.build import build_clf, build_env, build_system, observes_constraint
-from sacclf_core.training.callbacks import run_loop
+from sacclf_core.training.callbacks import consider_last_policy, run_loop
 from sacclf_core.training.checkpoint import verify_checkpoint
 from sacclf_core.training.projection import FilterAwarePolicy
 from sacclf_core.training.record import (
@@ -422,6 +422,7 @@ class Runner:
                 self._on_training_start()
             stopped = self._stop.is_set() and self._step < cfg.total_steps
             if not stopped:
+                consider_last_policy(self)
                 self._write_checkpoint()
                 self.selection.finish_run(self.model.actor, self.record, self._step)
             evaluation = {}
