@@ -86,7 +86,8 @@ def interleaved_speeds(env: str, *, steps: int, learning_starts: int, chunk: int
         cfg = RunConfig.for_env(env).with_overrides([
             # a margin the loop never reaches: a run that ended would take its thread's CPU clock with it
             f"total_steps={steps + 10 * chunk}", f"sac.learning_starts={learning_starts}", f"seed={seed}",
-            "final_eval=false", "checkpoint_interval=0", "eval_interval=0", *_overrides(v),
+            # evaluations (periodic, policy selection) are not training steps: off on both sides
+            "final_eval=false", "checkpoint_interval=0", "eval_interval=0", "learn.select_every=0", *_overrides(v),
         ])
         runners[v] = Runner(cfg, root / f"{env}-{v.replace(' ', '-')}")
         thread = runners[v].start()
