@@ -21,6 +21,7 @@ import numpy as np
 
 from sacclf_core.config import FilterParams
 from sacclf_core.errors import FilterError
+from sacclf_core.safety.compiled import plain
 from sacclf_core.safety.guard import NonFiniteError, sanitize_proposal
 from sacclf_core.safety.kernel import N_OUT, OK, OUT_FIELDS, PYTHON
 from sacclf_core.safety.results import BatchResult
@@ -32,9 +33,10 @@ _COL = {name: i for i, name in enumerate(OUT_FIELDS)}
 
 
 def _matrix(name: str, value: object, rows: int | None, cols: int) -> np.ndarray:
-    """``value`` as a C-contiguous float64 (rows, cols) array (rows None: any number)."""
+    """``value`` as a C-contiguous float64 (rows, cols) array, the caller's own when it is one
+    already (rows None: any number)."""
     try:
-        arr = np.array(value, dtype=np.float64, order="C")
+        arr = plain(np.asarray(value, dtype=np.float64))
     except (TypeError, ValueError) as e:
         raise FilterError(f"{name} must be a real array of shape (N, {cols}), got {value!r}") from e
     if arr.ndim != 2 or arr.shape[1] != cols or (rows is not None and arr.shape[0] != rows):
@@ -45,7 +47,8 @@ def _matrix(name: str, value: object, rows: int | None, cols: int) -> np.ndarray
 
 def _rows_in(flt: CLFQPFilter, X: object, U_rl: object, u_prev: object | None,
              k_eta: object | None) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """The checked inputs: X (N, n) finite, U_rl (N, m), u_prev (N, m) finite, k_eta (N,) finite."""
+    """The inputs in shape: X (N, n), U_rl (N, m), u_prev (N, m), k_eta (N,); their values are
+    checked by :func:`_check_values`."""
     n, m = flt.system.n, flt.system.m
     X = _matrix("X", X, None, n)
     N = X.shape[0]
@@ -54,7 +57,18 @@ def _rows_in(flt: CLFQPFilter, X: object, U_rl: object, u_prev: object | None,
         U_prev = np.tile(np.clip(np.zeros(m), flt._lo, flt._hi), (N, 1))
     else:
         U_prev = _matrix("u_prev", u_prev, N, m)
-    K = np.zeros(N) if k_eta is None else np.array(np.broadcast_to(np.asarray(k_eta, dtype=np.float64), (N,)))
+    if k_eta is None:
+        K = np.zeros(N)
+    elif np.ndim(k_eta) == 0:
+        K = np.full(N, k_eta, dtype=np.float64)
+    else:
+        K = np.asarray(k_eta, dtype=np.float64)
+        K = K.copy() if K.shape == (N,) else np.array(np.broadcast_to(K, (N,)))  # its own C-contiguous copy
+    return X, U, U_prev, K
+
+
+def _check_values(flt: CLFQPFilter, X: np.ndarray, U: np.ndarray, U_prev: np.ndarray, K: np.ndarray) -> None:
+    """Raise for X not finite, u_prev or k_eta not finite, U not finite under ``nonfinite_proposal="raise"``."""
     bad = ~np.isfinite(X).all(axis=1)
     if bad.any():
         i = int(np.flatnonzero(bad)[0])
@@ -64,7 +78,6 @@ def _rows_in(flt: CLFQPFilter, X: object, U_rl: object, u_prev: object | None,
     if flt.nonfinite_proposal == "raise" and not np.isfinite(U).all():
         i = int(np.flatnonzero(~np.isfinite(U).all(axis=1))[0])
         raise NonFiniteError(f"u_rl must be finite (no NaN or inf), got row {i}: {U[i].tolist()}")
-    return X, U, U_prev, K
 
 
 def filter_batch(flt: CLFQPFilter, X: object, U_rl: object, *, u_prev: object | None = None,
@@ -83,45 +96,68 @@ def filter_batch(flt: CLFQPFilter, X: object, U_rl: object, *, u_prev: object | 
         FilterError: a shape is wrong, or u_prev or k_eta is not finite.
         NonFiniteError: a state is not finite, or a proposal is not and the filter was built with
             ``nonfinite_proposal="raise"`` (as ``filter()`` raises).
+
+    The result's arrays are its own (none is an input array). The values are checked only when
+    the kernel hands a row back (it hands back every row with a value that is not finite, see
+    ``kernel.LARGE``) or does not take the batch, so a batch the kernel does whole pays for no scan
+    of its inputs; what raises, and with which message, is the same either way.
     """
     X, U, U_prev, K = _rows_in(flt, X, U_rl, u_prev, k_eta)
     N, n, m = X.shape[0], flt.system.n, flt.system.m
     p = flt.params
     t0 = time.perf_counter()
     if flt.kernel is not None and flt.kernel_takes(p):
-        OUT = flt.kernel.rows(X, U, U_prev, K, p.eta0, p.beta, p.k_eps, p.condition == "sampled")
+        COLS, U_app, X_pred, n_back = flt.kernel.rows(X, U, U_prev, K, p.eta0, p.beta, p.k_eps,
+                                                      p.condition == "sampled")
+        back = np.flatnonzero(COLS[0] != OK).tolist() if n_back else []
     else:
-        OUT = np.empty((N, N_OUT + m + n))
-        OUT[:, 0] = PYTHON  # every row in Python
-    backend: list[str] = ["exact"] * N
-    fallback: list[str | None] = [None] * N
-    reason: list[str] = [""] * N
+        COLS, U_app, X_pred = np.zeros((N_OUT, N)), np.empty((N, m)), np.empty((N, n))
+        COLS[0] = PYTHON  # every row in Python
+        back = list(range(N))
     U_out = U.copy()
-    for i in np.flatnonzero(OUT[:, 0] != OK).tolist():
-        backend[i], fallback[i], reason[i] = _python_row(flt, p, i, X[i], U[i], U_prev[i], float(K[i]), OUT[i], U_out)
+    backend, fallback, reason = _plain_rows(N)
+    if back:
+        _check_values(flt, X, U, U_prev, K)
+        rows = [list(backend), list(fallback), list(reason)]
+        for i in back:
+            rows[0][i], rows[1][i], rows[2][i] = _python_row(flt, p, i, X[i], U[i], U_prev[i], float(K[i]), COLS,
+                                                             U_app, X_pred, U_out)
+        backend, fallback, reason = tuple(rows[0]), tuple(rows[1]), tuple(rows[2])
     solve_time = time.perf_counter() - t0
-    col = OUT.T
-    lam = col[_COL["multiplier"]].copy()
+    lam = COLS[_COL["multiplier"]]
     return BatchResult(
-        u=OUT[:, N_OUT:N_OUT + m].copy(), u_rl=U_out, slack=col[_COL["slack"]].copy(), multiplier=lam,
-        eta=col[_COL["eta"]].copy(), k_eta=K, V=col[_COL["V"]].copy(), vdot_pred=col[_COL["vdot_pred"]].copy(),
-        vdot_rl=col[_COL["vdot_rl"]].copy(), intervened=lam > 0.0, v_next_pred=col[_COL["v_next_pred"]].copy(),
-        iterations=col[_COL["iterations"]].astype(np.int64), x_pred=OUT[:, N_OUT + m:].copy(), backend=tuple(backend),
-        fallback=tuple(fallback), fallback_reason=tuple(reason), condition=p.condition, solve_time=solve_time,
+        u=U_app, u_rl=U_out, slack=COLS[_COL["slack"]], multiplier=lam, eta=COLS[_COL["eta"]], k_eta=K,
+        V=COLS[_COL["V"]], vdot_pred=COLS[_COL["vdot_pred"]], vdot_rl=COLS[_COL["vdot_rl"]], intervened=lam > 0.0,
+        v_next_pred=COLS[_COL["v_next_pred"]], iterations=COLS[_COL["iterations"]].astype(np.int64), x_pred=X_pred,
+        backend=backend, fallback=fallback, fallback_reason=reason, condition=p.condition, solve_time=solve_time,
     )
 
 
+_PLAIN: dict[int, tuple[tuple[str, ...], tuple[None, ...], tuple[str, ...]]] = {}
+
+
+def _plain_rows(N: int) -> tuple[tuple[str, ...], tuple[None, ...], tuple[str, ...]]:
+    """(backend, fallback, fallback_reason) of N rows the kernel did: built once per N (immutable, so shared)."""
+    got = _PLAIN.get(N)
+    if got is None:
+        got = _PLAIN[N] = (("exact",) * N, (None,) * N, ("",) * N)
+        if len(_PLAIN) > 64:  # a caller with ever-changing batch sizes: keep the cache small
+            _PLAIN.clear()
+            _PLAIN[N] = got
+    return got
+
+
 def _python_row(flt: CLFQPFilter, p: FilterParams, i: int, x: np.ndarray, u_rl: np.ndarray, u_prev: np.ndarray,
-                k_eta: float, out: np.ndarray, U_out: np.ndarray) -> tuple[str, str | None, str]:
-    """Row i by ``CLFQPFilter.step_python`` into ``out`` (the kernel's row layout) and ``U_out``;
-    returns its backend, fallback and the fallback's reason."""
+                k_eta: float, COLS: np.ndarray, U_app: np.ndarray, X_pred: np.ndarray,
+                U_out: np.ndarray) -> tuple[str, str | None, str]:
+    """Row i by ``CLFQPFilter.step_python`` into column i of COLS (the kernel's scalars), row i of
+    U_app, X_pred and U_out; returns its backend, fallback and the fallback's reason."""
     u_rl, replaced = sanitize_proposal(u_rl, u_prev)
     res, x_pred = flt.step_python(x, u_rl, replaced, p, u_prev, k_eta)
-    m = u_rl.shape[0]
-    out[:N_OUT] = [OK, res.iterations, 0.0, res.slack, res.multiplier, res.V, 0.0, res.vdot_pred, res.vdot_rl,
-                   res.v_next_pred, res.eta]
-    out[N_OUT:N_OUT + m] = res.u
-    out[N_OUT + m:] = np.nan if x_pred is None else x_pred
+    COLS[:, i] = [OK, res.iterations, 0.0, res.slack, res.multiplier, res.V, 0.0, res.vdot_pred, res.vdot_rl,
+                  res.v_next_pred, res.eta]
+    U_app[i] = res.u
+    X_pred[i] = np.nan if x_pred is None else x_pred
     U_out[i] = res.u_rl
     return res.backend, res.fallback, res.fallback_reason
 

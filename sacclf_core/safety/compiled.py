@@ -75,11 +75,15 @@ class FilterKernel:
         return out
 
     def rows(self, X: np.ndarray, U_rl: np.ndarray, U_prev: np.ndarray, K_eta: np.ndarray, eta0: float, beta: float,
-             k_eps: float, sampled: bool) -> np.ndarray:
-        """A step for each row: X (N, n), U_rl and U_prev (N, m), K_eta (N,) -> (N, width)."""
-        out = np.empty((X.shape[0], self.width))
-        _k.filter_rows(self.C, X, U_rl, U_prev, K_eta, float(eta0), float(beta), float(k_eps), bool(sampled), out)
-        return out
+             k_eps: float, sampled: bool) -> tuple[np.ndarray, np.ndarray, np.ndarray, int]:
+        """A step for each row: X (N, n), U_rl and U_prev (N, m), K_eta (N,) (C-contiguous float64,
+        :func:`plain`) -> (the scalars (N_OUT, N), one row per field of ``kernel.OUT_FIELDS``, the
+        commands u (N, m), the predictions x_pred (N, n), how many rows were handed back)."""
+        N = X.shape[0]
+        cols, u, x_pred = np.empty((_k.N_OUT, N)), np.empty((N, self.m)), np.empty((N, self.n))
+        back = _k.filter_rows(self.C, X, U_rl, U_prev, K_eta, float(eta0), float(beta), float(k_eps), bool(sampled),
+                              cols, u, x_pred)
+        return cols, u, x_pred, int(back)
 
     def condition_model(self, x: np.ndarray, u0: np.ndarray, k_eta: float, eta0: float,
                         sampled: bool) -> QuadraticConstraint | None:

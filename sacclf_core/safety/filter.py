@@ -139,6 +139,8 @@ class CLFQPFilter:
         #: how many times each fallback of :mod:`sacclf_core.safety.guard` was taken.
         self.fallbacks = FallbackCounter()
         self._shape_x, self._shape_u = (system.n,), (system.m,)
+        # (params, whether the kernel takes them, eta0, beta, k_eps, sampled) of the last filter() call
+        self._kernel_params: tuple[FilterParams, bool, float, float, float, bool] | None = None
         #: the compiled step (:mod:`sacclf_core.safety.compiled`), or None: the Python path only
         self.kernel = kernel_for(system, clf.P, self.dt, self._lo, self._hi, self.sampled._fd_steps,
                                  self.sampled._utol) if compiled else None
@@ -219,8 +221,12 @@ class CLFQPFilter:
                 or ``u_rl`` is not finite and ``nonfinite_proposal="raise"``.
         """
         p = self._params
-        if self.kernel is not None and self.kernel_takes(p):
-            res = self._filter_compiled(x, u_rl, p)
+        kp = self._kernel_params
+        if kp is None or kp[0] is not p:  # what the kernel needs of p, worked out once per parameters object
+            kp = self._kernel_params = (p, self.kernel is not None and self.kernel_takes(p), float(p.eta0),
+                                        float(p.beta), float(p.k_eps), p.condition == "sampled")
+        if kp[1]:
+            res = self._filter_compiled(x, u_rl, kp)
             if res is not None:
                 return res
         x = as_vector("x", x, self.system.n)
@@ -245,7 +251,8 @@ class CLFQPFilter:
         """
         return filter_batch(self, X, U_rl, u_prev=u_prev, k_eta=k_eta)
 
-    def _filter_compiled(self, x: np.ndarray, u_rl: np.ndarray, p: FilterParams) -> FilterResult | None:
+    def _filter_compiled(self, x: np.ndarray, u_rl: np.ndarray,
+                         kp: tuple[FilterParams, bool, float, float, float, bool]) -> FilterResult | None:
         """:meth:`_filter_python`'s result from the kernel, or None for the Python path to do the step.
 
         The checks here are only those the kernel needs (float64 vectors of the right shapes); the
@@ -261,10 +268,13 @@ class CLFQPFilter:
         x = x if x.flags.carray else np.array(x)
         u_rl = u_rl if u_rl.flags.carray else np.array(u_rl)
         u_prev = _plain(self.u_prev)
-        k_eta, sampled, kern = self.k_eta, p.condition == "sampled", self.kernel
-        out = np.empty(kern.width)  # type: ignore[union-attr]  # per call: the kernel runs without the GIL
+        p, _, eta0, beta, k_eps, sampled = kp
+        k_eta, kern = self.k_eta, self.kernel
+        if kern is None:
+            return None
+        out = np.empty(kern.width)  # per call: the kernel runs without the GIL
         t0 = _clock()
-        _filter_one(kern.C, x, u_rl, u_prev, float(k_eta), p.eta0, p.beta, p.k_eps, sampled, out)  # type: ignore[union-attr]
+        _filter_one(kern.C, x, u_rl, u_prev, float(k_eta), eta0, beta, k_eps, sampled, out)
         solve_time = _clock() - t0
         status, iterations, clipped, slack, lam, V, _lf, vdot, vdot_rl, v_next, eta = out[:N_OUT].tolist()
         if status != OK:

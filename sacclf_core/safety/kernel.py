@@ -47,10 +47,19 @@ try:
     import numba
 
     _jit = numba.njit(cache=True, nogil=True)
+    # The model, the linearisation, the continuous condition's solve and the row loops, whose every
+    # divisor is nonzero by construction (the inertia J > 0, dt > 0, w = 1 + beta >= 1, a[i] != 0
+    # tested, a norm tested > 0, c_prev > 0 >= c_t): there numba's "python" error model (a test
+    # for zero and a ZeroDivisionError path at each division) never fires, so the "numpy" model
+    # computes the same numbers, about 15 % faster a row. The sampled condition's dual keeps the
+    # default, where a zero divisor raises as in the Python reference.
+    _jit_nz = numba.njit(cache=True, nogil=True, error_model="numpy")
     AVAILABLE = True
 except ImportError:  # pragma: no cover - numba is a dependency; without it the Python path runs
     def _jit(fn):  # type: ignore[no-redef]
         return fn
+
+    _jit_nz = _jit
 
     AVAILABLE = False
 
@@ -73,7 +82,7 @@ EPS = 2.220446049250313e-16  # sys.float_info.epsilon
 SAMPLED_MAX_ITER = 8  # as sacclf_core.safety.condition (a test checks that they agree)
 
 
-@_jit
+@_jit_nz
 def _clip(v, a, b):
     """min(max(v, a), b) with Python's semantics (NaN passes through)."""
     t = a if a > v else v
@@ -81,7 +90,7 @@ def _clip(v, a, b):
 
 
 # ----------------------------------------------------------------------------- compiled models
-@_jit
+@_jit_nz
 def _rhs(kind, mp, x, u, out):
     """f(x) + g(x) u of the model, as its ``nominal_floats``."""
     if kind == NCT:
@@ -102,7 +111,7 @@ def _rhs(kind, mp, x, u, out):
         out[6] = (u[2] - (wx * h1 - wy * h0)) / J2
 
 
-@_jit
+@_jit_nz
 def _input_matrix(kind, mp, x, g):
     """g(x), (n, m)."""
     g[:, :] = 0.0
@@ -113,7 +122,7 @@ def _input_matrix(kind, mp, x, g):
             g[4 + i, i] = 1.0 / mp[i]
 
 
-@_jit
+@_jit_nz
 def _error(kind, x, e, Je):
     """e(x) (k,) and de/dx (k, n), as the systems' ``error`` and ``error_jacobian``."""
     Je[:, :] = 0.0
@@ -129,7 +138,7 @@ def _error(kind, x, e, Je):
             Je[3 + i, 4 + i] = 1.0
 
 
-@_jit
+@_jit_nz
 def _normalize(kind, x):
     """The model's ``normalize_floats``, in place (the satellite's unit quaternion)."""
     if kind == SATELLITE:
@@ -139,7 +148,7 @@ def _normalize(kind, x):
                 x[i] = x[i] / norm
 
 
-@_jit
+@_jit_nz
 def _step(kind, mp, x, u, dt, out, S):
     """One nominal RK4 step of ``dt`` with u held, then :func:`_normalize` (``rk4_floats``); S (5, n) scratch."""
     n = x.shape[0]
@@ -160,7 +169,7 @@ def _step(kind, mp, x, u, dt, out, S):
     _normalize(kind, out)
 
 
-@_jit
+@_jit_nz
 def _err_near(e_x, Je, x, x_new, out):
     """e(x) + de/dx (x_new - x), the error on x's branch."""
     k, n = Je.shape
@@ -171,7 +180,7 @@ def _err_near(e_x, Je, x, x_new, out):
         out[i] = e_x[i] + s
 
 
-@_jit
+@_jit_nz
 def _quad(P, e):
     """(e'P) e."""
     k = e.shape[0]
@@ -618,7 +627,7 @@ def _solve_sampled(ub, H, h, c, diagonal, pd, abs_sum, d, V, lo, hi, w, k_eps, l
 
 
 # ----------------------------------------------------------------------------- the two conditions
-@_jit
+@_jit_nz
 def _solve_affine(ub, a, b, lo, hi, w, k_eps, u, bps):
     """``solve_exact`` (the continuous condition): u into ``u``; returns (slack, lambda). bps: (2m + 1) scratch."""
     m = ub.shape[0]
@@ -798,7 +807,7 @@ def _sampled(kind, mp, P, dt, utol, fd, x, e_x, Je, V, eta, ub, w, k_eps, lo, hi
     return OK, iterations, slack, lam, _quad(P, e_pred)
 
 
-@_jit
+@_jit_nz
 def _linearise(kind, mp, P, x, e, Je, Lg, W):
     """``Linearisation.at``: e, de/dx and L_gV into the arrays; returns (V, L_fV, whether a value
     is beyond :data:`LARGE` or not finite)."""
@@ -837,7 +846,7 @@ def _linearise(kind, mp, P, x, e, Je, Lg, W):
     return V, Lf, big
 
 
-@_jit
+@_jit_nz
 def _beyond(a):
     """Whether an entry of ``a`` is not finite or beyond :data:`LARGE` in magnitude."""
     out = False
@@ -847,7 +856,7 @@ def _beyond(a):
 
 
 # ----------------------------------------------------------------------------- one row, many rows
-@_jit
+@_jit_nz
 def workspace(C):
     """The scratch arrays of :func:`_row` for the constants C, allocated once per call or batch:
     (S_n (10, n), S_k (6, k), S_m (24, m), S_mm (6, m, m), S_i (2, m) int, S_nm (2, n, m),
@@ -862,7 +871,7 @@ def workspace(C):
             np.empty((2, n, m)), np.empty((2, k, m)), np.empty((k, n)), np.empty(2 * m + 1)), P
 
 
-@_jit
+@_jit_nz
 def _row(C, P, W, x, u_rl, u_prev, k_eta, eta0, beta, k_eps, sampled, out):
     """One filter step into ``out`` (:data:`OUT_FIELDS`, u, x_pred): what ``CLFQPFilter.filter``
     computes between its input checks and its result. P and W from :func:`workspace`."""
@@ -918,19 +927,39 @@ def _row(C, P, W, x, u_rl, u_prev, k_eta, eta0, beta, k_eps, sampled, out):
     out[6], out[7], out[8], out[9], out[10] = Lf, Lf + du, Lf + dr, v_next, eta
 
 
-@_jit
+@_jit_nz
 def filter_one(C, x, u_rl, u_prev, k_eta, eta0, beta, k_eps, sampled, out):
     """One step (:func:`_row`) into the row ``out``."""
     W, P = workspace(C)
     _row(C, P, W, x, u_rl, u_prev, k_eta, eta0, beta, k_eps, sampled, out)
 
 
-@_jit
-def filter_rows(C, X, U_rl, U_prev, K_eta, eta0, beta, k_eps, sampled, OUT):
-    """:func:`_row` for each row of X (N, n), U_rl and U_prev (N, m), K_eta (N,) into OUT (N, width)."""
+@_jit_nz
+def filter_rows(C, X, U_rl, U_prev, K_eta, eta0, beta, k_eps, sampled, COLS, U, X_pred):
+    """:func:`_row` for each row of X (N, n), U_rl and U_prev (N, m), K_eta (N,), its output row
+    spread over COLS (N_OUT, N), one contiguous row per scalar of :data:`OUT_FIELDS`, U (N, m), the
+    commands, and X_pred (N, n): the batch's result arrays as they stand, with no copy or gather.
+
+    A row whose k_eta is not finite is handed back too (``filter()``'s own k_eta is always finite;
+    the batch's comes from the caller, and ``filter_batch`` raises for it). Returns how many rows
+    were handed back (status not ``OK``)."""
     W, P = workspace(C)
+    m, n = U.shape[1], X_pred.shape[1]
+    out = np.empty(N_OUT + m + n)
+    back = 0
     for i in range(X.shape[0]):
-        _row(C, P, W, X[i], U_rl[i], U_prev[i], K_eta[i], eta0, beta, k_eps, sampled, OUT[i])
+        if math.isfinite(K_eta[i]):
+            _row(C, P, W, X[i], U_rl[i], U_prev[i], K_eta[i], eta0, beta, k_eps, sampled, out)
+        else:
+            out[0] = PYTHON
+        back += out[0] != OK
+        for j in range(N_OUT):
+            COLS[j, i] = out[j]
+        for j in range(m):
+            U[i, j] = out[N_OUT + j]
+        for j in range(n):
+            X_pred[i, j] = out[N_OUT + m + j]
+    return back
 
 
 @_jit
