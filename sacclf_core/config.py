@@ -258,6 +258,11 @@ class SacConfig(_Config):
         net_arch: hidden layer widths of actor and critics, e.g. ``(64, 64)``.
         torch_threads: ``torch.set_num_threads`` for the run (process-wide). [1, 64].
         device: torch device, ``"cpu"`` or ``"cuda"``/``"auto"``.
+        n_envs: environments stepping together, their proposals filtered in one batched call
+            (:mod:`sacclf_core.training.vec_env`); ``train_freq`` then counts steps of all of
+            them at once, so each update follows ``n_envs`` new transitions. [1, 64]; above 1
+            it needs the filter, a new run (no resume yet), no kick, and ``total_steps`` a
+            multiple of it.
     """
 
     learning_rate: float = 1e-3
@@ -273,6 +278,7 @@ class SacConfig(_Config):
     net_arch: tuple[int, ...] = (64, 64)
     torch_threads: int = 1
     device: str = "cpu"
+    n_envs: int = 1
 
     def __post_init__(self) -> None:
         _set(self, "learning_rate", check_real("sac.learning_rate", self.learning_rate, low=0.0, high=1.0,
@@ -303,6 +309,7 @@ class SacConfig(_Config):
         _set(self, "torch_threads", check_int("sac.torch_threads", self.torch_threads, low=1, high=64))
         if not isinstance(self.device, str) or not re.fullmatch(r"cpu|auto|mps|cuda(:\d+)?", self.device):
             raise ConfigError(f"sac.device must be 'cpu', 'cuda', 'cuda:<n>', 'mps' or 'auto', got {self.device!r}")
+        _set(self, "n_envs", check_int("sac.n_envs", self.n_envs, low=1, high=64))
 
 
 def _is_positive(text: str) -> bool:
@@ -488,7 +495,7 @@ LEGACY_LEARN = LearnConfig(reward_scale=1.0, warmup="uniform", filter_aware=Fals
 #: Fields added after run keys were first written, with the value at which they change nothing:
 #: :func:`key_view` leaves them out there, so that a run's key (and its committed summary) stays
 #: valid across the addition.
-NEUTRAL_LATE_FIELDS: dict[tuple[str, str], Any] = {("learn", "lr_decay"): 0.0}
+NEUTRAL_LATE_FIELDS: dict[tuple[str, str], Any] = {("learn", "lr_decay"): 0.0, ("sac", "n_envs"): 1}
 
 
 def key_view(config: dict[str, Any]) -> dict[str, Any]:

@@ -65,8 +65,6 @@ from sacclf_core.systems.base import ControlAffineSystem
 _clock = time.perf_counter
 
 
-
-
 @dataclass(frozen=True)
 class _Guarded:
     """A condition's solve after the fallbacks: the solve, and the fallback taken (None) and why."""
@@ -139,8 +137,7 @@ class CLFQPFilter:
         #: how many times each fallback of :mod:`sacclf_core.safety.guard` was taken.
         self.fallbacks = FallbackCounter()
         self._shape_x, self._shape_u = (system.n,), (system.m,)
-        # (params, whether the kernel takes them, eta0, beta, k_eps, sampled) of the last filter() call
-        self._kernel_params: tuple[FilterParams, bool, float, float, float, bool] | None = None
+        self._kernel_params: tuple[FilterParams, bool, float, float, float, bool] | None = None  # see filter()
         #: the compiled step (:mod:`sacclf_core.safety.compiled`), or None: the Python path only
         self.kernel = kernel_for(system, clf.P, self.dt, self._lo, self._hi, self.sampled._fd_steps,
                                  self.sampled._utol) if compiled else None
@@ -221,14 +218,12 @@ class CLFQPFilter:
                 or ``u_rl`` is not finite and ``nonfinite_proposal="raise"``.
         """
         p = self._params
-        kp = self._kernel_params
-        if kp is None or kp[0] is not p:  # what the kernel needs of p, worked out once per parameters object
+        kp = self._kernel_params  # (p, whether the kernel takes p, eta0, beta, k_eps, sampled), once per p
+        if kp is None or kp[0] is not p:
             kp = self._kernel_params = (p, self.kernel is not None and self.kernel_takes(p), float(p.eta0),
                                         float(p.beta), float(p.k_eps), p.condition == "sampled")
-        if kp[1]:
-            res = self._filter_compiled(x, u_rl, kp)
-            if res is not None:
-                return res
+        if kp[1] and self.kernel is not None and (res := self._filter_compiled(x, u_rl, kp)) is not None:
+            return res
         x = as_vector("x", x, self.system.n)
         u_rl = as_vector("u_rl", u_rl, self.system.m, finite=self.nonfinite_proposal == "raise")
         u_rl, replaced = sanitize_proposal(u_rl, self.u_prev)
@@ -270,11 +265,9 @@ class CLFQPFilter:
         u_prev = _plain(self.u_prev)
         p, _, eta0, beta, k_eps, sampled = kp
         k_eta, kern = self.k_eta, self.kernel
-        if kern is None:
-            return None
-        out = np.empty(kern.width)  # per call: the kernel runs without the GIL
+        out = np.empty(kern.width)  # type: ignore[union-attr]  # per call: the kernel runs without the GIL
         t0 = _clock()
-        _filter_one(kern.C, x, u_rl, u_prev, float(k_eta), eta0, beta, k_eps, sampled, out)
+        _filter_one(kern.C, x, u_rl, u_prev, float(k_eta), eta0, beta, k_eps, sampled, out)  # type: ignore[union-attr]
         solve_time = _clock() - t0
         status, iterations, clipped, slack, lam, V, _lf, vdot, vdot_rl, v_next, eta = out[:N_OUT].tolist()
         if status != OK:

@@ -29,6 +29,7 @@ from stable_baselines3.common.callbacks import BaseCallback, CallbackList
 from sacclf_core.safety.guard import record_fallback
 from sacclf_core.safety.report import StepReport
 from sacclf_core.telemetry import EpisodeRecord, StepRecord
+from sacclf_core.training.vec_env import crossed
 
 if TYPE_CHECKING:
     from sacclf_core.training.runner import Runner
@@ -62,40 +63,48 @@ class StepRecorder(RunnerCallback):
 
     def _on_step(self) -> bool:
         r, loc = self.runner, self.locals
-        info = loc["infos"][0]
-        done = bool(loc["dones"][0])
+        last = int(r.model.num_timesteps)
+        n = len(loc["infos"])  # environments: their steps are numbered last - n + 1 .. last, in order
+        for i in range(n):
+            self._record(i, last - n + 1 + i, loc["infos"][i], bool(loc["dones"][i]), float(loc["rewards"][i]))
+        with r._lock:
+            r._step = last
+            if last % 32 < n or len(r._rate) < 2:
+                r._rate.append((time.monotonic(), last))
+        return True
+
+    def _record(self, i: int, step: int, info: dict, done: bool, reward: float) -> None:
+        """Environment i's step ``step``: its fallback, its episode's metrics, telemetry (the first
+        environment's steps: the dashboard follows one plant), trace and the run's counters."""
+        r = self.runner
         flt: StepReport = info["filter"]
-        step = int(r.model.num_timesteps)
-        reward = float(loc["rewards"][0])
         terminated = done and not info.get("TimeLimit.truncated", False)
         if flt.fallback:  # a documented filter fallback (sacclf_core.safety.guard) -> events.jsonl
             record_fallback(r.record, step, flt, r.filter.fallbacks)
-        r._acc.add_report(flt, state_cost=info["state_cost"], reward=reward)
+        acc = r._accs[i]
+        acc.add_report(flt, state_cost=info["state_cost"], reward=reward)
         tel, cfg = r.telemetry, r.config
-        want_tel, want_trace = tel.wants(step), step % cfg.trace_decimate == 0
+        want_tel, want_trace = i == 0 and tel.wants(step), step % cfg.trace_decimate == 0
         if want_tel or want_trace:
-            rec = StepRecord.of(flt, info, step=step, episode=r._episodes, reward=reward)
+            rec = StepRecord.of(flt, info, step=step, episode=r._ep_ids[i], reward=reward)
             if want_tel:
                 tel.push_step(rec)
             if want_trace:
                 r.record.step(rec)
         ep: EpisodeRecord | None = None
         if done:
-            ep = r._acc.finish(episode=r._episodes, step=step, terminated=terminated)
-            r._acc.reset()
+            ep = acc.finish(episode=r._ep_ids[i], step=step, terminated=terminated)
+            acc.reset()
             tel.push_episode(ep)
             r.record.episode(ep)
             self._log_episode(ep)
         with r._lock:
-            r._step = step
             r._violations += bool(flt.violated)
             r._slack_steps += bool(flt.slack > 0.0)
             if ep is not None:
                 r._episodes += 1
                 r._last_cost = ep.cost_J
-            if step % 32 == 0 or len(r._rate) < 2:
-                r._rate.append((time.monotonic(), step))
-        return True
+                r._ep_ids[i], r._next_ep = r._next_ep, r._next_ep + 1
 
     def _log_episode(self, ep: EpisodeRecord) -> None:
         lg = self.runner.model.logger
@@ -151,7 +160,7 @@ class PeriodicEvaluation(RunnerCallback):
     def _on_step(self) -> bool:
         r = self.runner
         step = int(r.model.num_timesteps)
-        if r.config.eval_interval and step % r.config.eval_interval == 0:
+        if crossed(step, r.config.eval_interval, r.n_envs):
             self._evaluate(step)
         return True
 
@@ -176,7 +185,7 @@ class Checkpoints(RunnerCallback):
         r = self.runner
         step = int(r.model.num_timesteps)
         req = r._ckpt_request
-        if (r.config.checkpoint_interval and step % r.config.checkpoint_interval == 0) or req is not None:
+        if crossed(step, r.config.checkpoint_interval, r.n_envs) or req is not None:
             r._write_checkpoint()
             if req is not None:
                 r._ckpt_request = None

@@ -8,6 +8,7 @@ thread) go through exactly the same code; the dashboard only reads telemetry and
 from __future__ import annotations
 
 import dataclasses
+import functools
 import json
 import logging
 import math
@@ -43,6 +44,7 @@ from sacclf_core.training.record import (
 )
 from sacclf_core.training.sacclf import SACCLF
 from sacclf_core.training.status import RunStatus, RunSummary
+from sacclf_core.training.vec_env import FilteredVecEnv, check_n_envs
 
 log = logging.getLogger(__name__)
 
@@ -97,6 +99,7 @@ class Runner:
         if not isinstance(config, RunConfig):
             raise ConfigError(f"config must be a RunConfig, got {type(config).__name__}")
         self.config = config
+        self.n_envs = check_n_envs(config, resume=resume, stored=stored)  # environments stepping together
         self._resumed_from = latest_checkpoint(self.out_dir) if resume else None
         if self._resumed_from is not None:  # a damaged checkpoint is refused before the run dir is touched
             verify_checkpoint(self._resumed_from)
@@ -105,10 +108,12 @@ class Runner:
         torch.set_num_threads(config.sac.torch_threads)
         self.system = build_system(config.env)
         self.clf = build_clf(self.system, config.clf)
-        self.env = build_env(self.system, self.clf, config.env, config.filter, use_filter=config.use_filter,
-                             constraint_obs=observes_constraint(config))
+        make_env = functools.partial(build_env, self.system, self.clf, config.env, config.filter,
+                                     use_filter=config.use_filter, constraint_obs=observes_constraint(config))
+        self.env = make_env()
         self.filter = self.env.filter
-        self.vec_env = DummyVecEnv([lambda: self.env])
+        self.vec_env = DummyVecEnv([lambda: self.env]) if self.n_envs == 1 else FilteredVecEnv(
+            [self.env, *(make_env() for _ in range(self.n_envs - 1))])
 
         self._lock = threading.Lock()
         self._run_event = threading.Event()
@@ -130,6 +135,7 @@ class Runner:
         self._t_start = time.monotonic()
         self._step_at_start = 0
         self._acc = EpisodeAccumulator()
+        self._accs = [self._acc, *(EpisodeAccumulator() for _ in range(self.n_envs - 1))]  # one per environment
         self._ep_time = 0.0
         self._restore: dict[str, Any] | None = None
         self._step_locals: dict[str, Any] | None = None  # SB3's locals while a step is being reported
@@ -143,6 +149,8 @@ class Runner:
         self.record: RunRecord | None = None
 
         self.model = self._load_model() if resume else self._new_model()
+        # the episode each environment is in (numbered as they start), and the next episode's number
+        self._ep_ids, self._next_ep = [self._episodes + i for i in range(self.n_envs)], self._episodes + self.n_envs
         self.model.warmup_sampler = self._warmup_sampler()  # not saved with the model: it holds the env
 
     @classmethod
@@ -210,8 +218,8 @@ class Runner:
         """The SACCLF warm-up sampler of ``learn.warmup`` (None: SB3's uniform draws)."""
         if self.config.learn.warmup != "feasible" or not self.config.use_filter:
             return None
-        env, tries = self.env, self.config.learn.warmup_tries
-        return lambda i, rng: env.sample_feasible_action(rng, tries)
+        envs, tries = getattr(self.vec_env, "wrappers", [self.env]), self.config.learn.warmup_tries
+        return lambda i, rng: envs[i].sample_feasible_action(rng, tries)
 
     # ------------------------------------------------------------------ control (any thread)
     def run(self) -> RunSummary:
@@ -323,6 +331,8 @@ class Runner:
         """
         from sacclf_core.validation import check_real
 
+        if self.n_envs > 1:
+            raise ConfigError(f"kick acts on one plant: it needs sac.n_envs = 1, this run has {self.n_envs}")
         system = self.system
         size = check_real(f"kick size [{system.kick_unit}]", size, low=0.0, high=float(system.kick_max),
                           low_open=True)

@@ -1,0 +1,152 @@
+"""Several plants stepping together, their proposals filtered in one batched call (``sac.n_envs > 1``).
+
+:class:`FilteredVecEnv` is SB3's :class:`~stable_baselines3.common.vec_env.DummyVecEnv` over N
+:class:`~sacclf_core.safety.wrapper.CLFFilterWrapper` environments, each with its own plant and
+its own :class:`~sacclf_core.safety.filter.CLFQPFilter` (the episode state: ``u_prev``, ``k_eta``,
+and what the constraint features and the feasible warm-up read of it). A step does what N calls
+of ``CLFFilterWrapper.step`` do, number for number, but filters the N proposals in one
+:meth:`~sacclf_core.safety.filter.CLFQPFilter.filter_batch` call on the first environment's
+filter (the run's live filter: its parameters are the ones every environment uses, and its
+fallback counts are the run's); then each plant steps with its applied command and its filter
+adapts ``k_eta`` from what the plant did (:func:`observe_row`, the statements of
+``CLFQPFilter.observe``). ``tests/test_vec_env.py`` checks that one environment through this
+path gives what ``DummyVecEnv([CLFFilterWrapper])`` gives, step for step.
+
+The runner (:mod:`sacclf_core.training.runner`) builds it for ``sac.n_envs > 1``. SB3 then takes
+N environment steps per vector step: ``num_timesteps`` grows by N, ``sac.train_freq`` counts
+vector steps (each update follows N new transitions), and the interval-driven jobs fire when
+their step is crossed (:func:`crossed`). What does not take N > 1 yet is refused by
+:func:`check_n_envs`.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+import numpy as np
+from stable_baselines3.common.vec_env import DummyVecEnv
+
+from sacclf_core.errors import ConfigError
+from sacclf_core.safety.adaptive import adapt_k_eta
+from sacclf_core.safety.filter import CLFQPFilter
+from sacclf_core.safety.report import StepReport, violates
+from sacclf_core.safety.wrapper import CLFFilterWrapper
+
+#: the largest ``sac.n_envs`` a run takes
+MAX_ENVS = 64
+
+
+def check_n_envs(config: Any, *, resume: bool = False, stored: Any = None) -> int:
+    """``config.sac.n_envs`` when the run can use it; raises ConfigError naming what refuses N > 1.
+
+    N > 1 needs the filter (the batched filter is what steps them together; plain SAC's monitor
+    has no batched path yet), ``total_steps`` a multiple of N (SB3 counts N steps at a time), and
+    a new run: a checkpoint holds one plant's state and random streams, so a run with N > 1 is not
+    resumed yet (``stored``: the configuration of the run being resumed, checked too); its
+    checkpoints hold the model, the replay buffer and the live filter all the same.
+    """
+    if stored is not None and stored.sac.n_envs != 1:
+        check_n_envs(stored, resume=True)
+    n = int(config.sac.n_envs)
+    if n == 1:
+        return n
+    if config.total_steps % n:
+        raise ConfigError(f"total_steps must be a multiple of sac.n_envs = {n} (SB3 takes {n} steps at a time), "
+                          f"got {config.total_steps}")
+    if not config.use_filter:
+        raise ConfigError(f"sac.n_envs must be 1 for plain SAC (use_filter=false), got {n}: "
+                          f"n_envs in [2, {MAX_ENVS}] steps the environments through the batched CLF-QP filter")
+    if resume:
+        raise ConfigError(f"resuming a run with sac.n_envs = {n} is not supported yet (sac.n_envs must be 1 to "
+                          f"resume); its checkpoints hold the model and replay buffer for a new run to load")
+    return n
+
+
+def crossed(step: int, interval: int, n: int) -> bool:
+    """Whether the vector step that took ``num_timesteps`` from ``step - n`` to ``step`` passed a
+    multiple of ``interval`` (for n = 1: ``step % interval == 0``); False for interval 0."""
+    return bool(interval) and step // interval > (step - n) // interval
+
+
+def observe_row(flt: CLFQPFilter, x: np.ndarray, u: np.ndarray, V: float, eta: float, x_pred: np.ndarray,
+                k_eta: float, x_next: np.ndarray) -> tuple[float, float, bool, bool]:
+    """``CLFQPFilter.observe`` for one batch row: (new k_eta, V_next, violated, rose).
+
+    ``x_pred`` is the row's ``BatchResult.x_pred`` (NaN: predict again, as ``observe()`` does when
+    ``filter()`` left no prediction); the parameters are the filter's current ones."""
+    p = flt.params
+    if math.isnan(x_pred[0]):
+        x_pred = flt.system.step(x, u, flt.dt, nominal=True)
+    V_next = flt.value(x_next)
+    V_pred = flt.value(x_pred)
+    mismatch = (V_next - V_pred) / flt.dt
+    k_new = adapt_k_eta(k_eta, mismatch, V, eta0=p.eta0, omega_eta=p.omega_eta, eps=p.eps, dt=flt.dt,
+                        k_min=p.k_eta_min, k_max=p.k_eta_max)
+    return k_new, V_next, violates(V, V_next, eta, flt.dt), V_next > V
+
+
+class FilteredVecEnv(DummyVecEnv):
+    """N filtered plants, one batched filter call per step (see the module's doc).
+
+    Args:
+        envs: the N environments; the first one's filter is the live one.
+    """
+
+    def __init__(self, envs: list[CLFFilterWrapper]) -> None:
+        if not envs or not all(isinstance(e, CLFFilterWrapper) for e in envs):
+            raise TypeError("FilteredVecEnv needs a non-empty list of CLFFilterWrapper environments")
+        self.wrappers = list(envs)
+        super().__init__([lambda e=e: e for e in envs])  # type: ignore[misc]
+        #: the live filter: its parameters are every environment's, its fallback counts the run's
+        self.filter = envs[0].filter
+        self.horizon = envs[0].base.horizon
+
+    def step_wait(self) -> Any:  # SB3's VecEnvStepReturn
+        live, wrappers = self.filter, self.wrappers
+        p = live.params
+        for w in wrappers[1:]:
+            if w.filter.params is not p:
+                w.filter.params = p
+        A = np.clip(np.asarray(self.actions, dtype=np.float64), -1.0, 1.0)
+        X = np.array([w.base.state for w in wrappers], dtype=np.float64)
+        U_rl = np.array([w.base.physical_action(a) for w, a in zip(wrappers, A, strict=True)])
+        res = live.filter_batch(X, U_rl, u_prev=np.array([w.filter.u_prev for w in wrappers]),
+                                k_eta=np.array([w.filter.k_eta for w in wrappers]))
+        share = res.solve_time / len(wrappers)
+        for i, w in enumerate(wrappers):
+            obs = self._step_one(i, w, A[i], X[i], res, share)
+            self._save_obs(i, obs)
+        return (self._obs_from_buf(), np.copy(self.buf_rews), np.copy(self.buf_dones), list(self.buf_infos))
+
+    def _step_one(self, i: int, w: CLFFilterWrapper, a_rl: np.ndarray, x: np.ndarray, res: Any,
+                  solve_time: float) -> Any:
+        """Environment i's part of the step: ``CLFFilterWrapper.step`` after its filter call, and
+        ``DummyVecEnv.step_wait``'s bookkeeping (the reset at the end of an episode)."""
+        flt, base = w.filter, w.base
+        u, V, eta, k_eta = res.u[i].copy(), float(res.V[i]), float(res.eta[i]), float(res.k_eta[i])
+        flt.u_prev = u
+        a_applied = base.normalized_action(u)
+        obs, reward, terminated, truncated, info = w.env.step(a_applied)
+        V_next, violated, rose = math.nan, True, True
+        if not terminated:
+            flt.k_eta, V_next, violated, rose = observe_row(flt, x, u, V, eta, res.x_pred[i], k_eta, info["x"])
+        obs = w._observe(obs)
+        info["filter"] = StepReport(
+            action_proposed=a_rl.astype(np.float32), action_applied=a_applied.astype(np.float32),
+            u_rl=res.u_rl[i].copy(), u=u, slack=float(res.slack[i]), eta=eta, k_eta=k_eta, V=V, V_next=V_next,
+            vdot_pred=float(res.vdot_pred[i]), intervened=bool(res.intervened[i]), violated=bool(violated),
+            rose=bool(rose), solve_time=solve_time, condition=res.condition, v_next_pred=float(res.v_next_pred[i]),
+            fallback=res.fallback[i], fallback_reason=res.fallback_reason[i],
+        )
+        self.buf_rews[i] = reward
+        self.buf_dones[i] = terminated or truncated
+        info["TimeLimit.truncated"] = truncated and not terminated
+        if self.buf_dones[i]:
+            info["terminal_observation"] = obs
+            obs, self.reset_infos[i] = w.reset()
+        self.buf_infos[i] = info
+        return obs
+
+
+__all__ = ["MAX_ENVS", "FilteredVecEnv", "check_n_envs", "crossed", "observe_row"]
