@@ -15,7 +15,6 @@ from _support import Pendulum
 
 from sacclf_core import CLFQPFilter, FilterParams, design_clf, make_system
 from sacclf_core.safety import condition, kernel
-from sacclf_core.safety import filter as filter_module
 from sacclf_core.systems.nct import NCT
 
 TOL = 1e-9
@@ -120,7 +119,7 @@ def test_a_step_the_kernel_hands_back_takes_the_python_paths_fallbacks(monkeypat
     def hands_back(*args: object) -> None:  # the kernel's answer for a step it leaves to Python
         args[-1][0] = kernel.PYTHON  # type: ignore[index]
 
-    monkeypatch.setattr(filter_module, "_filter_one", hands_back)
+    monkeypatch.setattr(fast.kernel, "step", hands_back)
     res = fast.filter(x, u_rl)
     assert res.fallback == "sampled_failed" and "did not finish" in res.fallback_reason
     np.testing.assert_allclose(res.u, expected.u, atol=1e-12)

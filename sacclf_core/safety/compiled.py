@@ -106,7 +106,8 @@ class FilterKernel:
         return V, vdot, q, v_next
 
     def warm_up(self, x: np.ndarray) -> None:
-        """Compile (or load from numba's cache) every entry point now, with one step at ``x``."""
+        """Compile (or load from numba's cache) every entry point now, with one step at ``x``; and
+        set :attr:`step`."""
         m = self.m
         u, X = np.zeros(m), x[None, :].copy()
         for sampled in (False, True):
@@ -114,6 +115,24 @@ class FilterKernel:
             self.rows(X, u[None, :].copy(), u[None, :].copy(), np.zeros(1), 0.1, 0.0, 1e8, sampled)
             self.condition_model(x, u, 0.0, 0.1, sampled)
             self.measure(x, u, 0.0, 0.1, sampled)
+        self.step = _entry_point(_k.filter_one, (self.C, x, u, u, 0.0, 0.1, 0.0, 1e8, True, np.empty(self.width)))
+
+    #: ``kernel.filter_one`` for ``CLFQPFilter.filter``'s call: C-contiguous writeable float64
+    #: vectors, four floats and a bool, exactly. It is the compiled specialisation for those types
+    #: called directly, which skips numba's dispatch on the argument types (about 1 us of the
+    #: call's 3); any other types must go through ``kernel.filter_one`` (or :meth:`one`).
+    step = staticmethod(_k.filter_one)
+
+
+def _entry_point(fn: object, args: tuple[object, ...]) -> object:
+    """numba dispatcher ``fn``'s compiled specialisation for the types of ``args``, called without
+    the dispatch on them; ``fn`` itself when there is no such specialisation (or no numba)."""
+    try:
+        import numba
+
+        return fn.overloads[tuple(numba.typeof(a) for a in args)].entry_point  # type: ignore[attr-defined]
+    except (ImportError, AttributeError, KeyError):  # pragma: no cover - numba is a dependency
+        return fn
 
 
 def kernel_for(system: ControlAffineSystem, P: np.ndarray, dt: float, lo: np.ndarray, hi: np.ndarray,

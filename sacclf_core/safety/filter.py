@@ -56,7 +56,6 @@ from sacclf_core.safety.guard import (
     sanitize_proposal,
 )
 from sacclf_core.safety.kernel import N_OUT, OK
-from sacclf_core.safety.kernel import filter_one as _filter_one
 from sacclf_core.safety.report import VIOLATION_ATOL, VIOLATION_RTOL, violates
 from sacclf_core.safety.results import BatchResult, FilterResult, Measurement, ObserveResult
 from sacclf_core.safety.sampled import QuadraticConstraint
@@ -267,7 +266,7 @@ class CLFQPFilter:
         k_eta, kern = self.k_eta, self.kernel
         out = np.empty(kern.width)  # type: ignore[union-attr]  # per call: the kernel runs without the GIL
         t0 = _clock()
-        _filter_one(kern.C, x, u_rl, u_prev, float(k_eta), eta0, beta, k_eps, sampled, out)  # type: ignore[union-attr]
+        kern.step(kern.C, x, u_rl, u_prev, float(k_eta), eta0, beta, k_eps, sampled, out)  # type: ignore[union-attr]
         solve_time = _clock() - t0
         status, iterations, clipped, slack, lam, V, _lf, vdot, vdot_rl, v_next, eta = out[:N_OUT].tolist()
         if status != OK:
