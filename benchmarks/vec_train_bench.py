@@ -131,6 +131,8 @@ def main(argv: list[str] | None = None) -> int:
     logging.basicConfig(level=logging.WARNING)
     import torch
 
+    from sacclf_core.config import SacConfig
+
     t_start = time.perf_counter()
     names = list(VARIANTS)
     load = " ".join(Path("/proc/loadavg").read_text().split()[:3]) if Path("/proc/loadavg").exists() else "?"
@@ -139,7 +141,8 @@ def main(argv: list[str] | None = None) -> int:
         "",
         "Written by `benchmarks/vec_train_bench.py`; every number below was measured in this one run.",
         "",
-        f"Machine: {platform.processor() or platform.machine()}, {torch.get_num_threads()} torch thread(s), Python "
+        f"Machine: {platform.processor() or platform.machine()}, {SacConfig().torch_threads} torch thread(s) per run "
+        f"(`sac.torch_threads`), Python "
         f"{platform.python_version()}, torch {torch.__version__}; load average at the start {load}. Each variant: "
         f"SAC-CLF (sampled condition, defaults otherwise) through `Runner`, {args.steps} env steps, "
         f"learning_starts={args.learning_starts}, seed {args.seed}, interleaved in chunks of {args.chunk} env "
