@@ -495,7 +495,7 @@ LEGACY_LEARN = LearnConfig(reward_scale=1.0, warmup="uniform", filter_aware=Fals
 #: Fields added after run keys were first written, with the value at which they change nothing:
 #: :func:`key_view` leaves them out there, so that a run's key (and its committed summary) stays
 #: valid across the addition.
-NEUTRAL_LATE_FIELDS: dict[tuple[str, str], Any] = {("learn", "lr_decay"): 0.0, ("sac", "n_envs"): 1}
+NEUTRAL_LATE_FIELDS: dict[tuple[str, str], Any] = {("learn", "lr_decay"): 0.0}
 
 
 def key_view(config: dict[str, Any]) -> dict[str, Any]:
@@ -507,6 +507,10 @@ def key_view(config: dict[str, Any]) -> dict[str, Any]:
         if isinstance(part, dict) and name in part and part[name] == neutral:
             out[section] = {k: v for k, v in part.items() if k != name}
     return out
+
+
+#: one environment (``sac.n_envs = 1``, the only setting before the field existed) changes nothing either
+NEUTRAL_LATE_FIELDS[("sac", "n_envs")] = 1
 
 
 #: What ``RunConfig.preset("paper")`` sets on top of the defaults.
