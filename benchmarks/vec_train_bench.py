@@ -19,8 +19,9 @@ environments (N ``filter()`` calls a step).
 
 Usage::
 
-    python benchmarks/vec_train_bench.py            # ~2 min on 2 idle cores
+    python benchmarks/vec_train_bench.py            # ~4 min on 2 idle cores
     python benchmarks/vec_train_bench.py --quick    # smoke run
+    sacclf bench train_vec
 """
 
 from __future__ import annotations

@@ -1,4 +1,4 @@
-"""``sacclf bench filter|train|dashboard|sweep|sampled|learning``: run one of the repository's benchmark scripts.
+"""``sacclf bench filter|train|train_vec|dashboard|sweep|sampled|learning``: run one of the repository's benchmark scripts.
 
 The scripts live in ``benchmarks/`` at the top of the repository (beside ``sacclf_core/``); each
 writes its table to ``benchmarks/results/<name>.md``. Options after the benchmark's name go to
@@ -25,6 +25,7 @@ from sacclf_core.errors import ConfigError
 BENCHMARKS: dict[str, str] = {
     "filter": "filter_bench.py",
     "train": "train_bench.py",
+    "train_vec": "vec_train_bench.py",
     "dashboard": "dashboard_bench.py",
     "sweep": "sweep_bench.py",
     "sampled": "sampled_bench.py",
@@ -42,7 +43,7 @@ def benchmarks_dir() -> Path:
 def register(subparsers: Any) -> None:
     p = subparsers.add_parser(
         "bench",
-        help="run a benchmark (filter, train, dashboard, sweep, sampled, learning) and write "
+        help="run a benchmark (filter, train, train_vec, dashboard, sweep, sampled, learning) and write "
              "benchmarks/results/<name>.md",
         description="Run one of the benchmark scripts under benchmarks/; options after the name go to the script.",
     )
