@@ -1,4 +1,4 @@
-"""``sacclf bench filter|train|train_vec|dashboard|sweep|sampled|learning``: run one of the repository's benchmark scripts.
+"""``sacclf bench filter|train|train_vec|dashboard|sweep|sampled|learning``: run a benchmark script.
 
 The scripts live in ``benchmarks/`` at the top of the repository (beside ``sacclf_core/``); each
 writes its table to ``benchmarks/results/<name>.md``. Options after the benchmark's name go to
