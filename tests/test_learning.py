@@ -163,11 +163,12 @@ def test_lr_decay_lowers_the_rate_along_the_run_and_a_resume_continues_the_line(
 
 
 def test_a_late_field_at_its_neutral_value_leaves_the_run_key_as_it_was() -> None:
-    from sacclf_core.config import key_view
+    from sacclf_core.config import NEUTRAL_LATE_FIELDS, key_view
     from sacclf_core.studies import train_task
 
     cfg = RunConfig.for_env("satellite").to_dict()
-    before = {**cfg, "learn": {k: v for k, v in cfg["learn"].items() if k != "lr_decay"}}  # as written before
+    before = {s: {k: v for k, v in part.items() if (s, k) not in NEUTRAL_LATE_FIELDS} if isinstance(part, dict)
+              else part for s, part in cfg.items()}  # as written before the late fields
     task = lambda c: train_task(c, eval_episodes=20, name="x", order=(0,))  # noqa: E731
     assert key_view(cfg) == before and task(cfg).key == task(before).key
     decayed = RunConfig.for_env("satellite").with_overrides(["learn.lr_decay=1"]).to_dict()

@@ -119,8 +119,13 @@ def test_a_run_trains_with_four_environments_through_the_filter_and_records_each
 
 
 def test_n_envs_is_left_out_of_the_run_key_at_one() -> None:
+    from sacclf_core.studies import train_task
+
     one, four = RunConfig.for_env("nct").to_dict(), RunConfig.for_env("nct").with_overrides(["sac.n_envs=4"]).to_dict()
     assert "n_envs" not in key_view(one)["sac"] and key_view(four)["sac"]["n_envs"] == 4
+    older = {**one, "sac": {k: v for k, v in one["sac"].items() if k != "n_envs"}}  # a config written before the field
+    task = lambda c: train_task(c, eval_episodes=5, name="x", order=(0,))  # noqa: E731
+    assert task(one).key == task(older).key != task(four).key
 
 
 def test_a_bad_n_envs_is_refused_with_the_parameter_and_its_range(tmp_path: Path) -> None:
