@@ -61,6 +61,12 @@ class ResumeRestore(RunnerCallback):
 class StepRecorder(RunnerCallback):
     """What the step was: fallback events, episode metrics, telemetry, trace and counters."""
 
+    def _on_training_start(self) -> None:
+        """The episode each environment is in, numbered as they start (after a resume's counters
+        are back), and the next episode's number."""
+        r, n = self.runner, self.runner.n_envs
+        r._ep_ids, r._next_ep = [r._episodes + i for i in range(n)], r._episodes + n
+
     def _on_step(self) -> bool:
         r, loc = self.runner, self.locals
         last = int(r.model.num_timesteps)

@@ -8,7 +8,6 @@ thread) go through exactly the same code; the dashboard only reads telemetry and
 from __future__ import annotations
 
 import dataclasses
-import functools
 import json
 import logging
 import math
@@ -22,7 +21,6 @@ import numpy as np
 import torch
 from stable_baselines3.common.logger import configure
 from stable_baselines3.common.utils import LinearSchedule
-from stable_baselines3.common.vec_env import DummyVecEnv
 
 from sacclf_core.config import FilterParams, RunConfig
 from sacclf_core.errors import ConfigError, SacClfError
@@ -44,7 +42,7 @@ from sacclf_core.training.record import (
 )
 from sacclf_core.training.sacclf import SACCLF
 from sacclf_core.training.status import RunStatus, RunSummary
-from sacclf_core.training.vec_env import FilteredVecEnv, check_n_envs
+from sacclf_core.training.vec_env import refuse_kick, run_vec_env
 
 log = logging.getLogger(__name__)
 
@@ -99,7 +97,6 @@ class Runner:
         if not isinstance(config, RunConfig):
             raise ConfigError(f"config must be a RunConfig, got {type(config).__name__}")
         self.config = config
-        self.n_envs = check_n_envs(config, resume=resume, stored=stored)  # environments stepping together
         self._resumed_from = latest_checkpoint(self.out_dir) if resume else None
         if self._resumed_from is not None:  # a damaged checkpoint is refused before the run dir is touched
             verify_checkpoint(self._resumed_from)
@@ -108,12 +105,10 @@ class Runner:
         torch.set_num_threads(config.sac.torch_threads)
         self.system = build_system(config.env)
         self.clf = build_clf(self.system, config.clf)
-        make_env = functools.partial(build_env, self.system, self.clf, config.env, config.filter,
-                                     use_filter=config.use_filter, constraint_obs=observes_constraint(config))
-        self.env = make_env()
+        self.env = build_env(self.system, self.clf, config.env, config.filter, use_filter=config.use_filter,
+                             constraint_obs=observes_constraint(config))
         self.filter = self.env.filter
-        self.vec_env = DummyVecEnv([lambda: self.env]) if self.n_envs == 1 else FilteredVecEnv(
-            [self.env, *(make_env() for _ in range(self.n_envs - 1))])
+        self.vec_env = run_vec_env(self, stored, resume=resume)  # sets n_envs (vec_env.py)
 
         self._lock = threading.Lock()
         self._run_event = threading.Event()
@@ -134,8 +129,7 @@ class Runner:
         self._rate: deque[tuple[float, int]] = deque(maxlen=20)
         self._t_start = time.monotonic()
         self._step_at_start = 0
-        self._acc = EpisodeAccumulator()
-        self._accs = [self._acc, *(EpisodeAccumulator() for _ in range(self.n_envs - 1))]  # one per environment
+        self._accs = [EpisodeAccumulator() for _ in range(self.n_envs)]  # one per environment
         self._ep_time = 0.0
         self._restore: dict[str, Any] | None = None
         self._step_locals: dict[str, Any] | None = None  # SB3's locals while a step is being reported
@@ -149,8 +143,6 @@ class Runner:
         self.record: RunRecord | None = None
 
         self.model = self._load_model() if resume else self._new_model()
-        # the episode each environment is in (numbered as they start), and the next episode's number
-        self._ep_ids, self._next_ep = [self._episodes + i for i in range(self.n_envs)], self._episodes + self.n_envs
         self.model.warmup_sampler = self._warmup_sampler()  # not saved with the model: it holds the env
 
     @classmethod
@@ -311,13 +303,12 @@ class Runner:
     def kick(self, size: float, *, seed: int | None = None) -> dict[str, Any]:
         """Disturb the running episode: queue a jump of the plant state for the next step boundary.
 
-        Satellite: an angular-velocity impulse of norm ``size`` rad/s in a random direction; NCT: a
-        jump of the state (x1, x2) of norm ``size`` in a random direction; any system: a jump of
-        norm ``size`` of its ``kick_states`` entries (all of them by default, see
-        :meth:`~sacclf_core.systems.base.ControlAffineSystem.kick_state`). The training thread adds
-        it after the current environment step (after the next one if the episode just ended), so
-        the next action sees the disturbed state, and logs it as a ``kick`` event in
-        ``events.jsonl`` (step, episode, t, delta, V before and after).
+        Satellite: an angular-velocity impulse of norm ``size`` rad/s in a random direction; NCT: a jump of the state
+        (x1, x2) of norm ``size`` in a random direction; any system: a jump of norm ``size`` of its ``kick_states``
+        entries (all of them by default, see :meth:`~sacclf_core.systems.base.ControlAffineSystem.kick_state`). The
+        training thread adds it after the current environment step (after the next one if the episode just ended), so
+        the next action sees the disturbed state, and logs it as a ``kick`` event in ``events.jsonl`` (step, episode,
+        t, delta, V before and after).
 
         Args:
             size: norm of the jump, in (0, ``kick_max``] of the run's system (:data:`KICK_MAX`).
@@ -327,13 +318,12 @@ class Runner:
             The queued request: ``{"size", "delta"}`` (``delta`` as a list).
 
         Raises:
-            ConfigError: ``size`` is out of range, or the run is not going (nothing is queued).
+            ConfigError: ``size`` is out of range, the run is not going (nothing is queued), or it
+                steps several environments (``sac.n_envs > 1``: a kick acts on one plant).
         """
         from sacclf_core.validation import check_real
 
-        if self.n_envs > 1:
-            raise ConfigError(f"kick acts on one plant: it needs sac.n_envs = 1, this run has {self.n_envs}")
-        system = self.system
+        system = refuse_kick(self)
         size = check_real(f"kick size [{system.kick_unit}]", size, low=0.0, high=float(system.kick_max),
                           low_open=True)
         rng = np.random.default_rng(seed)

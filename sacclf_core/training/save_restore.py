@@ -86,7 +86,7 @@ def restore_at_start(runner: Runner) -> None:
     if placed:
         base.state = x
         base.steps = int(r["env_steps"])
-        runner._acc.load_state_dict(r.get("accumulator"))
+        runner._accs[0].load_state_dict(r.get("accumulator"))
     runner.filter.load_state_dict(f)
     if placed:  # the observation of the restored state, as the training env forms it (format 2 overrides it)
         obs = base._obs()
@@ -178,7 +178,7 @@ def write_checkpoint(runner: Runner) -> Path:
             "slack_steps": runner._slack_steps,
             "last_cost": None if math.isnan(runner._last_cost) else runner._last_cost,
             "env_state": runner.env.base.state.tolist(), "env_steps": int(runner.env.base.steps),
-            "accumulator": runner._acc.state_dict(),
+            "accumulator": runner._accs[0].state_dict(),
         }
     write_json_atomic(tmp / "runner.json", state)
     shutil.rmtree(final, ignore_errors=True)

@@ -12,7 +12,8 @@ adapts ``k_eta`` from what the plant did (:func:`observe_row`, the statements of
 ``CLFQPFilter.observe``). ``tests/test_vec_env.py`` checks that one environment through this
 path gives what ``DummyVecEnv([CLFFilterWrapper])`` gives, step for step.
 
-The runner (:mod:`sacclf_core.training.runner`) builds it for ``sac.n_envs > 1``. SB3 then takes
+The runner (:mod:`sacclf_core.training.runner`) builds it for ``sac.n_envs > 1``
+(:func:`run_vec_env`). SB3 then takes
 N environment steps per vector step: ``num_timesteps`` grows by N, ``sac.train_freq`` counts
 vector steps (each update follows N new transitions), and the interval-driven jobs fire when
 their step is crossed (:func:`crossed`). What does not take N > 1 yet is refused by
@@ -32,6 +33,7 @@ from sacclf_core.safety.adaptive import adapt_k_eta
 from sacclf_core.safety.filter import CLFQPFilter
 from sacclf_core.safety.report import StepReport, violates
 from sacclf_core.safety.wrapper import CLFFilterWrapper
+from sacclf_core.training.build import build_env, observes_constraint
 
 #: the largest ``sac.n_envs`` a run takes
 MAX_ENVS = 64
@@ -61,6 +63,27 @@ def check_n_envs(config: Any, *, resume: bool = False, stored: Any = None) -> in
         raise ConfigError(f"resuming a run with sac.n_envs = {n} is not supported yet (sac.n_envs must be 1 to "
                           f"resume); its checkpoints hold the model and replay buffer for a new run to load")
     return n
+
+
+def run_vec_env(runner: Any, stored: Any = None, *, resume: bool = False) -> DummyVecEnv:
+    """The vector environment a runner trains on, and ``runner.n_envs`` set (:func:`check_n_envs`):
+    SB3's ``DummyVecEnv`` over the runner's one environment, or a :class:`FilteredVecEnv` whose
+    first environment is it (``runner.env``, whose filter is ``runner.filter``) and the others
+    built alike."""
+    cfg = runner.config
+    runner.n_envs = n = check_n_envs(cfg, resume=resume, stored=stored)
+    if n == 1:
+        return DummyVecEnv([lambda: runner.env])
+    more = [build_env(runner.system, runner.clf, cfg.env, cfg.filter, use_filter=True,
+                      constraint_obs=observes_constraint(cfg)) for _ in range(n - 1)]
+    return FilteredVecEnv([runner.env, *more])
+
+
+def refuse_kick(runner: Any) -> Any:
+    """``runner.system`` for a kick, which acts on one plant: a ConfigError when the run has N > 1."""
+    if runner.n_envs > 1:
+        raise ConfigError(f"kick acts on one plant: it needs sac.n_envs = 1, this run has {runner.n_envs}")
+    return runner.system
 
 
 def crossed(step: int, interval: int, n: int) -> bool:
@@ -149,4 +172,4 @@ class FilteredVecEnv(DummyVecEnv):
         return obs
 
 
-__all__ = ["MAX_ENVS", "FilteredVecEnv", "check_n_envs", "crossed", "observe_row"]
+__all__ = ["MAX_ENVS", "FilteredVecEnv", "check_n_envs", "crossed", "observe_row", "refuse_kick", "run_vec_env"]
