@@ -9,15 +9,14 @@ of ``CLFFilterWrapper.step`` do, number for number, but filters the N proposals 
 filter (the run's live filter: its parameters are the ones every environment uses, and its
 fallback counts are the run's); then each plant steps with its applied command and its filter
 adapts ``k_eta`` from what the plant did (:func:`observe_row`, the statements of
-``CLFQPFilter.observe``). ``tests/test_vec_env.py`` checks that one environment through this
-path gives what ``DummyVecEnv([CLFFilterWrapper])`` gives, step for step.
+``CLFQPFilter.observe``). ``tests/test_vec_env.py`` checks that each of N environments through
+this path gives what it gives alone in ``DummyVecEnv([CLFFilterWrapper])``, step for step.
 
 The runner (:mod:`sacclf_core.training.runner`) builds it for ``sac.n_envs > 1``
-(:func:`run_vec_env`). SB3 then takes
-N environment steps per vector step: ``num_timesteps`` grows by N, ``sac.train_freq`` counts
-vector steps (each update follows N new transitions), and the interval-driven jobs fire when
-their step is crossed (:func:`crossed`). What does not take N > 1 yet is refused by
-:func:`check_n_envs`.
+(:func:`run_vec_env`). SB3 then takes N environment steps per vector step: ``num_timesteps``
+grows by N, ``sac.train_freq`` counts vector steps (each update follows N new transitions), and
+the interval-driven jobs fire when their step is crossed (:func:`crossed`). What does not take
+N > 1 yet is refused by :func:`check_n_envs` (and the kick by :func:`refuse_kick`).
 """
 
 from __future__ import annotations
