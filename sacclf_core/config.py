@@ -269,6 +269,11 @@ class SacConfig(_Config):
         net_arch: hidden layer widths of actor and critics, e.g. ``(64, 64)``.
         torch_threads: ``torch.set_num_threads`` for the run (process-wide). [1, 64].
         device: torch device, ``"cpu"`` or ``"cuda"``/``"auto"``.
+        n_envs: environments stepping together, their proposals filtered in one batched call
+            (:mod:`sacclf_core.training.vec_env`); ``train_freq`` then counts steps of all of
+            them at once, so each update follows ``n_envs`` new transitions. [1, 64]; above 1
+            it needs the filter, a new run (no resume yet), no kick, and ``total_steps`` a
+            multiple of it.
     """
 
     learning_rate: float = 1e-3
@@ -284,6 +289,7 @@ class SacConfig(_Config):
     net_arch: tuple[int, ...] = (64, 64)
     torch_threads: int = 1
     device: str = "cpu"
+    n_envs: int = 1
 
     def __post_init__(self) -> None:
         _set(self, "learning_rate", check_real("sac.learning_rate", self.learning_rate, low=0.0, high=1.0,
@@ -314,6 +320,7 @@ class SacConfig(_Config):
         _set(self, "torch_threads", check_int("sac.torch_threads", self.torch_threads, low=1, high=64))
         if not isinstance(self.device, str) or not re.fullmatch(r"cpu|auto|mps|cuda(:\d+)?", self.device):
             raise ConfigError(f"sac.device must be 'cpu', 'cuda', 'cuda:<n>', 'mps' or 'auto', got {self.device!r}")
+        _set(self, "n_envs", check_int("sac.n_envs", self.n_envs, low=1, high=64))
 
 
 def _is_positive(text: str) -> bool:
@@ -515,6 +522,10 @@ def key_view(config: dict[str, Any]) -> dict[str, Any]:
         if isinstance(part, dict) and name in part and part[name] == neutral:
             out[section] = {k: v for k, v in part.items() if k != name}
     return out
+
+
+#: one environment (``sac.n_envs = 1``, the only setting before the field existed) changes nothing either
+NEUTRAL_LATE_FIELDS[("sac", "n_envs")] = 1
 
 
 #: What ``RunConfig.preset("paper")`` sets on top of the defaults.

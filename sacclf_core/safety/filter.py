@@ -56,15 +56,12 @@ from sacclf_core.safety.guard import (
     sanitize_proposal,
 )
 from sacclf_core.safety.kernel import N_OUT, OK
-from sacclf_core.safety.kernel import filter_one as _filter_one
 from sacclf_core.safety.report import VIOLATION_ATOL, VIOLATION_RTOL, violates
 from sacclf_core.safety.results import BatchResult, FilterResult, Measurement, ObserveResult
 from sacclf_core.safety.sampled import QuadraticConstraint
 from sacclf_core.systems.base import ControlAffineSystem
 
 _clock = time.perf_counter
-
-
 
 
 @dataclass(frozen=True)
@@ -139,6 +136,7 @@ class CLFQPFilter:
         #: how many times each fallback of :mod:`sacclf_core.safety.guard` was taken.
         self.fallbacks = FallbackCounter()
         self._shape_x, self._shape_u = (system.n,), (system.m,)
+        self._kernel_params: tuple[FilterParams, bool, float, float, float, bool] | None = None  # see filter()
         #: the compiled step (:mod:`sacclf_core.safety.compiled`), or None: the Python path only
         self.kernel = kernel_for(system, clf.P, self.dt, self._lo, self._hi, self.sampled._fd_steps,
                                  self.sampled._utol) if compiled else None
@@ -219,10 +217,12 @@ class CLFQPFilter:
                 or ``u_rl`` is not finite and ``nonfinite_proposal="raise"``.
         """
         p = self._params
-        if self.kernel is not None and self.kernel_takes(p):
-            res = self._filter_compiled(x, u_rl, p)
-            if res is not None:
-                return res
+        kp = self._kernel_params  # (p, whether the kernel takes p, eta0, beta, k_eps, sampled), once per p
+        if kp is None or kp[0] is not p:
+            kp = self._kernel_params = (p, self.kernel is not None and self.kernel_takes(p), float(p.eta0),
+                                        float(p.beta), float(p.k_eps), p.condition == "sampled")
+        if kp[1] and self.kernel is not None and (res := self._filter_compiled(x, u_rl, kp)) is not None:
+            return res
         x = as_vector("x", x, self.system.n)
         u_rl = as_vector("u_rl", u_rl, self.system.m, finite=self.nonfinite_proposal == "raise")
         u_rl, replaced = sanitize_proposal(u_rl, self.u_prev)
@@ -245,7 +245,8 @@ class CLFQPFilter:
         """
         return filter_batch(self, X, U_rl, u_prev=u_prev, k_eta=k_eta)
 
-    def _filter_compiled(self, x: np.ndarray, u_rl: np.ndarray, p: FilterParams) -> FilterResult | None:
+    def _filter_compiled(self, x: np.ndarray, u_rl: np.ndarray,
+                         kp: tuple[FilterParams, bool, float, float, float, bool]) -> FilterResult | None:
         """:meth:`_filter_python`'s result from the kernel, or None for the Python path to do the step.
 
         The checks here are only those the kernel needs (float64 vectors of the right shapes); the
@@ -261,10 +262,11 @@ class CLFQPFilter:
         x = x if x.flags.carray else np.array(x)
         u_rl = u_rl if u_rl.flags.carray else np.array(u_rl)
         u_prev = _plain(self.u_prev)
-        k_eta, sampled, kern = self.k_eta, p.condition == "sampled", self.kernel
+        p, _, eta0, beta, k_eps, sampled = kp
+        k_eta, kern = self.k_eta, self.kernel
         out = np.empty(kern.width)  # type: ignore[union-attr]  # per call: the kernel runs without the GIL
         t0 = _clock()
-        _filter_one(kern.C, x, u_rl, u_prev, float(k_eta), p.eta0, p.beta, p.k_eps, sampled, out)  # type: ignore[union-attr]
+        kern.step(kern.C, x, u_rl, u_prev, float(k_eta), eta0, beta, k_eps, sampled, out)  # type: ignore[union-attr]
         solve_time = _clock() - t0
         status, iterations, clipped, slack, lam, V, _lf, vdot, vdot_rl, v_next, eta = out[:N_OUT].tolist()
         if status != OK:

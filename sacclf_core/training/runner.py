@@ -21,7 +21,6 @@ import numpy as np
 import torch
 from stable_baselines3.common.logger import configure
 from stable_baselines3.common.utils import LinearSchedule
-from stable_baselines3.common.vec_env import DummyVecEnv
 
 from sacclf_core.config import FilterParams, RunConfig
 from sacclf_core.errors import ConfigError, SacClfError
@@ -44,6 +43,7 @@ from sacclf_core.training.record import (
 from sacclf_core.training.sacclf import SACCLF
 from sacclf_core.training.selection import PolicySelection
 from sacclf_core.training.status import RunStatus, RunSummary
+from sacclf_core.training.vec_env import refuse_kick, run_vec_env
 
 log = logging.getLogger(__name__)
 
@@ -109,7 +109,7 @@ class Runner:
         self.env = build_env(self.system, self.clf, config.env, config.filter, use_filter=config.use_filter,
                              constraint_obs=observes_constraint(config))
         self.filter = self.env.filter
-        self.vec_env = DummyVecEnv([lambda: self.env])
+        self.vec_env = run_vec_env(self, stored, resume=resume)  # sets n_envs (vec_env.py)
 
         self._lock = threading.Lock()
         self._run_event = threading.Event()
@@ -131,7 +131,7 @@ class Runner:
         self._rate: deque[tuple[float, int]] = deque(maxlen=20)
         self._t_start = time.monotonic()
         self._step_at_start = 0
-        self._acc = EpisodeAccumulator()
+        self._accs = [EpisodeAccumulator() for _ in range(self.n_envs)]  # one per environment
         self._ep_time = 0.0
         self._restore: dict[str, Any] | None = None
         self._step_locals: dict[str, Any] | None = None  # SB3's locals while a step is being reported
@@ -212,8 +212,8 @@ class Runner:
         """The SACCLF warm-up sampler of ``learn.warmup`` (None: SB3's uniform draws)."""
         if self.config.learn.warmup != "feasible" or not self.config.use_filter:
             return None
-        env, tries = self.env, self.config.learn.warmup_tries
-        return lambda i, rng: env.sample_feasible_action(rng, tries)
+        envs, tries = getattr(self.vec_env, "wrappers", [self.env]), self.config.learn.warmup_tries
+        return lambda i, rng: envs[i].sample_feasible_action(rng, tries)
 
     # ------------------------------------------------------------------ control (any thread)
     def run(self) -> RunSummary:
@@ -305,13 +305,12 @@ class Runner:
     def kick(self, size: float, *, seed: int | None = None) -> dict[str, Any]:
         """Disturb the running episode: queue a jump of the plant state for the next step boundary.
 
-        Satellite: an angular-velocity impulse of norm ``size`` rad/s in a random direction; NCT: a
-        jump of the state (x1, x2) of norm ``size`` in a random direction; any system: a jump of
-        norm ``size`` of its ``kick_states`` entries (all of them by default, see
-        :meth:`~sacclf_core.systems.base.ControlAffineSystem.kick_state`). The training thread adds
-        it after the current environment step (after the next one if the episode just ended), so
-        the next action sees the disturbed state, and logs it as a ``kick`` event in
-        ``events.jsonl`` (step, episode, t, delta, V before and after).
+        Satellite: an angular-velocity impulse of norm ``size`` rad/s in a random direction; NCT: a jump of the state
+        (x1, x2) of norm ``size`` in a random direction; any system: a jump of norm ``size`` of its ``kick_states``
+        entries (all of them by default, see :meth:`~sacclf_core.systems.base.ControlAffineSystem.kick_state`). The
+        training thread adds it after the current environment step (after the next one if the episode just ended), so
+        the next action sees the disturbed state, and logs it as a ``kick`` event in ``events.jsonl`` (step, episode,
+        t, delta, V before and after).
 
         Args:
             size: norm of the jump, in (0, ``kick_max``] of the run's system (:data:`KICK_MAX`).
@@ -321,11 +320,12 @@ class Runner:
             The queued request: ``{"size", "delta"}`` (``delta`` as a list).
 
         Raises:
-            ConfigError: ``size`` is out of range, or the run is not going (nothing is queued).
+            ConfigError: ``size`` is out of range, the run is not going (nothing is queued), or it
+                steps several environments (``sac.n_envs > 1``: a kick acts on one plant).
         """
         from sacclf_core.validation import check_real
 
-        system = self.system
+        system = refuse_kick(self)
         size = check_real(f"kick size [{system.kick_unit}]", size, low=0.0, high=float(system.kick_max),
                           low_open=True)
         rng = np.random.default_rng(seed)
