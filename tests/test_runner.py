@@ -68,7 +68,8 @@ def test_building_a_runner_writes_nothing_and_its_loop_is_composed_of_callbacks(
     assert not run.exists() and runner.record is None and runner.status().state == "created"
     loop = callbacks.run_loop(runner)
     assert [type(c).__name__ for c in loop.callbacks] == [
-        "ResumeRestore", "StepRecorder", "LiveControls", "PeriodicEvaluation", "Checkpoints", "PauseAndStop"]
+        "ResumeRestore", "StepRecorder", "LiveControls", "PeriodicEvaluation", "PolicySelectionEvaluation",
+        "Checkpoints", "PauseAndStop"]
     summary = runner.run()
     assert summary.steps == 20 and (run / "config.json").is_file() and (run / "summary.json").is_file()
     resumed = Runner.from_checkpoint(run, config=tiny_config(30))

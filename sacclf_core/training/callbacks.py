@@ -190,9 +190,8 @@ class PolicySelectionEvaluation(RunnerCallback):
 
     def _on_step(self) -> bool:
         r = self.runner
-        every = r.config.learn.select_every
         step = int(r.model.num_timesteps)
-        if every and step % every == 0:
+        if crossed(step, r.config.learn.select_every, r.n_envs):
             self._select(step)
         return True
 
