@@ -50,8 +50,6 @@ FINAL_EPISODES = 20
 CHECKPOINTS = {"nct": (2_500, 5_000, 10_000), "satellite": (2_500, 5_000, 10_000, 30_000)}
 #: NCT's J_total / J* is also quoted at this step (on the curves' start states)
 NCT_STAR_AT = 5_000
-#: steps between the evaluations of policy selection (``learn.select_every``) in its variants
-SELECT_EVERY = 500
 TABLE1 = ("filter.eta0=0.1", "filter.omega_eta=0", "filter.k_eps=100000000.0", "filter.beta=0")
 
 
@@ -62,25 +60,25 @@ def variants() -> dict[str, tuple[tuple[str, ...], bool, tuple[str, ...]]]:
     both = ENVS
     aware = tuple(e for e in ENVS if RunConfig.for_env(e).learn.filter_aware)  # its default is on
     decays = tuple(e for e in ENVS if RunConfig.for_env(e).learn.lr_decay)
+    last = "learn.select_every=0"  # every row but ours reports its last policy (training is the same)
     return {
         "ours": ((), True, both),
-        "plain SAC": ((), False, both),
+        "plain SAC": ((last,), False, both),
         "paper": (PAPER_OVERRIDES, True, both),
-        "- filter-aware update": (("learn.filter_aware=false",), True, aware),
-        "+ filter-aware update": (("learn.filter_aware=true",), True, tuple(e for e in ENVS if e not in aware)),
-        "- proposal transition": (("store_action=applied",), True, both),
-        "- feasible warm-up": (("learn.warmup=uniform",), True, both),
-        "- canonical quaternion": (("env.canonical_obs=false",), True, ("satellite",)),
-        "- lr decay": (("learn.lr_decay=0",), True, decays),
-        "+ lr decay": (("learn.lr_decay=1",), True, tuple(e for e in ENVS if e not in decays)),
-        "+ 2 gradient steps": (("sac.gradient_steps=2",), True, both),
-        "+ policy selection": ((f"learn.select_every={SELECT_EVERY}",), True, both),
-        "plain SAC + policy selection": ((f"learn.select_every={SELECT_EVERY}",), False, both),
+        "- policy selection": ((last,), True, both),
+        "- filter-aware update": (("learn.filter_aware=false", last), True, aware),
+        "+ filter-aware update": (("learn.filter_aware=true", last), True, tuple(e for e in ENVS if e not in aware)),
+        "- proposal transition": (("store_action=applied", last), True, both),
+        "- feasible warm-up": (("learn.warmup=uniform", last), True, both),
+        "- canonical quaternion": (("env.canonical_obs=false", last), True, ("satellite",)),
+        "- lr decay": (("learn.lr_decay=0", last), True, decays),
+        "+ lr decay": (("learn.lr_decay=1", last), True, tuple(e for e in ENVS if e not in decays)),
+        "+ 2 gradient steps": (("sac.gradient_steps=2", last), True, both),
     }
 
 
 #: the rows every seed runs; the ablation rows ("- X") run ``--ablation-seeds``
-HEADLINE = ("ours", "plain SAC", "paper", "+ policy selection", "plain SAC + policy selection")
+HEADLINE = ("ours", "plain SAC", "paper", "- policy selection")
 
 
 def resolve(env: str, overrides: tuple[str, ...], use_filter: bool, seed: int, steps: int) -> dict[str, Any]:

@@ -220,8 +220,9 @@ class LearnConfig(_Config):
             (:mod:`sacclf_core.training.selection`): the deterministic policy runs
             ``select_episodes`` episodes from start states of its own, as the run is configured
             (through the filter for SAC-CLF), and the run's final policy is the one with the highest
-            mean return. Training itself is unchanged. 0 turns it off (the final policy is the
-            last). [0, inf).
+            mean return. Training itself is unchanged. Default 500 (measured on both systems,
+            ``benchmarks/results/learning.md``: on the satellite the last policy drifts away from
+            the best one); 0 turns it off (the final policy is the last). [0, inf).
         select_episodes: episodes per selection evaluation. [1, 1000].
     """
 
@@ -231,7 +232,7 @@ class LearnConfig(_Config):
     warmup_tries: int = 512
     filter_aware: bool = True
     lr_decay: float = 0.0
-    select_every: int = 0
+    select_every: int = 500
     select_episodes: int = 5
 
     def __post_init__(self) -> None:

@@ -166,7 +166,8 @@ def test_a_late_field_at_its_neutral_value_leaves_the_run_key_as_it_was() -> Non
     from sacclf_core.config import NEUTRAL_LATE_FIELDS, key_view
     from sacclf_core.studies import train_task
 
-    cfg = RunConfig.for_env("satellite").to_dict()
+    # the default with every late field at its neutral value (selection is on by default: off here)
+    cfg = RunConfig.for_env("satellite").with_overrides(["learn.select_every=0"]).to_dict()
     before = {s: {k: v for k, v in part.items() if (s, k) not in NEUTRAL_LATE_FIELDS} if isinstance(part, dict)
               else part for s, part in cfg.items()}  # as written before the late fields
     task = lambda c: train_task(c, eval_episodes=20, name="x", order=(0,))  # noqa: E731

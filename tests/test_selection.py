@@ -16,7 +16,7 @@ from sacclf_core.training.evaluate import evaluate_policy, evaluate_run_dir, sum
 from sacclf_core.training.selection import SELECT_SEED, SELECTION_FILE
 
 BASE = ["total_steps=120", "env.horizon=25", "final_eval=false", "checkpoint_interval=60", *TINY,
-        "sac.learning_starts=10", "learn.select_episodes=2"]
+        "sac.learning_starts=10", "learn.select_episodes=2", "learn.select_every=0"]  # each test sets its own
 
 
 def _config(*more: str) -> RunConfig:
@@ -98,3 +98,10 @@ def test_the_last_policy_is_a_candidate_even_off_the_selection_grid(tmp_path: Pa
     assert [s for s, _ in runner.selection.history] == [50, 100, 120]
     stored = torch.load(tmp_path / "run" / "checkpoints" / "step_0000000120" / SELECTION_FILE, weights_only=True)
     assert [s for s, _ in stored["history"]] == [50, 100, 120]  # the checkpoint knows the end's evaluation
+
+
+def test_selection_is_on_by_default_and_off_in_the_paper_preset() -> None:
+    assert RunConfig.for_env("satellite").learn.select_every == 500
+    assert RunConfig.for_env("nct").learn.select_every == 500
+    assert RunConfig.preset("paper", "satellite").learn.select_every == 0
+    assert RunConfig.from_dict({"env": {"name": "nct"}}).learn.select_every == 500
