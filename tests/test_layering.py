@@ -116,7 +116,7 @@ def find_cycle(graph: dict[str, set[str]]) -> list[str] | None:
 def test_the_import_graph_is_read() -> None:
     g = import_graph()
     assert "sacclf_core.safety.filter" in g["sacclf_core.safety.wrapper"]
-    assert "sacclf_core.studies.tasks" in g["sacclf_core.studies.backends"]
+    assert "sacclf_core.studies.tasks" in g["sacclf_core.studies.local_pool"]
 
 
 def test_no_import_cycle_in_sacclf_core_or_app() -> None:
