@@ -266,3 +266,45 @@ def test_a_pool_worker_exits_when_its_driver_is_killed(tmp_path: Path) -> None:
         raise AssertionError(f"pool worker {worker} outlived its killed driver by 90 s")
     finally:
         proc.kill()
+
+
+def _worker_state() -> dict[str, Any]:
+    """What a pool worker has set up before its first task (run in the worker)."""
+    import os
+
+    import torch
+
+    return {"pid": os.getpid(), "torch_threads": torch.get_num_threads(), "omp": os.environ.get("OMP_NUM_THREADS"),
+            "preloaded": all(m in sys.modules for m in ("control", "torch._dynamo", "sacclf_core.studies.runs",
+                                                        "sacclf_core.training.runner"))}
+
+
+def test_pool_workers_start_preloaded_with_one_torch_thread_and_are_let_go_at_close() -> None:
+    """A worker imports the training code as it starts (not in its first run) and uses one torch
+    thread; close() after the last task does not wait for the workers' exit, which follows at once."""
+    import os
+    import time
+
+    from _support import wait_until
+
+    from sacclf_core.studies.tasks import Task
+
+    backend = LocalBackend(2)
+    with backend:
+        futures = [backend._pool(slot, Task("k", "train", {})).submit(_worker_state) for slot in range(2)]
+        states = [f.result(timeout=300) for f in futures]
+        t0 = time.monotonic()
+    closed_in = time.monotonic() - t0
+    pids = [s.pop("pid") for s in states]
+    assert len(set(pids)) == 2 and os.getpid() not in pids
+    assert states == [{"torch_threads": 1, "omp": "1", "preloaded": True}] * 2
+    assert closed_in < 1.0, f"close() took {closed_in:.1f} s"
+
+    def gone(pid: int) -> bool:
+        try:
+            os.kill(pid, 0)
+        except ProcessLookupError:
+            return True
+        return False
+
+    assert wait_until(lambda: all(map(gone, pids)), 30), "the workers did not leave after close()"

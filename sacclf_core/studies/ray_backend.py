@@ -21,7 +21,15 @@ from typing import Any
 
 from sacclf_core.errors import ConfigError
 from sacclf_core.studies.backend_base import BackendError, ClusterLostError, RunBackend, check_workers
-from sacclf_core.studies.tasks import Outcome, Task, init_worker, run_task, summary_path, write_summary
+from sacclf_core.studies.tasks import (
+    Outcome,
+    Task,
+    init_worker,
+    preload_worker,
+    run_task,
+    summary_path,
+    write_summary,
+)
 
 log = logging.getLogger(__name__)
 
@@ -58,6 +66,8 @@ def ray_worker_task(task: Task) -> tuple[Outcome, dict[str, Any] | None, bytes |
         gzipped tar bytes (``None`` for baselines, which have none).
     """
     init_worker()
+    if task.kind == "train":
+        preload_worker()  # once per Ray worker, so that its first run is timed like the others
     with tempfile.TemporaryDirectory(prefix="sacclf-ray-") as tmp:
         outcome = run_task(task, tmp)
         if outcome.status != "done":

@@ -8,9 +8,12 @@ internals.
 
 from __future__ import annotations
 
+import atexit
+import contextlib
 import json
 import logging
 import os
+import sys
 import time
 import traceback
 from collections.abc import Callable, Iterable
@@ -175,6 +178,58 @@ def init_worker(driver: int | None = None) -> None:
     logging.basicConfig(level=logging.WARNING)
 
 
+_preloaded = False
+
+
+def preload_worker() -> None:
+    """Import what a training run needs (torch and its optimisers, stable-baselines3,
+    python-control, the run code) and load the compiled filter step, so that a worker pays for
+    them as it starts, beside the other workers, rather than inside its first run. Nothing is
+    drawn from any random generator; a failure is logged and left for the run itself to report.
+    Only the first call in a process does anything."""
+    global _preloaded
+    if _preloaded:
+        return
+    _preloaded = True
+    try:
+        import control  # noqa: F401  (the CLF design's LQR)
+        import torch
+
+        from sacclf_core import CLFQPFilter, design_clf, evaluation, make_system  # noqa: F401
+        from sacclf_core.studies import runs  # noqa: F401
+        from sacclf_core.training import Runner  # noqa: F401
+
+        torch.optim.Adam([torch.zeros(1, requires_grad=True)])  # its first construction imports torch._dynamo
+        nct = make_system("nct")
+        CLFQPFilter(nct, design_clf(nct))  # loads the compiled filter step from numba's cache (any system's)
+    except Exception as e:  # the run that needs the module fails with the real error
+        log.warning("preloading the training modules failed: %s: %s", type(e).__name__, e)
+
+
+def _exit_now() -> None:
+    """The last step of a pool worker: flush the output and leave without the interpreter's teardown
+    (about 1.5 s with torch loaded), since the worker has sent its last result and holds no file open."""
+    for stream in (sys.stdout, sys.stderr):
+        with contextlib.suppress(AttributeError, OSError, ValueError):
+            stream.flush()
+    os._exit(0)
+
+
+def init_pool_worker(driver: int | None = None, preload: bool = True) -> None:
+    """The initializer of a local pool worker: :func:`init_worker`, then :func:`preload_worker`
+    (if ``preload``: training runs; baselines need no torch), and an exit without the
+    interpreter's teardown once the pool lets the worker go.
+
+    The exit is registered last, so it runs first of the exit handlers; a pool worker's
+    multiprocessing queues have no feeder thread to flush (it only reads tasks and writes results
+    through a pipe, at once), so nothing is lost.
+    """
+    init_worker(driver)
+    if preload:
+        preload_worker()
+    atexit.register(_exit_now)
+
+
 def run_task(task: Task, out_dir: str) -> Outcome:
     """Execute one task and write its summary (runs in a worker process).
 
@@ -226,9 +281,11 @@ __all__ = [
     "Outcome",
     "Task",
     "first_line",
+    "init_pool_worker",
     "init_worker",
     "init_worker_env_only",
     "load_summary",
+    "preload_worker",
     "report_outcome",
     "run_task",
     "summary_path",
