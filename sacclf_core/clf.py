@@ -19,7 +19,6 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-import control
 import numpy as np
 
 from sacclf_core.errors import ClfDesignError
@@ -93,6 +92,10 @@ def design_clf(
     Qm = _weight("Q", system.lqr_Q if Q is None else Q, system.k, definite=False)
     Rm = _weight("R", system.lqr_R if R is None else R, system.m, definite=True)
     _check_stabilisable(A, B)
+    # imported here: python-control brings scipy.signal and matplotlib (over a second of CPU), which
+    # `import sacclf_core` (a sweep's driver, the command line) does not need
+    import control
+
     try:
         K, S, _ = control.lqr(A, B, Qm, Rm)
     except Exception as e:  # python-control raises several types for a failed Riccati solve
