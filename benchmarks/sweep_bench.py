@@ -9,15 +9,28 @@ that a slow spell hits all of them; each figure is a median, and the 1-minute lo
 (``os.getloadavg``) before and after every measurement is written beside it, so a reader can tell
 a quiet machine from a busy one.
 
+Two workloads, one table row group each (``--steps``, default both):
+
+* **3000 steps a run** (8 runs): a sweep of the size one runs for real, where the command's fixed
+  cost is a small share of its time;
+* **600 steps a run** (8 runs): the same grid with short runs, where that fixed cost is a large
+  share; kept so that the overhead stays visible.
+
 Where the time goes, per case: the runs themselves (``task_wall_time_s`` in the summaries,
 measured inside the worker) and the rest of the command (``outside runs``: the command's wall
-time less the run time per worker). The per-run summaries of every measurement are compared:
-apart from wall times and load average they must be identical.
+time less the run time per worker). The per-run summaries of every measurement of a workload are
+compared: apart from wall times and load average they must be identical.
+
+The raw figures go to ``benchmarks/results/sweep.json`` beside the Markdown report, one entry
+per workload; a run with ``--steps`` naming one workload replaces that workload's entry and
+keeps the others (each says when it was measured), so the workloads can be measured in
+separate quiet spells.
 
 Usage::
 
-    python benchmarks/sweep_bench.py               # 8 runs of 600 steps; ~10 min on 2 idle cores
-    python benchmarks/sweep_bench.py --quick       # smoke run
+    python benchmarks/sweep_bench.py                        # both workloads; ~20 min on 2 idle cores
+    python benchmarks/sweep_bench.py --steps 600 --repeats 2
+    python benchmarks/sweep_bench.py --quick                # smoke run (not written to results/)
     sacclf bench sweep
 """
 
@@ -31,6 +44,7 @@ import statistics
 import subprocess
 import sys
 import tempfile
+import threading
 import time
 from pathlib import Path
 from typing import Any
@@ -40,10 +54,69 @@ CASES = (("local", 1), ("local", 2), ("ray", 1), ("ray", 2))
 VOLATILE = ("wall_time_s", "steps_per_s", "task_wall_time_s", "loadavg")
 #: What the goal asks of 2 workers on 2 idle cores.
 GOAL = 1.7
+#: Steps per run of the default workloads: a sweep of real size, and short runs that show the overhead.
+WORKLOADS = (3000, 600)
+WHAT = {
+    3000: "a sweep of the size one runs for real: the command's fixed cost (imports, starting the workers or Ray, "
+          "table and figures) is a small share of its time",
+    600: "the same grid with short runs: the command's fixed cost is a large share of its time; kept so that "
+         "the overhead stays visible",
+}
 
 
 def _load() -> float:
     return round(os.getloadavg()[0], 2)
+
+
+def _busy_cpu_s() -> float | None:
+    """CPU seconds the whole machine has been busy (all cores, not counting steal), from /proc/stat."""
+    try:
+        with open("/proc/stat") as f:
+            user, nice, system, _idle, _iowait, irq, softirq = (int(v) for v in f.readline().split()[1:8])
+    except (OSError, ValueError):
+        return None
+    return (user + nice + system + irq + softirq) / os.sysconf("SC_CLK_TCK")
+
+
+def _session_cpu_s(sid: int) -> dict[int, float]:
+    """CPU seconds (user + system) so far of each live process of session ``sid``, from /proc."""
+    tick = os.sysconf("SC_CLK_TCK")
+    out = {}
+    for entry in os.listdir("/proc"):
+        if not entry.isdigit():
+            continue
+        try:
+            with open(f"/proc/{entry}/stat") as f:
+                fields = f.read().rsplit(")", 1)[1].split()
+        except OSError:  # it ended in between
+            continue
+        if int(fields[3]) == sid:  # fields after the name: state ppid pgrp session ...; utime, stime at 11, 12
+            out[int(entry)] = (int(fields[11]) + int(fields[12])) / tick
+    return out
+
+
+class SessionCpu(threading.Thread):
+    """Samples, every ``period`` s, the CPU time of the processes of one session (a command started
+    with ``start_new_session``: its workers, and Ray's processes, stay in it) until none is left."""
+
+    def __init__(self, sid: int, period: float = 0.25) -> None:
+        super().__init__(daemon=True)
+        self.sid, self.period, self.seen = sid, period, {}
+        self.done = threading.Event()
+
+    def run(self) -> None:
+        while True:
+            now = _session_cpu_s(self.sid)
+            self.seen.update(now)
+            if not now and self.done.is_set():
+                return
+            time.sleep(self.period)
+
+    def total(self, timeout: float = 20.0) -> float:
+        """The session's CPU seconds, once its last process has ended (or ``timeout`` s have passed)."""
+        self.done.set()
+        self.join(timeout)
+        return sum(self.seen.values())
 
 
 def sweep_command(backend: str, workers: int, *, steps: int, seeds: int, out: Path) -> list[str]:
@@ -56,111 +129,164 @@ def sweep_command(backend: str, workers: int, *, steps: int, seeds: int, out: Pa
 def one_sweep(backend: str, workers: int, *, steps: int, seeds: int, out: Path) -> dict[str, Any]:
     """Run the sweep command once; its wall time, the load around it, and the summaries it wrote."""
     cmd = sweep_command(backend, workers, steps=steps, seeds=seeds, out=out)
-    load0 = _load()
+    load0, busy0 = _load(), _busy_cpu_s()
     t0 = time.perf_counter()
-    proc = subprocess.run(cmd, capture_output=True, text=True)
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True)
+    sampler = SessionCpu(proc.pid)
+    sampler.start()
+    _, stderr = proc.communicate()
     wall = time.perf_counter() - t0
     load1 = _load()
+    own = sampler.total()  # after the last of the command's processes (Ray's included) has ended
+    busy1 = _busy_cpu_s()
+    others = None if busy0 is None or busy1 is None else max(0.0, busy1 - busy0 - own)
     if proc.returncode != 0:
-        raise RuntimeError(f"{' '.join(cmd)} exited with {proc.returncode}:\n{proc.stderr[-3000:]}")
+        raise RuntimeError(f"{' '.join(cmd)} exited with {proc.returncode}:\n{stderr[-3000:]}")
     raw = [json.loads(p.read_text()) for p in sorted((out / "summaries").glob("*.json"))]
     runs = [s["task_wall_time_s"] for s in raw]
-    return {"wall": wall, "load": (load0, load1), "runs": len(raw), "run_sum": sum(runs),
+    return {"wall": wall, "load": (load0, load1), "cpu_s": own, "others_cpu_s": others, "runs": len(raw),
+            "run_sum": sum(runs),
             "run_mean": statistics.mean(runs), "outside": wall - sum(runs) / workers,
             "summaries": {s["key"]: {k: v for k, v in s.items() if k not in VOLATILE} for s in raw}}
+
+
+def measure(steps: int, seeds: int, repeats: int, ray_version: str) -> dict[str, Any]:
+    """Every case of one workload, ``repeats`` rounds in rotated order; the entry of ``sweep.json``."""
+    results: dict[tuple[str, int], list[dict[str, Any]]] = {c: [] for c in CASES}
+    t_start = time.perf_counter()
+    with tempfile.TemporaryDirectory(prefix="sweep-bench-") as tmp:
+        for r in range(repeats):
+            order = CASES[r % len(CASES):] + CASES[:r % len(CASES)]
+            for backend, workers in order:
+                out = Path(tmp) / f"{backend}{workers}-s{steps}-r{r}"
+                m = one_sweep(backend, workers, steps=steps, seeds=seeds, out=out)
+                results[(backend, workers)].append(m)
+                print(f"{steps} steps, round {r + 1}: {backend:<5} workers={workers}: {m['wall']:6.1f} s (runs "
+                      f"{m['run_sum']:.1f} s, outside runs {m['outside']:.1f} s), load {m['load'][0]}->{m['load'][1]}, "
+                      f"CPU s {m['cpu_s']:.1f} own, {_fmt_others([m])} others", flush=True)
+    reference = results[CASES[0]][0]["summaries"]
+    identical = all(m["summaries"] == reference for ms in results.values() for m in ms)
+    return {"steps": steps, "seeds": seeds, "runs": results[CASES[0]][0]["runs"], "repeats": repeats,
+            "measured_utc": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()), "platform": platform.platform(),
+            "python": platform.python_version(), "ray": ray_version, "cores": os.cpu_count(),
+            "total_s": round(time.perf_counter() - t_start, 1), "identical": identical,
+            "cases": {f"{b}-{w}": [{k: v for k, v in m.items() if k != "summaries"} for m in results[(b, w)]]
+                      for b, w in CASES}}
 
 
 def _fmt_loads(ms: list[dict[str, Any]]) -> str:
     return ", ".join(f"{m['load'][0]:.1f}→{m['load'][1]:.1f}" for m in ms)
 
 
-def render(results: dict[tuple[str, int], list[dict[str, Any]]], args: argparse.Namespace, total_s: float,
-           ray_version: str) -> tuple[list[str], bool]:
-    """The Markdown report and whether every measurement wrote the same summaries."""
-    reference = results[CASES[0]][0]["summaries"]
-    identical = all(m["summaries"] == reference for ms in results.values() for m in ms)
-    med = {c: statistics.median(m["wall"] for m in ms) for c, ms in results.items()}
-    n_runs = results[CASES[0]][0]["runs"]
-    loads = [x for ms in results.values() for m in ms for x in m["load"]]
+def _fmt_others(ms: list[dict[str, Any]]) -> str:
+    return ", ".join("?" if m.get("others_cpu_s") is None else f"{m['others_cpu_s']:.1f}" for m in ms)
+
+
+def render_workload(w: dict[str, Any]) -> list[str]:
+    """The Markdown section of one workload (an entry of ``sweep.json``)."""
+    cases = {tuple(k.split("-")): v for k, v in w["cases"].items()}
+    med = {c: statistics.median(m["wall"] for m in ms) for c, ms in cases.items()}
+    loads = [x for ms in cases.values() for m in ms for x in m["load"]]
     lines = [
-        "# Sweep speed-up: 2 workers over 1, local process pool and Ray",
+        f"## {w['runs']} runs of {w['steps']} steps",
         "",
-        f"Produced by `python benchmarks/sweep_bench.py` (or `sacclf bench sweep`) on "
-        f"{time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())}; {platform.platform()}, Python "
-        f"{platform.python_version()}, Ray {ray_version}, {os.cpu_count()} cores; 1-minute load average "
-        f"{min(loads):.1f}-{max(loads):.1f} over the measurements.",
+        f"{WHAT.get(w['steps'], 'a workload of its own size')}. Measured {w['measured_utc']} "
+        f"({w['platform']}, Python {w['python']}, Ray {w['ray']}, {w['cores']} cores); 1-minute load average "
+        f"{min(loads):.1f}-{max(loads):.1f} over the measurements; medians of {w['repeats']} round(s), the order of "
+        f"the cases rotated; {w['total_s']:.0f} s in all.",
         "",
-        f"Each measurement is the command `sacclf sweep --grid filter.beta=0,1 --seeds {args.seeds} "
-        f"--set total_steps={args.steps} --backend B --workers W` ({n_runs} training runs on NCT, quick "
-        "profile: 16x16 nets, 100-step episodes), in a fresh process from an empty output directory, "
-        "timed from start to exit: imports, starting the workers (spawned processes, or a local Ray "
-        "instance with W CPUs), the runs, table and figures. "
-        f"Medians of {args.repeats} round(s), the order of the cases rotated.",
+        f"Command: `sacclf sweep --grid filter.beta=0,1 --seeds {w['seeds']} --set total_steps={w['steps']} "
+        "--backend B --workers W --retries 0`.",
         "",
         "| backend | workers | command wall s | speed-up vs 1 worker | runs s (sum, in the workers) | per run s "
-        "| outside runs s | load before→after, each round |",
-        "|---|---|---|---|---|---|---|---|",
+        "| outside runs s | load before→after, each round | other processes' CPU s, each round |",
+        "|---|---|---|---|---|---|---|---|---|",
     ]
     for backend, workers in CASES:
-        c, ms = (backend, workers), results[(backend, workers)]
-        lines.append(f"| {backend} | {workers} | {med[c]:.1f} | {med[(backend, 1)] / med[c]:.2f}x | "
+        c = (backend, str(workers))
+        ms = cases[c]
+        lines.append(f"| {backend} | {workers} | {med[c]:.1f} | {med[(backend, '1')] / med[c]:.2f}x | "
                      f"{statistics.median(m['run_sum'] for m in ms):.1f} | "
                      f"{statistics.median(m['run_mean'] for m in ms):.2f} | "
-                     f"{statistics.median(m['outside'] for m in ms):.1f} | {_fmt_loads(ms)} |")
+                     f"{statistics.median(m['outside'] for m in ms):.1f} | {_fmt_loads(ms)} | {_fmt_others(ms)} |")
     lines += [""]
     for backend in ("local", "ray"):
-        speed = med[(backend, 1)] / med[(backend, 2)]
-        ms = results[(backend, 1)] + results[(backend, 2)]
+        speed = med[(backend, "1")] / med[(backend, "2")]
+        ms = cases[(backend, "1")] + cases[(backend, "2")]
         worst = max(x for m in ms for x in m["load"])
         lines.append(f"- **{backend}**: {speed:.2f}x with 2 workers (goal {GOAL}x on 2 idle cores: "
                      f"{'met' if speed >= GOAL else 'not met'}); load {_fmt_loads(ms)} (highest {worst:.1f}).")
     lines += [
         "",
-        "*outside runs* is the command's wall time less the run time per worker (runs s / workers): "
-        "imports of the driver, starting the workers and their imports, handing the runs out and "
-        "back, the table and figures. It is paid once per command, so the speed-up of a longer sweep "
-        "is closer to 2.",
-        "",
-        f"Per-run summaries of all {sum(len(v) for v in results.values())} sweeps identical apart from wall "
-        f"times and load average: {'yes' if identical else 'NO'}.",
-        "",
-        f"Total benchmark time {total_s:.0f} s.",
+        f"Per-run summaries of all {sum(len(v) for v in cases.values())} sweeps identical apart from wall times and "
+        f"load average: {'yes' if w['identical'] else 'NO'}.",
         "",
     ]
-    return lines, identical
+    return lines
+
+
+def render(workloads: dict[str, dict[str, Any]]) -> list[str]:
+    """The whole Markdown report: what is measured, then one section per workload, longest runs first."""
+    lines = [
+        "# Sweep speed-up: 2 workers over 1, local process pool and Ray",
+        "",
+        "Produced by `python benchmarks/sweep_bench.py` (or `sacclf bench sweep`); the raw figures are in "
+        "`sweep.json` beside this file. Each measurement is the command `sacclf sweep --grid filter.beta=0,1 "
+        "--seeds 4 --set total_steps=N --backend B --workers W` (8 training runs on NCT, quick profile: 16x16 "
+        "nets, 100-step episodes), in a fresh process from an empty output directory, timed from start to exit: "
+        "imports, starting the workers (spawned processes, or a local Ray instance with W CPUs), the runs, table "
+        "and figures. With `--workers 1` the local backend runs the tasks in the command's own process; with 2 it "
+        "starts two worker processes, each kept for all its runs.",
+        "",
+        "*runs s* is the sum of the runs' own times, measured inside the workers (a worker's imports and its "
+        "loading of the compiled filter are done before its first run, so they are not in it); *outside runs* "
+        "is the command's wall time less the run time per worker (runs s / workers): the driver's imports, "
+        "starting the workers and their imports, handing the runs out and back, the table and figures, and "
+        "stopping Ray. It is paid once per command, so the longer the runs, the closer the speed-up comes to 2.",
+        "",
+        "The machine is shared, so beside the 1-minute load average (which lags by a minute, and counts our own "
+        "workers) each measurement gives the CPU seconds that *other processes* used while it ran: the machine's "
+        "busy CPU time over the command (`/proc/stat`) less the command's own (the processes of its session, "
+        "Ray's included, sampled every 0.25 s). On 2 cores a command of T seconds has 2T CPU seconds; what the "
+        "other processes took of them, the measurement lost to the rest of the machine.",
+        "",
+    ]
+    for key in sorted(workloads, key=lambda k: -workloads[k]["steps"]):
+        lines += render_workload(workloads[key])
+    return lines
 
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--steps", type=int, default=600, help="training steps per run (default 600)")
+    ap.add_argument("--steps", default=",".join(map(str, WORKLOADS)),
+                    help="training steps per run, one workload each, comma-separated (default 3000,600)")
     ap.add_argument("--seeds", type=int, default=4, help="seeds per point; 2 points (default 4: 8 runs)")
-    ap.add_argument("--repeats", type=int, default=2, help="rounds, order rotated (default 2)")
-    ap.add_argument("--quick", action="store_true", help="smoke run: 150 steps, 1 seed, 1 round")
+    ap.add_argument("--repeats", type=int, default=1, help="rounds per workload, order rotated (default 1)")
+    ap.add_argument("--quick", action="store_true", help="smoke run: 150 steps, 1 seed, 1 round, not saved")
     ap.add_argument("--out", type=Path, default=DEFAULT_OUT, help=f"Markdown result (default {DEFAULT_OUT})")
     args = ap.parse_args(argv)
+    steps = [int(s) for s in str(args.steps).split(",") if s.strip()]
     if args.quick:
-        args.steps, args.seeds, args.repeats = 150, 1, 1
+        steps, args.seeds, args.repeats = [150], 1, 1
+        args.out = Path(tempfile.gettempdir()) / "sweep-bench-quick.md"
     try:
         import ray
     except ImportError:
         print("sweep_bench: the Ray cases need Ray: pip install '.[ray]'", file=sys.stderr)
         return 2
-    results: dict[tuple[str, int], list[dict[str, Any]]] = {c: [] for c in CASES}
-    t_start = time.perf_counter()
-    with tempfile.TemporaryDirectory(prefix="sweep-bench-") as tmp:
-        for r in range(args.repeats):
-            order = CASES[r % len(CASES):] + CASES[:r % len(CASES)]
-            for backend, workers in order:
-                out = Path(tmp) / f"{backend}{workers}-r{r}"
-                m = one_sweep(backend, workers, steps=args.steps, seeds=args.seeds, out=out)
-                results[(backend, workers)].append(m)
-                print(f"round {r + 1}: {backend:<5} workers={workers}: {m['wall']:6.1f} s (runs {m['run_sum']:.1f} s, "
-                      f"outside runs {m['outside']:.1f} s), load {m['load'][0]}->{m['load'][1]}", flush=True)
-    lines, identical = render(results, args, time.perf_counter() - t_start, ray.__version__)
-    args.out.parent.mkdir(parents=True, exist_ok=True)
+    raw_path = args.out.with_suffix(".json")
+    workloads: dict[str, dict[str, Any]] = {}
+    if raw_path.is_file():
+        workloads = json.loads(raw_path.read_text()).get("workloads", {})
+    keys = [f"{2 * args.seeds}x{n}" for n in steps]
+    for key, n in zip(keys, steps, strict=True):
+        workloads[key] = measure(n, args.seeds, args.repeats, ray.__version__)
+    lines = render(workloads)
+    args.out.parent.mkdir(parents=True, exist_ok=True)  # the raw figures first: the report is drawn from them
+    raw_path.write_text(json.dumps({"workloads": workloads}, indent=1) + "\n")
     args.out.write_text("\n".join(lines))
     print("\n".join(lines))
-    return 0 if identical else 1
+    return 0 if all(workloads[k]["identical"] for k in keys) else 1
 
 
 if __name__ == "__main__":
