@@ -37,6 +37,7 @@ Usage::
 from __future__ import annotations
 
 import argparse
+import hashlib
 import json
 import os
 import platform
@@ -150,28 +151,43 @@ def one_sweep(backend: str, workers: int, *, steps: int, seeds: int, out: Path) 
             "summaries": {s["key"]: {k: v for k, v in s.items() if k not in VOLATILE} for s in raw}}
 
 
-def measure(steps: int, seeds: int, repeats: int, ray_version: str) -> dict[str, Any]:
-    """Every case of one workload, ``repeats`` rounds in rotated order; the entry of ``sweep.json``."""
-    results: dict[tuple[str, int], list[dict[str, Any]]] = {c: [] for c in CASES}
+def _digest(summaries: dict[str, Any]) -> str:
+    """A hash of a sweep's per-run summaries (their deterministic fields), to compare measurements."""
+    return hashlib.sha256(json.dumps(summaries, sort_keys=True).encode()).hexdigest()[:16]
+
+
+def measure(steps: int, seeds: int, repeats: int, ray_version: str,
+            previous: dict[str, Any] | None = None) -> dict[str, Any]:
+    """Every case of one workload, ``repeats`` rounds in rotated order; the entry of ``sweep.json``.
+
+    With ``previous`` (an entry of the same workload), the new rounds are added to its rounds
+    (the rotation goes on from where it stopped), and every measurement's summaries must match.
+    """
+    results: dict[tuple[str, int], list[dict[str, Any]]] = {
+        (b, w): list((previous or {}).get("cases", {}).get(f"{b}-{w}", [])) for b, w in CASES}
+    first = (previous or {}).get("repeats", 0)
     t_start = time.perf_counter()
     with tempfile.TemporaryDirectory(prefix="sweep-bench-") as tmp:
-        for r in range(repeats):
+        for r in range(first, first + repeats):
             order = CASES[r % len(CASES):] + CASES[:r % len(CASES)]
             for backend, workers in order:
                 out = Path(tmp) / f"{backend}{workers}-s{steps}-r{r}"
                 m = one_sweep(backend, workers, steps=steps, seeds=seeds, out=out)
+                m["summaries"] = _digest(m["summaries"])
+                m["measured_utc"] = time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime())
                 results[(backend, workers)].append(m)
                 print(f"{steps} steps, round {r + 1}: {backend:<5} workers={workers}: {m['wall']:6.1f} s (runs "
                       f"{m['run_sum']:.1f} s, outside runs {m['outside']:.1f} s), load {m['load'][0]}->{m['load'][1]}, "
                       f"CPU s {m['cpu_s']:.1f} own, {_fmt_others([m])} others", flush=True)
-    reference = results[CASES[0]][0]["summaries"]
-    identical = all(m["summaries"] == reference for ms in results.values() for m in ms)
-    return {"steps": steps, "seeds": seeds, "runs": results[CASES[0]][0]["runs"], "repeats": repeats,
-            "measured_utc": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()), "platform": platform.platform(),
-            "python": platform.python_version(), "ray": ray_version, "cores": os.cpu_count(),
-            "total_s": round(time.perf_counter() - t_start, 1), "identical": identical,
-            "cases": {f"{b}-{w}": [{k: v for k, v in m.items() if k != "summaries"} for m in results[(b, w)]]
-                      for b, w in CASES}}
+    digests = {m.get("summaries") for ms in results.values() for m in ms}
+    identical = len(digests) == 1 and None not in digests and (previous or {}).get("identical", True)
+    stamps = sorted(m["measured_utc"] for ms in results.values() for m in ms if "measured_utc" in m)
+    return {"steps": steps, "seeds": seeds, "runs": results[CASES[0]][0]["runs"], "repeats": first + repeats,
+            "measured_utc": stamps[0] if stamps[0] == stamps[-1] else f"{stamps[0]} to {stamps[-1][-9:]}",
+            "platform": platform.platform(), "python": platform.python_version(), "ray": ray_version,
+            "cores": os.cpu_count(),
+            "total_s": round(time.perf_counter() - t_start + (previous or {}).get("total_s", 0), 1),
+            "identical": identical, "cases": {f"{b}-{w}": results[(b, w)] for b, w in CASES}}
 
 
 def _fmt_loads(ms: list[dict[str, Any]]) -> str:
@@ -190,7 +206,7 @@ def render_workload(w: dict[str, Any]) -> list[str]:
     lines = [
         f"## {w['runs']} runs of {w['steps']} steps",
         "",
-        f"{WHAT.get(w['steps'], 'a workload of its own size')}. Measured {w['measured_utc']} "
+        f"{WHAT.get(w['steps'], 'a workload of its own size').capitalize()}. Measured {w['measured_utc']} "
         f"({w['platform']}, Python {w['python']}, Ray {w['ray']}, {w['cores']} cores); 1-minute load average "
         f"{min(loads):.1f}-{max(loads):.1f} over the measurements; medians of {w['repeats']} round(s), the order of "
         f"the cases rotated; {w['total_s']:.0f} s in all.",
@@ -262,6 +278,9 @@ def main(argv: list[str] | None = None) -> int:
                     help="training steps per run, one workload each, comma-separated (default 3000,600)")
     ap.add_argument("--seeds", type=int, default=4, help="seeds per point; 2 points (default 4: 8 runs)")
     ap.add_argument("--repeats", type=int, default=1, help="rounds per workload, order rotated (default 1)")
+    ap.add_argument("--add-rounds", action="store_true",
+                    help="add the rounds to those of the same workload in sweep.json (measured in another quiet spell)")
+    ap.add_argument("--render-only", action="store_true", help="measure nothing; redraw the report from sweep.json")
     ap.add_argument("--quick", action="store_true", help="smoke run: 150 steps, 1 seed, 1 round, not saved")
     ap.add_argument("--out", type=Path, default=DEFAULT_OUT, help=f"Markdown result (default {DEFAULT_OUT})")
     args = ap.parse_args(argv)
@@ -278,9 +297,12 @@ def main(argv: list[str] | None = None) -> int:
     workloads: dict[str, dict[str, Any]] = {}
     if raw_path.is_file():
         workloads = json.loads(raw_path.read_text()).get("workloads", {})
+    if args.render_only:
+        steps = []
     keys = [f"{2 * args.seeds}x{n}" for n in steps]
     for key, n in zip(keys, steps, strict=True):
-        workloads[key] = measure(n, args.seeds, args.repeats, ray.__version__)
+        previous = workloads.get(key) if args.add_rounds else None
+        workloads[key] = measure(n, args.seeds, args.repeats, ray.__version__, previous)
     lines = render(workloads)
     args.out.parent.mkdir(parents=True, exist_ok=True)  # the raw figures first: the report is drawn from them
     raw_path.write_text(json.dumps({"workloads": workloads}, indent=1) + "\n")
