@@ -11,7 +11,7 @@ a quiet machine from a busy one.
 
 Two workloads, one table row group each (``--steps``, default both):
 
-* **3000 steps a run** (8 runs): a sweep of the size one runs for real, where the command's fixed
+* **2000 steps a run** (8 runs): a sweep of the size one runs for real, where the command's fixed
   cost is a small share of its time;
 * **600 steps a run** (8 runs): the same grid with short runs, where that fixed cost is a large
   share; kept so that the overhead stays visible.
@@ -28,7 +28,7 @@ separate quiet spells.
 
 Usage::
 
-    python benchmarks/sweep_bench.py                        # both workloads; ~20 min on 2 idle cores
+    python benchmarks/sweep_bench.py                        # both workloads; ~15 min on 2 idle cores
     python benchmarks/sweep_bench.py --steps 600 --repeats 2
     python benchmarks/sweep_bench.py --quick                # smoke run (not written to results/)
     sacclf bench sweep
@@ -56,9 +56,9 @@ VOLATILE = ("wall_time_s", "steps_per_s", "task_wall_time_s", "loadavg")
 #: What the goal asks of 2 workers on 2 idle cores.
 GOAL = 1.7
 #: Steps per run of the default workloads: a sweep of real size, and short runs that show the overhead.
-WORKLOADS = (3000, 600)
+WORKLOADS = (2000, 600)
 WHAT = {
-    3000: "a sweep of the size one runs for real: the command's fixed cost (imports, starting the workers or Ray, "
+    2000: "a sweep of the size one runs for real: the command's fixed cost (imports, starting the workers or Ray, "
           "table and figures) is a small share of its time",
     600: "the same grid with short runs: the command's fixed cost is a large share of its time; kept so that "
          "the overhead stays visible",
@@ -275,7 +275,7 @@ def render(workloads: dict[str, dict[str, Any]]) -> list[str]:
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--steps", default=",".join(map(str, WORKLOADS)),
-                    help="training steps per run, one workload each, comma-separated (default 3000,600)")
+                    help="training steps per run, one workload each, comma-separated (default 2000,600)")
     ap.add_argument("--seeds", type=int, default=4, help="seeds per point; 2 points (default 4: 8 runs)")
     ap.add_argument("--repeats", type=int, default=1, help="rounds per workload, order rotated (default 1)")
     ap.add_argument("--add-rounds", action="store_true",
