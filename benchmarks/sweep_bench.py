@@ -156,38 +156,56 @@ def _digest(summaries: dict[str, Any]) -> str:
     return hashlib.sha256(json.dumps(summaries, sort_keys=True).encode()).hexdigest()[:16]
 
 
-def measure(steps: int, seeds: int, repeats: int, ray_version: str,
-            previous: dict[str, Any] | None = None) -> dict[str, Any]:
-    """Every case of one workload, ``repeats`` rounds in rotated order; the entry of ``sweep.json``.
+def _others_share(m: dict[str, Any]) -> float:
+    """The share of the machine's CPU (cores x wall time) that other processes took during ``m``."""
+    return (m.get("others_cpu_s") or 0.0) / ((os.cpu_count() or 1) * m["wall"])
 
-    With ``previous`` (an entry of the same workload), the new rounds are added to its rounds
-    (the rotation goes on from where it stopped), and every measurement's summaries must match.
+
+def measure(steps: int, seeds: int, repeats: int, ray_version: str, previous: dict[str, Any] | None = None, *,
+            backends: tuple[str, ...] = ("local", "ray"), max_others: float = 0.05) -> dict[str, Any]:
+    """The cases of ``backends`` for one workload, ``repeats`` rounds in rotated order; the entry of ``sweep.json``.
+
+    With ``previous`` (an entry of the same workload), the new measurements are added to its own
+    (the rotation goes on from where it stopped), and every measurement's summaries must match. A
+    measurement during which other processes took more than ``max_others`` of the machine's CPU is
+    set aside (kept in the entry's ``discarded``, and listed in the report) and made once more.
     """
     results: dict[tuple[str, int], list[dict[str, Any]]] = {
         (b, w): list((previous or {}).get("cases", {}).get(f"{b}-{w}", [])) for b, w in CASES}
-    first = (previous or {}).get("repeats", 0)
+    discarded = list((previous or {}).get("discarded", []))
+    cases = [c for c in CASES if c[0] in backends]
+    first = min(len(results[c]) for c in cases)
     t_start = time.perf_counter()
     with tempfile.TemporaryDirectory(prefix="sweep-bench-") as tmp:
         for r in range(first, first + repeats):
-            order = CASES[r % len(CASES):] + CASES[:r % len(CASES)]
+            order = cases[r % len(cases):] + cases[:r % len(cases)]
             for backend, workers in order:
-                out = Path(tmp) / f"{backend}{workers}-s{steps}-r{r}"
-                m = one_sweep(backend, workers, steps=steps, seeds=seeds, out=out)
-                m["summaries"] = _digest(m["summaries"])
-                m["measured_utc"] = time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime())
+                for attempt in range(2):
+                    out = Path(tmp) / f"{backend}{workers}-s{steps}-r{r}-a{attempt}"
+                    m = one_sweep(backend, workers, steps=steps, seeds=seeds, out=out)
+                    m["summaries"] = _digest(m["summaries"])
+                    m["measured_utc"] = time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime())
+                    share = _others_share(m)
+                    print(f"{steps} steps, round {r + 1}: {backend:<5} workers={workers}: {m['wall']:6.1f} s (runs "
+                          f"{m['run_sum']:.1f} s, outside runs {m['outside']:.1f} s), load {m['load'][0]}->"
+                          f"{m['load'][1]}, CPU s {m['cpu_s']:.1f} own, {_fmt_others([m])} others ({share:.0%})",
+                          flush=True)
+                    if share <= max_others or attempt == 1:
+                        break
+                    discarded.append({"case": f"{backend}-{workers}", **m})
+                    print(f"  set aside: other processes took {share:.0%} of the machine; measured again", flush=True)
                 results[(backend, workers)].append(m)
-                print(f"{steps} steps, round {r + 1}: {backend:<5} workers={workers}: {m['wall']:6.1f} s (runs "
-                      f"{m['run_sum']:.1f} s, outside runs {m['outside']:.1f} s), load {m['load'][0]}->{m['load'][1]}, "
-                      f"CPU s {m['cpu_s']:.1f} own, {_fmt_others([m])} others", flush=True)
-    digests = {m.get("summaries") for ms in results.values() for m in ms}
+    measured = [m for ms in results.values() for m in ms]
+    digests = {m.get("summaries") for m in measured}
     identical = len(digests) == 1 and None not in digests and (previous or {}).get("identical", True)
-    stamps = sorted(m["measured_utc"] for ms in results.values() for m in ms if "measured_utc" in m)
-    return {"steps": steps, "seeds": seeds, "runs": results[CASES[0]][0]["runs"], "repeats": first + repeats,
+    stamps = sorted(m["measured_utc"] for m in measured if "measured_utc" in m)
+    return {"steps": steps, "seeds": seeds, "runs": next(m["runs"] for m in measured),
+            "repeats": min(len(ms) for ms in results.values()),
             "measured_utc": stamps[0] if stamps[0] == stamps[-1] else f"{stamps[0]} to {stamps[-1][-9:]}",
             "platform": platform.platform(), "python": platform.python_version(), "ray": ray_version,
             "cores": os.cpu_count(),
             "total_s": round(time.perf_counter() - t_start + (previous or {}).get("total_s", 0), 1),
-            "identical": identical, "cases": {f"{b}-{w}": results[(b, w)] for b, w in CASES}}
+            "identical": identical, "discarded": discarded, "cases": {f"{b}-{w}": results[(b, w)] for b, w in CASES}}
 
 
 def _fmt_loads(ms: list[dict[str, Any]]) -> str:
@@ -200,7 +218,7 @@ def _fmt_others(ms: list[dict[str, Any]]) -> str:
 
 def render_workload(w: dict[str, Any]) -> list[str]:
     """The Markdown section of one workload (an entry of ``sweep.json``)."""
-    cases = {tuple(k.split("-")): v for k, v in w["cases"].items()}
+    cases = {tuple(k.split("-")): v for k, v in w["cases"].items() if v}
     med = {c: statistics.median(m["wall"] for m in ms) for c, ms in cases.items()}
     loads = [x for ms in cases.values() for m in ms for x in m["load"]]
     lines = [
@@ -209,7 +227,7 @@ def render_workload(w: dict[str, Any]) -> list[str]:
         f"{WHAT.get(w['steps'], 'a workload of its own size').capitalize()}. Measured {w['measured_utc']} "
         f"({w['platform']}, Python {w['python']}, Ray {w['ray']}, {w['cores']} cores); 1-minute load average "
         f"{min(loads):.1f}-{max(loads):.1f} over the measurements; medians of {w['repeats']} round(s), the order of "
-        f"the cases rotated; {w['total_s']:.0f} s in all.",
+        f"the cases rotated; {w['total_s']:.0f} s of measuring in all.",
         "",
         f"Command: `sacclf sweep --grid filter.beta=0,1 --seeds {w['seeds']} --set total_steps={w['steps']} "
         "--backend B --workers W --retries 0`.",
@@ -220,6 +238,8 @@ def render_workload(w: dict[str, Any]) -> list[str]:
     ]
     for backend, workers in CASES:
         c = (backend, str(workers))
+        if c not in cases or (backend, "1") not in cases:
+            continue
         ms = cases[c]
         lines.append(f"| {backend} | {workers} | {med[c]:.1f} | {med[(backend, '1')] / med[c]:.2f}x | "
                      f"{statistics.median(m['run_sum'] for m in ms):.1f} | "
@@ -227,11 +247,18 @@ def render_workload(w: dict[str, Any]) -> list[str]:
                      f"{statistics.median(m['outside'] for m in ms):.1f} | {_fmt_loads(ms)} | {_fmt_others(ms)} |")
     lines += [""]
     for backend in ("local", "ray"):
+        if (backend, "1") not in med or (backend, "2") not in med:
+            continue
         speed = med[(backend, "1")] / med[(backend, "2")]
         ms = cases[(backend, "1")] + cases[(backend, "2")]
         worst = max(x for m in ms for x in m["load"])
         lines.append(f"- **{backend}**: {speed:.2f}x with 2 workers (goal {GOAL}x on 2 idle cores: "
                      f"{'met' if speed >= GOAL else 'not met'}); load {_fmt_loads(ms)} (highest {worst:.1f}).")
+    for d in w.get("discarded", []):
+        backend, workers = d["case"].split("-")
+        lines.append(f"- Set aside and measured again: {backend} with {workers} worker(s) at {d['measured_utc']}, "
+                     f"{d['wall']:.1f} s, while other processes took {_others_share(d):.0%} of the machine's CPU "
+                     f"({d['others_cpu_s']:.0f} CPU s).")
     lines += [
         "",
         f"Per-run summaries of all {sum(len(v) for v in cases.values())} sweeps identical apart from wall times and "
@@ -281,6 +308,11 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--add-rounds", action="store_true",
                     help="add the rounds to those of the same workload in sweep.json (measured in another quiet spell)")
     ap.add_argument("--render-only", action="store_true", help="measure nothing; redraw the report from sweep.json")
+    ap.add_argument("--backends", default="local,ray",
+                    help="the backends to measure (default local,ray; with --add-rounds, one per quiet spell)")
+    ap.add_argument("--max-others", type=float, default=0.05,
+                    help="set a measurement aside and make it again when other processes took more than this share "
+                         "of the machine's CPU during it (default 0.05)")
     ap.add_argument("--quick", action="store_true", help="smoke run: 150 steps, 1 seed, 1 round, not saved")
     ap.add_argument("--out", type=Path, default=DEFAULT_OUT, help=f"Markdown result (default {DEFAULT_OUT})")
     args = ap.parse_args(argv)
@@ -302,7 +334,8 @@ def main(argv: list[str] | None = None) -> int:
     keys = [f"{2 * args.seeds}x{n}" for n in steps]
     for key, n in zip(keys, steps, strict=True):
         previous = workloads.get(key) if args.add_rounds else None
-        workloads[key] = measure(n, args.seeds, args.repeats, ray.__version__, previous)
+        workloads[key] = measure(n, args.seeds, args.repeats, ray.__version__, previous,
+                                 backends=tuple(args.backends.split(",")), max_others=args.max_others)
     lines = render(workloads)
     args.out.parent.mkdir(parents=True, exist_ok=True)  # the raw figures first: the report is drawn from them
     raw_path.write_text(json.dumps({"workloads": workloads}, indent=1) + "\n")
