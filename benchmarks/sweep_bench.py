@@ -55,6 +55,8 @@ CASES = (("local", 1), ("local", 2), ("ray", 1), ("ray", 2))
 VOLATILE = ("wall_time_s", "steps_per_s", "task_wall_time_s", "loadavg")
 #: What the goal asks of 2 workers on 2 idle cores.
 GOAL = 1.7
+#: A measurement during which other processes took more of the machine's CPU than this is set aside.
+MAX_OTHERS = 0.05
 #: Steps per run of the default workloads: a sweep of real size, and short runs that show the overhead.
 WORKLOADS = (2000, 600)
 WHAT = {
@@ -162,7 +164,7 @@ def _others_share(m: dict[str, Any]) -> float:
 
 
 def measure(steps: int, seeds: int, repeats: int, ray_version: str, previous: dict[str, Any] | None = None, *,
-            backends: tuple[str, ...] = ("local", "ray"), max_others: float = 0.05) -> dict[str, Any]:
+            backends: tuple[str, ...] = ("local", "ray"), max_others: float = MAX_OTHERS) -> dict[str, Any]:
     """The cases of ``backends`` for one workload, ``repeats`` rounds in rotated order; the entry of ``sweep.json``.
 
     With ``previous`` (an entry of the same workload), the new measurements are added to its own
@@ -217,17 +219,26 @@ def _fmt_others(ms: list[dict[str, Any]]) -> str:
 
 
 def render_workload(w: dict[str, Any]) -> list[str]:
-    """The Markdown section of one workload (an entry of ``sweep.json``)."""
-    cases = {tuple(k.split("-")): v for k, v in w["cases"].items() if v}
+    """The Markdown section of one workload (an entry of ``sweep.json``).
+
+    Each figure is the median of the case's measurements during which other processes took at most
+    :data:`MAX_OTHERS` of the machine's CPU (all of them, marked, if none did); the others are listed.
+    """
+    every = {tuple(k.split("-")): v for k, v in w["cases"].items() if v}
+    cases = {c: [m for m in ms if _others_share(m) <= MAX_OTHERS] or ms for c, ms in every.items()}
+    left_out = [(c, m) for c, ms in every.items() for m in ms if m not in cases[c]]
     med = {c: statistics.median(m["wall"] for m in ms) for c, ms in cases.items()}
     loads = [x for ms in cases.values() for m in ms for x in m["load"]]
+    what = WHAT.get(w["steps"], "a workload of its own size")
+    counts = sorted({len(ms) for ms in cases.values()})
     lines = [
         f"## {w['runs']} runs of {w['steps']} steps",
         "",
-        f"{WHAT.get(w['steps'], 'a workload of its own size').capitalize()}. Measured {w['measured_utc']} "
+        f"{what[0].upper()}{what[1:]}. Measured {w['measured_utc']} "
         f"({w['platform']}, Python {w['python']}, Ray {w['ray']}, {w['cores']} cores); 1-minute load average "
-        f"{min(loads):.1f}-{max(loads):.1f} over the measurements; medians of {w['repeats']} round(s), the order of "
-        f"the cases rotated; {w['total_s']:.0f} s of measuring in all.",
+        f"{min(loads):.1f}-{max(loads):.1f} over the measurements; each figure the median of "
+        f"{'-'.join(map(str, counts))} measurement(s) of its case (rounds in rotated order of the cases, other "
+        f"processes under {MAX_OTHERS:.0%} of the CPU); {w['total_s']:.0f} s of measuring in all.",
         "",
         f"Command: `sacclf sweep --grid filter.beta=0,1 --seeds {w['seeds']} --set total_steps={w['steps']} "
         "--backend B --workers W --retries 0`.",
@@ -241,7 +252,8 @@ def render_workload(w: dict[str, Any]) -> list[str]:
         if c not in cases or (backend, "1") not in cases:
             continue
         ms = cases[c]
-        lines.append(f"| {backend} | {workers} | {med[c]:.1f} | {med[(backend, '1')] / med[c]:.2f}x | "
+        mark = "" if all(_others_share(m) <= MAX_OTHERS for m in ms) else " (none under the limit)"
+        lines.append(f"| {backend} | {workers} | {med[c]:.1f}{mark} | {med[(backend, '1')] / med[c]:.2f}x | "
                      f"{statistics.median(m['run_sum'] for m in ms):.1f} | "
                      f"{statistics.median(m['run_mean'] for m in ms):.2f} | "
                      f"{statistics.median(m['outside'] for m in ms):.1f} | {_fmt_loads(ms)} | {_fmt_others(ms)} |")
@@ -254,15 +266,15 @@ def render_workload(w: dict[str, Any]) -> list[str]:
         worst = max(x for m in ms for x in m["load"])
         lines.append(f"- **{backend}**: {speed:.2f}x with 2 workers (goal {GOAL}x on 2 idle cores: "
                      f"{'met' if speed >= GOAL else 'not met'}); load {_fmt_loads(ms)} (highest {worst:.1f}).")
-    for d in w.get("discarded", []):
-        backend, workers = d["case"].split("-")
-        lines.append(f"- Set aside and measured again: {backend} with {workers} worker(s) at {d['measured_utc']}, "
+    aside = [(tuple(d["case"].split("-")), d) for d in w.get("discarded", [])] + left_out
+    for (backend, workers), d in sorted(aside, key=lambda cd: cd[1]["measured_utc"]):
+        lines.append(f"- Not in the figures: {backend} with {workers} worker(s) at {d['measured_utc']}, "
                      f"{d['wall']:.1f} s, while other processes took {_others_share(d):.0%} of the machine's CPU "
                      f"({d['others_cpu_s']:.0f} CPU s).")
     lines += [
         "",
-        f"Per-run summaries of all {sum(len(v) for v in cases.values())} sweeps identical apart from wall times and "
-        f"load average: {'yes' if w['identical'] else 'NO'}.",
+        f"Per-run summaries of all {sum(len(v) for v in every.values()) + len(w.get('discarded', []))} sweeps "
+        f"identical apart from wall times and load average: {'yes' if w['identical'] else 'NO'}.",
         "",
     ]
     return lines
@@ -310,7 +322,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--render-only", action="store_true", help="measure nothing; redraw the report from sweep.json")
     ap.add_argument("--backends", default="local,ray",
                     help="the backends to measure (default local,ray; with --add-rounds, one per quiet spell)")
-    ap.add_argument("--max-others", type=float, default=0.05,
+    ap.add_argument("--max-others", type=float, default=MAX_OTHERS,
                     help="set a measurement aside and make it again when other processes took more than this share "
                          "of the machine's CPU during it (default 0.05)")
     ap.add_argument("--quick", action="store_true", help="smoke run: 150 steps, 1 seed, 1 round, not saved")
