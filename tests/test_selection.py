@@ -93,11 +93,14 @@ def test_selection_settings_are_checked_and_off_leaves_the_run_key_as_it_was() -
 
 
 def test_the_last_policy_is_a_candidate_even_off_the_selection_grid(tmp_path: Path) -> None:
-    runner = Runner(_config("learn.select_every=50"), tmp_path / "run")  # 120 steps: evaluated at 50, 100, 120
-    runner.run()
-    assert [s for s, _ in runner.selection.history] == [50, 100, 120]
+    runner = Runner(_config("learn.select_every=50"), tmp_path / "run")  # 120 steps: evaluated at 50, 100
+    summary = runner.run()
+    assert [s for s, _ in runner.selection.history] == [50, 100]
     stored = torch.load(tmp_path / "run" / "checkpoints" / "step_0000000120" / SELECTION_FILE, weights_only=True)
-    assert [s for s, _ in stored["history"]] == [50, 100, 120]  # the checkpoint knows the end's evaluation
+    assert [s for s, _ in stored["history"]] == [50, 100] and stored["end"][0] == 120  # the end's evaluation
+    best = max([*stored["history"], stored["end"][:2]], key=lambda h: h[1])
+    assert summary.selection["step"] == best[0] and summary.selection["score"] == pytest.approx(best[1])
+    assert evaluate_run_dir(tmp_path / "run", episodes=1)["selection"]["step"] == best[0]
 
 
 def test_selection_is_on_by_default_and_off_in_the_paper_preset() -> None:

@@ -199,15 +199,18 @@ class PolicySelectionEvaluation(RunnerCallback):
         consider_policy(self.runner, step)
 
 
-def consider_policy(r: Runner, step: int) -> None:
-    """Evaluate the model's deterministic policy on the selection starts; keep it if it is the best."""
+def consider_policy(r: Runner, step: int, *, end: bool = False) -> None:
+    """Evaluate the model's deterministic policy on the selection starts; keep it if it is the best
+    (``end``: as the run segment's last policy, :meth:`PolicySelection.consider_end`)."""
     from sacclf_core.training.evaluate import evaluate_policy, summarize
     from sacclf_core.training.selection import SELECT_SEED
 
     recs = evaluate_policy(r.model, r.system, r.clf, r.config, episodes=r.config.learn.select_episodes,
                            use_filter=r.config.use_filter, params=r.filter.params, seed=SELECT_SEED)
     score = float(summarize(recs)["return_"])
-    if r.selection.consider(step, score, r.model.actor):
+    if end:
+        r.selection.consider_end(step, score, r.model.actor)
+    elif r.selection.consider(step, score, r.model.actor):
         r.record.event("policy_selected", step, score=score)
 
 
@@ -216,7 +219,7 @@ def consider_last_policy(r: Runner) -> None:
     unless the run's last step already was."""
     step = int(r.model.num_timesteps)
     if r.config.learn.select_every and not (r.selection.history and r.selection.history[-1][0] == step):
-        consider_policy(r, step)
+        consider_policy(r, step, end=True)
 
 
 class Checkpoints(RunnerCallback):

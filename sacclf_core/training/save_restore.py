@@ -164,7 +164,7 @@ def write_checkpoint(runner: Runner) -> Path:
     if runner.config.save_replay_buffer:
         model.save_replay_buffer(tmp / "replay_buffer.pkl")
     write_json_atomic(tmp / "filter.json", runner.filter.state_dict())
-    if runner.selection.history:
+    if runner.selection.history or runner.selection.has_choice:
         runner.selection.save(tmp / SELECTION_FILE)
     loc = runner._step_locals
     pending, rollout = None, {"steps": 0, "episodes": 0}

@@ -35,43 +35,67 @@ SELECTION_FILE = "selection.pt"
 class PolicySelection:
     """The best actor seen so far by its mean return on the selection starts.
 
+    The evaluations every ``select_every`` steps (:meth:`consider`) are the run's own and go on
+    through a resume; the last policy of a run segment (:meth:`consider_end`) is a candidate for
+    that segment's result only, so that a run extended by a resume chooses as the longer run
+    would.
+
     Attributes:
-        step: the training step of the kept actor (None before the first evaluation).
+        step: the training step of the chosen actor (None before the first evaluation).
         score: its mean return (plant units, higher is better).
-        history: ``(step, score)`` of every evaluation.
+        history: ``(step, score)`` of every evaluation on the ``select_every`` grid.
     """
 
     def __init__(self) -> None:
-        self.step: int | None = None
-        self.score = -math.inf
         self.history: list[tuple[int, float]] = []
-        self._actor: dict[str, torch.Tensor] | None = None
+        self._best: tuple[int, float, dict[str, torch.Tensor]] | None = None
+        self._end: tuple[int, float, dict[str, torch.Tensor]] | None = None
         self._last: dict[str, torch.Tensor] | None = None
 
     def consider(self, step: int, score: float, actor: torch.nn.Module) -> bool:
         """Record an evaluation; keep a copy of ``actor`` if it is the best so far. Returns whether it is."""
         self.history.append((int(step), float(score)))
-        if not math.isfinite(score) or score <= self.score:
+        if not math.isfinite(score) or (self._best is not None and score <= self._best[1]):
             return False
-        self.step, self.score = int(step), float(score)
-        self._actor = copy.deepcopy(actor.state_dict())
+        self._best = (int(step), float(score), copy.deepcopy(actor.state_dict()))
         return True
+
+    def consider_end(self, step: int, score: float, actor: torch.nn.Module) -> None:
+        """The segment's last policy as a candidate (not carried on by a resume)."""
+        if math.isfinite(score):
+            self._end = (int(step), float(score), copy.deepcopy(actor.state_dict()))
+
+    def _chosen(self) -> tuple[int, float, dict[str, torch.Tensor]] | None:
+        if self._end is not None and (self._best is None or self._end[1] > self._best[1]):
+            return self._end
+        return self._best
+
+    @property
+    def step(self) -> int | None:
+        chosen = self._chosen()
+        return None if chosen is None else chosen[0]
+
+    @property
+    def score(self) -> float:
+        chosen = self._chosen()
+        return -math.inf if chosen is None else chosen[1]
 
     @property
     def has_choice(self) -> bool:
-        return self._actor is not None
+        return self._chosen() is not None
 
     def apply(self, actor: torch.nn.Module) -> dict[str, torch.Tensor]:
-        """Load the kept weights into ``actor``; returns the weights it had (the last ones)."""
-        if self._actor is None:
+        """Load the chosen weights into ``actor``; returns the weights it had (the last ones)."""
+        chosen = self._chosen()
+        if chosen is None:
             raise RuntimeError("no policy has been selected yet")
         last = copy.deepcopy(actor.state_dict())
-        actor.load_state_dict(self._actor)
+        actor.load_state_dict(chosen[2])
         return last
 
     def finish_run(self, actor: torch.nn.Module, record: Any, step: int) -> None:
-        """At the end of a run: ``actor`` takes the kept weights (if any), and the run's record says so."""
-        if self._actor is None:
+        """At the end of a run: ``actor`` takes the chosen weights (if any), and the run's record says so."""
+        if not self.has_choice:
             return
         self._last = self.apply(actor)
         record.event("final_policy", step, selected_step=self.step, score=self.score, evaluations=len(self.history))
@@ -89,16 +113,18 @@ class PolicySelection:
                 "evaluations": len(self.history)}
 
     def save(self, path: Path) -> None:
-        torch.save({"step": self.step, "score": self.score, "history": self.history, "actor": self._actor}, path)
+        torch.save({"history": self.history, "best": self._best, "end": self._end}, path)
 
     @classmethod
-    def load(cls, path: Path) -> PolicySelection:
+    def load(cls, path: Path, *, resume: bool = True) -> PolicySelection:
+        """The selection saved in ``path``; for a resume (default) without the segment's end candidate."""
         d = torch.load(path, weights_only=True)
         sel = cls()
-        sel.step = None if d["step"] is None else int(d["step"])
-        sel.score = float(d["score"])
         sel.history = [(int(s), float(v)) for s, v in d["history"]]
-        sel._actor = d["actor"]
+        for name in ("best",) if resume else ("best", "end"):
+            if d[name] is not None:
+                step, score, actor = d[name]
+                setattr(sel, f"_{name}", (int(step), float(score), actor))
         return sel
 
 
@@ -111,7 +137,7 @@ def apply_checkpoint_selection(actor: torch.nn.Module, checkpoint: Path) -> dict
     path = Path(checkpoint) / SELECTION_FILE
     if not path.is_file():
         return None
-    sel = PolicySelection.load(path)
+    sel = PolicySelection.load(path, resume=False)
     if not sel.has_choice:
         return None
     sel.apply(actor)
