@@ -31,6 +31,7 @@ from __future__ import annotations
 import argparse
 import logging
 import platform
+import re
 import statistics
 import sys
 import tempfile
@@ -74,22 +75,25 @@ def _wait_held(runner: Any) -> int:
     return step
 
 
-def interleaved_speeds(env: str, *, steps: int, learning_starts: int, chunk: int, seed: int,
-                       root: Path) -> dict[str, list[tuple[int, float, float]]]:
-    """Train the variants in interleaved chunks; per variant, (steps, CPU s, wall s) of each round."""
+def interleaved_speeds(env: str, *, steps: int, learning_starts: int, chunk: int, seed: int, root: Path,
+                       variants: dict[str, list[str]] | None = None) -> dict[str, list[tuple[int, float, float]]]:
+    """Train the variants in interleaved chunks; per variant, (steps, CPU s, wall s) of each round.
+
+    ``variants``: name -> overrides on the defaults (default: this module's :data:`VARIANTS`)."""
     from sacclf_core.config import RunConfig
     from sacclf_core.training import Runner
 
-    names = list(VARIANTS)
+    variants = variants if variants is not None else {v: _overrides(v) for v in VARIANTS}
+    names = list(variants)
     runners, clocks = {}, {}
     for v in names:
         cfg = RunConfig.for_env(env).with_overrides([
             # a margin the loop never reaches: a run that ended would take its thread's CPU clock with it
             f"total_steps={steps + 10 * chunk}", f"sac.learning_starts={learning_starts}", f"seed={seed}",
             # evaluations (periodic, policy selection) are not training steps: off on both sides
-            "final_eval=false", "checkpoint_interval=0", "eval_interval=0", "learn.select_every=0", *_overrides(v),
+            "final_eval=false", "checkpoint_interval=0", "eval_interval=0", "learn.select_every=0", *variants[v],
         ])
-        runners[v] = Runner(cfg, root / f"{env}-{v.replace(' ', '-')}")
+        runners[v] = Runner(cfg, root / f"{env}-{re.sub(r'[^0-9A-Za-z=]+', '-', v)}")
         thread = runners[v].start()
         runners[v].pause()
         clocks[v] = time.pthread_getcpuclockid(thread.ident)

@@ -38,7 +38,7 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from train_bench import _wait_held
+from train_bench import interleaved_speeds
 
 DEFAULT_OUT = Path(__file__).resolve().parent / "results" / "train_vec.md"
 #: variant -> overrides on top of the defaults (SAC-CLF, sampled condition)
@@ -49,46 +49,6 @@ VARIANTS: dict[str, list[str]] = {
     "n_envs=4, gradient_steps=4": ["sac.n_envs=4", "sac.gradient_steps=4"],
 }
 ENV_ONLY_N = (1, 4, 8, 64)
-
-
-def interleaved(env: str, *, steps: int, learning_starts: int, chunk: int, seed: int,
-                root: Path) -> dict[str, list[tuple[int, float]]]:
-    """Train the variants in interleaved chunks; per variant, (steps, CPU s) of each round."""
-    from sacclf_core.config import RunConfig
-    from sacclf_core.training import Runner
-
-    names = list(VARIANTS)
-    runners, clocks = {}, {}
-    for v in names:
-        cfg = RunConfig.for_env(env).with_overrides([
-            f"total_steps={steps + 10 * chunk}", f"sac.learning_starts={learning_starts}", f"seed={seed}",
-            "final_eval=false", "checkpoint_interval=0", "eval_interval=0", *VARIANTS[v]])
-        runners[v] = Runner(cfg, root / f"{env}-{v.replace(' ', '').replace(',', '-')}")
-        thread = runners[v].start()
-        runners[v].pause()
-        clocks[v] = time.pthread_getcpuclockid(thread.ident)
-    for v in names:
-        _wait_held(runners[v])
-    rounds: dict[str, list[tuple[int, float]]] = {v: [] for v in names}
-    r = 0
-    while all(runners[v].status().step + chunk <= steps for v in names):
-        for v in names[r % len(names):] + names[:r % len(names)]:
-            runner = runners[v]
-            s0, c0 = runner.status().step, time.clock_gettime(clocks[v])
-            runner.resume()
-            while runner.status().step < s0 + chunk and runner.status().state == "running":
-                time.sleep(0.02)
-            runner.pause()
-            s1 = _wait_held(runner)
-            if runner.status().state != "paused":
-                raise RuntimeError(f"the {v} run on {env} stopped: {runner.status().error}")
-            if s0 >= learning_starts:
-                rounds[v].append((s1 - s0, time.clock_gettime(clocks[v]) - c0))
-        r += 1
-    for runner in runners.values():
-        runner.stop()
-        runner.join(60)
-    return rounds
 
 
 def env_only(env: str, n: int, batched: bool, *, steps: int, seed: int) -> float:
@@ -157,10 +117,10 @@ def main(argv: list[str] | None = None) -> int:
     env_rows = []
     with tempfile.TemporaryDirectory(prefix="sacclf-vec-bench-") as tmp:
         for env in ("nct", "satellite"):
-            rounds = interleaved(env, steps=args.steps, learning_starts=args.learning_starts, chunk=args.chunk,
-                                 seed=args.seed, root=Path(tmp))
+            rounds = interleaved_speeds(env, steps=args.steps, learning_starts=args.learning_starts,
+                                        chunk=args.chunk, seed=args.seed, root=Path(tmp), variants=VARIANTS)
             n = min(len(rounds[v]) for v in names)
-            cpu = {v: sum(s for s, _ in rounds[v][:n]) / sum(c for _, c in rounds[v][:n]) for v in names}
+            cpu = {v: sum(s for s, _, _ in rounds[v][:n]) / sum(c for _, c, _ in rounds[v][:n]) for v in names}
             for v in names:
                 ratio = statistics.median((rounds[v][i][0] / rounds[v][i][1])
                                           / (rounds["n_envs=1"][i][0] / rounds["n_envs=1"][i][1]) for i in range(n))
