@@ -511,6 +511,7 @@ NEUTRAL_LATE_FIELDS: dict[tuple[str, str], Any] = {
     ("learn", "lr_decay"): 0.0,
     ("learn", "select_every"): 0,
     ("learn", "select_episodes"): 5,
+    ("sac", "n_envs"): 1,  # one environment, the only setting before the field existed
 }
 
 
@@ -523,10 +524,6 @@ def key_view(config: dict[str, Any]) -> dict[str, Any]:
         if isinstance(part, dict) and name in part and part[name] == neutral:
             out[section] = {k: v for k, v in part.items() if k != name}
     return out
-
-
-#: one environment (``sac.n_envs = 1``, the only setting before the field existed) changes nothing either
-NEUTRAL_LATE_FIELDS[("sac", "n_envs")] = 1
 
 
 #: What ``RunConfig.preset("paper")`` sets on top of the defaults.
