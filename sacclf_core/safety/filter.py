@@ -466,23 +466,24 @@ class CLFQPFilter:
             raise FilterError("observe() needs a filter() call first in this episode")
         x_next = as_vector("x_next", x_next, self.system.n)
         x, u, V, eta, x_pred = self._last
-        p = self._params
-        if x_pred is None:
-            x_pred = self.system.step(x, u, self.dt, nominal=True)
-        V_next = self.value(x_next)
-        V_pred = self.value(x_pred)
-        mismatch = (V_next - V_pred) / self.dt
-        k_new = adapt_k_eta(
-            self.k_eta, mismatch, V, eta0=p.eta0, omega_eta=p.omega_eta, eps=p.eps, dt=self.dt,
-            k_min=p.k_eta_min, k_max=p.k_eta_max,
-        )
+        k_new, V_next, V_pred, mismatch = self.adapt_after(x, u, V, x_pred, self.k_eta, x_next)
         with self._lock:
             self.k_eta = k_new
             self._last = None
         return ObserveResult(
             V=V, V_next=V_next, V_pred=V_pred, mismatch=mismatch, violated=violates(V, V_next, eta, self.dt),
-            rose=V_next > V, k_eta=k_new, eta=eta_of(k_new, p.eta0),
+            rose=V_next > V, k_eta=k_new, eta=eta_of(k_new, self._params.eta0),
         )
+
+    def adapt_after(self, x, u, V, x_pred, k_eta, x_next) -> tuple[float, float, float, float]:
+        """k_eta's update once the plant went from x (V) to ``x_next`` under u, with ``x_pred`` the
+        nominal prediction (None: predicted here): (k_new, V_next, V_pred, mismatch). No state."""
+        p = self._params
+        x_pred = self.system.step(x, u, self.dt, nominal=True) if x_pred is None else x_pred
+        V_next, V_pred = self.value(x_next), self.value(x_pred)
+        mismatch = (V_next - V_pred) / self.dt
+        return adapt_k_eta(k_eta, mismatch, V, eta0=p.eta0, omega_eta=p.omega_eta, eps=p.eps, dt=self.dt,
+                           k_min=p.k_eta_min, k_max=p.k_eta_max), V_next, V_pred, mismatch
 
 
 __all__ = [

@@ -8,9 +8,10 @@ of ``CLFFilterWrapper.step`` do, number for number, but filters the N proposals 
 :meth:`~sacclf_core.safety.filter.CLFQPFilter.filter_batch` call on the first environment's
 filter (the run's live filter: its parameters are the ones every environment uses, and its
 fallback counts are the run's); then each plant steps with its applied command and its filter
-adapts ``k_eta`` from what the plant did (:func:`observe_row`, the statements of
-``CLFQPFilter.observe``). ``tests/test_vec_env.py`` checks that each of N environments through
-this path gives what it gives alone in ``DummyVecEnv([CLFFilterWrapper])``, step for step.
+adapts ``k_eta`` from what the plant did (:func:`observe_row`, through
+``CLFQPFilter.adapt_after`` as ``CLFQPFilter.observe`` does). ``tests/test_vec_env.py`` checks
+that each of N environments through this path gives what it gives alone in
+``DummyVecEnv([CLFFilterWrapper])``, step for step.
 
 The runner (:mod:`sacclf_core.training.runner`) builds it for ``sac.n_envs > 1``
 (:func:`run_vec_env`). SB3 then takes N environment steps per vector step: ``num_timesteps``
@@ -28,7 +29,6 @@ import numpy as np
 from stable_baselines3.common.vec_env import DummyVecEnv
 
 from sacclf_core.errors import ConfigError
-from sacclf_core.safety.adaptive import adapt_k_eta
 from sacclf_core.safety.filter import CLFQPFilter
 from sacclf_core.safety.report import StepReport, violates
 from sacclf_core.safety.wrapper import CLFFilterWrapper
@@ -96,15 +96,9 @@ def observe_row(flt: CLFQPFilter, x: np.ndarray, u: np.ndarray, V: float, eta: f
     """``CLFQPFilter.observe`` for one batch row: (new k_eta, V_next, violated, rose).
 
     ``x_pred`` is the row's ``BatchResult.x_pred`` (NaN: predict again, as ``observe()`` does when
-    ``filter()`` left no prediction); the parameters are the filter's current ones."""
-    p = flt.params
-    if math.isnan(x_pred[0]):
-        x_pred = flt.system.step(x, u, flt.dt, nominal=True)
-    V_next = flt.value(x_next)
-    V_pred = flt.value(x_pred)
-    mismatch = (V_next - V_pred) / flt.dt
-    k_new = adapt_k_eta(k_eta, mismatch, V, eta0=p.eta0, omega_eta=p.omega_eta, eps=p.eps, dt=flt.dt,
-                        k_min=p.k_eta_min, k_max=p.k_eta_max)
+    ``filter()`` left no prediction); the parameters are the filter's current ones
+    (:meth:`CLFQPFilter.adapt_after`, what ``observe()`` runs)."""
+    k_new, V_next, _, _ = flt.adapt_after(x, u, V, None if math.isnan(x_pred[0]) else x_pred, k_eta, x_next)
     return k_new, V_next, violates(V, V_next, eta, flt.dt), V_next > V
 
 
