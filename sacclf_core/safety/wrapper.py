@@ -24,6 +24,7 @@ from sacclf_core.config import FilterParams
 from sacclf_core.envs import ControlEnv
 from sacclf_core.safety.filter import CLFQPFilter
 from sacclf_core.safety.report import StepReport
+from sacclf_core.safety.results import FilterResult
 
 #: bound of every entry of :func:`constraint_features` (its coefficients have unit length)
 FEATURE_BOUND = 1.0
@@ -166,12 +167,20 @@ class CLFFilterWrapper(ConstraintObservation):
         obs, reward, terminated, truncated, info = self.env.step(a_applied)
         obs_res = self.filter.observe(info["x"]) if not terminated else None
         obs = self._observe(obs)
-        info["filter"] = StepReport(
-            action_proposed=a_rl.astype(np.float32), action_applied=a_applied.astype(np.float32), u_rl=res.u_rl,
-            u=res.u, slack=res.slack, eta=res.eta, k_eta=res.k_eta, V=res.V,
-            V_next=obs_res.V_next if obs_res else math.nan, vdot_pred=res.vdot_pred, intervened=res.intervened,
-            violated=bool(obs_res.violated) if obs_res else True, rose=bool(obs_res.rose) if obs_res else True,
-            solve_time=res.solve_time, condition=res.condition, v_next_pred=res.v_next_pred, fallback=res.fallback,
-            fallback_reason=res.fallback_reason,
-        )
+        info["filter"] = step_report(res, a_rl, a_applied, V_next=obs_res.V_next if obs_res else math.nan,
+                                     violated=bool(obs_res.violated) if obs_res else True,
+                                     rose=bool(obs_res.rose) if obs_res else True)
         return obs, reward, terminated, truncated, info
+
+
+def step_report(res: FilterResult, a_rl: np.ndarray, a_applied: np.ndarray, *, V_next: float, violated: bool,
+                rose: bool) -> StepReport:
+    """The :class:`StepReport` of a filtered step: the filter's result, the proposed and applied
+    normalised actions, and what the plant did (``V_next``, ``violated``, ``rose``; NaN, True,
+    True when the step ended the episode)."""
+    return StepReport(
+        action_proposed=a_rl.astype(np.float32), action_applied=a_applied.astype(np.float32), u_rl=res.u_rl,
+        u=res.u, slack=res.slack, eta=res.eta, k_eta=res.k_eta, V=res.V, V_next=V_next, vdot_pred=res.vdot_pred,
+        intervened=res.intervened, violated=violated, rose=rose, solve_time=res.solve_time, condition=res.condition,
+        v_next_pred=res.v_next_pred, fallback=res.fallback, fallback_reason=res.fallback_reason,
+    )

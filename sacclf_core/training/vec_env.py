@@ -30,8 +30,8 @@ from stable_baselines3.common.vec_env import DummyVecEnv
 
 from sacclf_core.errors import ConfigError
 from sacclf_core.safety.filter import CLFQPFilter
-from sacclf_core.safety.report import StepReport, violates
-from sacclf_core.safety.wrapper import CLFFilterWrapper
+from sacclf_core.safety.report import violates
+from sacclf_core.safety.wrapper import CLFFilterWrapper, step_report
 from sacclf_core.training.build import build_env, observes_constraint
 
 #: the largest ``sac.n_envs`` a run takes
@@ -129,32 +129,24 @@ class FilteredVecEnv(DummyVecEnv):
         U_rl = np.array([w.base.physical_action(a) for w, a in zip(wrappers, A, strict=True)])
         res = live.filter_batch(X, U_rl, u_prev=np.array([w.filter.u_prev for w in wrappers]),
                                 k_eta=np.array([w.filter.k_eta for w in wrappers]))
-        share = res.solve_time / len(wrappers)
         for i, w in enumerate(wrappers):
-            obs = self._step_one(i, w, A[i], X[i], res, share)
+            obs = self._step_one(i, w, A[i], X[i], res)
             self._save_obs(i, obs)
         return (self._obs_from_buf(), np.copy(self.buf_rews), np.copy(self.buf_dones), list(self.buf_infos))
 
-    def _step_one(self, i: int, w: CLFFilterWrapper, a_rl: np.ndarray, x: np.ndarray, res: Any,
-                  solve_time: float) -> Any:
+    def _step_one(self, i: int, w: CLFFilterWrapper, a_rl: np.ndarray, x: np.ndarray, res: Any) -> Any:
         """Environment i's part of the step: ``CLFFilterWrapper.step`` after its filter call, and
         ``DummyVecEnv.step_wait``'s bookkeeping (the reset at the end of an episode)."""
-        flt, base = w.filter, w.base
-        u, V, eta, k_eta = res.u[i].copy(), float(res.V[i]), float(res.eta[i]), float(res.k_eta[i])
-        flt.u_prev = u
-        a_applied = base.normalized_action(u)
+        flt, base, r = w.filter, w.base, res.row(i)  # its solve time: the batch's share per row
+        flt.u_prev = r.u
+        a_applied = base.normalized_action(r.u)
         obs, reward, terminated, truncated, info = w.env.step(a_applied)
         V_next, violated, rose = math.nan, True, True
         if not terminated:
-            flt.k_eta, V_next, violated, rose = observe_row(flt, x, u, V, eta, res.x_pred[i], k_eta, info["x"])
+            flt.k_eta, V_next, violated, rose = observe_row(flt, x, r.u, r.V, r.eta, res.x_pred[i], r.k_eta,
+                                                            info["x"])
         obs = w._observe(obs)
-        info["filter"] = StepReport(
-            action_proposed=a_rl.astype(np.float32), action_applied=a_applied.astype(np.float32),
-            u_rl=res.u_rl[i].copy(), u=u, slack=float(res.slack[i]), eta=eta, k_eta=k_eta, V=V, V_next=V_next,
-            vdot_pred=float(res.vdot_pred[i]), intervened=bool(res.intervened[i]), violated=bool(violated),
-            rose=bool(rose), solve_time=solve_time, condition=res.condition, v_next_pred=float(res.v_next_pred[i]),
-            fallback=res.fallback[i], fallback_reason=res.fallback_reason[i],
-        )
+        info["filter"] = step_report(r, a_rl, a_applied, V_next=V_next, violated=bool(violated), rose=bool(rose))
         self.buf_rews[i] = reward
         self.buf_dones[i] = terminated or truncated
         info["TimeLimit.truncated"] = truncated and not terminated
