@@ -136,10 +136,12 @@ def execute(
                 restarted.add(t.key)
             todo.append(t)
     total = len(todo)
-    log.info("%d task(s) to run, %d already finished, %d worker(s)", total, len(outcomes), workers)
+    backend = backend or LocalBackend(workers)
+    log.info("%d task(s) to run, %d already finished, %d worker(s) on %s", total, len(outcomes), backend.workers,
+             backend.name)
     todo.sort(key=lambda t: t.order)  # stable: equal orders keep the caller's order
     try:
-        ran = run_all(backend or LocalBackend(workers), todo, out_dir, retries=retries, progress=progress)
+        ran = run_all(backend, todo, out_dir, retries=retries, progress=progress)
     except (RunsStopped, ClusterLostError) as e:
         e.outcomes = outcomes + [_mark(o, restarted) for o in e.outcomes]
         raise
