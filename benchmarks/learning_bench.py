@@ -50,6 +50,9 @@ FINAL_EPISODES = 20
 CHECKPOINTS = {"nct": (2_500, 5_000, 10_000), "satellite": (2_500, 5_000, 10_000, 30_000)}
 #: NCT's J_total / J* is also quoted at this step (on the curves' start states)
 NCT_STAR_AT = 5_000
+#: the untrained controllers evaluated on the final starts; NCT's known optimum u* through the filter
+#: shows how far below LQR a policy can get inside the CLF condition
+BASELINES = {"nct": ("lqr", "clf-qp", "optimal"), "satellite": ("lqr", "clf-qp")}
 TABLE1 = ("filter.eta0=0.1", "filter.omega_eta=0", "filter.k_eps=100000000.0", "filter.beta=0")
 
 
@@ -120,7 +123,7 @@ def plan(names: list[str], seeds: int, steps: dict[str, int], extra: dict[str, t
                 tasks.append(task)
                 keys.setdefault((env, name), []).append(task.key)
         base = resolve(env, (), True, 0, steps[env])
-        for ctrl in ("lqr", "clf-qp"):
+        for ctrl in BASELINES[env]:
             task = baseline_task(base, ctrl, eval_episodes=FINAL_EPISODES, name=f"{env}/{ctrl}")
             tasks.append(task)
             keys[(env, ctrl)] = [task.key]
@@ -178,8 +181,10 @@ def fmt_steps(values: list[float]) -> str:
 
 
 def table_row(env: str, name: str, sums: list[dict[str, Any]], final: str, lqr: dict[str, Any], j_lqr: float,
-              j_lqr5: float, j_cq: float, steps: dict[str, int]) -> dict[str, Any]:
-    """One row of the table: ``sums`` (one summary per seed) with the final J of ``final``."""
+              j_lqr5: float, j_cq: float, steps: dict[str, int],
+              optimal: dict[str, Any] | None = None) -> dict[str, Any]:
+    """One row of the table: ``sums`` (one summary per seed) with the final J of ``final``; ``optimal``:
+    the summary of the system's known optimal controller through the filter, if it has one."""
     finals = [final_j(s, final) for s in sums]
     counts = [s["counts"] for s in sums]
     row = {
@@ -202,6 +207,9 @@ def table_row(env: str, name: str, sums: list[dict[str, Any]], final: str, lqr: 
         row["ratio_star"] = [total_ratio(s, final) for s in sums]
         row["ratio_star_at"] = [total_ratio_at(s, NCT_STAR_AT, j_star5) for s in sums]
         row["lqr_star"] = total_ratio(lqr)
+        if optimal is not None:
+            row["optimal_star"] = total_ratio(optimal)
+            row["optimal_moved"] = float(np.mean(optimal["final"]["per_episode"]["intervention_rate"]))
     selected = [s["selection"]["step"] for s in sums if s.get("selection") and final == "final"]
     if selected:
         row["selected_steps"] = selected
@@ -219,6 +227,7 @@ def reduce(out: Path, names: list[str], keys: dict, steps: dict[str, int]) -> di
         if lqr is None or cq is None:
             continue
         j_lqr, j_lqr5, j_cq = baseline_j(lqr), baseline_j(lqr, EVAL_EPISODES), baseline_j(cq)
+        optimal = load_summary(out, keys[(env, "optimal")][0]) if (env, "optimal") in keys else None
         env_rows = []
         for name in names:
             sums = [s for k in keys.get((env, name), []) if (s := load_summary(out, k)) is not None]
@@ -227,7 +236,7 @@ def reduce(out: Path, names: list[str], keys: dict, steps: dict[str, int]) -> di
             # a run with policy selection also reports its last policy (same training, same starts)
             for final, label in (("final", name), ("final_last", f"{name}, last policy")):
                 if all(final in s for s in sums):
-                    env_rows.append(table_row(env, label, sums, final, lqr, j_lqr, j_lqr5, j_cq, steps))
+                    env_rows.append(table_row(env, label, sums, final, lqr, j_lqr, j_lqr5, j_cq, steps, optimal))
         rows[env] = env_rows
     return rows
 
@@ -273,7 +282,11 @@ def render(rows: dict[str, Any], out_md: Path, fig: Path, argv: list[str], log: 
         lines += [f"## {env}", "",
                   f"J_LQR = {r0['J_LQR']:.3g} ({FINAL_EPISODES} starts), {r0['J_LQR5']:.3g} ({EVAL_EPISODES} starts); "
                   f"CLF-QP on a zero proposal: {r0['J_clfqp']:.3g}."
-                  + (f" LQR J/J* = {r0['lqr_star']:.3f}." if env == "nct" else ""), ""]
+                  + (f" LQR J/J* = {r0['lqr_star']:.3f}." if env == "nct" else "")
+                  + (f" The optimal controller u* = -(cos 2x1 + 2) x2 through the filter: J_total / J* = "
+                     f"{r0['optimal_star']:.3f}, {100 * r0['optimal_moved']:.1f} % of its commands moved by the "
+                     "filter (the target J_total / J* <= 1.10 lies inside the CLF condition)."
+                     if "optimal_star" in r0 else ""), ""]
         head = ["variant", "seeds", "steps", *[f"J @ {c / 1000:g}k" for c in cps], "final J", "final J / J_LQR",
                 "seeds <= J_LQR"]
         if env == "nct":

@@ -1,4 +1,5 @@
-"""Baseline controllers: LQR, the CLF-QP on a zero reference, and random proposals through the filter.
+"""Baseline controllers: LQR, the CLF-QP on a zero reference, random proposals through the filter, and
+a system's known optimal controller through the filter.
 
 Every controller maps the physical state to a physical command and can be reset between
 episodes (:class:`Controller`). Controllers that run the CLF-QP filter also take the state the
@@ -27,7 +28,7 @@ from sacclf_core.safety.filter import CLFQPFilter, FilterResult
 from sacclf_core.systems.base import ControlAffineSystem
 from sacclf_core.validation import check_choice
 
-CONTROLLERS = ("lqr", "clf-qp", "random-filtered")
+CONTROLLERS = ("lqr", "clf-qp", "random-filtered", "optimal")
 
 
 @runtime_checkable
@@ -107,6 +108,32 @@ class RandomController:
         self._rng = np.random.default_rng(self.seed)
 
 
+class OptimalController:
+    """u = sat(u*(x)): a system's known optimal controller (``system.optimal_control``), saturated to
+    the actuator box. NCT has one: u* = -(cos(2 x1) + 2) x2, the minimiser of its total cost.
+
+    Raises:
+        ConfigError: the system has no ``optimal_control``.
+    """
+
+    name = "optimal"
+
+    def __init__(self, system: ControlAffineSystem) -> None:
+        law = getattr(system, "optimal_control", None)
+        if not callable(law):
+            raise ConfigError(f"controller 'optimal' needs a system with a known optimal controller "
+                              f"(optimal_control(x)); {system.name} has none: use 'lqr', 'clf-qp' or 'random-filtered'")
+        self._law = law
+        self._lo = np.asarray(system.action_low, dtype=np.float64)
+        self._hi = np.asarray(system.action_high, dtype=np.float64)
+
+    def __call__(self, x: np.ndarray) -> np.ndarray:
+        return np.clip(self._law(np.asarray(x, dtype=np.float64)), self._lo, self._hi)
+
+    def reset(self) -> None:
+        """Stateless: nothing to reset."""
+
+
 class FilteredController:
     """A proposing controller whose every command passes a :class:`CLFQPFilter`.
 
@@ -151,20 +178,27 @@ def make_controller(
     """Build a baseline by name.
 
     Args:
-        name: ``"lqr"``, ``"clf-qp"`` (the filter on a zero reference) or ``"random-filtered"``
-            (uniform random proposals through the filter).
+        name: ``"lqr"``, ``"clf-qp"`` (the filter on a zero reference), ``"random-filtered"``
+            (uniform random proposals through the filter) or ``"optimal"`` (the system's known optimal
+            controller through the filter; NCT only among the built-in systems).
         system: the nominal model.
         clf: the CLF (its K for LQR, its P for the filter).
         params: filter parameters (filtered controllers only); default :class:`FilterParams`.
         dt: control period the filter's adaptation assumes; default the system's.
         seed: seed of the random proposals.
+
+    Raises:
+        ConfigError: unknown name, or ``"optimal"`` for a system without a known optimal controller.
     """
     check_choice("controller", name, CONTROLLERS)
     if name == "lqr":
         return LQRController(system, clf)
+    proposer = OptimalController(system) if name == "optimal" else None
     flt = CLFQPFilter(system, clf, params, dt=dt)
     if name == "clf-qp":
         return FilteredController(ZeroController(system), flt, name="clf-qp")
+    if proposer is not None:
+        return FilteredController(proposer, flt, name="optimal")
     return FilteredController(RandomController(system, seed), flt, name="random-filtered")
 
 
@@ -173,6 +207,7 @@ __all__ = [
     "Controller",
     "FilteredController",
     "LQRController",
+    "OptimalController",
     "RandomController",
     "ZeroController",
     "make_controller",

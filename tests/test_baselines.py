@@ -51,6 +51,24 @@ def test_lqr_is_near_optimal_close_to_the_origin() -> None:
     assert cost == pytest.approx(NCT.optimal_value(x0), rel=0.02)
 
 
+def test_the_optimal_controller_passes_the_paper_filter_untouched_at_the_optimal_cost() -> None:
+    """NCT's u* meets the paper's Table 1 CLF condition everywhere on its path: the filter applies
+    its commands as proposed and the total cost is V*(x0) (2 % for the zero-order hold of 0.05 s)."""
+    sys = make_system("nct")
+    params = FilterParams(eta0=0.1, omega_eta=0.0, k_eps=1e8, beta=0.0)
+    for x0 in ([1.0, -1.5], [-0.8, 0.9], [0.3, 1.2]):
+        ro = rollout("nct", make_controller("optimal", sys, design_clf(sys), params), seconds=20.0, x0=np.array(x0))
+        np.testing.assert_array_equal(ro.u, ro.u_rl)
+        np.testing.assert_allclose(ro.u[:, 0], [-(np.cos(2 * x[0]) + 2) * x[1] for x in ro.x[:-1]])
+        assert pytest.approx(NCT.optimal_value(np.array(x0)), rel=0.02) == ro.J
+
+
+def test_optimal_is_refused_for_a_system_without_a_known_optimum() -> None:
+    sys = make_system("satellite")
+    with pytest.raises(ConfigError, match=r"controller 'optimal'.*satellite has none"):
+        make_controller("optimal", sys, design_clf(sys))
+
+
 def test_rollout_records_the_filter_and_is_reproducible() -> None:
     sys = make_system("satellite")
     clf = design_clf(sys)
@@ -74,7 +92,8 @@ def test_rollout_refuses_bad_arguments() -> None:
         rollout("nct", LQRController(sys, design_clf(sys)), seconds=-1)
     with pytest.raises(ConfigError, match=r"filter.dt must equal the env's dt = 0.05 s, got 0.01"):
         rollout("nct", LQRController(sys, design_clf(sys)), filter=CLFQPFilter(sys, design_clf(sys), dt=0.01))
-    with pytest.raises(ConfigError, match="controller must be one of 'lqr', 'clf-qp', 'random-filtered', got 'pid'"):
+    with pytest.raises(ConfigError,
+                       match="controller must be one of 'lqr', 'clf-qp', 'random-filtered', 'optimal', got 'pid'"):
         make_controller("pid", sys, design_clf(sys))
 
 

@@ -5,6 +5,7 @@ Examples::
     sacclf simulate --env satellite --controller lqr --seconds 30 --plot out.png
     sacclf simulate --env nct --controller clf-qp --eta0 0.5 --plot nct.png
     sacclf simulate --env nct --controller random-filtered --bias both --omega-eta 1 --plot adapt.png
+    sacclf simulate --env nct --controller optimal --seconds 10
 """
 
 from __future__ import annotations
@@ -26,15 +27,16 @@ def _float(text: str) -> float:
 
 def register(subparsers: Any) -> None:
     p = subparsers.add_parser(
-        "simulate", help="run LQR / CLF-QP / random-filtered in closed loop and plot it",
+        "simulate", help="run LQR / CLF-QP / random-filtered / optimal in closed loop and plot it",
         description="Simulate a baseline controller on the true plant (with the chosen bias), print the cost J "
                     "and optionally save a figure of the states, V(e), eta(t) and the commands.",
     )
     p.add_argument("--env", default="satellite", metavar="SYSTEM",
                    help="system: nct, satellite or a user's System subclass as module:Class (default satellite)")
-    p.add_argument("--controller", choices=["lqr", "clf-qp", "random-filtered"], default="lqr",
+    p.add_argument("--controller", choices=["lqr", "clf-qp", "random-filtered", "optimal"], default="lqr",
                    help="lqr: u = sat(-K e); clf-qp: the filter on u_rl = 0; random-filtered: uniform random "
-                        "proposals through the filter (default lqr)")
+                        "proposals through the filter; optimal: the system's known optimal controller (NCT: "
+                        "u* = -(cos 2x1 + 2) x2) through the filter (default lqr)")
     p.add_argument("--seconds", type=_float, default=30.0, help="simulated time in s (default 30)")
     p.add_argument("--seed", type=int, default=0, help="seed of the initial state and random proposals (default 0)")
     p.add_argument("--x0", type=_float, nargs="+", metavar="X", help="initial physical state instead of a random one")

@@ -249,9 +249,10 @@ def baseline_summary(task: Any) -> dict[str, Any]:
     """Evaluate an untrained baseline of :mod:`sacclf_core.baselines` from the shared start states.
 
     ``"lqr"`` runs u = sat(-K e) unfiltered (the CLF only measured); ``"clf-qp"`` proposes u = 0
-    and lets the run's CLF-QP filter (same parameters as the trained runs) decide the command.
+    and lets the run's CLF-QP filter (same parameters as the trained runs) decide the command;
+    ``"optimal"`` proposes the system's known optimal controller (NCT's u*) to that filter.
     """
-    from sacclf_core.baselines import LQRController, ZeroController
+    from sacclf_core.baselines import LQRController, OptimalController, ZeroController
     from sacclf_core.config import RunConfig
     from sacclf_core.evaluation import state_feedback_controller
     from sacclf_core.training.build import build_clf, build_system
@@ -261,10 +262,11 @@ def baseline_summary(task: Any) -> dict[str, Any]:
     if task.controller == "lqr":
         ctrl = state_feedback_controller(LQRController(system, build_clf(system, config.clf)))
         final = traced_rollouts(ctrl, config, episodes=task.eval_episodes, use_filter=False)
-    elif task.controller == "clf-qp":
-        ctrl = state_feedback_controller(ZeroController(system))
-        final = traced_rollouts(ctrl, config, episodes=task.eval_episodes, use_filter=True)
+    elif task.controller in ("clf-qp", "optimal"):
+        proposer = ZeroController(system) if task.controller == "clf-qp" else OptimalController(system)
+        final = traced_rollouts(state_feedback_controller(proposer), config, episodes=task.eval_episodes,
+                                use_filter=True)
     else:
-        raise ValueError(f"controller must be 'lqr' or 'clf-qp', got {task.controller!r}")
+        raise ValueError(f"controller must be 'lqr', 'clf-qp' or 'optimal', got {task.controller!r}")
     return {"config": config.to_dict(), "controller": task.controller, "final": final, "trace": final.pop("trace"),
             "wall_time_s": 0.0}
