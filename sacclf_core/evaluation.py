@@ -217,10 +217,35 @@ def rollout_episodes(controller: EnvController, env: gym.Env, *, episodes: int, 
 
 
 def policy_controller(model: Any) -> EnvController:
-    """The deterministic action of a policy with an SB3-style ``predict(obs, deterministic=True)``."""
+    """The deterministic action of a policy with an SB3-style ``predict(obs, deterministic=True)``.
+
+    For an SB3 model with a Box action space the action is computed as ``policy.predict`` computes
+    it (the same operations, so the same numbers) without its per-call switch of every module to
+    evaluation mode: that switch walks the whole module tree and took about half of an
+    evaluation's time. The switch is made here when the policy is in training mode, which a
+    gradient step between two calls puts it in.
+    """
+    policy = getattr(model, "policy", None)
+    box = getattr(getattr(policy, "action_space", None), "shape", None) is not None and hasattr(policy, "_predict")
+    if not box or not isinstance(policy.action_space, gym.spaces.Box):
+        def predict(obs: np.ndarray, env: gym.Env) -> np.ndarray:
+            action, _ = model.predict(obs, deterministic=True)
+            return np.asarray(action, dtype=np.float64)
+        return predict
+
+    import torch
+
+    space = policy.action_space
+
     def act(obs: np.ndarray, env: gym.Env) -> np.ndarray:
-        action, _ = model.predict(obs, deterministic=True)
-        return np.asarray(action, dtype=np.float64)
+        if policy.training:
+            policy.set_training_mode(False)
+        obs_tensor, vectorized = policy.obs_to_tensor(obs)
+        with torch.no_grad():
+            actions = policy._predict(obs_tensor, deterministic=True)
+        actions = actions.cpu().numpy().reshape((-1, *space.shape))
+        actions = policy.unscale_action(actions) if policy.squash_output else np.clip(actions, space.low, space.high)
+        return np.asarray(actions if vectorized else actions.squeeze(axis=0), dtype=np.float64)
     return act
 
 
