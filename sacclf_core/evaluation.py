@@ -223,7 +223,8 @@ def policy_controller(model: Any) -> EnvController:
     it (the same operations, so the same numbers) without its per-call switch of every module to
     evaluation mode: that switch walks the whole module tree and took about half of an
     evaluation's time. The switch is made here when the policy is in training mode, which a
-    gradient step between two calls puts it in.
+    gradient step between two calls puts it in. A SAC actor's deterministic action, tanh of its
+    Gaussian's mean, is taken without building the distribution.
     """
     policy = getattr(model, "policy", None)
     box = getattr(getattr(policy, "action_space", None), "shape", None) is not None and hasattr(policy, "_predict")
@@ -234,15 +235,24 @@ def policy_controller(model: Any) -> EnvController:
         return predict
 
     import torch
+    from stable_baselines3.common.distributions import SquashedDiagGaussianDistribution
 
     space = policy.action_space
+    actor = getattr(policy, "actor", None)
+    # SAC's deterministic action is tanh of the Gaussian's mean: taken directly, without building
+    # the distribution object whose mode it is
+    squashed_mean = (isinstance(getattr(actor, "action_dist", None), SquashedDiagGaussianDistribution)
+                     and not getattr(actor, "use_sde", True))
 
     def act(obs: np.ndarray, env: gym.Env) -> np.ndarray:
         if policy.training:
             policy.set_training_mode(False)
         obs_tensor, vectorized = policy.obs_to_tensor(obs)
         with torch.no_grad():
-            actions = policy._predict(obs_tensor, deterministic=True)
+            if squashed_mean:
+                actions = torch.tanh(actor.get_action_dist_params(obs_tensor)[0])
+            else:
+                actions = policy._predict(obs_tensor, deterministic=True)
         actions = actions.cpu().numpy().reshape((-1, *space.shape))
         actions = policy.unscale_action(actions) if policy.squash_output else np.clip(actions, space.low, space.high)
         return np.asarray(actions if vectorized else actions.squeeze(axis=0), dtype=np.float64)

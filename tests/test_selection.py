@@ -108,3 +108,28 @@ def test_selection_is_on_by_default_and_off_in_the_paper_preset() -> None:
     assert RunConfig.for_env("nct").learn.select_every == 500
     assert RunConfig.preset("paper", "satellite").learn.select_every == 0
     assert RunConfig.from_dict({"env": {"name": "nct"}}).learn.select_every == 500
+
+
+@pytest.mark.parametrize("env", ["nct", "satellite"])
+def test_the_evaluation_controller_acts_exactly_as_predict(tmp_path: Path, env: str) -> None:
+    """Evaluations (curves, selection, final) use :func:`policy_controller`, which skips predict's
+    per-call mode switch and the distribution object: its actions are predict's, to the bit, also
+    right after a gradient step has put the policy back in training mode."""
+    import numpy as np
+
+    from sacclf_core.evaluation import policy_controller
+
+    runner = Runner(RunConfig.for_env(env).with_overrides([*BASE, "total_steps=40", "env.horizon=20"]), tmp_path)
+    runner.run()
+    model, act = runner.model, policy_controller(runner.model)
+    obs = [runner.env.observation_space.sample() for _ in range(25)]
+    for i, o in enumerate(obs):
+        if i % 10 == 5:
+            model.train(gradient_steps=1, batch_size=8)
+            assert model.policy.training
+        ours = act(o, runner.env)
+        ref = np.asarray(model.predict(o, deterministic=True)[0], dtype=np.float64)
+        assert ours.shape == ref.shape == model.action_space.shape
+        np.testing.assert_array_equal(ours, ref)
+    np.testing.assert_array_equal(act(np.stack(obs), runner.env),
+                                  model.predict(np.stack(obs), deterministic=True)[0].astype(np.float64))
