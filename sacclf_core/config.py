@@ -223,7 +223,9 @@ class LearnConfig(_Config):
             mean return. Training itself is unchanged. Default 500 (measured on both systems,
             ``benchmarks/results/learning.md``: on the satellite the last policy drifts away from
             the best one); 0 turns it off (the final policy is the last). [0, inf).
-        select_episodes: episodes per selection evaluation. [1, 1000].
+        select_episodes: episodes per selection evaluation. Default 20 (measured on NCT with a
+            5,000-step budget, ``benchmarks/results/learning_nct5k.md``: with 5 the choice among
+            the evaluated policies was noisy enough to pick worse ones than the last). [1, 1000].
     """
 
     reward_scale: float = 1.0
@@ -233,7 +235,7 @@ class LearnConfig(_Config):
     filter_aware: bool = True
     lr_decay: float = 0.0
     select_every: int = 500
-    select_episodes: int = 5
+    select_episodes: int = 20
 
     def __post_init__(self) -> None:
         _set(self, "select_every", check_int("learn.select_every", self.select_every, low=0))
@@ -517,11 +519,14 @@ NEUTRAL_LATE_FIELDS: dict[tuple[str, str], Any] = {
 
 def key_view(config: dict[str, Any]) -> dict[str, Any]:
     """``config`` (a :meth:`RunConfig.to_dict`) without the :data:`NEUTRAL_LATE_FIELDS` at their
-    neutral value: what run keys hash."""
+    neutral value, and without ``learn.select_episodes`` where policy selection is off (it then
+    changes nothing): what run keys hash."""
     out = dict(config)
+    learn = out.get("learn")
+    inert = {("learn", "select_episodes")} if isinstance(learn, dict) and learn.get("select_every", 0) == 0 else set()
     for (section, name), neutral in NEUTRAL_LATE_FIELDS.items():
         part = out.get(section)
-        if isinstance(part, dict) and name in part and part[name] == neutral:
+        if isinstance(part, dict) and name in part and (part[name] == neutral or (section, name) in inert):
             out[section] = {k: v for k, v in part.items() if k != name}
     return out
 

@@ -174,6 +174,11 @@ def test_a_late_field_at_its_neutral_value_leaves_the_run_key_as_it_was() -> Non
     assert key_view(cfg) == before and task(cfg).key == task(before).key
     decayed = RunConfig.for_env("satellite").with_overrides(["learn.lr_decay=1"]).to_dict()
     assert task(decayed).key != task(cfg).key
+    # selection's episode count changes nothing while selection is off, and the run key says so
+    other = RunConfig.for_env("satellite").with_overrides(["learn.select_every=0", "learn.select_episodes=7"])
+    assert task(other.to_dict()).key == task(cfg).key
+    on = [RunConfig.for_env("satellite").with_overrides([f"learn.select_episodes={n}"]).to_dict() for n in (5, 20)]
+    assert len({task(on[0]).key, task(on[1]).key, task(cfg).key}) == 3
 
 
 def test_paper_preset_switches_every_mechanism_off_and_old_configs_keep_theirs() -> None:
