@@ -6,7 +6,8 @@ FROM python:3.11-slim
 ENV PYTHONDONTWRITEBYTECODE=1 \
     PYTHONUNBUFFERED=1 \
     PIP_DISABLE_PIP_VERSION_CHECK=1 \
-    SACCLF_STATIC_DIR=/opt/sacclf/static
+    SACCLF_STATIC_DIR=/opt/sacclf/static \
+    NUMBA_CACHE_DIR=/opt/sacclf/numba-cache
 
 # torch first and from the CPU index: the default wheel pulls several GB of CUDA libraries.
 RUN pip install --no-cache-dir torch==2.13.0 --index-url https://download.pytorch.org/whl/cpu
@@ -16,8 +17,12 @@ COPY pyproject.toml README.md ./
 COPY sacclf_core ./sacclf_core
 COPY app ./app
 COPY static ./static
+# The numba kernels are compiled now (about 45 s) into NUMBA_CACHE_DIR, which the user owns: a
+# container's first training run loads them in about a second instead of compiling them.
 RUN pip install --no-cache-dir . \
-    && useradd --create-home --uid 10001 --shell /usr/sbin/nologin sacclf
+    && useradd --create-home --uid 10001 --shell /usr/sbin/nologin sacclf \
+    && python -m sacclf_core.precompile \
+    && chown -R 10001 /opt/sacclf/numba-cache
 USER 10001
 WORKDIR /home/sacclf
 

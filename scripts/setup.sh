@@ -17,11 +17,4 @@ fi
 # Compile the numba kernels (the filter's step for the built-in systems, the filter-aware update's
 # projection) into their on-disk cache now (about 45 s once), so that the first dashboard run or
 # test process loads them in about a second instead of compiling them.
-.venv/bin/python -c "
-from sacclf_core import CLFQPFilter, design_clf, make_system
-from sacclf_core.training.projection import warm_up
-for name in ('nct', 'satellite'):
-    system = make_system(name)
-    CLFQPFilter(system, design_clf(system))
-warm_up()
-"
+.venv/bin/python -m sacclf_core.precompile

@@ -62,7 +62,14 @@ def test_dockerfile_has_what_the_image_needs() -> None:
     assert ("EXPOSE", "8080") in ins
     for needed in ("sacclf_core", "app", "static", "pyproject.toml"):
         assert any(w == "COPY" and needed in a for w, a in ins), f"{needed} is not copied into the image"
-    assert "SACCLF_STATIC_DIR=/opt/sacclf/static" in " ".join(a for w, a in ins if w == "ENV")
+    envs = " ".join(a for w, a in ins if w == "ENV")
+    assert "SACCLF_STATIC_DIR=/opt/sacclf/static" in envs
+    # the numba kernels are compiled at build time into a cache the user owns (not in site-packages,
+    # which the user cannot write, so numba would compile them again in every container)
+    assert "NUMBA_CACHE_DIR=/opt/sacclf/numba-cache" in envs
+    build = next(a for w, a in ins if w == "RUN" and "pip install --no-cache-dir ." in a)
+    assert build.index("pip install --no-cache-dir .") < build.index("python -m sacclf_core.precompile")
+    assert f"chown -R {users[-1]} /opt/sacclf/numba-cache" in build
     assert "--host" in _cmd() and _cmd()[_cmd().index("--host") + 1] == "0.0.0.0"
 
 
@@ -103,3 +110,17 @@ def test_the_cmd_serves_the_dashboard_and_stops_cleanly_on_sigterm(tmp_path: Pat
     assert (run / "checkpoints" / latest["dir"] / "model.zip").is_file()
 
 
+
+
+@pytest.mark.slow
+def test_precompile_fills_a_cache_that_the_next_process_loads_without_compiling(tmp_path: Path) -> None:
+    """What the image's build step does, into an empty NUMBA_CACHE_DIR: afterwards a new process
+    (the container's first run) writes nothing there, so it compiled nothing."""
+    env = {**os.environ, "NUMBA_CACHE_DIR": str(tmp_path / "cache")}
+    cmd = [sys.executable, "-m", "sacclf_core.precompile"]
+    subprocess.run(cmd, env=env, check=True, capture_output=True, timeout=900)
+    files = {p: p.stat().st_mtime_ns for p in (tmp_path / "cache").rglob("*") if p.is_file()}
+    assert any(p.suffix == ".nbi" for p in files) and any(p.suffix == ".nbc" for p in files)
+    out = subprocess.run(cmd, env=env, check=True, capture_output=True, text=True, timeout=900)
+    assert "numba kernels compiled or loaded" in out.stdout
+    assert {p: p.stat().st_mtime_ns for p in (tmp_path / "cache").rglob("*") if p.is_file()} == files
