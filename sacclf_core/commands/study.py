@@ -3,9 +3,9 @@
 Examples::
 
     sacclf study clf-design --profile quick --out results/quick
-    sacclf study all --profile paper --seeds 3 --workers 2 --out docs/results/paper
+    sacclf study all --profile paper --workers 2 --out docs/results/paper5 --page docs/RESULTS.md
     sacclf study adaptive --profile paper --backend ray --address auto        # on a Ray cluster
-    sacclf study all --profile paper --out docs/results/paper --render-only   # redraw from summaries
+    sacclf study all --profile paper --out docs/results/paper5 --page docs/RESULTS.md --render-only
 
 Runs that share a configuration are run once; a stopped study resumes where it stopped (runs
 with a summary in ``OUT/summaries`` are skipped).
@@ -19,6 +19,8 @@ from pathlib import Path
 from typing import Any
 
 STUDY_CHOICES = ("clf-design", "adaptive", "smoothing", "safety", "all")
+#: Where the runs of ``sacclf bench learning`` keep their summaries: the budget estimate's references.
+DEFAULT_REFERENCES = Path("benchmarks") / "results" / "learning" / "summaries"
 
 
 def _int_in(low: int, high: int) -> Any:
@@ -59,10 +61,17 @@ def register(subparsers: Any) -> None:
     p.add_argument("--out", type=Path, help="output directory (default results/studies/<profile>)")
     p.add_argument("--render-only", action="store_true",
                    help="run nothing; redraw figures and tables from the summaries in --out")
+    p.add_argument("--page", type=Path, metavar="MARKDOWN",
+                   help="rewrite the studies block ('<!-- studies:begin' ... '<!-- studies:end -->') of this page "
+                        "from the summaries: configurations, budgets, headline, figures, tables, verdicts")
+    p.add_argument("--references", type=Path, action="append", metavar="DIR",
+                   help="summaries directory of earlier runs for the page's budget estimate (repeatable; default "
+                        f"{DEFAULT_REFERENCES} when it exists)")
     p.set_defaults(run=run)
 
 
 def run(args: argparse.Namespace) -> int:
+    from sacclf_core.errors import ConfigError
     from sacclf_core.studies import run_studies
     from sacclf_core.studies.backends import make_backend
 
@@ -72,10 +81,18 @@ def run(args: argparse.Namespace) -> int:
         mark = "FAILED" if outcome.status == "failed" else f"{outcome.wall_time:6.1f} s"
         print(f"[{done}/{total}] {task.name:<40} {mark}", flush=True)
 
+    references = args.references or ([DEFAULT_REFERENCES] if DEFAULT_REFERENCES.is_dir() else [])
+    for ref in references:
+        if not ref.is_dir():
+            raise ConfigError(f"--references must be a directory of summaries, got {str(ref)!r}")
+    command = " ".join(["sacclf study", args.name, "--profile", args.profile,
+                        *(["--seeds", str(args.seeds)] if args.seeds else []),
+                        "--workers", str(args.workers or 1), "--out", out.as_posix(),
+                        *(["--page", args.page.as_posix()] if args.page else [])])
     backend = make_backend(args.backend, workers=args.workers, address=args.address)
     results = run_studies([args.name], args.profile, out_dir=out, seeds=args.seeds, workers=args.workers or 1,
                           run=not args.render_only, progress=progress, backend=backend, retries=args.retries,
-                          envs=args.env)
+                          envs=args.env, page=args.page, references=references, command=command)
     missing = 0
     for name, res in results.items():
         missing += res.missing

@@ -40,11 +40,14 @@ from sacclf_core.config import key_view
 from sacclf_core.errors import ConfigError
 from sacclf_core.studies.backends import ClusterLostError
 from sacclf_core.studies.executor import Outcome, RunsStopped, Task, execute, load_summary
+from sacclf_core.studies.tasks import unique_tasks
 from sacclf_core.studies.spec import (
+    CONFIGS,
     ENVS,
     PROFILES,
     STUDY_NAMES,
     Profile,
+    RunSpec,
     Study,
     build_study,
     check_study_name,
@@ -68,6 +71,9 @@ class StudyResult:
     tables: list[Path] = field(default_factory=list)
     rows: list[dict[str, Any]] = field(default_factory=list)
     missing: int = 0  # runs without a summary (failed or not run)
+    study: Study | None = None
+    trained: dict[str, dict[str, list[dict[str, Any]]]] = field(default_factory=dict)  # env -> label -> summaries
+    base: dict[str, dict[str, list[dict[str, Any]]]] = field(default_factory=dict)  # the untrained baselines
 
 
 #: Scheduling offsets when several studies run together: a run of seed s of study S starts in
@@ -108,9 +114,7 @@ def study_tasks(study: Study, profile: Profile) -> tuple[list[Task], dict[tuple[
         tasks.append(task)
         keys.setdefault((spec.env, spec.variant), []).append(task.key)
     for b in study.baselines:
-        from sacclf_core.studies.spec import RunSpec
-
-        cfg = resolve(RunSpec(study.name, b.env, b.variant, 0, b.overrides), profile).to_dict()
+        cfg = resolve(RunSpec(study.name, b.env, b.variant, 0, b.overrides, config=b.config), profile).to_dict()
         task = baseline_task(cfg, b.controller, eval_episodes=profile.final_eval_episodes, name=f"{b.env}/{b.variant}")
         tasks.append(task)
         keys.setdefault((b.env, b.variant), []).append(task.key)
@@ -129,6 +133,9 @@ def run_studies(
     backend: RunBackend | None = None,
     retries: int = 0,
     envs: Sequence[str] | None = None,
+    page: Path | None = None,
+    references: Sequence[Path] = (),
+    command: str = "",
 ) -> dict[str, StudyResult]:
     """Run the named studies (``"all"`` for every one) and write their figures and tables.
 
@@ -145,9 +152,14 @@ def run_studies(
         retries: extra attempts of a failed run before it is reported as failed.
         envs: the systems to run the studies on; default both built-in ones (a user's system by
             its registered name or import path; it runs the NCT profile sizes).
+        page: a Markdown page whose studies block (:mod:`sacclf_core.studies.page`) is rewritten
+            from the summaries: configurations, budgets, headline, figures, tables, verdicts.
+        references: ``summaries`` directories of earlier runs, for the page's budget estimate.
+        command: the command line the page quotes as the way its results were made.
 
     Raises:
-        ConfigError: unknown study, system or profile, bad seeds or workers.
+        ConfigError: unknown study, system or profile, bad seeds or workers, a page without a
+            studies block.
     """
     chosen: list[str] = []
     for n in names:
@@ -157,6 +169,10 @@ def run_studies(
     if not isinstance(workers, int) or isinstance(workers, bool) or not 1 <= workers <= 64:
         raise ConfigError(f"workers must be an integer in [1, 64], got {workers!r}")
     out_dir = Path(out_dir)
+    if page is not None:
+        from sacclf_core.studies.page import check_page
+
+        check_page(page)  # before any run, not after hours of them
     env_names = ENVS if envs is None else tuple(envs)
     studies = {n: build_study(n, n_seeds, env_names) for n in chosen}
     all_tasks: list[Task] = []
@@ -180,6 +196,12 @@ def run_studies(
     wall = time.perf_counter() - t0
     results = {n: render_study(st, keys[n], out_dir) for n, st in studies.items()}
     _write_manifest(out_dir, prof, n_seeds, chosen, workers, wall, outcomes, run)
+    if page is not None:
+        from sacclf_core.studies.page import studies_section, write_page
+
+        write_page(page, studies_section(results, profile=prof, out_dir=out_dir, page=Path(page),
+                                         tasks=unique_tasks(all_tasks), references=references, workers=workers,
+                                         command=command))
     return results
 
 
@@ -223,8 +245,9 @@ def render_study(study: Study, keys: dict[tuple[str, str], list[str]], out_dir: 
     from sacclf_core.studies import figures, report
     from sacclf_core.studies.analysis import table_row
 
-    res = StudyResult(study.name)
+    res = StudyResult(study.name, study=study)
     trained, base, res.missing = _group(study, keys, out_dir)
+    res.trained, res.base = trained, base
     if res.missing:
         log.warning("study %s: %d run(s) have no summary yet; tables and figures show the rest",
                     study.name, res.missing)
@@ -239,8 +262,12 @@ def render_study(study: Study, keys: dict[tuple[str, str], list[str]], out_dir: 
     safety = study.name == "safety"
     rows = {"safety": ("cost", "eval", "viol", "cumviol"), "adaptive": ("cost", "eval", "viol", "eta"),
             "smoothing": ("cost", "eval", "smooth")}.get(study.name, ("cost", "eval", "viol"))
-    res.figures.append(figures.learning_curves(trained, d / f"{study.name}_curves.png", title=study.title,
-                                               rows=rows, baselines=base if safety else None))
+    for config in CONFIGS:
+        mine = _of_config(study, trained, {config})
+        if mine:
+            res.figures.append(figures.learning_curves(
+                mine, d / f"{study.name}_{config}_curves.png", title=f"{study.title}: {config} configuration",
+                rows=rows, baselines=_of_config(study, base, {config, ""}) if safety else None))
     if study.name == "smoothing":
         res.figures.append(figures.command_traces(trained, d / "smoothing_traces.png",
                                                   title="Applied commands of the final policies (first evaluation "
@@ -261,6 +288,14 @@ def render_study(study: Study, keys: dict[tuple[str, str], list[str]], out_dir: 
     res.tables.append(report.write_markdown(res.rows, d / f"{study.name}_table.md", title=study.title,
                                             with_ratio=safety, with_early=safety))
     return res
+
+
+def _of_config(study: Study, groups: dict[str, dict[str, list[dict[str, Any]]]], configs: set[str]
+               ) -> dict[str, dict[str, list[dict[str, Any]]]]:
+    """``groups`` with only the variants of ``configs`` (``""``: the controllers of no configuration)."""
+    out = {env: {lab: runs for lab, runs in vs.items() if study.roles.get(lab, ("", ""))[0] in configs}
+           for env, vs in groups.items()}
+    return {env: vs for env, vs in out.items() if vs}
 
 
 def _write_manifest(out_dir: Path, prof: Profile, seeds: int, names: list[str], workers: int, wall: float,

@@ -43,6 +43,15 @@ def _pct(v: float) -> str:
 def write_markdown(rows: Sequence[dict[str, Any]], path: Path, *, title: str, with_ratio: bool = False,
                    with_early: bool = False) -> Path:
     """A Markdown table: J mean +- std, violation and slack rates, smoothness, eta range, wall time."""
+    lines = [f"**{title}**", "", *table_lines(rows, with_ratio=with_ratio, with_early=with_early)]
+    lines += ["", "Column meanings: " + "; ".join(f"`{k}`: {v}" for k, v in TABLE_COLUMNS.items()) + ".", ""]
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text("\n".join(lines))
+    return path
+
+
+def table_lines(rows: Sequence[dict[str, Any]], *, with_ratio: bool = False, with_early: bool = False) -> list[str]:
+    """The lines of the Markdown table of :func:`write_markdown` (header, rule, one line a row)."""
     head = ["system", "variant", "seeds", "J (mean ± std)"]
     if with_ratio:
         head.append("J/J* (NCT)")
@@ -50,7 +59,7 @@ def write_markdown(rows: Sequence[dict[str, Any]], path: Path, *, title: str, wi
         head += ["violations, first 1,000 steps", "V rose, first 1,000 steps", "V rose, training"]
     head += ["violations, training", "violations, final eval", "slack steps, training", "slack/episode, final",
              "mean abs du, final", "mean abs du, training", "eta range [1/s]", "wall s/run"]
-    lines = [f"**{title}**", "", "| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for r in rows:
         J = f"{_fmt(r['J_mean'], 4)} ± {_fmt(r['J_std'], 2)}" if math.isfinite(r["J_mean"]) else ""
         cells = [r["env"], r["variant"], str(r["seeds"]), J]
@@ -66,7 +75,4 @@ def write_markdown(rows: Sequence[dict[str, Any]], path: Path, *, title: str, wi
                   _fmt(r["slack_sum_final"]), _fmt(r["smoothness"]), _fmt(r["smoothness_train"]) or "–", eta,
                   _fmt(r["wall_s"], 3) if r["seeds"] and r["train_steps"] else "–"]
         lines.append("| " + " | ".join(cells) + " |")
-    lines += ["", "Column meanings: " + "; ".join(f"`{k}`: {v}" for k, v in TABLE_COLUMNS.items()) + ".", ""]
-    path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text("\n".join(lines))
-    return path
+    return lines

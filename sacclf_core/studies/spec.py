@@ -1,33 +1,42 @@
-"""What each study runs: profiles, variants and the run specifications built from them.
+"""What each study runs: profiles, configurations, variants and the run specifications built from them.
 
-A *study* is a list of :class:`RunSpec` (one per variant, environment and seed). A run spec
-resolves, with a :class:`Profile`, to a :class:`~sacclf_core.config.RunConfig`; runs whose
+A *study* is a list of :class:`RunSpec` (one per variant, configuration, environment and seed). A
+run spec resolves, with a :class:`Profile`, to a :class:`~sacclf_core.config.RunConfig`; runs whose
 resolved configurations are equal share one key (:func:`run_key`) and are run once, however many
 studies list them.
 
-The paper's hyper-parameter tables, with docs/ARCHITECTURE.md decision 4 applied (in Table 2's
+Every trained variant exists in two *configurations* (:data:`CONFIGS`), side by side:
+
+``paper``  ``RunConfig.preset("paper")`` (:data:`~sacclf_core.config.PAPER_OVERRIDES`): the paper's
+           QP, the *continuous* CLF condition ``Vdot(x, u) <= -eta V`` at the start of each step,
+           and SAC as the paper trained it (every learning mechanism of
+           :class:`~sacclf_core.config.LearnConfig` off, SB3's hyper-parameters).
+``ours``   :meth:`RunConfig.for_env <sacclf_core.config.RunConfig.for_env>`: the project's
+           defaults, the *sampled* CLF condition (V decreases over the whole held step) and the
+           learning mechanisms on.
+
+Both take the paper's filter tables, with docs/ARCHITECTURE.md decision 4 applied (in Table 2's
 satellite rows and in Table 3 the labels are swapped in the paper: *adaptive* means
 ``omega_eta > 0`` and *dampened* means ``beta > 0``):
 
-=========  ==========================  ========  ===========  =====
-study      variant                     eta0      omega_eta    beta
-=========  ==========================  ========  ===========  =====
-clf-design LQR CLF / unit CLF          0.1       0            0
-adaptive   NCT strict / slight         0.1/0.01  0 or 0.01    0
-adaptive   satellite strict / slight   0.3/0.03  0 or 0.01    0
-smoothing  without / with dampening    0.1       0            0 / 1
-=========  ==========================  ========  ===========  =====
+=========  ==========================  ========  ===============  =====
+study      variant                     eta0      omega_eta        beta
+=========  ==========================  ========  ===============  =====
+clf-design LQR CLF / unit CLF          0.1       0                0
+adaptive   NCT strict / slight         0.1/0.01  0, 0.01 or 1     0
+adaptive   satellite strict / slight   0.3/0.03  0, 0.01 or 1     0
+smoothing  without / with dampening    0.1       0                0 / 1
+safety     SAC-CLF, plain SAC (ours)   0.1       0                0
+=========  ==========================  ========  ===============  =====
 
-``K_eps = 1e8`` everywhere. The three paper studies use the paper's QP, the *continuous* CLF
-condition ``Vdot(x, u) <= -eta V`` at the start of each step (``filter.condition=continuous``);
-the safety study runs SAC-CLF with it and, where :class:`~sacclf_core.config.FilterParams` has
-the field, with the *sampled* condition (V decreases over the whole step), the project default.
+``K_eps = 1e8`` everywhere. ``omega_eta = 0.01`` is the paper's adaptation rate, a 100 s time
+constant against 10-20 s episodes; :data:`FAST_OMEGA` is a rate suited to the episode length.
 
 The paper does not say which model bias the adaptive study uses; we use :data:`ADAPTIVE_BIAS`
 (NCT ``"drift"``, satellite ``"both"``; see :mod:`sacclf_core.systems.nct` and
-:mod:`sacclf_core.systems.satellite`). The adaptive and safety
-studies also evaluate untrained baselines (LQR, and the CLF-QP filter on a zero reference, which
-shows what the filter alone does under each setting).
+:mod:`sacclf_core.systems.satellite`). The adaptive and safety studies also evaluate untrained
+baselines (LQR, and the CLF-QP filter of each configuration on a zero reference, which shows what
+the filter alone does under each setting).
 """
 
 from __future__ import annotations
@@ -44,12 +53,18 @@ from sacclf_core.validation import check_choice, check_int
 STUDY_NAMES = ("clf-design", "adaptive", "smoothing", "safety")
 PROFILE_NAMES = ("quick", "paper")
 ENVS = ("nct", "satellite")
+#: The two configurations every trained variant runs in (see the module's docstring).
+CONFIGS = ("paper", "ours")
+#: The CLF condition each configuration's filter enforces.
+CONDITION = {"paper": "continuous", "ours": "sampled"}
 
 #: Model-bias preset of the adaptive study, per system: NCT an unmodelled destabilising drift,
 #: the satellite a wrong inertia plus a constant disturbance torque.
 ADAPTIVE_BIAS = {"nct": "drift", "satellite": "both"}
-#: A fast adaptation (omega_eta in 1/s) evaluated, besides the paper's 0.01, on the untrained
-#: CLF-QP baseline of the adaptive study: 0.01 1/s is a 100 s time constant against 10-20 s episodes.
+#: The paper's adaptation rate omega_eta (1/s): a 100 s time constant against 10-20 s episodes.
+PAPER_OMEGA = 0.01
+#: A fast adaptation rate (1/s), a 1 s time constant, run beside the paper's in the adaptive study
+#: (trained variants and the untrained CLF-QP baseline).
 FAST_OMEGA = 1.0
 
 
@@ -61,20 +76,21 @@ class Profile:
         name: ``"quick"`` or ``"paper"``.
         total_steps: environment steps of training per system.
         horizon: episode length in steps per system (``None``: the environment's default).
-        net_arch: hidden layer sizes of actor and critics.
-        learning_starts: random-action steps before the first gradient update.
+        net_arch: hidden layer sizes of actor and critics (``None``: the configuration's own).
+        learning_starts: random-action steps before the first gradient update (``None``: the
+            configuration's own).
         eval_interval: training steps between evaluations of the deterministic policy.
-        eval_episodes: episodes per evaluation during training.
+        eval_episodes: episodes per evaluation during training (the first shared start states).
         final_eval_episodes: episodes of the final evaluation (fixed start states per system).
         seeds: default number of seeds.
-        sac: further ``sac.*`` overrides (``"sac.learning_rate=0.001"``).
+        sac: further ``sac.*`` overrides (``"sac.learning_rate=0.001"``), in both configurations.
     """
 
     name: str
     total_steps: dict[str, int]
     horizon: dict[str, int | None]
-    net_arch: tuple[int, ...]
-    learning_starts: int
+    net_arch: tuple[int, ...] | None
+    learning_starts: int | None
     eval_interval: dict[str, int]
     eval_episodes: int
     final_eval_episodes: int
@@ -86,9 +102,10 @@ class Profile:
         for env in ENVS:
             check_int(f"total_steps[{env}]", self.total_steps[env], low=1)
             check_int(f"eval_interval[{env}]", self.eval_interval[env], low=1)
-        check_int("learning_starts", self.learning_starts, low=0)
+        if self.learning_starts is not None:
+            check_int("learning_starts", self.learning_starts, low=0)
         check_int("eval_episodes", self.eval_episodes, low=1)
-        check_int("final_eval_episodes", self.final_eval_episodes, low=1)
+        check_int("final_eval_episodes", self.final_eval_episodes, low=self.eval_episodes)
         check_int("seeds", self.seeds, low=1, high=100)
 
 
@@ -105,19 +122,21 @@ PROFILES: dict[str, Profile] = {
         final_eval_episodes=2,
         seeds=1,
     ),
-    # Sized to finish on a shared 2-core machine with 2 workers; see docs/RESULTS.md for the
-    # learning curves that chose these numbers.
+    # 5 seeds of every trained variant in both configurations, sized to finish in about 2 hours on
+    # 2 quiet workers: the estimate and the learning curves behind these budgets are in
+    # sacclf_core/studies/budget.py and on the page (docs/RESULTS.md, "How these results were made").
+    # Evaluation as in benchmarks/learning_bench.py (5 shared starts every 500 steps), so that
+    # "steps to 1.2 J_LQR" has its resolution.
     "paper": Profile(
         name="paper",
-        total_steps={"nct": 8_000, "satellite": 4_000},
+        total_steps={"nct": 5_000, "satellite": 5_000},
         horizon={"nct": None, "satellite": None},
-        net_arch=(64, 64),
-        learning_starts=500,
-        eval_interval={"nct": 1_000, "satellite": 1_000},
-        eval_episodes=2,
-        final_eval_episodes=5,
-        seeds=3,
-        sac=("sac.learning_rate=0.001", "sac.batch_size=256"),
+        net_arch=None,
+        learning_starts=None,
+        eval_interval={"nct": 500, "satellite": 500},
+        eval_episodes=5,
+        final_eval_episodes=10,
+        seeds=5,
     ),
 }
 
@@ -139,10 +158,12 @@ class RunSpec:
     Attributes:
         study: the study that lists it.
         env: ``"nct"``, ``"satellite"`` or a user's system (registered name or import path).
-        variant: the label of its row in tables and its line in figures.
+        variant: the label of its row in tables and its line in figures (configuration included).
         seed: training seed.
-        overrides: dotted ``key=value`` overrides on top of the profile's base configuration.
+        overrides: dotted ``key=value`` overrides on top of the configuration and the profile.
         use_filter: train through the CLF-QP filter (``False``: plain SAC).
+        config: ``"ours"`` (:meth:`RunConfig.for_env`) or ``"paper"`` (``RunConfig.preset("paper")``).
+        role: the variant without its configuration (``"LQR CLF"``), what the verdicts compare.
     """
 
     study: str
@@ -151,6 +172,8 @@ class RunSpec:
     seed: int
     overrides: tuple[str, ...] = ()
     use_filter: bool = True
+    config: str = "ours"
+    role: str = ""
 
 
 @dataclass(frozen=True)
@@ -162,29 +185,49 @@ class BaselineSpec:
     variant: str
     controller: str  # "lqr" | "clf-qp"
     overrides: tuple[str, ...] = ()
+    config: str = "ours"
+    role: str = ""
 
 
 @dataclass(frozen=True)
 class Study:
-    """A study: its runs, its baselines and the variants in display order."""
+    """A study: its runs, its baselines and the variants in display order.
+
+    ``roles`` maps each variant label to its (configuration, role) pair.
+    """
 
     name: str
     title: str
     runs: tuple[RunSpec, ...]
     baselines: tuple[BaselineSpec, ...] = ()
     variants: dict[str, tuple[str, ...]] = field(default_factory=dict)  # env -> labels in order
+    roles: dict[str, tuple[str, str]] = field(default_factory=dict)  # label -> (config, role)
+
+    def label(self, config: str, role: str) -> str:
+        """The variant label of ``role`` in ``config`` (``KeyError`` when the study has none)."""
+        return next(lab for lab, cr in self.roles.items() if cr == (config, role))
 
 
-def _filter(eta0: float, omega: float = 0.0, beta: float = 0.0, condition: str = "continuous") -> tuple[str, ...]:
-    """Filter overrides; ``condition`` (continuous = the paper's QP) only where FilterParams has it."""
-    out = (f"filter.eta0={eta0}", f"filter.omega_eta={omega}", "filter.k_eps=100000000.0", f"filter.beta={beta}")
-    return (*out, f"filter.condition={condition}") if filter_has_condition() else out
+def variant_label(role: str, config: str | None) -> str:
+    """A table row's label: ``"LQR CLF (paper)"``; ``config=None`` for controllers of no configuration."""
+    return role if config is None else f"{role} ({config})"
 
 
-def _variants_clf_design(env: str) -> list[tuple[str, tuple[str, ...], bool]]:
+#: A variant of a study: (role, overrides, use_filter, configurations it runs in).
+Variant = tuple[str, tuple[str, ...], bool, tuple[str, ...]]
+#: A baseline of a study: (role, controller, overrides, configurations; ``()``: one, unlabelled).
+Baseline = tuple[str, str, tuple[str, ...], tuple[str, ...]]
+
+
+def _filter(eta0: float, omega: float = 0.0, beta: float = 0.0) -> tuple[str, ...]:
+    """Filter overrides of the paper's tables (the condition comes from the configuration)."""
+    return (f"filter.eta0={eta0}", f"filter.omega_eta={omega}", "filter.k_eps=100000000.0", f"filter.beta={beta}")
+
+
+def _variants_clf_design(env: str) -> list[Variant]:
     return [
-        ("LQR CLF", ("clf.method=lqr", *_filter(0.1)), True),
-        ("unit CLF", ("clf.method=unit", *_filter(0.1)), True),
+        ("LQR CLF", ("clf.method=lqr", *_filter(0.1)), True, CONFIGS),
+        ("unit CLF", ("clf.method=unit", *_filter(0.1)), True, CONFIGS),
     ]
 
 
@@ -206,58 +249,50 @@ def adaptive_bias(env: str) -> str:
     return presets[0]
 
 
-def _variants_adaptive(env: str) -> list[tuple[str, tuple[str, ...], bool]]:
+def adaptive_role(level: str, omega: float) -> str:
+    """The adaptive study's role label: ``"strict, constant"``, ``"slight, omega_eta=0.01"``."""
+    return f"{level}, constant" if omega == 0 else f"{level}, omega_eta={omega:g}"
+
+
+def adaptive_settings(env: str) -> list[tuple[str, float, float]]:
+    """(level, eta0, omega_eta) of every adaptive-study setting on ``env``, in display order."""
     strict, slight = (0.1, 0.01) if env == "nct" else (0.3, 0.03)
+    return [(level, eta0, omega) for level, eta0 in (("strict", strict), ("slight", slight))
+            for omega in (0.0, PAPER_OMEGA, FAST_OMEGA)]
+
+
+def _variants_adaptive(env: str) -> list[Variant]:
     bias = f"env.bias={adaptive_bias(env)}"
-    out = []
-    for level, eta0 in (("strict", strict), ("slight", slight)):
-        for kind, omega in (("constant", 0.0), ("adaptive", 0.01)):
-            out.append((f"{level}, {kind}", (bias, "clf.method=lqr", *_filter(eta0, omega)), True))
+    return [(adaptive_role(level, omega), (bias, "clf.method=lqr", *_filter(eta0, omega)), True, CONFIGS)
+            for level, eta0, omega in adaptive_settings(env)]
+
+
+def _baselines_adaptive(env: str) -> list[Baseline]:
+    """The CLF-QP on a zero reference under each adaptive-study setting and configuration, and LQR."""
+    bias = f"env.bias={adaptive_bias(env)}"
+    out: list[Baseline] = [(f"CLF-QP (zero ref.), {adaptive_role(level, omega)}", "clf-qp",
+                            (bias, "clf.method=lqr", *_filter(eta0, omega)), CONFIGS)
+                           for level, eta0, omega in adaptive_settings(env)]
+    strict = adaptive_settings(env)[0][1]
+    out.append(("LQR", "lqr", (bias, "clf.method=lqr", *_filter(strict)), ()))
     return out
 
 
-def _baselines_adaptive(env: str) -> list[tuple[str, str, tuple[str, ...]]]:
-    """The CLF-QP on a zero reference under each adaptive-study setting, and with fast adaptation."""
-    strict, slight = (0.1, 0.01) if env == "nct" else (0.3, 0.03)
-    bias = f"env.bias={adaptive_bias(env)}"
-    out = []
-    for level, eta0 in (("strict", strict), ("slight", slight)):
-        for kind, omega in (("constant", 0.0), ("adaptive", 0.01), (f"omega_eta={FAST_OMEGA:g}", FAST_OMEGA)):
-            out.append((f"CLF-QP (zero ref.), {level}, {kind}", "clf-qp",
-                        (bias, "clf.method=lqr", *_filter(eta0, omega))))
-    out.append(("LQR", "lqr", (bias, "clf.method=lqr", *_filter(strict))))
-    return out
-
-
-def _baselines_safety(env: str) -> list[tuple[str, str, tuple[str, ...]]]:
+def _baselines_safety(env: str) -> list[Baseline]:
     base = ("clf.method=lqr", *_filter(0.1))
-    out = [("LQR", "lqr", base), ("CLF-QP (zero ref.)", "clf-qp", base)]
-    if filter_has_condition():
-        out.append(("CLF-QP (zero ref., sampled)", "clf-qp", ("clf.method=lqr", *_filter(0.1, condition="sampled"))))
-    return out
+    return [("LQR", "lqr", base, ()), ("CLF-QP (zero ref.)", "clf-qp", base, CONFIGS)]
 
 
-def _variants_smoothing(env: str) -> list[tuple[str, tuple[str, ...], bool]]:
+def _variants_smoothing(env: str) -> list[Variant]:
     return [
-        ("without dampening", ("clf.method=lqr", *_filter(0.1, beta=0.0)), True),
-        ("with dampening", ("clf.method=lqr", *_filter(0.1, beta=1.0)), True),
+        ("without dampening", ("clf.method=lqr", *_filter(0.1, beta=0.0)), True, CONFIGS),
+        ("with dampening", ("clf.method=lqr", *_filter(0.1, beta=1.0)), True, CONFIGS),
     ]
 
 
-def filter_has_condition() -> bool:
-    """Whether :class:`FilterParams` has the ``condition`` field (continuous / sampled CLF test)."""
-    from sacclf_core.config import FilterParams
-
-    return "condition" in {f.name for f in dataclasses.fields(FilterParams)}
-
-
-def _variants_safety(env: str) -> list[tuple[str, tuple[str, ...], bool]]:
+def _variants_safety(env: str) -> list[Variant]:
     base = ("clf.method=lqr", *_filter(0.1))
-    out = [("SAC-CLF (continuous)", base, True)]
-    if filter_has_condition():
-        out.append(("SAC-CLF (sampled)", ("clf.method=lqr", *_filter(0.1, condition="sampled")), True))
-    out.append(("plain SAC", base, False))
-    return out
+    return [("SAC-CLF", base, True, CONFIGS), ("plain SAC", base, False, ("ours",))]
 
 
 _BUILDERS = {
@@ -272,7 +307,8 @@ _BUILDERS = {
 
 def build_study(name: str, seeds: int, envs: tuple[str, ...] = ENVS) -> Study:
     """The run specifications of study ``name`` for ``seeds`` seeds (0 .. seeds-1) on ``envs``
-    (default both built-in systems; a user's system by its name or import path).
+    (default both built-in systems; a user's system by its name or import path), every trained
+    variant in each of its configurations.
 
     Raises:
         ConfigError: unknown study or system, bad seed count.
@@ -284,16 +320,27 @@ def build_study(name: str, seeds: int, envs: tuple[str, ...] = ENVS) -> Study:
     runs: list[RunSpec] = []
     variants: dict[str, tuple[str, ...]] = {}
     baselines: list[BaselineSpec] = []
+    roles: dict[str, tuple[str, str]] = {}
     for env in envs:
-        vs = builder(env)
-        labels = [v[0] for v in vs]
-        for label, overrides, use_filter in vs:
-            runs += [RunSpec(name, env, label, s, overrides, use_filter) for s in range(seeds)]
-        for label, ctrl, overrides in base_builder(env) if base_builder else ():
-            baselines.append(BaselineSpec(name, env, label, ctrl, overrides))
-            labels.append(label)
+        labels: list[str] = []
+        for config in CONFIGS:
+            for role, overrides, use_filter, configs in builder(env):
+                if config in configs:
+                    label = variant_label(role, config)
+                    runs += [RunSpec(name, env, label, s, (*overrides, f"filter.condition={CONDITION[config]}"),
+                                     use_filter, config, role) for s in range(seeds)]
+                    labels.append(label)
+                    roles[label] = (config, role)
+        for role, ctrl, overrides, configs in base_builder(env) if base_builder else ():
+            for config in configs or ("ours",):
+                label = variant_label(role, config if configs else None)
+                baselines.append(BaselineSpec(name, env, label, ctrl,
+                                              (*overrides, f"filter.condition={CONDITION[config]}"), config, role))
+                labels.append(label)
+                roles[label] = (config if configs else "", role)
         variants[env] = tuple(labels)
-    return Study(name=name, title=title, runs=tuple(runs), baselines=tuple(baselines), variants=variants)
+    return Study(name=name, title=title, runs=tuple(runs), baselines=tuple(baselines), variants=variants,
+                 roles=roles)
 
 
 # ------------------------------------------------------------------------- resolution
@@ -329,8 +376,8 @@ def profile_overrides(profile: Profile, env: str) -> list[str]:
         f"total_steps={profile.total_steps[sized]}",
         f"eval_interval={profile.eval_interval[sized]}",
         f"eval_episodes={profile.eval_episodes}",
-        f"sac.net_arch={list(profile.net_arch)}",
-        f"sac.learning_starts={profile.learning_starts}",
+        *([] if profile.net_arch is None else [f"sac.net_arch={list(profile.net_arch)}"]),
+        *([] if profile.learning_starts is None else [f"sac.learning_starts={profile.learning_starts}"]),
         *profile.sac,
     ]
     h = profile.horizon.get(env)
@@ -340,10 +387,18 @@ def profile_overrides(profile: Profile, env: str) -> list[str]:
 
 
 def resolve(spec: RunSpec, profile: Profile) -> Any:
-    """The :class:`~sacclf_core.config.RunConfig` of ``spec`` under ``profile``."""
+    """The :class:`~sacclf_core.config.RunConfig` of ``spec`` under ``profile``: its configuration
+    (``RunConfig.for_env`` for ``"ours"``, ``RunConfig.preset("paper")`` for ``"paper"``), then the
+    profile's sizes, the spec's overrides and the study run settings.
+
+    Raises:
+        ConfigError: unknown configuration, or an override the configuration refuses.
+    """
     from sacclf_core.config import RunConfig
 
-    return RunConfig.for_env(spec.env).with_overrides([
+    check_choice("config", spec.config, CONFIGS)
+    base = RunConfig.preset("paper", spec.env) if spec.config == "paper" else RunConfig.for_env(spec.env)
+    return base.with_overrides([
         *profile_overrides(profile, spec.env), *spec.overrides, *STUDY_RUN_SETTINGS,
         f"seed={spec.seed}", f"use_filter={json.dumps(spec.use_filter)}",
     ])

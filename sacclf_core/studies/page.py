@@ -1,0 +1,360 @@
+"""The studies section of a results page (docs/RESULTS.md), written from the summaries alone.
+
+:func:`write_page` replaces what lies between :data:`BEGIN` and :data:`END` in the page with the
+section :func:`studies_section` writes: how the results were made (configurations, profile,
+machine, measured wall time, the budget estimate and the learning curves behind the budgets),
+the headline table, each study's figures and table, and one verdict per claim of the paper, per
+configuration and per system, with the rule that decided it (:mod:`sacclf_core.studies.verdicts`).
+Links are relative to the page, so the page cites only files of the repository.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+from collections.abc import Callable, Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from sacclf_core.errors import ConfigError
+from sacclf_core.studies import budget, report
+from sacclf_core.studies import verdicts as V
+from sacclf_core.studies.spec import CONFIGS, FAST_OMEGA, PAPER_OMEGA, Profile, adaptive_role
+
+BEGIN = "<!-- studies:begin (written by `sacclf study --page`; edit the code, not this block) -->"
+END = "<!-- studies:end -->"
+#: The level "steps to 1.2 J_LQR" counts to: the first evaluation at or below it.
+LQR_FACTOR = 1.2
+
+Grouped = dict[str, dict[str, list[dict[str, Any]]]]
+
+
+# --------------------------------------------------------------------------- numbers from summaries
+def per_seed(runs: Sequence[dict[str, Any]], value: Callable[[dict[str, Any]], float | None]) -> dict[int, float]:
+    """``{seed: value(summary)}`` of a variant's runs."""
+    out = {}
+    for s in runs:
+        v = value(s)
+        if v is not None:
+            out[int(s["config"]["seed"])] = float(v)
+    return out
+
+
+def final_j(s: dict[str, Any]) -> float | None:
+    return s["final"]["mean"].get("cost_J")
+
+
+def smoothness(s: dict[str, Any]) -> float | None:
+    return s["final"]["mean"].get("smoothness")
+
+
+def violation_rate(s: dict[str, Any]) -> float:
+    """Measured CLF violations over every training step from the first."""
+    return s["counts"]["violations"] / max(s["counts"]["steps"], 1)
+
+
+def steps_to(s: dict[str, Any], level: float) -> float:
+    """The first evaluation step whose J is at or below ``level`` (``inf``: never)."""
+    for st, j in zip(s["evals"]["step"], s["evals"]["cost_J"], strict=True):
+        if st is not None and j is not None and j <= level:
+            return float(st)
+    return math.inf
+
+
+def lqr_level(base: dict[str, list[dict[str, Any]]], episodes: int) -> float:
+    """J_LQR on the first ``episodes`` shared start states (those of the evaluations during training)."""
+    runs = base.get("LQR")
+    if not runs:
+        return math.nan
+    return float(np.mean(runs[0]["final"]["per_episode"]["cost_J"][:episodes]))
+
+
+def _j(base: dict[str, list[dict[str, Any]]], label: str) -> float:
+    runs = base.get(label)
+    return float(runs[0]["final"]["mean"]["cost_J"]) if runs else math.nan
+
+
+# --------------------------------------------------------------------------- the headline
+def headline_rows(results: dict[str, Any], profile: Profile) -> list[dict[str, Any]]:
+    """SAC-CLF (paper), SAC-CLF (ours) and plain SAC (ours) on each system, from the safety study."""
+    res = results.get("safety")
+    if res is None or res.study is None:
+        return []
+    rows = []
+    for env, vs in res.trained.items():
+        base = res.base.get(env, {})
+        level = LQR_FACTOR * lqr_level(base, profile.eval_episodes)
+        for role, config in (("SAC-CLF", "paper"), ("SAC-CLF", "ours"), ("plain SAC", "ours")):
+            runs = vs.get(f"{role} ({config})", [])
+            if not runs:
+                continue
+            c = [s["counts"] for s in runs]
+            rows.append({
+                "env": env, "controller": f"{role} ({config})", "seeds": len(runs),
+                "steps_to": [steps_to(s, level) for s in runs],
+                "viol_early": sum(x["early_violations"] for x in c) / max(sum(x["early_steps"] for x in c), 1),
+                "viol": per_seed(runs, violation_rate),
+                "slack": sum(x["slack_steps"] for x in c) / max(sum(x["steps"] for x in c), 1),
+                "J": per_seed(runs, final_j), "J_LQR": _j(base, "LQR"), "level": level,
+            })
+    return rows
+
+
+def headline_lines(rows: Sequence[dict[str, Any]]) -> list[str]:
+    lines = ["| system | controller | seeds | steps to 1.2 J_LQR, median (range) | violations, first 1,000 steps "
+             "| violations, whole run | QP needed slack | final J (mean ± std) | final J / J_LQR |",
+             "|---|---|---|---|---|---|---|---|---|"]
+    for r in rows:
+        m = V.mean_std(r["J"])[0]
+        ratio = m / r["J_LQR"] if r["J_LQR"] > 0 else math.nan
+        lines.append(f"| {r['env']} | {r['controller']} | {r['seeds']} | {V.fmt_steps(r['steps_to'])} | "
+                     f"{100 * r['viol_early']:.2f} % | {100 * V.mean_std(r['viol'])[0]:.2f} % | "
+                     f"{100 * r['slack']:.2f} % | {V.fmt_ms(r['J'])} | {ratio:.3g} |")
+    return lines
+
+
+# --------------------------------------------------------------------------- verdicts
+def _runs(res: Any, env: str, config: str, role: str) -> list[dict[str, Any]]:
+    return res.trained.get(env, {}).get(f"{role} ({config})", [])
+
+
+def _row(res: Any, env: str, label: str) -> dict[str, Any] | None:
+    return next((r for r in res.rows if r["env"] == env and r["variant"] == label), None)
+
+
+def verdict_rows(results: dict[str, Any], profile: Profile) -> list[dict[str, str]]:
+    """One verdict per claim of the paper, configuration and system, from the studies that ran."""
+    out: list[dict[str, str]] = []
+
+    def add(claim: str, config: str, env: str, j: V.Judgement, context: str = "") -> None:
+        if j.verdict != V.NO_DATA:
+            out.append({"claim": claim, "config": config, "env": env, "verdict": j.verdict, "rule": j.rule,
+                        "numbers": j.numbers, "context": context})
+
+    safety = results.get("safety")
+    for config in CONFIGS:
+        if (res := results.get("clf-design")) is not None:
+            for env in res.trained:
+                a, b = (per_seed(_runs(res, env, config, r), final_j) for r in ("LQR CLF", "unit CLF"))
+                alone = _j(safety.base.get(env, {}), f"CLF-QP (zero ref.) ({config})") if safety else math.nan
+                ctx = f"filter alone on a zero reference: J {alone:.3g}" if math.isfinite(alone) else ""
+                if env == "nct":
+                    add("CLF design, NCT: the LQR CLF and the unit CLF give similar costs", config, env,
+                        V.similar(a, b), ctx)
+                else:
+                    add(f"CLF design, {env}: the LQR CLF gives notably lower costs", config, env, V.lower(a, b), ctx)
+        if (res := results.get("adaptive")) is not None:
+            for env in res.trained:
+                for omega in (PAPER_OMEGA, FAST_OMEGA):
+                    js, labels, eta = [], [], []
+                    for level in ("strict", "slight"):
+                        a = per_seed(_runs(res, env, config, adaptive_role(level, omega)), final_j)
+                        b = per_seed(_runs(res, env, config, adaptive_role(level, 0.0)), final_j)
+                        js.append(V.lower_and_tighter(a, b) if env == "nct" else V.steadier(a, b))
+                        labels.append(level)
+                        r = _row(res, env, f"{adaptive_role(level, omega)} ({config})")
+                        if r and math.isfinite(r["eta_max"]):
+                            eta.append(f"{level} eta {r['eta_min']:.3g}-{r['eta_max']:.3g} 1/s")
+                    claim = ("markedly lower mean cost and a smaller spread" if env == "nct"
+                             else "a smaller cost reduction and a better stability (smaller spread)")
+                    add(f"Adaptive constraints (omega_eta = {omega:g} 1/s), {env}: {claim}", config, env,
+                        V.combine(js, labels), "; ".join(eta))
+        if (res := results.get("smoothing")) is not None:
+            for env in res.trained:
+                a, b = (per_seed(_runs(res, env, config, r), smoothness) for r in ("with dampening",
+                                                                                  "without dampening"))
+                ra, rb = (_row(res, env, f"{r} ({config})") for r in ("with dampening", "without dampening"))
+                ctx = (f"during training (exploring policy) mean abs(du) {ra['smoothness_train']:.3g} with vs "
+                       f"{rb['smoothness_train']:.3g} without" if ra and rb else "")
+                add(f"Vibration dampening reduces the command oscillations, {env}", config, env,
+                    V.lower(a, b, what="final mean abs(du)"), ctx)
+        if safety is not None:
+            heads = {(r["env"], r["controller"]): r for r in headline_rows(results, profile)}
+            for env in safety.trained:
+                me, plain = heads.get((env, f"SAC-CLF ({config})")), heads.get((env, "plain SAC (ours)"))
+                if me is None:
+                    continue
+                ctx = (f"first 1,000 steps {100 * me['viol_early']:.2f} %; QP needed slack on "
+                       f"{100 * me['slack']:.2f} % of steps")
+                add(f"SAC-CLF is safe during learning, {env}", config, env,
+                    V.safe(me["viol"], plain["viol"] if plain else {}), ctx)
+                if plain is not None:
+                    add(f"SAC-CLF is sample-efficient and outperforms plain SAC (ours), {env}", config, env,
+                        V.efficient(me["steps_to"], me["J"], plain["steps_to"], plain["J"]),
+                        f"J_LQR {me['J_LQR']:.3g}; level 1.2 J_LQR on the curves' starts {me['level']:.3g}")
+    claims = list(dict.fromkeys(r["claim"] for r in out))
+    return sorted(out, key=lambda r: claims.index(r["claim"]))  # the configurations of a claim side by side
+
+
+def verdict_lines(rows: Sequence[dict[str, str]]) -> list[str]:
+    lines = ["Runs are paired by seed; std is over seeds. Each verdict is decided by the rule beside it, from the "
+             "numbers beside it; the measured context is what explains a verdict that is not *reproduced*.", "",
+             "| paper's claim | configuration | verdict | the numbers that decide it | rule | measured context |",
+             "|---|---|---|---|---|---|"]
+    for r in rows:
+        lines.append(f"| {r['claim']} | {r['config']} | **{r['verdict']}** | {r['numbers']} | {r['rule']} | "
+                     f"{r['context']} |")
+    return lines
+
+
+# --------------------------------------------------------------------------- how the results were made
+def _rel(path: Path, page_dir: Path) -> str:
+    return Path(os.path.relpath(path.resolve(), page_dir.resolve())).as_posix()
+
+
+def _manifest(out_dir: Path) -> dict[str, Any]:
+    try:
+        return json.loads((out_dir / "manifest.json").read_text())
+    except (OSError, json.JSONDecodeError):
+        return {}
+
+
+def run_time_lines(results: dict[str, Any], out_dir: Path) -> list[str]:
+    """The measured wall time of the invocations that ran, and the machine's load during the runs."""
+    man = _manifest(out_dir)
+    ran = [i for i in man.get("invocations", []) if i.get("ran") and i.get("done")]
+    sums = {s["key"]: s for res in results.values() for g in (res.trained,) for vs in g.values()
+            for runs in vs.values() for s in runs}
+    loads = [v for s in sums.values() for v in (s.get("loadavg") or {}).values() if v is not None]
+    machine = man.get("machine", {})
+    lines = [f"**Machine.** {machine.get('cpus', '?')} CPUs ({machine.get('processor', '?')}), "
+             f"{machine.get('platform', '?')}, Python {machine.get('python', '?')}."]
+    if ran:
+        total = sum(i["wall_time_s"] for i in ran)
+        workers = sorted({i["workers"] for i in ran})
+        lines.append(f"**Measured wall time**: {total / 3600:.2f} h over {len(ran)} invocation(s) that trained "
+                     f"({ran[0]['time_utc']} to {ran[-1]['time_utc']} UTC, "
+                     f"{'/'.join(map(str, workers))} worker(s)), {sum(i['done'] for i in ran)} tasks run.")
+    else:
+        lines.append("**Measured wall time**: no invocation that trained is recorded in the manifest.")
+    if loads:
+        lines.append(f"The 1-minute load average at the start and end of the runs (each summary's `loadavg`) "
+                     f"ranged from {min(loads):.1f} to {max(loads):.1f}.")
+    return [" ".join(lines)]
+
+
+def budget_lines(tasks: Sequence[Any], profile: Profile, references: Sequence[Path], page_dir: Path,
+                 workers: int) -> list[str]:
+    """The estimate of the profile's wall time and the learning curves of the references at its budgets."""
+    refs = budget.read_references(references)
+    if not refs:
+        return ["No reference summaries were given (`--references`), so no estimate is shown."]
+    where = ", ".join(f"`{_rel(p, page_dir)}`" for p in references)
+    est = budget.estimate(tasks, refs, workers)
+    lines = [f"**Budget estimate** (before the run; {len(refs)} reference runs from {where}, "
+             "the per-step wall time of the quietest reference of the same cost; `sacclf_core/studies/budget.py`):",
+             "", *budget.format_estimate(est), ""]
+    cols = sorted({2_500, 10_000, 30_000, *profile.total_steps.values()})
+    lines += [f"**The learning curves at the budgets** (mean evaluation J of the references with the same "
+              f"configuration, on the same {profile.eval_episodes} shared start states, at the step shown; empty: "
+              "no reference ran that far):", "",
+              "| system | configuration | references | " + " | ".join(f"J @ {c:,}" for c in cols)
+              + " | change from the budget to the longest reference |", "|---|---|---|" + "---|" * (len(cols) + 1)]
+    seen = set()
+    for t in sorted((t for t in tasks if t.kind == "train"), key=lambda t: t.order):
+        key = (t.config["env"]["name"], budget.run_class(t.config))
+        if key in seen or t.config["env"]["bias"] != "none" or t.config["clf"]["method"] != "lqr" \
+                or t.config["filter"]["beta"] or t.config["filter"]["omega_eta"]:
+            continue
+        seen.add(key)
+        n, js = budget.curve_at(t.config, refs, cols)
+        at = js[cols.index(int(t.config["total_steps"]))]
+        last = next((j for j in reversed(js) if math.isfinite(j)), math.nan)
+        change = f"{100 * (last - at) / at:+.0f} %" if math.isfinite(at) and math.isfinite(last) else ""
+        lines.append(f"| {key[0]} | {key[1]} | {n} | " + " | ".join("" if not math.isfinite(j) else f"{j:.3g}"
+                                                                   for j in js) + f" | {change} |")
+    return lines
+
+
+def profile_lines(profile: Profile) -> list[str]:
+    from sacclf_core.config import PAPER_OVERRIDES
+
+    steps = ", ".join(f"{env} {n:,}" for env, n in profile.total_steps.items())
+    return [
+        "| setting | value |", "|---|---|",
+        f"| training steps per run | {steps} |",
+        f"| seeds | {profile.seeds} of every trained variant in each configuration |",
+        f"| evaluation during training | every {', '.join(f'{e} {n:,}' for e, n in profile.eval_interval.items())} "
+        f"steps, {profile.eval_episodes} episodes from the shared start states |",
+        f"| final evaluation | {profile.final_eval_episodes} episodes from the shared start states |",
+        "| `paper` configuration | `RunConfig.preset(\"paper\")`: " + ", ".join(f"`{o}`" for o in PAPER_OVERRIDES)
+        + " |",
+        "| `ours` configuration | `RunConfig.for_env`: the project's defaults (`filter.condition=sampled`, policy "
+        "selection, proposal transitions, feasible warm-up, filter-aware update on the satellite) |",
+        "| filter (both) | the paper's Tables 1-3 (docs/ARCHITECTURE.md decision 4), K_eps = 1e8; adaptive study "
+        f"at omega_eta = {PAPER_OMEGA:g} (the paper's) and {FAST_OMEGA:g} 1/s |",
+    ]
+
+
+# --------------------------------------------------------------------------- the section
+def studies_section(results: dict[str, Any], *, profile: Profile, out_dir: Path, page: Path, tasks: Sequence[Any],
+                    references: Sequence[Path] = (), workers: int = 2, command: str = "") -> str:
+    """The Markdown of the studies section (between :data:`BEGIN` and :data:`END`)."""
+    page_dir = page.parent
+    missing = sum(r.missing for r in results.values())
+    n_train = sum(t.kind == "train" for t in tasks)
+    lines = [BEGIN, "## The paper's studies: the paper's configuration beside ours", "",
+             "Every number, figure and verdict of this section is written by code from the per-run summaries "
+             f"under [`{_rel(out_dir / 'summaries', page_dir)}/`]({_rel(out_dir / 'summaries', page_dir)}/) "
+             "(`--render-only` writes it again from them alone). Every trained variant runs in two "
+             "configurations: **paper**, the paper's hyper-parameters and its continuous CLF condition with the "
+             "learning defaults of the time of the paper, and **ours**, the project's defaults with the sampled "
+             "CLF condition and the learning improvements.", "",
+             f"**Status: {'complete' if not missing else f'{missing} run(s) missing'}.** {n_train} distinct "
+             f"training runs planned (runs shared between studies counted once).", "",
+             "### How these results were made", "", "```bash", command or "sacclf study all --profile paper",
+             "```", "", *profile_lines(profile), "", *run_time_lines(results, out_dir), "",
+             *budget_lines(tasks, profile, references, page_dir, workers), "",
+             "**What is measured** (definitions in `sacclf_core/studies/analysis.py`): *J* is the paper's state cost "
+             "of the final deterministic policy through its filter (plain SAC: without), mean over the shared "
+             "final-evaluation episodes; a *violation* is a step with V(e_k+1) > V(e_k) exp(-eta dt) + 1e-3 "
+             "V(e_k) + 1e-8 (docs/ARCHITECTURE.md, decision 7), counted on every training step from the first; "
+             "plain SAC's steps are measured with the same CLF. *Steps to 1.2 J_LQR*: the first evaluation during "
+             "training at or below 1.2 times the saturated LQR's J on the same start states.", "",
+             "### Headline: sample efficiency and safety during learning", "",
+             *headline_lines(headline_rows(results, profile)), ""]
+    for name, res in results.items():
+        if res.study is None:
+            continue
+        lines += [f"### {res.study.title}", ""]
+        lines += [f"![{name}]({_rel(f, page_dir)})" for f in res.figures]
+        lines += ["", *report.table_lines(res.rows, with_ratio=name == "safety", with_early=name == "safety"), ""]
+        lines += [f"Every number: [`{_rel(t, page_dir)}`]({_rel(t, page_dir)})." for t in res.tables
+                  if t.suffix == ".csv"]
+        lines.append("")
+    lines += ["### Verdicts", "", *verdict_lines(verdict_rows(results, profile)), "", END]
+    return "\n".join(lines)
+
+
+def check_page(page: Path) -> tuple[str, int, int]:
+    """The text of ``page`` and the span of its studies block.
+
+    Raises:
+        ConfigError: the page does not exist or lacks the markers.
+    """
+    page = Path(page)
+    if not page.is_file():
+        raise ConfigError(f"page must be an existing Markdown file with a studies block, got {str(page)!r}")
+    text = page.read_text()
+    start = text.find("<!-- studies:begin")
+    end = text.find(END, max(start, 0))
+    if start < 0 or end < 0:
+        raise ConfigError(f"page {str(page)!r} has no '<!-- studies:begin ... -->' ... '{END}' block to replace")
+    return text, start, end + len(END)
+
+
+def write_page(page: Path, section: str) -> Path:
+    """Replace the block between :data:`BEGIN` and :data:`END` of ``page`` with ``section``.
+
+    Raises:
+        ConfigError: the page does not exist or lacks the markers.
+    """
+    text, start, end = check_page(page)
+    Path(page).write_text(text[:start] + section + text[end:])
+    return Path(page)
+
+
+__all__ = ["BEGIN", "END", "check_page", "headline_rows", "studies_section", "verdict_rows", "write_page"]
