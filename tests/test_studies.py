@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import csv
 import json
+import os
 import math
 import shutil
 from pathlib import Path
@@ -17,7 +18,17 @@ from sacclf_core.studies import run_studies, study_tasks
 from sacclf_core.studies.analysis import TABLE_COLUMNS, binned_curve, eval_curve
 from sacclf_core.studies.executor import load_summary
 from sacclf_core.studies.runs import step_counts, training_trace
-from sacclf_core.studies.spec import build_study, get_profile, resolve, run_key
+from sacclf_core.studies.spec import (
+    CONFIGS,
+    FAST_OMEGA,
+    PAPER_OMEGA,
+    STUDY_NAMES,
+    build_study,
+    get_profile,
+    resolve,
+    run_key,
+)
+from sacclf_core.studies.tasks import unique_tasks
 
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
 QUICK = get_profile("quick")
@@ -31,27 +42,74 @@ def _spec(study: str, env: str, variant: str, seed: int = 0):
 
 def test_paper_tables_with_corrected_labels() -> None:
     """Table 1-3 values; 'adaptive' means omega_eta > 0 and 'dampened' means beta > 0 (decision 4)."""
-    for env, strict, slight in (("nct", 0.1, 0.01), ("satellite", 0.3, 0.03)):
-        for level, eta0 in (("strict", strict), ("slight", slight)):
-            for kind, omega in (("constant", 0.0), ("adaptive", 0.01)):
-                cfg = resolve(_spec("adaptive", env, f"{level}, {kind}"), QUICK)
-                assert (cfg.filter.eta0, cfg.filter.omega_eta, cfg.filter.beta) == (eta0, omega, 0.0)
-                assert cfg.filter.k_eps == 1e8
-                assert cfg.env.bias != "none"
-        assert resolve(_spec("smoothing", env, "with dampening"), QUICK).filter.beta == 1.0
-        assert resolve(_spec("smoothing", env, "without dampening"), QUICK).filter.beta == 0.0
-        assert resolve(_spec("clf-design", env, "unit CLF"), QUICK).clf.method == "unit"
-        assert resolve(_spec("safety", env, "plain SAC"), QUICK).use_filter is False
+    for config in CONFIGS:
+        for env, strict, slight in (("nct", 0.1, 0.01), ("satellite", 0.3, 0.03)):
+            for level, eta0 in (("strict", strict), ("slight", slight)):
+                for kind, omega in (("constant", 0.0), ("omega_eta=0.01", 0.01), ("omega_eta=1", 1.0)):
+                    cfg = resolve(_spec("adaptive", env, f"{level}, {kind} ({config})"), QUICK)
+                    assert (cfg.filter.eta0, cfg.filter.omega_eta, cfg.filter.beta) == (eta0, omega, 0.0)
+                    assert cfg.filter.k_eps == 1e8
+                    assert cfg.env.bias != "none"
+            assert resolve(_spec("smoothing", env, f"with dampening ({config})"), QUICK).filter.beta == 1.0
+            assert resolve(_spec("smoothing", env, f"without dampening ({config})"), QUICK).filter.beta == 0.0
+            assert resolve(_spec("clf-design", env, f"unit CLF ({config})"), QUICK).clf.method == "unit"
+        assert resolve(_spec("safety", "nct", "plain SAC (ours)"), QUICK).use_filter is False
+
+
+def test_the_two_configurations_are_the_paper_preset_and_our_defaults() -> None:
+    """paper: RunConfig.preset('paper') (continuous condition, its SAC); ours: for_env (sampled, improvements)."""
+    from sacclf_core.config import RunConfig
+
+    prof = get_profile("paper")
+    for env in ("nct", "satellite"):
+        paper = resolve(_spec("clf-design", env, "LQR CLF (paper)"), prof)
+        ours = resolve(_spec("clf-design", env, "LQR CLF (ours)"), prof)
+        want_paper, want_ours = RunConfig.preset("paper", env), RunConfig.for_env(env)
+        assert paper.filter.condition == "continuous" and ours.filter.condition == "sampled"
+        assert (paper.sac, paper.learn, paper.store_action) == (want_paper.sac, want_paper.learn,
+                                                                  want_paper.store_action)
+        assert (ours.sac, ours.learn, ours.store_action) == (want_ours.sac, want_ours.learn, want_ours.store_action)
+        assert ours.learn.select_every > 0 and paper.learn.select_every == 0
+        plain = resolve(_spec("safety", env, "plain SAC (ours)"), prof)
+        assert plain.use_filter is False and plain.learn == want_ours.learn  # same improvements, no filter
 
 
 def test_shared_configurations_have_one_key_and_seeds_differ() -> None:
-    keys = {run_key(_spec(s, "nct", v), QUICK) for s, v in
-            (("clf-design", "LQR CLF"), ("smoothing", "without dampening"), ("safety", "SAC-CLF (continuous)"))}
-    assert len(keys) == 1
-    assert run_key(_spec("clf-design", "nct", "LQR CLF", 0), QUICK) != run_key(
-        _spec("clf-design", "nct", "LQR CLF", 1), QUICK)
-    assert run_key(_spec("clf-design", "nct", "LQR CLF"), QUICK) != run_key(
-        _spec("clf-design", "nct", "LQR CLF"), get_profile("paper"))
+    for config in CONFIGS:
+        keys = {run_key(_spec(s, "nct", f"{v} ({config})"), QUICK) for s, v in
+                (("clf-design", "LQR CLF"), ("smoothing", "without dampening"), ("safety", "SAC-CLF"))}
+        assert len(keys) == 1
+    assert run_key(_spec("clf-design", "nct", "LQR CLF (ours)"), QUICK) != run_key(
+        _spec("clf-design", "nct", "LQR CLF (paper)"), QUICK)
+    assert run_key(_spec("clf-design", "nct", "LQR CLF (ours)", 0), QUICK) != run_key(
+        _spec("clf-design", "nct", "LQR CLF (ours)", 1), QUICK)
+    assert run_key(_spec("clf-design", "nct", "LQR CLF (ours)"), QUICK) != run_key(
+        _spec("clf-design", "nct", "LQR CLF (ours)"), get_profile("paper"))
+
+
+def test_paper_profile_plans_five_seeds_of_every_variant_in_both_configurations_once() -> None:
+    prof = get_profile("paper")
+    assert prof.seeds == 5
+    every: list = []
+    for name in STUDY_NAMES:
+        study = build_study(name, prof.seeds)
+        tasks, keys = study_tasks(study, prof)
+        every += tasks
+        trained = {(r.env, r.variant) for r in study.runs}
+        for env, label in trained:
+            assert len(keys[(env, label)]) == 5 and len(set(keys[(env, label)])) == 5, (name, env, label)
+        roles = {(r.env, r.config, r.role) for r in study.runs}
+        for env in ("nct", "satellite"):
+            for role in {ro for e, _, ro in roles if e == env and ro != "plain SAC"}:
+                assert {(env, c, role) for c in CONFIGS} <= roles, (name, role)  # both configurations
+    adaptive = build_study("adaptive", 5)
+    omegas = {(r.config, resolve(r, prof).filter.omega_eta) for r in adaptive.runs}
+    assert omegas == {(c, w) for c in CONFIGS for w in (0.0, PAPER_OMEGA, FAST_OMEGA)}
+    # shared runs (LQR CLF = without dampening = SAC-CLF, per configuration) are planned once
+    train = [t for t in unique_tasks(every) if t.kind == "train"]
+    per_env = {"clf-design": 4, "adaptive": 12, "smoothing": 2, "safety": 1}  # distinct beyond the shared ones
+    assert len(train) == 5 * 2 * sum(per_env.values())
+    assert len({t.key for t in train}) == len(train)
 
 
 def test_bad_study_profile_and_workers_are_refused(tmp_path: Path) -> None:
@@ -132,7 +190,7 @@ def test_quick_profile_writes_figures_and_tables(quick_out: tuple[Path, dict]) -
     out, results = quick_out
     import matplotlib.image as mpimg
 
-    expected_figures = {"clf-design": 1, "adaptive": 1, "smoothing": 3, "safety": 3}
+    expected_figures = {"clf-design": 2, "adaptive": 2, "smoothing": 4, "safety": 4}  # curves per configuration
     for name, res in results.items():
         assert res.missing == 0
         assert len(res.figures) == expected_figures[name]
@@ -163,18 +221,18 @@ def test_safety_study_measures_what_it_claims(quick_out: tuple[Path, dict]) -> N
     out, results = quick_out
     rows = {(r["env"], r["variant"]): r for r in results["safety"].rows}
     for env in ("nct", "satellite"):
-        sac, plain = rows[(env, "SAC-CLF (continuous)")], rows[(env, "plain SAC")]
+        sac, plain = rows[(env, "SAC-CLF (paper)")], rows[(env, "plain SAC (ours)")]
         steps = QUICK.total_steps[env]
         # every training step counted, from the first one (the window is shorter than 1,000 here)
         for (e, v), run_keys in _keys(out, "safety").items():
-            if e != env or v not in ("SAC-CLF (continuous)", "plain SAC"):
+            if e != env or v not in ("SAC-CLF (paper)", "SAC-CLF (ours)", "plain SAC (ours)"):
                 continue
             for k in run_keys:
                 c = load_summary(out, k)["counts"]
                 assert c["steps"] == steps and c["early_steps"] == min(steps, 1000) and not c["decimated"]
         assert 0.0 <= sac["viol_first_1000"] <= 1.0 and 0.0 <= plain["viol_first_1000"] <= 1.0
         # the untrained baselines are the same controllers on the same start states as every run
-        assert rows[(env, "LQR")]["J_mean"] < rows[(env, "CLF-QP (zero ref.)")]["J_mean"]
+        assert rows[(env, "LQR")]["J_mean"] < rows[(env, "CLF-QP (zero ref.) (paper)")]["J_mean"]
     assert rows[("nct", "LQR")]["J_ratio_mean"] == pytest.approx(1.0, abs=0.5)
 
 
@@ -185,14 +243,14 @@ def _keys(out: Path, name: str) -> dict:
 
 def test_finished_runs_are_skipped_and_an_interrupted_run_repeats_identically(quick_out: tuple[Path, dict]) -> None:
     out, _ = quick_out
-    key = _keys(out, "clf-design")[("nct", "unit CLF")][0]
+    key = _keys(out, "clf-design")[("nct", "unit CLF (ours)")][0]
     before = load_summary(out, key)
     (out / "summaries" / f"{key}.json").unlink()  # as if the study had been stopped during this run
     assert (out / "runs" / key).is_dir()
     calls = []
     results = run_studies(["clf-design"], "quick", out_dir=out, workers=1,
                           progress=lambda done, total, task, o: calls.append((task.key, o.status)))
-    assert calls == [(key, "done")]  # only the missing run ran; the other three were skipped
+    assert calls == [(key, "done")]  # only the missing run ran; the other seven were skipped
     after = load_summary(out, key)
     assert after["final"]["per_episode"]["cost_J"] == before["final"]["per_episode"]["cost_J"]
     assert after["train"]["cost_J"] == before["train"]["cost_J"]
@@ -207,6 +265,91 @@ def test_render_only_redraws_from_summaries(quick_out: tuple[Path, dict], tmp_pa
     shutil.copytree(out / "summaries", copy / "summaries")  # the committed part of a study
     assert main(["study", "smoothing", "--profile", "quick", "--out", str(copy), "--render-only"]) == 0
     assert (copy / "smoothing" / "smoothing_traces.png").read_bytes()[:8] == PNG_MAGIC
-    assert "smoothing: 4 table rows, 3 figures" in capsys.readouterr().out
+    assert "smoothing: 8 table rows, 4 figures" in capsys.readouterr().out
     empty = tmp_path / "empty"
     assert main(["study", "smoothing", "--profile", "quick", "--out", str(empty), "--render-only"]) == 1
+
+
+# ----------------------------------------------------------------------------- the results page
+PAGE = "# Results\n\nbefore\n\n<!-- studies:begin -->\nold block\n<!-- studies:end -->\n\n## After\nkept\n"
+REFERENCES = Path(__file__).resolve().parent.parent / "benchmarks" / "results" / "learning" / "summaries"
+
+
+def test_page_is_written_from_the_quick_summaries(quick_out: tuple[Path, dict], tmp_path: Path) -> None:
+    from sacclf_core.studies.page import headline_rows
+    from sacclf_core.studies.verdicts import NOT_REPRODUCED, PARTLY, REPRODUCED
+
+    out, _ = quick_out
+    page = tmp_path / "docs" / "RESULTS.md"
+    page.parent.mkdir()
+    page.write_text(PAGE)
+    results = run_studies(["all"], "quick", out_dir=out, run=False, page=page, references=[REFERENCES])
+    text = page.read_text()
+    assert text.startswith("# Results\n\nbefore\n\n<!-- studies:begin") and text.endswith("## After\nkept\n")
+    assert "old block" not in text
+    block = text[text.index("<!-- studies:begin"):text.index("<!-- studies:end -->")]
+    # every figure the studies drew is linked, relative to the page, and exists
+    for res in results.values():
+        for fig in res.figures:
+            rel = Path(os.path.relpath(fig, page.parent)).as_posix()
+            assert f"]({rel})" in block and (page.parent / rel).is_file()
+    # the headline: three controllers on both systems, numbers from the summaries themselves
+    heads = headline_rows(results, QUICK)
+    assert {(h["env"], h["controller"]) for h in heads} == {
+        (e, c) for e in ("nct", "satellite") for c in ("SAC-CLF (paper)", "SAC-CLF (ours)", "plain SAC (ours)")}
+    keys = _keys(out, "safety")
+    for h in heads:
+        sums = [load_summary(out, k) for k in keys[(h["env"], h["controller"])]]
+        rate = sums[0]["counts"]["violations"] / sums[0]["counts"]["steps"]
+        assert h["viol"][0] == pytest.approx(rate)
+        assert f"| {h['env']} | {h['controller']} | 1 |" in block
+    # one verdict per claim and configuration, each with its rule
+    lines = [ln for ln in block.splitlines() if ln.startswith("| ") and "| **" in ln]
+    claims: dict[str, set[str]] = {}
+    for ln in lines:
+        cells = [c.strip() for c in ln.strip("|").split(" | ")]
+        assert cells[2].strip("*") in (REPRODUCED, PARTLY, NOT_REPRODUCED)
+        assert cells[4].startswith("reproduced:")
+        claims.setdefault(cells[0], set()).add(cells[1])
+    assert len(claims) == 12  # clf design 2, adaptive 2 rates x 2 systems, smoothing 2, safety 2 x 2
+    assert all(v == set(CONFIGS) for v in claims.values())
+    # the budget estimate counts the planned runs after sharing
+    assert "Estimate: 38 training runs" in block
+    assert "../" in block and "/tmp" not in block.replace(str(tmp_path), "")
+
+
+def test_page_without_a_block_is_refused_before_any_run(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    page = tmp_path / "R.md"
+    page.write_text("# no block here\n")
+    with pytest.raises(ConfigError, match=r"page .*R.md' has no '<!-- studies:begin"):
+        run_studies(["safety"], "quick", out_dir=tmp_path / "out", page=page)
+    assert not (tmp_path / "out").exists()  # refused before anything ran
+    assert main(["study", "safety", "--out", str(tmp_path / "o"), "--page", str(tmp_path / "missing.md"),
+                 "--render-only"]) == 2
+    assert "page must be an existing Markdown file" in capsys.readouterr().err
+    assert main(["study", "safety", "--out", str(tmp_path / "o"), "--references", str(tmp_path / "nope"),
+                 "--render-only"]) == 2
+    assert "--references must be a directory of summaries" in capsys.readouterr().err
+
+
+def test_budget_estimate_uses_the_quietest_matching_reference() -> None:
+    from types import SimpleNamespace
+
+    from sacclf_core.studies import budget
+
+    prof = get_profile("paper")
+    cfg = resolve(_spec("clf-design", "nct", "LQR CLF (ours)"), prof).to_dict()
+    paper = resolve(_spec("clf-design", "nct", "LQR CLF (paper)"), prof).to_dict()
+    refs = [{"kind": "train", "config": {**cfg, "total_steps": 1000}, "task_wall_time_s": t} for t in (30.0, 10.0)]
+    refs.append({"kind": "train", "config": {**paper, "total_steps": 1000}, "task_wall_time_s": 2.0})
+    ref = budget.match(cfg, refs)
+    assert (ref.ms_per_step, ref.runs, ref.dropped) == (10.0, 2, ())
+    tasks = [SimpleNamespace(kind="train", config=c, order=(i,)) for i, c in enumerate([cfg, cfg, paper])]
+    est = budget.estimate(tasks, refs, workers=2)
+    steps = prof.total_steps["nct"]
+    assert est["worker_s"] == pytest.approx((10.0 + 10.0 + 2.0) * steps / 1000)
+    assert est["wall_s"] == pytest.approx(12.0 * steps / 1000)  # the third run joins the first free worker
+    assert budget.makespan([3.0, 1.0, 1.0, 1.0], 2) == 3.0
+    plain = {**cfg, "use_filter": False}
+    weak = budget.match(plain, refs)  # no plain SAC reference: matched on the system only, and it says so
+    assert weak.dropped[0] == "use_filter" and "filter.condition" in weak.dropped and weak.ms_per_step == 2.0
