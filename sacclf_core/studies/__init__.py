@@ -40,7 +40,6 @@ from sacclf_core.config import key_view
 from sacclf_core.errors import ConfigError
 from sacclf_core.studies.backends import ClusterLostError
 from sacclf_core.studies.executor import Outcome, RunsStopped, Task, execute, load_summary
-from sacclf_core.studies.tasks import unique_tasks
 from sacclf_core.studies.spec import (
     CONFIGS,
     ENVS,
@@ -55,6 +54,7 @@ from sacclf_core.studies.spec import (
     get_profile,
     resolve,
 )
+from sacclf_core.studies.tasks import unique_tasks
 
 if TYPE_CHECKING:
     from sacclf_core.studies.backends import RunBackend
@@ -262,7 +262,10 @@ def render_study(study: Study, keys: dict[tuple[str, str], list[str]], out_dir: 
     safety = study.name == "safety"
     rows = {"safety": ("cost", "eval", "viol", "cumviol"), "adaptive": ("cost", "eval", "viol", "eta"),
             "smoothing": ("cost", "eval", "smooth")}.get(study.name, ("cost", "eval", "viol"))
-    for config in CONFIGS:
+    if not study.roles:  # a sweep: its points, in one figure
+        res.figures.append(figures.learning_curves(trained, d / f"{study.name}_curves.png", title=study.title,
+                                                   rows=rows))
+    for config in CONFIGS if study.roles else ():
         mine = _of_config(study, trained, {config})
         if mine:
             res.figures.append(figures.learning_curves(

@@ -38,6 +38,22 @@ COST_FIELDS = (
 )
 
 
+#: Budgets at which the reference curves of every configuration have flattened (the longest
+#: reference runs); the page states what the profile would take there, to show what was cut.
+UNCUT_STEPS = {"nct": 10_000, "satellite": 30_000}
+#: A curve counts as flat at a budget when its mean J changes by less than this fraction from the
+#: budget to the longest reference.
+FLAT_RTOL = 0.10
+
+
+def with_budgets(tasks: Sequence[Any], steps: dict[str, int]) -> list[Any]:
+    """``tasks`` with the training runs' ``total_steps`` set to ``steps[system]`` (others unchanged)."""
+    import dataclasses
+
+    return [dataclasses.replace(t, config={**t.config, "total_steps": steps[t.config["env"]["name"]]})
+            if t.kind == "train" and t.config["env"]["name"] in steps else t for t in tasks]
+
+
 def _get(config: dict[str, Any], path: tuple[str, ...]) -> Any:
     node: Any = config
     for part in path:
@@ -99,10 +115,13 @@ def match(config: dict[str, Any], references: Sequence[dict[str, Any]]) -> Refer
 
 def curve_at(config: dict[str, Any], references: Sequence[dict[str, Any]], steps: Sequence[int]
              ) -> tuple[int, list[float]]:
-    """Mean evaluation J at each of ``steps`` over the references of ``config``'s exact cost
-    signature (NaN where none evaluated there), and how many references that is."""
-    sig = cost_signature(config)
-    found = [s for s in references if cost_signature(s["config"]) == sig and s.get("evals")]
+    """Mean evaluation J at each of ``steps`` over the references of ``config``'s cost signature
+    (NaN where none evaluated there), and how many references that is. Policy selection is left out
+    of the signature: it picks the final policy and changes neither training nor its evaluations."""
+    def sig(c: dict[str, Any]) -> tuple[Any, ...]:
+        return tuple(v for f, v in zip(COST_FIELDS, cost_signature(c), strict=True) if f != ("learn", "select_every"))
+
+    found = [s for s in references if sig(s["config"]) == sig(config) and s.get("evals")]
     out = []
     for step in steps:
         vals = [j for s in found for st, j in zip(s["evals"]["step"], s["evals"]["cost_J"], strict=True)
@@ -169,5 +188,17 @@ def format_estimate(est: dict[str, Any]) -> list[str]:
     return lines
 
 
-__all__ = ["COST_FIELDS", "Reference", "cost_signature", "estimate", "format_estimate", "makespan", "match",
-           "read_references", "run_class"]
+__all__ = [
+    "COST_FIELDS",
+    "FLAT_RTOL",
+    "UNCUT_STEPS",
+    "Reference",
+    "cost_signature",
+    "estimate",
+    "format_estimate",
+    "makespan",
+    "match",
+    "read_references",
+    "run_class",
+    "with_budgets",
+]

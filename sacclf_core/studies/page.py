@@ -21,7 +21,7 @@ import numpy as np
 
 from sacclf_core.errors import ConfigError
 from sacclf_core.studies import budget, report
-from sacclf_core.studies import verdicts as V
+from sacclf_core.studies import verdicts as rules
 from sacclf_core.studies.spec import CONFIGS, FAST_OMEGA, PAPER_OMEGA, Profile, adaptive_role
 
 BEGIN = "<!-- studies:begin (written by `sacclf study --page`; edit the code, not this block) -->"
@@ -108,11 +108,11 @@ def headline_lines(rows: Sequence[dict[str, Any]]) -> list[str]:
              "| violations, whole run | QP needed slack | final J (mean ± std) | final J / J_LQR |",
              "|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
-        m = V.mean_std(r["J"])[0]
+        m = rules.mean_std(r["J"])[0]
         ratio = m / r["J_LQR"] if r["J_LQR"] > 0 else math.nan
-        lines.append(f"| {r['env']} | {r['controller']} | {r['seeds']} | {V.fmt_steps(r['steps_to'])} | "
-                     f"{100 * r['viol_early']:.2f} % | {100 * V.mean_std(r['viol'])[0]:.2f} % | "
-                     f"{100 * r['slack']:.2f} % | {V.fmt_ms(r['J'])} | {ratio:.3g} |")
+        lines.append(f"| {r['env']} | {r['controller']} | {r['seeds']} | {rules.fmt_steps(r['steps_to'])} | "
+                     f"{100 * r['viol_early']:.2f} % | {100 * rules.mean_std(r['viol'])[0]:.2f} % | "
+                     f"{100 * r['slack']:.2f} % | {rules.fmt_ms(r['J'])} | {ratio:.3g} |")
     return lines
 
 
@@ -125,68 +125,113 @@ def _row(res: Any, env: str, label: str) -> dict[str, Any] | None:
     return next((r for r in res.rows if r["env"] == env and r["variant"] == label), None)
 
 
-def verdict_rows(results: dict[str, Any], profile: Profile) -> list[dict[str, str]]:
-    """One verdict per claim of the paper, configuration and system, from the studies that ran."""
-    out: list[dict[str, str]] = []
+Verdict = dict[str, str]
 
-    def add(claim: str, config: str, env: str, j: V.Judgement, context: str = "") -> None:
-        if j.verdict != V.NO_DATA:
-            out.append({"claim": claim, "config": config, "env": env, "verdict": j.verdict, "rule": j.rule,
-                        "numbers": j.numbers, "context": context})
 
+def _verdict(claim: str, config: str, env: str, j: rules.Judgement, context: str = "") -> list[Verdict]:
+    if j.verdict == rules.NO_DATA:
+        return []
+    return [{"claim": claim, "config": config, "env": env, "verdict": j.verdict, "rule": j.rule,
+             "numbers": j.numbers, "context": context}]
+
+
+def _clf_design(res: Any, safety: Any, config: str) -> list[Verdict]:
+    out = []
+    for env in res.trained:
+        a, b = (per_seed(_runs(res, env, config, r), final_j) for r in ("LQR CLF", "unit CLF"))
+        alone = _j(safety.base.get(env, {}), f"CLF-QP (zero ref.) ({config})") if safety else math.nan
+        ctx = f"filter alone on a zero reference: J {alone:.3g}" if math.isfinite(alone) else ""
+        if math.isfinite(alone) and min(rules.mean_std(a)[0], rules.mean_std(b)[0]) > alone:
+            ctx += "; neither CLF's policies get below the filter alone: SAC has not learned a controller here"
+        if env == "nct":
+            out += _verdict("CLF design, NCT: the LQR CLF and the unit CLF give similar costs", config, env,
+                            rules.similar(a, b), ctx)
+        else:
+            out += _verdict(f"CLF design, {env}: the LQR CLF gives notably lower costs", config, env,
+                            rules.lower(a, b), ctx)
+    return out
+
+
+def _adaptive(res: Any, config: str) -> list[Verdict]:
+    out = []
+    for env in res.trained:
+        for omega in (PAPER_OMEGA, FAST_OMEGA):
+            js, eta = [], []
+            for level in ("strict", "slight"):
+                a = per_seed(_runs(res, env, config, adaptive_role(level, omega)), final_j)
+                b = per_seed(_runs(res, env, config, adaptive_role(level, 0.0)), final_j)
+                js.append(rules.lower_and_tighter(a, b) if env == "nct" else rules.steadier(a, b))
+                r = _row(res, env, f"{adaptive_role(level, omega)} ({config})")
+                if r and math.isfinite(r["eta_max"]):
+                    eta.append(f"{level}: eta {r['eta_min']:.3g}-{r['eta_max']:.3g} 1/s")
+            runs = _runs(res, env, config, adaptive_role("strict", omega))
+            if runs:
+                c = runs[0]["config"]
+                episode = float(c["env"]["horizon"]) * float(c["env"]["dt"])
+                eta.append(f"adaptation time constant 1/omega_eta = {1 / omega:g} s against {episode:g} s episodes "
+                           "(k_eta restarts each episode)")
+            claim = ("markedly lower mean cost and a smaller spread" if env == "nct"
+                     else "a smaller cost reduction and a better stability (smaller spread)")
+            out += _verdict(f"Adaptive constraints (omega_eta = {omega:g} 1/s), {env}: {claim}", config, env,
+                            rules.combine(js, ["strict", "slight"]), "; ".join(eta))
+    return out
+
+
+def _smoothing(res: Any, config: str) -> list[Verdict]:
+    out = []
+    for env in res.trained:
+        roles = ("with dampening", "without dampening")
+        a, b = (per_seed(_runs(res, env, config, r), smoothness) for r in roles)
+        ra, rb = (_row(res, env, f"{r} ({config})") for r in roles)
+        ctx = (f"during training (exploring policy) mean abs(du) {ra['smoothness_train']:.3g} with vs "
+               f"{rb['smoothness_train']:.3g} without" if ra and rb else "")
+        out += _verdict(f"Vibration dampening reduces the command oscillations, {env}", config, env,
+                        rules.lower(a, b, what="final mean abs(du)"), ctx)
+    return out
+
+
+def _safety(results: dict[str, Any], profile: Profile, config: str) -> list[Verdict]:
+    heads = {(r["env"], r["controller"]): r for r in headline_rows(results, profile)}
+    out = []
+    for env in results["safety"].trained:
+        me, plain = heads.get((env, f"SAC-CLF ({config})")), heads.get((env, "plain SAC (ours)"))
+        if me is None:
+            continue
+        ctx = f"first 1,000 steps {100 * me['viol_early']:.2f} %; QP needed slack on {100 * me['slack']:.2f} % of steps"
+        if config == "paper" and me["slack"] < rules.SAFE_RATE and rules.mean_std(me["viol"])[0] > rules.SAFE_RATE:
+            ctx += ("; so the QP met its condition on almost every step and the measured V still broke the rate: "
+                    "the continuous condition does not hold V's decrease over the held step (section "
+                    "'Continuous versus sampled-data CLF condition')")
+        out += _verdict(f"SAC-CLF is safe during learning, {env}", config, env,
+                        rules.safe(me["viol"], plain["viol"] if plain else {}), ctx)
+        if plain is None:
+            continue
+        ctx = f"J_LQR {me['J_LQR']:.3g}; level 1.2 J_LQR on the curves' starts {me['level']:.3g}"
+        never = [r["controller"] for r in (me, plain) if not any(map(math.isfinite, r["steps_to"]))]
+        if never:
+            budget_steps = int(results["safety"].trained[env][me["controller"]][0]["config"]["total_steps"])
+            ctx += f"; no seed of {' and '.join(never)} reached the level in {budget_steps:,} steps"
+        out += _verdict(f"SAC-CLF is sample-efficient and outperforms plain SAC (ours), {env}", config, env,
+                        rules.efficient(me["steps_to"], me["J"], plain["steps_to"], plain["J"]), ctx)
+    return out
+
+
+def verdict_rows(results: dict[str, Any], profile: Profile) -> list[Verdict]:
+    """One verdict per claim of the paper, configuration and system, from the studies that ran; the
+    configurations of a claim side by side."""
+    out: list[Verdict] = []
     safety = results.get("safety")
     for config in CONFIGS:
-        if (res := results.get("clf-design")) is not None:
-            for env in res.trained:
-                a, b = (per_seed(_runs(res, env, config, r), final_j) for r in ("LQR CLF", "unit CLF"))
-                alone = _j(safety.base.get(env, {}), f"CLF-QP (zero ref.) ({config})") if safety else math.nan
-                ctx = f"filter alone on a zero reference: J {alone:.3g}" if math.isfinite(alone) else ""
-                if env == "nct":
-                    add("CLF design, NCT: the LQR CLF and the unit CLF give similar costs", config, env,
-                        V.similar(a, b), ctx)
-                else:
-                    add(f"CLF design, {env}: the LQR CLF gives notably lower costs", config, env, V.lower(a, b), ctx)
-        if (res := results.get("adaptive")) is not None:
-            for env in res.trained:
-                for omega in (PAPER_OMEGA, FAST_OMEGA):
-                    js, labels, eta = [], [], []
-                    for level in ("strict", "slight"):
-                        a = per_seed(_runs(res, env, config, adaptive_role(level, omega)), final_j)
-                        b = per_seed(_runs(res, env, config, adaptive_role(level, 0.0)), final_j)
-                        js.append(V.lower_and_tighter(a, b) if env == "nct" else V.steadier(a, b))
-                        labels.append(level)
-                        r = _row(res, env, f"{adaptive_role(level, omega)} ({config})")
-                        if r and math.isfinite(r["eta_max"]):
-                            eta.append(f"{level} eta {r['eta_min']:.3g}-{r['eta_max']:.3g} 1/s")
-                    claim = ("markedly lower mean cost and a smaller spread" if env == "nct"
-                             else "a smaller cost reduction and a better stability (smaller spread)")
-                    add(f"Adaptive constraints (omega_eta = {omega:g} 1/s), {env}: {claim}", config, env,
-                        V.combine(js, labels), "; ".join(eta))
-        if (res := results.get("smoothing")) is not None:
-            for env in res.trained:
-                a, b = (per_seed(_runs(res, env, config, r), smoothness) for r in ("with dampening",
-                                                                                  "without dampening"))
-                ra, rb = (_row(res, env, f"{r} ({config})") for r in ("with dampening", "without dampening"))
-                ctx = (f"during training (exploring policy) mean abs(du) {ra['smoothness_train']:.3g} with vs "
-                       f"{rb['smoothness_train']:.3g} without" if ra and rb else "")
-                add(f"Vibration dampening reduces the command oscillations, {env}", config, env,
-                    V.lower(a, b, what="final mean abs(du)"), ctx)
+        if "clf-design" in results:
+            out += _clf_design(results["clf-design"], safety, config)
+        if "adaptive" in results:
+            out += _adaptive(results["adaptive"], config)
+        if "smoothing" in results:
+            out += _smoothing(results["smoothing"], config)
         if safety is not None:
-            heads = {(r["env"], r["controller"]): r for r in headline_rows(results, profile)}
-            for env in safety.trained:
-                me, plain = heads.get((env, f"SAC-CLF ({config})")), heads.get((env, "plain SAC (ours)"))
-                if me is None:
-                    continue
-                ctx = (f"first 1,000 steps {100 * me['viol_early']:.2f} %; QP needed slack on "
-                       f"{100 * me['slack']:.2f} % of steps")
-                add(f"SAC-CLF is safe during learning, {env}", config, env,
-                    V.safe(me["viol"], plain["viol"] if plain else {}), ctx)
-                if plain is not None:
-                    add(f"SAC-CLF is sample-efficient and outperforms plain SAC (ours), {env}", config, env,
-                        V.efficient(me["steps_to"], me["J"], plain["steps_to"], plain["J"]),
-                        f"J_LQR {me['J_LQR']:.3g}; level 1.2 J_LQR on the curves' starts {me['level']:.3g}")
+            out += _safety(results, profile, config)
     claims = list(dict.fromkeys(r["claim"] for r in out))
-    return sorted(out, key=lambda r: claims.index(r["claim"]))  # the configurations of a claim side by side
+    return sorted(out, key=lambda r: claims.index(r["claim"]))
 
 
 def verdict_lines(rows: Sequence[dict[str, str]]) -> list[str]:
@@ -254,6 +299,7 @@ def budget_lines(tasks: Sequence[Any], profile: Profile, references: Sequence[Pa
               "| system | configuration | references | " + " | ".join(f"J @ {c:,}" for c in cols)
               + " | change from the budget to the longest reference |", "|---|---|---|" + "---|" * (len(cols) + 1)]
     seen = set()
+    not_flat = []
     for t in sorted((t for t in tasks if t.kind == "train"), key=lambda t: t.order):
         key = (t.config["env"]["name"], budget.run_class(t.config))
         if key in seen or t.config["env"]["bias"] != "none" or t.config["clf"]["method"] != "lqr" \
@@ -264,8 +310,18 @@ def budget_lines(tasks: Sequence[Any], profile: Profile, references: Sequence[Pa
         at = js[cols.index(int(t.config["total_steps"]))]
         last = next((j for j in reversed(js) if math.isfinite(j)), math.nan)
         change = f"{100 * (last - at) / at:+.0f} %" if math.isfinite(at) and math.isfinite(last) else ""
+        if math.isfinite(at) and math.isfinite(last) and abs(last - at) > budget.FLAT_RTOL * at:
+            not_flat.append(f"{key[1]} on {key[0]} ({at:.3g} -> {last:.3g})")
         lines.append(f"| {key[0]} | {key[1]} | {n} | " + " | ".join("" if not math.isfinite(j) else f"{j:.3g}"
                                                                    for j in js) + f" | {change} |")
+    uncut = budget.estimate(budget.with_budgets(tasks, budget.UNCUT_STEPS), refs, workers)
+    steps = ", ".join(f"{e} {n:,}" for e, n in budget.UNCUT_STEPS.items())
+    lines += ["", f"At {steps} steps, the longest reference runs, the same plan would take an estimated "
+                  f"{uncut['wall_s'] / 3600:.2f} h on {workers} workers."]
+    if not_flat:
+        lines.append(f"At this profile's budgets the curves of {'; '.join(not_flat)} are not flat (they change by "
+                     f"more than {budget.FLAT_RTOL:.0%} up to the longest reference): for them the budget was cut, "
+                     "and their final numbers are not those of a policy that has stopped changing.")
     return lines
 
 

@@ -41,7 +41,6 @@ the filter alone does under each setting).
 
 from __future__ import annotations
 
-import dataclasses
 import hashlib
 import json
 from dataclasses import dataclass, field
