@@ -30,6 +30,7 @@ from _support import free_port, wait_until
 
 from sacclf_core.studies.backends import LocalBackend, RayBackend
 from sacclf_core.studies.executor import load_summary
+from sacclf_core.studies.spec import build_study
 from sacclf_core.studies.sweep import SweepSpec, parse_grid, run_sweep
 
 pytestmark = pytest.mark.skipif(not sys.platform.startswith("linux"), reason="reads open files from /proc")
@@ -272,11 +273,12 @@ def test_a_study_stopped_by_sigterm_says_so_and_the_same_command_resumes(tmp_pat
     again = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=480)
     assert again.returncode == 0, again.stderr
     inv = json.loads((out / "manifest.json").read_text())["invocations"][-1]
-    assert (inv["restarted"], inv["done"], inv["skipped"], inv["stopped"]) == (len(unfinished), 2 - len(kept),
+    n_runs = len(build_study("clf-design", 1, ("nct",)).runs)  # 2 CLFs x 2 configurations
+    assert (inv["restarted"], inv["done"], inv["skipped"], inv["stopped"]) == (len(unfinished), n_runs - len(kept),
                                                                                len(kept), "")
     keys = [p.stem for p in (out / "summaries").glob("*.json")]
     check_outputs(out, keys, steps=300)
-    assert len(keys) == 2
+    assert len(keys) == n_runs == 4
 
 
 # ----------------------------------------------------------------------------- a lost cluster

@@ -202,10 +202,6 @@ class Study:
     variants: dict[str, tuple[str, ...]] = field(default_factory=dict)  # env -> labels in order
     roles: dict[str, tuple[str, str]] = field(default_factory=dict)  # label -> (config, role)
 
-    def label(self, config: str, role: str) -> str:
-        """The variant label of ``role`` in ``config`` (``KeyError`` when the study has none)."""
-        return next(lab for lab, cr in self.roles.items() if cr == (config, role))
-
 
 def variant_label(role: str, config: str | None) -> str:
     """A table row's label: ``"LQR CLF (paper)"``; ``config=None`` for controllers of no configuration."""
