@@ -353,3 +353,26 @@ def test_budget_estimate_uses_the_quietest_matching_reference() -> None:
     plain = {**cfg, "use_filter": False}
     weak = budget.match(plain, refs)  # no plain SAC reference: matched on the system only, and it says so
     assert weak.dropped[0] == "use_filter" and "filter.condition" in weak.dropped and weak.ms_per_step == 2.0
+
+
+def test_budget_section_names_the_curves_that_are_not_flat_at_the_budget(tmp_path: Path) -> None:
+    from sacclf_core.studies.page import budget_lines
+
+    prof = get_profile("paper")
+    tasks, _ = study_tasks(build_study("safety", 1, ("nct",)), prof)
+    refs = tmp_path / "refs"
+    refs.mkdir()
+    budget_steps = prof.total_steps["nct"]
+    curves = {"SAC-CLF (paper)": [8.0, 4.0], "SAC-CLF (ours)": [0.8, 0.78], "plain SAC (ours)": [3.0, 3.1]}
+    for i, (label, js) in enumerate(curves.items()):
+        cfg = resolve(_spec("safety", "nct", label), prof).with_overrides(["total_steps=10000"]).to_dict()
+        (refs / f"{i}.json").write_text(json.dumps({
+            "kind": "train", "config": cfg, "task_wall_time_s": 100.0 * (i + 1),
+            "evals": {"step": [budget_steps, 10_000], "cost_J": js}}))
+    text = "\n".join(budget_lines(unique_tasks(tasks), prof, [refs], tmp_path, workers=2))
+    flagged = text.split("are not flat")[0].rsplit("the curves of", 1)[1]
+    assert "paper on nct (8 -> 4)" in flagged
+    assert "ours on nct" not in flagged and "plain SAC" not in flagged  # within 10 %: flat
+    # 10, 20 and 30 ms a step: 50, 100 and 150 s at 5,000 steps; the third run follows the first on its worker
+    assert budget_steps == 5_000
+    assert "Estimate: 3 training runs, 0.08 worker-hours, **0.06 h (4 min) on 2 quiet workers**" in text

@@ -289,7 +289,7 @@ def budget_lines(tasks: Sequence[Any], profile: Profile, references: Sequence[Pa
         return ["No reference summaries were given (`--references`), so no estimate is shown."]
     where = ", ".join(f"`{_rel(p, page_dir)}`" for p in references)
     est = budget.estimate(tasks, refs, workers)
-    lines = [f"**Budget estimate** (before the run; {len(refs)} reference runs from {where}, "
+    lines = [f"**Budget estimate** (from earlier runs, not this one: {len(refs)} reference runs from {where}, "
              "the per-step wall time of the quietest reference of the same cost; `sacclf_core/studies/budget.py`):",
              "", *budget.format_estimate(est), ""]
     cols = sorted({2_500, 10_000, 30_000, *profile.total_steps.values()})
