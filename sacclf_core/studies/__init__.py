@@ -265,8 +265,9 @@ def render_study(study: Study, keys: dict[tuple[str, str], list[str]], out_dir: 
     if not study.roles:  # a sweep: its points, in one figure
         res.figures.append(figures.learning_curves(trained, d / f"{study.name}_curves.png", title=study.title,
                                                    rows=rows))
+    plain = {lab for lab, (_, role) in study.roles.items() if role == "plain SAC"}  # beside each configuration
     for config in CONFIGS if study.roles else ():
-        mine = _of_config(study, trained, {config})
+        mine = _of_config(study, trained, {config}, also=plain)
         if mine:
             res.figures.append(figures.learning_curves(
                 mine, d / f"{study.name}_{config}_curves.png", title=f"{study.title}: {config} configuration",
@@ -293,10 +294,12 @@ def render_study(study: Study, keys: dict[tuple[str, str], list[str]], out_dir: 
     return res
 
 
-def _of_config(study: Study, groups: dict[str, dict[str, list[dict[str, Any]]]], configs: set[str]
-               ) -> dict[str, dict[str, list[dict[str, Any]]]]:
-    """``groups`` with only the variants of ``configs`` (``""``: the controllers of no configuration)."""
-    out = {env: {lab: runs for lab, runs in vs.items() if study.roles.get(lab, ("", ""))[0] in configs}
+def _of_config(study: Study, groups: dict[str, dict[str, list[dict[str, Any]]]], configs: set[str],
+               also: set[str] = frozenset()) -> dict[str, dict[str, list[dict[str, Any]]]]:
+    """``groups`` with only the variants of ``configs`` (``""``: the controllers of no configuration)
+    and the labels ``also``."""
+    out = {env: {lab: runs for lab, runs in vs.items()
+                 if study.roles.get(lab, ("", ""))[0] in configs or lab in also}
            for env, vs in groups.items()}
     return {env: vs for env, vs in out.items() if vs}
 

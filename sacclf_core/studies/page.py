@@ -22,15 +22,12 @@ import numpy as np
 from sacclf_core.errors import ConfigError
 from sacclf_core.studies import budget, report
 from sacclf_core.studies import verdicts as rules
-from sacclf_core.studies.spec import CONFIGS, FAST_OMEGA, PAPER_OMEGA, Profile, adaptive_role
+from sacclf_core.studies.spec import CONFIGS, FAST_OMEGA, PAPER_OMEGA, Profile, adaptive_role, variant_label
 
 BEGIN = "<!-- studies:begin (written by `sacclf study --page`; edit the code, not this block) -->"
 END = "<!-- studies:end -->"
 #: The level "steps to 1.2 J_LQR" counts to: the first evaluation at or below it.
 LQR_FACTOR = 1.2
-
-Grouped = dict[str, dict[str, list[dict[str, Any]]]]
-
 
 # --------------------------------------------------------------------------- numbers from summaries
 def per_seed(runs: Sequence[dict[str, Any]], value: Callable[[dict[str, Any]], float | None]) -> dict[int, float]:
@@ -88,12 +85,12 @@ def headline_rows(results: dict[str, Any], profile: Profile) -> list[dict[str, A
         base = res.base.get(env, {})
         level = LQR_FACTOR * lqr_level(base, profile.eval_episodes)
         for role, config in (("SAC-CLF", "paper"), ("SAC-CLF", "ours"), ("plain SAC", "ours")):
-            runs = vs.get(f"{role} ({config})", [])
+            runs = vs.get(variant_label(role, config), [])
             if not runs:
                 continue
             c = [s["counts"] for s in runs]
             rows.append({
-                "env": env, "controller": f"{role} ({config})", "seeds": len(runs),
+                "env": env, "controller": variant_label(role, config), "seeds": len(runs),
                 "steps_to": [steps_to(s, level) for s in runs],
                 "viol_early": sum(x["early_violations"] for x in c) / max(sum(x["early_steps"] for x in c), 1),
                 "viol": per_seed(runs, violation_rate),
@@ -118,7 +115,7 @@ def headline_lines(rows: Sequence[dict[str, Any]]) -> list[str]:
 
 # --------------------------------------------------------------------------- verdicts
 def _runs(res: Any, env: str, config: str, role: str) -> list[dict[str, Any]]:
-    return res.trained.get(env, {}).get(f"{role} ({config})", [])
+    return res.trained.get(env, {}).get(variant_label(role, config), [])
 
 
 def _row(res: Any, env: str, label: str) -> dict[str, Any] | None:
@@ -139,7 +136,7 @@ def _clf_design(res: Any, safety: Any, config: str) -> list[Verdict]:
     out = []
     for env in res.trained:
         a, b = (per_seed(_runs(res, env, config, r), final_j) for r in ("LQR CLF", "unit CLF"))
-        alone = _j(safety.base.get(env, {}), f"CLF-QP (zero ref.) ({config})") if safety else math.nan
+        alone = _j(safety.base.get(env, {}), variant_label("CLF-QP (zero ref.)", config)) if safety else math.nan
         ctx = f"filter alone on a zero reference: J {alone:.3g}" if math.isfinite(alone) else ""
         if math.isfinite(alone) and min(rules.mean_std(a)[0], rules.mean_std(b)[0]) > alone:
             ctx += "; neither CLF's policies get below the filter alone: SAC has not learned a controller here"
@@ -161,7 +158,7 @@ def _adaptive(res: Any, config: str) -> list[Verdict]:
                 a = per_seed(_runs(res, env, config, adaptive_role(level, omega)), final_j)
                 b = per_seed(_runs(res, env, config, adaptive_role(level, 0.0)), final_j)
                 js.append(rules.lower_and_tighter(a, b) if env == "nct" else rules.steadier(a, b))
-                r = _row(res, env, f"{adaptive_role(level, omega)} ({config})")
+                r = _row(res, env, variant_label(adaptive_role(level, omega), config))
                 if r and math.isfinite(r["eta_max"]):
                     eta.append(f"{level}: eta {r['eta_min']:.3g}-{r['eta_max']:.3g} 1/s")
             runs = _runs(res, env, config, adaptive_role("strict", omega))
@@ -182,7 +179,7 @@ def _smoothing(res: Any, config: str) -> list[Verdict]:
     for env in res.trained:
         roles = ("with dampening", "without dampening")
         a, b = (per_seed(_runs(res, env, config, r), smoothness) for r in roles)
-        ra, rb = (_row(res, env, f"{r} ({config})") for r in roles)
+        ra, rb = (_row(res, env, variant_label(r, config)) for r in roles)
         ctx = (f"during training (exploring policy) mean abs(du) {ra['smoothness_train']:.3g} with vs "
                f"{rb['smoothness_train']:.3g} without" if ra and rb else "")
         out += _verdict(f"Vibration dampening reduces the command oscillations, {env}", config, env,
@@ -194,7 +191,7 @@ def _safety(results: dict[str, Any], profile: Profile, config: str) -> list[Verd
     heads = {(r["env"], r["controller"]): r for r in headline_rows(results, profile)}
     out = []
     for env in results["safety"].trained:
-        me, plain = heads.get((env, f"SAC-CLF ({config})")), heads.get((env, "plain SAC (ours)"))
+        me, plain = heads.get((env, variant_label("SAC-CLF", config))), heads.get((env, "plain SAC (ours)"))
         if me is None:
             continue
         ctx = f"first 1,000 steps {100 * me['viol_early']:.2f} %; QP needed slack on {100 * me['slack']:.2f} % of steps"
@@ -371,7 +368,12 @@ def studies_section(results: dict[str, Any], *, profile: Profile, out_dir: Path,
              "plain SAC's steps are measured with the same CLF. *Steps to 1.2 J_LQR*: the first evaluation during "
              "training at or below 1.2 times the saturated LQR's J on the same start states.", "",
              "### Headline: sample efficiency and safety during learning", "",
-             *headline_lines(headline_rows(results, profile)), ""]
+             *headline_lines(headline_rows(results, profile)), "",
+             "Steps to 1.2 J_LQR: median (range) over seeds, *never* for a seed that did not get there within its "
+             "budget. Violations of the first 1,000 steps are pooled over the seeds, those of the whole run are the "
+             "mean of the seeds' rates. For plain SAC, which has no filter, *QP needed slack* is the share of its own "
+             "commands that break the CLF condition the filter would have enforced.",
+             ""]
     for name, res in results.items():
         if res.study is None:
             continue
