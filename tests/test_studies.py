@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import csv
+import dataclasses
 import json
 import math
 import os
@@ -121,6 +122,9 @@ def test_bad_study_profile_and_workers_are_refused(tmp_path: Path) -> None:
         run_studies(["safety"], "quick", out_dir=tmp_path, workers=0)
     with pytest.raises(ConfigError, match=r"seeds must be an integer in \[1, 100\], got 0"):
         build_study("safety", 0)
+    spec = _spec("safety", "nct", "SAC-CLF (ours)")
+    with pytest.raises(ConfigError, match=r"config must be one of 'paper', 'ours', got 'theirs'"):
+        resolve(dataclasses.replace(spec, config="theirs"), QUICK)
 
 
 def test_cli_rejects_bad_options(capsys: pytest.CaptureFixture[str]) -> None:
