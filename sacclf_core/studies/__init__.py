@@ -161,9 +161,7 @@ def run_studies(
         ConfigError: unknown study, system or profile, bad seeds or workers, a page without a
             studies block.
     """
-    chosen: list[str] = []
-    for n in names:
-        chosen += [s for s in check_study_name(n) if s not in chosen]
+    chosen = _chosen(names)
     prof = profile if isinstance(profile, Profile) else get_profile(profile)
     n_seeds = prof.seeds if seeds is None else seeds
     if not isinstance(workers, int) or isinstance(workers, bool) or not 1 <= workers <= 64:
@@ -175,12 +173,8 @@ def run_studies(
         check_page(page)  # before any run, not after hours of them
     env_names = ENVS if envs is None else tuple(envs)
     studies = {n: build_study(n, n_seeds, env_names) for n in chosen}
-    all_tasks: list[Task] = []
-    keys: dict[str, dict[tuple[str, str], list[str]]] = {}
-    for n, st in studies.items():
-        t, k = study_tasks(st, prof)
-        all_tasks += t
-        keys[n] = k
+    planned = {n: study_tasks(st, prof) for n, st in studies.items()}
+    all_tasks = [t for tasks, _ in planned.values() for t in tasks]
     t0 = time.perf_counter()
     outcomes: list[Outcome] = []
     if run:
@@ -194,7 +188,7 @@ def run_studies(
                             stopped=str(e))
             raise
     wall = time.perf_counter() - t0
-    results = {n: render_study(st, keys[n], out_dir) for n, st in studies.items()}
+    results = {n: render_study(st, planned[n][1], out_dir) for n, st in studies.items()}
     _write_manifest(out_dir, prof, n_seeds, chosen, workers, wall, outcomes, run)
     if page is not None:
         from sacclf_core.studies.page import studies_section, write_page
@@ -203,6 +197,18 @@ def run_studies(
                                          tasks=unique_tasks(all_tasks), references=references, workers=workers,
                                          command=command))
     return results
+
+
+def _chosen(names: Sequence[str]) -> list[str]:
+    """The study names of ``names`` (``"all"`` expanded), each once, in order.
+
+    Raises:
+        ConfigError: an unknown name.
+    """
+    chosen: list[str] = []
+    for n in names:
+        chosen += [s for s in check_study_name(n) if s not in chosen]
+    return chosen
 
 
 def _group(study: Study, keys: dict[tuple[str, str], list[str]], out_dir: Path) -> tuple[dict, dict, int]:
