@@ -317,8 +317,10 @@ def test_page_is_written_from_the_quick_summaries(quick_out: tuple[Path, dict], 
         claims.setdefault(cells[0], set()).add(cells[1])
     assert len(claims) == 12  # clf design 2, adaptive 2 rates x 2 systems, smoothing 2, safety 2 x 2
     assert all(v == set(CONFIGS) for v in claims.values())
-    # the budget estimate counts the planned runs after sharing
+    # the budget estimate counts the planned runs after sharing; every seed finished
     assert "Estimate: 38 training runs" in block
+    assert "**Status: complete.** 38 distinct training runs" in block
+    assert "Seeds finished per trained variant: `clf-design` 1 of 1; `adaptive` 1 of 1;" in block
     assert "../" in block and "/tmp" not in block.replace(str(tmp_path), "")
 
 

@@ -13,6 +13,7 @@ from __future__ import annotations
 import json
 import math
 import os
+from collections import Counter
 from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
@@ -22,6 +23,7 @@ import numpy as np
 from sacclf_core.errors import ConfigError
 from sacclf_core.studies import budget, report
 from sacclf_core.studies import verdicts as rules
+from sacclf_core.studies.executor import load_summary
 from sacclf_core.studies.spec import CONFIGS, FAST_OMEGA, PAPER_OMEGA, Profile, adaptive_role, variant_label
 
 BEGIN = "<!-- studies:begin (written by `sacclf study --page`; edit the code, not this block) -->"
@@ -343,11 +345,24 @@ def profile_lines(profile: Profile) -> list[str]:
 
 
 # --------------------------------------------------------------------------- the section
+def completion(results: dict[str, Any]) -> str:
+    """How many seeds of each study's trained variants have a summary: ``"clf-design 5 of 5 seeds; ..."``."""
+    parts = []
+    for name, res in results.items():
+        if res.study is None or not res.study.runs:
+            continue
+        planned = Counter((r.env, r.variant) for r in res.study.runs)
+        done = [len(res.trained.get(env, {}).get(label, [])) for env, label in planned]
+        span = f"{min(done)}" if min(done) == max(done) else f"{min(done)}-{max(done)}"
+        parts.append(f"`{name}` {span} of {max(planned.values())}")
+    return ("Seeds finished per trained variant: " + "; ".join(parts) + ".") if parts else ""
+
+
 def studies_section(results: dict[str, Any], *, profile: Profile, out_dir: Path, page: Path, tasks: Sequence[Any],
                     references: Sequence[Path] = (), workers: int = 2, command: str = "") -> str:
     """The Markdown of the studies section (between :data:`BEGIN` and :data:`END`)."""
     page_dir = page.parent
-    missing = sum(r.missing for r in results.values())
+    missing = sum(load_summary(out_dir, t.key) is None for t in tasks)
     n_train = sum(t.kind == "train" for t in tasks)
     lines = [BEGIN, "## The paper's studies: the paper's configuration beside ours", "",
              "Every number, figure and verdict of this section is written by code from the per-run summaries "
@@ -356,8 +371,9 @@ def studies_section(results: dict[str, Any], *, profile: Profile, out_dir: Path,
              "configurations: **paper**, the paper's hyper-parameters and its continuous CLF condition with the "
              "learning defaults of the time of the paper, and **ours**, the project's defaults with the sampled "
              "CLF condition and the learning improvements.", "",
-             f"**Status: {'complete' if not missing else f'{missing} run(s) missing'}.** {n_train} distinct "
-             f"training runs planned (runs shared between studies counted once).", "",
+             f"**Status: {'complete' if not missing else f'{missing} of {len(tasks)} tasks missing'}.** "
+             f"{n_train} distinct training runs and {len(tasks) - n_train} untrained baselines planned (runs shared "
+             f"between studies counted once). {completion(results)}", "",
              "### How these results were made", "", "```bash", command or "sacclf study all --profile paper",
              "```", "", *profile_lines(profile), "", *run_time_lines(results, out_dir), "",
              *budget_lines(tasks, profile, references, page_dir, workers), "",
