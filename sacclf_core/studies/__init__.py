@@ -1,12 +1,14 @@
 """The paper's studies, headless: run once per configuration, in parallel, resumable; figures and tables.
 
-Studies (see :mod:`sacclf_core.studies.spec` for the exact settings):
+Studies (see :mod:`sacclf_core.studies.spec` for the exact settings; every trained variant runs in
+the ``paper`` and the ``ours`` configuration):
 
 ``clf-design``  LQR-designed CLF vs the unit-matrix CLF (paper Table 1).
-``adaptive``    strict/slight x constant/adaptive constraint rate under model bias (Table 2).
+``adaptive``    strict/slight x constant/adaptive constraint rate (omega_eta 0.01 and 1 1/s) under
+                model bias (Table 2).
 ``smoothing``   with vs without the vibration-dampening term (Table 3), with command traces.
 ``safety``      SAC-CLF vs plain SAC vs LQR and CLF-QP on a zero reference: CLF violations and
-                cost from the first training step; on NCT the optimality gap J / J*.
+                cost from the first training step, steps to 1.2 J_LQR; on NCT the optimality gap J / J*.
 
 Example:
     >>> from pathlib import Path
@@ -16,12 +18,15 @@ Example:
 
 Output directory::
 
-    manifest.json                 profile, seeds, studies, machine, wall time of the invocation
-    summaries/<key>.json          one compact summary per run (what the figures and tables use)
-    runs/<key>/                   full run records (large; not meant to be committed)
-    <study>/<study>_curves.png    learning curves (mean line, std band)
-    <study>/<study>_table.csv     every number of the table
-    <study>/<study>_table.md      the readable table
+    manifest.json                          profile, seeds, studies, machine, wall time of each invocation
+    summaries/<key>.json                   one compact summary per run (what the figures and tables use)
+    runs/<key>/                            full run records (large; not meant to be committed)
+    <study>/<study>_<config>_curves.png    learning curves per configuration (mean line, std band)
+    <study>/<study>_table.csv              every number of the table
+    <study>/<study>_table.md               the readable table
+
+With ``page=``, the studies block of a Markdown page is written from the summaries as well
+(:mod:`sacclf_core.studies.page`).
 """
 
 from __future__ import annotations
