@@ -41,6 +41,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
+import numpy as np
+
 from sacclf_core.config import key_view
 from sacclf_core.errors import ConfigError
 from sacclf_core.studies.backends import ClusterLostError
@@ -282,7 +284,8 @@ def render_study(study: Study, keys: dict[tuple[str, str], list[str]], out_dir: 
         if mine:
             res.figures.append(figures.learning_curves(
                 mine, d / f"{study.name}_{config}_curves.png", title=f"{study.title}: {config} configuration",
-                rows=rows, baselines=_of_config(study, base, {config, ""}) if safety else None))
+                rows=rows, baselines=_of_config(study, base, {config, ""}) if safety else None,
+                levels=_lqr_levels(trained, base) if safety else None))
     if study.name == "smoothing":
         res.figures.append(figures.command_traces(trained, d / "smoothing_traces.png",
                                                   title="Applied commands of the final policies (first evaluation "
@@ -303,6 +306,21 @@ def render_study(study: Study, keys: dict[tuple[str, str], list[str]], out_dir: 
     res.tables.append(report.write_markdown(res.rows, d / f"{study.name}_table.md", title=study.title,
                                             with_ratio=safety, with_early=safety))
     return res
+
+
+def _lqr_levels(trained: dict[str, dict[str, list[dict[str, Any]]]], base: dict[str, dict[str, list[dict[str, Any]]]]
+                ) -> dict[str, tuple[str, float]]:
+    """Per system, 1.2 J_LQR on the start states of the evaluations during training (the first
+    ``eval_episodes`` shared ones): the level of "steps to 1.2 J_LQR"."""
+    from sacclf_core.studies.page import LQR_FACTOR, lqr_level
+
+    out = {}
+    for env, vs in trained.items():
+        episodes = int(next(iter(vs.values()))[0]["config"]["eval_episodes"])
+        level = LQR_FACTOR * lqr_level(base.get(env, {}), episodes)
+        if np.isfinite(level):
+            out[env] = (f"{LQR_FACTOR:g} J_LQR on these starts", level)
+    return out
 
 
 def _of_config(study: Study, groups: dict[str, dict[str, list[dict[str, Any]]]], configs: set[str],

@@ -48,13 +48,13 @@ def _total_steps(runs: Sequence[dict[str, Any]]) -> int:
 
 
 def learning_curves(groups: Grouped, path: Path, *, title: str, rows: Sequence[str] = ("cost", "eval", "viol"),
-                    baselines: Grouped | None = None) -> Path:
+                    baselines: Grouped | None = None, levels: dict[str, tuple[str, float]] | None = None) -> Path:
     """Rows of panels over training steps, one column per system.
 
     Rows: ``"cost"`` training-episode cost J, ``"eval"`` evaluation cost J (deterministic policy),
     ``"viol"`` per-episode CLF violation rate, ``"cumviol"`` cumulative violation fraction,
     ``"eta"`` per-episode largest eta(t). Baselines (untrained) are drawn as horizontal lines on
-    the cost rows.
+    the cost rows; ``levels`` (system -> (label, J)) as a dotted line on the evaluation row.
     """
     envs = list(groups)
     fig, axes = plt.subplots(len(rows), len(envs), figsize=(5.2 * len(envs), 2.8 * len(rows)), squeeze=False)
@@ -87,6 +87,9 @@ def learning_curves(groups: Grouped, path: Path, *, title: str, rows: Sequence[s
                 for (label, runs), color in zip(baselines.get(env, {}).items(), colors[len(variants):], strict=False):
                     J = float(np.mean([s["final"]["mean"]["cost_J"] for s in runs]))
                     ax.axhline(J, color=color, ls="--", lw=1.2, label=f"{label} (J={J:.3g})")
+            if levels and row == "eval" and env in levels:
+                level = ax.axhline(levels[env][1], color="k", ls=":", lw=1.2, label=levels[env][0])
+                ax.legend(handles=[level], fontsize=7, loc="best")
             if row in ("cost", "eval"):
                 ax.set_yscale("log")
                 ax.yaxis.set_major_locator(ticker.LogLocator(subs=(1.0, 2.0, 5.0)))
