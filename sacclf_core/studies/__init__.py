@@ -1,12 +1,14 @@
 """The paper's studies, headless: run once per configuration, in parallel, resumable; figures and tables.
 
-Studies (see :mod:`sacclf_core.studies.spec` for the exact settings):
+Studies (see :mod:`sacclf_core.studies.spec` for the exact settings; every trained variant runs in
+the ``paper`` and the ``ours`` configuration):
 
 ``clf-design``  LQR-designed CLF vs the unit-matrix CLF (paper Table 1).
-``adaptive``    strict/slight x constant/adaptive constraint rate under model bias (Table 2).
+``adaptive``    strict/slight x constant/adaptive constraint rate (omega_eta 0.01 and 1 1/s) under
+                model bias (Table 2).
 ``smoothing``   with vs without the vibration-dampening term (Table 3), with command traces.
 ``safety``      SAC-CLF vs plain SAC vs LQR and CLF-QP on a zero reference: CLF violations and
-                cost from the first training step; on NCT the optimality gap J / J*.
+                cost from the first training step, steps to 1.2 J_LQR; on NCT the optimality gap J / J*.
 
 Example:
     >>> from pathlib import Path
@@ -16,12 +18,15 @@ Example:
 
 Output directory::
 
-    manifest.json                 profile, seeds, studies, machine, wall time of the invocation
-    summaries/<key>.json          one compact summary per run (what the figures and tables use)
-    runs/<key>/                   full run records (large; not meant to be committed)
-    <study>/<study>_curves.png    learning curves (mean line, std band)
-    <study>/<study>_table.csv     every number of the table
-    <study>/<study>_table.md      the readable table
+    manifest.json                          profile, seeds, studies, machine, wall time of each invocation
+    summaries/<key>.json                   one compact summary per run (what the figures and tables use)
+    runs/<key>/                            full run records (large; not meant to be committed)
+    <study>/<study>_<config>_curves.png    learning curves per configuration (mean line, std band)
+    <study>/<study>_table.csv              every number of the table
+    <study>/<study>_table.md               the readable table
+
+With ``page=``, the studies block of a Markdown page is written from the summaries as well
+(:mod:`sacclf_core.studies.page`).
 """
 
 from __future__ import annotations
@@ -36,15 +41,19 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
+import numpy as np
+
 from sacclf_core.config import key_view
 from sacclf_core.errors import ConfigError
 from sacclf_core.studies.backends import ClusterLostError
 from sacclf_core.studies.executor import Outcome, RunsStopped, Task, execute, load_summary
 from sacclf_core.studies.spec import (
+    CONFIGS,
     ENVS,
     PROFILES,
     STUDY_NAMES,
     Profile,
+    RunSpec,
     Study,
     build_study,
     check_study_name,
@@ -52,6 +61,7 @@ from sacclf_core.studies.spec import (
     get_profile,
     resolve,
 )
+from sacclf_core.studies.tasks import unique_tasks
 
 if TYPE_CHECKING:
     from sacclf_core.studies.backends import RunBackend
@@ -68,6 +78,9 @@ class StudyResult:
     tables: list[Path] = field(default_factory=list)
     rows: list[dict[str, Any]] = field(default_factory=list)
     missing: int = 0  # runs without a summary (failed or not run)
+    study: Study | None = None
+    trained: dict[str, dict[str, list[dict[str, Any]]]] = field(default_factory=dict)  # env -> label -> summaries
+    base: dict[str, dict[str, list[dict[str, Any]]]] = field(default_factory=dict)  # the untrained baselines
 
 
 #: Scheduling offsets when several studies run together: a run of seed s of study S starts in
@@ -108,9 +121,7 @@ def study_tasks(study: Study, profile: Profile) -> tuple[list[Task], dict[tuple[
         tasks.append(task)
         keys.setdefault((spec.env, spec.variant), []).append(task.key)
     for b in study.baselines:
-        from sacclf_core.studies.spec import RunSpec
-
-        cfg = resolve(RunSpec(study.name, b.env, b.variant, 0, b.overrides), profile).to_dict()
+        cfg = resolve(RunSpec(study.name, b.env, b.variant, 0, b.overrides, config=b.config), profile).to_dict()
         task = baseline_task(cfg, b.controller, eval_episodes=profile.final_eval_episodes, name=f"{b.env}/{b.variant}")
         tasks.append(task)
         keys.setdefault((b.env, b.variant), []).append(task.key)
@@ -129,6 +140,9 @@ def run_studies(
     backend: RunBackend | None = None,
     retries: int = 0,
     envs: Sequence[str] | None = None,
+    page: Path | None = None,
+    references: Sequence[Path] = (),
+    command: str = "",
 ) -> dict[str, StudyResult]:
     """Run the named studies (``"all"`` for every one) and write their figures and tables.
 
@@ -145,26 +159,29 @@ def run_studies(
         retries: extra attempts of a failed run before it is reported as failed.
         envs: the systems to run the studies on; default both built-in ones (a user's system by
             its registered name or import path; it runs the NCT profile sizes).
+        page: a Markdown page whose studies block (:mod:`sacclf_core.studies.page`) is rewritten
+            from the summaries: configurations, budgets, headline, figures, tables, verdicts.
+        references: ``summaries`` directories of earlier runs, for the page's budget estimate.
+        command: the command line the page quotes as the way its results were made.
 
     Raises:
-        ConfigError: unknown study, system or profile, bad seeds or workers.
+        ConfigError: unknown study, system or profile, bad seeds or workers, a page without a
+            studies block.
     """
-    chosen: list[str] = []
-    for n in names:
-        chosen += [s for s in check_study_name(n) if s not in chosen]
+    chosen = _chosen(names)
     prof = profile if isinstance(profile, Profile) else get_profile(profile)
     n_seeds = prof.seeds if seeds is None else seeds
     if not isinstance(workers, int) or isinstance(workers, bool) or not 1 <= workers <= 64:
         raise ConfigError(f"workers must be an integer in [1, 64], got {workers!r}")
     out_dir = Path(out_dir)
+    if page is not None:
+        from sacclf_core.studies.page import check_page
+
+        check_page(page)  # before any run, not after hours of them
     env_names = ENVS if envs is None else tuple(envs)
     studies = {n: build_study(n, n_seeds, env_names) for n in chosen}
-    all_tasks: list[Task] = []
-    keys: dict[str, dict[tuple[str, str], list[str]]] = {}
-    for n, st in studies.items():
-        t, k = study_tasks(st, prof)
-        all_tasks += t
-        keys[n] = k
+    planned = {n: study_tasks(st, prof) for n, st in studies.items()}
+    all_tasks = [t for tasks, _ in planned.values() for t in tasks]
     t0 = time.perf_counter()
     outcomes: list[Outcome] = []
     if run:
@@ -178,9 +195,27 @@ def run_studies(
                             stopped=str(e))
             raise
     wall = time.perf_counter() - t0
-    results = {n: render_study(st, keys[n], out_dir) for n, st in studies.items()}
+    results = {n: render_study(st, planned[n][1], out_dir) for n, st in studies.items()}
     _write_manifest(out_dir, prof, n_seeds, chosen, workers, wall, outcomes, run)
+    if page is not None:
+        from sacclf_core.studies.page import studies_section, write_page
+
+        write_page(page, studies_section(results, profile=prof, out_dir=out_dir, page=Path(page),
+                                         tasks=unique_tasks(all_tasks), references=references, workers=workers,
+                                         command=command))
     return results
+
+
+def _chosen(names: Sequence[str]) -> list[str]:
+    """The study names of ``names`` (``"all"`` expanded), each once, in order.
+
+    Raises:
+        ConfigError: an unknown name.
+    """
+    chosen: list[str] = []
+    for n in names:
+        chosen += [s for s in check_study_name(n) if s not in chosen]
+    return chosen
 
 
 def _group(study: Study, keys: dict[tuple[str, str], list[str]], out_dir: Path) -> tuple[dict, dict, int]:
@@ -223,8 +258,9 @@ def render_study(study: Study, keys: dict[tuple[str, str], list[str]], out_dir: 
     from sacclf_core.studies import figures, report
     from sacclf_core.studies.analysis import table_row
 
-    res = StudyResult(study.name)
+    res = StudyResult(study.name, study=study)
     trained, base, res.missing = _group(study, keys, out_dir)
+    res.trained, res.base = trained, base
     if res.missing:
         log.warning("study %s: %d run(s) have no summary yet; tables and figures show the rest",
                     study.name, res.missing)
@@ -239,8 +275,17 @@ def render_study(study: Study, keys: dict[tuple[str, str], list[str]], out_dir: 
     safety = study.name == "safety"
     rows = {"safety": ("cost", "eval", "viol", "cumviol"), "adaptive": ("cost", "eval", "viol", "eta"),
             "smoothing": ("cost", "eval", "smooth")}.get(study.name, ("cost", "eval", "viol"))
-    res.figures.append(figures.learning_curves(trained, d / f"{study.name}_curves.png", title=study.title,
-                                               rows=rows, baselines=base if safety else None))
+    if not study.roles:  # a sweep: its points, in one figure
+        res.figures.append(figures.learning_curves(trained, d / f"{study.name}_curves.png", title=study.title,
+                                                   rows=rows))
+    plain = {lab for lab, (_, role) in study.roles.items() if role == "plain SAC"}  # beside each configuration
+    for config in CONFIGS if study.roles else ():
+        mine = _of_config(study, trained, {config}, also=plain)
+        if mine:
+            res.figures.append(figures.learning_curves(
+                mine, d / f"{study.name}_{config}_curves.png", title=f"{study.title}: {config} configuration",
+                rows=rows, baselines=_of_config(study, base, {config, ""}) if safety else None,
+                levels=_lqr_levels(trained, base) if safety else None))
     if study.name == "smoothing":
         res.figures.append(figures.command_traces(trained, d / "smoothing_traces.png",
                                                   title="Applied commands of the final policies (first evaluation "
@@ -261,6 +306,31 @@ def render_study(study: Study, keys: dict[tuple[str, str], list[str]], out_dir: 
     res.tables.append(report.write_markdown(res.rows, d / f"{study.name}_table.md", title=study.title,
                                             with_ratio=safety, with_early=safety))
     return res
+
+
+def _lqr_levels(trained: dict[str, dict[str, list[dict[str, Any]]]], base: dict[str, dict[str, list[dict[str, Any]]]]
+                ) -> dict[str, tuple[str, float]]:
+    """Per system, 1.2 J_LQR on the start states of the evaluations during training (the first
+    ``eval_episodes`` shared ones): the level of "steps to 1.2 J_LQR"."""
+    from sacclf_core.studies.page import LQR_FACTOR, lqr_level
+
+    out = {}
+    for env, vs in trained.items():
+        episodes = int(next(iter(vs.values()))[0]["config"]["eval_episodes"])
+        level = LQR_FACTOR * lqr_level(base.get(env, {}), episodes)
+        if np.isfinite(level):
+            out[env] = (f"{LQR_FACTOR:g} J_LQR on these starts", level)
+    return out
+
+
+def _of_config(study: Study, groups: dict[str, dict[str, list[dict[str, Any]]]], configs: set[str],
+               also: set[str] = frozenset()) -> dict[str, dict[str, list[dict[str, Any]]]]:
+    """``groups`` with only the variants of ``configs`` (``""``: the controllers of no configuration)
+    and the labels ``also``."""
+    out = {env: {lab: runs for lab, runs in vs.items()
+                 if study.roles.get(lab, ("", ""))[0] in configs or lab in also}
+           for env, vs in groups.items()}
+    return {env: vs for env, vs in out.items() if vs}
 
 
 def _write_manifest(out_dir: Path, prof: Profile, seeds: int, names: list[str], workers: int, wall: float,
