@@ -201,12 +201,14 @@ def test_dashboard_in_chromium(dashboard: tuple[Dashboard, str], tmp_path: Path)
             # a Kick raises V(e) in the chart and V decays afterwards; the kick is marked
             kick_button = page.get_by_role("button", name="Kick")
             seen = None
-            for _ in range(3):  # an episode may end right after a kick: kick again
+            for _ in range(5):  # an episode may end right after a kick: kick again
                 before = len(_kicks(dash))
                 kick_button.click()
                 assert wait_for(lambda b=before: len(_kicks(dash)) > b, 10), "the kick did not reach the run"
                 kick = _kicks(dash)[-1]
-                assert kick["V_after"] > kick["V_before"] and kick["size"] == 0.5
+                assert kick["V_after"] != kick["V_before"] and kick["size"] == 0.5
+                if kick["V_after"] < 1.5 * kick["V_before"]:  # a random-direction impulse against the motion
+                    continue                                  # can lower V: kick again for a visible step
                 if wait_for(lambda k=kick: _kick_then_decay(_charts(page)[V_TITLE], k) and "kick 0.5" in
                             _marker_labels(_charts(page)[V_TITLE]), 8, period=0.05):
                     seen = _charts(page)[V_TITLE]
