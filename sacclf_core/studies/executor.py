@@ -137,8 +137,7 @@ def execute(
             todo.append(t)
     total = len(todo)
     backend = backend or LocalBackend(workers)
-    log.info("%d task(s) to run, %d already finished, %d worker(s) on %s", total, len(outcomes), backend.workers,
-             backend.name)
+    log.info("%d task(s) to run, %d already finished, on the %s backend", total, len(outcomes), backend.name)
     todo.sort(key=lambda t: t.order)  # stable: equal orders keep the caller's order
     try:
         ran = run_all(backend, todo, out_dir, retries=retries, progress=progress)
