@@ -37,6 +37,9 @@ from typing import Any
 
 import numpy as np
 
+from sacclf_core.studies.page import steps_to
+from sacclf_core.studies.verdicts import fmt_steps
+
 HERE = Path(__file__).resolve().parent
 RESULTS = HERE / "results"
 DEFAULT_OUT = HERE / "results" / "learning"
@@ -142,12 +145,6 @@ def j_at(summary: dict[str, Any], step: int) -> float:
     return float(j[hit[0]]) if hit.size else math.nan
 
 
-def steps_to(summary: dict[str, Any], level: float) -> float:
-    s, j = curve(summary)
-    hit = np.flatnonzero(j <= level)
-    return float(s[hit[0]]) if hit.size else math.inf
-
-
 def final_j(summary: dict[str, Any], final: str = "final") -> float:
     """Mean J of the final evaluation: of the run's final policy, or (``final_last``) of its last one."""
     return float(np.mean([v for v in summary[final]["per_episode"]["cost_J"] if v is not None]))
@@ -169,15 +166,6 @@ def total_ratio_at(summary: dict[str, Any], step: int, j_star5: float) -> float:
 def baseline_j(summary: dict[str, Any], episodes: int | None = None) -> float:
     vals = summary["final"]["per_episode"]["cost_J"]
     return float(np.mean(vals[:episodes] if episodes else vals))
-
-
-def fmt_steps(values: list[float]) -> str:
-    finite = [v for v in values if math.isfinite(v)]
-    med = float(np.median(values))
-    if not finite:
-        return "never"
-    rng = f"{min(values):,.0f}-{max(values):,.0f}" if all(map(math.isfinite, values)) else f"{min(finite):,.0f}-never"
-    return f"{med:,.0f} ({rng})" if math.isfinite(med) else f"never ({rng})"
 
 
 def table_row(env: str, name: str, sums: list[dict[str, Any]], final: str, lqr: dict[str, Any], j_lqr: float,
