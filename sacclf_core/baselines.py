@@ -121,8 +121,9 @@ class OptimalController:
     def __init__(self, system: ControlAffineSystem) -> None:
         law = getattr(system, "optimal_control", None)
         if not callable(law):
+            others = ", ".join(repr(c) for c in CONTROLLERS if c != "optimal")
             raise ConfigError(f"controller 'optimal' needs a system with a known optimal controller "
-                              f"(optimal_control(x)); {system.name} has none: use 'lqr', 'clf-qp' or 'random-filtered'")
+                              f"(optimal_control(x)); {system.name} has none: use one of {others}")
         self._law = law
         self._lo = np.asarray(system.action_low, dtype=np.float64)
         self._hi = np.asarray(system.action_high, dtype=np.float64)
@@ -193,13 +194,10 @@ def make_controller(
     check_choice("controller", name, CONTROLLERS)
     if name == "lqr":
         return LQRController(system, clf)
-    proposer = OptimalController(system) if name == "optimal" else None
-    flt = CLFQPFilter(system, clf, params, dt=dt)
-    if name == "clf-qp":
-        return FilteredController(ZeroController(system), flt, name="clf-qp")
-    if proposer is not None:
-        return FilteredController(proposer, flt, name="optimal")
-    return FilteredController(RandomController(system, seed), flt, name="random-filtered")
+    proposers = {"clf-qp": ZeroController, "optimal": OptimalController,
+                 "random-filtered": lambda s: RandomController(s, seed)}
+    proposer = proposers[name](system)  # before the filter: an unknown optimum is refused at once
+    return FilteredController(proposer, CLFQPFilter(system, clf, params, dt=dt), name=name)
 
 
 __all__ = [

@@ -227,8 +227,7 @@ def policy_controller(model: Any) -> EnvController:
     Gaussian's mean, is taken without building the distribution.
     """
     policy = getattr(model, "policy", None)
-    box = getattr(getattr(policy, "action_space", None), "shape", None) is not None and hasattr(policy, "_predict")
-    if not box or not isinstance(policy.action_space, gym.spaces.Box):
+    if not hasattr(policy, "_predict") or not isinstance(getattr(policy, "action_space", None), gym.spaces.Box):
         def predict(obs: np.ndarray, env: gym.Env) -> np.ndarray:
             action, _ = model.predict(obs, deterministic=True)
             return np.asarray(action, dtype=np.float64)
