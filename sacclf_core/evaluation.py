@@ -180,8 +180,16 @@ def _control_env(env: str | gym.Env, bias: str) -> ControlEnv:
 EnvController = Callable[[np.ndarray, gym.Env], np.ndarray]
 
 
+def _report(info: dict[str, Any]) -> Any:
+    f = info.get("filter")
+    if f is None:
+        raise ConfigError("rollout_episodes needs an env that reports info['filter'] "
+                          "(CLFFilterWrapper or CLFMonitorWrapper)")
+    return f
+
+
 def rollout_episodes(controller: EnvController, env: gym.Env, *, episodes: int, seed: int) -> list[EpisodeRecord]:
-    """Run ``episodes`` episodes of ``controller`` on ``env`` and return their metrics.
+    """Run ``episodes`` episodes of ``controller`` on ``env``, one after the other, and return their metrics.
 
     Args:
         controller: see :data:`EnvController`.
@@ -206,56 +214,155 @@ def rollout_episodes(controller: EnvController, env: gym.Env, *, episodes: int, 
         terminated = truncated = False
         while not (terminated or truncated):
             obs, reward, terminated, truncated, info = env.step(controller(obs, env))
-            f = info.get("filter")
-            if f is None:
-                raise ConfigError("rollout_episodes needs an env that reports info['filter'] "
-                                  "(CLFFilterWrapper or CLFMonitorWrapper)")
             step += 1
-            acc.add_report(f, state_cost=info["state_cost"], reward=reward)
+            acc.add_report(_report(info), state_cost=info["state_cost"], reward=reward)
         out.append(acc.finish(episode=i, step=step, terminated=terminated))
     return out
+
+
+#: The most episodes :func:`rollout_lockstep` steps together (more run in groups of this size).
+LOCKSTEP_WIDTH = 64
+
+
+def rollout_lockstep(controller: PolicyController, make_env: Callable[[], gym.Env], *, episodes: int,
+                     seed: int) -> list[EpisodeRecord]:
+    """:func:`rollout_episodes` with the episodes stepped together: one policy forward per step for all.
+
+    Up to :data:`LOCKSTEP_WIDTH` environments from ``make_env()`` run side by side, episode i on
+    its own environment from ``reset(seed=seed + i)``. Each step, the policy acts on the
+    observations of the episodes still running in one call (:meth:`PolicyController.rows`), and
+    each environment then takes its own step, filter included. Each row of the policy's answer is
+    computed as that row alone would be, so the records are those of :func:`rollout_episodes`
+    number for number (timing fields aside), at the cost of one forward per step instead of one per
+    episode and step. A run evaluates its policy with this (curves, selection, final evaluation).
+    """
+    check_int("episodes", episodes, low=1, high=1_000_000)
+    envs = [make_env() for _ in range(min(episodes, LOCKSTEP_WIDTH))]
+    accs = [EpisodeAccumulator() for _ in envs]
+    out: list[EpisodeRecord] = []
+    step = 0
+    for first in range(0, episodes, len(envs)):
+        group = list(range(min(len(envs), episodes - first)))
+        obs = [envs[j].reset(seed=seed + first + j)[0] for j in group]
+        ended = [False] * len(group)
+        for acc in accs:
+            acc.reset()
+        running = group
+        while running:
+            actions = controller.rows(np.stack([obs[j] for j in running]))
+            still = []
+            for j, action in zip(running, actions, strict=True):
+                obs[j], reward, terminated, truncated, info = envs[j].step(action)
+                accs[j].add_report(_report(info), state_cost=info["state_cost"], reward=reward)
+                if terminated or truncated:
+                    ended[j] = bool(terminated)
+                else:
+                    still.append(j)
+            running = still
+        for j in group:
+            step += accs[j].length
+            out.append(accs[j].finish(episode=first + j, step=step, terminated=ended[j]))
+    return out
+
+
+#: Modules of an actor's MLP that act elementwise: a batch gives each row what it gives the row alone.
+_ELEMENTWISE = ("ReLU", "Tanh", "ELU", "LeakyReLU", "SiLU", "GELU", "Sigmoid", "Softplus", "Identity", "Flatten")
+
+
+class PolicyController:
+    """The deterministic action of an SB3 policy with a Box action space, for one observation or rows of them.
+
+    ``controller(obs, env)`` is an :data:`EnvController`; :meth:`rows` acts on (E, obs) rows at once.
+    Both compute the action as ``policy.predict(obs, deterministic=True)`` computes it for one
+    observation (the same operations, so the same numbers), without predict's per-call switch of
+    every module to evaluation mode: that switch walks the whole module tree and took about half of
+    an evaluation's time. The switch is made here when the policy is in training mode, which a
+    gradient step between two calls puts it in. A SAC actor's deterministic action, tanh of its
+    Gaussian's mean, is taken without building the distribution.
+
+    For a batch of rows, a matrix product over the batch rounds differently from a product per row
+    (float32, by up to about 1e-7). For a SAC actor that is an MLP, each linear layer is therefore
+    computed as a batch of one-row products (``torch.baddbmm``), which gives every row its one-row
+    value, and the elementwise activations are exact at any batch size; so :meth:`rows` gives
+    each row what ``predict`` gives it alone. Other actors take one batched forward.
+    """
+
+    def __init__(self, model: Any) -> None:
+        import torch
+        from stable_baselines3.common.distributions import SquashedDiagGaussianDistribution
+        from stable_baselines3.common.torch_layers import FlattenExtractor
+
+        self._torch = torch
+        self.policy = policy = model.policy
+        self.space = policy.action_space
+        actor = getattr(policy, "actor", None)
+        # SAC's deterministic action is tanh of the Gaussian's mean: taken directly, without building
+        # the distribution object whose mode it is
+        self._squashed_mean = (isinstance(getattr(actor, "action_dist", None), SquashedDiagGaussianDistribution)
+                               and not getattr(actor, "use_sde", True))
+        self._actor = actor
+        layers = [*getattr(actor, "latent_pi", ()), getattr(actor, "mu", None)] if self._squashed_mean else []
+        mlp = (isinstance(getattr(actor, "features_extractor", None), FlattenExtractor)
+               and layers and all(isinstance(m, torch.nn.Linear) or type(m).__name__ in _ELEMENTWISE for m in layers))
+        self._layers = layers if mlp else None
+
+    def _eval_mode(self) -> None:
+        if self.policy.training:
+            self.policy.set_training_mode(False)
+
+    def _mean_rows(self, obs: Any) -> Any:
+        """tanh of the actor's mean, each row as alone (see the class doc)."""
+        torch = self._torch
+        linear = torch.nn.functional.linear
+        x = torch.flatten(obs.float(), start_dim=1)
+        for layer in self._layers:
+            if isinstance(layer, torch.nn.Linear):
+                w, b = layer.weight, layer.bias
+                x = torch.cat([linear(x[i:i + 1], w, b) for i in range(x.shape[0])])
+            else:
+                x = layer(x)
+        return torch.tanh(x)
+
+    def _act(self, obs: np.ndarray, rows: bool) -> np.ndarray:
+        self._eval_mode()
+        obs_tensor, vectorized = self.policy.obs_to_tensor(obs)
+        with self._torch.no_grad():
+            if rows and self._layers is not None:
+                actions = self._mean_rows(obs_tensor)
+            elif self._squashed_mean:
+                actions = self._torch.tanh(self._actor.get_action_dist_params(obs_tensor)[0])
+            else:
+                actions = self.policy._predict(obs_tensor, deterministic=True)
+        space = self.space
+        actions = actions.cpu().numpy().reshape((-1, *space.shape))
+        if self.policy.squash_output:
+            actions = self.policy.unscale_action(actions)
+        else:
+            actions = np.clip(actions, space.low, space.high)
+        return np.asarray(actions if vectorized else actions.squeeze(axis=0), dtype=np.float64)
+
+    def __call__(self, obs: np.ndarray, env: gym.Env | None = None) -> np.ndarray:
+        return self._act(obs, rows=False)
+
+    def rows(self, obs: np.ndarray) -> np.ndarray:
+        """(E, m) actions for (E, obs) observations, row i the action of observation i alone."""
+        return self._act(np.asarray(obs), rows=True)
 
 
 def policy_controller(model: Any) -> EnvController:
     """The deterministic action of a policy with an SB3-style ``predict(obs, deterministic=True)``.
 
-    For an SB3 model with a Box action space the action is computed as ``policy.predict`` computes
-    it (the same operations, so the same numbers) without its per-call switch of every module to
-    evaluation mode: that switch walks the whole module tree and took about half of an
-    evaluation's time. The switch is made here when the policy is in training mode, which a
-    gradient step between two calls puts it in. A SAC actor's deterministic action, tanh of its
-    Gaussian's mean, is taken without building the distribution.
+    An SB3 model with a Box action space gets a :class:`PolicyController` (predict's numbers,
+    cheaper, and rows at once for :func:`rollout_lockstep`); another model its ``predict``.
     """
     policy = getattr(model, "policy", None)
-    if not hasattr(policy, "_predict") or not isinstance(getattr(policy, "action_space", None), gym.spaces.Box):
-        def predict(obs: np.ndarray, env: gym.Env) -> np.ndarray:
-            action, _ = model.predict(obs, deterministic=True)
-            return np.asarray(action, dtype=np.float64)
-        return predict
+    if hasattr(policy, "_predict") and isinstance(getattr(policy, "action_space", None), gym.spaces.Box):
+        return PolicyController(model)
 
-    import torch
-    from stable_baselines3.common.distributions import SquashedDiagGaussianDistribution
-
-    space = policy.action_space
-    actor = getattr(policy, "actor", None)
-    # SAC's deterministic action is tanh of the Gaussian's mean: taken directly, without building
-    # the distribution object whose mode it is
-    squashed_mean = (isinstance(getattr(actor, "action_dist", None), SquashedDiagGaussianDistribution)
-                     and not getattr(actor, "use_sde", True))
-
-    def act(obs: np.ndarray, env: gym.Env) -> np.ndarray:
-        if policy.training:
-            policy.set_training_mode(False)
-        obs_tensor, vectorized = policy.obs_to_tensor(obs)
-        with torch.no_grad():
-            if squashed_mean:
-                actions = torch.tanh(actor.get_action_dist_params(obs_tensor)[0])
-            else:
-                actions = policy._predict(obs_tensor, deterministic=True)
-        actions = actions.cpu().numpy().reshape((-1, *space.shape))
-        actions = policy.unscale_action(actions) if policy.squash_output else np.clip(actions, space.low, space.high)
-        return np.asarray(actions if vectorized else actions.squeeze(axis=0), dtype=np.float64)
-    return act
+    def predict(obs: np.ndarray, env: gym.Env) -> np.ndarray:
+        action, _ = model.predict(obs, deterministic=True)
+        return np.asarray(action, dtype=np.float64)
+    return predict
 
 
 def state_feedback_controller(controller: Controller) -> EnvController:
@@ -280,5 +387,5 @@ def summarize(records: list[EpisodeRecord]) -> dict[str, float]:
     return out
 
 
-__all__ = ["EnvController", "Rollout", "policy_controller", "rollout", "rollout_episodes", "state_feedback_controller",
-           "summarize"]
+__all__ = ["LOCKSTEP_WIDTH", "EnvController", "PolicyController", "Rollout", "policy_controller", "rollout",
+           "rollout_episodes", "rollout_lockstep", "state_feedback_controller", "summarize"]

@@ -133,3 +133,4 @@ def test_the_evaluation_controller_acts_exactly_as_predict(tmp_path: Path, env: 
         np.testing.assert_array_equal(ours, ref)
     np.testing.assert_array_equal(act(np.stack(obs), runner.env),
                                   model.predict(np.stack(obs), deterministic=True)[0].astype(np.float64))
+    np.testing.assert_array_equal(act.rows(np.stack(obs)), np.stack([act(o, runner.env) for o in obs]))

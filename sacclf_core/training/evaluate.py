@@ -19,8 +19,10 @@ from sacclf_core.config import EnvConfig, FilterParams, RunConfig
 from sacclf_core.errors import ConfigError
 from sacclf_core.evaluation import (
     EnvController,
+    PolicyController,
     policy_controller,
     rollout_episodes,
+    rollout_lockstep,
     state_feedback_controller,
     summarize,
 )
@@ -51,10 +53,16 @@ def evaluate_controller(
 ) -> list[EpisodeRecord]:
     """Build the run's environment (filtered or monitored) and roll ``controller`` out on it.
 
-    See :func:`sacclf_core.evaluation.rollout_episodes` for ``controller`` and the records.
+    See :func:`sacclf_core.evaluation.rollout_episodes` for ``controller`` and the records. A
+    policy (:class:`~sacclf_core.evaluation.PolicyController`) runs its episodes side by side on
+    environments of their own (:func:`~sacclf_core.evaluation.rollout_lockstep`: the same records,
+    one policy forward per step).
     """
-    env = build_env(system, clf, env_cfg, params, use_filter=use_filter, constraint_obs=constraint_obs)
-    return rollout_episodes(controller, env, episodes=episodes, seed=seed)
+    def make_env() -> Any:
+        return build_env(system, clf, env_cfg, params, use_filter=use_filter, constraint_obs=constraint_obs)
+    if isinstance(controller, PolicyController) and episodes > 1:
+        return rollout_lockstep(controller, make_env, episodes=episodes, seed=seed)
+    return rollout_episodes(controller, make_env(), episodes=episodes, seed=seed)
 
 
 def lqr_controller(clf: QuadraticCLF) -> EnvController:

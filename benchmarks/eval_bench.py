@@ -1,0 +1,120 @@
+"""Evaluating a policy: its episodes one after the other against side by side (one forward per step).
+
+A run evaluates its deterministic policy for the learning curve (``eval_episodes``, every
+``eval_interval`` steps), for policy selection (``learn.select_episodes`` = 20, every 500 steps)
+and at the end. :func:`sacclf_core.evaluation.rollout_lockstep` steps the episodes together, so
+the policy runs one forward per step for all of them; :func:`sacclf_core.evaluation.rollout_episodes`
+runs them one after the other, one forward per episode and step. Both give the same records, and
+this benchmark checks that on every repeat.
+
+For each system the benchmark trains a default SAC-CLF run briefly (so that the actor is a
+trained one of the default size), then times a 20-episode evaluation, through the filter and
+without it, both ways, interleaved (one way, then the other, ``--repeats`` times), with the
+process's CPU clock. The ratio is the median over repeats of the per-repeat ratio.
+
+Usage::
+
+    python benchmarks/eval_bench.py            # ~2 min on 2 idle cores
+    python benchmarks/eval_bench.py --quick    # smoke run
+    sacclf bench eval
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import platform
+import statistics
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+DEFAULT_OUT = Path(__file__).resolve().parent / "results" / "eval.md"
+
+
+def _numbers(records: list) -> list[dict]:
+    return [{k: v for k, v in r.to_dict().items() if k != "solve_time_mean"} for r in records]
+
+
+def measure(env: str, *, episodes: int, repeats: int, train_steps: int, root: Path) -> list[tuple]:
+    """Rows (env, filtered, one-by-one CPU s, side-by-side CPU s, median ratio, steps) for one system."""
+    from sacclf_core.config import RunConfig
+    from sacclf_core.evaluation import policy_controller, rollout_episodes, rollout_lockstep
+    from sacclf_core.training import Runner
+    from sacclf_core.training.build import build_env, observes_constraint
+    from sacclf_core.training.selection import SELECT_SEED
+
+    runner = Runner(RunConfig.for_env(env).with_overrides(
+        [f"total_steps={train_steps}", "final_eval=false", "learn.select_every=0", "eval_interval=0"]), root / env)
+    runner.run()
+    act = policy_controller(runner.model)
+    rows = []
+    for use_filter in (True, False):
+        def make_env(use_filter: bool = use_filter):
+            return build_env(runner.system, runner.clf, runner.config.env, runner.filter.params,
+                             use_filter=use_filter, constraint_obs=observes_constraint(runner.config))
+        alone, together, ratios = [], [], []
+        for _ in range(repeats):
+            c0 = time.process_time()
+            a = rollout_episodes(act, make_env(), episodes=episodes, seed=SELECT_SEED)
+            c1 = time.process_time()
+            b = rollout_lockstep(act, make_env, episodes=episodes, seed=SELECT_SEED)
+            c2 = time.process_time()
+            if _numbers(a) != _numbers(b):
+                raise AssertionError(f"{env}: side-by-side records differ from one-by-one ones")
+            alone.append(c1 - c0)
+            together.append(c2 - c1)
+            ratios.append((c2 - c1) / (c1 - c0))
+        rows.append((env, use_filter, statistics.median(alone), statistics.median(together),
+                     statistics.median(ratios), a[-1].step))
+    return rows
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--episodes", type=int, default=20, help="episodes per evaluation (the selection's: 20)")
+    ap.add_argument("--repeats", type=int, default=5)
+    ap.add_argument("--train-steps", type=int, default=2000, help="steps of the short run whose actor is timed")
+    ap.add_argument("--quick", action="store_true", help="smoke run: 3 episodes, 1 repeat, 300 training steps")
+    ap.add_argument("--out", type=Path, default=DEFAULT_OUT)
+    args = ap.parse_args(argv)
+    if args.quick:
+        args.episodes, args.repeats, args.train_steps = 3, 1, 300
+    import torch
+
+    from sacclf_core.config import SacConfig
+
+    t_start = time.perf_counter()
+    load = ", ".join(f"{x:.2f}" for x in os.getloadavg())
+    rows = []
+    with tempfile.TemporaryDirectory(prefix="sacclf-eval-bench-") as tmp:
+        for env in ("nct", "satellite"):
+            rows += measure(env, episodes=args.episodes, repeats=args.repeats, train_steps=args.train_steps,
+                            root=Path(tmp))
+    lines = [
+        "# Evaluating a policy: episodes one after the other against side by side",
+        "",
+        "Written by `benchmarks/eval_bench.py`; every number below was measured in this one run.",
+        "",
+        f"Machine: {platform.processor() or platform.machine()}, {SacConfig().torch_threads} torch thread(s), "
+        f"Python {platform.python_version()}, torch {torch.__version__}; load average at the start {load}. "
+        f"Each system: a default SAC-CLF run trained {args.train_steps} steps, then {args.episodes} evaluation "
+        f"episodes from the selection's start states, timed {args.repeats} times each way, interleaved, with "
+        "the process's CPU clock (medians). Every repeat checked that both ways give the same records.",
+        "",
+        "| env | through | env steps | one by one, CPU s | side by side, CPU s | side by side / one by one |",
+        "| --- | --- | ---: | ---: | ---: | ---: |",
+    ]
+    for env, use_filter, alone, together, ratio, steps in rows:
+        lines.append(f"| {env} | {'filter' if use_filter else 'monitor'} | {steps} | {alone:.2f} | {together:.2f} "
+                     f"| {ratio:.2f}x |")
+    lines += ["", f"Wall time {time.perf_counter() - t_start:.0f} s.", ""]
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    args.out.write_text("\n".join(lines))
+    print("\n".join(lines))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
