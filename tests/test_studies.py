@@ -322,6 +322,22 @@ def test_page_is_written_from_the_quick_summaries(quick_out: tuple[Path, dict], 
     assert "**Status: complete.** 38 distinct training runs" in block
     assert "Seeds finished per trained variant: `clf-design` 1 of 1; `adaptive` 1 of 1;" in block
     assert "../" in block and "/tmp" not in block.replace(str(tmp_path), "")
+    # the smoothing verdicts' context: how much the final policy's proposals and commands vary
+    from sacclf_core.studies.page import trace_variation
+    smooth = _keys(out, "smoothing")
+    (p_with, u_with, _), (p_without, _, _) = (
+        trace_variation(load_summary(out, smooth[("nct", f"{role} (ours)")][0])) for role in ("with dampening",
+                                                                                           "without dampening"))
+    assert f"the proposals' mean abs(du) {p_with:.3g} with vs {p_without:.3g} without, the commands' {u_with:.3g}" \
+        in block
+
+
+def test_trace_variation_is_the_step_to_step_change_of_proposals_and_commands() -> None:
+    from sacclf_core.studies.page import trace_variation
+
+    trace = {"u_rl": [[0.0, 0.0], [1.0, 2.0], [1.0, 2.0]], "u": [[0.0, 0.0], [0.5, 1.0], [1.0, 2.0]]}
+    assert trace_variation({"trace": trace}) == pytest.approx((0.75, 0.75, 1 / 3))
+    assert trace_variation({}) is None and trace_variation({"trace": {"u": [[1.0]], "u_rl": [[1.0]]}}) is None
 
 
 def test_page_without_a_block_is_refused_before_any_run(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:

@@ -10,6 +10,7 @@ Links are relative to the page, so the page cites only files of the repository.
 
 from __future__ import annotations
 
+import datetime as dt
 import json
 import math
 import os
@@ -48,6 +49,19 @@ def final_j(s: dict[str, Any]) -> float | None:
 
 def smoothness(s: dict[str, Any]) -> float | None:
     return s["final"]["mean"].get("smoothness")
+
+
+def trace_variation(s: dict[str, Any]) -> tuple[float, float, float] | None:
+    """On the first final-evaluation episode (the summary's trace): the mean abs step-to-step change
+    of the proposals and of the applied commands (physical units), and the share of steps whose
+    command the filter moved; None without a trace."""
+    tr = s.get("trace") or {}
+    u, u_rl = np.asarray(tr.get("u") or [], dtype=float), np.asarray(tr.get("u_rl") or [], dtype=float)
+    if u.ndim != 2 or len(u) < 2 or u.shape != u_rl.shape:
+        return None
+    moved = np.any(np.abs(u - u_rl) > 1e-6 * np.maximum(1.0, np.abs(u_rl)), axis=1)
+    return (float(np.abs(np.diff(u_rl, axis=0)).mean()), float(np.abs(np.diff(u, axis=0)).mean()),
+            float(moved.mean()))
 
 
 def violation_rate(s: dict[str, Any]) -> float:
@@ -184,6 +198,12 @@ def _smoothing(res: Any, config: str) -> list[Verdict]:
         ra, rb = (_row(res, env, variant_label(r, config)) for r in roles)
         ctx = (f"during training (exploring policy) mean abs(du) {ra['smoothness_train']:.3g} with vs "
                f"{rb['smoothness_train']:.3g} without" if ra and rb else "")
+        traces = [[t for r in _runs(res, env, config, role) if (t := trace_variation(r)) is not None] for role in roles]
+        if all(traces):
+            (p_a, u_a, m_a), (p_b, u_b, m_b) = (np.mean(t, axis=0) for t in traces)
+            ctx += (f"; first final episode, mean over seeds: the proposals' mean abs(du) {p_a:.3g} with vs "
+                    f"{p_b:.3g} without, the commands' {u_a:.3g} vs {u_b:.3g}, commands moved by the filter on "
+                    f"{100 * m_a:.0f} % vs {100 * m_b:.0f} % of steps")
         out += _verdict(f"Vibration dampening reduces the command oscillations, {env}", config, env,
                         rules.lower(a, b, what="final mean abs(du)"), ctx)
     return out
@@ -256,6 +276,13 @@ def _manifest(out_dir: Path) -> dict[str, Any]:
         return {}
 
 
+def _span(invocation: dict[str, Any]) -> str:
+    """``"2026-12-18 16:35-17:04"``: when an invocation ran (its manifest time is when it ended)."""
+    end = dt.datetime.strptime(invocation["time_utc"], "%Y-%m-%dT%H:%M:%SZ")
+    start = end - dt.timedelta(seconds=float(invocation["wall_time_s"]))
+    return f"{start:%Y-%m-%d %H:%M}-{end:%H:%M}" if start.date() == end.date() else f"{start:%Y-%m-%d %H:%M} to {end:%Y-%m-%d %H:%M}"
+
+
 def run_time_lines(results: dict[str, Any], out_dir: Path) -> list[str]:
     """The measured wall time of the invocations that ran, and the machine's load during the runs."""
     man = _manifest(out_dir)
@@ -269,9 +296,9 @@ def run_time_lines(results: dict[str, Any], out_dir: Path) -> list[str]:
     if ran:
         total = sum(i["wall_time_s"] for i in ran)
         workers = sorted({i["workers"] for i in ran})
+        spans = ", ".join(_span(i) for i in ran)
         lines.append(f"**Measured wall time**: {total / 3600:.2f} h over {len(ran)} invocation(s) that trained "
-                     f"({ran[0]['time_utc']} to {ran[-1]['time_utc']} UTC, "
-                     f"{'/'.join(map(str, workers))} worker(s)), {sum(i['done'] for i in ran)} tasks run.")
+                     f"({spans} UTC, {'/'.join(map(str, workers))} worker(s)), {sum(i['done'] for i in ran)} tasks run.")
     else:
         lines.append("**Measured wall time**: no invocation that trained is recorded in the manifest.")
     if loads:
