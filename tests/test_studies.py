@@ -274,6 +274,24 @@ def test_render_only_redraws_from_summaries(quick_out: tuple[Path, dict], tmp_pa
     assert main(["study", "smoothing", "--profile", "quick", "--out", str(empty), "--render-only"]) == 1
 
 
+def test_a_redraw_keeps_the_manifest_and_describes_the_runs_workers(quick_out: tuple[Path, dict],
+                                                                   tmp_path: Path) -> None:
+    out, _ = quick_out
+    copy = tmp_path / "copy"
+    shutil.copytree(out / "summaries", copy / "summaries")
+    manifest = {"invocations": [{"time_utc": "2026-01-01T01:00:00Z", "workers": 2, "ran": True, "done": 3,
+                                 "wall_time_s": 600.0}]}
+    (copy / "manifest.json").write_text(json.dumps(manifest))
+    page = tmp_path / "RESULTS.md"
+    page.write_text(PAGE)
+    assert main(["study", "safety", "--profile", "quick", "--out", str(copy), "--page", str(page),
+                 "--render-only"]) == 0
+    assert json.loads((copy / "manifest.json").read_text()) == manifest
+    text = page.read_text()
+    assert f"--workers 2 --out {copy.as_posix()}" in text and "on 2 quiet workers" in text
+    assert "(2026-01-01 00:50-01:00 UTC, 2 worker(s))" in text
+
+
 # ----------------------------------------------------------------------------- the results page
 PAGE = "# Results\n\nbefore\n\n<!-- studies:begin -->\nold block\n<!-- studies:end -->\n\n## After\nkept\n"
 REFERENCES = Path(__file__).resolve().parent.parent / "benchmarks" / "results" / "learning" / "summaries"
@@ -330,6 +348,14 @@ def test_page_is_written_from_the_quick_summaries(quick_out: tuple[Path, dict], 
                                                                                            "without dampening"))
     assert f"the proposals' mean abs(du) {p_with:.3g} with vs {p_without:.3g} without, the commands' {u_with:.3g}" \
         in block
+    # the adaptive verdicts' context: how often the filter moved the final commands, from the summaries
+    from sacclf_core.studies.page import intervention_rate
+    from sacclf_core.studies.spec import FAST_OMEGA, adaptive_role, variant_label
+    adaptive = _keys(out, "adaptive")
+    labels = [variant_label(adaptive_role("strict", w), "ours") for w in (FAST_OMEGA, 0.0)]
+    moved = [intervention_rate(load_summary(out, adaptive[("nct", label)][0])) for label in labels]
+    assert (f"final commands moved by the filter {100 * moved[0]:.0f} % (adaptive) vs {100 * moved[1]:.0f} % "
+            "(constant)") in block
 
 
 def test_trace_variation_is_the_step_to_step_change_of_proposals_and_commands() -> None:
@@ -352,6 +378,23 @@ def test_page_without_a_block_is_refused_before_any_run(tmp_path: Path, capsys: 
     assert main(["study", "safety", "--out", str(tmp_path / "o"), "--references", str(tmp_path / "nope"),
                  "--render-only"]) == 2
     assert "--references must be a directory of summaries" in capsys.readouterr().err
+
+
+def test_reference_curves_are_those_of_runs_that_learn_alike() -> None:
+    """A reference counts for a configuration's curve when only its seed, budget, bookkeeping or
+    policy selection differ, also when its summary leaves a late field out at its neutral value."""
+    from sacclf_core.config import key_view
+    from sacclf_core.studies import budget
+
+    cfg = resolve(_spec("clf-design", "nct", "LQR CLF (ours)"), get_profile("paper")).to_dict()
+    unselected = {**cfg, "learn": {**cfg["learn"], "select_every": 0}}
+    ref = {"config": key_view({**unselected, "seed": 9, "total_steps": 800}),
+           "evals": {"step": [400, 800], "cost_J": [2.0, 1.0]}}
+    other = {"config": {**cfg, "sac": {**cfg["sac"], "tau": 0.02}}, "evals": {"step": [400], "cost_J": [5.0]}}
+    assert "select_every" not in ref["config"]["learn"]
+    assert budget.curve_at(cfg, [ref, other], [400, 800, 1600])[0] == 1
+    assert budget.curve_at(cfg, [ref, other], [400, 800, 1600])[1][:2] == [2.0, 1.0]
+    assert budget.curve_at(other["config"], [ref, other], [400])[1] == [5.0]
 
 
 def test_budget_estimate_uses_the_quietest_matching_reference() -> None:

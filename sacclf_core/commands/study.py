@@ -72,7 +72,7 @@ def register(subparsers: Any) -> None:
 
 def run(args: argparse.Namespace) -> int:
     from sacclf_core.errors import ConfigError
-    from sacclf_core.studies import run_studies
+    from sacclf_core.studies import last_workers, run_studies
     from sacclf_core.studies.backends import make_backend
 
     out = args.out or Path("results") / "studies" / args.profile
@@ -85,12 +85,13 @@ def run(args: argparse.Namespace) -> int:
     for ref in references:
         if not ref.is_dir():
             raise ConfigError(f"--references must be a directory of summaries, got {str(ref)!r}")
+    workers = args.workers or ((last_workers(out) or 1) if args.render_only else 1)
     command = " ".join(["sacclf study", args.name, "--profile", args.profile,
                         *(["--seeds", str(args.seeds)] if args.seeds else []),
-                        "--workers", str(args.workers or 1), "--out", out.as_posix(),
+                        "--workers", str(workers), "--out", out.as_posix(),
                         *(["--page", args.page.as_posix()] if args.page else [])])
     backend = make_backend(args.backend, workers=args.workers, address=args.address)
-    results = run_studies([args.name], args.profile, out_dir=out, seeds=args.seeds, workers=args.workers or 1,
+    results = run_studies([args.name], args.profile, out_dir=out, seeds=args.seeds, workers=workers,
                           run=not args.render_only, progress=progress, backend=backend, retries=args.retries,
                           envs=args.env, page=args.page, references=references, command=command)
     missing = 0

@@ -196,9 +196,13 @@ def run_studies(
             raise
     wall = time.perf_counter() - t0
     results = {n: render_study(st, planned[n][1], out_dir) for n, st in studies.items()}
-    _write_manifest(out_dir, prof, n_seeds, chosen, workers, wall, outcomes, run)
+    if run:  # a redraw changes no result: the manifest keeps the invocations that ran
+        _write_manifest(out_dir, prof, n_seeds, chosen, workers, wall, outcomes, run)
     if page is not None:
         from sacclf_core.studies.page import studies_section, write_page
+
+        if not run:  # a redraw describes the runs: the estimate for the workers they ran on
+            workers = last_workers(out_dir) or workers
 
         write_page(page, studies_section(results, profile=prof, out_dir=out_dir, page=Path(page),
                                          tasks=unique_tasks(all_tasks), references=references, workers=workers,
@@ -331,6 +335,16 @@ def _of_config(study: Study, groups: dict[str, dict[str, list[dict[str, Any]]]],
                  if study.roles.get(lab, ("", ""))[0] in configs or lab in also}
            for env, vs in groups.items()}
     return {env: vs for env, vs in out.items() if vs}
+
+
+def last_workers(out_dir: Path) -> int | None:
+    """The worker count of the last invocation that ran tasks in ``out_dir`` (its manifest), or None."""
+    try:
+        history = json.loads((Path(out_dir) / "manifest.json").read_text()).get("invocations", [])
+    except (OSError, json.JSONDecodeError):
+        return None
+    ran = [i for i in history if i.get("ran") and i.get("done") and isinstance(i.get("workers"), int)]
+    return ran[-1]["workers"] if ran else None
 
 
 def _write_manifest(out_dir: Path, prof: Profile, seeds: int, names: list[str], workers: int, wall: float,

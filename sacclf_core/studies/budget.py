@@ -113,15 +113,41 @@ def match(config: dict[str, Any], references: Sequence[dict[str, Any]]) -> Refer
     return None
 
 
+#: Fields of a run's configuration that change neither its training nor the numbers of its
+#: evaluations during training: the seed, the budget, bookkeeping, and policy selection (which
+#: picks the final policy only).
+NOT_LEARNING = frozenset({
+    ("seed",), ("total_steps",), ("eval_interval",), ("eval_episodes",), ("checkpoint_interval",),
+    ("telemetry_decimate",), ("trace_decimate",), ("save_replay_buffer",), ("final_eval",),
+    ("learn", "select_every"), ("learn", "select_episodes"), ("sac", "torch_threads"), ("sac", "device"),
+})
+
+
+def learning_signature(config: dict[str, Any]) -> tuple[Any, ...]:
+    """Everything of a configuration dict (a summary's, or a task's) that decides what a run learns
+    and what its curve shows: the fields outside :data:`NOT_LEARNING`, with fields a summary leaves
+    out at their neutral value (:data:`~sacclf_core.config.NEUTRAL_LATE_FIELDS`) filled in."""
+    from sacclf_core.config import NEUTRAL_LATE_FIELDS
+
+    full = {k: dict(v) if isinstance(v, dict) else v for k, v in config.items()}
+    for (section, name), neutral in NEUTRAL_LATE_FIELDS.items():
+        if isinstance(full.get(section), dict):
+            full[section].setdefault(name, neutral)
+    items = []
+    for k, v in sorted(full.items()):
+        for path, value in (((k, n), x) for n, x in sorted(v.items())) if isinstance(v, dict) else [((k,), v)]:
+            if path not in NOT_LEARNING:
+                items.append((path, json.dumps(value, sort_keys=True)))
+    return tuple(items)
+
+
 def curve_at(config: dict[str, Any], references: Sequence[dict[str, Any]], steps: Sequence[int]
              ) -> tuple[int, list[float]]:
-    """Mean evaluation J at each of ``steps`` over the references of ``config``'s cost signature
-    (NaN where none evaluated there), and how many references that is. Policy selection is left out
-    of the signature: it picks the final policy and changes neither training nor its evaluations."""
-    def sig(c: dict[str, Any]) -> tuple[Any, ...]:
-        return tuple(v for f, v in zip(COST_FIELDS, cost_signature(c), strict=True) if f != ("learn", "select_every"))
-
-    found = [s for s in references if sig(s["config"]) == sig(config) and s.get("evals")]
+    """Mean evaluation J at each of ``steps`` over the references that learn as ``config`` does
+    (:func:`learning_signature`: the same configuration but for seed, budget, bookkeeping and policy
+    selection), NaN where none evaluated there, and how many references that is."""
+    want = learning_signature(config)
+    found = [s for s in references if s.get("evals") and learning_signature(s["config"]) == want]
     out = []
     for step in steps:
         vals = [j for s in found for st, j in zip(s["evals"]["step"], s["evals"]["cost_J"], strict=True)

@@ -47,6 +47,11 @@ def final_j(s: dict[str, Any]) -> float | None:
     return s["final"]["mean"].get("cost_J")
 
 
+def intervention_rate(s: dict[str, Any]) -> float | None:
+    """Share of the final evaluation's steps whose command the filter changed."""
+    return s["final"]["mean"].get("intervention_rate")
+
+
 def smoothness(s: dict[str, Any]) -> float | None:
     return s["final"]["mean"].get("smoothness")
 
@@ -175,8 +180,12 @@ def _adaptive(res: Any, config: str) -> list[Verdict]:
                 b = per_seed(_runs(res, env, config, adaptive_role(level, 0.0)), final_j)
                 js.append(rules.lower_and_tighter(a, b) if env == "nct" else rules.steadier(a, b))
                 r = _row(res, env, variant_label(adaptive_role(level, omega), config))
+                moved = [rules.mean_std(per_seed(_runs(res, env, config, adaptive_role(level, w)),
+                                                 intervention_rate))[0] for w in (omega, 0.0)]
                 if r and math.isfinite(r["eta_max"]):
-                    eta.append(f"{level}: eta {r['eta_min']:.3g}-{r['eta_max']:.3g} 1/s")
+                    eta.append(f"{level}: eta {r['eta_min']:.3g}-{r['eta_max']:.3g} 1/s"
+                               + (f", final commands moved by the filter {100 * moved[0]:.0f} % (adaptive) vs "
+                                  f"{100 * moved[1]:.0f} % (constant)" if all(map(math.isfinite, moved)) else ""))
             runs = _runs(res, env, config, adaptive_role("strict", omega))
             if runs:
                 c = runs[0]["config"]
@@ -280,7 +289,9 @@ def _span(invocation: dict[str, Any]) -> str:
     """``"2026-12-18 16:35-17:04"``: when an invocation ran (its manifest time is when it ended)."""
     end = dt.datetime.strptime(invocation["time_utc"], "%Y-%m-%dT%H:%M:%SZ")
     start = end - dt.timedelta(seconds=float(invocation["wall_time_s"]))
-    return f"{start:%Y-%m-%d %H:%M}-{end:%H:%M}" if start.date() == end.date() else f"{start:%Y-%m-%d %H:%M} to {end:%Y-%m-%d %H:%M}"
+    if start.date() == end.date():
+        return f"{start:%Y-%m-%d %H:%M}-{end:%H:%M}"
+    return f"{start:%Y-%m-%d %H:%M} to {end:%Y-%m-%d %H:%M}"
 
 
 def run_time_lines(results: dict[str, Any], out_dir: Path) -> list[str]:
@@ -298,7 +309,8 @@ def run_time_lines(results: dict[str, Any], out_dir: Path) -> list[str]:
         workers = sorted({i["workers"] for i in ran})
         spans = ", ".join(_span(i) for i in ran)
         lines.append(f"**Measured wall time**: {total / 3600:.2f} h over {len(ran)} invocation(s) that trained "
-                     f"({spans} UTC, {'/'.join(map(str, workers))} worker(s)), {sum(i['done'] for i in ran)} tasks run.")
+                     f"({spans} UTC, {'/'.join(map(str, workers))} worker(s)), "
+                     f"{sum(i['done'] for i in ran)} tasks run.")
     else:
         lines.append("**Measured wall time**: no invocation that trained is recorded in the manifest.")
     if loads:
