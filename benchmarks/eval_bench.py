@@ -30,6 +30,9 @@ import tempfile
 import time
 from pathlib import Path
 
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from _report import publish
+
 DEFAULT_OUT = Path(__file__).resolve().parent / "results" / "eval.md"
 
 
@@ -110,9 +113,7 @@ def main(argv: list[str] | None = None) -> int:
         lines.append(f"| {env} | {'filter' if use_filter else 'monitor'} | {steps} | {alone:.2f} | {together:.2f} "
                      f"| {ratio:.2f}x |")
     lines += ["", f"Wall time {time.perf_counter() - t_start:.0f} s.", ""]
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    args.out.write_text("\n".join(lines))
-    print("\n".join(lines))
+    publish(args.out, lines)
     return 0
 
 

@@ -50,6 +50,9 @@ import time
 from pathlib import Path
 from typing import Any
 
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from _report import publish
+
 DEFAULT_OUT = Path(__file__).resolve().parent / "results" / "sweep.md"
 CASES = (("local", 1), ("local", 2), ("ray", 1), ("ray", 2))
 VOLATILE = ("wall_time_s", "steps_per_s", "task_wall_time_s", "loadavg")
@@ -351,8 +354,7 @@ def main(argv: list[str] | None = None) -> int:
     lines = render(workloads)
     args.out.parent.mkdir(parents=True, exist_ok=True)  # the raw figures first: the report is drawn from them
     raw_path.write_text(json.dumps({"workloads": workloads}, indent=1) + "\n")
-    args.out.write_text("\n".join(lines))
-    print("\n".join(lines))
+    publish(args.out, lines)
     return 0 if all(workloads[k]["identical"] for k in keys) else 1
 
 

@@ -41,6 +41,9 @@ from typing import Any
 
 import numpy as np
 
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from _report import publish
+
 DEFAULT_OUT = Path(__file__).resolve().parent / "results" / "train.md"
 
 
@@ -236,9 +239,7 @@ def main(argv: list[str] | None = None) -> int:
         lines.append(f"| {row['env']} | {sp['SAC']:.0f} | {sp['SAC-CLF sampled']:.0f} | "
                      f"{sp['SAC-CLF continuous']:.0f} | {c_s:.3f} | {c_c:.3f} |")
     lines.append("")
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    args.out.write_text("\n".join(lines))
-    print("\n".join(lines))
+    publish(args.out, lines)
     return 0
 
 

@@ -25,6 +25,9 @@ import time
 from pathlib import Path
 from typing import Any
 
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from _report import publish
+
 DEFAULT_OUT = Path(__file__).resolve().parent / "results" / "train_defaults.md"
 
 
@@ -143,9 +146,7 @@ def main(argv: list[str] | None = None) -> int:
                          f"{statistics.median(r['J_filtered'] for r in rs):.3f} | "
                          f"{statistics.median(r['J_unfiltered'] for r in rs):.3f} |")
     lines.append("")
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    args.out.write_text("\n".join(lines))
-    print("\n".join(lines))
+    publish(args.out, lines)
     return 0
 
 

@@ -38,6 +38,7 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
+from _report import publish
 from train_bench import interleaved_speeds
 
 DEFAULT_OUT = Path(__file__).resolve().parent / "results" / "train_vec.md"
@@ -149,9 +150,7 @@ def main(argv: list[str] | None = None) -> int:
             b, d = speeds[N, True], speeds[N, False]
             lines.append(f"| {env} | {N} | {b:.0f} | {d:.0f} | {b / d:.2f}x |")
     lines += ["", f"Wall time {time.perf_counter() - t_start:.0f} s.", ""]
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    args.out.write_text("\n".join(lines))
-    print("\n".join(lines))
+    publish(args.out, lines)
     return 0
 
 
