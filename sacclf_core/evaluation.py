@@ -232,9 +232,10 @@ def rollout_lockstep(controller: PolicyController, make_env: Callable[[], gym.En
     its own environment from ``reset(seed=seed + i)``. Each step, the policy acts on the
     observations of the episodes still running in one call (:meth:`PolicyController.rows`), and
     each environment then takes its own step, filter included. Each row of the policy's answer is
-    computed as that row alone would be, so the records are those of :func:`rollout_episodes`
-    number for number (timing fields aside), at the cost of one forward per step instead of one per
-    episode and step. A run evaluates its policy with this (curves, selection, final evaluation).
+    computed as that row alone would be (for an MLP actor, see :class:`PolicyController`), so the
+    records are those of :func:`rollout_episodes` number for number (timing fields aside), at the
+    cost of one forward per step instead of one per episode and step. A run evaluates its policy
+    with this (curves, selection, final evaluation).
     """
     check_int("episodes", episodes, low=1, high=1_000_000)
     envs = [make_env() for _ in range(min(episodes, LOCKSTEP_WIDTH))]
@@ -281,10 +282,12 @@ class PolicyController:
     Gaussian's mean, is taken without building the distribution.
 
     For a batch of rows, a matrix product over the batch rounds differently from a product per row
-    (float32, by up to about 1e-7). For a SAC actor that is an MLP, each linear layer is therefore
-    computed as a batch of one-row products (``torch.baddbmm``), which gives every row its one-row
-    value, and the elementwise activations are exact at any batch size; so :meth:`rows` gives
-    each row what ``predict`` gives it alone. Other actors take one batched forward.
+    (float32, by up to about 1e-7; so does ``torch.baddbmm`` of one-row slices, for some layer
+    shapes). For a SAC actor that is an MLP (every actor this project trains), each linear layer is
+    therefore applied row by row, the product ``predict`` computes for one observation, and the
+    elementwise activations are applied to the whole batch, which is exact at any batch size; so
+    :meth:`rows` gives each row what ``predict`` gives it alone. Any other actor takes one batched
+    forward, whose rows agree with ``predict`` to float32 rounding only.
     """
 
     def __init__(self, model: Any) -> None:
