@@ -94,11 +94,14 @@ def test_beyond_loopback_the_printed_passcode_unlocks_one_tab_and_others_stay_re
             operator.close()
             viewer.close()
         run = next((tmp_path / "runs").glob("dashboard-nct-*"))
-        events = [json.loads(x) for x in (run / "events.jsonl").read_text().splitlines()]
-        assert wait_until(lambda: sum('"event": "kick"' in x for x in (run / "events.jsonl").read_text().splitlines())
-                          == 1, 20), "exactly the operator's kick reaches the run"
-        changes = [e for e in events if e["event"] == "set_filter_params"]
-        assert [e["changed"] for e in changes] == [{"eta0": [0.1, 0.33]}]
+
+        def events(kind: str) -> list[dict]:
+            """The run's events of ``kind`` so far (the training thread records a change when it applies it)."""
+            return [e for x in (run / "events.jsonl").read_text().splitlines() if (e := json.loads(x))["event"] == kind]
+        assert wait_until(lambda: len(events("kick")) == 1 and len(events("set_filter_params")) >= 1, 20), \
+            "the operator's kick and eta0 change reach the run"
+        assert len(events("kick")) == 1, "exactly the operator's kick reaches the run"
+        assert [e["changed"] for e in events("set_filter_params")] == [{"eta0": [0.1, 0.33]}]
     finally:
         out = _stop(proc)
     assert proc.returncode == 0, "".join(lines) + out
