@@ -183,7 +183,7 @@ EnvController = Callable[[np.ndarray, gym.Env], np.ndarray]
 def _report(info: dict[str, Any]) -> Any:
     f = info.get("filter")
     if f is None:
-        raise ConfigError("rollout_episodes needs an env that reports info['filter'] "
+        raise ConfigError("an evaluation needs an env that reports info['filter'] "
                           "(CLFFilterWrapper or CLFMonitorWrapper)")
     return f
 

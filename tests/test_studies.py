@@ -354,8 +354,8 @@ def test_page_is_written_from_the_quick_summaries(quick_out: tuple[Path, dict], 
     adaptive = _keys(out, "adaptive")
     labels = [variant_label(adaptive_role("strict", w), "ours") for w in (FAST_OMEGA, 0.0)]
     moved = [intervention_rate(load_summary(out, adaptive[("nct", label)][0])) for label in labels]
-    assert (f"final commands moved by the filter {100 * moved[0]:.0f} % (adaptive) vs {100 * moved[1]:.0f} % "
-            "(constant)") in block
+    assert (f"final commands moved by the CLF constraint {100 * moved[0]:.0f} % (adaptive) vs "
+            f"{100 * moved[1]:.0f} % (constant)") in block
 
 
 def test_trace_variation_is_the_step_to_step_change_of_proposals_and_commands() -> None:

@@ -72,7 +72,7 @@ def register(subparsers: Any) -> None:
 
 def run(args: argparse.Namespace) -> int:
     from sacclf_core.errors import ConfigError
-    from sacclf_core.studies import last_workers, run_studies
+    from sacclf_core.studies import resolve_workers, run_studies
     from sacclf_core.studies.backends import make_backend
 
     out = args.out or Path("results") / "studies" / args.profile
@@ -85,7 +85,7 @@ def run(args: argparse.Namespace) -> int:
     for ref in references:
         if not ref.is_dir():
             raise ConfigError(f"--references must be a directory of summaries, got {str(ref)!r}")
-    workers = args.workers or ((last_workers(out) or 1) if args.render_only else 1)
+    workers = resolve_workers(out, args.workers, run=not args.render_only)
     command = " ".join(["sacclf study", args.name, "--profile", args.profile,
                         *(["--seeds", str(args.seeds)] if args.seeds else []),
                         "--workers", str(workers), "--out", out.as_posix(),

@@ -134,7 +134,7 @@ def run_studies(
     *,
     out_dir: Path,
     seeds: int | None = None,
-    workers: int = 1,
+    workers: int | None = None,
     run: bool = True,
     progress: Callable[[int, int, Task, Outcome], None] | None = None,
     backend: RunBackend | None = None,
@@ -151,7 +151,8 @@ def run_studies(
         profile: ``"quick"``, ``"paper"`` or a :class:`Profile`.
         out_dir: output directory (created); finished runs found there are not run again.
         seeds: seeds per variant; default the profile's.
-        workers: worker processes.
+        workers: worker processes; default 1, or for a redraw (``run=False``) the count of the last
+            invocation that ran tasks in ``out_dir`` (:func:`resolve_workers`), which the page describes.
         run: ``False`` only redraws figures and tables from the summaries already there.
         progress: called after each task (see :func:`~sacclf_core.studies.executor.execute`).
         backend: where the runs execute (:mod:`sacclf_core.studies.backends`); default a local
@@ -171,6 +172,7 @@ def run_studies(
     chosen = _chosen(names)
     prof = profile if isinstance(profile, Profile) else get_profile(profile)
     n_seeds = prof.seeds if seeds is None else seeds
+    workers = resolve_workers(out_dir, workers, run=run)
     if not isinstance(workers, int) or isinstance(workers, bool) or not 1 <= workers <= 64:
         raise ConfigError(f"workers must be an integer in [1, 64], got {workers!r}")
     out_dir = Path(out_dir)
@@ -201,8 +203,6 @@ def run_studies(
     if page is not None:
         from sacclf_core.studies.page import studies_section, write_page
 
-        if not run:  # a redraw describes the runs: the estimate for the workers they ran on
-            workers = last_workers(out_dir) or workers
 
         write_page(page, studies_section(results, profile=prof, out_dir=out_dir, page=Path(page),
                                          tasks=unique_tasks(all_tasks), references=references, workers=workers,
@@ -337,14 +337,18 @@ def _of_config(study: Study, groups: dict[str, dict[str, list[dict[str, Any]]]],
     return {env: vs for env, vs in out.items() if vs}
 
 
-def last_workers(out_dir: Path) -> int | None:
-    """The worker count of the last invocation that ran tasks in ``out_dir`` (its manifest), or None."""
+def resolve_workers(out_dir: Path, workers: int | None, *, run: bool) -> int:
+    """``workers`` when given; else, for a redraw (``run`` False), the worker count of the last
+    invocation that ran tasks in ``out_dir`` (its manifest), so that a redrawn page describes the
+    runs; else 1."""
+    if workers is not None or run:
+        return 1 if workers is None else workers
     try:
         history = json.loads((Path(out_dir) / "manifest.json").read_text()).get("invocations", [])
     except (OSError, json.JSONDecodeError):
-        return None
+        return 1
     ran = [i for i in history if i.get("ran") and i.get("done") and isinstance(i.get("workers"), int)]
-    return ran[-1]["workers"] if ran else None
+    return ran[-1]["workers"] if ran else 1
 
 
 def _write_manifest(out_dir: Path, prof: Profile, seeds: int, names: list[str], workers: int, wall: float,

@@ -133,12 +133,9 @@ def learning_signature(config: dict[str, Any]) -> tuple[Any, ...]:
     for (section, name), neutral in NEUTRAL_LATE_FIELDS.items():
         if isinstance(full.get(section), dict):
             full[section].setdefault(name, neutral)
-    items = []
-    for k, v in sorted(full.items()):
-        for path, value in (((k, n), x) for n, x in sorted(v.items())) if isinstance(v, dict) else [((k,), v)]:
-            if path not in NOT_LEARNING:
-                items.append((path, json.dumps(value, sort_keys=True)))
-    return tuple(items)
+    fields = [((k, n), x) for k, v in full.items() if isinstance(v, dict) for n, x in v.items()]
+    fields += [((k,), v) for k, v in full.items() if not isinstance(v, dict)]
+    return tuple(sorted((path, json.dumps(x, sort_keys=True)) for path, x in fields if path not in NOT_LEARNING))
 
 
 def curve_at(config: dict[str, Any], references: Sequence[dict[str, Any]], steps: Sequence[int]

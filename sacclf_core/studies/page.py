@@ -48,7 +48,7 @@ def final_j(s: dict[str, Any]) -> float | None:
 
 
 def intervention_rate(s: dict[str, Any]) -> float | None:
-    """Share of the final evaluation's steps whose command the filter changed."""
+    """Share of the final evaluation's steps on which the filter's CLF constraint moved the command."""
     return s["final"]["mean"].get("intervention_rate")
 
 
@@ -184,8 +184,8 @@ def _adaptive(res: Any, config: str) -> list[Verdict]:
                                                  intervention_rate))[0] for w in (omega, 0.0)]
                 if r and math.isfinite(r["eta_max"]):
                     eta.append(f"{level}: eta {r['eta_min']:.3g}-{r['eta_max']:.3g} 1/s"
-                               + (f", final commands moved by the filter {100 * moved[0]:.0f} % (adaptive) vs "
-                                  f"{100 * moved[1]:.0f} % (constant)" if all(map(math.isfinite, moved)) else ""))
+                               + (f", final commands moved by the CLF constraint {100 * moved[0]:.0f} % (adaptive) "
+                                  f"vs {100 * moved[1]:.0f} % (constant)" if all(map(math.isfinite, moved)) else ""))
             runs = _runs(res, env, config, adaptive_role("strict", omega))
             if runs:
                 c = runs[0]["config"]
