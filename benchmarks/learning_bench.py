@@ -16,7 +16,8 @@ Protocol (the same for every variant):
 Variants: ``ours`` is the project's default configuration; each ``- X`` row is ``ours`` with one
 mechanism switched off (``+ X``: on where the default has it off); ``plain SAC`` is ``ours``
 without the filter (every other improvement kept); ``paper`` is ``RunConfig.preset("paper")``
-(the paper's QP and SAC as the paper ran it).
+(the paper's QP and SAC as the paper ran it). ``--set KEY=V`` moves every row's starting point,
+so that the same rows measure around another default.
 
 Usage::
 
@@ -30,6 +31,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import shlex
 import sys
 import time
 from pathlib import Path
@@ -87,12 +89,15 @@ def variants() -> dict[str, tuple[tuple[str, ...], bool, tuple[str, ...]]]:
 HEADLINE = ("ours", "plain SAC", "paper", "- policy selection")
 
 
-def resolve(env: str, overrides: tuple[str, ...], use_filter: bool, seed: int, steps: int) -> dict[str, Any]:
+def resolve(env: str, overrides: tuple[str, ...], use_filter: bool, seed: int, steps: int,
+            base: tuple[str, ...] = ()) -> dict[str, Any]:
+    """The configuration of one run: the system's defaults, ``base`` (``--set``), the variant's
+    ``overrides``, then the table's filter and evaluation settings."""
     from sacclf_core.config import RunConfig
     from sacclf_core.studies.spec import STUDY_RUN_SETTINGS
 
     cfg = RunConfig.for_env(env).with_overrides([
-        *overrides, *TABLE1, *STUDY_RUN_SETTINGS, f"total_steps={steps}", f"eval_interval={EVAL_EVERY[env]}",
+        *base, *overrides, *TABLE1, *STUDY_RUN_SETTINGS, f"total_steps={steps}", f"eval_interval={EVAL_EVERY[env]}",
         f"eval_episodes={EVAL_EPISODES}", f"seed={seed}", f"use_filter={json.dumps(use_filter)}",
     ])
     return cfg.to_dict()
@@ -101,8 +106,10 @@ def resolve(env: str, overrides: tuple[str, ...], use_filter: bool, seed: int, s
 def plan(names: list[str], seeds: int, steps: dict[str, int], extra: dict[str, tuple[str, ...]],
          ablation_seeds: int | None = None, envs: tuple[str, ...] = ENVS,
          ablation_steps: dict[str, int] | None = None,
-         variant_steps: dict[tuple[str, str], int] | None = None) -> tuple[list, dict]:
-    """The tasks, and (env, variant) -> their keys; ``extra``: more variants given on the command line.
+         variant_steps: dict[tuple[str, str], int] | None = None,
+         base: tuple[str, ...] = ()) -> tuple[list, dict]:
+    """The tasks, and (env, variant) -> their keys; ``extra``: more variants given on the command line;
+    ``base``: assignments every run starts from (``--set``), before its variant's own.
 
     The ablation rows (not in :data:`HEADLINE`) run ``ablation_seeds`` seeds for
     ``ablation_steps[env]`` steps where given; ``variant_steps[(name, env)]`` overrides both."""
@@ -121,13 +128,13 @@ def plan(names: list[str], seeds: int, steps: dict[str, int], extra: dict[str, t
             budget = steps[env] if headline or not ablation_steps else ablation_steps.get(env, steps[env])
             budget = (variant_steps or {}).get((name, env), budget)
             for seed in range(n_seeds):
-                task = train_task(resolve(env, overrides, use_filter, seed, budget), eval_episodes=FINAL_EPISODES,
+                task = train_task(resolve(env, overrides, use_filter, seed, budget, base), eval_episodes=FINAL_EPISODES,
                                   name=f"{env}/{name}/seed{seed}", order=(seed, ENVS.index(env)))
                 tasks.append(task)
                 keys.setdefault((env, name), []).append(task.key)
-        base = resolve(env, (), True, 0, steps[env])
+        reference = resolve(env, (), True, 0, steps[env], base)
         for ctrl in BASELINES[env]:
-            task = baseline_task(base, ctrl, eval_episodes=FINAL_EPISODES, name=f"{env}/{ctrl}")
+            task = baseline_task(reference, ctrl, eval_episodes=FINAL_EPISODES, name=f"{env}/{ctrl}")
             tasks.append(task)
             keys[(env, ctrl)] = [task.key]
     return tasks, keys
@@ -236,11 +243,12 @@ def ms(values: list[float]) -> str:
     return f"{np.nanmean(v):.3g} ± {np.nanstd(v):.2g}"
 
 
-def render(rows: dict[str, Any], out_md: Path, fig: Path, argv: list[str], log: list[dict[str, Any]]) -> None:
+def render(rows: dict[str, Any], out_md: Path, fig: Path, argv: list[str], log: list[dict[str, Any]],
+           base: tuple[str, ...] = ()) -> None:
     lines = [
         "# Learning through the filter: each mechanism on and off",
         "",
-        f"`python benchmarks/learning_bench.py {' '.join(a for a in argv if a != '--render-only')}`".replace("  ", " "),
+        f"`python benchmarks/learning_bench.py {shlex.join(a for a in argv if a != '--render-only')}`",
         "(`sacclf bench learning` runs the same script). Summaries: "
         f"`{DEFAULT_OUT.relative_to(HERE.parent)}/summaries/`; redraw with `--render-only`.",
         "",
@@ -255,6 +263,9 @@ def render(rows: dict[str, Any], out_md: Path, fig: Path, argv: list[str], log: 
         "total cost of the same episodes.",
         "",
     ]
+    if base:
+        lines += [f"Every row starts from {', '.join(f'`{b}`' for b in base)} (`--set`) before its own changes; "
+                  "'ours' is that starting point.", ""]
     if log:
         lines += ["Invocations that trained (from `invocations.jsonl` beside the summaries):", ""]
         lines += [f"- {e['start']} to {e['end']} UTC: {e['ran']} tasks run ({e['skipped']} already done) in "
@@ -342,6 +353,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--variants", default=",".join(variants()), help="comma list of variant names")
     p.add_argument("--extra", action="append", default=[], metavar="NAME=KEY=V;KEY=V",
                    help="a further SAC-CLF variant: its name and ';'-separated overrides")
+    p.add_argument("--set", action="append", default=[], dest="base", metavar="KEY=V",
+                   help="an assignment every run starts from, before its variant's own "
+                        "(e.g. learn.proposal_penalty=10 to measure around another default)")
     p.add_argument("--steps", action="append", default=[], metavar="ENV=N", help="step budget per system")
     p.add_argument("--ablation-steps", action="append", default=[], metavar="ENV=N",
                    help="step budget of the ablation rows per system; default --steps")
@@ -375,7 +389,15 @@ def main(argv: list[str] | None = None) -> int:
     envs = tuple(e for e in a.envs.split(",") if e)
     if unknown_envs := [e for e in envs if e not in ENVS]:
         p.error(f"unknown system(s) {unknown_envs} in --envs; known: {list(ENVS)}")
-    tasks, keys = plan(names, a.seeds, steps, extra, a.ablation_seeds, envs, ablation_steps, variant_steps)
+    from sacclf_core.config import ConfigError, RunConfig
+
+    try:
+        for env in envs:
+            RunConfig.for_env(env).with_overrides(a.base)
+    except ConfigError as exc:
+        p.error(f"--set: {exc}")
+    tasks, keys = plan(names, a.seeds, steps, extra, a.ablation_seeds, envs, ablation_steps, variant_steps,
+                       tuple(a.base))
     log_path = a.out / "invocations.jsonl"
     if not a.render_only:
         import datetime
@@ -403,7 +425,7 @@ def main(argv: list[str] | None = None) -> int:
     log = [json.loads(line) for line in log_path.read_text().splitlines()] if log_path.exists() else []
     rows = reduce(a.out, names, keys, steps)
     a.results.parent.mkdir(parents=True, exist_ok=True)
-    render(rows, a.results, a.results.with_name(a.results.stem + "_curves.png"), argv, log)
+    render(rows, a.results, a.results.with_name(a.results.stem + "_curves.png"), argv, log, tuple(a.base))
     print(a.results.read_text())
     return 0
 

@@ -399,21 +399,22 @@ class RunConfig(_Config):
         """As :meth:`_Config.from_dict`; a complete configuration written before ``learn`` existed
         (a run's ``config.json``: ``sac`` and ``store_action`` but no ``learn``) gets
         :data:`LEGACY_LEARN` and the raw observation, the mechanisms of the time, so that it
-        resumes as it ran. A partial configuration without ``learn.filter_aware`` gets its
-        system's default (:meth:`for_env`)."""
+        resumes as it ran. A partial configuration gets its system's value (:meth:`for_env`) of
+        each of :data:`SYSTEM_LEARN_FIELDS` it leaves out."""
         written_before = isinstance(data, dict) and "learn" not in data and "store_action" in data and "sac" in data
         if written_before and not prefix:
             data = {**data, "learn": LEGACY_LEARN.to_dict()}
             if isinstance(data.get("env"), dict) and "canonical_obs" not in data["env"]:
                 data["env"] = {**data["env"], "canonical_obs": False}
-        elif isinstance(data, dict) and not prefix and "filter_aware" not in (learn := data.get("learn") or {}):
+        elif isinstance(data, dict) and not prefix and isinstance(learn := data.get("learn") or {}, dict) \
+                and not set(SYSTEM_LEARN_FIELDS) <= set(learn):
             env = data.get("env") if isinstance(data.get("env"), dict) else {}
             try:
-                default = cls.for_env(env.get("name", EnvConfig.name)).learn.filter_aware
+                system = cls.for_env(env.get("name", EnvConfig.name)).learn
             except ConfigError:
-                default = None  # an unknown system: super() reports it
-            if default is not None and isinstance(learn, dict):
-                data = {**data, "learn": {**learn, "filter_aware": default}}
+                system = None  # an unknown system: super() reports it
+            if system is not None:
+                data = {**data, "learn": {**{k: getattr(system, k) for k in SYSTEM_LEARN_FIELDS}, **learn}}
         return super().from_dict(data, prefix=prefix)
 
     @classmethod
@@ -423,12 +424,17 @@ class RunConfig(_Config):
         ``learn.filter_aware`` is on for systems with more than one input only: with one input
         the projected action has no gradient wherever the constraint is active (it sits on the
         boundary whatever the proposal), so the filter-aware critics add no direction to the
-        actor's update, and on NCT they learned worse (``benchmarks/results/learning.md``)."""
+        actor's update, and on NCT they learned worse (``benchmarks/results/learning.md``).
+        For the same systems ``learn.proposal_penalty`` is 5 instead of 10: there it only prices the
+        second stored transition, and on NCT a 5,000-step budget ended at J_total / J* 1.06 with
+        c = 5 against 1.15 with c = 10 (5 seeds, ``benchmarks/results/learning_nct5k.md``)."""
         from sacclf_core.systems import system_class
 
         system = system_class(name, what="env.name")
         env = EnvConfig(name=name, horizon=system.default_horizon, dt=system.default_dt)
-        changes.setdefault("learn", LearnConfig(filter_aware=getattr(system, "m", None) != 1))
+        one_input = getattr(system, "m", None) == 1
+        penalty = 5.0 if one_input else 10.0
+        changes.setdefault("learn", LearnConfig(filter_aware=not one_input, proposal_penalty=penalty))
         return cls(env=env, **changes)
 
     @classmethod
@@ -517,13 +523,33 @@ NEUTRAL_LATE_FIELDS: dict[tuple[str, str], Any] = {
 }
 
 
+#: The fields of ``learn`` that :meth:`RunConfig.for_env` sets per system.
+SYSTEM_LEARN_FIELDS = ("filter_aware", "proposal_penalty")
+
+#: The proposal penalty every run was keyed at before it became a per-system default: where the
+#: penalty acts on nothing, :func:`key_view` keys it at this value.
+_INERT_PENALTY = 10.0
+
+
+def _penalty_acts(config: dict[str, Any]) -> bool:
+    """Whether ``learn.proposal_penalty`` changes the run: a filter that can correct the action, and
+    a proposal transition to price or filter-aware critics."""
+    learn = config.get("learn") if isinstance(config.get("learn"), dict) else {}
+    return bool(config.get("use_filter", True)) and (config.get("store_action") == "both"
+                                                     or bool(learn.get("filter_aware", False)))
+
+
 def key_view(config: dict[str, Any]) -> dict[str, Any]:
-    """``config`` (a :meth:`RunConfig.to_dict`) without the :data:`NEUTRAL_LATE_FIELDS` at their
-    neutral value, and without ``learn.select_episodes`` where policy selection is off (it then
-    changes nothing): what run keys hash."""
+    """``config`` (a :meth:`RunConfig.to_dict`) as run keys hash it: without the
+    :data:`NEUTRAL_LATE_FIELDS` at their neutral value, without ``learn.select_episodes`` where
+    policy selection is off, and with ``learn.proposal_penalty`` at 10 where it acts on nothing
+    (plain SAC, the applied action stored without filter-aware critics): fields that change
+    nothing there do not re-key a run."""
     out = dict(config)
     learn = out.get("learn")
     inert = {("learn", "select_episodes")} if isinstance(learn, dict) and learn.get("select_every", 0) == 0 else set()
+    if isinstance(learn, dict) and "proposal_penalty" in learn and not _penalty_acts(out):
+        out["learn"] = learn = {**learn, "proposal_penalty": _INERT_PENALTY}
     for (section, name), neutral in NEUTRAL_LATE_FIELDS.items():
         part = out.get(section)
         if isinstance(part, dict) and name in part and (part[name] == neutral or (section, name) in inert):
@@ -563,6 +589,7 @@ __all__ = [
     "PREDICTORS",
     "PRESETS",
     "STORE_ACTIONS",
+    "SYSTEM_LEARN_FIELDS",
     "WARMUPS",
     "ClfConfig",
     "EnvConfig",

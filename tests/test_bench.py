@@ -42,3 +42,22 @@ def test_unknown_benchmark_is_refused(capsys) -> None:
         main(["bench", "speed"])
     assert e.value.code == 2
     assert "invalid choice: 'speed'" in capsys.readouterr().err
+
+
+def test_learning_bench_set_moves_every_row_and_leaves_rows_it_does_not_act_on_keyed_as_before(capsys) -> None:
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("learning_bench", bench.benchmarks_dir() / "learning_bench.py")
+    lb = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(lb)
+    steps = {"nct": 600, "satellite": 600}
+    names = ["ours", "plain SAC", "paper", "- proposal transition"]
+    extra = {"c 10": ("learn.proposal_penalty=10",)}
+    _, default = lb.plan([*names, "c 10"], 1, steps, extra, envs=("nct",))
+    _, moved = lb.plan(names, 1, steps, {}, envs=("nct",), base=("learn.proposal_penalty=10",))
+    assert moved[("nct", "ours")] == default[("nct", "c 10")] != default[("nct", "ours")]  # NCT's default is c = 5
+    for inert in ("plain SAC", "paper", "- proposal transition"):  # no proposal transition priced: same run
+        assert moved[("nct", inert)] == default[("nct", inert)]
+    with pytest.raises(SystemExit):
+        lb.main(["--envs", "nct", "--set", "learn.proposal_penalty=-1", "--render-only"])
+    assert "--set: learn.proposal_penalty=-1: learn.proposal_penalty must be in [0, 1e+06]" in capsys.readouterr().err

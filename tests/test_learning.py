@@ -206,6 +206,29 @@ def test_the_filter_aware_update_is_on_by_default_for_several_inputs_only() -> N
     assert RunConfig.for_env("nct").with_overrides(["learn.filter_aware=true"]).learn.filter_aware
 
 
+def test_one_input_systems_price_the_proposal_transition_at_5_and_runs_it_does_not_act_on_keep_their_keys() -> None:
+    from sacclf_core.config import key_view
+    from sacclf_core.studies import train_task
+
+    assert RunConfig.for_env("nct").learn.proposal_penalty == 5.0
+    assert RunConfig.for_env("satellite").learn.proposal_penalty == 10.0
+    # a partial configuration gets its system's value; an explicit one is kept
+    assert RunConfig.from_dict({"env": {"name": "nct"}, "learn": {"warmup": "uniform"}}).learn.proposal_penalty == 5.0
+    assert RunConfig.from_dict({"env": {"name": "nct"}, "learn": {"proposal_penalty": 10}}).learn.proposal_penalty == 10
+    assert RunConfig.from_dict({"env": {"name": "satellite"}}).learn.proposal_penalty == 10.0
+    key = lambda cfg: train_task(cfg.to_dict(), eval_episodes=20, name="x", order=(0,)).key  # noqa: E731
+    nct = RunConfig.for_env("nct")
+    at = lambda c, *more: nct.with_overrides([f"learn.proposal_penalty={c}", *more])  # noqa: E731
+    assert key(nct) == key(at(5)) != key(at(10))  # it prices the second transition: a different run
+    # where nothing is priced the penalty changes nothing, and the run keeps the key it had at 10
+    for inert in (["use_filter=false"], ["store_action=applied"], ["store_action=proposed"]):
+        assert key(at(5, *inert)) == key(at(10, *inert)) == key(at(0.5, *inert))
+        assert key_view(at(5, *inert).to_dict())["learn"]["proposal_penalty"] == 10.0
+    # filter-aware critics use it whatever is stored
+    aware = ["store_action=applied", "learn.filter_aware=true"]
+    assert key(at(5, *aware)) != key(at(10, *aware))
+
+
 def test_a_default_run_warms_up_inside_the_set_and_stays_safe(tmp_path: Path) -> None:
     cfg = RunConfig.for_env("nct").with_overrides(
         ["total_steps=160", "env.horizon=80", "final_eval=false", "checkpoint_interval=0", "trace_decimate=1", *TINY,
