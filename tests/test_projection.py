@@ -4,6 +4,7 @@ against the exact float64 filter, its implicit gradient, and the filter-aware cr
 from __future__ import annotations
 
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
@@ -20,6 +21,7 @@ from sacclf_core.training.projection import (
     project_with_gap,
     unpack,
 )
+from sacclf_core.training.replay import ProjectedReplayBuffer
 
 
 def _random_features(rng: np.random.Generator, m: int, n: int, curved: bool) -> np.ndarray:
@@ -164,3 +166,67 @@ def test_filter_aware_critics_see_the_projected_action_and_the_penalty(tmp_path:
     system = build_system(plain.env)
     env = build_env(system, build_clf(system, plain.clf), plain.env, plain.filter, use_filter=False)
     assert env.observation_space.shape == (system.n + system.k,)
+
+
+def _filter_aware_model(buffer_class: Any, seed: int = 3) -> SACCLF:
+    cfg = RunConfig.for_env("satellite").with_overrides(["env.horizon=40"])
+    system = build_system(cfg.env)
+    env = build_env(system, build_clf(system, cfg.clf), cfg.env, cfg.filter, use_filter=True, constraint_obs=True)
+    return SACCLF(FilterAwarePolicy, env, store_action="both", proposal_penalty=10.0, seed=seed, learning_starts=60,
+                  batch_size=32, policy_kwargs={"net_arch": [16, 16], "proposal_penalty": 10.0},
+                  replay_buffer_class=buffer_class, verbose=0)
+
+
+def test_kept_replay_projections_train_the_same_model_bit_for_bit_with_one_solve_fewer(monkeypatch, tmp_path) -> None:
+    from stable_baselines3.common.buffers import ReplayBuffer
+
+    calls = {"n": 0}
+    solve = projection._solve
+
+    def counted(F, a, steps, compiled=None):
+        calls["n"] += len(a)
+        return solve(F, a, steps, compiled)
+
+    monkeypatch.setattr(projection, "_solve", counted)
+    rows = {}
+    models = {}
+    for name, cls in (("solved each time", ReplayBuffer), ("kept", None)):
+        th.manual_seed(0)
+        model = _filter_aware_model(cls)
+        calls["n"] = 0  # from here: the kernel's warm-up at construction is not counted
+        model.learn(160)
+        rows[name], models[name] = calls["n"], model
+    kept = models["kept"]
+    assert isinstance(kept.replay_buffer, ProjectedReplayBuffer) and kept.critic.replay is kept.replay_buffer
+    assert not isinstance(models["solved each time"].replay_buffer, ProjectedReplayBuffer)
+    for a, b in zip(models["solved each time"].policy.state_dict().values(), kept.policy.state_dict().values(),
+                    strict=True):
+        assert th.equal(a, b)
+    # 100 gradient steps of 32 rows: three solves each, or two plus one row per stored transition
+    stored = kept.replay_buffer.pos
+    assert rows["solved each time"] == 3 * 32 * 100 and rows["kept"] == 2 * 32 * 100 + stored
+    # the kept numbers are the batched solve's
+    buf = kept.replay_buffer
+    k = constraint_size(3)
+    out, gap = project_with_gap(th.tensor(buf.observations[:stored, 0, -k:]), th.tensor(buf.actions[:stored, 0]))
+    assert np.array_equal(np.concatenate([out.numpy(), gap.numpy()], axis=1), buf.kept[:stored, 0])
+    assert float(buf.kept[:stored, 0, 3].max()) > 0.1  # proposals outside the set are among them
+    # saved and loaded with its projections; a plain buffer loaded into the model gets them
+    kept.save_replay_buffer(tmp_path / "kept.pkl")
+    models["solved each time"].save_replay_buffer(tmp_path / "plain.pkl")
+    for path in ("kept.pkl", "plain.pkl"):
+        kept.load_replay_buffer(tmp_path / path)
+        assert isinstance(kept.replay_buffer, ProjectedReplayBuffer) and kept.critic.replay is kept.replay_buffer
+        assert kept.replay_buffer._sampled is None
+        assert np.array_equal(kept.replay_buffer.kept[:stored], buf.kept[:stored])
+
+
+def test_the_projection_without_a_gradient_gives_the_autograd_numbers() -> None:
+    rng = np.random.default_rng(5)
+    F = th.tensor(_random_features(rng, 3, 64, curved=True), dtype=th.float32)
+    a = th.tensor(rng.uniform(-1.5, 1.5, (64, 3)), dtype=th.float32)
+    with th.no_grad():
+        plain = project_with_gap(F, a)
+    graded = project_with_gap(F, a.clone().requires_grad_(True))
+    assert graded[0].requires_grad and not plain[0].requires_grad
+    assert th.equal(plain[0], graded[0].detach()) and th.equal(plain[1], graded[1].detach())

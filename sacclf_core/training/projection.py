@@ -22,7 +22,7 @@ single input the projected action does not move while the proposal stays outside
 
 from __future__ import annotations
 
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import torch as th
@@ -30,6 +30,9 @@ from stable_baselines3.common.policies import ContinuousCritic
 from stable_baselines3.sac.policies import SACPolicy
 
 from sacclf_core.safety.wrapper import constraint_size
+
+if TYPE_CHECKING:
+    from sacclf_core.training.replay import ProjectedReplayBuffer
 
 #: Newton steps on the projection's multiplier (exact in one for the continuous condition).
 PROJECTION_STEPS = 8
@@ -332,8 +335,14 @@ class _Projection(th.autograd.Function):
 def project_with_gap(features: th.Tensor, actions: th.Tensor,
                      steps: int = PROJECTION_STEPS) -> tuple[th.Tensor, th.Tensor]:
     """:func:`project`'s result and its distance from the actions, (B, m) and (B, 1), both
-    differentiable with respect to the actions."""
-    return _Projection.apply(features, actions, steps + 1)
+    differentiable with respect to the actions.
+
+    Where no gradient can flow (actions without one, or gradients off: SAC's target critic) the
+    same numbers are computed without the autograd node and the state its backward pass keeps."""
+    if th.is_grad_enabled() and actions.requires_grad:
+        return _Projection.apply(features, actions, steps + 1)
+    out, gap, *_ = _solve(features.detach().cpu().numpy(), actions.detach().cpu().numpy(), steps + 1)
+    return th.from_numpy(out).to(actions.device), th.from_numpy(gap).to(actions.device)
 
 
 def project(features: th.Tensor, actions: th.Tensor, steps: int = PROJECTION_STEPS) -> th.Tensor:
@@ -371,7 +380,8 @@ class ProjectedCritic(ContinuousCritic):
     """SB3's twin critic evaluated at the projected action, minus the proposal penalty.
 
     The last m(m+1)/2 + m + 1 observation entries are the condition's quadratic model; the
-    networks see the whole observation.
+    networks see the whole observation. With :attr:`replay` set, the critic loss's call on a
+    sampled minibatch takes the projections the buffer kept (the same numbers).
     """
 
     def __init__(self, *args: Any, penalty: float = 1.0, **kwargs: Any) -> None:
@@ -382,6 +392,8 @@ class ProjectedCritic(ContinuousCritic):
         #: loss's call on them (actions without gradient while gradients are on) skips the
         #: projection, which leaves an applied action where it is up to the model's error.
         self.replay_feasible = False
+        #: the replay buffer whose kept projections serve its samples' actions (set by SACCLF)
+        self.replay: ProjectedReplayBuffer | None = None
 
     def project(self, obs: th.Tensor, actions: th.Tensor) -> th.Tensor:
         return project(obs[..., -constraint_size(self.m):], actions)
@@ -389,7 +401,8 @@ class ProjectedCritic(ContinuousCritic):
     def forward(self, obs: th.Tensor, actions: th.Tensor) -> tuple[th.Tensor, ...]:
         if self.replay_feasible and th.is_grad_enabled() and not actions.requires_grad:
             return super().forward(obs, actions)
-        applied, gap = project_with_gap(obs[..., -constraint_size(self.m):], actions)
+        kept = self.replay.projection_of(actions) if self.replay is not None else None
+        applied, gap = kept if kept is not None else project_with_gap(obs[..., -constraint_size(self.m):], actions)
         qs = super().forward(obs, applied)
         if self.penalty == 0.0:
             return qs

@@ -75,10 +75,30 @@ class SACCLF(SAC):
         super().__init__(*args, **kwargs)
 
     def _setup_model(self) -> None:
+        from sacclf_core.training.projection import FilterAwarePolicy
+        from sacclf_core.training.replay import ProjectedReplayBuffer
+
+        if self.replay_buffer_class is None and isinstance(self.policy_class, type) \
+                and issubclass(self.policy_class, FilterAwarePolicy) and self.store_action != "applied":
+            self.replay_buffer_class = ProjectedReplayBuffer  # its critic loss projects replay actions
         super()._setup_model()
         for critic in (self.critic, self.critic_target):
             if hasattr(critic, "replay_feasible"):  # a filter-aware critic (sacclf_core.training.projection)
                 critic.replay_feasible = self.store_action == "applied"
+        self._link_replay()
+
+    def _link_replay(self) -> None:
+        """Let the filter-aware critic take the projections the replay buffer keeps."""
+        from sacclf_core.training.replay import ProjectedReplayBuffer
+
+        if self.replay_buffer_class is ProjectedReplayBuffer and hasattr(self.critic, "replay"):
+            self.replay_buffer = ProjectedReplayBuffer.upgrade(self.replay_buffer)
+            self.critic.replay = self.replay_buffer
+
+    def load_replay_buffer(self, *args: Any, **kwargs: Any) -> None:
+        """SB3's; a buffer saved without kept projections gets them (:meth:`ProjectedReplayBuffer.upgrade`)."""
+        super().load_replay_buffer(*args, **kwargs)
+        self._link_replay()
 
     def _excluded_save_params(self) -> list[str]:
         return [*super()._excluded_save_params(), "warmup_sampler"]
