@@ -531,12 +531,16 @@ SYSTEM_LEARN_FIELDS = ("filter_aware", "proposal_penalty")
 _INERT_PENALTY = 10.0
 
 
-def _penalty_acts(config: dict[str, Any]) -> bool:
-    """Whether ``learn.proposal_penalty`` changes the run: a filter that can correct the action, and
-    a proposal transition to price or filter-aware critics."""
-    learn = config.get("learn") if isinstance(config.get("learn"), dict) else {}
-    return bool(config.get("use_filter", True)) and (config.get("store_action") == "both"
+def inert_penalty_keyed(config: dict[str, Any]) -> dict[str, Any]:
+    """``config`` (a :meth:`RunConfig.to_dict`) with ``learn.proposal_penalty`` at 10 where it
+    changes nothing: without a filter that can correct the action, or without a proposal
+    transition to price and filter-aware critics to weigh. Runs that differ only there are one run."""
+    learn = config.get("learn")
+    if not isinstance(learn, dict) or "proposal_penalty" not in learn:
+        return config
+    acts = bool(config.get("use_filter", True)) and (config.get("store_action") == "both"
                                                      or bool(learn.get("filter_aware", False)))
+    return config if acts else {**config, "learn": {**learn, "proposal_penalty": _INERT_PENALTY}}
 
 
 def key_view(config: dict[str, Any]) -> dict[str, Any]:
@@ -545,11 +549,9 @@ def key_view(config: dict[str, Any]) -> dict[str, Any]:
     policy selection is off, and with ``learn.proposal_penalty`` at 10 where it acts on nothing
     (plain SAC, the applied action stored without filter-aware critics): fields that change
     nothing there do not re-key a run."""
-    out = dict(config)
+    out = dict(inert_penalty_keyed(config))
     learn = out.get("learn")
     inert = {("learn", "select_episodes")} if isinstance(learn, dict) and learn.get("select_every", 0) == 0 else set()
-    if isinstance(learn, dict) and "proposal_penalty" in learn and not _penalty_acts(out):
-        out["learn"] = learn = {**learn, "proposal_penalty": _INERT_PENALTY}
     for (section, name), neutral in NEUTRAL_LATE_FIELDS.items():
         part = out.get(section)
         if isinstance(part, dict) and name in part and (part[name] == neutral or (section, name) in inert):
@@ -598,5 +600,6 @@ __all__ = [
     "RunConfig",
     "SacConfig",
     "field",
+    "inert_penalty_keyed",
     "key_view",
 ]

@@ -395,6 +395,15 @@ def test_reference_curves_are_those_of_runs_that_learn_alike() -> None:
     assert budget.curve_at(cfg, [ref, other], [400, 800, 1600])[0] == 1
     assert budget.curve_at(cfg, [ref, other], [400, 800, 1600])[1][:2] == [2.0, 1.0]
     assert budget.curve_at(other["config"], [ref, other], [400])[1] == [5.0]
+    # the paper's configuration stores the applied action: its proposal penalty acts on nothing, and a
+    # reference run at another penalty (NCT's default changed from 10 to 5) learns alike
+    paper = resolve(_spec("clf-design", "nct", "LQR CLF (paper)"), get_profile("paper")).to_dict()
+    assert paper["learn"]["proposal_penalty"] == 5.0
+    old = {"config": {**paper, "learn": {**paper["learn"], "proposal_penalty": 10.0}},
+           "evals": {"step": [400], "cost_J": [7.0]}}
+    assert budget.curve_at(paper, [old], [400]) == (1, [7.0])
+    assert budget.curve_at(cfg, [{**old, "config": {**cfg, "learn": {**cfg["learn"], "proposal_penalty": 10.0}}}],
+                           [400])[0] == 0  # ours prices the proposal transition: another run
 
 
 def test_budget_estimate_uses_the_quietest_matching_reference() -> None:
