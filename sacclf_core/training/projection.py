@@ -309,6 +309,13 @@ def warm_up() -> None:
     _vjp(np.ones((1, 1), dtype=np.float32), np.ones((1, 1), dtype=np.float32), tuple(saved))
 
 
+def _solve_tensors(features: th.Tensor, actions: th.Tensor, steps: int) -> tuple[th.Tensor, th.Tensor, tuple]:
+    """:func:`_solve` on tensors: the result and its gap on the actions' device, and what the
+    backward pass needs."""
+    out, gap, *saved = _solve(features.detach().cpu().numpy(), actions.detach().cpu().numpy(), steps)
+    return th.from_numpy(out).to(actions.device), th.from_numpy(gap).to(actions.device), tuple(saved)
+
+
 class _Projection(th.autograd.Function):
     """:func:`project_with_gap` as one autograd node: float64 forward (:func:`_solve`), the implicit
     derivative backward.
@@ -322,9 +329,8 @@ class _Projection(th.autograd.Function):
 
     @staticmethod
     def forward(ctx: Any, features: th.Tensor, actions: th.Tensor, steps: int) -> tuple[th.Tensor, th.Tensor]:
-        out, gap, *saved = _solve(features.detach().cpu().numpy(), actions.detach().cpu().numpy(), steps)
-        ctx.saved = tuple(saved)
-        return th.from_numpy(out).to(actions.device), th.from_numpy(gap).to(actions.device)
+        out, gap, ctx.saved = _solve_tensors(features, actions, steps)
+        return out, gap
 
     @staticmethod
     def backward(ctx: Any, grad: th.Tensor, grad_gap: th.Tensor):  # type: ignore[override]
@@ -341,8 +347,8 @@ def project_with_gap(features: th.Tensor, actions: th.Tensor,
     same numbers are computed without the autograd node and the state its backward pass keeps."""
     if th.is_grad_enabled() and actions.requires_grad:
         return _Projection.apply(features, actions, steps + 1)
-    out, gap, *_ = _solve(features.detach().cpu().numpy(), actions.detach().cpu().numpy(), steps + 1)
-    return th.from_numpy(out).to(actions.device), th.from_numpy(gap).to(actions.device)
+    out, gap, _ = _solve_tensors(features, actions, steps + 1)
+    return out, gap
 
 
 def project(features: th.Tensor, actions: th.Tensor, steps: int = PROJECTION_STEPS) -> th.Tensor:
