@@ -188,7 +188,8 @@ def _report(info: dict[str, Any]) -> Any:
     return f
 
 
-def rollout_episodes(controller: EnvController, env: gym.Env, *, episodes: int, seed: int) -> list[EpisodeRecord]:
+def rollout_episodes(controller: EnvController, env: gym.Env, *, episodes: int, seed: int,
+                     on_step: Callable[[], None] | None = None) -> list[EpisodeRecord]:
     """Run ``episodes`` episodes of ``controller`` on ``env``, one after the other, and return their metrics.
 
     Args:
@@ -199,6 +200,10 @@ def rollout_episodes(controller: EnvController, env: gym.Env, *, episodes: int, 
         episodes: number of episodes. [1, 1_000_000].
         seed: episode i starts from ``env.reset(seed=seed + i)``, so controllers evaluated with the
             same seed see the same initial states.
+        on_step: called after every environment step, on the calling thread. A running training
+            evaluates its policy on its own thread and passes its step-boundary work here (a filter
+            parameter sent from the dashboard reaches the training filter during a long
+            evaluation, not after it).
 
     Returns:
         One :class:`~sacclf_core.telemetry.EpisodeRecord` per episode (``step`` counts steps over
@@ -216,6 +221,8 @@ def rollout_episodes(controller: EnvController, env: gym.Env, *, episodes: int, 
             obs, reward, terminated, truncated, info = env.step(controller(obs, env))
             step += 1
             acc.add_report(_report(info), state_cost=info["state_cost"], reward=reward)
+            if on_step is not None:
+                on_step()
         out.append(acc.finish(episode=i, step=step, terminated=terminated))
     return out
 
@@ -225,7 +232,7 @@ LOCKSTEP_WIDTH = 64
 
 
 def rollout_lockstep(controller: PolicyController, make_env: Callable[[], gym.Env], *, episodes: int,
-                     seed: int) -> list[EpisodeRecord]:
+                     seed: int, on_step: Callable[[], None] | None = None) -> list[EpisodeRecord]:
     """:func:`rollout_episodes` with the episodes stepped together: one policy forward per step for all.
 
     Up to :data:`LOCKSTEP_WIDTH` environments from ``make_env()`` run side by side, episode i on
@@ -235,7 +242,8 @@ def rollout_lockstep(controller: PolicyController, make_env: Callable[[], gym.En
     computed as that row alone would be (for an MLP actor, see :class:`PolicyController`), so the
     records are those of :func:`rollout_episodes` number for number (timing fields aside), at the
     cost of one forward per step instead of one per episode and step. A run evaluates its policy
-    with this (curves, selection, final evaluation).
+    with this (curves, selection, final evaluation). ``on_step`` is called once per lockstep step,
+    after every running episode has taken it (see :func:`rollout_episodes`).
     """
     check_int("episodes", episodes, low=1, high=1_000_000)
     envs = [make_env() for _ in range(min(episodes, LOCKSTEP_WIDTH))]
@@ -260,6 +268,8 @@ def rollout_lockstep(controller: PolicyController, make_env: Callable[[], gym.En
                 else:
                     still.append(j)
             running = still
+            if on_step is not None:
+                on_step()
         for j in group:
             step += accs[j].length
             out.append(accs[j].finish(episode=first + j, step=step, terminated=ended[j]))

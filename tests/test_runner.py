@@ -7,6 +7,7 @@ import os
 import signal
 import subprocess
 import sys
+import threading
 import time
 from pathlib import Path
 
@@ -111,6 +112,60 @@ def test_live_filter_params_take_effect_on_the_next_step_and_are_logged(tmp_path
     assert eta[s2] == pytest.approx(0.7) and eta[s2 + 1] == pytest.approx(0.2)
     kinds = [e["event"] for e in _events(run)]
     assert kinds.index("pause") < kinds.index("resume") and kinds[-1] == "end"
+
+
+@pytest.mark.parametrize("evaluation", ["selection", "curve"])
+def test_a_change_sent_during_an_evaluation_reaches_the_training_filter_before_it_ends(
+        tmp_path: Path, monkeypatch: pytest.MonkeyPatch, evaluation: str) -> None:
+    """An evaluation holds the training thread for seconds (the selection's 20 episodes); a change
+    sent meanwhile takes effect between its steps, while the evaluation keeps the parameters it
+    started with."""
+    from sacclf_core import evaluation as rollouts
+
+    every = ["learn.select_every=100", "learn.select_episodes=3"] if evaluation == "selection" else \
+        ["learn.select_every=0", "eval_interval=100", "eval_episodes=3"]
+    run = tmp_path / "run"
+    runner = Runner(tiny_config(150, "sac.learning_starts=50", *every), run)
+    entered, sent = threading.Event(), threading.Event()
+    evals: list[dict] = []  # per evaluation: its environments, and per lockstep step the two filters' eta0
+    real_rows, real_lockstep = rollouts.PolicyController.rows, rollouts.rollout_lockstep
+
+    def rows(self, obs):  # the first policy call of the first evaluation waits until the change is sent
+        if not entered.is_set():
+            entered.set()
+            assert sent.wait(30)
+        ev = evals[-1]
+        ev["eta0"].append((runner.filter.params.eta0, ev["envs"][0].get_wrapper_attr("filter").params.eta0))
+        return real_rows(self, obs)
+
+    def lockstep(controller, make_env, **kw):
+        evals.append({"envs": [], "eta0": []})
+
+        def tracked():
+            evals[-1]["envs"].append(make_env())
+            return evals[-1]["envs"][-1]
+        return real_lockstep(controller, tracked, **kw)
+
+    monkeypatch.setattr(rollouts.PolicyController, "rows", rows)
+    monkeypatch.setattr("sacclf_core.training.evaluate.rollout_lockstep", lockstep)
+    runner.start()
+    assert entered.wait(60), "the run did not reach its evaluation"
+    step = runner.status().step
+    runner.set_filter_params(eta0=0.45)          # the training thread is inside the evaluation
+    assert runner.filter.params.eta0 == 0.1      # queued, not yet applied
+    sent.set()
+    assert runner.join(60) and runner.status().state == "finished"
+
+    # the evaluation's first step saw the old value; from its second on, the training filter has the
+    # new one, while the evaluation's own filter keeps the value it started with to its last step
+    first = evals[0]["eta0"]
+    assert first[0] == (0.1, 0.1) and set(first[1:]) == {(0.45, 0.1)}, first[:4]
+    assert all(set(ev["eta0"]) == {(0.45, 0.45)} for ev in evals[1:])  # later evaluations start with it
+    change = next(e for e in _events(run) if e["event"] == "set_filter_params")
+    assert change["step"] == step == 100 and change["changed"] == {"eta0": [0.1, 0.45]}
+    eta = {r["step"]: r["eta"] for r in _steps(run)}
+    assert eta[100] == pytest.approx(0.1) and eta[101] == pytest.approx(0.45)
+
 
 
 def test_stop_ends_at_the_next_step_with_a_checkpoint(tmp_path: Path) -> None:

@@ -8,8 +8,15 @@
    counters.
 3. :class:`LiveControls`: filter parameters set from another thread, and a queued kick.
 4. :class:`PeriodicEvaluation`: the policy's evaluation every ``eval_interval`` steps.
-5. :class:`Checkpoints`: every ``checkpoint_interval`` steps, or when another thread asks.
-6. :class:`PauseAndStop`: hold while paused; end the run (with a checkpoint) when stopped.
+5. :class:`PolicySelectionEvaluation`: the selection's evaluation every ``learn.select_every``
+   steps.
+6. :class:`Checkpoints`: every ``checkpoint_interval`` steps, or when another thread asks.
+7. :class:`PauseAndStop`: hold while paused; end the run (with a checkpoint) when stopped.
+
+An evaluation takes seconds (the selection's 20 episodes about 2 s on the satellite). It runs on
+a filter of its own, with the parameters it started with, and between its steps it applies
+filter parameters set meanwhile to the training filter; so a dashboard's change reaches the
+running filter within one step, whether or not an evaluation is running.
 
 The callbacks share the :class:`~sacclf_core.training.runner.Runner`'s state (its counters,
 record, filter and locks), which the control methods of the runner change from other threads.
@@ -176,7 +183,8 @@ class PeriodicEvaluation(RunnerCallback):
         r = self.runner
         t0, c0 = time.monotonic(), time.thread_time()
         recs = evaluate_policy(r.model, r.system, r.clf, r.config, episodes=r.config.eval_episodes,
-                               use_filter=r.config.use_filter, params=r.filter.params, seed=SHARED_EVAL_SEED)
+                               use_filter=r.config.use_filter, params=r.filter.params, seed=SHARED_EVAL_SEED,
+                               on_step=r._apply_pending)
         mean = summarize(recs)
         timing = {"eval_seconds": time.monotonic() - t0, "eval_cpu_seconds": time.thread_time() - c0}
         r.record.evaluation(step, {"use_filter": r.config.use_filter, **mean, **timing})
@@ -206,7 +214,8 @@ def consider_policy(r: Runner, step: int, *, end: bool = False) -> None:
     from sacclf_core.training.selection import SELECT_SEED
 
     recs = evaluate_policy(r.model, r.system, r.clf, r.config, episodes=r.config.learn.select_episodes,
-                           use_filter=r.config.use_filter, params=r.filter.params, seed=SELECT_SEED)
+                           use_filter=r.config.use_filter, params=r.filter.params, seed=SELECT_SEED,
+                           on_step=r._apply_pending)
     score = float(summarize(recs)["return_"])
     if end:
         r.selection.consider_end(step, score, r.model.actor)

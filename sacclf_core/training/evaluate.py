@@ -10,6 +10,7 @@ compare episode by episode.
 from __future__ import annotations
 
 import json
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -50,19 +51,21 @@ def evaluate_controller(
     episodes: int,
     seed: int,
     constraint_obs: bool = False,
+    on_step: Callable[[], None] | None = None,
 ) -> list[EpisodeRecord]:
     """Build the run's environment (filtered or monitored) and roll ``controller`` out on it.
 
     See :func:`sacclf_core.evaluation.rollout_episodes` for ``controller`` and the records. A
     policy (:class:`~sacclf_core.evaluation.PolicyController`) runs its episodes side by side on
     environments of their own (:func:`~sacclf_core.evaluation.rollout_lockstep`: the same records,
-    one policy forward per step).
+    one policy forward per step). ``on_step``: called after every step, on this thread (see
+    :func:`~sacclf_core.evaluation.rollout_episodes`).
     """
     def make_env() -> Any:
         return build_env(system, clf, env_cfg, params, use_filter=use_filter, constraint_obs=constraint_obs)
     if isinstance(controller, PolicyController) and episodes > 1:
-        return rollout_lockstep(controller, make_env, episodes=episodes, seed=seed)
-    return rollout_episodes(controller, make_env(), episodes=episodes, seed=seed)
+        return rollout_lockstep(controller, make_env, episodes=episodes, seed=seed, on_step=on_step)
+    return rollout_episodes(controller, make_env(), episodes=episodes, seed=seed, on_step=on_step)
 
 
 def lqr_controller(clf: QuadraticCLF) -> EnvController:
@@ -88,16 +91,18 @@ def evaluate_policy(
     use_filter: bool,
     params: FilterParams | None = None,
     seed: int | None = None,
+    on_step: Callable[[], None] | None = None,
 ) -> list[EpisodeRecord]:
     """Deterministic rollouts of ``model`` on the run's environment, with or without the filter.
 
     Episode i starts from ``reset(seed=seed + i)``; default ``seed``: the run's seed plus
-    :data:`EVAL_SEED_OFFSET`.
+    :data:`EVAL_SEED_OFFSET`. The rollouts use a filter of their own with ``params`` (default: the
+    run's configured ones); ``on_step`` is called after every step (see :func:`evaluate_controller`).
     """
     seed = config.seed + EVAL_SEED_OFFSET if seed is None else seed
     return evaluate_controller(policy_controller(model), system, clf, config.env, params or config.filter,
                             use_filter=use_filter, episodes=episodes, seed=seed,
-                            constraint_obs=observes_constraint(config))
+                            constraint_obs=observes_constraint(config), on_step=on_step)
 
 
 def evaluate_run(
