@@ -78,6 +78,7 @@ def variants() -> dict[str, tuple[tuple[str, ...], bool, tuple[str, ...]]]:
         "+ filter-aware update": (("learn.filter_aware=true", last), True, tuple(e for e in ENVS if e not in aware)),
         "- proposal transition": (("store_action=applied", last), True, both),
         "- feasible warm-up": (("learn.warmup=uniform", last), True, both),
+        "- constraint input": (("learn.constraint_input=false", last), True, aware),
         "- canonical quaternion": (("env.canonical_obs=false", last), True, ("satellite",)),
         "- lr decay": (("learn.lr_decay=0", last), True, decays),
         "+ lr decay": (("learn.lr_decay=1", last), True, tuple(e for e in ENVS if e not in decays)),

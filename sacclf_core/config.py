@@ -211,6 +211,10 @@ class LearnConfig(_Config):
             projected on it, minus ``proposal_penalty`` times the projection's length (actor loss
             and critic target; :mod:`sacclf_core.training.projection`). SAC-CLF runs only.
             :meth:`RunConfig.for_env` turns it off for single-input systems.
+        constraint_input: with ``filter_aware``, the networks (actor and critics) take the
+            condition's entries as inputs too. False: they take the plant's observation only
+            (:class:`~sacclf_core.training.projection.PlantObservation`), and the condition in
+            the stored observation serves the projection alone.
         lr_decay: the learning rate of actor, critics and entropy coefficient falls linearly over
             the run, from ``sac.learning_rate`` at the first step to ``(1 - lr_decay)`` times it
             at ``total_steps`` (SB3's progress through ``learn``; a resumed run continues the same
@@ -233,6 +237,7 @@ class LearnConfig(_Config):
     warmup: str = "feasible"
     warmup_tries: int = 512
     filter_aware: bool = True
+    constraint_input: bool = True
     lr_decay: float = 0.0
     select_every: int = 500
     select_episodes: int = 20
@@ -247,8 +252,9 @@ class LearnConfig(_Config):
                                                   high=1e6))
         check_choice("learn.warmup", self.warmup, WARMUPS)
         _set(self, "warmup_tries", check_int("learn.warmup_tries", self.warmup_tries, low=1, high=10_000))
-        if not isinstance(self.filter_aware, bool):
-            raise ConfigError(f"learn.filter_aware must be true or false, got {self.filter_aware!r}")
+        for name in ("filter_aware", "constraint_input"):
+            if not isinstance(getattr(self, name), bool):
+                raise ConfigError(f"learn.{name} must be true or false, got {getattr(self, name)!r}")
 
 
 @dataclass(frozen=True)
@@ -517,6 +523,7 @@ LEGACY_LEARN = LearnConfig(reward_scale=1.0, warmup="uniform", filter_aware=Fals
 #: valid across the addition.
 NEUTRAL_LATE_FIELDS: dict[tuple[str, str], Any] = {
     ("learn", "lr_decay"): 0.0,
+    ("learn", "constraint_input"): True,
     ("learn", "select_every"): 0,
     ("learn", "select_episodes"): 5,
     ("sac", "n_envs"): 1,  # one environment, the only setting before the field existed
@@ -546,12 +553,18 @@ def inert_penalty_keyed(config: dict[str, Any]) -> dict[str, Any]:
 def key_view(config: dict[str, Any]) -> dict[str, Any]:
     """``config`` (a :meth:`RunConfig.to_dict`) as run keys hash it: without the
     :data:`NEUTRAL_LATE_FIELDS` at their neutral value, without ``learn.select_episodes`` where
-    policy selection is off, and with ``learn.proposal_penalty`` at 10 where it acts on nothing
-    (plain SAC, the applied action stored without filter-aware critics): fields that change
-    nothing there do not re-key a run."""
+    policy selection is off, without ``learn.constraint_input`` where the filter-aware update is
+    off, and with ``learn.proposal_penalty`` at 10 where it acts on nothing (plain SAC, the
+    applied action stored without filter-aware critics): fields that change nothing there do not
+    re-key a run."""
     out = dict(inert_penalty_keyed(config))
     learn = out.get("learn")
-    inert = {("learn", "select_episodes")} if isinstance(learn, dict) and learn.get("select_every", 0) == 0 else set()
+    inert = set()
+    if isinstance(learn, dict):
+        if learn.get("select_every", 0) == 0:
+            inert.add(("learn", "select_episodes"))
+        if not (learn.get("filter_aware", False) and config.get("use_filter", True)):
+            inert.add(("learn", "constraint_input"))  # no network sees the condition without the update
     for (section, name), neutral in NEUTRAL_LATE_FIELDS.items():
         part = out.get(section)
         if isinstance(part, dict) and name in part and (part[name] == neutral or (section, name) in inert):

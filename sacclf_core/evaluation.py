@@ -293,7 +293,8 @@ class PolicyController:
 
     For a batch of rows, a matrix product over the batch rounds differently from a product per row
     (float32, by up to about 1e-7; so does ``torch.baddbmm`` of one-row slices, for some layer
-    shapes). For a SAC actor that is an MLP (every actor this project trains), each linear layer is
+    shapes). For a SAC actor that is an MLP on a flattened observation, or on a row-wise slice of
+    it (an extractor marked ``rowwise``; every actor this project trains), each linear layer is
     therefore applied row by row, the product ``predict`` computes for one observation, and the
     elementwise activations are applied to the whole batch, which is exact at any batch size; so
     :meth:`rows` gives each row what ``predict`` gives it alone. Any other actor takes one batched
@@ -315,7 +316,9 @@ class PolicyController:
                                and not getattr(actor, "use_sde", True))
         self._actor = actor
         layers = [*getattr(actor, "latent_pi", ()), getattr(actor, "mu", None)] if self._squashed_mean else []
-        mlp = (isinstance(getattr(actor, "features_extractor", None), FlattenExtractor)
+        extractor = getattr(actor, "features_extractor", None)
+        self._extract = extractor
+        mlp = ((isinstance(extractor, FlattenExtractor) or getattr(extractor, "rowwise", False) is True)
                and layers and all(isinstance(m, torch.nn.Linear) or type(m).__name__ in _ELEMENTWISE for m in layers))
         self._layers = layers if mlp else None
 
@@ -327,7 +330,7 @@ class PolicyController:
         """tanh of the actor's mean, each row as alone (see the class doc)."""
         torch = self._torch
         linear = torch.nn.functional.linear
-        x = torch.flatten(obs.float(), start_dim=1)
+        x = self._extract(obs.float())  # a flattening, or a row-wise slice of it
         for layer in self._layers:
             if isinstance(layer, torch.nn.Linear):
                 w, b = layer.weight, layer.bias

@@ -27,6 +27,8 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 import torch as th
 from stable_baselines3.common.policies import ContinuousCritic
+from stable_baselines3.common.preprocessing import get_flattened_obs_dim
+from stable_baselines3.common.torch_layers import BaseFeaturesExtractor
 from stable_baselines3.sac.policies import SACPolicy
 
 from sacclf_core.safety.wrapper import constraint_size
@@ -419,6 +421,27 @@ class ProjectedCritic(ContinuousCritic):
         return self.forward(obs, actions)[0]
 
 
+class PlantObservation(BaseFeaturesExtractor):
+    """The networks' input without the observation's last ``drop`` entries (the condition's
+    features, ``learn.constraint_input=false``): the plant's observation, flattened.
+
+    Each row's features are that row's own entries, so a batch gives every row what it gives the
+    row alone (``rowwise``; :class:`~sacclf_core.evaluation.PolicyController` relies on it)."""
+
+    rowwise = True
+
+    def __init__(self, observation_space: Any, drop: int) -> None:
+        size = get_flattened_obs_dim(observation_space)
+        if not 0 < int(drop) < size:
+            raise ValueError(f"drop must be in (0, {size}) for an observation of {size} entries, got {drop}")
+        super().__init__(observation_space, size - int(drop))
+        self.drop = int(drop)
+        self.flatten = th.nn.Flatten()
+
+    def forward(self, observations: th.Tensor) -> th.Tensor:
+        return self.flatten(observations)[:, :-self.drop]
+
+
 class FilterAwarePolicy(SACPolicy):
     """SB3's SAC policy whose critics (and target critics) are :class:`ProjectedCritic`.
 
@@ -442,6 +465,6 @@ class FilterAwarePolicy(SACPolicy):
 
 
 __all__ = [
-    "PHI_TOL", "PROJECTION_STEPS", "FilterAwarePolicy", "ProjectedCritic", "project", "project_np", "project_with_gap",
-    "unpack", "warm_up",
+    "PHI_TOL", "PROJECTION_STEPS", "FilterAwarePolicy", "PlantObservation", "ProjectedCritic", "project", "project_np",
+    "project_with_gap", "unpack", "warm_up",
 ]
