@@ -1,13 +1,15 @@
 """Training speed: env steps per second of SAC-CLF versus plain SAC, side by side in one run.
 
-For each environment (nominal NCT and satellite) the benchmark trains three variants with the
+For each environment (nominal NCT and satellite) the benchmark trains its variants with the
 same network, seed and SAC settings through the project's runner
 (:class:`sacclf_core.training.Runner`, the code path ``sacclf train`` uses, run record and
-telemetry included): plain SAC, SAC-CLF with the default (sampled-data) CLF condition, and
-SAC-CLF with the paper's continuous condition, plus a second plain SAC run identical to the
-first, whose ratio to it shows how precise the measurement is (an A/A control).
+telemetry included): plain SAC, SAC-CLF with the default (sampled-data) CLF condition,
+SAC-CLF with the paper's continuous condition, and, on the systems whose default has the
+filter-aware update (several inputs), SAC-CLF without it, to show what that update costs; plus a
+second plain SAC run identical to the first, whose ratio to it shows how precise the measurement
+is (an A/A control).
 
-The four runs are interleaved in one process: each runs in its own thread, paused, and the
+The runs are interleaved in one process: each runs in its own thread, paused, and the
 benchmark lets one of them train for ``--chunk`` steps at a time, in rotating order, timing the
 chunk with that thread's own CPU clock. Each round of chunks thus sees the same machine, so that
 the slow and fast spells of a shared machine (measured swings of 20-30 % between whole runs a
@@ -45,14 +47,17 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _report import publish
 
 DEFAULT_OUT = Path(__file__).resolve().parent / "results" / "train.md"
+AWARE_OFF = "SAC-CLF sampled - filter-aware update"
 
 
-#: variant name -> (use_filter, filter.condition)
-VARIANTS: dict[str, tuple[bool, str | None]] = {
-    "SAC": (False, None),
-    "SAC-CLF sampled": (True, "sampled"),
-    "SAC-CLF continuous": (True, "continuous"),
-    "SAC again": (False, None),  # a second plain SAC run: the measurement's own spread (A/A control)
+#: variant name -> (use_filter, filter.condition, more overrides)
+VARIANTS: dict[str, tuple[bool, str | None, tuple[str, ...]]] = {
+    "SAC": (False, None, ()),
+    "SAC-CLF sampled": (True, "sampled", ()),
+    "SAC-CLF continuous": (True, "continuous", ()),
+    # what the filter-aware update costs, where it is on by default (several inputs)
+    AWARE_OFF: (True, "sampled", ("learn.filter_aware=false",)),
+    "SAC again": (False, None, ()),  # a second plain SAC run: the measurement's own spread (A/A control)
 }
 #: the env-only table times the wrappers, once each
 WRAPPERS = ("SAC", "SAC-CLF sampled", "SAC-CLF continuous")
@@ -61,8 +66,18 @@ HELD_AFTER_S = 0.08
 
 
 def _overrides(variant: str) -> list[str]:
-    use_filter, condition = VARIANTS[variant]
-    return [f"use_filter={str(use_filter).lower()}"] + ([f"filter.condition={condition}"] if condition else [])
+    use_filter, condition, more = VARIANTS[variant]
+    return ([f"use_filter={str(use_filter).lower()}"] + ([f"filter.condition={condition}"] if condition else [])
+            + list(more))
+
+
+def variants_for(env: str) -> list[str]:
+    """The variants timed on ``env``: all but the filter-aware update switched off where it is off
+    by default (one input), whose row would be the default's."""
+    from sacclf_core.config import RunConfig
+
+    aware = RunConfig.for_env(env).learn.filter_aware
+    return [v for v in VARIANTS if v != AWARE_OFF or aware]
 
 
 def _wait_held(runner: Any) -> int:
@@ -82,11 +97,11 @@ def interleaved_speeds(env: str, *, steps: int, learning_starts: int, chunk: int
                        variants: dict[str, list[str]] | None = None) -> dict[str, list[tuple[int, float, float]]]:
     """Train the variants in interleaved chunks; per variant, (steps, CPU s, wall s) of each round.
 
-    ``variants``: name -> overrides on the defaults (default: this module's :data:`VARIANTS`)."""
+    ``variants``: name -> overrides on the defaults (default: :func:`variants_for` ``env``)."""
     from sacclf_core.config import RunConfig
     from sacclf_core.training import Runner
 
-    variants = variants if variants is not None else {v: _overrides(v) for v in VARIANTS}
+    variants = variants if variants is not None else {v: _overrides(v) for v in variants_for(env)}
     names = list(variants)
     runners, clocks = {}, {}
     for v in names:
@@ -169,19 +184,20 @@ def main(argv: list[str] | None = None) -> int:
     from sacclf_core.config import SacConfig
 
     t_start = time.perf_counter()
-    names = list(VARIANTS)
     train_rows: list[dict[str, Any]] = []
     env_rows: list[dict[str, Any]] = []
     with tempfile.TemporaryDirectory(prefix="sacclf-train-bench-") as tmp:
         for env in ("nct", "satellite"):
             rounds = interleaved_speeds(env, steps=args.steps, learning_starts=args.learning_starts,
                                         chunk=args.chunk, seed=args.seed, root=Path(tmp))
+            names = list(rounds)
             n = min(len(rounds[v]) for v in names)
             cpu = {v: sum(s for s, _, _ in rounds[v][:n]) / sum(c for _, c, _ in rounds[v][:n]) for v in names}
             wall = {v: sum(s for s, _, _ in rounds[v][:n]) / sum(w for _, _, w in rounds[v][:n]) for v in names}
             per_round = {v: [(rounds[v][i][0] / rounds[v][i][1]) / (rounds["SAC"][i][0] / rounds["SAC"][i][1])
                              for i in range(n)] for v in names}
-            train_rows.append({"env": env, "rounds": n, "cpu": cpu, "wall": wall, "per_round": per_round})
+            train_rows.append({"env": env, "rounds": n, "cpu": cpu, "wall": wall, "per_round": per_round,
+                               "names": names})
             print(f"{env}: {n} rounds, " + ", ".join(f"{v} {cpu[v]:.1f} steps/CPU-s" for v in names),
                   file=sys.stderr)
             e: dict[str, list[float]] = {v: [] for v in WRAPPERS}
@@ -201,9 +217,11 @@ def main(argv: list[str] | None = None) -> int:
         f"Python {platform.python_version()}, torch {torch.__version__}. Wall time {elapsed:.0f} s.",
         f"Each variant: {args.steps} env steps through `Runner` (run record and telemetry on), "
         f"learning_starts={args.learning_starts}, net {list(sac.net_arch)}, batch {sac.batch_size}, "
-        f"seed {args.seed}. The four runs are interleaved in one process in chunks of {args.chunk} steps, "
+        f"seed {args.seed}. A system's runs are interleaved in one process in chunks of {args.chunk} steps, "
         "rotating order; chunks that start in the warm-up are left out. \"SAC again\" is a second plain SAC "
-        "run, identical to the first: its ratio is the measurement's own spread.",
+        "run, identical to the first: its ratio is the measurement's own spread. "
+        f"\"{AWARE_OFF}\" is the default without the filter-aware update (projection in the actor loss and "
+        "critic target, the condition in the observation), timed where that update is on by default.",
         "",
         "Speed is env steps per CPU second of the run's training thread (its own CPU clock): on a machine "
         "shared with other jobs the wall-clock rate mostly measures the neighbours, the CPU rate measures the "
@@ -217,7 +235,7 @@ def main(argv: list[str] | None = None) -> int:
     ]
     for row in train_rows:
         sp, w, pr = row["cpu"], row["wall"], row["per_round"]
-        for v in names:
+        for v in row["names"]:
             q1, _, q3 = statistics.quantiles(pr[v], n=4) if len(pr[v]) >= 2 else (pr[v][0],) * 3
             label = f"{v} (default)" if v == "SAC-CLF sampled" else v
             lines.append(f"| {row['env']} | {row['rounds']} | {label} | {sp[v]:.1f} | {statistics.median(pr[v]):.3f} | "

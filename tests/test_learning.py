@@ -179,6 +179,13 @@ def test_a_late_field_at_its_neutral_value_leaves_the_run_key_as_it_was() -> Non
     assert task(other.to_dict()).key == task(cfg).key
     on = [RunConfig.for_env("satellite").with_overrides([f"learn.select_episodes={n}"]).to_dict() for n in (5, 20)]
     assert len({task(on[0]).key, task(on[1]).key, task(cfg).key}) == 3
+    # the networks' constraint input changes nothing without the filter-aware update (NCT, plain SAC)
+    for env, extra in (("nct", []), ("satellite", ["use_filter=false"]), ("satellite", ["learn.filter_aware=false"])):
+        with_input, without = (RunConfig.for_env(env).with_overrides([*extra, f"learn.constraint_input={v}"]).to_dict()
+                               for v in ("true", "false"))
+        assert task(with_input).key == task(without).key, (env, extra)
+    hidden = RunConfig.for_env("satellite").with_overrides(["learn.select_every=0", "learn.constraint_input=false"])
+    assert task(hidden.to_dict()).key != task(cfg).key
 
 
 def test_paper_preset_switches_every_mechanism_off_and_old_configs_keep_theirs() -> None:

@@ -18,9 +18,10 @@ from sacclf_core.training.build import build_env, observes_constraint
 from sacclf_core.training.evaluate import evaluate_policy
 
 
-def _trained(env: str, tmp_path: Path, horizon: int = 30) -> Runner:
+def _trained(env: str, tmp_path: Path, horizon: int = 30, extra: tuple[str, ...] | list[str] = ()) -> Runner:
     runner = Runner(RunConfig.for_env(env).with_overrides(
-        ["total_steps=80", f"env.horizon={horizon}", "final_eval=false", "learn.select_every=0", *TINY]), tmp_path)
+        ["total_steps=80", f"env.horizon={horizon}", "final_eval=false", "learn.select_every=0", *TINY, *extra]),
+        tmp_path)
     runner.run()
     return runner
 
@@ -64,12 +65,13 @@ def test_episodes_of_different_lengths_end_on_their_own_steps(tmp_path: Path) ->
     assert _numbers(together) == _numbers(_one_by_one(runner, use_filter=False, episodes=7, seed=0))
 
 
-@pytest.mark.parametrize("env", ["nct", "satellite"])
+@pytest.mark.parametrize("env", ["nct", "satellite", "satellite without the constraint input"])
 def test_a_batch_of_rows_acts_as_each_row_alone(tmp_path: Path, env: str) -> None:
     """A batched matrix product rounds differently from a one-row product; the rows path does not."""
-    runner = _trained(env, tmp_path)
+    extra = ["learn.constraint_input=false"] if "without" in env else []
+    runner = _trained(env.split()[0], tmp_path, extra=extra)
     act = policy_controller(runner.model)
-    assert isinstance(act, PolicyController)
+    assert isinstance(act, PolicyController) and act._layers is not None  # the row-by-row path
     obs = np.stack([runner.env.observation_space.sample() for _ in range(40)])
     alone = np.stack([runner.model.predict(o, deterministic=True)[0].astype(np.float64) for o in obs])
     for rows in (1, 2, 17, 40):

@@ -15,6 +15,7 @@ from sacclf_core.safety.wrapper import constraint_size
 from sacclf_core.training import SACCLF, Runner, build_clf, build_env, build_system, projection
 from sacclf_core.training.projection import (
     FilterAwarePolicy,
+    PlantObservation,
     ProjectedCritic,
     project,
     project_np,
@@ -166,6 +167,42 @@ def test_filter_aware_critics_see_the_projected_action_and_the_penalty(tmp_path:
     system = build_system(plain.env)
     env = build_env(system, build_clf(system, plain.clf), plain.env, plain.filter, use_filter=False)
     assert env.observation_space.shape == (system.n + system.k,)
+
+
+def test_without_the_constraint_input_the_networks_see_the_plant_and_the_critics_still_project(tmp_path: Path) -> None:
+    cfg = RunConfig.for_env("satellite").with_overrides(["total_steps=60", "env.horizon=30", "final_eval=false",
+                                                         "checkpoint_interval=0", "sac.learning_starts=20",
+                                                         "sac.batch_size=16", "sac.net_arch=8,8",
+                                                         "learn.constraint_input=false"])
+    runner = Runner(cfg, tmp_path / "run")
+    runner.run()
+    model, system = runner.model, runner.system
+    plant, k = system.n + system.k, constraint_size(system.m)
+    assert model.observation_space.shape == (plant + k,)  # stored and observed with the condition
+    assert model.actor.latent_pi[0].in_features == plant
+    for critic in (model.critic, model.critic_target):
+        assert isinstance(critic.features_extractor, PlantObservation) and critic.qf0[0].in_features == plant + 3
+    obs = th.tensor(model.replay_buffer.observations[:20, 0])
+    acts = th.rand(20, 3) * 2 - 1
+    with th.no_grad():
+        q1, _ = model.critic(obs, acts)
+        applied = project(obs[:, -k:], acts)
+        base_q1, _ = super(ProjectedCritic, model.critic).forward(obs, applied)
+        # the networks read the plant's entries only: other condition entries change no Q value
+        other = obs.clone()
+        other[:, -k:] = th.rand(20, k)
+        same_q1, _ = super(ProjectedCritic, model.critic).forward(other, applied)
+    gap = th.linalg.vector_norm(acts - applied, dim=-1, keepdim=True)
+    assert float(gap.max()) > 0.1
+    th.testing.assert_close(q1, base_q1 - cfg.learn.proposal_penalty * gap)
+    th.testing.assert_close(same_q1, base_q1, rtol=0, atol=0)
+    loaded = SACCLF.load(runner._last_checkpoint / "model.zip")
+    assert isinstance(loaded.actor.features_extractor, PlantObservation)
+    assert loaded.actor.latent_pi[0].in_features == plant
+    resumed = Runner.from_checkpoint(tmp_path / "run", config=cfg.with_overrides(["total_steps=80"]))
+    assert resumed.run().steps == 80
+    with pytest.raises(ValueError, match=r"drop must be in \(0, 23\) for an observation of 23 entries, got 23"):
+        PlantObservation(model.observation_space, drop=23)
 
 
 def _filter_aware_model(buffer_class: Any, seed: int = 3) -> SACCLF:
