@@ -76,7 +76,7 @@ def variants() -> dict[str, tuple[tuple[str, ...], bool, tuple[str, ...]]]:
         "- policy selection": ((last,), True, both),
         "- filter-aware update": (("learn.filter_aware=false", last), True, aware),
         # the same, with the default's policy selection: what a run without the update (and its cost per step) reaches
-        "- filter-aware update, selected": (("learn.filter_aware=false",), True, aware),
+        "- filter-aware update (selected)": (("learn.filter_aware=false",), True, aware),
         "+ filter-aware update": (("learn.filter_aware=true", last), True, tuple(e for e in ENVS if e not in aware)),
         "- proposal transition": (("store_action=applied", last), True, both),
         "- feasible warm-up": (("learn.warmup=uniform", last), True, both),
