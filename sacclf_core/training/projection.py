@@ -446,22 +446,31 @@ class FilterAwarePolicy(SACPolicy):
     """SB3's SAC policy whose critics (and target critics) are :class:`ProjectedCritic`.
 
     Args:
-        *args: as for :class:`stable_baselines3.sac.policies.SACPolicy`.
+        observation_space, action_space, lr_schedule, *args: as for
+            :class:`stable_baselines3.sac.policies.SACPolicy`.
         proposal_penalty: c of :class:`ProjectedCritic`. [0, inf).
+        constraint_input: the networks take the condition's entries as inputs too; False: the
+            plant's observation only (:class:`PlantObservation`, ``learn.constraint_input``).
         **kwargs: as for :class:`~stable_baselines3.sac.policies.SACPolicy`.
     """
 
-    def __init__(self, *args: Any, proposal_penalty: float = 1.0, **kwargs: Any) -> None:
+    def __init__(self, observation_space: Any, action_space: Any, lr_schedule: Any, *args: Any,
+                 proposal_penalty: float = 1.0, constraint_input: bool = True, **kwargs: Any) -> None:
         self.proposal_penalty = float(proposal_penalty)
+        self.constraint_input = bool(constraint_input)
+        if not self.constraint_input:
+            kwargs.update(features_extractor_class=PlantObservation,
+                          features_extractor_kwargs={"drop": constraint_size(int(action_space.shape[0]))})
         warm_up()  # compile the kernel (or load numba's cache) at set-up, not in the first update
-        super().__init__(*args, **kwargs)
+        super().__init__(observation_space, action_space, lr_schedule, *args, **kwargs)
 
     def make_critic(self, features_extractor: Any = None) -> ProjectedCritic:
         critic_kwargs = self._update_features_extractor(self.critic_kwargs, features_extractor)
         return ProjectedCritic(penalty=self.proposal_penalty, **critic_kwargs).to(self.device)
 
     def _get_constructor_parameters(self) -> dict[str, Any]:
-        return {**super()._get_constructor_parameters(), "proposal_penalty": self.proposal_penalty}
+        return {**super()._get_constructor_parameters(), "proposal_penalty": self.proposal_penalty,
+                "constraint_input": self.constraint_input}
 
 
 __all__ = [

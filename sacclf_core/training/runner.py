@@ -24,13 +24,12 @@ from stable_baselines3.common.utils import LinearSchedule
 
 from sacclf_core.config import FilterParams, RunConfig
 from sacclf_core.errors import ConfigError, SacClfError
-from sacclf_core.safety.wrapper import constraint_size
 from sacclf_core.telemetry import EpisodeAccumulator, Telemetry
 from sacclf_core.training import save_restore
 from sacclf_core.training.build import build_clf, build_env, build_system, observes_constraint
 from sacclf_core.training.callbacks import consider_last_policy, run_loop
 from sacclf_core.training.checkpoint import verify_checkpoint
-from sacclf_core.training.projection import FilterAwarePolicy, PlantObservation
+from sacclf_core.training.projection import FilterAwarePolicy
 from sacclf_core.training.record import (
     RunRecord,
     check_run_dir,
@@ -205,10 +204,8 @@ class Runner:
         policy: Any = "MlpPolicy"
         if observes_constraint(cfg):  # the update sees the filter (sacclf_core.training.projection)
             policy = FilterAwarePolicy
-            kwargs["policy_kwargs"]["proposal_penalty"] = cfg.learn.proposal_penalty
-            if not cfg.learn.constraint_input:  # the networks see the plant; the projection, the condition
-                kwargs["policy_kwargs"].update(features_extractor_class=PlantObservation,
-                                               features_extractor_kwargs={"drop": constraint_size(self.system.m)})
+            kwargs["policy_kwargs"].update(proposal_penalty=cfg.learn.proposal_penalty,
+                                           constraint_input=cfg.learn.constraint_input)
         return SACCLF(policy, self.vec_env, store_action=cfg.store_action, seed=cfg.seed, verbose=0,
                       reward_scale=cfg.learn.reward_scale, proposal_penalty=cfg.learn.proposal_penalty, **kwargs)
 
