@@ -13,7 +13,7 @@
 6. :class:`Checkpoints`: every ``checkpoint_interval`` steps, or when another thread asks.
 7. :class:`PauseAndStop`: hold while paused; end the run (with a checkpoint) when stopped.
 
-An evaluation takes seconds (the selection's 20 episodes about 2 s on the satellite). It runs on
+An evaluation takes seconds (the selection's 20 episodes 1-2 s on the satellite). It runs on
 a filter of its own, with the parameters it started with, and between its steps it applies
 filter parameters set meanwhile to the training filter; so a dashboard's change reaches the
 running filter within one step, whether or not an evaluation is running.
