@@ -538,33 +538,33 @@ SYSTEM_LEARN_FIELDS = ("filter_aware", "proposal_penalty")
 _INERT_PENALTY = 10.0
 
 
-def inert_penalty_keyed(config: dict[str, Any]) -> dict[str, Any]:
-    """``config`` (a :meth:`RunConfig.to_dict`) with ``learn.proposal_penalty`` at 10 where it
-    changes nothing: without a filter that can correct the action, or without a proposal
-    transition to price and filter-aware critics to weigh. Runs that differ only there are one run."""
+def inert_fields_keyed(config: dict[str, Any]) -> dict[str, Any]:
+    """``config`` (a :meth:`RunConfig.to_dict`) with the ``learn`` fields that change nothing at the
+    value runs are keyed at: ``proposal_penalty`` at 10 without a filter that can correct the
+    action, or without a proposal transition to price and filter-aware critics to weigh;
+    ``constraint_input`` at its neutral true without the filter-aware update (no network sees the
+    condition). Runs that differ only there are one run."""
     learn = config.get("learn")
-    if not isinstance(learn, dict) or "proposal_penalty" not in learn:
+    if not isinstance(learn, dict):
         return config
-    acts = bool(config.get("use_filter", True)) and (config.get("store_action") == "both"
-                                                     or bool(learn.get("filter_aware", False)))
-    return config if acts else {**config, "learn": {**learn, "proposal_penalty": _INERT_PENALTY}}
+    use_filter, aware = bool(config.get("use_filter", True)), bool(learn.get("filter_aware", False))
+    keyed = dict(learn)
+    if "proposal_penalty" in keyed and not (use_filter and (config.get("store_action") == "both" or aware)):
+        keyed["proposal_penalty"] = _INERT_PENALTY
+    if "constraint_input" in keyed and not (use_filter and aware):
+        keyed["constraint_input"] = NEUTRAL_LATE_FIELDS[("learn", "constraint_input")]
+    return config if keyed == learn else {**config, "learn": keyed}
 
 
 def key_view(config: dict[str, Any]) -> dict[str, Any]:
-    """``config`` (a :meth:`RunConfig.to_dict`) as run keys hash it: without the
-    :data:`NEUTRAL_LATE_FIELDS` at their neutral value, without ``learn.select_episodes`` where
-    policy selection is off, without ``learn.constraint_input`` where the filter-aware update is
-    off, and with ``learn.proposal_penalty`` at 10 where it acts on nothing (plain SAC, the
-    applied action stored without filter-aware critics): fields that change nothing there do not
-    re-key a run."""
-    out = dict(inert_penalty_keyed(config))
+    """``config`` (a :meth:`RunConfig.to_dict`) as run keys hash it: its inert fields at their keyed
+    value (:func:`inert_fields_keyed`: ``learn.proposal_penalty`` at 10 where it acts on nothing,
+    ``learn.constraint_input`` true without the filter-aware update), then without the
+    :data:`NEUTRAL_LATE_FIELDS` at their neutral value and without ``learn.select_episodes`` where
+    policy selection is off: fields that change nothing there do not re-key a run."""
+    out = dict(inert_fields_keyed(config))
     learn = out.get("learn")
-    inert = set()
-    if isinstance(learn, dict):
-        if learn.get("select_every", 0) == 0:
-            inert.add(("learn", "select_episodes"))
-        if not (learn.get("filter_aware", False) and config.get("use_filter", True)):
-            inert.add(("learn", "constraint_input"))  # no network sees the condition without the update
+    inert = {("learn", "select_episodes")} if isinstance(learn, dict) and learn.get("select_every", 0) == 0 else set()
     for (section, name), neutral in NEUTRAL_LATE_FIELDS.items():
         part = out.get(section)
         if isinstance(part, dict) and name in part and (part[name] == neutral or (section, name) in inert):
@@ -613,6 +613,6 @@ __all__ = [
     "RunConfig",
     "SacConfig",
     "field",
-    "inert_penalty_keyed",
+    "inert_fields_keyed",
     "key_view",
 ]

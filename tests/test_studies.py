@@ -402,6 +402,9 @@ def test_reference_curves_are_those_of_runs_that_learn_alike() -> None:
     old = {"config": {**paper, "learn": {**paper["learn"], "proposal_penalty": 10.0}},
            "evals": {"step": [400], "cost_J": [7.0]}}
     assert budget.curve_at(paper, [old], [400]) == (1, [7.0])
+    # without the filter-aware update no network sees the condition: its constraint input is inert too
+    hidden = {**old, "config": {**old["config"], "learn": {**old["config"]["learn"], "constraint_input": False}}}
+    assert budget.curve_at(paper, [hidden], [400]) == (1, [7.0])
     assert budget.curve_at(cfg, [{**old, "config": {**cfg, "learn": {**cfg["learn"], "proposal_penalty": 10.0}}}],
                            [400])[0] == 0  # ours prices the proposal transition: another run
 

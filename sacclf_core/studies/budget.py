@@ -126,12 +126,12 @@ NOT_LEARNING = frozenset({
 def learning_signature(config: dict[str, Any]) -> tuple[Any, ...]:
     """Everything of a configuration dict (a summary's, or a task's) that decides what a run learns
     and what its curve shows: the fields outside :data:`NOT_LEARNING`, with fields a summary leaves
-    out at their neutral value (:data:`~sacclf_core.config.NEUTRAL_LATE_FIELDS`) filled in, and a
-    proposal penalty that acts on nothing at the value it is keyed at
-    (:func:`~sacclf_core.config.inert_penalty_keyed`)."""
-    from sacclf_core.config import NEUTRAL_LATE_FIELDS, inert_penalty_keyed
+    out at their neutral value (:data:`~sacclf_core.config.NEUTRAL_LATE_FIELDS`) filled in, and the
+    fields that act on nothing at the value they are keyed at
+    (:func:`~sacclf_core.config.inert_fields_keyed`)."""
+    from sacclf_core.config import NEUTRAL_LATE_FIELDS, inert_fields_keyed
 
-    full = {k: dict(v) if isinstance(v, dict) else v for k, v in inert_penalty_keyed(config).items()}
+    full = {k: dict(v) if isinstance(v, dict) else v for k, v in inert_fields_keyed(config).items()}
     for (section, name), neutral in NEUTRAL_LATE_FIELDS.items():
         if isinstance(full.get(section), dict):
             full[section].setdefault(name, neutral)
