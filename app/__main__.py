@@ -11,6 +11,11 @@ Example::
 
 SIGINT (Ctrl-C) and SIGTERM stop the run, which writes a checkpoint into its run directory, and
 the server exits with status 0. viser installs no signal handlers, so this module does.
+
+viser takes the next free port when the one asked for is busy, so the port served is known only
+once the server is up: ``--port-file`` (or ``SACCLF_PORT_FILE``, which the Docker image sets) names
+a file where the dashboard then writes it (JSON: host, port, url, pid) and which it removes when
+it stops; the image's HEALTHCHECK (``python -m app.healthcheck``) reads it.
 """
 
 from __future__ import annotations
@@ -31,6 +36,8 @@ if TYPE_CHECKING:
     from sacclf_core.config import RunConfig
 
 DEFAULT_STEPS = 200_000
+#: environment variable giving ``--port-file``'s default
+PORT_FILE_ENV = "SACCLF_PORT_FILE"
 
 
 def _port(text: str) -> int:
@@ -107,8 +114,18 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--ghost", action="store_true", help="show the LQR ghost from the start")
     p.add_argument("--real-time", action="store_true",
                    help="start with the scene replaying episodes at 1x instead of at training speed")
+    p.add_argument("--port-file", type=Path, default=_env_path(PORT_FILE_ENV), metavar="PATH",
+                   help="write the port really served (JSON) to this file once listening, remove it on exit "
+                        f"(default ${PORT_FILE_ENV}, if set)")
     p.add_argument("-v", "--verbose", action="store_true", help="log at DEBUG level")
     return p
+
+
+def _env_path(name: str) -> Path | None:
+    import os
+
+    value = os.environ.get(name)
+    return Path(value) if value else None
 
 
 def load_config(path: Path | None, env: str | None, steps: int | None) -> RunConfig:
@@ -144,7 +161,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         check_host(args.host)
         return serve(config, host=args.host, port=args.port, runs_dir=args.runs_dir, worker_kind=args.worker,
                      start_training=not args.no_start, passcode=passcode, read_only=args.read_only,
-                     eval_every=args.eval_every, ghost=args.ghost, real_time=args.real_time)
+                     eval_every=args.eval_every, ghost=args.ghost, real_time=args.real_time,
+                     port_file=args.port_file)
     except SacClfError as e:
         print(f"sacclf-dashboard: error: {e}", file=sys.stderr)
         return 2
@@ -163,11 +181,14 @@ def _passcode(flag: str | None) -> str | None:
 
 def serve(config: RunConfig, *, host: str, port: int, runs_dir: Path, worker_kind: str | None,
           start_training: bool = True, passcode: str | None = None, read_only: bool = False,
-          eval_every: int | None = None, ghost: bool = False, real_time: bool = False) -> int:
+          eval_every: int | None = None, ghost: bool = False, real_time: bool = False,
+          port_file: Path | None = None) -> int:
     """Run the dashboard until SIGINT or SIGTERM; checkpoint the run and return 0.
 
     Listening beyond loopback with no passcode and without ``read_only``, it generates a
-    one-time operator passcode and prints it (once, on standard output).
+    one-time operator passcode and prints it (once, on standard output). With ``port_file``, the
+    port served is written there once listening (see :func:`write_port_file`) and the file is
+    removed on the way out.
     """
     from app.access import generate_passcode, is_loopback
     from app.controls import PACE_OPTIONS
@@ -207,6 +228,8 @@ def serve(config: RunConfig, *, host: str, port: int, runs_dir: Path, worker_kin
         shown = "127.0.0.1" if host in ("0.0.0.0", "::", "") else host
         print(f"SAC-CLF dashboard: http://{shown}:{bound}  (listening on {host}:{bound}; Ctrl-C to stop)",
               flush=True)
+        if port_file is not None:
+            write_port_file(port_file, shown, bound)
         dashboard.start(start_training=start_training)
         while not stop.wait(0.5):
             pass
@@ -216,11 +239,22 @@ def serve(config: RunConfig, *, host: str, port: int, runs_dir: Path, worker_kin
         if checkpoint is not None:
             print(f"sacclf-dashboard: checkpoint written to {checkpoint}", flush=True)
     finally:
+        if port_file is not None:
+            port_file.unlink(missing_ok=True)
         server.stop()
         worker.close()
         for s, handler in previous.items():
             signal.signal(s, handler)
     return 0
+
+
+def write_port_file(path: Path, host: str, port: int) -> None:
+    """Write ``{"host", "port", "url", "pid"}`` to ``path`` atomically (a reader never sees half a file)."""
+    import os
+
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    tmp.write_text(json.dumps({"host": host, "port": port, "url": f"http://{host}:{port}", "pid": os.getpid()}))
+    tmp.replace(path)
 
 
 if __name__ == "__main__":
