@@ -1,40 +1,12 @@
 """Who may change a run: the dashboard's access policy (no GUI here; :mod:`app.gate` applies it).
 
-The dashboard binds to 127.0.0.1 unless ``--host`` says otherwise. Three modes follow from the
-address it listens on and whether an operator passcode is configured (``--passcode`` or the
-``SACCLF_PASSCODE`` environment variable; the variable is the better choice, a flag shows in
-``ps``):
-
-=============  ==========  ===============================================================
-listens on     passcode    who may change the run
-=============  ==========  ===============================================================
-loopback       none        everyone who can reach the page (only this machine): ``"open"``
-any            set         browser tabs that entered the passcode: ``"passcode"``
-beyond         none        browser tabs that entered the one-time passcode that
-                           ``sacclf-dashboard`` generated at start-up and printed in its
-                           log, as Jupyter does with its token: ``"passcode"``
-any            (any)       nobody with ``--read-only`` (a public screen): ``"read-only"``
-=============  ==========  ===============================================================
-
-:func:`generate_passcode` makes the one-time passcode; ``AccessPolicy(host, passcode=None)``
-beyond loopback without ``read_only`` is read-only as before, so that only the command line
-decides to generate one.
-
-The lock is per browser client (one viser websocket connection): a tab that unlocks does not
-unlock the others, and a reloaded tab is a new client and starts locked. The check is made on
-the server for every slider, dropdown, checkbox and button event, so a client that edits the
-page or speaks the websocket protocol directly gains nothing. A locked client's change is undone
-at once (viser has already shown it to every tab) and the client is told why.
-
-The passcode is compared with :func:`hmac.compare_digest` on its UTF-8 bytes, never logged
-(a generated one is printed once on the server's standard output, where the operator reads it),
-never put into a GUI element, and the text box it is typed into belongs to that one client and is
-cleared after every attempt. After :attr:`AccessPolicy.max_failures` wrong attempts in a row a
-client must wait :attr:`AccessPolicy.lockout_s` seconds before the next one; since a reconnecting
-tab is a new client, :data:`GLOBAL_FAILURES` wrong attempts from all clients within
-``lockout_s`` make every client wait.
-
-The paths and settings a client may send are checked in :mod:`app.checks`.
+The mode follows from the address the dashboard listens on and whether an operator passcode is set
+(``--passcode`` or ``SACCLF_PASSCODE``): ``"open"`` on loopback without one, ``"passcode"`` with one
+(generated at start-up by :func:`generate_passcode` beyond loopback), ``"read-only"`` with
+``--read-only``. The lock is per browser client and checked on the server for every event; the
+passcode is compared with :func:`hmac.compare_digest`, never logged, and wrong attempts lock a
+client (and, in bulk, everyone) out for ``lockout_s``. The rules in full:
+docs/design-notes.md#app.access.
 """
 
 from __future__ import annotations

@@ -1,20 +1,12 @@
-"""What the dashboard adds to a run: the learning curve, its reference lines, chart markers and the ghost.
+"""What the dashboard adds to a run: the learning curve, its reference lines, chart markers and the
+ghost.
 
-* :class:`RunFiles` follows a run directory's ``evaluations.jsonl`` (the runner's periodic
-  evaluations of the deterministic policy through the filter, every ``eval_interval`` steps) and
-  ``events.jsonl`` (accepted parameter changes, kicks), reading only what was appended. Both
-  worker kinds write them, so the dashboard needs nothing more from the worker.
-* :func:`reference_costs` computes the reference lines once per run, on the start states the
-  periodic evaluations use: saturated LQR on the plant, the filter alone on a zero proposal, and
-  for NCT the optimum J* = V*(x0).
-* :class:`Ghost` flies the run's plant with saturated LQR from the state the training episode
-  starts from, so the scene can show both side by side.
-* :func:`nice_axis` picks y-axis tick positions and labels on the server (uPlot's own pick leaves
-  charts of small values with a single "0" label).
-
-The learning-curve metric is the paper's state cost J on the satellite and the total cost
-(state + control) on NCT, whose optimum V*(x0) is known for that cost, so that J/J* is the
-optimality gap the studies report.
+:class:`RunFiles` follows a run directory's ``evaluations.jsonl`` and ``events.jsonl``;
+:func:`reference_costs` computes the reference lines once per run (saturated LQR, the filter alone,
+NCT's optimum J*); :class:`Ghost` flies the plant with saturated LQR beside the training one;
+:func:`nice_axis` picks y-axis ticks on the server. The curve is the state cost J on the satellite
+and the total cost on NCT, so that J/J* is the studies' optimality gap. More:
+docs/design-notes.md#app.learning.
 """
 
 from __future__ import annotations

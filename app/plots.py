@@ -1,25 +1,10 @@
 """Live uPlot charts of the running training, and the buffers they are drawn from.
 
-:class:`EpisodeTrace` accumulates the per-step records of the current episode (it starts over
-when the episode changes); :class:`EpisodeHistory` keeps the per-episode metrics of the run.
-:class:`LivePlots` owns six charts and pushes new data by assigning ``handle.data``:
-
-1. the learning curve: the deterministic policy's cost J at each periodic evaluation against
-   training steps, the training episodes faintly, reference lines (saturated LQR, the filter
-   alone on a zero proposal; NCT: the optimum J* and J/J* on the right axis) and the curve of
-   another run for comparison;
-2. V(e) over the current episode with the eta-decay reference V0 exp(-int eta dt);
-3. eta(t) with eta0;
-4. commands per axis, proposed by the policy vs applied after the filter;
-5. episode cost J over episodes;
-6. filter activity in the current episode: QP intervened (0/1), CLF violated (0/1), slack.
-
-Accepted parameter changes and kicks are labelled vertical markers on the learning curve, the
-cost chart and (when they fall in the current episode) the per-episode charts: each is the grid
-line of an extra top axis whose tick positions and labels are the markers. The y-axis ticks are
-chosen on the server (:func:`app.learning.nice_axis`) and re-sent only when the range changes.
-
-A chart's data is only re-sent when it changed since the previous push.
+:class:`EpisodeTrace` accumulates the current episode's steps, :class:`EpisodeHistory` the run's
+episode metrics, and :class:`LivePlots` owns the six charts (the learning curve, V(e), eta(t), the
+commands, the episode cost, the filter's activity), with parameter changes and kicks as labelled
+markers and y ticks chosen on the server; a chart is re-sent only when its data changed. Each
+chart: docs/design-notes.md#app.plots.
 """
 
 from __future__ import annotations

@@ -1,24 +1,10 @@
 """The 3-D scene: the satellite at the training environment's attitude, or a phase plane.
 
-Satellite view: the bus, two solar panels on booms and the body axes (x red, y green, z blue),
-rotated by the attitude quaternion of the latest training step; the target attitude is drawn as
-a faint fixed frame. The geometry comes from ``static/satellite.json``.
-
-NCT view: the phase plane (x1, x2) with the current episode's trajectory, the current state, and
-the CLF level set V(e) = V0 (the ellipse e' P e = V0 through the episode's first state, the
-"safe energy ball" the CLF constraint keeps the state inside).
-
-Any other two-state system gets the same phase plane, labelled with its ``state_labels``,
-centred on its desired state and scaled so that its initial states span about two scene units
-either way. A system with more states has no scene of its own (a note says so); its state is
-charted over the episode among the live plots instead.
-
-The ghost (optional, :meth:`Scene.set_ghost`): the plant flown by saturated LQR from the same
-start (see :class:`app.learning.Ghost`), drawn translucent beside the training satellite with
-its own faint target frame, or for NCT as a second trajectory and state in the phase plane.
-
-Quaternions: the systems store them scalar last ``[q0, q1, q2, q3]``; viser wants
-``wxyz`` (scalar first), converted by :func:`to_wxyz`.
+The satellite view draws the bus, panels and body axes at the latest attitude over the faint target
+frame (geometry from ``static/satellite.json``); NCT and any other two-state system get the phase
+plane with the episode's trajectory and the CLF level set; larger systems have no scene. The
+optional ghost is the plant flown by saturated LQR (:class:`app.learning.Ghost`). Quaternions are
+stored scalar last and converted for viser by :func:`to_wxyz`. More: docs/design-notes.md#app.scene.
 """
 
 from __future__ import annotations

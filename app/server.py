@@ -1,26 +1,11 @@
 """The dashboard: a viser server over a training worker, with one controller for every tab.
 
-:class:`Dashboard` owns the shared state (run settings, filter parameters, the episode trace,
-the list of parameter changes) and is the only place that commands the worker. viser runs plain
-``def`` callbacks in a thread pool, so two tabs may act at once: run commands and parameter
-changes are serialised by ``_run_lock``, the buffers the update loop draws from by
-``_data_lock``. The update loop (one thread, :attr:`Dashboard.update_hz`, 25 Hz by default)
-drains the worker's telemetry, moves the scene every tick, pushes the charts every
-``plot_every``-th tick and the status every ``status_every``-th tick, each batch inside
-``server.atomic()``.
-
-Parameter changes are validated on the server by the runner (``FilterParams`` rules, then the
-slider's range); a refused value is reported to the tab that sent it and under the sliders, and
-the slider snaps back to the value the filter runs with after ``snap_back_s`` (so that typing a
-number digit by digit into the slider's box is not fought on every keystroke).
-
-The learning curve comes from the run directory (:class:`app.learning.RunFiles`: the runner's
-periodic evaluations and its events), its reference lines from
-:func:`app.learning.reference_costs`, computed once per run in a background thread. A run
-whose config has no ``eval_interval`` is started with ``eval_every`` (default
-:data:`DEFAULT_EVAL_EVERY`). The Kick button calls the worker's ``kick``; the kick reaches the
-charts through ``events.jsonl`` like the parameter changes. With the pace "real time (1x)" the
-scene replays the latest episode at 1x (the charts keep showing training as it happens).
+:class:`Dashboard` owns the shared state (run settings, filter parameters, the episode trace, the
+parameter changes) and is the only place that commands the worker; run commands are serialised
+by ``_run_lock``, the drawing buffers by ``_data_lock``. One update loop (``update_hz``, 25 Hz)
+moves the scene, pushes charts and status. Parameter changes are validated by the runner, and a
+refused slider snaps back after ``snap_back_s``. The threads, the learning curve, kicks and pace:
+docs/design-notes.md#app.server.
 """
 
 from __future__ import annotations

@@ -1,25 +1,10 @@
 """The training worker the dashboard commands: a :class:`~sacclf_core.training.Runner` run in the
 background, either in a thread of the server process or in a child process.
 
-Both kinds have the same interface (:class:`Worker`): start a run from a ``RunConfig``, pause,
-resume, stop (with a checkpoint), save a checkpoint, change the filter parameters of the running
-run, read the run's status and drain the telemetry recorded since the last read. The dashboard
-only talks to this interface, so it does not care where training runs.
-
-* :class:`ThreadWorker` keeps the runner in the server process. Commands are direct calls; the
-  telemetry is read from the runner's thread-safe stream. Training shares the GIL with the web
-  server, so serving a browser costs training throughput.
-* :class:`ProcessWorker` runs the runner in a child process (``spawn``; torch does not survive
-  ``fork`` with threads). Commands go over a pipe and wait for the child's answer (so a
-  refused parameter change raises the runner's own :class:`~sacclf_core.errors.ConfigError`
-  here); a thread in the child forwards new telemetry and the status every ``forward_period``
-  seconds. The child ignores SIGINT: on Ctrl-C the terminal signals the whole process group, and
-  the server, not the child, decides how the run ends (checkpoint, then stop).
-
-:data:`DEFAULT_WORKER` is the thread: the server's own work takes little of the GIL from
-training, while the process worker's child pickles and sends every telemetry record under the
-training interpreter's GIL. ``benchmarks/dashboard_bench.py`` measures the two side by side
-(``benchmarks/results/dashboard.md``).
+Both kinds share one interface (:class:`Worker`: start, pause, resume, stop, checkpoint, filter
+parameters, status, telemetry). :class:`ThreadWorker` keeps the runner in the server process;
+:class:`ProcessWorker` runs it in a spawned child over a pipe. :data:`DEFAULT_WORKER` is the thread
+(measured in ``benchmarks/results/dashboard.md``). How each works: docs/design-notes.md#app.worker.
 """
 
 from __future__ import annotations

@@ -1,19 +1,13 @@
-"""A cart-pole balancing near upright (the classical benchmark of Barto, Sutton and Anderson, 1983).
+r"""A cart-pole balancing near upright (the classical benchmark of Barto, Sutton and Anderson, 1983).
 
 A cart of mass ``cart_mass`` on a track, pushed by a horizontal force in [-10, 10] N, carries a
 pole of mass ``pole_mass`` whose centre of mass is ``half_length`` from the pivot (a uniform rod);
-x = (position [m], velocity [m/s], angle from upright [rad], angular rate [rad/s]). The equations
-of motion are affine in the force F: with :math:`M = m_c + m_p`, :math:`s = \\sin\\theta`,
-:math:`c = \\cos\\theta` and :math:`D = l (4/3 - m_p c^2 / M)`,
-
-.. math::
-
-    \\ddot\\theta = \\frac{g s - c (F + m_p l \\dot\\theta^2 s) / M}{D}, \\qquad
-    \\ddot p = \\frac{F + m_p l (\\dot\\theta^2 s - \\ddot\\theta c)}{M}.
-
-The task: bring the pole upright and the cart back to the origin, at rest.
-
-Train it (from the repository root)::
+x = (position [m], velocity [m/s], angle from upright [rad], angular rate [rad/s]). With
+:math:`M = m_c + m_p`, :math:`s = \sin\theta`, :math:`c = \cos\theta` and
+:math:`D = l (4/3 - m_p c^2 / M)` the dynamics are affine in the force F:
+:math:`\ddot\theta = (g s - c (F + m_p l \dot\theta^2 s) / M) / D`,
+:math:`\ddot p = (F + m_p l (\dot\theta^2 s - \ddot\theta c)) / M`. The task: bring the pole
+upright and the cart back to the origin, at rest. Train it (from the repository root)::
 
     sacclf train --env examples.cartpole:CartPole --steps 6000 --out runs/cartpole
 """

@@ -1,14 +1,11 @@
-"""A torque-limited inverted pendulum, balanced upright.
+r"""A torque-limited inverted pendulum, balanced upright.
 
 A point mass ``mass`` on a massless rod of length ``length`` with viscous friction ``friction``
 at the pivot; ``theta`` is the angle from upright (rad), ``omega`` its rate (rad/s), the input a
-pivot torque in [-u_max, u_max] N m:
-
-.. math::  m l^2 \\ddot\\theta = m g l \\sin\\theta - b \\dot\\theta + u.
-
+pivot torque in [-u_max, u_max] N m: :math:`m l^2 \ddot\theta = m g l \sin\theta - b \dot\theta + u`.
 The limit, 5 N m against a gravity torque of up to 9.81 N m, holds the pendulum still only within
 30 degrees of upright; from the outer start states (17 degrees, falling at 0.5 rad/s) LQR's
-command saturates.
+command saturates. The manual's tutorial (docs/tutorial-own-plant.md) takes it end to end.
 
 Train it (from the repository root)::
 

@@ -2,16 +2,14 @@
 a system's known optimal controller through the filter.
 
 Every controller maps the physical state to a physical command and can be reset between
-episodes (:class:`Controller`). Controllers that run the CLF-QP filter also take the state the
-plant reached (``observe``), which feeds the eta(t) adaptation, and keep the filter's last
-:class:`~sacclf_core.safety.FilterResult` in ``last``.
+episodes (:class:`Controller`); those that run the filter also take the state the plant reached
+(``observe``) and keep the filter's last result in ``last``.
 
 Example:
     >>> from sacclf_core import make_system, design_clf
     >>> from sacclf_core.baselines import make_controller
     >>> sys = make_system("nct")
-    >>> ctrl = make_controller("lqr", sys, design_clf(sys))
-    >>> ctrl([1.0, 0.0]).shape
+    >>> make_controller("lqr", sys, design_clf(sys))([1.0, 0.0]).shape
     (1,)
 """
 

@@ -1,17 +1,13 @@
-"""Quadratic control Lyapunov functions designed from the linearised nominal model.
+r"""Quadratic control Lyapunov functions designed from the linearised nominal model.
 
-For the linear error dynamics :math:`\\dot e = A e + B u` at the desired state, the LQR design
-solves the continuous algebraic Riccati equation
-
-.. math::  A^\\top P + P A - P B R^{-1} B^\\top P + Q = 0
-
-for the symmetric positive definite :math:`P`, and the CLF is :math:`V(e) = e^\\top P e` with
-:math:`\\nabla V(e) = 2 P e`. The ``"unit"`` design takes :math:`P = I` (the paper's baseline).
+For the error dynamics :math:`\dot e = A e + B u` at the desired state the LQR design solves the
+Riccati equation :math:`A^\top P + P A - P B R^{-1} B^\top P + Q = 0`; the CLF is :math:`V(e) =
+e^\top P e`. The ``"unit"`` design takes :math:`P = I` (the paper's baseline). A linearisation no
+CLF can be designed for is refused (:func:`~sacclf_core.systems.base.check_stabilisable`).
 
 Example:
     >>> from sacclf_core import make_system, design_clf
-    >>> clf = design_clf(make_system("nct"))
-    >>> clf.P.round(6).tolist()
+    >>> (design_clf(make_system("nct")).P.round(6) + 0.0).tolist()  # + 0.0: no negative zeros
     [[0.5, 0.0], [0.0, 1.0]]
 """
 
@@ -22,7 +18,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from sacclf_core.errors import ClfDesignError
-from sacclf_core.systems.base import ControlAffineSystem
+from sacclf_core.systems.base import ControlAffineSystem, check_stabilisable
 
 
 @dataclass(frozen=True)
@@ -91,7 +87,7 @@ def design_clf(
     A, B = lin.A, lin.B
     Qm = _weight("Q", system.lqr_Q if Q is None else Q, system.k, definite=False)
     Rm = _weight("R", system.lqr_R if R is None else R, system.m, definite=True)
-    _check_stabilisable(A, B)
+    check_stabilisable(A, B)
     # imported here: python-control brings scipy.signal and matplotlib (over a second of CPU), which
     # `import sacclf_core` (a sweep's driver, the command line) does not need
     import control
@@ -126,15 +122,3 @@ def _weight(name: str, value: np.ndarray | float, size: int, *, definite: bool) 
         kind = "positive definite" if definite else "positive semi-definite"
         raise ClfDesignError(f"{name} must be {kind}; its smallest eigenvalue is {low:.3g}")
     return arr
-
-
-def _check_stabilisable(A: np.ndarray, B: np.ndarray) -> None:
-    """PBH test: every eigenvalue with Re >= 0 must be controllable."""
-    k = A.shape[0]
-    for lam in np.linalg.eigvals(A):
-        if lam.real >= -1e-9:
-            M = np.hstack([lam * np.eye(k) - A, B])
-            if np.linalg.matrix_rank(M, tol=1e-9) < k:
-                raise ClfDesignError(
-                    f"(A, B) is not stabilisable: the mode at eigenvalue {lam:.4g} is not controllable"
-                )

@@ -1,27 +1,14 @@
 """Gymnasium environments on the control-affine systems.
 
 ``sacclf/NCT-v0`` and ``sacclf/Satellite-v0`` (registered on ``import sacclf_core``) integrate the
-true plant (nominal model plus the chosen bias) with RK4 under a zero-order hold of length
-``dt``. The running cost is integrated with the state over each step, so that the reward is
-
-.. math::  r_k = -\\int_{t_k}^{t_k + \\Delta t} \\bigl(r_e(x) + u^\\top R u\\bigr)\\,dt,
-
-and the sum of ``-reward`` over an episode is the cost J of the sampled-data closed loop.
-
-* actions: ``[-1, 1]^m``, scaled affinely to the actuator box (float64 actions are honoured
-  exactly; the safety wrapper uses this to apply the filtered command without rounding);
-* observations: the extended state ``x_e = [x, e]`` as float32 (with ``canonical_obs=True``,
-  x in its canonical form: the satellite's quaternion with a non-negative scalar part);
-* ``dt``: 0.05 s on both systems; horizon 200 steps (10 s) for NCT and 400 steps (20 s) for
-  the satellite; termination when the state diverges or stops being finite;
-* ``reset(seed=..., options={"x0": x0})`` starts from ``x0`` instead of a random state;
-* ``info``: ``x`` (physical state), ``e``, ``u`` (physical command), ``state_cost``,
-  ``control_cost``, ``cost`` (this step's integrals) and ``t``.
+true plant (nominal model plus the chosen bias) with RK4 under a zero-order hold of ``dt``; the
+reward is minus the running cost integrated over the step, so the episode's ``-reward`` sums to
+the cost J. Actions are ``[-1, 1]^m``, observations ``[x, e]``. Spaces, ``reset`` options and
+``info``: docs/design-notes.md#sacclf_core.envs.
 
 Example:
     >>> import gymnasium, sacclf_core
-    >>> env = gymnasium.make("sacclf/NCT-v0")
-    >>> obs, info = env.reset(seed=0)
+    >>> obs, info = gymnasium.make("sacclf/NCT-v0").reset(seed=0)
     >>> obs.shape
     (4,)
 """

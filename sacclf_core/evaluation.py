@@ -1,11 +1,8 @@
 """Closed-loop rollouts of a controller on an environment, and their cost.
 
-:func:`rollout` drives a :class:`~sacclf_core.envs.ControlEnv` with any
-:class:`~sacclf_core.baselines.Controller` (physical units in and out) for a fixed time and
-returns a :class:`Rollout` with the whole trajectory: states, error states, commands, V(e), and,
-where a CLF-QP filter is in the loop, its proposals, eta(t) and slack. The cost J is the sum of
-the environment's per-step integrals (RK4 over each held step), so it is the cost a learning
-agent is rewarded with.
+:func:`rollout` drives a :class:`~sacclf_core.envs.ControlEnv` with any controller (physical units
+in and out) for a fixed time and returns the whole trajectory (:class:`Rollout`); its cost J is the
+sum of the environment's per-step integrals, the cost a learning agent is rewarded with.
 
 Example:
     >>> from sacclf_core import make_system, design_clf

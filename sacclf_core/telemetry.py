@@ -1,10 +1,9 @@
 """A bounded, thread-safe stream of what a training run does, step by step and episode by episode.
 
-The training thread pushes records; any number of consumers in other threads read them with a
-cursor. Memory is O(1) over a run of any length: each stream is a ring buffer
-(``collections.deque(maxlen=...)``) and a consumer that falls behind by more than the buffer
-simply skips what was overwritten. The lock is held only to append one record or to copy out a
-slice, so a reader never holds training up for longer than that copy.
+The training thread pushes records; consumers in other threads read them with a cursor. Each
+stream is a ring buffer, so memory is O(1) over a run and a consumer that falls behind skips what
+was overwritten; the lock is held only to append one record or copy out a slice.
+:class:`EpisodeAccumulator` turns one episode's steps into an :class:`EpisodeRecord`.
 
 Example:
     >>> tel = Telemetry(step_capacity=4)
@@ -13,11 +12,6 @@ Example:
     >>> cursor, recs = tel.read_steps(0)
     >>> cursor, [r.step for r in recs]          # the first two were overwritten
     (6, [3, 4, 5, 6])
-    >>> tel.read_steps(cursor)[1]
-    []
-
-:class:`EpisodeAccumulator` turns the per-step quantities of one episode into an
-:class:`EpisodeRecord` (the metrics the run record, the evaluation and the dashboard share).
 """
 
 from __future__ import annotations

@@ -10,8 +10,9 @@ satellite node moves; that the learning curve has at least two evaluation points
 reference lines, and the eta0 change as a labelled marker; that a Kick raises V(e) in the chart
 and V then decays, with a kick marker; that the LQR ghost appears and disappears with its
 checkbox; that every chart's y axis has at least three tick labels; and that a second, locked
-tab sees the same value but its Kick is refused. It takes a screenshot (into the test's temporary
-directory; ``SACCLF_SCREENSHOT=docs/dashboard.png`` refreshes the README's picture).
+tab sees the same value but its Kick is refused. It takes the manual's screenshots of both tabs
+(``docs/images/screenshots/``, not committed; ``SACCLF_SCREENSHOT=docs/dashboard.png`` refreshes the
+README's picture instead of the manual's).
 WebGL is software-rendered here, so the test checks function, not frame rate.
 """
 
@@ -24,6 +25,7 @@ import time
 from pathlib import Path
 
 import pytest
+from _screens import docs_screenshot
 from _support import free_port
 from playwright import sync_api
 
@@ -39,7 +41,7 @@ CHROMIUM = Path("/usr/bin/chromium")
 CODE = "browser-test-passcode"
 CHROMIUM_ARGS = ["--headless=new", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
                  "--disable-background-networking", "--disable-component-update", "--disable-sync"]
-#: where the screenshot goes when set (relative to the repository root), else the test's tmp_path
+#: where the README's screenshot goes when set (relative to the repository root), else the manual's folder
 SCREENSHOT_ENV = "SACCLF_SCREENSHOT"
 ROOT = Path(__file__).resolve().parent.parent
 
@@ -241,6 +243,7 @@ def test_dashboard_in_chromium(dashboard: tuple[Dashboard, str], tmp_path: Path)
             sync_api.expect(other.get_by_text("kick was not changed").first).to_be_visible(timeout=10_000)
             time.sleep(1.0)
             assert len(_kicks(dash)) == before
+            docs_screenshot(other, "locked-tab")  # the manual's picture of a locked tab
             other.close()
 
             # the changes list shows the change
@@ -262,13 +265,14 @@ def test_dashboard_in_chromium(dashboard: tuple[Dashboard, str], tmp_path: Path)
             ghost_box.check()  # the screenshot shows the ghost
             kick_button.click()
             target = os.environ.get(SCREENSHOT_ENV)
-            _screenshot(page, dash, ROOT / target if target else tmp_path / "dashboard.png")
+            _screenshot(page, dash, ROOT / target if target else None)
         finally:
             browser.close()
 
 
-def _screenshot(page: sync_api.Page, dash: Dashboard, path: Path) -> None:
-    """A screenshot at ``path``, once episodes have finished and the current one is half through."""
+def _screenshot(page: sync_api.Page, dash: Dashboard, path: Path | None) -> None:
+    """The manual's screenshot (or one at ``path``), once episodes have finished and the current one is
+    half through."""
     wait_for(lambda: len(dash.learning.eval_steps) >= 3, 120)
     for button in page.locator(".mantine-Notification-closeButton").all():
         if button.is_visible():
@@ -276,6 +280,5 @@ def _screenshot(page: sync_api.Page, dash: Dashboard, path: Path) -> None:
     page.mouse.move(800, 1090)  # keep the cursor off the charts
     wait_for(lambda: 90 <= len(dash.trace) <= 130, 60, period=0.01)
     time.sleep(0.3)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    page.screenshot(path=str(path))
+    path = docs_screenshot(page, "dashboard", path)
     assert path.stat().st_size > 50_000

@@ -3,7 +3,8 @@
 A two-state system gets the phase plane (its own axis labels, its trajectory moving); a
 three-state one a state x(t) chart instead of a scene. On both, the charts fill, the eta0 slider
 reaches the running filter, and a Kick of the system's own size is applied and logged; the
-three-state run also resumes from its checkpoint in a second dashboard.
+three-state run also resumes from its checkpoint in a second dashboard. Both pages are the
+manual's screenshots of a user's plant (``docs/images/screenshots/``).
 """
 
 from __future__ import annotations
@@ -13,6 +14,7 @@ import os
 from pathlib import Path
 
 import pytest
+from _screens import docs_screenshot
 from _support import TINY, free_port, wait_until
 from playwright import sync_api
 from test_dashboard_browser import CHROMIUM, CHROMIUM_ARGS, _charts, _node, _number_box
@@ -134,6 +136,7 @@ def test_user_systems_in_chromium(module: str, tmp_path: Path) -> None:
                 assert wait_until(lambda: tuple(dash.scene.state_marker.position) != first, 30)
                 sync_api.expect(page.get_by_text("kick size [state units]")).to_be_visible()
                 _kick_and_slider(page, dash, 0.2)  # the default: a quarter of kick_max = 0.8
+                docs_screenshot(page, "user-system-phase-plane")  # the manual's picture of a user's plant
                 page.close()
             finally:
                 _close(dash)
@@ -154,6 +157,7 @@ def test_user_systems_in_chromium(module: str, tmp_path: Path) -> None:
                         any(v is not None and abs(v) > 0.4 for v in c["data"][1])
                 assert wait_until(state_filled, 90), _charts(page).get(STATE_TITLE)
                 _kick_and_slider(page, dash, 0.25)
+                docs_screenshot(page, "user-system-state-chart")
                 run_dir = Path(dash.worker.status().out_dir)
                 page.close()
             finally:

@@ -2,8 +2,9 @@
 
 The graph is read from the source with :mod:`ast`: an edge a -> b for every ``import b`` or
 ``from b import ...`` in module a at import time (module level, including ``if`` and ``try``
-blocks, but not inside functions and not under ``if TYPE_CHECKING``; the deferred graph adds
-the imports inside functions). ``from pkg import x`` is
+blocks, but not inside functions and not under ``if TYPE_CHECKING``); the deferred graph adds
+the imports inside functions, and the full graph those under ``if TYPE_CHECKING`` too, so that
+not even an import for type hints closes a cycle or points up a layer. ``from pkg import x`` is
 an edge to the submodule ``pkg.x`` when that is a module and to ``pkg`` (its ``__init__``)
 otherwise; the parent packages Python imports first are not edges.
 """
@@ -48,28 +49,30 @@ def _import_time_nodes(body: list[ast.stmt]):
             yield from _import_time_nodes(node.body)
 
 
-def _every_import(node: ast.AST):
-    """Every import that can run, in functions too (not those under ``if TYPE_CHECKING``)."""
+def _every_import(node: ast.AST, *, type_hints: bool = False):
+    """Every import that can run, in functions too (those under ``if TYPE_CHECKING`` only with
+    ``type_hints``)."""
     for child in ast.iter_child_nodes(node):
         if isinstance(child, (ast.Import, ast.ImportFrom)):
             yield child
-        elif isinstance(child, ast.If) and _is_type_checking(child.test):
+        elif isinstance(child, ast.If) and _is_type_checking(child.test) and not type_hints:
             for other in child.orelse:
                 yield from _every_import(other) if not isinstance(other, (ast.Import, ast.ImportFrom)) else [other]
         else:
-            yield from _every_import(child)
+            yield from _every_import(child, type_hints=type_hints)
 
 
-def import_graph(*, deferred: bool = False) -> dict[str, set[str]]:
+def import_graph(*, deferred: bool = False, type_hints: bool = False) -> dict[str, set[str]]:
     """module -> the modules of sacclf_core and app it imports when it is imported (``deferred``:
-    or at any time, counting the imports inside functions too; never those only a type checker
-    runs)."""
+    or at any time, counting the imports inside functions too; ``type_hints``: and those only a
+    type checker runs, under ``if TYPE_CHECKING``)."""
     mods = _modules()
     graph: dict[str, set[str]] = {m: set() for m in mods}
     for mod, path in mods.items():
         is_pkg = path.name == "__init__.py"
         tree = ast.parse(path.read_text())
-        for node in _every_import(tree) if deferred else _import_time_nodes(tree.body):
+        every = deferred or type_hints
+        for node in _every_import(tree, type_hints=type_hints) if every else _import_time_nodes(tree.body):
             targets: list[str] = []
             if isinstance(node, ast.Import):
                 targets = [a.name for a in node.names]
@@ -131,6 +134,23 @@ def test_no_cycle_even_through_deferred_imports() -> None:
     assert find_cycle(import_graph(deferred=True)) is None, find_cycle(import_graph(deferred=True))
 
 
+def test_no_cycle_even_through_imports_for_type_hints_only() -> None:
+    """An import under ``if TYPE_CHECKING`` is an edge too: a module that names another's type for
+    a hint does so through a protocol of its own layer (``training/run_state.py``,
+    ``projection.KeptProjections``), not by importing the module that imports it."""
+    full = import_graph(deferred=True, type_hints=True)
+    assert find_cycle(full) is None, find_cycle(full)
+
+
+def test_type_checking_imports_are_read() -> None:
+    """The full graph sees an import that only a type checker runs, which the others leave out."""
+    tree = ast.parse("from typing import TYPE_CHECKING\nif TYPE_CHECKING:\n    import sacclf_core.clf\n")
+    assert [n.names[0].name for n in _every_import(tree, type_hints=True) if isinstance(n, ast.Import)] == [
+        "sacclf_core.clf"]
+    assert not [n for n in _every_import(tree) if isinstance(n, ast.Import)]
+    assert not [n for n in _import_time_nodes(tree.body) if isinstance(n, ast.Import)]
+
+
 def test_find_cycle_finds_one() -> None:
     assert find_cycle({"a": {"b"}, "b": {"c"}, "c": {"a"}}) == ["a", "b", "c", "a"]
     assert find_cycle({"a": {"b"}, "b": set()}) is None
@@ -141,8 +161,9 @@ LAYERS = ["systems", "envs", "clf", "safety", "training", "studies"]
 
 def test_layers_import_downwards() -> None:
     """safety does not import training or studies; training does not import studies; nothing in
-    sacclf_core imports app (docs/ARCHITECTURE.md, data flow)."""
-    g = import_graph()
+    sacclf_core imports app (docs/ARCHITECTURE.md, data flow): not at import time, not inside a
+    function, not for type hints."""
+    g = import_graph(deferred=True, type_hints=True)
     for mod, deps in g.items():
         if not mod.startswith("sacclf_core."):
             continue

@@ -16,7 +16,7 @@ def register(subparsers: Any) -> None:
         description="Load RUN_DIR's latest checkpoint and roll out the deterministic policy with the CLF-QP filter, "
                     "without it, and the LQR baseline, from the same initial states. Writes RUN_DIR/evaluation.json.",
     )
-    p.add_argument("run_dir", type=Path, metavar="RUN_DIR")
+    p.add_argument("run_dir", type=Path, metavar="RUN_DIR", help="the run directory (its config.json and checkpoints)")
     p.add_argument("--episodes", type=_positive_int, default=10, help="episodes per controller (default 10)")
     p.add_argument("--checkpoint", type=Path, help="a checkpoint directory instead of the latest")
     p.add_argument("--json", action="store_true", help="print the results as JSON")

@@ -1,32 +1,17 @@
-"""The paper's studies, headless: run once per configuration, in parallel, resumable; figures and tables.
+"""The paper's studies, headless: run once per configuration, in parallel, resumable; figures and
+tables.
 
-Studies (see :mod:`sacclf_core.studies.spec` for the exact settings; every trained variant runs in
-the ``paper`` and the ``ours`` configuration):
-
-``clf-design``  LQR-designed CLF vs the unit-matrix CLF (paper Table 1).
-``adaptive``    strict/slight x constant/adaptive constraint rate (omega_eta 0.01 and 1 1/s) under
-                model bias (Table 2).
-``smoothing``   with vs without the vibration-dampening term (Table 3), with command traces.
-``safety``      SAC-CLF vs plain SAC vs LQR and CLF-QP on a zero reference: CLF violations and
-                cost from the first training step, steps to 1.2 J_LQR; on NCT the optimality gap J / J*.
+``clf-design`` (paper Table 1), ``adaptive`` (Table 2), ``smoothing`` (Table 3) and ``safety`` (the
+headline claim), each in the ``paper`` and the ``ours`` configuration
+(:mod:`sacclf_core.studies.spec`). :func:`run_studies` runs them into an output directory of per-run
+summaries, figures and tables, and with ``page=`` writes the studies block of a Markdown page
+(:mod:`sacclf_core.studies.page`). The studies and the output layout:
+docs/design-notes.md#sacclf_core.studies.
 
 Example:
     >>> from pathlib import Path
     >>> from sacclf_core.studies import run_studies
     >>> results = run_studies(["clf-design"], "quick", out_dir=Path("out"), workers=2)  # doctest: +SKIP
-    >>> results["clf-design"].figures                                                 # doctest: +SKIP
-
-Output directory::
-
-    manifest.json                          profile, seeds, studies, machine, wall time of each invocation
-    summaries/<key>.json                   one compact summary per run (what the figures and tables use)
-    runs/<key>/                            full run records (large; not meant to be committed)
-    <study>/<study>_<config>_curves.png    learning curves per configuration (mean line, std band)
-    <study>/<study>_table.csv              every number of the table
-    <study>/<study>_table.md               the readable table
-
-With ``page=``, the studies block of a Markdown page is written from the summaries as well
-(:mod:`sacclf_core.studies.page`).
 """
 
 from __future__ import annotations

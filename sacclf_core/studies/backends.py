@@ -1,41 +1,15 @@
 """Where the runs of a study or a sweep execute: a local process pool (the default) or Ray.
 
-A backend takes :class:`~sacclf_core.studies.tasks.Task` objects with :meth:`RunBackend.submit`
-and hands back one :class:`~sacclf_core.studies.tasks.Outcome` per submission from
-:meth:`RunBackend.next_completed`, in completion order. What to run (finished runs are skipped),
-bounded retries of failed runs and progress reports are the same for every backend and live in
-:func:`~sacclf_core.studies.executor.run_all`.
-
-Both backends run the same function, :func:`~sacclf_core.studies.tasks.run_task`, in a fresh
-worker process limited to one torch/BLAS thread, so a configuration and seed give the same
-per-run summary on either (only the measured wall times differ).
-
-``LocalBackend(workers)``
-    ``workers`` spawned processes on this machine, each the one worker of its own
-    :class:`concurrent.futures.ProcessPoolExecutor`, so that a worker that dies (killed, out of
-    memory) costs only the run it was running; ``workers=1`` runs the tasks in this process.
-``RayBackend(address, workers)``
-    Ray core tasks (``@ray.remote``, one CPU each) on a local Ray instance or a running cluster.
-    The worker runs the task in a temporary directory of its own node and returns the summary and
-    the gzipped run record; the driver writes both under the output directory. So a cluster needs
-    no shared file system, only the same ``sacclf`` installed on every node. ``workers`` bounds
-    the tasks in flight (default: the cluster's CPUs). A node that dies costs the runs in flight
-    on it: they come back ``"failed"`` (``worker lost: ...``) and are retried elsewhere. A lost
-    head (the cluster itself) raises :class:`ClusterLostError` within :data:`HEAD_LOST_S` seconds,
-    before Ray's own 60-second timeout ends the driver without a word about the sweep.
-
-The base class is in :mod:`~sacclf_core.studies.backend_base`, the backends in
-:mod:`~sacclf_core.studies.local_pool` and :mod:`~sacclf_core.studies.ray_backend`; this module
-names them all and picks one (:func:`make_backend`).
-
-Ray core tasks rather than Ray Tune (README, "Sweeps"): the runs are independent and known in
-advance, and the studies already have their resume files, tables and figures. Ray is imported
-only inside :class:`RayBackend`.
+A backend takes :class:`~sacclf_core.studies.tasks.Task` objects (:meth:`RunBackend.submit`) and
+hands back one :class:`~sacclf_core.studies.tasks.Outcome` each (:meth:`RunBackend.next_completed`),
+in completion order; both run :func:`~sacclf_core.studies.tasks.run_task` in a worker limited to
+one thread, so a configuration and seed give the same summary on either. :func:`make_backend`
+picks ``LocalBackend`` (:mod:`~sacclf_core.studies.local_pool`) or ``RayBackend``
+(:mod:`~sacclf_core.studies.ray_backend`). What a lost worker, node or head costs, and why Ray
+core tasks rather than Ray Tune: docs/design-notes.md#sacclf_core.studies.backends.
 
 Example:
-    >>> from pathlib import Path
     >>> from sacclf_core.studies.backends import LocalBackend
-    >>> from sacclf_core.studies.executor import execute
     >>> execute(tasks, Path("out"), backend=LocalBackend(2), retries=1)  # doctest: +SKIP
 """
 

@@ -1,18 +1,10 @@
 """How long a study plan takes, estimated from the wall times of runs already made.
 
-The estimate is for planning a profile (its step budgets) before the long run: each planned
-training run is matched to reference summaries of runs whose configurations cost the same per
-step (:data:`COST_FIELDS`: the same system, filter, condition and learning mechanisms), its time is
-``total_steps`` times the per-step wall time of the *quietest* of them (the smallest
-``task_wall_time_s / total_steps``: the machine's other load only ever slows a run down), and the
-runs are dealt to the workers in the executor's order (each to the first free worker). Baselines
-take well under a second and are left out.
-
-Reference summaries are any ``summaries/*.json`` of studies, sweeps or benchmarks
-(``benchmarks/results/learning/summaries`` holds runs of both systems in both configurations).
-A planned run with no reference of the same cost signature is matched on fewer fields (the last
-ones dropped first); the row says which fields differ, so the reader knows where the number is
-weaker.
+Each planned training run is matched to reference summaries of runs that cost the same per step
+(:data:`COST_FIELDS`), timed at the per-step wall time of the *quietest* of them, and the runs are
+dealt to the workers in the executor's order. A run without a reference of the same cost signature
+is matched on fewer fields, and the row says which differ. The reasoning:
+docs/design-notes.md#sacclf_core.studies.budget.
 """
 
 from __future__ import annotations

@@ -1,24 +1,11 @@
 """Run the tasks of one or more studies: once per configuration, in parallel, resumable.
 
-Layout of a study output directory::
-
-    runs/<key>/          the full run record of a training run (see sacclf_core.training.record)
-    summaries/<key>.json the compact per-run summary, written atomically as the run ends
-
-A task whose summary exists is finished and is skipped; a task whose run directory exists
-without a summary was interrupted and is run again from the start (a run is deterministic for
-its seed, so the result is the same as if it had not been stopped).
-
-Tasks go to a run backend (:mod:`sacclf_core.studies.backends`): by default a
-:class:`concurrent.futures.ProcessPoolExecutor` with the ``spawn`` start method, or Ray; each
-worker limits torch (and the BLAS libraries) to one thread, so ``workers`` is the number of
-cores the study uses.
-
-What a lost worker costs: the run it was running, which :func:`run_all` runs again (on another
-worker or node) as one of its ``retries``; the other runs go on. A run that fails more often
-than that is reported as failed, never dropped. A driver stopped by SIGTERM or Ctrl-C stops its
-workers and raises :class:`RunsStopped`; the runs then in flight start again from step 0 when
-the same command is run again, and their outcomes say ``restarted``.
+A task whose ``summaries/<key>.json`` exists is finished and skipped; one whose ``runs/<key>/``
+exists without a summary was interrupted and runs again from the start (a run is deterministic for
+its seed). Tasks go to a run backend (:mod:`sacclf_core.studies.backends`); a lost worker costs the
+run it was running, retried as one of ``retries``; a stopped driver stops its workers and raises
+:class:`RunsStopped`. The layout and the failure rules:
+docs/design-notes.md#sacclf_core.studies.executor.
 """
 
 from __future__ import annotations

@@ -1,25 +1,10 @@
 """Run one study task and reduce its record to a compact, self-describing summary (a dict).
 
 A summary holds what the tables and figures need, so that they can be drawn again from the
-committed ``summaries/*.json`` alone:
-
-* ``config``: the resolved RunConfig;
-* ``train``: per-episode training metrics as columns (``step`` at each episode's end, ``cost_J``,
-  ``violation_rate``, ``slack_sum``, ``slack_rate``, ``intervention_rate``, ``smoothness``,
-  ``total_variation``, ``eta_min``, ``eta_max``, ``length``, ``terminated``);
-* ``evals``: the periodic evaluations during training (``step``, ``cost_J``, ``J_total`` (state plus
-  control cost, the reward's integral), ``violation_rate``, ``slack_rate``);
-* ``counts``: exact step counts of measured CLF violations, of steps where V rose at all
-  (``rose``), and of slack over the first
-  :data:`EARLY_STEPS` training steps and over the whole run (from ``steps.jsonl``, every step),
-  and the cumulative violation count along training;
-* ``final``: the final deterministic evaluation from start states shared by every run and
-  baseline of the same system (:func:`eval_start_states`): per-episode state cost ``J``, total
-  cost ``J_total`` (state + control, the reward's integral), the known optimum ``J_star`` =
-  V*(x0) on NCT, and the mean metrics;
-* ``final_unfiltered`` (filtered runs): the same evaluation of the learned policy without the filter;
-* ``trace``: the command trace (``t``, ``u_rl``, ``u``, ``V``, ``eta``) of the first final episode;
-* ``loadavg``: the machine's load average when the run started and ended.
+committed ``summaries/*.json`` alone: the resolved ``config``, the training curves (``train``,
+``evals``), exact step ``counts`` of violations and slack, the ``final`` evaluation from the shared
+start states (and ``final_unfiltered``), the first final episode's command ``trace`` and the
+machine's ``loadavg``. Every field: docs/design-notes.md#sacclf_core.studies.runs.
 """
 
 from __future__ import annotations

@@ -1,42 +1,12 @@
 """What each study runs: profiles, configurations, variants and the run specifications built from them.
 
-A *study* is a list of :class:`RunSpec` (one per variant, configuration, environment and seed). A
-run spec resolves, with a :class:`Profile`, to a :class:`~sacclf_core.config.RunConfig`; runs whose
-resolved configurations are equal share one key (:func:`run_key`) and are run once, however many
-studies list them.
-
-Every trained variant exists in two *configurations* (:data:`CONFIGS`), side by side:
-
-``paper``  ``RunConfig.preset("paper")`` (:data:`~sacclf_core.config.PAPER_OVERRIDES`): the paper's
-           QP, the *continuous* CLF condition ``Vdot(x, u) <= -eta V`` at the start of each step,
-           and SAC as the paper trained it (every learning mechanism of
-           :class:`~sacclf_core.config.LearnConfig` off, SB3's hyper-parameters).
-``ours``   :meth:`RunConfig.for_env <sacclf_core.config.RunConfig.for_env>`: the project's
-           defaults, the *sampled* CLF condition (V decreases over the whole held step) and the
-           learning mechanisms on.
-
-Both take the paper's filter tables, with docs/ARCHITECTURE.md decision 4 applied (in Table 2's
-satellite rows and in Table 3 the labels are swapped in the paper: *adaptive* means
-``omega_eta > 0`` and *dampened* means ``beta > 0``):
-
-=========  ==========================  ========  ===============  =====
-study      variant                     eta0      omega_eta        beta
-=========  ==========================  ========  ===============  =====
-clf-design LQR CLF / unit CLF          0.1       0                0
-adaptive   NCT strict / slight         0.1/0.01  0, 0.01 or 1     0
-adaptive   satellite strict / slight   0.3/0.03  0, 0.01 or 1     0
-smoothing  without / with dampening    0.1       0                0 / 1
-safety     SAC-CLF, plain SAC (ours)   0.1       0                0
-=========  ==========================  ========  ===============  =====
-
-``K_eps = 1e8`` everywhere. ``omega_eta = 0.01`` is the paper's adaptation rate, a 100 s time
-constant against 10-20 s episodes; :data:`FAST_OMEGA` is a rate suited to the episode length.
-
-The paper does not say which model bias the adaptive study uses; we use :data:`ADAPTIVE_BIAS`
-(NCT ``"drift"``, satellite ``"both"``; see :mod:`sacclf_core.systems.nct` and
-:mod:`sacclf_core.systems.satellite`). The adaptive and safety studies also evaluate untrained
-baselines (LQR, and the CLF-QP filter of each configuration on a zero reference, which shows what
-the filter alone does under each setting).
+A *study* is a list of :class:`RunSpec` (one per variant, configuration, environment and seed); a
+run spec resolves with a :class:`Profile` to a :class:`~sacclf_core.config.RunConfig`, and runs with
+equal resolved configurations share one key (:func:`run_key`) and run once. Every trained variant
+exists in the two configurations of :data:`CONFIGS`: ``paper`` (``RunConfig.preset("paper")``) and
+``ours`` (``RunConfig.for_env``), both with the paper's filter tables (decision 4 of
+docs/ARCHITECTURE.md applied). The tables, the biases and the adaptation rates:
+docs/design-notes.md#sacclf_core.studies.spec.
 """
 
 from __future__ import annotations

@@ -1,38 +1,17 @@
 """Grid and random sweeps over filter and SAC parameters, with seeds, on any run backend.
 
-A sweep is a study whose variants are parameter points: every point x seed resolves, like a study
-run, to a :class:`~sacclf_core.config.RunConfig` (profile sizes, then ``--set`` overrides, then
-the point), and goes through the studies' machinery unchanged: one key per configuration
-(:func:`~sacclf_core.studies.spec.config_key`), ``summaries/<key>.json`` as the resume marker,
-:func:`~sacclf_core.studies.executor.execute` on a local pool or Ray, and
-:func:`~sacclf_core.studies.render_study` for the table and learning curves. Only the parameter
-figure (final cost and violation rate against each swept parameter) is drawn here.
-
-Points:
-
-* ``grid``: the Cartesian product of the listed values (``filter.eta0=0.03,0.1,0.3``);
-* ``ranges`` with ``samples=N``: N points drawn from a seeded generator (``sample_seed``), each
-  coordinate uniform (``lin``), log-uniform (``log``) or a uniform integer (``int``) in
-  ``[low, high]`` and rounded to 4 significant digits, so the same command draws the same points
-  and a stopped sweep resumes;
-* both: every random point combined with every grid point.
-
-Output directory (beside the studies' ``summaries/`` and ``runs/``)::
-
-    sweep/sweep.json          the points, their run keys, the backend and every invocation's outcomes
-    sweep/sweep_table.csv     one row per point (mean and std over seeds); columns as the studies'
-    sweep/sweep_table.md
-    sweep/sweep_curves.png    learning curves per point
-    sweep/sweep_params.png    final cost J and training violation rate against each swept parameter
+A sweep is a study whose variants are parameter points: every point and seed resolves to a
+:class:`~sacclf_core.config.RunConfig` (profile sizes, ``--set`` overrides, then the point) and goes
+through the studies' machinery unchanged; only the parameter figure is drawn here. Points come from
+a grid (a Cartesian product), seeded random ranges, or both. The output layout:
+docs/design-notes.md#sacclf_core.studies.sweep.
 
 Example:
-    >>> from pathlib import Path
-    >>> from sacclf_core.studies.sweep import SweepSpec, parse_grid, run_sweep
+    >>> from sacclf_core.studies.sweep import SweepSpec, parse_grid
     >>> spec = SweepSpec(env="nct", grid=(parse_grid("filter.eta0=0.03,0.1,0.3"),
     ...                                   parse_grid("filter.beta=0,1")), seeds=3)
     >>> len(spec.points())
     6
-    >>> run_sweep(spec, Path("out"))  # doctest: +SKIP
 """
 
 from __future__ import annotations

@@ -23,7 +23,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from sacclf_core.errors import ConfigError
+from sacclf_core.errors import ClfDesignError, ConfigError
 
 
 @dataclass(frozen=True)
@@ -37,6 +37,26 @@ class Linearization:
 
     A: np.ndarray
     B: np.ndarray
+
+
+def check_stabilisable(A: np.ndarray, B: np.ndarray) -> None:
+    """Refuse a linearisation ``(A, B)`` that no feedback can stabilise (no CLF can be designed for it).
+
+    The PBH test: every eigenvalue of ``A`` with a real part >= 0 must be controllable. Used by
+    the CLF design (:func:`sacclf_core.clf.design_clf`) and by the check of a user's system
+    (:func:`sacclf_core.systems.check_system`).
+
+    Raises:
+        ClfDesignError: a mode with a real part >= 0 that no input reaches.
+    """
+    k = A.shape[0]
+    for lam in np.linalg.eigvals(A):
+        if lam.real >= -1e-9:
+            M = np.hstack([lam * np.eye(k) - A, B])
+            if np.linalg.matrix_rank(M, tol=1e-9) < k:
+                raise ClfDesignError(
+                    f"(A, B) is not stabilisable: the mode at eigenvalue {lam:.4g} is not controllable"
+                )
 
 
 @dataclass(frozen=True)

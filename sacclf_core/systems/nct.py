@@ -1,23 +1,12 @@
-"""The nonlinear control test (NCT) system of Vamvoudakis and Lewis (2010).
+r"""The nonlinear control test (NCT) system of Vamvoudakis and Lewis (2010).
 
-.. math::
+.. math::  \dot x_1 = -x_1 + x_2, \quad
+           \dot x_2 = -\tfrac12 x_1 - \tfrac12 x_2 (1 - (\cos 2x_1 + 2)^2) + (\cos 2x_1 + 2)\,u
 
-    \\dot x_1 = -x_1 + x_2, \\qquad
-    \\dot x_2 = -\\tfrac12 x_1 - \\tfrac12 x_2 \\bigl(1 - (\\cos 2x_1 + 2)^2\\bigr) + (\\cos 2x_1 + 2)\\,u
-
-with :math:`u \\in [-10, 10]`. For the cost :math:`\\int x^\\top x + u^2\\,dt` its optimal value
-function and policy are known in closed form: :math:`V^*(x) = \\tfrac12 x_1^2 + x_2^2` and
-:math:`u^*(x) = -(\\cos 2x_1 + 2)\\, x_2`.
-
-Bias presets (the true plant; the filter keeps using the nominal model):
-
-``"weak-actuator"``
-    the actuator delivers ``actuator_gain`` (default 0.7) of the commanded input:
-    :math:`d = (\\text{gain} - 1)\\, g(x) u`.
-``"drift"``
-    an unmodelled, destabilising drift :math:`d = [0,\\; \\text{drift}\\, x_2]` (default 0.5 1/s).
-``"both"``
-    the sum of the two.
+with :math:`u \in [-10, 10]`; for the cost :math:`\int x^\top x + u^2\,dt` the optimum is known:
+:math:`V^*(x) = \tfrac12 x_1^2 + x_2^2`, :math:`u^*(x) = -(\cos 2x_1 + 2)\, x_2`. Bias presets of
+the true plant: ``"weak-actuator"``, ``"drift"``, ``"both"``
+(docs/design-notes.md#sacclf_core.systems.nct).
 """
 
 from __future__ import annotations

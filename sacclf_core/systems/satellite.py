@@ -1,30 +1,11 @@
-"""Rigid-body satellite attitude: unit quaternion kinematics and Euler's equations.
+r"""Rigid-body satellite attitude: unit quaternion kinematics and Euler's equations.
 
-State ``x`` is (7,): ``[q0, q1, q2, q3, wx, wy, wz]``, the attitude quaternion **scalar last**
-(``q3`` is the scalar part) of the body relative to the target frame, and the body rates in rad/s.
-The target is ``q = [0, 0, 0, 1]``, ``w = 0``. Torques ``u`` are (3,) in N m, in
-``[-0.5, 0.5]^3`` by default.
-
-.. math::
-
-    \\dot q_v = \\tfrac12 (q_3 \\omega + q_v \\times \\omega), \\qquad
-    \\dot q_3 = -\\tfrac12 q_v^\\top \\omega, \\qquad
-    J \\dot\\omega = -\\omega \\times (J \\omega) + u.
-
-The error state is (6,): ``e = [s q_v, w]`` with ``s = sign(q3)`` (``+1`` at ``q3 = 0``), so that
-the error always points the short way round (``q`` and ``-q`` are the same attitude). After
-every integration step the quaternion is renormalised to unit length (RK4 alone drifts from the
-unit sphere by O(dt^5) a step).
-
-Bias presets (the true plant; the filter keeps using the nominal model):
-
-``"inertia"``
-    the true inertia is ``diag(inertia_scale) J`` (default scale ``(1.3, 0.9, 1.2)``).
-``"torque"``
-    a constant disturbance torque ``disturbance`` in the body frame (default
-    ``(0.02, -0.02, 0.01)`` N m, 4 % of the actuator limit).
-``"both"``
-    both at once.
+State ``x = [q0, q1, q2, q3, wx, wy, wz]``: the attitude quaternion **scalar last** relative to the
+target frame and the body rates in rad/s; target ``q = [0, 0, 0, 1]``, ``w = 0``; torques in
+``[-0.5, 0.5]^3`` N m, :math:`J \dot\omega = -\omega \times (J \omega) + u`. The error
+``e = [sign(q3) q_v, w]`` goes the short way round, and the quaternion is renormalised after every
+step. Bias presets of the true plant: ``"inertia"``, ``"torque"``, ``"both"``. The equations and the
+presets' values: docs/design-notes.md#sacclf_core.systems.satellite.
 """
 
 from __future__ import annotations

@@ -1,41 +1,11 @@
 """Bring your own system: a short base class, the registry of systems from outside the package,
 and the checks that refuse an unusable model before anything is trained on it.
 
-A user's plant is a subclass of :class:`System` that gives the drift ``f(x)``, the input matrix
-``g(x)``, the actuator box, the desired state and an initial-state distribution; everything else
-has a default:
-
-* error ``e = x - x_d`` (so ``k = n``) with Jacobian ``I``;
-* state cost ``r_e(x) = e' cost_Q e`` (``cost_Q = I``) and control weight ``cost_R = I``;
-* divergence when ``|e| > divergence_bound`` (or the state stops being finite);
-* LQR weights ``lqr_Q = I``, ``lqr_R = I`` for the CLF design;
-* the float paths the sampled CLF condition integrates, derived from ``f`` and ``g``;
-* a kick (the dashboard's disturbance) as a jump of the whole state in a random direction.
-
-Example::
-
-    import math
-    import numpy as np
-    from sacclf_core.systems import System
-
-    class Pendulum(System):
-        name = "pendulum"
-        desired_state = (0.0, 0.0)          # upright, at rest
-        action_low, action_high = (-2.0,), (2.0,)
-        def f(self, x):
-            return [x[1], 9.81 * math.sin(x[0]) - 0.1 * x[1]]
-        def g(self, x):
-            return [[0.0], [1.0]]
-        def sample_initial_state(self, rng):
-            return rng.uniform(-0.5, 0.5, size=2)
-
-A system is then named by its import path (``--env mypkg.plants:Pendulum``, or
-``env.name = "mypkg.plants:Pendulum"`` in a RunConfig) or registered under a short name with
-:func:`register_system`. Either way it gets a gymnasium id (``sacclf/<name>-v0``).
-
-Systems whose state lives on a manifold (quaternions) subclass
-:class:`~sacclf_core.systems.base.ControlAffineSystem` directly and write the full interface, as
-:class:`~sacclf_core.systems.satellite.Satellite` does.
+A user's plant is a subclass of :class:`System` that gives ``f(x)``, ``g(x)``, the actuator box, the
+desired state and an initial-state distribution; everything else has a default. It is named by its
+import path (``--env mypkg.plants:Pendulum``, ``env.name``) or registered with
+:func:`register_system`, and checked by :func:`check_system`. The defaults and an example:
+docs/design-notes.md#sacclf_core.systems.user; a whole walk-through: docs/tutorial-own-plant.md.
 """
 
 from __future__ import annotations
@@ -51,7 +21,7 @@ from typing import Any, ClassVar
 import numpy as np
 
 from sacclf_core.errors import ClfDesignError, ConfigError
-from sacclf_core.systems.base import ControlAffineSystem
+from sacclf_core.systems.base import ControlAffineSystem, check_stabilisable
 
 
 class System(ControlAffineSystem):
@@ -415,10 +385,8 @@ def check_system(system: ControlAffineSystem, *, label: str | None = None) -> No
         raise ConfigError(f"{who}: linearize() at x_d failed: {type(e).__name__}: {e}") from e
     if not (np.all(np.isfinite(lin.A)) and np.all(np.isfinite(lin.B))):
         raise ConfigError(f"{who}: linearize() at x_d is not finite: A = {lin.A.tolist()}, B = {lin.B.tolist()}")
-    from sacclf_core.clf import _check_stabilisable
-
     try:
-        _check_stabilisable(lin.A, lin.B)
+        check_stabilisable(lin.A, lin.B)
     except ClfDesignError as e:
         raise ConfigError(f"{who}: linearize() at x_d is not stabilisable, no CLF can be designed: {e} "
                           f"(A = {np.round(lin.A, 4).tolist()}, B = {np.round(lin.B, 4).tolist()})") from None

@@ -1,34 +1,18 @@
 """The run loop as SB3 callbacks: each job of a training step in its own callback.
 
 :func:`run_loop` composes them, in this order, after every environment step SB3 takes:
-
-1. :class:`ResumeRestore`: at the start, put a resumed run back where its checkpoint left it;
-   after each rollout, give SB3 its configured ``train_freq`` back.
-2. :class:`StepRecorder`: fallback events, the episode metrics, telemetry, the trace, the run's
-   counters.
-3. :class:`LiveControls`: filter parameters set from another thread, and a queued kick.
-4. :class:`PeriodicEvaluation`: the policy's evaluation every ``eval_interval`` steps.
-5. :class:`PolicySelectionEvaluation`: the selection's evaluation every ``learn.select_every``
-   steps.
-6. :class:`Checkpoints`: every ``checkpoint_interval`` steps, or when another thread asks.
-7. :class:`PauseAndStop`: hold while paused; end the run (with a checkpoint) when stopped.
-
-An evaluation takes seconds (the selection's 20 episodes 1-2 s on the satellite). It runs on
-a filter of its own, with the parameters it started with, and between its steps it applies
-filter parameters set meanwhile to the training filter; so a dashboard's change reaches the
-running filter within one step, whether or not an evaluation is running.
-
-The callbacks share the :class:`~sacclf_core.training.runner.Runner`'s state (its counters,
-record, filter and locks), which the control methods of the runner change from other threads.
-A checkpoint written while a step is being reported saves that step as pending: SB3 stores its
-transition and trains only after the callbacks return (:mod:`~sacclf_core.training.resume_state`).
+:class:`ResumeRestore`, :class:`StepRecorder`, :class:`LiveControls`, :class:`PeriodicEvaluation`,
+:class:`PolicySelectionEvaluation`, :class:`Checkpoints`, :class:`PauseAndStop`. They share the
+runner's state (:class:`~sacclf_core.training.run_state.RunState`), which the runner's control
+methods change from other threads. What each does, and how an evaluation applies live filter
+parameters between its steps: docs/design-notes.md#sacclf_core.training.callbacks.
 """
 
 from __future__ import annotations
 
 import logging
 import time
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 import numpy as np
 from stable_baselines3.common.callbacks import BaseCallback, CallbackList
@@ -36,10 +20,8 @@ from stable_baselines3.common.callbacks import BaseCallback, CallbackList
 from sacclf_core.safety.guard import record_fallback
 from sacclf_core.safety.report import StepReport
 from sacclf_core.telemetry import EpisodeRecord, StepRecord
+from sacclf_core.training.run_state import RunState
 from sacclf_core.training.vec_env import crossed
-
-if TYPE_CHECKING:
-    from sacclf_core.training.runner import Runner
 
 log = logging.getLogger(__name__)
 
@@ -47,7 +29,7 @@ log = logging.getLogger(__name__)
 class RunnerCallback(BaseCallback):
     """One job of the runner's step; ``runner`` holds the state it reads and changes."""
 
-    def __init__(self, runner: Runner) -> None:
+    def __init__(self, runner: RunState) -> None:
         super().__init__(verbose=0)
         self.runner = runner
 
@@ -207,7 +189,7 @@ class PolicySelectionEvaluation(RunnerCallback):
         consider_policy(self.runner, step)
 
 
-def consider_policy(r: Runner, step: int, *, end: bool = False) -> None:
+def consider_policy(r: RunState, step: int, *, end: bool = False) -> None:
     """Evaluate the model's deterministic policy on the selection starts; keep it if it is the best
     (``end``: as the run segment's last policy, :meth:`PolicySelection.consider_end`)."""
     from sacclf_core.training.evaluate import evaluate_policy, summarize
@@ -223,7 +205,7 @@ def consider_policy(r: Runner, step: int, *, end: bool = False) -> None:
         r.record.event("policy_selected", step, score=score)
 
 
-def consider_last_policy(r: Runner) -> None:
+def consider_last_policy(r: RunState) -> None:
     """At the end of a run with policy selection: the last policy is a candidate too, evaluated
     unless the run's last step already was."""
     step = int(r.model.num_timesteps)
@@ -283,7 +265,7 @@ class RunLoop(CallbackList):
     """The callbacks of :func:`run_loop`; while they run, the runner sees SB3's locals of the step
     (a checkpoint saves the step SB3 has taken but not yet stored)."""
 
-    def __init__(self, runner: Runner, callbacks: list[BaseCallback]) -> None:
+    def __init__(self, runner: RunState, callbacks: list[BaseCallback]) -> None:
         super().__init__(callbacks)
         self.runner = runner
 
@@ -295,7 +277,7 @@ class RunLoop(CallbackList):
             self.runner._step_locals = None
 
 
-def run_loop(runner: Runner) -> RunLoop:
+def run_loop(runner: RunState) -> RunLoop:
     """Every callback of a run, in the order of the module's list."""
     jobs = (ResumeRestore, StepRecorder, LiveControls, PeriodicEvaluation, PolicySelectionEvaluation, Checkpoints,
             PauseAndStop)

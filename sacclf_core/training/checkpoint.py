@@ -1,23 +1,11 @@
 """Check a checkpoint before a run resumes from it, so that a damaged one is refused whole.
 
-A checkpoint directory (``checkpoints/step_<S>/``, see :mod:`sacclf_core.training.record`) is
-written to a temporary name and renamed when complete, so a crash mid-write leaves the previous
-one in place. What remains possible is damage afterwards: a file truncated by a full disk, a
-copy cut short, bytes changed. :func:`verify_checkpoint` reads every file of the checkpoint
-before the runner touches the run directory (config.json, the traces it truncates, the model)
-and raises :class:`CheckpointError` naming the file and what is wrong, and the older complete
-checkpoints the run still has.
-
-Checks: ``model.zip`` is a zip archive whose members all pass their CRC check and that holds
-SB3's ``data`` and ``policy.pth``; ``runner.json`` and ``filter.json`` are JSON objects with
-the keys and types the runner reads back (finite numbers, a state vector, ``u_prev``);
-``replay_buffer.pkl``, when present, is a complete pickle stream (its last opcode is STOP).
-
-The layout is versioned by ``runner.json``'s ``format`` (:data:`CHECKPOINT_FORMAT`; absent means
-1). Format 2 adds ``resume_state.pkl`` (see :mod:`sacclf_core.training.resume_state`), which must
-then be a complete pickle of a dictionary with :data:`RESUME_KEYS`. A format-1 checkpoint passes
-(the runner resumes from it approximately, with a warning); a format newer than this code reads
-is refused.
+:func:`verify_checkpoint` reads every file of a checkpoint directory (``model.zip`` with its CRCs,
+``runner.json``, ``filter.json``, a complete ``replay_buffer.pkl`` and, from format 2,
+``resume_state.pkl``) before the runner touches the run directory, and raises
+:class:`CheckpointError` naming the file, what is wrong and the older complete checkpoints. The
+layout is versioned by ``runner.json``'s ``format`` (:data:`CHECKPOINT_FORMAT`). Every check:
+docs/design-notes.md#sacclf_core.training.checkpoint.
 """
 
 from __future__ import annotations

@@ -1,28 +1,15 @@
 r"""The filter inside SAC's update: a batched, differentiable projection on the CLF condition.
 
-With ``learn.filter_aware`` the observation ends with the filter's CLF condition at the state as
-a quadratic in the normalised action, :math:`q(a) = a^\top H a + 2 h^\top a + c \le 0`
-(:func:`~sacclf_core.safety.wrapper.constraint_features`; H = 0 for the continuous condition).
-The critics of :class:`FilterAwarePolicy` evaluate
-
-.. math::  Q'(s, a) = Q(s, \Pi_s(a)) - c_p \, \lVert a - \Pi_s(a) \rVert,
-
-where :math:`\Pi_s(a)` is the closest point of :math:`\{q \le 0\}` to a, clipped to the box
-(:func:`project`: Newton's method on the multiplier, at most :data:`PROJECTION_STEPS` + 1 steps;
-for H = 0 the first step is exact). The solve runs in float64 in a numba kernel, one row at a time
-(:func:`_solve_rows`), with the batched numpy eigenbasis form (:func:`_solve_numpy`) as its
-reference and fallback; the backward pass is the implicit derivative in closed form.
-So SAC's actor loss and its critic target see the action the filter would apply, not the
-proposal, and Q is only asked about actions inside the feasible set, where the replay buffer's
-applied actions lie. The environment's float64 filter, which stays the safety guarantee, solves
-the exact QP; ``tests/test_projection.py`` measures how close the two are. The penalty
-:math:`c_p` (``learn.proposal_penalty``) keeps a gradient where the projection has none: for a
-single input the projected action does not move while the proposal stays outside.
+With ``learn.filter_aware`` the observation ends with the filter's CLF condition as a quadratic in
+the normalised action, and the critics of :class:`FilterAwarePolicy` evaluate :math:`Q(s, \Pi_s(a))
+- c_p \lVert a - \Pi_s(a) \rVert` at the action's projection on it (:func:`project`, a numba kernel
+with a numpy reference; the backward pass is the implicit derivative). The environment's exact
+filter stays the safety guarantee. The maths: docs/design-notes.md#sacclf_core.training.projection.
 """
 
 from __future__ import annotations
 
-from typing import TYPE_CHECKING, Any
+from typing import Any, Protocol
 
 import numpy as np
 import torch as th
@@ -33,8 +20,14 @@ from stable_baselines3.sac.policies import SACPolicy
 
 from sacclf_core.safety.wrapper import constraint_size
 
-if TYPE_CHECKING:
-    from sacclf_core.training.replay import ProjectedReplayBuffer
+
+class KeptProjections(Protocol):
+    """What the critic asks of a replay buffer that keeps the projections of its stored actions
+    (:class:`~sacclf_core.training.replay.ProjectedReplayBuffer`)."""
+
+    def projection_of(self, actions: th.Tensor) -> tuple[th.Tensor, th.Tensor] | None:
+        """The kept projection and gap of ``actions`` if the buffer sampled them, else None."""
+
 
 #: Newton steps on the projection's multiplier (exact in one for the continuous condition).
 PROJECTION_STEPS = 8
@@ -401,7 +394,7 @@ class ProjectedCritic(ContinuousCritic):
         #: projection, which leaves an applied action where it is up to the model's error.
         self.replay_feasible = False
         #: the replay buffer whose kept projections serve its samples' actions (set by SACCLF)
-        self.replay: ProjectedReplayBuffer | None = None
+        self.replay: KeptProjections | None = None
 
     def project(self, obs: th.Tensor, actions: th.Tensor) -> th.Tensor:
         return project(obs[..., -constraint_size(self.m):], actions)

@@ -1,27 +1,11 @@
 """The part of a checkpoint that makes a resumed run the same run: ``resume_state.pkl``.
 
-``model.zip`` (SB3's weights, optimiser and entropy-coefficient state, counters), the replay
-buffer, ``runner.json`` and ``filter.json`` do not decide the future of a run on their own.
-What else does, and is saved here (checkpoint format 2, :data:`CHECKPOINT_FORMAT`):
-
-* the random streams: Python's ``random``, numpy's global generator (SB3's replay-buffer
-  sampling), torch's CPU (and, when initialised, CUDA) generator (SAC's action sampling and its
-  gradient steps), the plant's ``np_random`` (initial states), the action spaces' generators
-  (SB3's uniform warm-up) and :attr:`SACCLF.warmup_rng` when the model has one;
-* SB3's counters and the observation it acts on next (``num_timesteps``, ``_episode_num``,
-  ``_n_updates``, ``_last_obs``, ``_last_episode_starts``, the episode-info buffers, the
-  progress the learning-rate schedule reads);
-* how far the current rollout got, so that ``train_freq`` updates fall on the same steps;
-* the *pending step*. The runner writes a checkpoint from inside SB3's step loop, after step
-  ``S`` was taken and reported but before SB3 stored its transition, counted a finished episode
-  and ran the gradient update that follows it. The checkpoint keeps that step's action,
-  observation, reward, done flag and infos; a resume first finishes the step exactly as SB3
-  would have (:func:`finish_pending_step`) and then continues with step ``S + 1``;
-* the filter's fallback counts and the telemetry records of the episode in progress.
-
-A format-1 checkpoint (written before this file existed) has none of this: it still loads, and
-the run continues from its model, buffer, plant and filter state, but not as the uninterrupted
-run would (the runner warns and records ``exact: false`` in its ``resume_run`` event).
+Besides the model, the replay buffer, ``runner.json`` and ``filter.json``, checkpoint format 2
+(:data:`CHECKPOINT_FORMAT`) saves every random stream, SB3's counters and next observation, how far
+the current rollout got, the *pending step* (taken and reported, not yet stored or trained on: a
+resume finishes it with :func:`finish_pending_step`), the filter's fallback counts and the episode's
+telemetry. A format-1 checkpoint still loads, approximately. What each part is:
+docs/design-notes.md#sacclf_core.training.resume_state.
 """
 
 from __future__ import annotations

@@ -1,24 +1,11 @@
 """SACCLF: stable-baselines3's SAC trained through the CLF-QP filter.
 
 SAC itself is unchanged; what differs is what goes into the replay buffer and how the warm-up
-explores. SB3 stores ``buffer_action``, the policy's sample scaled to [-1, 1]. Our environments
-already act on [-1, 1] (scaled affinely to the actuator box inside the env), so the filter's
-applied action in the same units, ``info["filter"]["action_applied"]``, can replace it one for
-one. ``store_action`` chooses:
-
-* ``"applied"``: the filter's output (the paper's Algorithm 1). The critic then sees almost only
-  actions on the boundary of the feasible set, and extrapolates outside it;
-* ``"proposed"``: the policy's sample (SB3's default). The critic then learns that every proposal
-  beyond the boundary is worth the same, and the actor gets no gradient back into the set;
-* ``"both"``: the applied transition, and when the filter changed the action also
-  ``(s, a_proposed, r - c ||a_proposed - a_applied||)``. The penalty's gradient has length c
-  however close the proposal is to the boundary, so the actor is pulled into the set, and the
-  critic is fitted on both sides of the boundary.
-
-Rewards are stored times ``reward_scale``. With ``warmup_sampler`` set, the first
-``learning_starts`` actions are drawn by it (uniform on the feasible set, see
-:meth:`~sacclf_core.safety.wrapper.CLFFilterWrapper.sample_feasible_action`) instead of uniformly
-on the box, whose samples the filter would mostly move onto the boundary.
+explores. ``store_action`` chooses the filter's applied action (``"applied"``, the paper's
+Algorithm 1), the policy's proposal (``"proposed"``, SB3's) or both, the proposal priced by
+``c ||a_proposed - a_applied||`` (``"both"``); rewards are stored times ``reward_scale``, and a
+``warmup_sampler`` draws the warm-up actions on the feasible set. Why each choice:
+docs/design-notes.md#sacclf_core.training.sacclf.
 """
 
 from __future__ import annotations

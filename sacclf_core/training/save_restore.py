@@ -15,23 +15,21 @@ import logging
 import math
 import shutil
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 import numpy as np
 
 from sacclf_core.telemetry import StepRecord
 from sacclf_core.training import resume_state as rs
 from sacclf_core.training.record import prune_checkpoints, write_json_atomic
+from sacclf_core.training.run_state import RunState
 from sacclf_core.training.sacclf import SACCLF
 from sacclf_core.training.selection import SELECTION_FILE, PolicySelection
-
-if TYPE_CHECKING:
-    from sacclf_core.training.runner import Runner
 
 log = logging.getLogger(__name__)
 
 
-def load_model(runner: Runner) -> SACCLF:
+def load_model(runner: RunState) -> SACCLF:
     """The checkpoint's model and replay buffer; the runner's counters and what restore_at_start needs."""
     ckpt = runner._resumed_from
     assert ckpt is not None  # checked by check_run_dir
@@ -69,7 +67,7 @@ def load_model(runner: Runner) -> SACCLF:
     return model
 
 
-def restore_at_start(runner: Runner) -> None:
+def restore_at_start(runner: RunState) -> None:
     """Put the run back where the checkpoint left it (resume only).
 
     SB3's ``learn`` has reset the environment and reseeded everything by now; this undoes
@@ -121,7 +119,7 @@ def restore_at_start(runner: Runner) -> None:
         model.train_freq = rs.remaining_train_freq(freq, *runner._rollout_offset)
 
 
-def after_rollout(runner: Runner) -> None:
+def after_rollout(runner: RunState) -> None:
     """A rollout completed: the next one has the configured ``train_freq`` again."""
     if runner._train_freq is not None:
         runner.model.train_freq = rs.remaining_train_freq(runner._train_freq, 0, 0)
@@ -129,14 +127,14 @@ def after_rollout(runner: Runner) -> None:
     runner._rollout_offset = (0, 0)
 
 
-def resume_event_data(runner: Runner) -> dict[str, Any]:
+def resume_event_data(runner: RunState) -> dict[str, Any]:
     if runner._resumed_from is None or runner._restore is None:
         return {}
     why = runner._restore["approximate"]
     return {"exact": why is None, **({"approximate": why} if why else {})}
 
 
-def rollout_progress(runner: Runner, loc: dict[str, Any]) -> tuple[dict[str, int], bool]:
+def rollout_progress(runner: RunState, loc: dict[str, Any]) -> tuple[dict[str, int], bool]:
     """Steps and episodes of the current rollout (with the reported step), and whether it ends there."""
     done = sum(bool(d) for d in loc["dones"])
     steps = runner._rollout_offset[0] + int(loc["num_collected_steps"])
@@ -145,7 +143,7 @@ def rollout_progress(runner: Runner, loc: dict[str, Any]) -> tuple[dict[str, int
     return {"steps": steps, "episodes": episodes}, rs.rollout_done(freq, steps, episodes)
 
 
-def write_checkpoint(runner: Runner) -> Path:
+def write_checkpoint(runner: RunState) -> Path:
     root = runner.out_dir / "checkpoints"
     root.mkdir(exist_ok=True)
     step = int(runner.model.num_timesteps)
@@ -195,7 +193,7 @@ def write_checkpoint(runner: Runner) -> Path:
     return final
 
 
-def episode_telemetry(runner: Runner) -> list[StepRecord]:
+def episode_telemetry(runner: RunState) -> list[StepRecord]:
     """The telemetry step records of the episode in progress (a resumed dashboard redraws them)."""
     tel = runner.telemetry
     _, recent = tel.read_steps(max(tel.steps_pushed - runner.env.base.horizon, 0))

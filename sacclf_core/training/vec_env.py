@@ -1,23 +1,11 @@
 """Several plants stepping together, their proposals filtered in one batched call (``sac.n_envs > 1``).
 
-:class:`FilteredVecEnv` is SB3's :class:`~stable_baselines3.common.vec_env.DummyVecEnv` over N
-:class:`~sacclf_core.safety.wrapper.CLFFilterWrapper` environments, each with its own plant and
-its own :class:`~sacclf_core.safety.filter.CLFQPFilter` (the episode state: ``u_prev``, ``k_eta``,
-and what the constraint features and the feasible warm-up read of it). A step does what N calls
-of ``CLFFilterWrapper.step`` do, number for number, but filters the N proposals in one
-:meth:`~sacclf_core.safety.filter.CLFQPFilter.filter_batch` call on the first environment's
-filter (the run's live filter: its parameters are the ones every environment uses, and its
-fallback counts are the run's); then each plant steps with its applied command and its filter
-adapts ``k_eta`` from what the plant did (:func:`observe_row`, through
-``CLFQPFilter.adapt_after`` as ``CLFQPFilter.observe`` does). ``tests/test_vec_env.py`` checks
-that each of N environments through this path gives what it gives alone in
-``DummyVecEnv([CLFFilterWrapper])``, step for step.
-
-The runner (:mod:`sacclf_core.training.runner`) builds it for ``sac.n_envs > 1``
-(:func:`run_vec_env`). SB3 then takes N environment steps per vector step: ``num_timesteps``
-grows by N, ``sac.train_freq`` counts vector steps (each update follows N new transitions), and
-the interval-driven jobs fire when their step is crossed (:func:`crossed`). What does not take
-N > 1 yet is refused by :func:`check_n_envs` (and the kick by :func:`refuse_kick`).
+:class:`FilteredVecEnv` is SB3's ``DummyVecEnv`` over N ``CLFFilterWrapper`` environments, each
+with its own plant and filter (its episode state); a step filters the N proposals in one
+``filter_batch`` call on the first environment's filter (the run's live one) and gives, number
+for number, what N ``CLFFilterWrapper.step`` calls give. :func:`run_vec_env` builds it,
+:func:`crossed` fires interval jobs, :func:`check_n_envs` refuses what cannot take N > 1 yet. More:
+docs/design-notes.md#sacclf_core.training.vec_env.
 """
 
 from __future__ import annotations
