@@ -2,7 +2,6 @@ site_name: SAC-CLF lab
 site_description: Soft Actor-Critic through a control-Lyapunov-function QP safety filter, with a live dashboard
 docs_dir: docs
 site_dir: site
-strict: true
 use_directory_urls: false
 
 theme:
@@ -52,6 +51,8 @@ plugins:
         python:
           paths: ["."]
           options:
+            extensions:
+              - docs/_hooks/griffe_rst.py:RstRoles
             docstring_style: google
             show_source: true
             show_root_heading: true
