@@ -23,6 +23,7 @@ T = TypeVar("T")
 BACKENDS = ("exact", "proxsuite")
 CONDITIONS = ("continuous", "sampled")
 PREDICTORS = ("rk4", "euler")
+MODELS = ("nominal", "learned")
 ENV_NAMES = ("nct", "satellite")
 CLF_METHODS = ("lqr", "unit")
 
@@ -93,6 +94,20 @@ class FilterParams(_Config):
         predictor: the sampled condition's one-step prediction x_pred(u): ``"rk4"`` (the nominal
             RK4 step, linearised in u and re-linearised at the solution) or ``"euler"``
             (x + dt (f + g u), one solve). Ignored by the continuous condition.
+        model: the model the condition predicts with. ``"learned"`` (default): the nominal model
+            plus a correction fitted online to the plant's transitions, affine in the command, with
+            the condition tightened by ``kappa`` times the correction's predictive spread
+            (:mod:`sacclf_core.safety.mismatch`); nominal-only until it has data. ``"nominal"``:
+            the nominal model alone (the paper's filter).
+        kappa: the margin's multiple of the learned correction's predictive standard deviation;
+            0 applies the correction without a margin. [0, 100].
+        memory: the learned model's memory in steps: each transition's weight decays by
+            1 - 1/memory a step. [10, 1e9].
+        mismatch_bound: a bound the user knows on the nominal model's one-step error of the error
+            state, |e(x_next) - e_pred|_2 in error units (for a vector-field mismatch |de/dx d| <= D,
+            about D dt), or null for none. With a bound the condition holds for every mismatch within
+            it from the first step (slack is reported where no command can); with ``"learned"`` the
+            learned margin replaces it where it is smaller. [0, 1e6] or null.
     """
 
     eta0: float = 0.1
@@ -105,6 +120,10 @@ class FilterParams(_Config):
     backend: str = "exact"
     condition: str = "sampled"
     predictor: str = "rk4"
+    model: str = "learned"
+    kappa: float = 3.0
+    memory: float = 2000.0
+    mismatch_bound: float | None = None
 
     def __post_init__(self) -> None:
         _set(self, "eta0", check_real("eta0", self.eta0, low=0.0, high=100.0, low_open=True))
@@ -117,6 +136,11 @@ class FilterParams(_Config):
         check_choice("backend", self.backend, BACKENDS)
         check_choice("condition", self.condition, CONDITIONS)
         check_choice("predictor", self.predictor, PREDICTORS)
+        check_choice("model", self.model, MODELS)
+        _set(self, "kappa", check_real("kappa", self.kappa, low=0.0, high=100.0))
+        _set(self, "memory", check_real("memory", self.memory, low=10.0, high=1e9))
+        if self.mismatch_bound is not None:
+            _set(self, "mismatch_bound", check_real("mismatch_bound", self.mismatch_bound, low=0.0, high=1e6))
 
 
 @dataclass(frozen=True)
@@ -527,7 +551,12 @@ NEUTRAL_LATE_FIELDS: dict[tuple[str, str], Any] = {
     ("learn", "select_every"): 0,
     ("learn", "select_episodes"): 5,
     ("sac", "n_envs"): 1,  # one environment, the only setting before the field existed
+    ("filter", "model"): "nominal",  # the nominal model, the only one before the learned model existed
+    ("filter", "mismatch_bound"): None,
 }
+
+#: The learned model's settings, which act on nothing with the nominal model.
+MODEL_FIELDS = ("kappa", "memory")
 
 
 #: The fields of ``learn`` that :meth:`RunConfig.for_env` sets per system.
@@ -543,7 +572,8 @@ def inert_fields_keyed(config: dict[str, Any]) -> dict[str, Any]:
     value runs are keyed at: ``proposal_penalty`` at 10 without a filter that can correct the
     action, or without a proposal transition to price and filter-aware critics to weigh;
     ``constraint_input`` at its neutral true without the filter-aware update (no network sees the
-    condition). Runs that differ only there are one run."""
+    condition); ``filter.model`` as nominal, without its settings, where no model learns (the
+    nominal model, or plain SAC). Runs that differ only there are one run."""
     learn = config.get("learn")
     if not isinstance(learn, dict):
         return config
@@ -553,7 +583,14 @@ def inert_fields_keyed(config: dict[str, Any]) -> dict[str, Any]:
         keyed["proposal_penalty"] = _INERT_PENALTY
     if "constraint_input" in keyed and not (use_filter and aware):
         keyed["constraint_input"] = NEUTRAL_LATE_FIELDS[("learn", "constraint_input")]
-    return config if keyed == learn else {**config, "learn": keyed}
+    out = config if keyed == learn else {**config, "learn": keyed}
+    flt = out.get("filter")
+    if isinstance(flt, dict) and "model" in flt and (flt.get("model") == "nominal" or not use_filter):
+        # no model learns: the nominal model, or plain SAC's monitor (which never observes a step)
+        nominal = {k: v for k, v in flt.items() if k not in MODEL_FIELDS}
+        nominal["model"] = NEUTRAL_LATE_FIELDS[("filter", "model")]
+        out = {**out, "filter": nominal}
+    return out
 
 
 def key_view(config: dict[str, Any]) -> dict[str, Any]:
@@ -575,6 +612,7 @@ def key_view(config: dict[str, Any]) -> dict[str, Any]:
 #: What ``RunConfig.preset("paper")`` sets on top of the defaults.
 PAPER_OVERRIDES = (
     "filter.condition=continuous",
+    "filter.model=nominal",
     "store_action=applied",
     "learn.reward_scale=1",
     "learn.warmup=uniform",
@@ -599,6 +637,8 @@ __all__ = [
     "CLF_METHODS",
     "CONDITIONS",
     "ENV_NAMES",
+    "MODELS",
+    "MODEL_FIELDS",
     "NEUTRAL_LATE_FIELDS",
     "PAPER_OVERRIDES",
     "PREDICTORS",

@@ -51,6 +51,12 @@ class StepRecord:
         violated: the measured V broke the discrete decay rate (docs/ARCHITECTURE.md, decision 7).
         reward: the step's reward (minus its integrated cost).
         V_next: V(e) measured after the step.
+        v_next_pred: V at the filter's prediction of the next state (the corrected one with the
+            learned model; NaN for the continuous condition's nominal model).
+        v_next_nominal: V at the nominal model's prediction.
+        margin: the condition's tightening, sqrt(V) units.
+        model: the model the condition used (``"nominal"``, ``"learned"``, ``"bound"``).
+        correction: the size of the learned correction at the applied command, sqrt(V) units.
     """
 
     step: int
@@ -68,6 +74,11 @@ class StepRecord:
     violated: bool
     reward: float = 0.0
     V_next: float = float("nan")
+    v_next_pred: float = float("nan")
+    v_next_nominal: float = float("nan")
+    margin: float = 0.0
+    model: str = "nominal"
+    correction: float = 0.0
 
     @classmethod
     def empty(cls, *, step: int, n: int, k: int, m: int) -> StepRecord:
@@ -82,7 +93,9 @@ class StepRecord:
             step=step, episode=episode, t=float(info["t"]), x=info["x"], e=info["e"], V=float(report.V),
             eta=float(report.eta), k_eta=float(report.k_eta), u_rl=np.asarray(report.u_rl), u=np.asarray(report.u),
             slack=float(report.slack), intervened=bool(report.intervened), violated=bool(report.violated),
-            reward=reward, V_next=float(report.V_next),
+            reward=reward, V_next=float(report.V_next), v_next_pred=float(report.v_next_pred),
+            v_next_nominal=float(report.v_next_nominal), margin=float(report.margin), model=report.model,
+            correction=float(report.correction),
         )
 
     def to_dict(self) -> dict[str, Any]:

@@ -54,7 +54,7 @@ def test_the_kernel_and_the_python_path_agree_to_1e_9(name: str, cond: str) -> N
     seen = {"slack": 0, "intervened": 0, "free": 0, "chord": 0}
     for x, u_rl, u_prev, beta, eta0, k_eta in _instances(system, rng, 300):
         p = FilterParams(condition=cond, beta=beta, eta0=eta0)
-        out = fast.kernel.one(x, u_rl, u_prev, k_eta, eta0, beta, p.k_eps, cond == "sampled")
+        out = fast.kernel.one(x, u_rl, u_prev, k_eta, eta0, beta, p.k_eps, cond == "sampled", *fast.model_args(p))
         assert out[0] == kernel.OK  # the kernel took every one of these steps
         results = []
         for flt in (fast, ref):
@@ -133,7 +133,7 @@ def test_values_beyond_the_kernels_range_go_to_the_python_path(name: str) -> Non
     x = system.x_desired
     x[-1] = 1e60  # V ~ 1e120: Python's float operations may overflow and raise here, numba's would not
     u = np.zeros(system.m)
-    assert fast.kernel.one(x, u, u, 0.0, 0.1, 0.0, 1e8, True)[0] == kernel.PYTHON
+    assert fast.kernel.one(x, u, u, 0.0, 0.1, 0.0, 1e8, True, *fast.model_args(fast.params))[0] == kernel.PYTHON
     outcomes = []
     for flt in (fast, ref):
         try:

@@ -44,8 +44,9 @@ def _same(a, b) -> bool:
                                                            ("nct", "both", "continuous", 1.0)])
 def test_each_environment_steps_as_it_would_alone(name: str, bias: str, cond: str, beta: float) -> None:
     """N environments through one filter_batch call give, environment by environment and step by step,
-    what each gives alone through CLFFilterWrapper (SB3's DummyVecEnv), across episode ends."""
-    params = FilterParams(condition=cond, beta=beta, eta0=0.5, omega_eta=5.0)  # eta(t) adapts
+    what each gives alone through CLFFilterWrapper (SB3's DummyVecEnv), across episode ends. (The
+    nominal model: a learned one is shared by the N environments, and learns from all of them.)"""
+    params = FilterParams(condition=cond, beta=beta, eta0=0.5, omega_eta=5.0, model="nominal")  # eta(t) adapts
     N = 3
     batched = FilteredVecEnv(_envs(name, bias, params, N, constraint_obs=True))
     alone = [DummyVecEnv([lambda e=e: e]) for e in _envs(name, bias, params, N, constraint_obs=True)]
@@ -75,6 +76,32 @@ def test_each_environment_steps_as_it_would_alone(name: str, bias: str, cond: st
             assert batched.wrappers[i].filter.k_eta == v.envs[0].filter.k_eta
     assert ends == 2 * N
     assert any(w.filter.k_eta != 0.0 for w in batched.wrappers) or bias == "none"
+
+
+def test_the_environments_share_one_learned_model_that_fits_every_step() -> None:
+    """With the learned model the N environments' filters hold one model, the live filter's: it fits
+    the transitions of all N plants, and each batch row is what filter() gives with that model."""
+    params = FilterParams(eta0=0.3)
+    N = 3
+    batched = FilteredVecEnv(_envs("satellite", "both", params, N, constraint_obs=False))
+    for w in batched.wrappers[1:]:
+        w.filter.mismatch = batched.filter.mismatch  # as run_vec_env wires them
+    batched.seed(5)
+    batched.reset()
+    rng = np.random.default_rng(4)
+    for _ in range(40):
+        batched.step(rng.uniform(-1, 1, size=(N, 3)).astype(np.float32))
+    model = batched.filter.mismatch
+    assert model.M[8] == 40 * N  # every step of every plant was fitted, into one model
+    assert model.active
+    w = batched.wrappers[1]
+    x, u_rl = w.base.state, np.array([0.3, -0.2, 0.1])
+    row = batched.filter.filter_batch(x[None, :], u_rl[None, :], u_prev=w.filter.u_prev[None, :],
+                                      k_eta=np.array([w.filter.k_eta])).row(0)
+    alone = w.filter.filter(x, u_rl)
+    assert row.model == alone.model == "learned"
+    np.testing.assert_array_equal(row.u, alone.u)
+    assert row.margin == alone.margin
 
 
 def test_crossed_is_the_modulo_test_for_one_environment_and_catches_each_multiple_for_more() -> None:

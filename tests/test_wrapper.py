@@ -11,9 +11,9 @@ from sacclf_core import CLFFilterWrapper, ControlEnv, FilterParams, design_clf, 
 
 
 def _episode(name: str, *, bias: str = "none", omega_eta: float = 0.0, seed: int = 1,
-             condition: str = "continuous") -> list[dict]:
+             condition: str = "continuous", model: str = "learned") -> list[dict]:
     """One full episode of uniformly random proposals through the filter (eta0 = 0.1)."""
-    params = FilterParams(eta0=0.1, omega_eta=omega_eta, condition=condition)
+    params = FilterParams(eta0=0.1, omega_eta=omega_eta, condition=condition, model=model)
     env = CLFFilterWrapper(ControlEnv(name, bias=bias), params=params)
     env.action_space.seed(seed)
     env.reset(seed=seed)
@@ -57,8 +57,9 @@ def test_sampled_condition_also_brings_V_down(name) -> None:
 
 @pytest.mark.parametrize(("name", "bias"), [("nct", "both"), ("nct", "drift"), ("satellite", "both")])
 def test_destabilising_bias_raises_eta(name, bias) -> None:
-    biased = np.array([r["eta"] for r in _episode(name, bias=bias, omega_eta=1.0)])
-    nominal = np.array([r["eta"] for r in _episode(name, omega_eta=1.0)])
+    """The adaptation law on the nominal model: the bias the model does not know raises eta(t)."""
+    biased = np.array([r["eta"] for r in _episode(name, bias=bias, omega_eta=1.0, model="nominal")])
+    nominal = np.array([r["eta"] for r in _episode(name, omega_eta=1.0, model="nominal")])
     assert biased[0] == nominal[0] == pytest.approx(0.1)
     assert biased.mean() > 1.2 * 0.1
     assert biased.mean() > nominal.mean() + 0.01

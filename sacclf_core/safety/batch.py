@@ -15,7 +15,7 @@ reached (:func:`sacclf_core.safety.adaptive.adapt_k_eta`, as ``observe()`` does)
 from __future__ import annotations
 
 import time
-from typing import TYPE_CHECKING
+from typing import Any, Protocol
 
 import numpy as np
 
@@ -24,10 +24,28 @@ from sacclf_core.errors import FilterError
 from sacclf_core.safety.compiled import plain
 from sacclf_core.safety.guard import NonFiniteError, sanitize_proposal
 from sacclf_core.safety.kernel import N_OUT, OK, OUT_FIELDS, PYTHON
-from sacclf_core.safety.results import BatchResult
+from sacclf_core.safety.mismatch import KINDS
+from sacclf_core.safety.results import BatchResult, FilterResult
+from sacclf_core.systems.base import ControlAffineSystem
 
-if TYPE_CHECKING:
-    from sacclf_core.safety.filter import CLFQPFilter
+
+class CLFQPFilter(Protocol):
+    """What :func:`filter_batch` uses of a :class:`~sacclf_core.safety.filter.CLFQPFilter` (a protocol
+    here, so that this module, which the filter imports, does not import it back)."""
+
+    system: ControlAffineSystem
+    params: FilterParams
+    kernel: Any
+    nonfinite_proposal: str
+    _lo: np.ndarray
+    _hi: np.ndarray
+
+    def kernel_takes(self, p: FilterParams) -> bool: ...
+
+    def model_args(self, p: FilterParams) -> tuple[np.ndarray, bool, float, float]: ...
+
+    def step_python(self, x: np.ndarray, u_rl: np.ndarray, replaced: bool, p: FilterParams, u_prev: np.ndarray,
+                    k_eta: float) -> tuple[FilterResult, np.ndarray | None, np.ndarray | None]: ...
 
 _COL = {name: i for i, name in enumerate(OUT_FIELDS)}
 
@@ -107,11 +125,12 @@ def filter_batch(flt: CLFQPFilter, X: object, U_rl: object, *, u_prev: object | 
     p = flt.params
     t0 = time.perf_counter()
     if flt.kernel is not None and flt.kernel_takes(p):
-        COLS, U_app, X_pred, n_back = flt.kernel.rows(X, U, U_prev, K, p.eta0, p.beta, p.k_eps,
-                                                      p.condition == "sampled")
+        COLS, U_app, X_pred, Offset, n_back = flt.kernel.rows(X, U, U_prev, K, p.eta0, p.beta, p.k_eps,
+                                                              p.condition == "sampled", *flt.model_args(p))
         back = np.flatnonzero(COLS[0] != OK).tolist() if n_back else []
     else:
         COLS, U_app, X_pred = np.zeros((N_OUT, N)), np.empty((N, m)), np.empty((N, n))
+        Offset = np.full((N, flt.system.k), np.nan)
         COLS[0] = PYTHON  # every row in Python
         back = list(range(N))
     U_out = U.copy()
@@ -121,7 +140,7 @@ def filter_batch(flt: CLFQPFilter, X: object, U_rl: object, *, u_prev: object | 
         rows = [list(backend), list(fallback), list(reason)]
         for i in back:
             rows[0][i], rows[1][i], rows[2][i] = _python_row(flt, p, i, X[i], U[i], U_prev[i], float(K[i]), COLS,
-                                                             U_app, X_pred, U_out)
+                                                             U_app, X_pred, Offset, U_out)
         backend, fallback, reason = tuple(rows[0]), tuple(rows[1]), tuple(rows[2])
     solve_time = time.perf_counter() - t0
     lam = COLS[_COL["multiplier"]]
@@ -130,6 +149,8 @@ def filter_batch(flt: CLFQPFilter, X: object, U_rl: object, *, u_prev: object | 
         V=COLS[_COL["V"]], vdot_pred=COLS[_COL["vdot_pred"]], vdot_rl=COLS[_COL["vdot_rl"]], intervened=lam > 0.0,
         v_next_pred=COLS[_COL["v_next_pred"]], iterations=COLS[_COL["iterations"]].astype(np.int64), x_pred=X_pred,
         backend=backend, fallback=fallback, fallback_reason=reason, condition=p.condition, solve_time=solve_time,
+        margin=COLS[_COL["margin"]], correction=COLS[_COL["correction"]],
+        model=COLS[_COL["model"]].astype(np.int64), offset=Offset,
     )
 
 
@@ -148,16 +169,17 @@ def _plain_rows(N: int) -> tuple[tuple[str, ...], tuple[None, ...], tuple[str, .
 
 
 def _python_row(flt: CLFQPFilter, p: FilterParams, i: int, x: np.ndarray, u_rl: np.ndarray, u_prev: np.ndarray,
-                k_eta: float, COLS: np.ndarray, U_app: np.ndarray, X_pred: np.ndarray,
+                k_eta: float, COLS: np.ndarray, U_app: np.ndarray, X_pred: np.ndarray, Offset: np.ndarray,
                 U_out: np.ndarray) -> tuple[str, str | None, str]:
     """Row i by ``CLFQPFilter.step_python`` into column i of COLS (the kernel's scalars), row i of
-    U_app, X_pred and U_out; returns its backend, fallback and the fallback's reason."""
+    U_app, X_pred, Offset and U_out; returns its backend, fallback and the fallback's reason."""
     u_rl, replaced = sanitize_proposal(u_rl, u_prev)
-    res, x_pred = flt.step_python(x, u_rl, replaced, p, u_prev, k_eta)
+    res, x_pred, offset = flt.step_python(x, u_rl, replaced, p, u_prev, k_eta)
     COLS[:, i] = [OK, res.iterations, 0.0, res.slack, res.multiplier, res.V, 0.0, res.vdot_pred, res.vdot_rl,
-                  res.v_next_pred, res.eta]
+                  res.v_next_pred, res.eta, res.margin, KINDS.index(res.model), res.correction]
     U_app[i] = res.u
     X_pred[i] = np.nan if x_pred is None else x_pred
+    Offset[i] = np.nan if offset is None else offset
     U_out[i] = res.u_rl
     return res.backend, res.fallback, res.fallback_reason
 

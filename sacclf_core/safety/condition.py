@@ -17,6 +17,11 @@ solution, a chord iteration whose fixed point is exact at u) or the Euler step
 docs/ARCHITECTURE.md; its measured violation rates and cost are in
 ``benchmarks/results/sampled.md`` and ``benchmarks/results/train.md``.
 
+With the learned model (:mod:`sacclf_core.safety.mismatch`) both take a
+:class:`~sacclf_core.safety.mismatch.Correction`: the prediction of e(x_next) gains a + B u (the
+continuous condition L_f V and L_g V their rates), and the condition is tightened by its margin
+(:func:`~sacclf_core.safety.mismatch.robust_target`), so that each stays a constraint of its family.
+
 Both objects are stateless apart from constants of the plant and the box; the filter
 (:class:`~sacclf_core.safety.filter.CLFQPFilter`) holds the parameters, eta(t) and u_prev.
 """
@@ -31,6 +36,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from sacclf_core.safety.affine import QPSolution
+from sacclf_core.safety.mismatch import Correction, robust_target
 from sacclf_core.safety.qp import SAMPLED_SOLVERS, SOLVERS
 from sacclf_core.safety.sampled import QuadraticConstraint
 from sacclf_core.systems.base import ControlAffineSystem
@@ -71,6 +77,16 @@ class Linearisation:
         grad_x = grad_e @ Je
         return cls(x=x, V=V, Lf=float(grad_x @ system.f(x)), Lg=grad_x @ system.g(x), e=e, Je=Je)
 
+    def corrected(self, corr: Correction | None, P2: np.ndarray, dt: float) -> tuple[float, np.ndarray, float]:
+        """(L_fV, L_gV, tightening) of the continuous condition under ``corr``: the correction's
+        rates (a + B u) / dt added to the derivatives along grad V = 2 P e, and 2 sqrt(V) margin / dt
+        (the margin's bound on the change of V over the step, as a rate); the nominal ones for None."""
+        if corr is None or corr.kind == "nominal":
+            return self.Lf, self.Lg, 0.0
+        grad_e = P2 @ self.e
+        return (self.Lf + float(grad_e @ corr.a) / dt, self.Lg + (grad_e @ corr.B) / dt,
+                2.0 * math.sqrt(max(self.V, 0.0)) * corr.margin / dt)
+
 
 @dataclass(frozen=True)
 class ConditionSolve:
@@ -106,27 +122,40 @@ class ContinuousCondition:
 
     name = "continuous"
 
-    def __init__(self, lo: np.ndarray, hi: np.ndarray) -> None:
+    def __init__(self, lo: np.ndarray, hi: np.ndarray, P: np.ndarray | None = None, dt: float = 1.0) -> None:
         self.lo, self.hi = lo, hi
+        self._P2 = None if P is None else 2.0 * np.asarray(P, dtype=np.float64)
+        self.dt = dt
 
-    def constraint(self, lin: Linearisation, eta: float) -> QuadraticConstraint:
+    def _terms(self, lin: Linearisation, corr: Correction | None) -> tuple[float, np.ndarray, float]:
+        if corr is None or self._P2 is None:
+            return lin.Lf, lin.Lg, 0.0
+        return lin.corrected(corr, self._P2, self.dt)
+
+    def constraint(self, lin: Linearisation, eta: float, corr: Correction | None = None) -> QuadraticConstraint:
         """The condition as q(u) = 2 (L_gV / 2)'u + (L_fV + eta V), H = 0 (exact)."""
-        m = lin.Lg.shape[0]
-        return QuadraticConstraint(H=np.zeros((m, m)), h=0.5 * lin.Lg, c=lin.Lf + eta * lin.V)
+        Lf, Lg, tight = self._terms(lin, corr)
+        m = Lg.shape[0]
+        return QuadraticConstraint(H=np.zeros((m, m)), h=0.5 * Lg, c=Lf + eta * lin.V + tight)
 
     def solve(self, lin: Linearisation, eta: float, u_bar: np.ndarray, weight: float, *, backend: str,
-              k_eps: float) -> ConditionSolve:
+              k_eps: float, corr: Correction | None = None) -> ConditionSolve:
         """The QP on ``backend``; raises what the solver raises."""
-        sol = SOLVERS[backend](u_bar, lin.Lg, lin.Lf + eta * lin.V, self.lo, self.hi, weight=weight, k_eps=k_eps)
+        Lf, Lg, tight = self._terms(lin, corr)
+        sol = SOLVERS[backend](u_bar, Lg, Lf + eta * lin.V + tight, self.lo, self.hi, weight=weight, k_eps=k_eps)
         return ConditionSolve(sol)
 
-    def feasible_mask(self, lin: Linearisation, eta: float, U: np.ndarray) -> np.ndarray:
+    def feasible_mask(self, lin: Linearisation, eta: float, U: np.ndarray,
+                      corr: Correction | None = None) -> np.ndarray:
         """Whether each row of ``U`` (N, m) meets the condition without slack; (N,) bool."""
-        return lin.Lf + U @ lin.Lg + eta * lin.V <= 0.0
+        Lf, Lg, tight = self._terms(lin, corr)
+        return Lf + U @ Lg + eta * lin.V + tight <= 0.0
 
-    def measure(self, lin: Linearisation, eta: float, u: np.ndarray, predictor: str) -> tuple[float, float]:
+    def measure(self, lin: Linearisation, eta: float, u: np.ndarray, predictor: str,
+                corr: Correction | None = None) -> tuple[float, float]:
         """(q(u), NaN): the condition's value at ``u`` (``predictor`` is not used)."""
-        return lin.Lf + float(lin.Lg @ u) + eta * lin.V, math.nan
+        Lf, Lg, tight = self._terms(lin, corr)
+        return Lf + float(Lg @ u) + eta * lin.V + tight, math.nan
 
 
 class SampledCondition:
@@ -158,6 +187,11 @@ class SampledCondition:
         """
         return self.system.error(x) + self.system.error_jacobian(x) @ (x_new - x)
 
+    def target(self, eta: float, V: float, corr: Correction | None) -> float:
+        """exp(-eta dt) V, tightened by the correction's margin (:func:`robust_target`)."""
+        target = math.exp(-eta * self.dt) * V
+        return target if corr is None else robust_target(target, corr.margin)
+
     def predict_jacobian(self, x: np.ndarray, u: np.ndarray, Je: np.ndarray | None = None,
                          x_u: np.ndarray | None = None) -> np.ndarray:
         """d e_pred / d u of the nominal RK4 step at u by forward differences, (k, m).
@@ -180,7 +214,7 @@ class SampledCondition:
     # ----------------------------------------------------------------- the constraint
     def affine_constraint(
         self, e0: np.ndarray, G: np.ndarray, V: float, eta: float, *, like: QuadraticConstraint | None = None,
-        PG: np.ndarray | None = None,
+        PG: np.ndarray | None = None, target: float | None = None,
     ) -> QuadraticConstraint:
         r"""The condition for the affine prediction e_pred(u) = e0 + G u.
 
@@ -194,82 +228,105 @@ class SampledCondition:
             like: a constraint built by this method with the same ``G``: its H (and what the
                 solver derived from it) is reused, only h and c are computed.
             PG: ``P @ G``, if known.
+            target: the right-hand side in place of exp(-eta dt) V (the tightened one).
         """
         P, dt = self.P, self.dt
         if PG is None:
             PG = P @ G
         h = (e0 @ PG) / dt
-        c = (float(e0 @ P @ e0) - math.exp(-eta * dt) * V) / dt
+        c = (float(e0 @ P @ e0) - (math.exp(-eta * dt) * V if target is None else target)) / dt
         if like is not None:
             return like.with_linear(h, c)
         return QuadraticConstraint(H=(G.T @ PG) / dt, h=h, c=c)
 
-    def constraint(self, lin: Linearisation, eta: float, u0: np.ndarray) -> QuadraticConstraint:
-        """The condition with the nominal RK4 prediction linearised at ``u0`` (exact at ``u0``)."""
+    def constraint(self, lin: Linearisation, eta: float, u0: np.ndarray,
+                   corr: Correction | None = None) -> QuadraticConstraint:
+        """The condition with the RK4 prediction (corrected by ``corr``) linearised at ``u0`` (exact at ``u0``)."""
         x = lin.x
         x_pred = self.system.step(x, u0, self.dt, nominal=True)
         e_pred = lin.e + lin.Je @ (x_pred - x)
         G = self.predict_jacobian(x, u0, lin.Je, x_pred)
-        return self.affine_constraint(e_pred - G @ u0, G, lin.V, eta)
+        if corr is not None:
+            e_pred, G = e_pred + corr.offset(u0), G + corr.B
+        return self.affine_constraint(e_pred - G @ u0, G, lin.V, eta, target=self.target(eta, lin.V, corr))
 
-    def feasible_mask(self, lin: Linearisation, eta: float, U: np.ndarray) -> np.ndarray:
+    def feasible_mask(self, lin: Linearisation, eta: float, U: np.ndarray,
+                      corr: Correction | None = None) -> np.ndarray:
         """Whether each row of ``U`` (N, m) meets the condition at the exact RK4 prediction; (N,) bool."""
         sys, dt, x = self.system, self.dt, lin.x
-        target = math.exp(-eta * dt) * lin.V
+        target = self.target(eta, lin.V, corr)
         xl = x.tolist()
         X = np.array([sys.nominal_step_floats(xl, u, dt) for u in U.tolist()])
         E = lin.e + (X - x) @ lin.Je.T
+        if corr is not None:
+            E = E + corr.a + U @ corr.B.T
         return np.einsum("ij,jk,ik->i", E, self.P, E) <= target
 
-    def measure(self, lin: Linearisation, eta: float, u: np.ndarray, predictor: str) -> tuple[float, float]:
-        """(q(u), V(e(x_pred(u)))) with ``predictor``'s prediction of the next state."""
+    def measure(self, lin: Linearisation, eta: float, u: np.ndarray, predictor: str,
+                corr: Correction | None = None) -> tuple[float, float]:
+        """(q(u), V(e(x_pred(u)))) with ``predictor``'s prediction of the next state (corrected by ``corr``)."""
         sys, dt, x = self.system, self.dt, lin.x
         x_pred = x + dt * sys.nominal_dynamics(x, u) if predictor == "euler" else sys.step(x, u, dt, nominal=True)
         e = self.error_near(x, x_pred)
+        if corr is not None:
+            e = e + corr.offset(u)
         v_pred = float(e @ self.P @ e)
-        return (v_pred - math.exp(-eta * dt) * lin.V) / dt, v_pred
+        return (v_pred - self.target(eta, lin.V, corr)) / dt, v_pred
 
     # ----------------------------------------------------------------- the solve
     def solve(self, lin: Linearisation, eta: float, u_bar: np.ndarray, weight: float, *, backend: str,
-              predictor: str, k_eps: float) -> ConditionSolve:
-        """The QP on ``backend`` with ``predictor``; raises what the solver raises.
+              predictor: str, k_eps: float, corr: Correction | None = None) -> ConditionSolve:
+        """The QP on ``backend`` with ``predictor`` (corrected by ``corr``); raises what the solver raises.
 
         The solution's ``solve_time`` covers every linearisation and solve of the step.
         """
         t0 = time.perf_counter()
+        if corr is not None and corr.kind == "nominal":
+            corr = None
         if predictor == "euler":
-            res = self._solve_euler(lin, eta, u_bar, weight, backend, k_eps)
+            res = self._solve_euler(lin, eta, u_bar, weight, backend, k_eps, corr)
         else:
-            res = self._solve_rk4(lin, eta, u_bar, weight, backend, k_eps)
+            res = self._solve_rk4(lin, eta, u_bar, weight, backend, k_eps, corr)
         sol = res.solution
         sol = QPSolution(sol.u, sol.slack, sol.multiplier, sol.backend, time.perf_counter() - t0)
         return ConditionSolve(sol, res.v_next_pred, res.x_pred, res.iterations)
 
     def _solve_euler(self, lin: Linearisation, eta: float, u_bar: np.ndarray, weight: float, backend: str,
-                     k_eps: float) -> ConditionSolve:
+                     k_eps: float, corr: Correction | None = None) -> ConditionSolve:
         """One solve with the Euler prediction e + dt de/dx (f + g u); the RK4 prediction at its u."""
         sys, dt, x, Je = self.system, self.dt, lin.x, lin.Je
         G = dt * (Je @ sys.g(x))
-        con = self.affine_constraint(lin.e + dt * (Je @ sys.f(x)), G, lin.V, eta)
+        e0 = lin.e + dt * (Je @ sys.f(x))
+        if corr is not None:
+            e0, G = e0 + corr.a, G + corr.B
+        con = self.affine_constraint(e0, G, lin.V, eta, target=self.target(eta, lin.V, corr))
         sol = SAMPLED_SOLVERS[backend](u_bar, con, self.lo, self.hi, weight=weight, k_eps=k_eps)
         x_pred = sys.step(x, sol.u, dt, nominal=True)
         e_pred = lin.e + Je @ (x_pred - x)
+        if corr is not None:
+            e_pred = e_pred + corr.offset(sol.u)
         return ConditionSolve(sol, float(e_pred @ self.P @ e_pred), x_pred, 1)
 
     def _solve_rk4(self, lin: Linearisation, eta: float, u_bar: np.ndarray, weight: float, backend: str,
-                   k_eps: float) -> ConditionSolve:
+                   k_eps: float, corr: Correction | None = None) -> ConditionSolve:
         """The chord iteration on the RK4 prediction, linearised first at the clipped proposal."""
         sys, dt, P, x, V = self.system, self.dt, self.P, lin.x, lin.V
         e_x, Je = lin.e, lin.Je
 
-        def err(x_new: np.ndarray) -> np.ndarray:  # error_near(x, x_new), with e(x) and de/dx(x) known
-            return e_x + Je @ (x_new - x)
+        if corr is None:
+            def err(x_new: np.ndarray, u: np.ndarray) -> np.ndarray:  # error_near(x, x_new), e(x) and de/dx known
+                return e_x + Je @ (x_new - x)
+        else:
+            a_c, B_c = corr.a, corr.B
+
+            def err(x_new: np.ndarray, u: np.ndarray) -> np.ndarray:  # ... plus the correction at u
+                return e_x + Je @ (x_new - x) + (a_c + B_c @ u)
 
         solve = SAMPLED_SOLVERS[backend]
-        target = math.exp(-eta * dt) * V
+        target = self.target(eta, V, corr)
         u_ref = np.array([min(max(v, a), b) for v, a, b in zip(u_bar.tolist(), self._lo_l, self._hi_l, strict=True)])
         x_pred = sys.step(x, u_ref, dt, nominal=True)
-        e_pred = err(x_pred)
+        e_pred = err(x_pred, u_ref)
         v_ref = float(e_pred @ P @ e_pred)
         if v_ref <= target:
             # The clipped proposal already meets the condition: it is the solution (lambda = 0),
@@ -278,16 +335,18 @@ class SampledCondition:
             return ConditionSolve(sol, v_ref, x_pred, 1)
         tol = self._utol
         G = self.predict_jacobian(x, u_ref, Je, x_pred)
+        if corr is not None:
+            G = G + corr.B
         PG = P @ G
         hint: dict[str, float] = {}
         con: QuadraticConstraint | None = None
         for iterations in range(1, SAMPLED_MAX_ITER + 1):  # noqa: B007 (reported)
-            con = self.affine_constraint(e_pred - G @ u_ref, G, V, eta, like=con, PG=PG)
+            con = self.affine_constraint(e_pred - G @ u_ref, G, V, eta, like=con, PG=PG, target=target)
             sol = solve(u_bar, con, self.lo, self.hi, weight=weight, k_eps=k_eps, **hint)
             # Chord step: new offset at the new command, same sensitivity G. At a fixed point the
             # prediction is exact at u, whatever the error in G.
             x_pred = sys.step(x, sol.u, dt, nominal=True)
-            e_pred = err(x_pred)
+            e_pred = err(x_pred, sol.u)
             u_l = sol.u.tolist()
             if max(abs(a - b) for a, b in zip(u_l, u_ref.tolist(), strict=True)) <= tol:
                 break
@@ -305,7 +364,7 @@ class SampledCondition:
 
     def _settle(
         self, x: np.ndarray, u: np.ndarray, u_l: list[float], x_pred: np.ndarray, e_pred: np.ndarray, PG: np.ndarray,
-        target: float, tol: float, err: Callable[[np.ndarray], np.ndarray],
+        target: float, tol: float, err: Callable[[np.ndarray, np.ndarray], np.ndarray],
     ) -> _Settled | None:
         """End the chord iteration at ``u`` if the next solve would move it by less than ``tol``.
 
@@ -332,7 +391,7 @@ class SampledCondition:
         u_s = np.array([min(max(v - step * g, a), b) for v, g, a, b in zip(u_l, grad, self._lo_l, self._hi_l,
                                                                             strict=True)])
         x_s = self.system.step(x, u_s, self.dt, nominal=True)
-        e_s = err(x_s)
+        e_s = err(x_s, u_s)
         if float(e_s @ self.P @ e_s) > target:
             return None
         return _Settled(u_s, x_s, e_s, moved=True)

@@ -28,6 +28,7 @@ import math
 import threading
 import time
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import numpy as np
 
@@ -56,12 +57,26 @@ from sacclf_core.safety.guard import (
     sanitize_proposal,
 )
 from sacclf_core.safety.kernel import N_OUT, OK
+from sacclf_core.safety.mismatch import KINDS as _KINDS
+from sacclf_core.safety.mismatch import PRIOR, Correction, MismatchModel
+from sacclf_core.safety.queries import ConditionQueries
 from sacclf_core.safety.report import VIOLATION_ATOL, VIOLATION_RTOL, violates
 from sacclf_core.safety.results import BatchResult, FilterResult, Measurement, ObserveResult
-from sacclf_core.safety.sampled import QuadraticConstraint
 from sacclf_core.systems.base import ControlAffineSystem
 
 _clock = time.perf_counter
+
+
+class _Adapted(NamedTuple):
+    """What :meth:`CLFQPFilter.adapt_after` found: the new gain, V measured, V at the nominal and
+    at the filter's own prediction, the adaptation's mismatch, the learned model's innovation."""
+
+    k_eta: float
+    V_next: float
+    V_pred: float
+    mismatch: float
+    V_model: float
+    innovation: float
 
 
 @dataclass(frozen=True)
@@ -73,7 +88,7 @@ class _Guarded:
     reason: str = ""
 
 
-class CLFQPFilter:
+class CLFQPFilter(ConditionQueries):
     """Minimally modify a proposed command so that the CLF decreases at rate eta(t).
 
     Args:
@@ -127,19 +142,24 @@ class CLFQPFilter:
         self._hi = np.asarray(system.action_high, dtype=np.float64)
         self._margins = box_margins(self._lo, self._hi)
         #: the two CLF conditions; :attr:`params` selects which one a step enforces
-        self.continuous = ContinuousCondition(self._lo, self._hi)
+        self.continuous = ContinuousCondition(self._lo, self._hi, clf.P, self.dt)
         self.sampled = SampledCondition(system, clf.P, self.dt, self._lo, self._hi)
+        #: the learned correction of the nominal model (:mod:`sacclf_core.safety.mismatch`); it learns
+        #: while ``params.model == "learned"``, across episodes (:meth:`reset` keeps it)
+        self.mismatch = MismatchModel(system, clf.P, self.dt, self._lo, self._hi, self.sampled._fd_steps)
         self.k_eta = 0.0
         self.u_prev = np.clip(np.zeros(system.m), self._lo, self._hi)
-        # (x, u, V, eta, nominal prediction of the next state under u or None) of the last filter()
-        self._last: tuple[np.ndarray, np.ndarray, float, float, np.ndarray | None] | None = None
+        # (x, u, V, eta, nominal prediction of the next state under u or None, V at the filter's own
+        # prediction or NaN, the correction's offset a + B u or None) of the last filter()
+        self._last: tuple[np.ndarray, np.ndarray, float, float, np.ndarray | None, float,
+                          np.ndarray | None] | None = None
         #: how many times each fallback of :mod:`sacclf_core.safety.guard` was taken.
         self.fallbacks = FallbackCounter()
         self._shape_x, self._shape_u = (system.n,), (system.m,)
-        self._kernel_params: tuple[FilterParams, bool, float, float, float, bool] | None = None  # see filter()
+        self._kernel_params: tuple[object, ...] | None = None  # see filter()
         #: the compiled step (:mod:`sacclf_core.safety.compiled`), or None: the Python path only
         self.kernel = kernel_for(system, clf.P, self.dt, self._lo, self._hi, self.sampled._fd_steps,
-                                 self.sampled._utol) if compiled else None
+                                 self.sampled._utol, self.mismatch.M) if compiled else None
 
     # ----------------------------------------------------------------- parameters
     @property
@@ -168,8 +188,9 @@ class CLFQPFilter:
             self._last = None
 
     def state_dict(self) -> dict[str, object]:
-        """The filter's episode state, for checkpoints."""
-        return {"k_eta": self.k_eta, "u_prev": self.u_prev.tolist(), "params": self._params.to_dict()}
+        """The filter's episode state and its learned model, for checkpoints."""
+        return {"k_eta": self.k_eta, "u_prev": self.u_prev.tolist(), "params": self._params.to_dict(),
+                "mismatch": self.mismatch.state_dict()}
 
     def load_state_dict(self, state: dict[str, object]) -> None:
         """Restore what :meth:`state_dict` saved."""
@@ -180,6 +201,8 @@ class CLFQPFilter:
         if not math.isfinite(k_eta):
             raise FilterError(f"k_eta must be finite, got {k_eta}")
         params = FilterParams.from_dict(state["params"]) if "params" in state else self._params  # type: ignore[arg-type]
+        if "mismatch" in state:
+            self.mismatch.load_state_dict(state["mismatch"])  # type: ignore[arg-type]
         with self._lock:
             self.k_eta = k_eta
             self.u_prev = np.clip(u_prev, self._lo, self._hi)
@@ -217,16 +240,32 @@ class CLFQPFilter:
                 or ``u_rl`` is not finite and ``nonfinite_proposal="raise"``.
         """
         p = self._params
-        kp = self._kernel_params  # (p, whether the kernel takes p, eta0, beta, k_eps, sampled), once per p
+        kp = self._kernel_params  # (p, whether the kernel takes p, eta0, beta, k_eps, sampled, model), once per p
         if kp is None or kp[0] is not p:
             kp = self._kernel_params = (p, self.kernel is not None and self.kernel_takes(p), float(p.eta0),
-                                        float(p.beta), float(p.k_eps), p.condition == "sampled")
+                                        float(p.beta), float(p.k_eps), p.condition == "sampled", *self.model_args(p))
         if kp[1] and self.kernel is not None and (res := self._filter_compiled(x, u_rl, kp)) is not None:
             return res
         x = as_vector("x", x, self.system.n)
         u_rl = as_vector("u_rl", u_rl, self.system.m, finite=self.nonfinite_proposal == "raise")
         u_rl, replaced = sanitize_proposal(u_rl, self.u_prev)
         return self._filter_python(x, u_rl, replaced, p)
+
+    def model_in_use(self) -> str:
+        """What the next step predicts with: ``"learned"`` (the learned model has the data to act),
+        ``"bound"`` (the nominal model with ``mismatch_bound``'s margin), ``"nominal-only"`` (the
+        learned model is chosen but has no data yet: the filter is the nominal one) or ``"nominal"``."""
+        p = self._params
+        if p.model == "learned" and self.mismatch.active:
+            return "learned"
+        if p.mismatch_bound is not None:
+            return "bound"
+        return "nominal-only" if p.model == "learned" else "nominal"
+
+    def model_args(self, p: FilterParams) -> tuple[np.ndarray, bool, float, float]:
+        """The learned model's arguments of the kernel's calls under ``p``: (its state array, whether it
+        may act, kappa, the bound in the P-norm or -1)."""
+        return self.mismatch.M, p.model == "learned", float(p.kappa), self.mismatch.bound_p(p.mismatch_bound)
 
     @staticmethod
     def kernel_takes(p: FilterParams) -> bool:
@@ -245,8 +284,7 @@ class CLFQPFilter:
         """
         return filter_batch(self, X, U_rl, u_prev=u_prev, k_eta=k_eta)
 
-    def _filter_compiled(self, x: np.ndarray, u_rl: np.ndarray,
-                         kp: tuple[FilterParams, bool, float, float, float, bool]) -> FilterResult | None:
+    def _filter_compiled(self, x: np.ndarray, u_rl: np.ndarray, kp: tuple[object, ...]) -> FilterResult | None:
         """:meth:`_filter_python`'s result from the kernel, or None for the Python path to do the step.
 
         The checks here are only those the kernel needs (float64 vectors of the right shapes); the
@@ -262,36 +300,41 @@ class CLFQPFilter:
         x = x if x.flags.carray else np.array(x)
         u_rl = u_rl if u_rl.flags.carray else np.array(u_rl)
         u_prev = _plain(self.u_prev)
-        p, _, eta0, beta, k_eps, sampled = kp
+        p, _, eta0, beta, k_eps, sampled, M, learn, kappa, bound_p = kp
         k_eta, kern = self.k_eta, self.kernel
         out = np.empty(kern.width)  # type: ignore[union-attr]  # per call: the kernel runs without the GIL
         t0 = _clock()
-        kern.step(kern.C, x, u_rl, u_prev, float(k_eta), eta0, beta, k_eps, sampled, out)  # type: ignore[union-attr]
+        kern.step(kern.C, x, u_rl, u_prev, float(k_eta), eta0, beta, k_eps, sampled, M, learn, kappa,  # type: ignore
+                  bound_p, out)
         solve_time = _clock() - t0
-        status, iterations, clipped, slack, lam, V, _lf, vdot, vdot_rl, v_next, eta = out[:N_OUT].tolist()
+        status, iterations, clipped, slack, lam, V, _lf, vdot, vdot_rl, v_next, eta, margin, model, size = \
+            out[:N_OUT].tolist()
         if status != OK:
             return None
-        m = self._shape_u[0]
+        m, n = self._shape_u[0], self._shape_x[0]
         u = out[N_OUT:N_OUT + m]  # views of this call's own output row
-        x_pred = out[N_OUT + m:] if sampled and not clipped else None
+        x_pred = out[N_OUT + m:N_OUT + m + n] if sampled and not clipped else None
+        offset = out[N_OUT + m + n:] if model == 1.0 else None
         with self._lock:
             self.u_prev = u
-            self._last = (x, u, V, eta, x_pred)
+            self._last = (x, u, V, eta, x_pred, v_next if x_pred is not None else math.nan, offset)
         return FilterResult.of(u, u_rl, slack, eta, k_eta, V, vdot, vdot_rl, lam > 0.0, lam, "exact", solve_time,
-                               p.condition, v_next, int(iterations), None, "")
+                               p.condition, v_next, int(iterations), None, "", margin, _KINDS[int(model)], size)
 
     def _filter_python(self, x: np.ndarray, u_rl: np.ndarray, replaced: bool, p: FilterParams) -> FilterResult:
         """The step in Python: the reference, and the path of every case the kernel does not take."""
-        res, x_pred = self.step_python(x, u_rl, replaced, p, self.u_prev, self.k_eta)
+        res, x_pred, offset = self.step_python(x, u_rl, replaced, p, self.u_prev, self.k_eta)
         with self._lock:
             self.u_prev = res.u
-            self._last = (x, res.u, res.V, res.eta, x_pred)
+            self._last = (x, res.u, res.V, res.eta, x_pred, res.v_next_pred if x_pred is not None else math.nan,
+                          offset)
         return res
 
     def step_python(self, x: np.ndarray, u_rl: np.ndarray, replaced: bool, p: FilterParams, u_prev: np.ndarray,
-                    k_eta: float) -> tuple[FilterResult, np.ndarray | None]:
+                    k_eta: float) -> tuple[FilterResult, np.ndarray | None, np.ndarray | None]:
         """The Python step from ``u_prev`` and ``k_eta``, changing no episode state (fallbacks are
-        counted); the result and the prediction ``observe()`` would use (None: predict again).
+        counted); the result, the nominal prediction ``observe()`` would use (None: predict again)
+        and the learned correction's offset a + B u at the command (None: no learned correction).
 
         ``x`` and ``u_rl`` are checked vectors (``u_rl`` sanitised, ``replaced`` saying whether it was)."""
         lin = self._linearise(x)
@@ -301,7 +344,8 @@ class CLFQPFilter:
         eta = eta_of(k_eta, p.eta0)
         weight = 1.0 + p.beta
         u_bar = (u_rl + p.beta * u_prev) / weight if p.beta > 0.0 else u_rl
-        guarded = self._solve(lin, eta, u_bar, weight, p)
+        corr = self.correction_at(lin, p)
+        guarded = self._solve(lin, eta, u_bar, weight, p, corr)
         res, fallback, reason = guarded.solve, guarded.fallback, guarded.reason
         sol = res.solution
         if replaced:
@@ -311,6 +355,8 @@ class CLFQPFilter:
         if fallback is not None and fallback != "nonfinite_proposal":
             self.fallbacks.add(fallback)
         u = sol.u
+        Lf, Lg, _ = lin.corrected(corr, self._P2, self.dt)
+        offset = None if corr is None or corr.kind != "learned" else corr.offset(u)
         return FilterResult(
             u=u,
             u_rl=u_rl,
@@ -329,9 +375,23 @@ class CLFQPFilter:
             iterations=res.iterations,
             fallback=fallback,
             fallback_reason=reason,
-        ), res.x_pred
+            margin=0.0 if corr is None else corr.margin,
+            model="nominal" if corr is None else corr.kind,
+            correction=0.0 if offset is None else math.sqrt(float(offset @ self.clf.P @ offset)),
+        ), res.x_pred, offset
 
-    def _solve(self, lin: Linearisation, eta: float, u_bar: np.ndarray, weight: float, p: FilterParams) -> _Guarded:
+    def correction_at(self, lin: Linearisation, p: FilterParams) -> Correction | None:
+        """What the learned model (``p.model == "learned"``) and the bound (``p.mismatch_bound``) add
+        to the nominal prediction at ``lin.x``, or None: the nominal model alone."""
+        learn = p.model == "learned"
+        if not learn and p.mismatch_bound is None:
+            return None
+        corr = self.mismatch.correction(lin.x, lin.V, learn=learn, kappa=p.kappa, bound=p.mismatch_bound, e=lin.e,
+                                        Je=lin.Je)
+        return None if corr.kind == "nominal" else corr
+
+    def _solve(self, lin: Linearisation, eta: float, u_bar: np.ndarray, weight: float, p: FilterParams,
+               corr: Correction | None = None) -> _Guarded:
         """The QP with the fallbacks of :mod:`sacclf_core.safety.guard`; the command is inside the box."""
         lo, hi, reason = self._lo, self._hi, ""
         kind: str | None = None
@@ -340,7 +400,7 @@ class CLFQPFilter:
             for backend in backends:
                 try:
                     res = self.sampled.solve(lin, eta, u_bar, weight, backend=backend, predictor=p.predictor,
-                                             k_eps=p.k_eps)
+                                             k_eps=p.k_eps, corr=corr)
                     checked = check_into_box(res.solution, lo, hi, self._margins)
                     # a command moved into the box by rounding: observe() predicts again
                     x_pred = None if checked.clipped else res.x_pred
@@ -352,109 +412,27 @@ class CLFQPFilter:
             kind, backends = "sampled_failed", ["exact"]
         for backend in backends:
             try:
-                res = self.continuous.solve(lin, eta, u_bar, weight, backend=backend, k_eps=p.k_eps)
+                res = self.continuous.solve(lin, eta, u_bar, weight, backend=backend, k_eps=p.k_eps, corr=corr)
                 return _Guarded(ConditionSolve(check_into_box(res.solution, lo, hi, self._margins).solution), kind,
                                 reason)
             except (SolverError, OverflowError, ValueError, ZeroDivisionError) as e:
                 reason += f"{backend}: {type(e).__name__}: {e}; "
                 kind = "backend_failed"
-        return _Guarded(ConditionSolve(safe_command(lin.Lg, lin.Lf + eta * lin.V, u_bar, lo, hi)), "safe_command",
+        Lf, Lg, tight = lin.corrected(corr, self._P2, self.dt)
+        return _Guarded(ConditionSolve(safe_command(Lg, Lf + eta * lin.V + tight, u_bar, lo, hi)), "safe_command",
                         reason)
 
-    # ----------------------------------------------------------------- the feasible set
-    def meets_condition(self, x: np.ndarray, u: np.ndarray) -> bool:
-        """Whether command ``u`` (in the box) meets the CLF condition at ``x`` without slack.
-
-        The condition is the one the parameters select, at the current eta(t): for
-        ``"sampled"`` the exact nominal RK4 prediction, V(e(x_pred(u))) <= exp(-eta dt) V(e(x));
-        for ``"continuous"`` L_fV + L_gV u + eta V <= 0. Such a command passes :meth:`filter`
-        unchanged when beta = 0.
-        """
-        return bool(self.feasible_mask(x, np.asarray(u, dtype=np.float64)[None, :])[0])
-
-    def feasible_mask(self, x: np.ndarray, U: np.ndarray) -> np.ndarray:
-        """:meth:`meets_condition` for each row of ``U`` (N, m) at one state ``x``; (N,) bool."""
-        p = self._params
-        lin = self._linearise(as_vector("x", x, self.system.n))
-        eta = eta_of(self.k_eta, p.eta0)
-        return self._condition(p).feasible_mask(lin, eta, np.asarray(U, dtype=np.float64))
-
-    def condition_model(self, x: np.ndarray, u0: np.ndarray) -> QuadraticConstraint:
-        """The CLF condition at ``x`` as a quadratic in u, q(u) = u'Hu + 2h'u + c <= 0, built at ``u0``.
-
-        ``q`` is the condition the parameters select, at the current eta(t), in V/s as in the QP.
-        For ``"continuous"`` it is ``L_fV + L_gV u + eta V`` (H = 0, exact). For ``"sampled"`` it
-        is ``(V(e(x_pred(u))) - exp(-eta dt) V) / dt`` with the nominal RK4 prediction
-        linearised at ``u0`` (the filter's own first linearisation: exact at ``u0``, and its
-        quadratic part is the filter's H).
-        """
-        p = self._params
-        x = as_vector("x", x, self.system.n)
-        u0 = as_vector("u0", u0, self.system.m)
-        if self.kernel is not None and (con := self.kernel.condition_model(_plain(x), _plain(u0), self.k_eta, p.eta0,
-                                                                           p.condition == "sampled")) is not None:
-            return con
-        lin = self._linearise(x)
-        eta = eta_of(self.k_eta, p.eta0)
-        if p.condition == "continuous":
-            return self.continuous.constraint(lin, eta)
-        return self.sampled.constraint(lin, eta, u0)
-
-    def measure(self, x: np.ndarray, u: np.ndarray) -> Measurement:
-        """What the CLF says about command ``u`` at ``x`` without filtering it (the monitor's view)."""
-        p, k_eta = self._params, self.k_eta
-        eta = eta_of(k_eta, p.eta0)
-        if self.kernel is not None and (p.condition == "continuous" or p.predictor == "rk4"):
-            xa, ua = np.asarray(x, dtype=np.float64), np.asarray(u, dtype=np.float64)
-            if xa.shape == self._shape_x and ua.shape == self._shape_u and (got := self.kernel.measure(
-                    _plain(xa), _plain(ua), k_eta, p.eta0, p.condition == "sampled")) is not None:
-                return Measurement(V=got[0], vdot_pred=got[1], eta=eta, k_eta=k_eta, q=got[2], v_next_pred=got[3],
-                                   condition=p.condition)
-        lin = self._linearise(x)
-        q, v_next_pred = self._condition(p).measure(lin, eta, u, p.predictor)
-        return Measurement(V=lin.V, vdot_pred=lin.Lf + float(lin.Lg @ u), eta=eta, k_eta=k_eta, q=q,
-                           v_next_pred=v_next_pred, condition=p.condition)
-
-    def sample_feasible(self, x: np.ndarray, rng: np.random.Generator, tries: int = 64) -> np.ndarray | None:
-        """A command drawn uniformly from the commands in the box that meet the CLF condition at ``x``.
-
-        Rejection sampling against the condition's quadratic model q(u) = u'Hu + 2h'u + c
-        (:meth:`condition_model` at the box centre, cheap to evaluate on many draws): ``tries``
-        uniform draws on the box, and where none of them passes and H is positive definite (the
-        set is then an ellipsoid, which near the target can be a tiny part of the box), ``tries``
-        uniform draws on that ellipsoid that fall in the box. The draws the model accepts are
-        checked with the exact condition (:meth:`feasible_mask`) in their random order; the first
-        that meets it is returned, or None when none does.
-        """
-        m, tries = self.system.m, int(tries)
-        con = self.condition_model(x, 0.5 * (self._lo + self._hi))
-
-        def accepted(U: np.ndarray) -> np.ndarray:
-            with np.errstate(over="ignore", invalid="ignore"):
-                q = np.einsum("ij,jk,ik->i", U, con.H, U) + 2.0 * (U @ con.h) + con.c
-            return U[q <= 0.0]
-
-        U = accepted(rng.uniform(self._lo, self._hi, size=(tries, m)))
-        if not len(U):
-            U = con.ellipsoid_draws(rng, tries)
-            U = accepted(U[np.all((self._lo <= U) & (self._hi >= U), axis=1)]) if U is not None else U
-        for start in range(0, 0 if U is None else len(U), 4):
-            ok = np.flatnonzero(self.feasible_mask(x, U[start:start + 4]))
-            if ok.size:
-                return U[start + ok[0]].copy()
-        return None
-
-    # ----------------------------------------------------------------- sampled condition
-    def error_near(self, x: np.ndarray, x_new: np.ndarray) -> np.ndarray:
-        """e(x_new) on the branch of x (:meth:`SampledCondition.error_near`)."""
-        return self.sampled.error_near(x, x_new)
-
-    def sampled_constraint(
-        self, e0: np.ndarray, G: np.ndarray, V: float, eta: float, *, like: QuadraticConstraint | None = None,
-        PG: np.ndarray | None = None,
-    ) -> QuadraticConstraint:
-        """The sampled condition for the affine prediction e0 + G u (:meth:`SampledCondition.affine_constraint`)."""
-        return self.sampled.affine_constraint(e0, G, V, eta, like=like, PG=PG)
+    def _fit(self, x: np.ndarray, u: np.ndarray, x_next: np.ndarray, x_pred: np.ndarray, V: float,
+             memory: float) -> float:
+        """The learned model's fit of one transition, compiled where the filter's step is."""
+        if self.kernel is not None:
+            try:
+                xs, us, xn, xp = (_plain(np.asarray(a, dtype=np.float64)) for a in (x, u, x_next, x_pred))
+            except (TypeError, ValueError):
+                return math.nan
+            if xs.shape == xn.shape == xp.shape == self._shape_x and us.shape == self._shape_u:
+                return self.kernel.observe(self.mismatch.M, xs, us, xn, xp, 1.0 - 1.0 / memory, PRIOR)
+        return self.mismatch.update(x, u, x_next, x_pred, V, memory)
 
     def observe(self, x_next: np.ndarray) -> ObserveResult:
         """Feed the state the plant reached after the last :meth:`filter`; updates k_eta.
@@ -465,25 +443,42 @@ class CLFQPFilter:
         if self._last is None:
             raise FilterError("observe() needs a filter() call first in this episode")
         x_next = as_vector("x_next", x_next, self.system.n)
-        x, u, V, eta, x_pred = self._last
-        k_new, V_next, V_pred, mismatch = self.adapt_after(x, u, V, x_pred, self.k_eta, x_next)
+        x, u, V, eta, x_pred, v_model, offset = self._last
+        got = self.adapt_after(x, u, V, x_pred, self.k_eta, x_next, v_model=v_model, offset=offset)
         with self._lock:
-            self.k_eta = k_new
+            self.k_eta = got.k_eta
             self._last = None
         return ObserveResult(
-            V=V, V_next=V_next, V_pred=V_pred, mismatch=mismatch, violated=violates(V, V_next, eta, self.dt),
-            rose=V_next > V, k_eta=k_new, eta=eta_of(k_new, self._params.eta0),
+            V=V, V_next=got.V_next, V_pred=got.V_pred, mismatch=got.mismatch,
+            violated=violates(V, got.V_next, eta, self.dt), rose=got.V_next > V, k_eta=got.k_eta,
+            eta=eta_of(got.k_eta, self._params.eta0), V_model=got.V_model, innovation=got.innovation,
         )
 
-    def adapt_after(self, x, u, V, x_pred, k_eta, x_next) -> tuple[float, float, float, float]:
-        """k_eta's update once the plant went from x (V) to ``x_next`` under u, with ``x_pred`` the
-        nominal prediction (None: predicted here): (k_new, V_next, V_pred, mismatch). No state."""
+    def adapt_after(self, x: np.ndarray, u: np.ndarray, V: float, x_pred: np.ndarray | None, k_eta: float,
+                    x_next: np.ndarray, *, v_model: float = math.nan,
+                    offset: np.ndarray | None = None) -> _Adapted:
+        """What ``observe()`` does once the plant went from x (V) to ``x_next`` under u: the learned
+        model fits the step (``params.model == "learned"``), and k_eta moves by the mismatch between
+        the measured V and the filter's own prediction (``v_model``, or the nominal prediction
+        ``x_pred`` plus ``offset``, the learned correction's a + B u; None: predicted here). No
+        episode state changes."""
         p = self._params
         x_pred = self.system.step(x, u, self.dt, nominal=True) if x_pred is None else x_pred
         V_next, V_pred = self.value(x_next), self.value(x_pred)
-        mismatch = (V_next - V_pred) / self.dt
-        return adapt_k_eta(k_eta, mismatch, V, eta0=p.eta0, omega_eta=p.omega_eta, eps=p.eps, dt=self.dt,
-                           k_min=p.k_eta_min, k_max=p.k_eta_max), V_next, V_pred, mismatch
+        if offset is None:
+            V_model = V_pred
+        elif not math.isfinite(v_model):
+            e = self.sampled.error_near(x, x_pred) + offset
+            V_model = float(e @ self.clf.P @ e)
+        else:
+            V_model = v_model
+        innovation = math.nan
+        if p.model == "learned":
+            innovation = math.sqrt(self._fit(x, u, x_next, x_pred, V, p.memory))
+        mismatch = (V_next - V_model) / self.dt
+        k_new = adapt_k_eta(k_eta, mismatch, V, eta0=p.eta0, omega_eta=p.omega_eta, eps=p.eps, dt=self.dt,
+                            k_min=p.k_eta_min, k_max=p.k_eta_max)
+        return _Adapted(k_new, V_next, V_pred, mismatch, V_model, innovation)
 
 
 __all__ = [

@@ -73,9 +73,9 @@ OK, PYTHON = 0, 1
 #: magnitude: there the Python path's checks raise or sanitise, and its float operations can raise
 #: OverflowError (its fallbacks) where numba's cannot.
 LARGE = 1e100
-#: the output row's scalar fields, then u (m) and x_pred (n)
+#: the output row's scalar fields, then u (m), x_pred (n) and the learned correction's offset a + B u (k)
 OUT_FIELDS = ("status", "iterations", "clipped", "slack", "multiplier", "V", "Lf", "vdot_pred", "vdot_rl",
-              "v_next_pred", "eta")
+              "v_next_pred", "eta", "margin", "model", "correction")
 N_OUT = len(OUT_FIELDS)
 HEAD = 8  # entries of C before lo
 EPS = 2.220446049250313e-16  # sys.float_info.epsilon
@@ -679,9 +679,31 @@ def _solve_affine(ub, a, b, lo, hi, w, k_eps, u, bps):
     return (viol if viol > 0.0 else 0.0), lam
 
 
+@_jit_nz
+def _add_offset(ca, cB, u, e):
+    """e += a + B u (the learned correction at u)."""
+    k, m = cB.shape
+    for i in range(k):
+        s = ca[i]
+        for j in range(m):
+            s += cB[i, j] * u[j]
+        e[i] += s
+
+
+@_jit_nz
+def _robust(target, margin):
+    """``mismatch.robust_target``: the target tightened by the margin."""
+    if not margin > 0.0:
+        return target
+    r = math.sqrt(target if target > 0.0 else 0.0) - margin
+    return r * r if r > 0.0 else -(r * r)
+
+
 @_jit
-def _settle(kind, mp, P, dt, x, e_x, Je, u, e_pred, PG, target, tol, lo, hi, u_s, x_s, e_s, grad, S):
-    """``SampledCondition._settle``: 0 iterate on, 1 keep u, 2 moved to u_s (x_s, e_s its prediction)."""
+def _settle(kind, mp, P, dt, x, e_x, Je, u, e_pred, PG, target, tol, lo, hi, u_s, x_s, e_s, grad, S, learned, ca,
+            cB):
+    """``SampledCondition._settle``: 0 iterate on, 1 keep u, 2 moved to u_s (x_s, e_s its prediction;
+    ``learned``: corrected by a + B u)."""
     k, m = PG.shape
     excess = _quad(P, e_pred) - target
     g2 = 0.0
@@ -700,15 +722,18 @@ def _settle(kind, mp, P, dt, x, e_x, Je, u, e_pred, PG, target, tol, lo, hi, u_s
         u_s[j] = _clip(u[j] - step * grad[j], lo[j], hi[j])
     _step(kind, mp, x, u_s, dt, x_s, S)
     _err_near(e_x, Je, x, x_s, e_s)
+    if learned:
+        _add_offset(ca, cB, u_s, e_s)
     if _quad(P, e_s) > target:
         return 0
     return 2
 
 
 @_jit
-def _sensitivity(kind, mp, P, dt, fd, x, Je, u_ref, x_pred, G, PG, H, cols, u_j, x_j, S):
-    """G = de_pred/du at u_ref by forward differences (``SampledCondition.predict_jacobian``),
-    PG = P G and H = G'PG / dt into the arrays; False where H exceeds :data:`LARGE`."""
+def _sensitivity(kind, mp, P, dt, fd, x, Je, u_ref, x_pred, G, PG, H, cols, u_j, x_j, S, learned, cB):
+    """G = de_pred/du at u_ref by forward differences (``SampledCondition.predict_jacobian``), plus
+    the learned correction's B where ``learned``, PG = P G and H = G'PG / dt into the arrays; False
+    where H exceeds :data:`LARGE`."""
     k, n = Je.shape
     m = u_ref.shape[0]
     for j in range(m):
@@ -722,7 +747,7 @@ def _sensitivity(kind, mp, P, dt, fd, x, Je, u_ref, x_pred, G, PG, H, cols, u_j,
             s = 0.0
             for r in range(n):
                 s += Je[i, r] * cols[r, j]
-            G[i, j] = s
+            G[i, j] = s + cB[i, j] if learned else s
     for i in range(k):
         for j in range(m):
             s = 0.0
@@ -741,26 +766,30 @@ def _sensitivity(kind, mp, P, dt, fd, x, Je, u_ref, x_pred, G, PG, H, cols, u_j,
 
 
 @_jit
-def _sampled(kind, mp, P, dt, utol, fd, x, e_x, Je, V, eta, ub, w, k_eps, lo, hi, u, x_pred, W):
-    """``SampledCondition._solve_rk4``: u and x_pred into the arrays; returns
-    (status, iterations, slack, lambda, v_next_pred). W: the workspace (:func:`workspace`)."""
+def _sampled(kind, mp, P, dt, utol, fd, x, e_x, Je, V, eta, ub, w, k_eps, lo, hi, u, x_pred, W, learned, ca, cB,
+             margin):
+    """``SampledCondition._solve_rk4``: u and x_pred (the nominal prediction) into the arrays; returns
+    (status, iterations, slack, lambda, v_next_pred). W: the workspace (:func:`workspace`);
+    ``learned``: the prediction corrected by a + B u; ``margin``: the condition's tightening."""
     k = Je.shape[0]
     m = ub.shape[0]
-    Sn, Sk, Sm, Smm, Si, Snm, Skm, _, _ = W
+    Sn, Sk, Sm, Smm, Si, Snm, Skm, _, _, _, _, _, _ = W
     S = Sn[0:5]
-    decay = math.exp(-eta * dt)
-    target = decay * V
+    target = _robust(math.exp(-eta * dt) * V, margin)
     u_ref, e_pred, e0 = Sm[16], Sk[1], Sk[2]
     for j in range(m):
         u_ref[j] = _clip(ub[j], lo[j], hi[j])
     _step(kind, mp, x, u_ref, dt, x_pred, S)
     _err_near(e_x, Je, x, x_pred, e_pred)
+    if learned:
+        _add_offset(ca, cB, u_ref, e_pred)
     v_ref = _quad(P, e_pred)
     if v_ref <= target:
         u[:] = u_ref
         return OK, 1, 0.0, 0.0, v_ref
     G, PG, H = Skm[0], Skm[1], Smm[4]
-    if not _sensitivity(kind, mp, P, dt, fd, x, Je, u_ref, x_pred, G, PG, H, Snm[1], Sm[17], Sn[5], S):
+    if not _sensitivity(kind, mp, P, dt, fd, x, Je, u_ref, x_pred, G, PG, H, Snm[1], Sm[17], Sn[5], S, learned,
+                        cB):
         return PYTHON, 0, 0.0, 0.0, 0.0
     d, V_eig = Sm[20], Smm[5]
     diagonal, pd, abs_sum = _curvature(H, d, V_eig, Smm[3])
@@ -778,7 +807,7 @@ def _sampled(kind, mp, P, dt, utol, fd, x, e_x, Je, V, eta, ub, w, k_eps, lo, hi
             for i in range(k):
                 s += e0[i] * PG[i, j]
             h[j] = s / dt
-        c = (_quad(P, e0) - decay * V) / dt
+        c = (_quad(P, e0) - target) / dt
         if not abs(c) < LARGE:
             return PYTHON, 0, 0.0, 0.0, 0.0
         status, slack, lam = _solve_sampled(ub, H, h, c, diagonal, pd, abs_sum, d, V_eig, lo, hi, w, k_eps, hint, u,
@@ -787,6 +816,8 @@ def _sampled(kind, mp, P, dt, utol, fd, x, e_x, Je, V, eta, ub, w, k_eps, lo, hi
             return status, 0, 0.0, 0.0, 0.0
         _step(kind, mp, x, u, dt, x_pred, S)
         _err_near(e_x, Je, x, x_pred, e_pred)
+        if learned:
+            _add_offset(ca, cB, u, e_pred)
         moved = 0.0
         for j in range(m):
             moved = max(moved, abs(u[j] - u_ref[j]))
@@ -794,7 +825,7 @@ def _sampled(kind, mp, P, dt, utol, fd, x, e_x, Je, V, eta, ub, w, k_eps, lo, hi
             break
         if 0.0 < lam < k_eps:
             settled = _settle(kind, mp, P, dt, x, e_x, Je, u, e_pred, PG, target, utol, lo, hi, u_s, x_s, e_s,
-                              Sm[21], S)
+                              Sm[21], S, learned, ca, cB)
             if settled == 2:
                 u[:] = u_s
                 x_pred[:] = x_s
@@ -813,7 +844,7 @@ def _linearise(kind, mp, P, x, e, Je, Lg, W):
     is beyond :data:`LARGE` or not finite)."""
     k, n = Je.shape
     m = Lg.shape[0]
-    Sn, Sk, Sm, _, _, Snm, _, _, _ = W
+    Sn, Sk, Sm, _, _, Snm, _, _, _, _, _, _, _ = W
     f, g, zero, grad_e, grad_x = Sn[7], Snm[0], Sm[15], Sk[4], Sn[8]
     zero[:] = 0.0
     _error(kind, x, e, Je)
@@ -855,26 +886,270 @@ def _beyond(a):
     return out
 
 
+# ----------------------------------------------------------------------------- the learned mismatch model
+#: Layout of a mismatch model's state ``M`` (float64, :mod:`sacclf_core.safety.mismatch`): a header
+#: [p, k, m, q, r, n_eff, sigma2, n_sigma, updates], the q rows of de/dx g that are features, then
+#: W (k, p), the Cholesky factor L (p, p) of the information matrix, the information matrix (p, p)
+#: and the moment matrix (p, k), each row-major.
+MM_HEAD = 9
+#: the floor added to V in the residual's scale s(x)^2 = V(e(x)) + MM_V0 (V's units)
+MM_V0 = 1e-8
+#: normalised innovations the noise estimate needs before the model acts (an effective count)
+MM_MIN_SIGMA = 10.0
+
+
+@_jit_nz
+def _mm_parts(M):
+    """The views of ``M``: (rows (q), W (k, p), L (p, p), information (p, p), moments (p, k))."""
+    p, k, q = int(M[0]), int(M[1]), int(M[3])
+    o = MM_HEAD
+    rows = M[o:o + q]
+    o += q
+    W = M[o:o + k * p].reshape((k, p))
+    o += k * p
+    L = M[o:o + p * p].reshape((p, p))
+    o += p * p
+    Lam = M[o:o + p * p].reshape((p, p))
+    o += p * p
+    Mom = M[o:o + p * k].reshape((p, k))
+    return rows, W, L, Lam, Mom
+
+
+@_jit
+def _mm_features(kind, mp, dt, fd, x, e, Je, rows, phi0, Phi1, u0, xb, xj, cols, S):
+    """The built-in feature family at x: phi0 = [1, e, 0 (q)] and Phi1, zero but for its last q rows,
+    G0[rows] with G0 = de/dx dF(x, 0)/du the nominal step's sensitivity to the command at u = 0 (by
+    forward differences with steps ``fd``), so that psi(x, u) = phi0 + Phi1 u = [1, e, (G0 u)[rows]].
+    Scratch: u0 (m), xb, xj (n), cols (n, m), S (5, n)."""
+    k, n = Je.shape
+    m = u0.shape[0]
+    q = rows.shape[0]
+    phi0[0] = 1.0
+    for i in range(k):
+        phi0[1 + i] = e[i]
+    for a in range(q):
+        phi0[1 + k + a] = 0.0
+    Phi1[:, :] = 0.0
+    u0[:] = 0.0
+    _step(kind, mp, x, u0, dt, xb, S)
+    for j in range(m):
+        u0[:] = 0.0
+        u0[j] = fd[j]
+        _step(kind, mp, x, u0, dt, xj, S)
+        for i in range(n):
+            cols[i, j] = (xj[i] - xb[i]) / fd[j]
+    for a in range(q):
+        i = int(rows[a])
+        for j in range(m):
+            s = 0.0
+            for r in range(n):
+                s += Je[i, r] * cols[r, j]
+            Phi1[1 + k + a, j] = s
+
+
+@_jit
+def _mm_correct(M, phi0, Phi1, s2, umax, learn, kappa, bound_p, a, B, y, col):
+    """The correction at x: its offset ``a`` (k) and input matrix ``B`` (k, m), so that the corrected
+    prediction of e(x_next) is the nominal one plus a + B u, and the margin in sqrt(V) units.
+
+    The learned model acts (``learn``) once its noise estimate has :data:`MM_MIN_SIGMA` samples. Its margin is
+    kappa sigma s(x) sqrt(1 + w^2), with w = |L^-1 psi(x, u)| bounded over the box (``umax``: the
+    largest |u_j| in it) by the triangle inequality. With a bound (``bound_p`` >= 0, in sqrt(V)
+    units), the nominal model and the bound are used where the learned margin is not smaller.
+
+    Returns (margin, kind): kind 0 nominal model without margin, 1 learned model, 2 nominal model
+    with the bound's margin. Scratch: y, col (p)."""
+    p, k, m = int(M[0]), int(M[1]), int(M[2])
+    for i in range(k):
+        a[i] = 0.0
+        for j in range(m):
+            B[i, j] = 0.0
+    learned = learn and M[7] >= MM_MIN_SIGMA
+    m_l = math.inf
+    if learned:
+        _, W, L, _, _ = _mm_parts(M)
+        _forward(L, p, phi0, y)
+        s = 0.0
+        for i in range(p):
+            s += y[i] * y[i]
+        w = math.sqrt(s)
+        for j in range(m):
+            for i in range(p):
+                col[i] = Phi1[i, j]
+            _forward(L, p, col, y)
+            s = 0.0
+            for i in range(p):
+                s += y[i] * y[i]
+            w += umax[j] * math.sqrt(s)
+        m_l = kappa * math.sqrt(M[6] * s2 * (1.0 + w * w))
+    if bound_p >= 0.0 and not m_l < bound_p:
+        return bound_p, 2
+    if not learned:
+        return 0.0, 0
+    for i in range(k):
+        s = 0.0
+        for c in range(p):
+            s += W[i, c] * phi0[c]
+        a[i] = s
+        for j in range(m):
+            s = 0.0
+            for c in range(p):
+                s += W[i, c] * Phi1[c, j]
+            B[i, j] = s
+    return m_l, 1
+
+
+@_jit
+def _mm_update(M, psi, rho, s2, lam, prior, P, y, col, sol):
+    """One transition into the model: psi (p) its features, rho (k) the nominal model's one-step
+    error of e(x_next), s2 its scale s(x)^2. Information form with forgetting towards the prior,
+
+        Lambda <- lam Lambda + (1 - lam) prior I + psi psi' / s2,   Mom <- lam Mom + psi rho' / s2,
+
+    then W' = Lambda^-1 Mom (Cholesky), and, once the model has seen p transitions, the noise
+    estimate sigma^2 <- the forgetting mean of |nu|_P^2 / (s2 (1 + |L^-1 psi|^2)), nu = rho - W psi
+    the innovation before the update. Returns |nu|_P^2 / s2. Scratch: y, col, sol (p)."""
+    p, k = int(M[0]), int(M[1])
+    _, W, L, Lam, Mom = _mm_parts(M)
+    nu2 = 0.0
+    for i in range(k):
+        s = 0.0
+        for c in range(p):
+            s += W[i, c] * psi[c]
+        col[i] = rho[i] - s  # the innovation nu (col holds p >= k entries)
+    for i in range(k):
+        s = 0.0
+        for j in range(k):
+            s += P[i, j] * col[j]
+        nu2 += col[i] * s
+    _forward(L, p, psi, y)
+    w2 = 0.0
+    for i in range(p):
+        w2 += y[i] * y[i]
+    if M[5] >= p:  # the noise estimate starts once the fit is determined
+        z2 = nu2 / (s2 * (1.0 + w2))
+        n_old = M[7]
+        M[7] = lam * n_old + 1.0
+        M[6] = (lam * n_old * M[6] + z2) / M[7]
+    M[5] = lam * M[5] + 1.0
+    for i in range(p):
+        for j in range(p):
+            Lam[i, j] = lam * Lam[i, j] + psi[i] * psi[j] / s2
+        Lam[i, i] += (1.0 - lam) * prior
+        for c in range(k):
+            Mom[i, c] = lam * Mom[i, c] + psi[i] * rho[c] / s2
+    if not _cholesky(Lam, p, L):  # not reached: the prior keeps it positive definite
+        return math.nan
+    for c in range(k):
+        for i in range(p):
+            col[i] = Mom[i, c]
+        _cho_solve(L, p, col, sol)
+        for i in range(p):
+            W[c, i] = sol[i]
+    M[8] += 1.0
+    return nu2 / s2
+
+
+@_jit
+def mismatch_correction(M, phi0, Phi1, s2, umax, learn, kappa, bound_p, out):
+    """:func:`_mm_correct` for the Python path: out = [margin, kind, a (k), B (k*m, row-major)]."""
+    p, k, m = int(M[0]), int(M[1]), int(M[2])
+    a = np.empty(k)
+    B = np.empty((k, m))
+    margin, kind = _mm_correct(M, phi0, Phi1, s2, umax, learn, kappa, bound_p, a, B, np.empty(p), np.empty(p))
+    out[0], out[1] = margin, kind
+    out[2:2 + k] = a
+    for i in range(k):
+        for j in range(m):
+            out[2 + k + i * m + j] = B[i, j]
+
+
+@_jit
+def mismatch_update(M, psi, rho, s2, lam, prior, P):
+    """:func:`_mm_update` for the Python path (features computed there); returns |nu|_P^2 / s2."""
+    p = int(M[0])
+    return _mm_update(M, psi, rho, s2, lam, prior, P, np.empty(p), np.empty(max(p, int(M[1]))), np.empty(p))
+
+
 # ----------------------------------------------------------------------------- one row, many rows
 @_jit_nz
 def workspace(C):
     """The scratch arrays of :func:`_row` for the constants C, allocated once per call or batch:
     (S_n (10, n), S_k (6, k), S_m (24, m), S_mm (6, m, m), S_i (2, m) int, S_nm (2, n, m),
-    S_km (2, k, m), de/dx (k, n), breakpoints (2m + 1)) and P (k, k). Each function takes fixed rows of them."""
+    S_km (2, k, m), de/dx (k, n), breakpoints (2m + 1), the learned model's S_p (4, 1 + 2k),
+    Phi1 (1 + 2k, m), B (k, m) and S_g (2, m)) and P (k, k). Each function takes fixed rows of them."""
     n, m, k = int(C[1]), int(C[2]), int(C[3])
     o = HEAD + 5 * m
     P = np.empty((k, k))
     for i in range(k):
         for j in range(k):
             P[i, j] = C[o + i * k + j]
+    pm = 1 + 2 * k
     return (np.empty((10, n)), np.empty((6, k)), np.empty((24, m)), np.empty((6, m, m)), np.zeros((2, m), np.int64),
-            np.empty((2, n, m)), np.empty((2, k, m)), np.empty((k, n)), np.empty(2 * m + 1)), P
+            np.empty((2, n, m)), np.empty((2, k, m)), np.empty((k, n)), np.empty(2 * m + 1), np.empty((4, pm)),
+            np.empty((pm, m)), np.empty((k, m)), np.empty((2, m))), P
 
 
 @_jit_nz
-def _row(C, P, W, x, u_rl, u_prev, k_eta, eta0, beta, k_eps, sampled, out):
-    """One filter step into ``out`` (:data:`OUT_FIELDS`, u, x_pred): what ``CLFQPFilter.filter``
-    computes between its input checks and its result. P and W from :func:`workspace`."""
+def _model(C, M, W, x, e, Je, V, learn, kappa, bound_p):
+    """The learned correction and the margin at x (e and de/dx from :func:`_linearise`): a into
+    S_k[5], B into W[11]; returns (status, margin, kind) with kind as
+    ``_mm_correct``'s. PYTHON: M is not of the built-in feature family for these constants."""
+    k, m = int(C[3]), int(C[2])
+    if int(M[1]) != k or int(M[2]) != m or int(M[4]) != 0 or int(M[0]) != 1 + k + int(M[3]):
+        return PYTHON, 0.0, 0
+    Sp, Phi1, cB, Sg = W[9], W[10], W[11], W[12]
+    umax = Sg[0]
+    o = HEAD
+    for j in range(m):
+        a_lo, a_hi = abs(C[o + j]), abs(C[o + m + j])
+        umax[j] = a_hi if a_hi > a_lo else a_lo
+    rows = M[MM_HEAD:MM_HEAD + int(M[3])]
+    _features_at(C, x, e, Je, rows, Sp[0], Phi1, W)
+    margin, kind = _mm_correct(M, Sp[0], Phi1, V + MM_V0, umax, learn, kappa, bound_p, W[1][5], cB, Sp[1], Sp[2])
+    return OK, margin, kind
+
+
+@_jit
+def _features_at(C, x, e, Je, rows, phi0, Phi1, W):
+    """:func:`_mm_features` with the constants' model, dt and difference steps (scratch from W)."""
+    m, k, n_par = int(C[2]), int(C[3]), int(C[6])
+    o = HEAD + 5 * m
+    _mm_features(int(C[0]), C[o + k * k:o + k * k + n_par], C[4], C[HEAD + 4 * m:HEAD + 5 * m], x, e, Je, rows, phi0,
+                 Phi1, W[2][22], W[0][5], W[0][6], W[5][1], W[0][0:5])
+
+
+@_jit_nz
+def _corrected(P, e, Lf, Lg, ca, cB, V, dt, margin, kind, Lg_c):
+    """``Linearisation.corrected``: L_gV of the corrected model into Lg_c; returns (L_fV, tightening)."""
+    k, m = cB.shape
+    if kind == 0:
+        for j in range(m):
+            Lg_c[j] = Lg[j]
+        return Lf, 0.0
+    sa = 0.0
+    for i in range(k):
+        g = 0.0
+        for r in range(k):
+            g += 2.0 * P[i, r] * e[r]
+        sa += g * ca[i]
+    Lf_c = Lf + sa / dt
+    for j in range(m):
+        sb = 0.0
+        for i in range(k):
+            g = 0.0
+            for r in range(k):
+                g += 2.0 * P[i, r] * e[r]
+            sb += g * cB[i, j]
+        Lg_c[j] = Lg[j] + sb / dt
+    return Lf_c, 2.0 * math.sqrt(V if V > 0.0 else 0.0) * margin / dt
+
+
+@_jit_nz
+def _row(C, P, W, x, u_rl, u_prev, k_eta, eta0, beta, k_eps, sampled, M, learn, kappa, bound_p, out):
+    """One filter step into ``out`` (:data:`OUT_FIELDS`, u, x_pred, the correction's offset): what
+    ``CLFQPFilter.filter`` computes between its input checks and its result. P and W from
+    :func:`workspace`; M the learned model (``learn``: it may act; ``kappa``, ``bound_p`` its margin's)."""
     kind, n, m, k = int(C[0]), int(C[1]), int(C[2]), int(C[3])
     dt, utol, n_par = C[4], C[5], int(C[6])
     o = HEAD
@@ -882,14 +1157,23 @@ def _row(C, P, W, x, u_rl, u_prev, k_eta, eta0, beta, k_eps, sampled, out):
         C[o + 4 * m:o + 5 * m]
     o += 5 * m
     mp = C[o + k * k:o + k * k + n_par]
-    u, x_pred = out[N_OUT:N_OUT + m], out[N_OUT + m:N_OUT + m + n]
+    u, x_pred, offset = out[N_OUT:N_OUT + m], out[N_OUT + m:N_OUT + m + n], out[N_OUT + m + n:N_OUT + m + n + k]
     out[:N_OUT] = 0.0
     x_pred[:] = math.nan
+    offset[:] = math.nan
     e, Je, Lg = W[1][0], W[7], W[2][13]
     V, Lf, big = _linearise(kind, mp, P, x, e, Je, Lg, W)
     if big or _beyond(u_rl) or _beyond(u_prev):
         out[0] = PYTHON
         return
+    margin, corr = 0.0, 0
+    if learn or bound_p >= 0.0:
+        status, margin, corr = _model(C, M, W, x, e, Je, V, learn, kappa, bound_p)
+        if status != OK:
+            out[0] = status
+            return
+    ca, cB, Lg_c = W[1][5], W[11], W[12][1]
+    Lf_c, tight = _corrected(P, e, Lf, Lg, ca, cB, V, dt, margin, corr, Lg_c)
     eta = eta0 * (1.0 + k_eta)
     w = 1.0 + beta
     ub = W[2][14]
@@ -898,12 +1182,12 @@ def _row(C, P, W, x, u_rl, u_prev, k_eta, eta0, beta, k_eps, sampled, out):
     iterations, v_next = 1, math.nan
     if sampled:
         status, iterations, slack, lam, v_next = _sampled(kind, mp, P, dt, utol, fd, x, e, Je, V, eta, ub, w, k_eps,
-                                                           lo, hi, u, x_pred, W)
+                                                           lo, hi, u, x_pred, W, corr == 1, ca, cB, margin)
         if status != OK:
             out[0] = status
             return
     else:
-        slack, lam = _solve_affine(ub, Lg, Lf + eta * V, lo, hi, w, k_eps, u, W[8])
+        slack, lam = _solve_affine(ub, Lg_c, Lf_c + eta * V + tight, lo, hi, w, k_eps, u, W[8])
     # check_into_box
     if not (0.0 <= slack < math.inf and math.isfinite(lam)):
         out[0] = PYTHON
@@ -921,35 +1205,44 @@ def _row(C, P, W, x, u_rl, u_prev, k_eta, eta0, beta, k_eps, sampled, out):
         x_pred[:] = math.nan
     du = dr = 0.0
     for j in range(m):
-        du += Lg[j] * u[j]
-        dr += Lg[j] * u_rl[j]
+        du += Lg_c[j] * u[j]
+        dr += Lg_c[j] * u_rl[j]
+    size = 0.0
+    if corr == 1:
+        offset[:] = 0.0
+        _add_offset(ca, cB, u, offset)
+        size = math.sqrt(_quad(P, offset))
     out[1], out[2], out[3], out[4], out[5] = iterations, 1.0 if clipped else 0.0, slack, lam, V
-    out[6], out[7], out[8], out[9], out[10] = Lf, Lf + du, Lf + dr, v_next, eta
+    out[6], out[7], out[8], out[9], out[10] = Lf_c, Lf_c + du, Lf_c + dr, v_next, eta
+    out[11], out[12], out[13] = margin, corr, size
 
 
 @_jit_nz
-def filter_one(C, x, u_rl, u_prev, k_eta, eta0, beta, k_eps, sampled, out):
+def filter_one(C, x, u_rl, u_prev, k_eta, eta0, beta, k_eps, sampled, M, learn, kappa, bound_p, out):
     """One step (:func:`_row`) into the row ``out``."""
     W, P = workspace(C)
-    _row(C, P, W, x, u_rl, u_prev, k_eta, eta0, beta, k_eps, sampled, out)
+    _row(C, P, W, x, u_rl, u_prev, k_eta, eta0, beta, k_eps, sampled, M, learn, kappa, bound_p, out)
 
 
 @_jit_nz
-def filter_rows(C, X, U_rl, U_prev, K_eta, eta0, beta, k_eps, sampled, COLS, U, X_pred):
+def filter_rows(C, X, U_rl, U_prev, K_eta, eta0, beta, k_eps, sampled, M, learn, kappa, bound_p, COLS, U, X_pred,
+                OFF):
     """:func:`_row` for each row of X (N, n), U_rl and U_prev (N, m), K_eta (N,), its output row
     spread over COLS (N_OUT, N), one contiguous row per scalar of :data:`OUT_FIELDS`, U (N, m), the
-    commands, and X_pred (N, n): the batch's result arrays as they stand, with no copy or gather.
+    commands, X_pred (N, n) and OFF (N, k), the learned correction's offsets: the batch's result
+    arrays as they stand, with no copy or gather. Every row uses the one learned model M.
 
     A row whose k_eta is not finite is handed back too (``filter()``'s own k_eta is always finite;
     the batch's comes from the caller, and ``filter_batch`` raises for it). Returns how many rows
     were handed back (status not ``OK``)."""
     W, P = workspace(C)
-    m, n = U.shape[1], X_pred.shape[1]
-    out = np.empty(N_OUT + m + n)
+    m, n, k = U.shape[1], X_pred.shape[1], OFF.shape[1]
+    out = np.empty(N_OUT + m + n + k)
     back = 0
     for i in range(X.shape[0]):
         if math.isfinite(K_eta[i]):
-            _row(C, P, W, X[i], U_rl[i], U_prev[i], K_eta[i], eta0, beta, k_eps, sampled, out)
+            _row(C, P, W, X[i], U_rl[i], U_prev[i], K_eta[i], eta0, beta, k_eps, sampled, M, learn, kappa, bound_p,
+                 out)
         else:
             out[0] = PYTHON
         back += out[0] != OK
@@ -959,11 +1252,13 @@ def filter_rows(C, X, U_rl, U_prev, K_eta, eta0, beta, k_eps, sampled, COLS, U, 
             U[i, j] = out[N_OUT + j]
         for j in range(n):
             X_pred[i, j] = out[N_OUT + m + j]
+        for j in range(k):
+            OFF[i, j] = out[N_OUT + m + n + j]
     return back
 
 
 @_jit
-def condition_model(C, x, u0, k_eta, eta0, sampled, out):
+def condition_model(C, x, u0, k_eta, eta0, sampled, M, learn, kappa, bound_p, out):
     """``CLFQPFilter.condition_model``: q(u) = u'Hu + 2h'u + c at ``x``, the sampled condition's built
     at ``u0`` (``SampledCondition.constraint``), into out = [status, c, h (m), H (m*m, row-major)]."""
     W, P = workspace(C)
@@ -971,25 +1266,36 @@ def condition_model(C, x, u0, k_eta, eta0, sampled, out):
     dt, n_par = C[4], int(C[6])
     o = HEAD + 5 * m
     mp, fd = C[o + k * k:o + k * k + n_par], C[HEAD + 4 * m:HEAD + 5 * m]
-    Sn, Sk, Sm, _, _, Snm, Skm, Je, _ = W
+    Sn, Sk, Sm, _, _, Snm, Skm, Je, _, _, _, _, _ = W
     e, Lg = Sk[0], Sm[13]
     V, Lf, big = _linearise(kind, mp, P, x, e, Je, Lg, W)
     out[:] = 0.0
     if big or _beyond(u0):
         out[0] = PYTHON
         return
+    margin, corr = 0.0, 0
+    if learn or bound_p >= 0.0:
+        status, margin, corr = _model(C, M, W, x, e, Je, V, learn, kappa, bound_p)
+        if status != OK:
+            out[0] = status
+            return
+    ca, cB, Lg_c = Sk[5], W[11], W[12][1]
     eta = eta0 * (1.0 + k_eta)
     h, H = out[2:2 + m], out[2 + m:2 + m + m * m].reshape((m, m))
     if not sampled:
+        Lf_c, tight = _corrected(P, e, Lf, Lg, ca, cB, V, dt, margin, corr, Lg_c)
         for j in range(m):
-            h[j] = 0.5 * Lg[j]
-        out[1] = Lf + eta * V
+            h[j] = 0.5 * Lg_c[j]
+        out[1] = Lf_c + eta * V + tight
         return
     x_pred, e_pred, e0 = Sn[9], Sk[1], Sk[2]
     _step(kind, mp, x, u0, dt, x_pred, Sn[0:5])
     _err_near(e, Je, x, x_pred, e_pred)
+    if corr == 1:
+        _add_offset(ca, cB, u0, e_pred)
     G, PG = Skm[0], Skm[1]
-    if not _sensitivity(kind, mp, P, dt, fd, x, Je, u0, x_pred, G, PG, H, Snm[1], Sm[17], Sn[5], Sn[0:5]):
+    if not _sensitivity(kind, mp, P, dt, fd, x, Je, u0, x_pred, G, PG, H, Snm[1], Sm[17], Sn[5], Sn[0:5], corr == 1,
+                        cB):
         out[0] = PYTHON
         return
     for i in range(k):
@@ -1002,34 +1308,83 @@ def condition_model(C, x, u0, k_eta, eta0, sampled, out):
         for i in range(k):
             s += e0[i] * PG[i, j]
         h[j] = s / dt
-    out[1] = (_quad(P, e0) - math.exp(-eta * dt) * V) / dt
+    out[1] = (_quad(P, e0) - _robust(math.exp(-eta * dt) * V, margin)) / dt
 
 
 @_jit
-def measure(C, x, u, k_eta, eta0, sampled, out):
+def measure(C, x, u, k_eta, eta0, sampled, M, learn, kappa, bound_p, out):
     """``CLFQPFilter.measure`` (RK4 predictor): out = [status, V, vdot at u, q(u), v_next_pred]."""
     W, P = workspace(C)
     kind, m, k = int(C[0]), int(C[2]), int(C[3])
     dt, n_par = C[4], int(C[6])
     o = HEAD + 5 * m
     mp = C[o + k * k:o + k * k + n_par]
-    Sn, Sk, Sm, _, _, _, _, Je, _ = W
+    Sn, Sk, Sm, _, _, _, _, Je, _, _, _, _, _ = W
     e, Lg = Sk[0], Sm[13]
     V, Lf, big = _linearise(kind, mp, P, x, e, Je, Lg, W)
     out[:] = 0.0
     if big or _beyond(u):
         out[0] = PYTHON
         return
+    margin, corr = 0.0, 0
+    if learn or bound_p >= 0.0:
+        status, margin, corr = _model(C, M, W, x, e, Je, V, learn, kappa, bound_p)
+        if status != OK:
+            out[0] = status
+            return
+    ca, cB, Lg_c = Sk[5], W[11], W[12][1]
+    Lf_c, tight = _corrected(P, e, Lf, Lg, ca, cB, V, dt, margin, corr, Lg_c)
     eta = eta0 * (1.0 + k_eta)
     du = 0.0
     for j in range(m):
-        du += Lg[j] * u[j]
-    out[1], out[2] = V, Lf + du
+        du += Lg_c[j] * u[j]
+    out[1], out[2] = V, Lf_c + du
     if not sampled:
-        out[3], out[4] = Lf + du + eta * V, math.nan
+        out[3], out[4] = Lf_c + du + eta * V + tight, math.nan
         return
     x_pred, e_pred = Sn[9], Sk[1]
     _step(kind, mp, x, u, dt, x_pred, Sn[0:5])
     _err_near(e, Je, x, x_pred, e_pred)
+    if corr == 1:
+        _add_offset(ca, cB, u, e_pred)
     v_pred = _quad(P, e_pred)
-    out[3], out[4] = (v_pred - math.exp(-eta * dt) * V) / dt, v_pred
+    out[3], out[4] = (v_pred - _robust(math.exp(-eta * dt) * V, margin)) / dt, v_pred
+
+
+@_jit
+def mismatch_observe(C, M, x, u, x_next, x_pred, lam, prior):
+    """``MismatchModel.update`` for a compiled model: the transition x -> x_next under u into M, with
+    ``x_pred`` the nominal prediction (NaN: predicted here). Returns |nu|_P^2 / s^2, or NaN where a
+    value is not finite or beyond :data:`LARGE` (nothing fitted)."""
+    W, P = workspace(C)
+    kind, n, m, k = int(C[0]), int(C[1]), int(C[2]), int(C[3])
+    dt, n_par = C[4], int(C[6])
+    o = HEAD + 5 * m
+    mp = C[o + k * k:o + k * k + n_par]
+    Sn, Sk, Sm, _, _, _, _, Je, _, Sp, Phi1, _, _ = W
+    e, Lg = Sk[0], Sm[13]
+    V, _, big = _linearise(kind, mp, P, x, e, Je, Lg, W)
+    if big or _beyond(u) or _beyond(x_next) or int(M[4]) != 0 or int(M[0]) != 1 + k + int(M[3]):
+        return math.nan
+    xp = Sn[9]
+    if math.isnan(x_pred[0]):
+        _step(kind, mp, x, u, dt, xp, Sn[0:5])
+    else:
+        xp[:] = x_pred
+    rho = Sk[3]
+    for i in range(k):
+        s = 0.0
+        for j in range(n):
+            s += Je[i, j] * (x_next[j] - xp[j])
+        rho[i] = s
+    if _beyond(rho):
+        return math.nan
+    rows = M[MM_HEAD:MM_HEAD + int(M[3])]
+    _features_at(C, x, e, Je, rows, Sp[0], Phi1, W)
+    psi = Sp[3]
+    for c in range(int(M[0])):
+        s = Sp[0][c]
+        for j in range(m):
+            s += Phi1[c, j] * u[j]
+        psi[c] = s
+    return _mm_update(M, psi, rho, V + MM_V0, lam, prior, P, Sp[0], Sp[1], Sp[2])

@@ -58,6 +58,11 @@ class StepReport:
             the continuous one).
         fallback: None, or the fallback of :mod:`sacclf_core.safety.guard` the step took.
         fallback_reason: what failed, when ``fallback`` is set.
+        v_next_nominal: V at the nominal model's prediction of the next state (NaN where the step
+            ended the episode, and for the monitor); with the learned model ``v_next_pred`` is the
+            corrected prediction's.
+        margin, model, correction: the condition's tightening (sqrt(V) units), the model it used
+            and the size of the learned correction (``FilterResult``'s fields of the same names).
     """
 
     action_proposed: np.ndarray
@@ -78,6 +83,10 @@ class StepReport:
     v_next_pred: float = math.nan
     fallback: str | None = None
     fallback_reason: str = ""
+    v_next_nominal: float = math.nan
+    margin: float = 0.0
+    model: str = "nominal"
+    correction: float = 0.0
 
     def as_dict(self) -> dict[str, Any]:
         """The report as a plain dict (shallow: arrays are shared)."""

@@ -35,6 +35,11 @@ class FilterResult:
             ``"backend_failed"``, ``"sampled_failed"``, ``"safe_command"``; see
             :mod:`sacclf_core.safety.guard`).
         fallback_reason: what failed, when ``fallback`` is set.
+        margin: the tightening of the condition in sqrt(V) units (0: none; see
+            :func:`~sacclf_core.safety.mismatch.robust_target`).
+        model: the model the condition used, ``"nominal"``, ``"learned"`` (the nominal model plus
+            the learned correction) or ``"bound"`` (the nominal model with the bound's margin).
+        correction: |a + B u|_P, the size of the learned correction at the applied command (sqrt(V) units).
     """
 
     u: np.ndarray
@@ -54,11 +59,15 @@ class FilterResult:
     iterations: int = 1
     fallback: str | None = None
     fallback_reason: str = ""
+    margin: float = 0.0
+    model: str = "nominal"
+    correction: float = 0.0
 
     @classmethod
     def of(cls, u: np.ndarray, u_rl: np.ndarray, slack: float, eta: float, k_eta: float, V: float, vdot_pred: float,
            vdot_rl: float, intervened: bool, multiplier: float, backend: str, solve_time: float, condition: str,
-           v_next_pred: float, iterations: int, fallback: str | None, fallback_reason: str) -> FilterResult:
+           v_next_pred: float, iterations: int, fallback: str | None, fallback_reason: str, margin: float = 0.0,
+           model: str = "nominal", correction: float = 0.0) -> FilterResult:
         """The result with these fields, in their order: the same object as the constructor's, built
         without the frozen dataclass's per-field ``object.__setattr__`` (a few us, the compiled
         filter step's budget)."""
@@ -67,7 +76,8 @@ class FilterResult:
             "u": u, "u_rl": u_rl, "slack": slack, "eta": eta, "k_eta": k_eta, "V": V, "vdot_pred": vdot_pred,
             "vdot_rl": vdot_rl, "intervened": intervened, "multiplier": multiplier, "backend": backend,
             "solve_time": solve_time, "condition": condition, "v_next_pred": v_next_pred, "iterations": iterations,
-            "fallback": fallback, "fallback_reason": fallback_reason})
+            "fallback": fallback, "fallback_reason": fallback_reason, "margin": margin, "model": model,
+            "correction": correction})
         return res
 
 
@@ -79,11 +89,15 @@ class ObserveResult:
         V: V at the start of the step.
         V_next: V measured at the new state.
         V_pred: V at the nominal model's prediction of the new state.
-        mismatch: (V_next - V_pred) / dt.
+        mismatch: (V_next - V_model) / dt, what eta(t)'s adaptation sees.
         violated: the measured V broke the discrete rate (see ``VIOLATION_RTOL``).
         rose: V_next > V.
         k_eta: the gain after the update.
         eta: eta0 (1 + k_eta) after the update.
+        V_model: V at the prediction the filter used (the corrected one with the learned model;
+            ``V_pred`` otherwise).
+        innovation: the learned model's one-step error before it fitted this step, |nu|_P / s(x)
+            (NaN: the model did not fit the step).
     """
 
     V: float
@@ -94,6 +108,8 @@ class ObserveResult:
     rose: bool
     k_eta: float
     eta: float
+    V_model: float = math.nan
+    innovation: float = math.nan
 
 
 
@@ -139,6 +155,9 @@ class BatchResult:
         fallback, fallback_reason: each row's fallback (None) and why, as in ``FilterResult``.
         condition: the condition the batch enforced.
         solve_time: wall time of the whole batch's solves in s.
+        margin, correction: (N,) as ``FilterResult.margin`` and ``FilterResult.correction``.
+        model: (N,) int, the index in ``mismatch.KINDS`` of ``FilterResult.model``.
+        offset: (N, k) the learned correction's a + B u at each row's command (NaN: none).
     """
 
     u: np.ndarray
@@ -159,6 +178,10 @@ class BatchResult:
     fallback_reason: tuple[str, ...]
     condition: str
     solve_time: float
+    margin: np.ndarray | None = None
+    correction: np.ndarray | None = None
+    model: np.ndarray | None = None
+    offset: np.ndarray | None = None
 
     def __len__(self) -> int:
         return self.u.shape[0]
@@ -172,7 +195,13 @@ class BatchResult:
             backend=self.backend[i], solve_time=self.solve_time / max(len(self), 1), condition=self.condition,
             v_next_pred=float(self.v_next_pred[i]), iterations=int(self.iterations[i]), fallback=self.fallback[i],
             fallback_reason=self.fallback_reason[i],
+            margin=0.0 if self.margin is None else float(self.margin[i]),
+            model="nominal" if self.model is None else _KINDS[int(self.model[i])],
+            correction=0.0 if self.correction is None else float(self.correction[i]),
         )
+
+
+_KINDS = ("nominal", "learned", "bound")  # as sacclf_core.safety.mismatch.KINDS (a test holds them together)
 
 
 __all__ = ["BatchResult", "FilterResult", "Measurement", "ObserveResult"]

@@ -169,18 +169,20 @@ class CLFFilterWrapper(ConstraintObservation):
         obs = self._observe(obs)
         info["filter"] = step_report(res, a_rl, a_applied, V_next=obs_res.V_next if obs_res else math.nan,
                                      violated=bool(obs_res.violated) if obs_res else True,
-                                     rose=bool(obs_res.rose) if obs_res else True)
+                                     rose=bool(obs_res.rose) if obs_res else True,
+                                     v_next_nominal=obs_res.V_pred if obs_res else math.nan)
         return obs, reward, terminated, truncated, info
 
 
 def step_report(res: FilterResult, a_rl: np.ndarray, a_applied: np.ndarray, *, V_next: float, violated: bool,
-                rose: bool) -> StepReport:
+                rose: bool, v_next_nominal: float = math.nan) -> StepReport:
     """The :class:`StepReport` of a filtered step: the filter's result, the proposed and applied
     normalised actions, and what the plant did (``V_next``, ``violated``, ``rose``; NaN, True,
-    True when the step ended the episode)."""
+    True when the step ended the episode; ``v_next_nominal`` V at the nominal prediction)."""
     return StepReport(
         action_proposed=a_rl.astype(np.float32), action_applied=a_applied.astype(np.float32), u_rl=res.u_rl,
         u=res.u, slack=res.slack, eta=res.eta, k_eta=res.k_eta, V=res.V, V_next=V_next, vdot_pred=res.vdot_pred,
         intervened=res.intervened, violated=violated, rose=rose, solve_time=res.solve_time, condition=res.condition,
         v_next_pred=res.v_next_pred, fallback=res.fallback, fallback_reason=res.fallback_reason,
+        v_next_nominal=v_next_nominal, margin=res.margin, model=res.model, correction=res.correction,
     )

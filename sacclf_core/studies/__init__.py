@@ -88,8 +88,9 @@ def train_task(config: dict[str, Any], *, eval_episodes: int, name: str, order: 
 
 def baseline_task(config: dict[str, Any], controller: str, *, eval_episodes: int, name: str) -> Task:
     """The task that evaluates the untrained ``controller`` (``"lqr"``/``"clf-qp"``) under ``config``;
-    keyed by the plant, CLF and filter only (training settings do not change a baseline)."""
-    key = config_key({"config": config["env"], "clf": config["clf"], "filter": config["filter"],
+    keyed by the plant, CLF and filter only (training settings do not change a baseline), the
+    filter's fields as run keys see them (a field added later is left out at its neutral value)."""
+    key = config_key({"config": config["env"], "clf": config["clf"], "filter": key_view(config)["filter"],
                       "controller": controller, "final_eval_episodes": eval_episodes})
     return Task(key=key, kind="baseline", config=config, controller=controller, eval_episodes=eval_episodes,
                 name=name, order=(-1.0, 0.0))

@@ -40,7 +40,8 @@ def _num(v: Any) -> float | None:
 
 
 # --------------------------------------------------------------------------- rollouts
-def traced_rollouts(controller: Any, config: Any, *, episodes: int, use_filter: bool) -> dict[str, Any]:
+def traced_rollouts(controller: Any, config: Any, *, episodes: int, use_filter: bool,
+                    mismatch: Any = None) -> dict[str, Any]:
     """Deterministic episodes of ``controller`` from the shared start states, with metrics and a trace.
 
     Args:
@@ -49,6 +50,7 @@ def traced_rollouts(controller: Any, config: Any, *, episodes: int, use_filter: 
         config: the RunConfig (plant, CLF, filter).
         episodes: number of episodes.
         use_filter: pass each action through the CLF-QP filter (else only measure the CLF).
+        mismatch: the learned model the filter starts from (a trained run's filter's); None: no data.
 
     Returns:
         ``{"per_episode": {...columns...}, "mean": {...}, "trace": {...}}``.
@@ -59,7 +61,7 @@ def traced_rollouts(controller: Any, config: Any, *, episodes: int, use_filter: 
     system = build_system(config.env)
     clf = build_clf(system, config.clf)
     env = build_env(system, clf, config.env, config.filter, use_filter=use_filter,
-                    constraint_obs=observes_constraint(config))
+                    constraint_obs=observes_constraint(config), mismatch=mismatch)
     acc = EpisodeAccumulator()
     rows: list[dict[str, Any]] = []
     trace: dict[str, list[Any]] = {"t": [], "u_rl": [], "u": [], "V": [], "eta": []}
@@ -203,8 +205,9 @@ def train_and_summarize(task: Any, run_dir: Path) -> dict[str, Any]:
     if result.state != "finished" or result.stopped:
         raise RuntimeError(f"training run ended as {result.state!r} (stopped={result.stopped})")
     out = read_run_record(run_dir)
+    learned = runner.filter.mismatch  # the trained filter's model: the final evaluations start from it
     final = traced_rollouts(policy_controller(runner.model), config, episodes=task.eval_episodes,
-                            use_filter=config.use_filter)
+                            use_filter=config.use_filter, mismatch=learned)
     out.update(config=config.to_dict(), wall_time_s=result.wall_time, steps_per_s=result.steps_per_s,
                final=final, trace=final.pop("trace"), loadavg={"start": load_before, "end": _loadavg()})
     if config.use_filter:  # the learned policy on its own: is the filter still doing work at the end?
@@ -216,7 +219,7 @@ def train_and_summarize(task: Any, run_dir: Path) -> dict[str, Any]:
         out["selection"] = result.selection
         runner.restore_last_policy()
         last = traced_rollouts(policy_controller(runner.model), config, episodes=task.eval_episodes,
-                               use_filter=config.use_filter)
+                               use_filter=config.use_filter, mismatch=learned)
         last.pop("trace")
         out["final_last"] = last
     return out

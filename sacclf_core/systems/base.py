@@ -78,7 +78,7 @@ class CompiledModel:
 
 #: the methods a compiled model stands in for: a subclass that overrides one of them is not the model
 COMPILED_METHODS = ("f", "g", "nominal_floats", "nominal_dynamics", "error", "error_jacobian", "normalize_floats",
-                    "nominal_step_floats", "step")
+                    "nominal_step_floats", "step", "mismatch_features")
 
 
 class ControlAffineSystem(ABC):
@@ -98,8 +98,13 @@ class ControlAffineSystem(ABC):
         kick_states: indices of the state entries a kick (:meth:`kick_state`) jumps; ``None``
             jumps every entry.
         kick_max: largest kick norm the dashboard and the runner accept, in ``kick_unit``.
+        mismatch_features: None, or a method ``mismatch_features(x) -> (r,)`` of state features
+            that the learned mismatch model (:mod:`sacclf_core.safety.mismatch`) fits beside its
+            own (a constant, the error, the command's nominal effect): what the plant's mismatch
+            is known to depend on.
     """
 
+    mismatch_features: Callable[[np.ndarray], np.ndarray] | None = None
     name: str
     n: int
     m: int

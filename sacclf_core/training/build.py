@@ -13,6 +13,7 @@ from sacclf_core.clf import QuadraticCLF, design_clf
 from sacclf_core.config import ClfConfig, EnvConfig, FilterParams
 from sacclf_core.envs import ControlEnv
 from sacclf_core.safety.filter import CLFQPFilter
+from sacclf_core.safety.mismatch import MismatchModel
 from sacclf_core.safety.monitor import CLFMonitorWrapper
 from sacclf_core.safety.wrapper import CLFFilterWrapper
 from sacclf_core.systems import ControlAffineSystem, make_system
@@ -36,16 +37,20 @@ def build_env(
     *,
     use_filter: bool,
     constraint_obs: bool = False,
+    mismatch: MismatchModel | None = None,
 ) -> CLFFilterWrapper | CLFMonitorWrapper:
     """The environment a run trains or evaluates on: plant plus filter (or plus monitor).
 
-    The returned wrapper's ``filter`` attribute is the live :class:`CLFQPFilter`. With
+    The returned wrapper's ``filter`` attribute is the live :class:`CLFQPFilter`; its learned model
+    starts as a copy of ``mismatch`` when given (an evaluation starts from the training filter's). With
     ``constraint_obs`` the observation ends with the CLF condition as a quadratic in the normalised
     action (:func:`~sacclf_core.safety.wrapper.constraint_features`); see
     :func:`observes_constraint` for which runs use it.
     """
     base = ControlEnv(system, dt=env.dt, horizon=env.horizon, substeps=env.substeps, canonical_obs=env.canonical_obs)
     flt = CLFQPFilter(system, clf, params, dt=env.dt, nonfinite_proposal="fallback")
+    if mismatch is not None:
+        flt.mismatch.copy_from(mismatch)
     if use_filter:
         return CLFFilterWrapper(base, flt, constraint_obs=constraint_obs)
     return CLFMonitorWrapper(base, flt, constraint_obs=constraint_obs)

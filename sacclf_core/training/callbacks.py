@@ -55,6 +55,8 @@ class StepRecorder(RunnerCallback):
         are back), and the next episode's number."""
         r, n = self.runner, self.runner.n_envs
         r._ep_ids, r._next_ep = [r._episodes + i for i in range(n)], r._episodes + n
+        self._model = r.filter.model_in_use()
+        r.record.event("filter_model", r._step, model=self._model, samples=r.filter.mismatch.samples)
 
     def _on_step(self) -> bool:
         r, loc = self.runner, self.locals
@@ -66,6 +68,9 @@ class StepRecorder(RunnerCallback):
             r._step = last
             if last % 32 < n or len(r._rate) < 2:
                 r._rate.append((time.monotonic(), last))
+        if (model := r.filter.model_in_use()) != self._model:  # e.g. the learned model has its data
+            self._model = model
+            r.record.event("filter_model", last, model=model, samples=r.filter.mismatch.samples)
         return True
 
     def _record(self, i: int, step: int, info: dict, done: bool, reward: float) -> None:
@@ -166,7 +171,7 @@ class PeriodicEvaluation(RunnerCallback):
         t0, c0 = time.monotonic(), time.thread_time()
         recs = evaluate_policy(r.model, r.system, r.clf, r.config, episodes=r.config.eval_episodes,
                                use_filter=r.config.use_filter, params=r.filter.params, seed=SHARED_EVAL_SEED,
-                               on_step=r._apply_pending)
+                               on_step=r._apply_pending, mismatch=r.filter.mismatch)
         mean = summarize(recs)
         timing = {"eval_seconds": time.monotonic() - t0, "eval_cpu_seconds": time.thread_time() - c0}
         r.record.evaluation(step, {"use_filter": r.config.use_filter, **mean, **timing})
@@ -197,7 +202,7 @@ def consider_policy(r: RunState, step: int, *, end: bool = False) -> None:
 
     recs = evaluate_policy(r.model, r.system, r.clf, r.config, episodes=r.config.learn.select_episodes,
                            use_filter=r.config.use_filter, params=r.filter.params, seed=SELECT_SEED,
-                           on_step=r._apply_pending)
+                           on_step=r._apply_pending, mismatch=r.filter.mismatch)
     score = float(summarize(recs)["return_"])
     if end:
         r.selection.consider_end(step, score, r.model.actor)

@@ -27,6 +27,8 @@ from sacclf_core.evaluation import (
     state_feedback_controller,
     summarize,
 )
+from sacclf_core.safety.filter import CLFQPFilter
+from sacclf_core.safety.mismatch import MismatchModel
 from sacclf_core.systems import ControlAffineSystem
 from sacclf_core.telemetry import EpisodeRecord
 from sacclf_core.training.build import build_env, observes_constraint
@@ -52,6 +54,7 @@ def evaluate_controller(
     seed: int,
     constraint_obs: bool = False,
     on_step: Callable[[], None] | None = None,
+    mismatch: MismatchModel | None = None,
 ) -> list[EpisodeRecord]:
     """Build the run's environment (filtered or monitored) and roll ``controller`` out on it.
 
@@ -59,10 +62,12 @@ def evaluate_controller(
     policy (:class:`~sacclf_core.evaluation.PolicyController`) runs its episodes side by side on
     environments of their own (:func:`~sacclf_core.evaluation.rollout_lockstep`: the same records,
     one policy forward per step). ``on_step``: called after every step, on this thread (see
-    :func:`~sacclf_core.evaluation.rollout_episodes`).
+    :func:`~sacclf_core.evaluation.rollout_episodes`). Each environment's learned model starts as a
+    copy of ``mismatch`` (None: with no data).
     """
     def make_env() -> Any:
-        return build_env(system, clf, env_cfg, params, use_filter=use_filter, constraint_obs=constraint_obs)
+        return build_env(system, clf, env_cfg, params, use_filter=use_filter, constraint_obs=constraint_obs,
+                         mismatch=mismatch)
     if isinstance(controller, PolicyController) and episodes > 1:
         return rollout_lockstep(controller, make_env, episodes=episodes, seed=seed, on_step=on_step)
     return rollout_episodes(controller, make_env(), episodes=episodes, seed=seed, on_step=on_step)
@@ -92,17 +97,19 @@ def evaluate_policy(
     params: FilterParams | None = None,
     seed: int | None = None,
     on_step: Callable[[], None] | None = None,
+    mismatch: MismatchModel | None = None,
 ) -> list[EpisodeRecord]:
     """Deterministic rollouts of ``model`` on the run's environment, with or without the filter.
 
     Episode i starts from ``reset(seed=seed + i)``; default ``seed``: the run's seed plus
     :data:`EVAL_SEED_OFFSET`. The rollouts use a filter of their own with ``params`` (default: the
-    run's configured ones); ``on_step`` is called after every step (see :func:`evaluate_controller`).
+    run's configured ones) whose learned model starts from ``mismatch`` (the training filter's);
+    ``on_step`` is called after every step (see :func:`evaluate_controller`).
     """
     seed = config.seed + EVAL_SEED_OFFSET if seed is None else seed
     return evaluate_controller(policy_controller(model), system, clf, config.env, params or config.filter,
                             use_filter=use_filter, episodes=episodes, seed=seed,
-                            constraint_obs=observes_constraint(config), on_step=on_step)
+                            constraint_obs=observes_constraint(config), on_step=on_step, mismatch=mismatch)
 
 
 def evaluate_run(
@@ -113,8 +120,10 @@ def evaluate_run(
     *,
     episodes: int,
     params: FilterParams | None = None,
+    mismatch: MismatchModel | None = None,
 ) -> dict[str, dict[str, float]]:
-    """The final evaluation: the policy with the filter, without it, and the baselines.
+    """The final evaluation: the policy with the filter, without it, and the baselines (the filtered
+    policy's learned model starts from ``mismatch``, the zero-reference filter's from no data).
 
     Returns:
         ``{"policy_filtered": ..., "policy_unfiltered": ..., "lqr": ..., "clf_qp": ...}``, each
@@ -125,7 +134,7 @@ def evaluate_run(
     seed = config.seed + EVAL_SEED_OFFSET
     return {
         "policy_filtered": summarize(evaluate_policy(model, system, clf, config, episodes=episodes,
-                                                     use_filter=True, params=params)),
+                                                     use_filter=True, params=params, mismatch=mismatch)),
         "policy_unfiltered": summarize(evaluate_policy(model, system, clf, config, episodes=episodes,
                                                        use_filter=False, params=params)),
         "lqr": summarize(evaluate_controller(state_feedback_controller(LQRController(system, clf)), system, clf,
@@ -166,11 +175,16 @@ def evaluate_run_dir(run_dir: str | Path, *, episodes: int, checkpoint: str | Pa
     clf = build_clf(system, config.clf)
     params = config.filter
     fstate = ckpt / "filter.json"
+    mismatch = None
     if fstate.is_file():
-        stored = json.loads(fstate.read_text()).get("params")
-        if stored:
-            params = FilterParams.from_dict(stored)
-    results = evaluate_run(model, system, clf, config, episodes=episodes, params=params)
+        state = json.loads(fstate.read_text())
+        if state.get("params"):
+            params = FilterParams.from_dict(state["params"])
+        if state.get("mismatch"):
+            holder = CLFQPFilter(system, clf, params, dt=config.env.dt, compiled=False)
+            holder.mismatch.load_state_dict(state["mismatch"])
+            mismatch = holder.mismatch
+    results = evaluate_run(model, system, clf, config, episodes=episodes, params=params, mismatch=mismatch)
     return {"run_dir": str(run_dir), "checkpoint": str(ckpt), "step": int(model.num_timesteps),
             "episodes": episodes, "params": params.to_dict(), "selection": selected, "results": results}
 

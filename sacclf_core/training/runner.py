@@ -125,8 +125,7 @@ class Runner:
         self.selection = PolicySelection()
         self._step = 0
         self._episodes = 0
-        self._violations = 0
-        self._slack_steps = 0
+        self._violations = self._slack_steps = 0
         self._last_cost = math.nan
         self._rate: deque[tuple[float, int]] = deque(maxlen=20)
         self._t_start = time.monotonic()
@@ -379,7 +378,7 @@ class Runner:
                 out_dir=self.out_dir,
                 slack_rate=self._slack_steps / n if self._step else 0.0,
                 elapsed=time.monotonic() - self._t_start,
-                use_filter=self.config.use_filter,
+                use_filter=self.config.use_filter, filter_model=self.filter.model_in_use(),
             )
 
     @property
@@ -431,7 +430,7 @@ class Runner:
                 from sacclf_core.training.evaluate import evaluate_run
 
                 evaluation = evaluate_run(self.model, self.system, self.clf, cfg, episodes=cfg.eval_episodes,
-                                          params=self.filter.params)
+                                          params=self.filter.params, mismatch=self.filter.mismatch)
         except BaseException as e:
             msg = f"{type(e).__name__}: {e}"
             with self._lock:

@@ -30,6 +30,8 @@ class RunStatus:
         slack_rate: fraction of training steps so far that needed CLF slack.
         elapsed: wall time of this segment, s.
         use_filter: SAC-CLF (True) or plain SAC (False).
+        filter_model: what the filter predicts with (``CLFQPFilter.model_in_use``): ``"learned"``,
+            ``"bound"``, ``"nominal"``, or ``"nominal-only"`` while the learned model has no data yet.
     """
 
     state: str
@@ -45,6 +47,7 @@ class RunStatus:
     slack_rate: float = 0.0
     elapsed: float = 0.0
     use_filter: bool = True
+    filter_model: str = "nominal"
 
     @property
     def eta_s(self) -> float:

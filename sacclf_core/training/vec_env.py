@@ -63,6 +63,8 @@ def run_vec_env(runner: Any, stored: Any = None, *, resume: bool = False) -> Dum
         return DummyVecEnv([lambda: runner.env])
     more = [build_env(runner.system, runner.clf, cfg.env, cfg.filter, use_filter=True,
                       constraint_obs=observes_constraint(cfg)) for _ in range(n - 1)]
+    for env in more:  # one learned model, the live filter's, learns from every plant's steps
+        env.filter.mismatch = runner.filter.mismatch
     return FilteredVecEnv([runner.env, *more])
 
 
@@ -80,14 +82,16 @@ def crossed(step: int, interval: int, n: int) -> bool:
 
 
 def observe_row(flt: CLFQPFilter, x: np.ndarray, u: np.ndarray, V: float, eta: float, x_pred: np.ndarray,
-                k_eta: float, x_next: np.ndarray) -> tuple[float, float, bool, bool]:
-    """``CLFQPFilter.observe`` for one batch row: (new k_eta, V_next, violated, rose).
+                k_eta: float, x_next: np.ndarray,
+                offset: np.ndarray | None = None) -> tuple[float, float, bool, bool, float]:
+    """``CLFQPFilter.observe`` for one batch row: (new k_eta, V_next, violated, rose, V at the nominal
+    prediction).
 
     ``x_pred`` is the row's ``BatchResult.x_pred`` (NaN: predict again, as ``observe()`` does when
     ``filter()`` left no prediction); the parameters are the filter's current ones
     (:meth:`CLFQPFilter.adapt_after`, what ``observe()`` runs)."""
-    k_new, V_next, _, _ = flt.adapt_after(x, u, V, None if math.isnan(x_pred[0]) else x_pred, k_eta, x_next)
-    return k_new, V_next, violates(V, V_next, eta, flt.dt), V_next > V
+    got = flt.adapt_after(x, u, V, None if math.isnan(x_pred[0]) else x_pred, k_eta, x_next, offset=offset)
+    return got.k_eta, got.V_next, violates(V, got.V_next, eta, flt.dt), got.V_next > V, got.V_pred
 
 
 class FilteredVecEnv(DummyVecEnv):
@@ -129,12 +133,14 @@ class FilteredVecEnv(DummyVecEnv):
         flt.u_prev = r.u
         a_applied = base.normalized_action(r.u)
         obs, reward, terminated, truncated, info = w.env.step(a_applied)
-        V_next, violated, rose = math.nan, True, True
+        V_next, violated, rose, V_pred = math.nan, True, True, math.nan
         if not terminated:
-            flt.k_eta, V_next, violated, rose = observe_row(flt, x, r.u, r.V, r.eta, res.x_pred[i], r.k_eta,
-                                                            info["x"])
+            offset = None if res.offset is None or math.isnan(res.offset[i, 0]) else res.offset[i]
+            flt.k_eta, V_next, violated, rose, V_pred = observe_row(flt, x, r.u, r.V, r.eta, res.x_pred[i], r.k_eta,
+                                                                    info["x"], offset)
         obs = w._observe(obs)
-        info["filter"] = step_report(r, a_rl, a_applied, V_next=V_next, violated=bool(violated), rose=bool(rose))
+        info["filter"] = step_report(r, a_rl, a_applied, V_next=V_next, violated=bool(violated), rose=bool(rose),
+                                     v_next_nominal=V_pred)
         self.buf_rews[i] = reward
         self.buf_dones[i] = terminated or truncated
         info["TimeLimit.truncated"] = truncated and not terminated
