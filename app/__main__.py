@@ -11,11 +11,7 @@ Example::
 
 SIGINT (Ctrl-C) and SIGTERM stop the run, which writes a checkpoint into its run directory, and
 the server exits with status 0. viser installs no signal handlers, so this module does.
-
-viser takes the next free port when the one asked for is busy, so the port served is known only
-once the server is up: ``--port-file`` (or ``SACCLF_PORT_FILE``, which the Docker image sets) names
-a file where the dashboard then writes it (JSON: host, port, url, pid) and which it removes when
-it stops; the image's HEALTHCHECK (``python -m app.healthcheck``) reads it.
+``--port-file`` (``SACCLF_PORT_FILE``) gets the port really served, for the Docker HEALTHCHECK.
 """
 
 from __future__ import annotations
