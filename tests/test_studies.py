@@ -7,6 +7,7 @@ import dataclasses
 import json
 import math
 import os
+import re
 import shutil
 from pathlib import Path
 
@@ -21,6 +22,7 @@ from sacclf_core.studies.executor import load_summary
 from sacclf_core.studies.runs import step_counts, training_trace
 from sacclf_core.studies.spec import (
     CONFIGS,
+    MAIN_CONFIGS,
     FAST_OMEGA,
     PAPER_OMEGA,
     STUDY_NAMES,
@@ -51,6 +53,9 @@ def test_paper_tables_with_corrected_labels() -> None:
                     assert (cfg.filter.eta0, cfg.filter.omega_eta, cfg.filter.beta) == (eta0, omega, 0.0)
                     assert cfg.filter.k_eps == 1e8
                     assert cfg.env.bias != "none"
+                    assert cfg.filter.model == ("learned" if config == "ours" else "nominal")
+            if config not in MAIN_CONFIGS:
+                continue
             assert resolve(_spec("smoothing", env, f"with dampening ({config})"), QUICK).filter.beta == 1.0
             assert resolve(_spec("smoothing", env, f"without dampening ({config})"), QUICK).filter.beta == 0.0
             assert resolve(_spec("clf-design", env, f"unit CLF ({config})"), QUICK).clf.method == "unit"
@@ -76,7 +81,7 @@ def test_the_two_configurations_are_the_paper_preset_and_our_defaults() -> None:
 
 
 def test_shared_configurations_have_one_key_and_seeds_differ() -> None:
-    for config in CONFIGS:
+    for config in MAIN_CONFIGS:
         keys = {run_key(_spec(s, "nct", f"{v} ({config})"), QUICK) for s, v in
                 (("clf-design", "LQR CLF"), ("smoothing", "without dampening"), ("safety", "SAC-CLF"))}
         assert len(keys) == 1
@@ -102,13 +107,14 @@ def test_paper_profile_plans_five_seeds_of_every_variant_in_both_configurations_
         roles = {(r.env, r.config, r.role) for r in study.runs}
         for env in ("nct", "satellite"):
             for role in {ro for e, _, ro in roles if e == env and ro != "plain SAC"}:
-                assert {(env, c, role) for c in CONFIGS} <= roles, (name, role)  # both configurations
+                want = CONFIGS if name == "adaptive" else MAIN_CONFIGS  # adaptive: the nominal model too
+                assert {(env, c, role) for c in want} <= roles, (name, role)
     adaptive = build_study("adaptive", 5)
     omegas = {(r.config, resolve(r, prof).filter.omega_eta) for r in adaptive.runs}
     assert omegas == {(c, w) for c in CONFIGS for w in (0.0, PAPER_OMEGA, FAST_OMEGA)}
     # shared runs (LQR CLF = without dampening = SAC-CLF, per configuration) are planned once
     train = [t for t in unique_tasks(every) if t.kind == "train"]
-    per_env = {"clf-design": 4, "adaptive": 12, "smoothing": 2, "safety": 1}  # distinct beyond the shared ones
+    per_env = {"clf-design": 4, "adaptive": 18, "smoothing": 2, "safety": 1}  # distinct beyond the shared ones
     assert len(train) == 5 * 2 * sum(per_env.values())
     assert len({t.key for t in train}) == len(train)
 
@@ -123,7 +129,7 @@ def test_bad_study_profile_and_workers_are_refused(tmp_path: Path) -> None:
     with pytest.raises(ConfigError, match=r"seeds must be an integer in \[1, 100\], got 0"):
         build_study("safety", 0)
     spec = _spec("safety", "nct", "SAC-CLF (ours)")
-    with pytest.raises(ConfigError, match=r"config must be one of 'paper', 'ours', got 'theirs'"):
+    with pytest.raises(ConfigError, match=r"config must be one of 'paper', 'ours', 'nominal', got 'theirs'"):
         resolve(dataclasses.replace(spec, config="theirs"), QUICK)
 
 
@@ -284,8 +290,10 @@ def test_a_redraw_keeps_the_manifest_and_describes_the_runs_workers(quick_out: t
     (copy / "manifest.json").write_text(json.dumps(manifest))
     page = tmp_path / "RESULTS.md"
     page.write_text(PAGE)
+    # the references named, not found relative to the working directory (the command's default), so
+    # that the test does not depend on where pytest is started
     assert main(["study", "safety", "--profile", "quick", "--out", str(copy), "--page", str(page),
-                 "--render-only"]) == 0
+                 "--references", str(REFERENCES), "--render-only"]) == 0
     assert json.loads((copy / "manifest.json").read_text()) == manifest
     text = page.read_text()
     assert f"--workers 2 --out {copy.as_posix()}" in text and "on 2 quiet workers" in text
@@ -295,6 +303,33 @@ def test_a_redraw_keeps_the_manifest_and_describes_the_runs_workers(quick_out: t
 # ----------------------------------------------------------------------------- the results page
 PAGE = "# Results\n\nbefore\n\n<!-- studies:begin -->\nold block\n<!-- studies:end -->\n\n## After\nkept\n"
 REFERENCES = Path(__file__).resolve().parent.parent / "benchmarks" / "results" / "learning" / "summaries"
+
+
+def absolute_paths(text: str, *dirs: Path) -> list[str]:
+    """The absolute paths ``text`` cites: link targets and code spans that start with "/", and
+    any of ``dirs`` (as given and resolved) written out."""
+    found = re.findall(r"\]\((/[^)]*)\)", text) + re.findall(r"`(/[^`\s]*)`", text)
+    return found + [str(p) for d in dirs for p in {d, d.resolve()} if str(p) in text]
+
+
+def test_the_page_cites_relative_paths_wherever_the_checkout_is(tmp_path: Path) -> None:
+    """The budget section names its references relative to the page, also when the checkout lies
+    in a directory whose name begins with "tmp" (``mktemp -d``), beside the page's temporary one."""
+    from sacclf_core.studies.page import budget_lines
+
+    prof = get_profile("paper")
+    tasks, _ = study_tasks(build_study("safety", 1, ("nct",)), prof)
+    refs = tmp_path / "tmp.checkout" / "benchmarks" / "summaries"
+    refs.mkdir(parents=True)
+    cfg = resolve(_spec("safety", "nct", "SAC-CLF (ours)"), prof).to_dict()
+    (refs / "0.json").write_text(json.dumps({"kind": "train", "config": cfg, "task_wall_time_s": 10.0,
+                                             "evals": {"step": [], "cost_J": []}}))
+    page_dir = tmp_path / "pytest-of-someone" / "test_page0" / "docs"
+    page_dir.mkdir(parents=True)
+    text = "\n".join(budget_lines(unique_tasks(tasks), prof, [refs], page_dir, workers=2))
+    assert "`../../../tmp.checkout/benchmarks/summaries`" in text  # the old check saw "/tmp" here
+    assert not absolute_paths(text, tmp_path, refs)
+    assert absolute_paths(f"see [x]({refs}/0.json)", tmp_path) == [f"{refs}/0.json", str(tmp_path)]
 
 
 def test_page_is_written_from_the_quick_summaries(quick_out: tuple[Path, dict], tmp_path: Path) -> None:
@@ -334,12 +369,15 @@ def test_page_is_written_from_the_quick_summaries(quick_out: tuple[Path, dict], 
         assert cells[4].startswith("reproduced:")
         claims.setdefault(cells[0], set()).add(cells[1])
     assert len(claims) == 12  # clf design 2, adaptive 2 rates x 2 systems, smoothing 2, safety 2 x 2
-    assert all(v == set(CONFIGS) for v in claims.values())
+    assert all(v == set(CONFIGS if c.startswith("Adaptive") else MAIN_CONFIGS) for c, v in claims.items())
     # the budget estimate counts the planned runs after sharing; every seed finished
-    assert "Estimate: 38 training runs" in block
-    assert "**Status: complete.** 38 distinct training runs" in block
+    assert "Estimate: 50 training runs" in block
+    assert "**Status: complete.** 50 distinct training runs" in block
     assert "Seeds finished per trained variant: `clf-design` 1 of 1; `adaptive` 1 of 1;" in block
-    assert "../" in block and "/tmp" not in block.replace(str(tmp_path), "")
+    # links relative to the page, and no absolute path, wherever the checkout and the temporary
+    # directory are (a substring test for "/tmp" failed when the checkout's directory name began
+    # with "tmp": the relative path to the references then reads "../../tmp...")
+    assert "../" in block and not absolute_paths(block, tmp_path, out, REFERENCES)
     # the smoothing verdicts' context: how much the final policy's proposals and commands vary
     from sacclf_core.studies.page import trace_variation
     smooth = _keys(out, "smoothing")
