@@ -121,7 +121,7 @@ class FilterParams(_Config):
     condition: str = "sampled"
     predictor: str = "rk4"
     model: str = "learned"
-    kappa: float = 3.0
+    kappa: float = 4.0
     memory: float = 2000.0
     mismatch_bound: float | None = None
 

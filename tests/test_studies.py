@@ -22,8 +22,8 @@ from sacclf_core.studies.executor import load_summary
 from sacclf_core.studies.runs import step_counts, training_trace
 from sacclf_core.studies.spec import (
     CONFIGS,
-    MAIN_CONFIGS,
     FAST_OMEGA,
+    MAIN_CONFIGS,
     PAPER_OMEGA,
     STUDY_NAMES,
     build_study,
@@ -200,7 +200,7 @@ def test_quick_profile_writes_figures_and_tables(quick_out: tuple[Path, dict]) -
     out, results = quick_out
     import matplotlib.image as mpimg
 
-    expected_figures = {"clf-design": 2, "adaptive": 2, "smoothing": 4, "safety": 4}  # curves per configuration
+    expected_figures = {"clf-design": 2, "adaptive": 3, "smoothing": 4, "safety": 4}  # curves per configuration
     for name, res in results.items():
         assert res.missing == 0
         assert len(res.figures) == expected_figures[name]

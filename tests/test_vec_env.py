@@ -92,7 +92,7 @@ def test_the_environments_share_one_learned_model_that_fits_every_step() -> None
     for _ in range(40):
         batched.step(rng.uniform(-1, 1, size=(N, 3)).astype(np.float32))
     model = batched.filter.mismatch
-    assert model.M[8] == 40 * N  # every step of every plant was fitted, into one model
+    assert model.updates == 40 * N  # every step of every plant was fitted, into one model
     assert model.active
     w = batched.wrappers[1]
     x, u_rl = w.base.state, np.array([0.3, -0.2, 0.1])

@@ -887,11 +887,16 @@ def _beyond(a):
 
 
 # ----------------------------------------------------------------------------- the learned mismatch model
+#: The noise estimate's bins: decades of V, the first [1e-10, 1e-9) (and below), the last from 1e5.
+MM_BINS = 16
+MM_BIN_LOW = -10
+#: an effective count of normalised innovations in a bin before it speaks for its decade of V
+MM_BIN_MIN = 5.0
 #: Layout of a mismatch model's state ``M`` (float64, :mod:`sacclf_core.safety.mismatch`): a header
-#: [p, k, m, q, r, n_eff, sigma2, n_sigma, updates], the q rows of de/dx g that are features, then
-#: W (k, p), the Cholesky factor L (p, p) of the information matrix, the information matrix (p, p)
-#: and the moment matrix (p, k), each row-major.
-MM_HEAD = 9
+#: [p, k, m, q, r, n_eff, n_sigma, updates, the MM_BINS bins' sums of z^2, their effective counts],
+#: the q rows of G0 that are features, then W (k, p), the Cholesky factor L (p, p) of the
+#: information matrix, the information matrix (p, p) and the moment matrix (p, k), each row-major.
+MM_HEAD = 8 + 2 * MM_BINS
 #: the floor added to V in the residual's scale s(x)^2 = V(e(x)) + MM_V0 (V's units)
 MM_V0 = 1e-8
 #: normalised innovations the noise estimate needs before the model acts (an effective count)
@@ -948,12 +953,14 @@ def _mm_features(kind, mp, dt, fd, x, e, Je, rows, phi0, Phi1, u0, xb, xj, cols,
 
 
 @_jit
-def _mm_correct(M, phi0, Phi1, s2, umax, learn, kappa, bound_p, a, B, y, col):
+def _mm_correct(M, phi0, Phi1, V, umax, learn, kappa, bound_p, a, B, y, col):
     """The correction at x: its offset ``a`` (k) and input matrix ``B`` (k, m), so that the corrected
     prediction of e(x_next) is the nominal one plus a + B u, and the margin in sqrt(V) units.
 
-    The learned model acts (``learn``) once its noise estimate has :data:`MM_MIN_SIGMA` samples. Its margin is
-    kappa sigma s(x) sqrt(1 + w^2), with w = |L^-1 psi(x, u)| bounded over the box (``umax``: the
+    The learned model acts (``learn``) once its noise estimate has :data:`MM_MIN_SIGMA` samples. Its
+    margin is kappa sigma(V) s(x) sqrt(1 + w^2): sigma(V)^2 the noise estimate at V = V(e(x))
+    (:func:`_mm_sigma2`), s(x)^2 = V + :data:`MM_V0`, and w = |L^-1 psi(x, u)| bounded over the
+    box (``umax``: the
     largest |u_j| in it) by the triangle inequality. With a bound (``bound_p`` >= 0, in sqrt(V)
     units), the nominal model and the bound are used where the learned margin is not smaller.
 
@@ -964,7 +971,7 @@ def _mm_correct(M, phi0, Phi1, s2, umax, learn, kappa, bound_p, a, B, y, col):
         a[i] = 0.0
         for j in range(m):
             B[i, j] = 0.0
-    learned = learn and M[7] >= MM_MIN_SIGMA
+    learned = learn and M[6] >= MM_MIN_SIGMA
     m_l = math.inf
     if learned:
         _, W, L, _, _ = _mm_parts(M)
@@ -981,7 +988,7 @@ def _mm_correct(M, phi0, Phi1, s2, umax, learn, kappa, bound_p, a, B, y, col):
             for i in range(p):
                 s += y[i] * y[i]
             w += umax[j] * math.sqrt(s)
-        m_l = kappa * math.sqrt(M[6] * s2 * (1.0 + w * w))
+        m_l = kappa * math.sqrt(_mm_sigma2(M, V) * (V + MM_V0) * (1.0 + w * w))
     if bound_p >= 0.0 and not m_l < bound_p:
         return bound_p, 2
     if not learned:
@@ -1000,16 +1007,19 @@ def _mm_correct(M, phi0, Phi1, s2, umax, learn, kappa, bound_p, a, B, y, col):
 
 
 @_jit
-def _mm_update(M, psi, rho, s2, lam, prior, P, y, col, sol):
+def _mm_update(M, psi, rho, V, lam, prior, P, y, col, sol):
     """One transition into the model: psi (p) its features, rho (k) the nominal model's one-step
-    error of e(x_next), s2 its scale s(x)^2. Information form with forgetting towards the prior,
+    error of e(x_next), V = V(e(x)) and s2 = V + :data:`MM_V0` its scale s(x)^2. Information form
+    with forgetting towards the prior,
 
         Lambda <- lam Lambda + (1 - lam) prior I + psi psi' / s2,   Mom <- lam Mom + psi rho' / s2,
 
-    then W' = Lambda^-1 Mom (Cholesky), and, once the model has seen p transitions, the noise
-    estimate sigma^2 <- the forgetting mean of |nu|_P^2 / (s2 (1 + |L^-1 psi|^2)), nu = rho - W psi
-    the innovation before the update. Returns |nu|_P^2 / s2. Scratch: y, col, sol (p)."""
+    then W' = Lambda^-1 Mom (Cholesky). Once the model has seen p transitions, the normalised
+    innovation z^2 = |nu|_P^2 / (s2 (1 + |L^-1 psi|^2)), nu = rho - W psi before the update, enters
+    the noise estimate of V's decade (:func:`_mm_noise`). Returns |nu|_P^2 / s2.
+    Scratch: y, col, sol (p)."""
     p, k = int(M[0]), int(M[1])
+    s2 = V + MM_V0
     _, W, L, Lam, Mom = _mm_parts(M)
     nu2 = 0.0
     for i in range(k):
@@ -1027,10 +1037,7 @@ def _mm_update(M, psi, rho, s2, lam, prior, P, y, col, sol):
     for i in range(p):
         w2 += y[i] * y[i]
     if M[5] >= p:  # the noise estimate starts once the fit is determined
-        z2 = nu2 / (s2 * (1.0 + w2))
-        n_old = M[7]
-        M[7] = lam * n_old + 1.0
-        M[6] = (lam * n_old * M[6] + z2) / M[7]
+        _mm_noise(M, nu2 / (s2 * (1.0 + w2)), V, lam)
     M[5] = lam * M[5] + 1.0
     for i in range(p):
         for j in range(p):
@@ -1046,17 +1053,54 @@ def _mm_update(M, psi, rho, s2, lam, prior, P, y, col, sol):
         _cho_solve(L, p, col, sol)
         for i in range(p):
             W[c, i] = sol[i]
-    M[8] += 1.0
+    M[7] += 1.0
     return nu2 / s2
 
 
+@_jit_nz
+def _mm_bin(V):
+    """The noise bin of V: its decade, from :data:`MM_BIN_LOW`, clamped to the bins."""
+    b = math.floor(math.log10(V)) - MM_BIN_LOW if V > 0.0 else 0
+    return 0 if b < 0 else (MM_BINS - 1 if b >= MM_BINS else b)
+
+
+@_jit_nz
+def _mm_noise(M, z2, V, lam):
+    """z^2 into the noise estimate: every bin's sums and counts forget by lam, V's bin takes z^2."""
+    M[6] = lam * M[6] + 1.0
+    for b in range(MM_BINS):
+        M[8 + b] *= lam
+        M[8 + MM_BINS + b] *= lam
+    b = _mm_bin(V)
+    M[8 + b] += z2
+    M[8 + MM_BINS + b] += 1.0
+
+
+@_jit_nz
+def _mm_sigma2(M, V):
+    """The noise estimate at V: the mean z^2 of V's decade, or where that bin has fewer than
+    :data:`MM_BIN_MIN` samples, of the nearest bin that has them (the one above on a tie)."""
+    b = _mm_bin(V)
+    for d in range(MM_BINS):
+        for c in (b + d, b - d):
+            if 0 <= c < MM_BINS and M[8 + MM_BINS + c] >= MM_BIN_MIN:
+                return M[8 + c] / M[8 + MM_BINS + c]
+    return 0.0
+
+
+@_jit_nz
+def mm_sigma2(M, V):
+    """:func:`_mm_sigma2` for Python."""
+    return _mm_sigma2(M, V)
+
+
 @_jit
-def mismatch_correction(M, phi0, Phi1, s2, umax, learn, kappa, bound_p, out):
+def mismatch_correction(M, phi0, Phi1, V, umax, learn, kappa, bound_p, out):
     """:func:`_mm_correct` for the Python path: out = [margin, kind, a (k), B (k*m, row-major)]."""
     p, k, m = int(M[0]), int(M[1]), int(M[2])
     a = np.empty(k)
     B = np.empty((k, m))
-    margin, kind = _mm_correct(M, phi0, Phi1, s2, umax, learn, kappa, bound_p, a, B, np.empty(p), np.empty(p))
+    margin, kind = _mm_correct(M, phi0, Phi1, V, umax, learn, kappa, bound_p, a, B, np.empty(p), np.empty(p))
     out[0], out[1] = margin, kind
     out[2:2 + k] = a
     for i in range(k):
@@ -1065,10 +1109,10 @@ def mismatch_correction(M, phi0, Phi1, s2, umax, learn, kappa, bound_p, out):
 
 
 @_jit
-def mismatch_update(M, psi, rho, s2, lam, prior, P):
-    """:func:`_mm_update` for the Python path (features computed there); returns |nu|_P^2 / s2."""
+def mismatch_update(M, psi, rho, V, lam, prior, P):
+    """:func:`_mm_update` for the Python path (features computed there); returns |nu|_P^2 / s^2."""
     p = int(M[0])
-    return _mm_update(M, psi, rho, s2, lam, prior, P, np.empty(p), np.empty(max(p, int(M[1]))), np.empty(p))
+    return _mm_update(M, psi, rho, V, lam, prior, P, np.empty(p), np.empty(max(p, int(M[1]))), np.empty(p))
 
 
 # ----------------------------------------------------------------------------- one row, many rows
@@ -1106,7 +1150,7 @@ def _model(C, M, W, x, e, Je, V, learn, kappa, bound_p):
         umax[j] = a_hi if a_hi > a_lo else a_lo
     rows = M[MM_HEAD:MM_HEAD + int(M[3])]
     _features_at(C, x, e, Je, rows, Sp[0], Phi1, W)
-    margin, kind = _mm_correct(M, Sp[0], Phi1, V + MM_V0, umax, learn, kappa, bound_p, W[1][5], cB, Sp[1], Sp[2])
+    margin, kind = _mm_correct(M, Sp[0], Phi1, V, umax, learn, kappa, bound_p, W[1][5], cB, Sp[1], Sp[2])
     return OK, margin, kind
 
 
@@ -1387,4 +1431,4 @@ def mismatch_observe(C, M, x, u, x_next, x_pred, lam, prior):
         for j in range(m):
             s += Phi1[c, j] * u[j]
         psi[c] = s
-    return _mm_update(M, psi, rho, V + MM_V0, lam, prior, P, Sp[0], Sp[1], Sp[2])
+    return _mm_update(M, psi, rho, V, lam, prior, P, Sp[0], Sp[1], Sp[2])

@@ -127,7 +127,7 @@ class MismatchModel:
     # ----------------------------------------------------------------- state
     def _fresh(self) -> np.ndarray:
         p, k = self.p, self.k
-        head = [p, k, self.m, len(self.rows), self.r, 0.0, 0.0, 0.0, 0.0]
+        head = [p, k, self.m, len(self.rows), self.r] + [0.0] * (_k.MM_HEAD - 5)
         eye = np.eye(p)
         return np.concatenate([np.array(head, dtype=np.float64), np.array(self.rows, dtype=np.float64),
                                np.zeros(k * p), math.sqrt(PRIOR) * eye.ravel(), PRIOR * eye.ravel(),
@@ -145,12 +145,17 @@ class MismatchModel:
     @property
     def active(self) -> bool:
         """Whether the model has the data to act (its noise estimate has ``MM_MIN_SIGMA`` samples)."""
-        return bool(self.M[7] >= _k.MM_MIN_SIGMA)
+        return bool(self.M[6] >= _k.MM_MIN_SIGMA)
 
     @property
-    def sigma(self) -> float:
-        """The normalised spread of its one-step errors (sqrt(V) units per sqrt(V) of the state)."""
-        return math.sqrt(float(self.M[6]))
+    def updates(self) -> int:
+        """Transitions fitted since the last :meth:`reset`."""
+        return int(self.M[7])
+
+    def sigma(self, V: float) -> float:
+        """The normalised spread of its one-step errors at V(e(x)) = V, the noise estimate of V's
+        decade (|nu|_P / s(x) per unit of sqrt(1 + w^2); ``kernel._mm_sigma2``)."""
+        return math.sqrt(float(_k.mm_sigma2(self.M, float(V))))
 
     @property
     def W(self) -> np.ndarray:
@@ -205,10 +210,6 @@ class MismatchModel:
             phi0[1 + k + len(self.rows):] = self._extra_features(x)
         return phi0, Phi1
 
-    def scale2(self, V: float) -> float:
-        """s(x)^2 = V(e(x)) + ``kernel.MM_V0``: the errors' scale, which shrinks towards the target."""
-        return V + _k.MM_V0
-
     def bound_p(self, bound: float | None) -> float:
         """``filter.mismatch_bound`` (Euclidean, error units) as a bound in the P-norm; -1 for none."""
         return -1.0 if bound is None else self._sqrt_pmax * float(bound)
@@ -221,7 +222,7 @@ class MismatchModel:
         phi0, Phi1 = self.features(x, e, Je)
         k, m = self.k, self.m
         out = np.empty(2 + k + k * m)
-        _k.mismatch_correction(self.M, phi0, np.ascontiguousarray(Phi1), self.scale2(V), self.umax, bool(learn),
+        _k.mismatch_correction(self.M, phi0, np.ascontiguousarray(Phi1), float(V), self.umax, bool(learn),
                                float(kappa), self.bound_p(bound), out)
         return Correction(out[2:2 + k].copy(), out[2 + k:].reshape(k, m).copy(), float(out[0]), KINDS[int(out[1])])
 
@@ -238,7 +239,7 @@ class MismatchModel:
             return math.nan
         phi0, Phi1 = self.features(x)
         psi = phi0 + Phi1 @ np.asarray(u, dtype=np.float64)
-        return float(_k.mismatch_update(self.M, psi, rho, self.scale2(V), 1.0 - 1.0 / float(memory), PRIOR, self.P))
+        return float(_k.mismatch_update(self.M, psi, rho, float(V), 1.0 - 1.0 / float(memory), PRIOR, self.P))
 
 
 __all__ = ["KINDS", "PRIOR", "Correction", "MismatchModel", "feature_rows", "robust_target", "step_sensitivity"]

@@ -186,6 +186,11 @@ def _adaptive(res: Any, config: str) -> list[Verdict]:
                     eta.append(f"{level}: eta {r['eta_min']:.3g}-{r['eta_max']:.3g} 1/s"
                                + (f", final commands moved by the CLF constraint {100 * moved[0]:.0f} % (adaptive) "
                                   f"vs {100 * moved[1]:.0f} % (constant)" if all(map(math.isfinite, moved)) else ""))
+            viol = [rules.mean_std(per_seed(_runs(res, env, config, adaptive_role("strict", w)), violation_rate))[0]
+                    for w in (omega, 0.0)]
+            if all(map(math.isfinite, viol)):
+                eta.append(f"strict: CLF violations on {100 * viol[0]:.2f} % of training steps (adaptive) vs "
+                           f"{100 * viol[1]:.2f} % (constant)")
             runs = _runs(res, env, config, adaptive_role("strict", omega))
             if runs:
                 c = runs[0]["config"]
@@ -407,9 +412,12 @@ def studies_section(results: dict[str, Any], *, profile: Profile, out_dir: Path,
              "Every number, figure and verdict of this section is written by code from the per-run summaries "
              f"under [`{_rel(out_dir / 'summaries', page_dir)}/`]({_rel(out_dir / 'summaries', page_dir)}/) "
              "(`--render-only` writes it again from them alone). Every trained variant runs in two "
-             "configurations: **paper**, the paper's hyper-parameters and its continuous CLF condition with the "
-             "learning defaults of the time of the paper, and **ours**, the project's defaults with the sampled "
-             "CLF condition and the learning improvements.", "",
+             "configurations: **paper**, the paper's hyper-parameters and its continuous CLF condition on the "
+             "nominal model with the learning defaults of the time of the paper, and **ours**, the project's "
+             "defaults: the sampled CLF condition on the nominal model corrected by the learned mismatch model "
+             "(`filter.model=learned`), and the learning improvements. The adaptive study, about model bias, runs "
+             "a third: **nominal**, ours with the nominal model alone (`filter.model=nominal`), the filter of "
+             "`ours` before the learned model existed.", "",
              f"**Status: {'complete' if not missing else f'{missing} of {len(tasks)} tasks missing'}.** "
              f"{n_train} distinct training runs and {len(tasks) - n_train} untrained baselines planned (runs shared "
              f"between studies counted once). {completion(results)}", "",

@@ -133,11 +133,12 @@ def step_counts(steps_jsonl: Path, early: int = EARLY_STEPS) -> dict[str, Any]:
     ``steps.jsonl`` must hold every step (``trace_decimate=1``, as study runs use); if it is
     decimated the counts are of the recorded steps only and ``decimated`` says so.
     """
-    n = n_early = viol = viol_early = slack = slack_early = rose = rose_early = 0
+    n = n_early = viol = viol_early = slack = slack_early = rose = rose_early = learned = learned_early = 0
     last = 0
     decimated = False
     cum_step: list[int] = []
     cum_viol: list[int] = []
+    pred = _Predictions(early)
     with open(steps_jsonl) as f:
         for line in f:
             if not line.strip():
@@ -150,22 +151,59 @@ def step_counts(steps_jsonl: Path, early: int = EARLY_STEPS) -> dict[str, Any]:
             s = (d.get("slack") or 0.0) > 0.0
             V, V_next = d.get("V"), d.get("V_next")
             r = V_next is None or (V is not None and V_next > V)  # a diverged step counts as a rise
+            lm = d.get("model") == "learned"
             n += 1
             viol += v
             slack += s
             rose += r
+            learned += lm
             if step <= early:
                 n_early += 1
                 viol_early += v
                 slack_early += s
                 rose_early += r
+                learned_early += lm
             if step % (10 if step <= early else CUMULATIVE_EVERY) == 0:
                 cum_step.append(step)
                 cum_viol.append(viol)
+            pred.add(step, d)
     return {"steps": n, "violations": viol, "slack_steps": slack, "early_window": early, "early_steps": n_early,
             "early_violations": viol_early, "early_slack_steps": slack_early, "decimated": decimated,
-            "rose": rose, "early_rose": rose_early,
-            "cumulative": {"step": cum_step, "violations": cum_viol}}
+            "rose": rose, "early_rose": rose_early, "learned_steps": learned, "early_learned_steps": learned_early,
+            "cumulative": {"step": cum_step, "violations": cum_viol}, **pred.summary()}
+
+
+class _Predictions:
+    """How well the filter predicted V at each training step, nominal model against its own (the
+    corrected one with the learned model): |V_next - V_pred| / V on the steps after the first
+    ``early`` (each prediction made before the model saw its step: held out), and how often the
+    measured V_next stayed within the margin, sqrt(V_next) <= sqrt(v_next_pred) + margin."""
+
+    def __init__(self, early: int) -> None:
+        self.early = early
+        self.nominal: list[float] = []
+        self.model: list[float] = []
+        self.inside = self.checked = 0
+
+    def add(self, step: int, d: dict[str, Any]) -> None:
+        V, V_next, nom, own = (d.get(k) for k in ("V", "V_next", "v_next_nominal", "v_next_pred"))
+        if step <= self.early or not V or V_next is None or nom is None or own is None:
+            return
+        self.nominal.append(abs(V_next - nom) / V)
+        self.model.append(abs(V_next - own) / V)
+        if d.get("model") == "learned":
+            self.checked += 1
+            self.inside += math.sqrt(max(V_next, 0.0)) <= math.sqrt(max(own, 0.0)) + float(d.get("margin") or 0.0)
+
+    def summary(self) -> dict[str, Any]:
+        if not self.nominal:
+            return {}
+        q = (50, 95, 99)
+        return {"prediction": {
+            "steps": len(self.nominal), "quantiles": list(q),
+            "nominal": [float(v) for v in np.percentile(self.nominal, q)],
+            "model": [float(v) for v in np.percentile(self.model, q)],
+            "margin_checked": self.checked, "margin_covered": self.inside}}
 
 
 def training_trace(steps_jsonl: Path, at_step: int) -> dict[str, Any]:

@@ -3,10 +3,10 @@
 A *study* is a list of :class:`RunSpec` (one per variant, configuration, environment and seed); a
 run spec resolves with a :class:`Profile` to a :class:`~sacclf_core.config.RunConfig`, and runs with
 equal resolved configurations share one key (:func:`run_key`) and run once. Every trained variant
-exists in the two configurations of :data:`CONFIGS`: ``paper`` (``RunConfig.preset("paper")``) and
-``ours`` (``RunConfig.for_env``), both with the paper's filter tables (decision 4 of
-docs/ARCHITECTURE.md applied). The tables, the biases and the adaptation rates:
-docs/design-notes.md#sacclf_core.studies.spec.
+exists in the configurations ``paper`` (``RunConfig.preset("paper")``) and ``ours``
+(``RunConfig.for_env``: the learned mismatch model), the adaptive study's in ``nominal`` too (ours
+with the nominal model), all with the paper's filter tables (decision 4 of docs/ARCHITECTURE.md
+applied). The tables, the biases and the adaptation rates: docs/design-notes.md#sacclf_core.studies.spec.
 """
 
 from __future__ import annotations
@@ -22,10 +22,15 @@ from sacclf_core.validation import check_choice, check_int
 STUDY_NAMES = ("clf-design", "adaptive", "smoothing", "safety")
 PROFILE_NAMES = ("quick", "paper")
 ENVS = ("nct", "satellite")
-#: The two configurations every trained variant runs in (see the module's docstring).
-CONFIGS = ("paper", "ours")
+#: The configurations of the studies (see the module's docstring): every trained variant runs in
+#: the MAIN_CONFIGS; the adaptive study's, about model bias, in ``nominal`` too.
+CONFIGS = ("paper", "ours", "nominal")
+MAIN_CONFIGS = ("paper", "ours")
 #: The CLF condition each configuration's filter enforces.
-CONDITION = {"paper": "continuous", "ours": "sampled"}
+CONDITION = {"paper": "continuous", "ours": "sampled", "nominal": "sampled"}
+#: What each configuration sets on top of its base (``RunConfig.preset("paper")`` for ``paper``,
+#: ``RunConfig.for_env`` for the others), before the profile and the variant.
+CONFIG_OVERRIDES: dict[str, tuple[str, ...]] = {"paper": (), "ours": (), "nominal": ("filter.model=nominal",)}
 
 #: Model-bias preset of the adaptive study, per system: NCT an unmodelled destabilising drift,
 #: the satellite a wrong inertia plus a constant disturbance torque.
@@ -131,7 +136,8 @@ class RunSpec:
         seed: training seed.
         overrides: dotted ``key=value`` overrides on top of the configuration and the profile.
         use_filter: train through the CLF-QP filter (``False``: plain SAC).
-        config: ``"ours"`` (:meth:`RunConfig.for_env`) or ``"paper"`` (``RunConfig.preset("paper")``).
+        config: one of :data:`CONFIGS`: ``"ours"`` (:meth:`RunConfig.for_env`), ``"nominal"`` (the
+            same with the nominal model) or ``"paper"`` (``RunConfig.preset("paper")``).
         role: the variant without its configuration (``"LQR CLF"``), what the verdicts compare.
     """
 
@@ -184,15 +190,15 @@ Variant = tuple[str, tuple[str, ...], bool, tuple[str, ...]]
 Baseline = tuple[str, str, tuple[str, ...], tuple[str, ...]]
 
 
-def _filter(eta0: float, omega: float = 0.0, beta: float = 0.0) -> tuple[str, ...]:
+def filter_overrides(eta0: float, omega: float = 0.0, beta: float = 0.0) -> tuple[str, ...]:
     """Filter overrides of the paper's tables (the condition comes from the configuration)."""
     return (f"filter.eta0={eta0}", f"filter.omega_eta={omega}", "filter.k_eps=100000000.0", f"filter.beta={beta}")
 
 
 def _variants_clf_design(env: str) -> list[Variant]:
     return [
-        ("LQR CLF", ("clf.method=lqr", *_filter(0.1)), True, CONFIGS),
-        ("unit CLF", ("clf.method=unit", *_filter(0.1)), True, CONFIGS),
+        ("LQR CLF", ("clf.method=lqr", *filter_overrides(0.1)), True, MAIN_CONFIGS),
+        ("unit CLF", ("clf.method=unit", *filter_overrides(0.1)), True, MAIN_CONFIGS),
     ]
 
 
@@ -228,7 +234,7 @@ def adaptive_settings(env: str) -> list[tuple[str, float, float]]:
 
 def _variants_adaptive(env: str) -> list[Variant]:
     bias = f"env.bias={adaptive_bias(env)}"
-    return [(adaptive_role(level, omega), (bias, "clf.method=lqr", *_filter(eta0, omega)), True, CONFIGS)
+    return [(adaptive_role(level, omega), (bias, "clf.method=lqr", *filter_overrides(eta0, omega)), True, CONFIGS)
             for level, eta0, omega in adaptive_settings(env)]
 
 
@@ -236,28 +242,28 @@ def _baselines_adaptive(env: str) -> list[Baseline]:
     """The CLF-QP on a zero reference under each adaptive-study setting and configuration, and LQR."""
     bias = f"env.bias={adaptive_bias(env)}"
     out: list[Baseline] = [(f"CLF-QP (zero ref.), {adaptive_role(level, omega)}", "clf-qp",
-                            (bias, "clf.method=lqr", *_filter(eta0, omega)), CONFIGS)
+                            (bias, "clf.method=lqr", *filter_overrides(eta0, omega)), CONFIGS)
                            for level, eta0, omega in adaptive_settings(env)]
     strict = adaptive_settings(env)[0][1]
-    out.append(("LQR", "lqr", (bias, "clf.method=lqr", *_filter(strict)), ()))
+    out.append(("LQR", "lqr", (bias, "clf.method=lqr", *filter_overrides(strict)), ()))
     return out
 
 
 def _baselines_safety(env: str) -> list[Baseline]:
-    base = ("clf.method=lqr", *_filter(0.1))
-    return [("LQR", "lqr", base, ()), ("CLF-QP (zero ref.)", "clf-qp", base, CONFIGS)]
+    base = ("clf.method=lqr", *filter_overrides(0.1))
+    return [("LQR", "lqr", base, ()), ("CLF-QP (zero ref.)", "clf-qp", base, MAIN_CONFIGS)]
 
 
 def _variants_smoothing(env: str) -> list[Variant]:
     return [
-        ("without dampening", ("clf.method=lqr", *_filter(0.1, beta=0.0)), True, CONFIGS),
-        ("with dampening", ("clf.method=lqr", *_filter(0.1, beta=1.0)), True, CONFIGS),
+        ("without dampening", ("clf.method=lqr", *filter_overrides(0.1, beta=0.0)), True, MAIN_CONFIGS),
+        ("with dampening", ("clf.method=lqr", *filter_overrides(0.1, beta=1.0)), True, MAIN_CONFIGS),
     ]
 
 
 def _variants_safety(env: str) -> list[Variant]:
-    base = ("clf.method=lqr", *_filter(0.1))
-    return [("SAC-CLF", base, True, CONFIGS), ("plain SAC", base, False, ("ours",))]
+    base = ("clf.method=lqr", *filter_overrides(0.1))
+    return [("SAC-CLF", base, True, MAIN_CONFIGS), ("plain SAC", base, False, ("ours",))]  # plain SAC learns no model
 
 
 _BUILDERS = {
@@ -353,8 +359,9 @@ def profile_overrides(profile: Profile, env: str) -> list[str]:
 
 def resolve(spec: RunSpec, profile: Profile) -> Any:
     """The :class:`~sacclf_core.config.RunConfig` of ``spec`` under ``profile``: its configuration
-    (``RunConfig.for_env`` for ``"ours"``, ``RunConfig.preset("paper")`` for ``"paper"``), then the
-    profile's sizes, the spec's overrides and the study run settings.
+    (``RunConfig.for_env`` for ``"ours"``, the same with the nominal model for ``"nominal"``,
+    ``RunConfig.preset("paper")`` for ``"paper"``), then the profile's sizes, the spec's overrides and
+    the study run settings.
 
     Raises:
         ConfigError: unknown configuration, or an override the configuration refuses.
@@ -364,7 +371,7 @@ def resolve(spec: RunSpec, profile: Profile) -> Any:
     check_choice("config", spec.config, CONFIGS)
     base = RunConfig.preset("paper", spec.env) if spec.config == "paper" else RunConfig.for_env(spec.env)
     return base.with_overrides([
-        *profile_overrides(profile, spec.env), *spec.overrides, *STUDY_RUN_SETTINGS,
+        *CONFIG_OVERRIDES[spec.config], *profile_overrides(profile, spec.env), *spec.overrides, *STUDY_RUN_SETTINGS,
         f"seed={spec.seed}", f"use_filter={json.dumps(spec.use_filter)}",
     ])
 
