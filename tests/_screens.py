@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import datetime as dt
 import json
+import os
 import subprocess
 from pathlib import Path
 from typing import Any
@@ -38,7 +39,7 @@ def docs_screenshot(target: Any, name: str, path: Path | None = None) -> Path:
         except (OSError, json.JSONDecodeError):
             taken = {}
         taken[name] = {"commit": _commit(), "time_utc": dt.datetime.now(dt.UTC).strftime("%Y-%m-%dT%H:%M:%SZ")}
-        tmp = manifest.with_suffix(".tmp")
+        tmp = manifest.with_name(f".manifest.{os.getpid()}.tmp")  # two test sessions may write at once
         tmp.write_text(json.dumps(taken, indent=1, sort_keys=True) + "\n")
         tmp.replace(manifest)
     return out
