@@ -71,7 +71,7 @@ def check(url: str, passcode: str, runs: Path, screenshot: Path) -> None:
     with sync_api.sync_playwright() as p:
         browser = p.chromium.launch(executable_path=CHROMIUM, args=CHROMIUM_ARGS)
         try:
-            viewer = browser.new_page(viewport={"width": 1200, "height": 800})
+            viewer = browser.new_page(viewport={"width": 1000, "height": 700})
             viewer.goto(url)
             expect(viewer.get_by_text("Viewing only until unlocked")).to_be_visible(timeout=90_000)
             say("page loaded")
@@ -88,7 +88,7 @@ def check(url: str, passcode: str, runs: Path, screenshot: Path) -> None:
             say("without the passcode the tab is read-only (eta0 snapped back, Kick refused, nothing reached "
                 "the run)")
 
-            operator = browser.new_page(viewport={"width": 1600, "height": 1100})
+            operator = browser.new_page(viewport={"width": 1280, "height": 900})
             operator.goto(url)
             labelled_input(operator, "passcode").fill(passcode)
             operator.get_by_role("button", name="Unlock").click()
