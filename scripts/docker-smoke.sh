@@ -4,8 +4,8 @@
 #   bash scripts/docker-smoke.sh          # as root on Debian (apt-get); ~7 min cold, ~1-2 min warm
 #
 #  1. Engine: Debian's docker.io (its client, which builds with BuildKit); if no engine answers,
-#     dockerd is started here (host networking only, niced) and stopped at the end. An engine that
-#     was already running is used and left running.
+#     dockerd is started here (host networking only; niced, and so its builds and containers) and
+#     stopped at the end. An engine that was already running is used and left running.
 #  2. Base image debian:bookworm-slim: pulled if possible, otherwise made from Debian's archive
 #     with debootstrap through apt's own mirror and slimmed like the official image; the rootfs
 #     tarball is cached in $SACCLF_SMOKE_CACHE, the image stays in the engine.
@@ -21,13 +21,15 @@
 #     container printed is read-only, a tab with it operates the run; a screenshot.
 #  6. docker stop (SIGTERM): exit status 0 and a checkpoint on the mounted volume.
 #  7. Clean-up: the container, helpers, temporary files, the engine if started here, the image
-#     that a new build replaced. The images and the build cache stay for the next run.
+#     that a new build replaced. The images and the build cache stay for the next run (an engine
+#     started here keeps at most 8 GB of build cache).
 # It prints the image size and its largest parts, the build time and the time from `docker run`
 # to the first training step, and fails when that is over 30 s (target: 15 s).
 #
 # Environment: SACCLF_SMOKE_CACHE (default /var/cache/sacclf-docker-smoke: the base rootfs
 # tarball, dockerd's log), SACCLF_SMOKE_OUT (default out/docker-smoke: build and container logs,
-# screenshot, report), DOCKER (default /usr/bin/docker, Debian's client).
+# screenshot, report), DOCKER (default /usr/bin/docker, Debian's client), SACCLF_SMOKE_WHEEL_PORT
+# (default 47613: the loopback port that serves torch's wheel to the build).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 ROOT=$PWD
@@ -262,6 +264,9 @@ steps=$(grep -cE '^#[0-9]+ \[' "$OUT/build.log" || true)
 cached=$(grep -cE '^#[0-9]+ CACHED' "$OUT/build.log" || true)
 if [ -n "$old_id" ] && [ "$old_id" != "$new_id" ] && [ -z "$("$DOCKER" image inspect -f '{{.RepoTags}}' "$old_id" 2>/dev/null | tr -d '[]')" ]; then
     "$DOCKER" rmi "$old_id" >/dev/null 2>&1 || true
+fi
+if [ -n "$DOCKERD_PID" ]; then  # our own engine: its build cache keeps the last builds, not every one
+    "$DOCKER" builder prune -f --keep-storage 8GB >/dev/null 2>&1 || true
 fi
 SIZE=$("$DOCKER" image inspect -f '{{.Size}}' "$IMAGE:$VERSION")
 report "build: $BUILD_S s ($cached of $steps steps cached)"
