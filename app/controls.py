@@ -258,6 +258,8 @@ def format_status(status: Any, *, worker: str, scene_hz: float, extra: list[tupl
         ("omega_eta", num(p.omega_eta, ".4g") + " 1/s"),
         ("beta", num(p.beta, ".4g")),
         ("CLF condition", _condition_label(p) if getattr(status, "use_filter", True) else NO_FILTER),
+        ("filter model", _model_label(getattr(status, "filter_model", "nominal"), p)
+         if getattr(status, "use_filter", True) else "–"),
         ("K_eps, QP", f"{num(p.k_eps, '.0e')}, {p.backend}"),
         ("worker", worker),
         ("scene", f"{scene_hz:.0f} new states/s"),
@@ -276,6 +278,21 @@ def _condition_label(p: object) -> str:
     if condition == "sampled":
         return f"sampled (V decreases over each step, {getattr(p, 'predictor', 'rk4')} prediction)"
     return "continuous (paper: Vdot <= -eta V at the step start)"
+
+
+#: what each ``RunStatus.filter_model`` means, for a person
+MODEL_LABELS = {
+    "learned": "learned: the nominal model plus the fitted correction, margin {kappa:g} sigma",
+    "nominal-only": "**nominal only**: the learned model has no data yet",
+    "bound": "nominal model, margin of the mismatch bound {bound:g}",
+    "nominal": "nominal (the plant is assumed to be the model)",
+}
+
+
+def _model_label(model: str, p: object) -> str:
+    """The model the filter predicts with (``RunStatus.filter_model``), as a person reads it."""
+    return MODEL_LABELS.get(model, model).format(kappa=getattr(p, "kappa", 0.0),
+                                                 bound=getattr(p, "mismatch_bound", None) or 0.0)
 
 
 def format_changes(changes: list[tuple[int, str, float, float, str]], limit: int = 12) -> str:

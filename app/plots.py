@@ -45,7 +45,10 @@ class EpisodeTrace:
                 self.episode = r.episode
             self._rows.append((r.t, r.V, r.eta, r.k_eta, np.asarray(r.u_rl, dtype=np.float64),
                                np.asarray(r.u, dtype=np.float64), r.slack, r.intervened, r.violated,
-                               np.asarray(r.x, dtype=np.float64), float(r.step)))
+                               np.asarray(r.x, dtype=np.float64), float(r.step), r.V_next,
+                               getattr(r, "v_next_nominal", math.nan), getattr(r, "v_next_pred", math.nan),
+                               getattr(r, "margin", 0.0), getattr(r, "correction", 0.0),
+                               float(getattr(r, "model", "nominal") == "learned")))
         if records:
             self.version += 1
 
@@ -53,12 +56,15 @@ class EpisodeTrace:
         return len(self._rows)
 
     def arrays(self) -> dict[str, np.ndarray]:
-        """Columns: t (T,), V, eta, k_eta, u_rl (T, m), u (T, m), slack, intervened, violated, x (T, n), step."""
+        """Columns: t (T,), V, eta, k_eta, u_rl (T, m), u (T, m), slack, intervened, violated, x (T, n),
+        step, and the filter model's: V_next, V at the nominal and at the filter's prediction, the
+        margin, the correction's size, whether the learned model acted (1 / 0)."""
         rows = list(self._rows)
         if not rows:
             return {}
         cols = list(zip(*rows, strict=True))
-        names = ("t", "V", "eta", "k_eta", "u_rl", "u", "slack", "intervened", "violated", "x", "step")
+        names = ("t", "V", "eta", "k_eta", "u_rl", "u", "slack", "intervened", "violated", "x", "step", "V_next",
+                 "v_nominal", "v_model", "margin", "correction", "learned")
         return {name: np.asarray(col, dtype=np.float64) for name, col in zip(names, cols, strict=True)}
 
     @property
@@ -178,6 +184,7 @@ TITLES = {
     "u": "Commands: proposed by SAC (dashed) vs applied after the filter (solid)",
     "cost": "Episode cost J over episodes (lower is better)",
     "filter": "Safety filter activity this episode",
+    "model": "Filter model: V's change per step (÷ V), measured vs predicted; the correction and the margin",
     "state": "State x(t) this episode",
 }
 #: line colours of the state chart (a system without a 3-D model), one per state, cycled
@@ -321,9 +328,19 @@ class LivePlots:
                 title=TITLES["filter"], scales={**x_t, "y": {"range": (-0.05, 1.05)}},
                 axes=(_axis("time in episode [s]"), _axis("0 / 1")), **common,
             )
+            self.handles["model"] = gui.add_uplot(
+                tuple([np.zeros(1)] + [np.full(1, np.nan)] * 5),
+                (_series("t [s]", "#000"), _series("measured", "#000", width=2),
+                 _series("nominal model's prediction", "#d62728", dash=[6, 3]),
+                 _series("filter's prediction (learned)", "#1f77b4", width=1.5),
+                 _series("correction |a+Bu|_P / √V", "#2ca02c", scale="size"),
+                 _series("margin / √V", "#ff7f0e", dash=[2, 2], scale="size")),
+                title=TITLES["model"], scales={**x_t, "size": {"auto": True}},
+                axes=(_axis("time in episode [s]"), _axis("ΔV / V per step")), **common,
+            )
         self._y_labels = {"learn": metric_label(env), "state": "state x", "V": "V(e)", "eta": "η [1/s]",
                           "u": f"u [{u_unit}]",
-                          "cost": "cost J", "filter": "0 / 1"}
+                          "cost": "cost J", "filter": "0 / 1", "model": "ΔV / V per step"}
 
     # ------------------------------------------------------------------ axes
     def _set_layout(self, name: str, y: tuple[Any, ...], right: tuple[Any, ...] | None, markers: tuple[Any, ...],
@@ -397,6 +414,7 @@ class LivePlots:
             self.handles["filter"].data = (t, a["intervened"], a["violated"], a["slack"])
             self._set_layout("filter", ((-0.05, 1.05), (0.0, 0.5, 1.0), ("0", "0.5", "1")),
                              ("slack ε", nice_axis(a["slack"], ticks=3), "slack"), ep_markers, {})
+            self._push_model(t, a, ep_markers)
         if self.handles and self._sent.get("history") != (history.version, mversion) and history.episode:
             self._sent["history"] = (history.version, mversion)
             ep = np.asarray(history.episode, dtype=np.float32)
@@ -415,6 +433,24 @@ class LivePlots:
             if self._sent.get("learn") != key and (learning.eval_steps or history.episode or learning.overlay_steps):
                 self._sent["learn"] = key
                 self._push_learning(learning, history)
+
+    def _push_model(self, t: np.ndarray, a: dict[str, np.ndarray], ep_markers: tuple[Any, ...]) -> None:
+        """The filter-model chart: V's change over each step relative to V, measured and as the nominal
+        model and the filter's own model (the corrected one while the learned model acts) predicted
+        it, with the correction's and the margin's size relative to sqrt(V) on the right axis."""
+        from app.learning import nice_axis
+
+        with np.errstate(divide="ignore", invalid="ignore"):
+            V = np.where(a["V"] > 0, a["V"], np.nan)
+            rel = [np.clip((a[k] - a["V"]) / V, -1.0, 1.0) for k in ("V_next", "v_nominal", "v_model")]
+            root = np.sqrt(V)
+            size = [a["correction"] / root, a["margin"] / root]
+        rel[2] = np.where(a["learned"] > 0, rel[2], np.nan)  # the filter's own line only where the model acts
+        self.handles["model"].data = (t, *rel, *size)
+        finite = np.concatenate([r[np.isfinite(r)] for r in rel])
+        right = np.concatenate([s[np.isfinite(s)] for s in size])
+        self._set_layout("model", nice_axis(finite if finite.size else np.zeros(1), ticks=5),
+                         ("÷ √V", nice_axis(right if right.size else np.zeros(1), ticks=3), "size"), ep_markers, {})
 
     def _push_learning(self, lv: LearningView, history: EpisodeHistory) -> None:
         from app.learning import curve_metric, nice_axis

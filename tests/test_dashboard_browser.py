@@ -167,7 +167,7 @@ def test_dashboard_in_chromium(dashboard: tuple[Dashboard, str], tmp_path: Path)
             assert wait_for(lambda: worker.status() is not None and worker.status().step > 20, 120)
 
             # the charts fill and keep growing; the satellite turns
-            page.wait_for_function("() => Object.keys((window.__viserTestpoints||{}).uplots||{}).length == 6",
+            page.wait_for_function("() => Object.keys((window.__viserTestpoints||{}).uplots||{}).length == 7",
                                    timeout=60_000)
             assert wait_for(lambda: _charts(page)[V_TITLE]["n"] > 5, 60), _charts(page)
             first, pose0 = _charts(page), _satellite_pose(page)

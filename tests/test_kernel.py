@@ -104,6 +104,54 @@ def test_the_kernel_and_observe_continue_an_episode_as_the_python_path() -> None
     assert fast.k_eta != 0.0
 
 
+@pytest.mark.parametrize("name", ["nct", "satellite"])
+def test_with_the_learned_model_acting_the_kernel_and_the_python_path_agree(name: str) -> None:
+    """A model fitted on the biased plant, copied into both paths: every step (both conditions, the
+    learned model, the bound's margin, the nominal model), the condition model, the measurement and
+    the model's own update agree to 1e-9; the kinds of correction are all seen."""
+    from sacclf_core.envs import ControlEnv
+
+    system = make_system(name, bias="both")
+    clf = design_clf(system)
+    fast, ref = CLFQPFilter(system, clf), CLFQPFilter(system, clf, compiled=False)
+    env = ControlEnv(system, dt=0.05, horizon=100)
+    rng = np.random.default_rng(11)
+    _, info = env.reset(seed=0)
+    x = info["x"]
+    for _ in range(100):  # the model fits along a closed loop, in both paths
+        ref.u_prev, ref.k_eta = fast.u_prev.copy(), fast.k_eta
+        u_rl = rng.uniform(system.action_low, system.action_high)
+        a, b = fast.filter(x, u_rl), ref.filter(x, u_rl)
+        np.testing.assert_allclose(a.u, b.u, rtol=0.0, atol=TOL)
+        _, _, _, _, info = env.step(env.normalized_action(a.u))
+        oa, ob = fast.observe(info["x"]), ref.observe(info["x"])
+        assert _close(oa.V_model, ob.V_model) and _close(oa.innovation, ob.innovation)
+        np.testing.assert_allclose(fast.mismatch.M, ref.mismatch.M, rtol=TOL, atol=TOL)
+        x = info["x"]
+    assert fast.mismatch.active
+    kinds = set()
+    models = [("learned", None), ("learned", 1e-3), ("learned", 0.05), ("nominal", None), ("nominal", 1e-3)]
+    for i, (x, u_rl, u_prev, beta, eta0, k_eta) in enumerate(_instances(system, rng, 150)):
+        model, bound = models[i % len(models)]
+        p = FilterParams(condition=("continuous", "sampled")[(i // len(models)) % 2], beta=beta, eta0=eta0,
+                         model=model, mismatch_bound=bound)
+        for flt in (fast, ref):
+            flt.params = p
+            flt.u_prev, flt.k_eta = u_prev.copy(), k_eta
+        a, b = fast.filter(x, u_rl), ref.filter(x, u_rl)
+        np.testing.assert_allclose(a.u, b.u, rtol=0.0, atol=TOL * float(np.max(system.action_high)))
+        for field in ("slack", "V", "vdot_pred", "vdot_rl", "v_next_pred", "margin", "correction"):
+            assert _close(getattr(a, field), getattr(b, field)), (field, getattr(a, field), getattr(b, field))
+        assert (a.model, a.iterations) == (b.model, b.iterations)
+        kinds.add(a.model)
+        ca, cb = fast.condition_model(x, np.zeros(system.m)), ref.condition_model(x, np.zeros(system.m))
+        assert _close(ca.c, cb.c) and np.allclose(ca.h, cb.h, rtol=TOL, atol=TOL)
+        ma, mb = fast.measure(x, a.u), ref.measure(x, a.u)
+        assert _close(ma.q, mb.q) and _close(ma.vdot_pred, mb.vdot_pred)
+        fast._last = ref._last = None
+    assert kinds == {"nominal", "learned", "bound"}
+
+
 def test_a_step_the_kernel_hands_back_takes_the_python_paths_fallbacks(monkeypatch: pytest.MonkeyPatch) -> None:
     from sacclf_core.errors import SolverError
     from sacclf_core.safety import qp

@@ -369,6 +369,26 @@ def test_a_resume_missing_one_piece_of_state_is_not_the_same_run(
     assert differs(ref, tmp_path / "run"), f"replacing the {control} changed nothing: the test cannot see it"
 
 
+def test_a_run_whose_learned_model_acts_resumes_to_the_same_run(straight: Straight, tmp_path: Path) -> None:
+    """The learned mismatch model is in the checkpoint (filter.json): on the satellite with model bias,
+    where the correction and its margin act from the first tens of steps on, a run stopped mid-episode
+    and resumed is the run trained straight; resumed without the model's state, it is not."""
+    extra = ("env.bias=both",)
+    ref = straight("satellite", True, *extra)
+    assert sum(s["model"] == "learned" for s in steps(ref)) > 0.8 * N
+    k = next(e for e in episode_ends(ref) if e > 60) + 23
+    stop_at(config("satellite", True, *extra), tmp_path / "run", k)
+    resume(tmp_path / "run")
+    assert_same_run(ref, tmp_path / "run")
+    stop_at(config("satellite", True, *extra), tmp_path / "control", k)
+    path = latest_checkpoint(tmp_path / "control") / "filter.json"
+    state = json.loads(path.read_text())
+    del state["mismatch"]  # the model starts again from no data
+    path.write_text(json.dumps(state))
+    resume(tmp_path / "control")
+    assert differs(ref, tmp_path / "control")
+
+
 def _to_format_1(ckpt: Path) -> None:
     """What a checkpoint of the previous layout holds: no resume_state.pkl, no format in runner.json."""
     (ckpt / RESUME_STATE).unlink()
