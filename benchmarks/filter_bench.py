@@ -46,6 +46,7 @@ import warnings
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import scipy.sparse as sp
@@ -253,6 +254,115 @@ def bench_filter(name: str, condition: str, beta: float, calls: int, batch_repea
     return case
 
 
+@dataclass
+class ModelCase:
+    """One system and condition: the filter with the nominal model, with the learned model fitted on
+    the nominal plant (a correction of ~0: the model's arithmetic with the nominal model's QP work)
+    and fitted on the biased plant (acting), on the same calls."""
+
+    name: str
+    condition: str
+    stats: dict[str, Stats] = field(default_factory=dict)  # "<model>" and "<model> step" -> times
+    batch: dict[str, list[float]] = field(default_factory=dict)
+    rows: int = 1024
+
+
+MODEL_ROWS = ("nominal", "learned, nominal plant", "learned, biased plant")
+
+
+def trained_filter(name: str, params: Any, bias: str = "both", episodes: int = 3) -> Any:
+    """A filter whose learned model has fitted ``episodes`` episodes of random proposals on the
+    plant with ``bias`` (``"both"``: its correction and margin act)."""
+    from sacclf_core import CLFQPFilter, design_clf, make_system
+    from sacclf_core.envs import ControlEnv
+
+    plant = make_system(name, bias=bias)
+    flt = CLFQPFilter(plant, design_clf(plant), params)
+    env = ControlEnv(plant, dt=0.05, horizon=plant.default_horizon)
+    rng = np.random.default_rng(99)
+    for ep in range(episodes):
+        _, info = env.reset(seed=ep)
+        flt.reset()
+        x, done = info["x"], False
+        while not done:
+            res = flt.filter(x, rng.uniform(plant.action_low, plant.action_high))
+            _, _, terminated, truncated, info = env.step(env.normalized_action(res.u))
+            flt.observe(info["x"])
+            x, done = info["x"], terminated or truncated
+    return flt
+
+
+def bench_model(name: str, condition: str, calls: int, batch_repeats: int, rng: np.random.Generator) -> ModelCase:
+    """The compiled filter with each of :data:`MODEL_ROWS` on the same random states and proposals,
+    interleaved: a filter() call, a filter() plus observe() step (the model's fit), and filter_batch
+    of 1,024 rows. Times are this thread's CPU time."""
+    from sacclf_core import CLFQPFilter, FilterParams
+
+    params = FilterParams(eta0=0.1, condition=condition)
+    acting = trained_filter(name, params)
+    plant = acting.system
+    flts = {"nominal": CLFQPFilter(plant, acting.clf, params.replace(model="nominal")),
+            "learned, nominal plant": trained_filter(name, params, bias="none"), "learned, biased plant": acting}
+    assert all(f.mismatch.active for k, f in flts.items() if k != "nominal")
+    xs = [plant.sample_initial_state(rng) for _ in range(calls)]
+    us = [rng.uniform(plant.action_low, plant.action_high) for _ in range(calls)]
+    case = ModelCase(name, condition)
+    for k in flts:
+        case.stats[k], case.stats[k + " step"], case.batch[k] = Stats(k), Stats(k + " step"), []
+    clock = time.thread_time  # this thread's CPU time: what the models cost, whatever else runs
+    for x, u in zip(xs[:50], us[:50], strict=True):  # warm-up
+        for flt in flts.values():
+            flt.observe(flt.system.step(x, flt.filter(x, u).u, 0.05))
+    for x, u in zip(xs, us, strict=True):
+        for k, flt in flts.items():
+            t0 = clock()
+            res = flt.filter(x, u)
+            t1 = clock()
+            x_next = flt.system.step(x, res.u, 0.05)  # where its plant goes under the applied command (not timed)
+            t2 = clock()
+            flt.observe(x_next)
+            t3 = clock()
+            for key, t in ((k, t1 - t0), (k + " step", t1 - t0 + t3 - t2)):
+                case.stats[key].times.append(t)
+                case.stats[key].calls += 1
+    X = np.array([plant.sample_initial_state(rng) for _ in range(case.rows)])
+    U = rng.uniform(plant.action_low, plant.action_high, size=(case.rows, plant.m))
+    for flt in flts.values():
+        flt.filter_batch(X, U)
+    for _ in range(batch_repeats):
+        for k, flt in flts.items():
+            t0 = clock()
+            flt.filter_batch(X, U)
+            case.batch[k].append(clock() - t0)
+    return case
+
+
+def model_table(cases: list[ModelCase]) -> list[str]:
+    """The learned model's cost against the nominal model's: compiled filter(), filter() + observe(),
+    filter_batch."""
+    lines = ["", "## With the learned mismatch model: compiled, one at a time and batched", "",
+             "The compiled filter with the nominal model (`filter.model=nominal`, what every call cost before "
+             "the learned model), with the learned model fitted on 3 episodes of random proposals on the nominal "
+             "plant (its correction and margin are ~0, so the calls do the nominal model's QP work plus all of "
+             "the model's arithmetic: its overhead), and fitted on the plant with the `both` bias (the correction "
+             "and margin act, and the calls also do the interventions they ask for). The same random states and "
+             "proposals for all three, interleaved, eta0 0.1. *step*: filter() and then observe() with the next "
+             "state (the learned model fits the transition there). Batched: filter_batch of 1,024 rows, per row. "
+             "Medians of the calling thread's CPU time (`time.thread_time`), which the load of other processes "
+             "does not inflate; the ratios are to the nominal model on the same calls.", "",
+             "| system, condition | model | filter() [us] | ratio | filter() + observe() [us] | ratio | "
+             "filter_batch [us per row] | ratio |",
+             "| --- | --- | ---: | ---: | ---: | ---: | ---: | ---: |"]
+    for c in cases:
+        base = c.stats["nominal"].median(), c.stats["nominal step"].median(), float(np.median(c.batch["nominal"]))
+        for k in MODEL_ROWS:
+            one, step = c.stats[k].median(), c.stats[k + " step"].median()
+            row = float(np.median(c.batch[k]))
+            lines.append(f"| {c.name}, {c.condition} | {k} | {_us(one)} | {one / base[0]:.2f}x | {_us(step)} | "
+                         f"{step / base[1]:.2f}x | {1e6 * row / c.rows:.2f} | {row / base[2]:.2f}x |")
+    return lines
+
+
 def _us(t: float) -> str:
     if math.isnan(t):
         return "-"
@@ -415,7 +525,10 @@ def main(argv: list[str] | None = None) -> int:
     calls = {"continuous": args.filter_calls, "sampled": max(1, args.filter_calls // 10)}  # python sampled: slow
     filt = [bench_filter(name, cond, beta, calls[cond], args.batch_repeats, rng)
             for name in ("satellite", "nct") for cond in calls for beta in (0.0, 1.0)]
+    models = [bench_model(name, cond, args.filter_calls, args.batch_repeats, rng)
+              for name in ("satellite", "nct") for cond in ("sampled", "continuous")]
     text = report(total, groups, filt, first, args, len(instances), time.perf_counter() - t0, load)
+    text = text.replace("\n## Against the targets", "\n".join(model_table(models)) + "\n\n## Against the targets", 1)
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(text)
     print(text)
