@@ -17,14 +17,13 @@ from __future__ import annotations
 import ast
 import dataclasses
 import doctest
+import json
 import os
 import re
 import shlex
-import signal
 import subprocess
 import sys
 import textwrap
-import time
 from pathlib import Path
 
 import pytest
@@ -139,66 +138,68 @@ def _bin(name: str) -> str:
     return str(Path(sys.executable).with_name(name))
 
 
-def _run_dashboard(args: list[str], cwd: Path) -> None:
-    """The dashboard command as written: it serves the page and trains until stopped (Ctrl-C)."""
-    proc = subprocess.Popen([_bin(args[0]), *args[1:]], cwd=cwd, env=_env(), stdout=subprocess.PIPE,
-                            stderr=subprocess.STDOUT, text=True, start_new_session=True)
-    lines = []
-    try:
-        deadline = time.monotonic() + 180
-        while time.monotonic() < deadline:
+#: runs one page's code in one interpreter, in order: its Python blocks in one namespace, its
+#: ``sacclf`` commands through the console script's own function, and the dashboard as a process
+#: that serves the page until it is stopped with Ctrl-C
+DRIVER = r"""
+import json, signal, subprocess, sys, time
+from sacclf_core.cli import main
+
+ns = {"__name__": "__main__"}
+for kind, payload in json.load(open(sys.argv[1])):
+    if kind == "python":
+        exec(compile(payload, "<a block of the page>", "exec"), ns)
+    elif kind == "sacclf":
+        print("$ sacclf", " ".join(payload), flush=True)
+        rc = main(payload)
+        if rc:
+            sys.exit(f"sacclf {' '.join(payload)}: exit status {rc}")
+    else:
+        print("$", " ".join(payload), flush=True)
+        proc = subprocess.Popen(payload, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+                                start_new_session=True)
+        lines, deadline = [], time.monotonic() + 180
+        while time.monotonic() < deadline and not any("http://" in ln for ln in lines):
             line = proc.stdout.readline()
             if not line:
                 break
             lines.append(line)
-            if "http://" in line:
-                break
-        assert any("http://" in ln for ln in lines), "".join(lines)
-    finally:
         proc.send_signal(signal.SIGINT)
         out, _ = proc.communicate(timeout=120)
-    assert proc.returncode == 0, "".join(lines) + out
+        if not any("http://" in ln for ln in lines) or proc.returncode != 0:
+            sys.exit("the dashboard did not serve its page and stop cleanly:\n" + "".join(lines) + out)
+"""
+
+
+def page_steps(page: Path) -> list[tuple[str, object]]:
+    """What running ``page`` means: its Python blocks, and on a walk-through its commands (shortened)."""
+    steps: list[tuple[str, object]] = []
+    for lang, code in blocks(page):
+        if lang == "python":
+            steps.append(("python", code))
+        elif lang == "bash" and page.name in WALKTHROUGHS:
+            for cmd in commands(code):
+                args = _shorten(cmd)
+                if args[0] == "sacclf":
+                    steps.append(("sacclf", args[1:]))
+                elif args[0] == "sacclf-dashboard":
+                    steps.append(("dashboard", [_bin(args[0]), *args[1:]]))
+                # else: the set-up commands, which the suite itself stands on
+    return steps
 
 
 @pytest.mark.parametrize("page", _python_pages(), ids=lambda p: p.relative_to(DOCS).as_posix())
 def test_the_pages_code_runs(page: Path, tmp_path: Path) -> None:
-    """The page's Python blocks, in order, in one interpreter in an empty directory; on a
+    """The page's Python blocks, in order, in one fresh interpreter in an empty directory; on a
     walk-through its commands too, where they stand."""
-    walk = page.name in WALKTHROUGHS
-    python: list[str] = []
-
-    def flush() -> None:
-        if not python:
-            return
-        script = tmp_path / "blocks.py"
-        script.write_text("\n\n".join(python))
-        res = subprocess.run([sys.executable, str(script)], cwd=tmp_path, env=_env(), capture_output=True,
-                             text=True, timeout=600)
-        assert res.returncode == 0, f"{page.name}: a Python block failed:\n{res.stdout}\n{res.stderr}"
-        python.clear()
-
-    ran = 0
-    for lang, code in blocks(page):
-        if lang == "python":
-            # each run of the page starts clean: a block that writes a run directory gets a fresh one
-            python.append(code)
-        elif lang == "bash" and walk:
-            for cmd in commands(code):
-                args = _shorten(cmd)
-                if args[0] not in ("sacclf", "sacclf-dashboard"):
-                    continue  # the set-up commands, which the suite itself stands on
-                flush()
-                ran += 1
-                if args[0] == "sacclf-dashboard":
-                    _run_dashboard(args, tmp_path)
-                    continue
-                (tmp_path / "runs").mkdir(exist_ok=True)
-                res = subprocess.run([_bin(args[0]), *args[1:]], cwd=tmp_path, env=_env(), capture_output=True,
-                                     text=True, timeout=600)
-                assert res.returncode == 0, f"{cmd}\n{res.stdout[-3000:]}\n{res.stderr[-3000:]}"
-    flush()
-    if walk:
-        assert ran >= 2, "a walk-through ran none of its commands"
+    steps = page_steps(page)
+    if page.name in WALKTHROUGHS:
+        assert sum(kind != "python" for kind, _ in steps) >= 2, "a walk-through runs none of its commands"
+    (tmp_path / "steps.json").write_text(json.dumps(steps))
+    (tmp_path / "driver.py").write_text(DRIVER)
+    res = subprocess.run([sys.executable, "driver.py", "steps.json"], cwd=tmp_path, env=_env(), capture_output=True,
+                         text=True, timeout=900)
+    assert res.returncode == 0, f"{page.name}:\n{res.stdout[-4000:]}\n{res.stderr[-4000:]}"
 
 
 @pytest.mark.parametrize("page", [p for p in PAGES if any(lang == "pycon" for lang, _ in blocks(p))],
