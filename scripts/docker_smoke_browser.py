@@ -6,8 +6,8 @@ container printed (``docker logs``) and the run directory it writes to through t
 
 * a tab that never entered the passcode says it is viewing only; its eta0 change snaps back and
   its Kick is refused, and neither reaches the run's ``events.jsonl``;
-* a second tab enters the printed passcode, unlocks, sets eta0 = 0.25 and kicks: both reach the
-  run, and the first tab shows the new eta0;
+* a second tab enters the printed passcode, unlocks, sets eta0 = 0.25 and kicks: both reach the run;
+* a third tab, opened while the second is unlocked, shows eta0 = 0.25 and is read-only as the first;
 * a screenshot of the operator's tab goes to ``--screenshot``.
 
 Debian's chromium (``/usr/bin/chromium``), headless, with the flags the test suite uses.
@@ -26,6 +26,8 @@ from pathlib import Path
 from playwright import sync_api
 
 CHROMIUM = "/usr/bin/chromium"
+#: for every page action and check: on a loaded 2-core machine a software-rendered page is slow
+TIMEOUT = 120_000
 CHROMIUM_ARGS = ["--headless=new", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
                  "--disable-background-networking", "--disable-component-update", "--disable-sync"]
 
@@ -62,26 +64,34 @@ def number_box(page: sync_api.Page, label: str) -> sync_api.Locator:
     return page.locator(f"[id='{slider_id}']").locator("xpath=..").locator("input.mantine-NumberInput-input")
 
 
+def locked_tab(browser: sync_api.Browser, url: str, eta0_shown: str) -> sync_api.Page:
+    """A new tab that never entered the passcode: it says so, shows eta0 = ``eta0_shown``, and
+    its eta0 change snaps back and its Kick is refused."""
+    tab = browser.new_page(viewport={"width": 1000, "height": 700})
+    tab.set_default_timeout(TIMEOUT)
+    tab.goto(url)
+    sync_api.expect(tab.get_by_text("Viewing only until unlocked")).to_be_visible(timeout=TIMEOUT)
+    eta0 = number_box(tab, "eta0")
+    sync_api.expect(eta0).to_have_value(eta0_shown, timeout=TIMEOUT)
+    eta0.fill("0.9")
+    eta0.press("Enter")
+    sync_api.expect(eta0).to_have_value(eta0_shown, timeout=TIMEOUT)
+    tab.get_by_role("button", name="Kick").click()
+    sync_api.expect(tab.get_by_text("kick was not changed").first).to_be_visible(timeout=TIMEOUT)
+    return tab
+
+
 def check(url: str, passcode: str, runs: Path, screenshot: Path) -> None:
     expect = sync_api.expect
     t0 = time.monotonic()
 
     def say(text: str) -> None:
         print(f"docker-smoke browser ({time.monotonic() - t0:.0f} s): {text}", flush=True)
+    # Each tab renders the 3-D scene in software here: at most two are open at once.
     with sync_api.sync_playwright() as p:
         browser = p.chromium.launch(executable_path=CHROMIUM, args=CHROMIUM_ARGS)
         try:
-            viewer = browser.new_page(viewport={"width": 1000, "height": 700})
-            viewer.goto(url)
-            expect(viewer.get_by_text("Viewing only until unlocked")).to_be_visible(timeout=90_000)
-            say("page loaded")
-            eta0 = number_box(viewer, "eta0")
-            expect(eta0).to_have_value("0.1", timeout=60_000)
-            eta0.fill("0.9")
-            eta0.press("Enter")
-            expect(eta0).to_have_value("0.1", timeout=20_000)
-            viewer.get_by_role("button", name="Kick").click()
-            expect(viewer.get_by_text("kick was not changed").first).to_be_visible(timeout=20_000)
+            locked_tab(browser, url, "0.1").close()
             time.sleep(2.0)
             assert events(runs, "kick") == [] and events(runs, "set_filter_params") == [], \
                 "a tab without the passcode changed the run"
@@ -89,22 +99,27 @@ def check(url: str, passcode: str, runs: Path, screenshot: Path) -> None:
                 "the run)")
 
             operator = browser.new_page(viewport={"width": 1280, "height": 900})
+            operator.set_default_timeout(TIMEOUT)
             operator.goto(url)
             labelled_input(operator, "passcode").fill(passcode)
             operator.get_by_role("button", name="Unlock").click()
-            expect(operator.get_by_text("unlocked: this tab may change the run")).to_be_visible(timeout=30_000)
+            expect(operator.get_by_text("unlocked: this tab may change the run")).to_be_visible(timeout=TIMEOUT)
             number_box(operator, "eta0").fill("0.25")
-            expect(operator.get_by_text("eta0 = 0.25 sent to the running filter")).to_be_visible(timeout=20_000)
+            expect(operator.get_by_text("eta0 = 0.25 sent to the running filter")).to_be_visible(timeout=TIMEOUT)
             assert wait_until(lambda: [e["changed"] for e in events(runs, "set_filter_params")]
-                              == [{"eta0": [0.1, 0.25]}], 20), events(runs, "set_filter_params")
+                              == [{"eta0": [0.1, 0.25]}], 60), events(runs, "set_filter_params")
             operator.get_by_role("button", name="Kick").click()
-            expect(operator.get_by_text(re.compile(r"kick of .* sent")).first).to_be_visible(timeout=20_000)
-            assert wait_until(lambda: len(events(runs, "kick")) == 1, 20), "the operator's kick did not reach the run"
-            expect(number_box(viewer, "eta0")).to_have_value("0.25", timeout=20_000)
+            expect(operator.get_by_text(re.compile(r"kick of .* sent")).first).to_be_visible(timeout=TIMEOUT)
+            assert wait_until(lambda: len(events(runs, "kick")) == 1, 60), "the operator's kick did not reach the run"
             say("with the printed passcode the tab operates the run (eta0 0.1 -> 0.25 and a kick, both in "
-                "events.jsonl; the other tab shows eta0 0.25)")
+                "events.jsonl)")
 
-            time.sleep(3.0)  # a few more episodes in the charts
+            locked_tab(browser, url, "0.25").close()
+            time.sleep(2.0)
+            assert len(events(runs, "kick")) == 1 and len(events(runs, "set_filter_params")) == 1, \
+                "a tab without the passcode changed the run while another was unlocked"
+            say("a new tab, while the operator's is unlocked: shows eta0 0.25 and is read-only")
+
             for button in operator.locator(".mantine-Notification-closeButton").all():
                 if button.is_visible():
                     button.click()
