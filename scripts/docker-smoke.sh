@@ -4,8 +4,9 @@
 #   bash scripts/docker-smoke.sh    # as root on Debian (apt-get); 5-9 min cold, 2.5 min warm (docs/docker.md)
 #
 #  1. Engine: Debian's docker.io (its client, which builds with BuildKit); if no engine answers,
-#     dockerd is started here (host networking only; niced, and so its builds and containers) and
-#     stopped at the end. An engine that was already running is used and left running.
+#     dockerd is started here (host networking only; niced for the build, then restarted at
+#     normal priority for the container) and stopped at the end. An engine that was already
+#     running is used and left running.
 #  2. Base image debian:bookworm-slim: pulled if possible, otherwise made from Debian's archive
 #     with debootstrap through apt's own mirror and slimmed like the official image; the rootfs
 #     tarball is cached in $SACCLF_SMOKE_CACHE, the image stays in the engine.
@@ -58,6 +59,27 @@ report() { log "$*"; printf '%s\n' "$*" >>"$REPORT"; }
 DOCKERD_PID=
 WHEEL_SERVER_PID=
 CONTAINER=
+start_dockerd() {  # at niceness $1
+    local t
+    t=$(now)
+    nice -n "$1" /usr/sbin/dockerd --iptables=false --ip6tables=false --bridge=none --ip-forward=false \
+        --ip-masq=false --storage-driver=overlay2 >>"$CACHE/dockerd.log" 2>&1 &
+    DOCKERD_PID=$!
+    for _ in $(seq 1 120); do
+        "$DOCKER" info >/dev/null 2>&1 && break
+        kill -0 "$DOCKERD_PID" 2>/dev/null || { tail -20 "$CACHE/dockerd.log" >&2; fail "dockerd exited"; }
+        sleep 0.5
+    done
+    "$DOCKER" info >/dev/null 2>&1 || fail "dockerd did not answer within 60 s (see $CACHE/dockerd.log)"
+    report "dockerd started in $(since "$t") s (pid $DOCKERD_PID, niceness $1)"
+}
+stop_dockerd() {
+    log "stopping the dockerd started here (pid $DOCKERD_PID)"
+    kill -TERM "$DOCKERD_PID" 2>/dev/null
+    for _ in $(seq 1 60); do kill -0 "$DOCKERD_PID" 2>/dev/null || break; sleep 0.5; done
+    if kill -0 "$DOCKERD_PID" 2>/dev/null; then log "dockerd $DOCKERD_PID still running after 30 s"; return 1; fi
+    DOCKERD_PID=
+}
 cleanup() {
     local status=$?
     set +e
@@ -67,12 +89,7 @@ cleanup() {
     fi
     [ -n "$WHEEL_SERVER_PID" ] && kill "$WHEEL_SERVER_PID" 2>/dev/null && wait "$WHEEL_SERVER_PID" 2>/dev/null
     rm -rf "$TMP"
-    if [ -n "$DOCKERD_PID" ]; then
-        log "stopping the dockerd started here (pid $DOCKERD_PID)"
-        kill -TERM "$DOCKERD_PID" 2>/dev/null
-        for _ in $(seq 1 60); do kill -0 "$DOCKERD_PID" 2>/dev/null || break; sleep 0.5; done
-        kill -0 "$DOCKERD_PID" 2>/dev/null && log "dockerd $DOCKERD_PID still running after 30 s"
-    fi
+    [ -n "$DOCKERD_PID" ] && stop_dockerd
     [ "$status" = 0 ] || log "FAILED (exit $status); logs in $OUT" >&2
     exit "$status"
 }
@@ -101,18 +118,9 @@ fi
 if "$DOCKER" info >/dev/null 2>&1; then
     log "using the container engine that runs already ($("$DOCKER" version -f '{{.Server.Version}}'))"
 else
-    log "starting dockerd (host networking only; log $CACHE/dockerd.log)"
-    t=$(now)
-    nice -n 10 /usr/sbin/dockerd --iptables=false --ip6tables=false --bridge=none --ip-forward=false \
-        --ip-masq=false --storage-driver=overlay2 >"$CACHE/dockerd.log" 2>&1 &
-    DOCKERD_PID=$!
-    for _ in $(seq 1 120); do
-        "$DOCKER" info >/dev/null 2>&1 && break
-        kill -0 "$DOCKERD_PID" 2>/dev/null || { tail -20 "$CACHE/dockerd.log" >&2; fail "dockerd exited"; }
-        sleep 0.5
-    done
-    "$DOCKER" info >/dev/null 2>&1 || fail "dockerd did not answer within 60 s (see $CACHE/dockerd.log)"
-    report "dockerd started in $(since "$t") s (pid $DOCKERD_PID)"
+    log "starting dockerd for the build, niced (host networking only; log $CACHE/dockerd.log)"
+    : >"$CACHE/dockerd.log"
+    start_dockerd 10
 fi
 
 # --- 2. the base image -----------------------------------------------------------------------------
@@ -292,6 +300,13 @@ report "  the venv's largest packages (MB):"
     | sed 's/^/    /' | tee -a "$REPORT"
 
 # --- 4. a container ------------------------------------------------------------------------------
+if [ -n "$DOCKERD_PID" ]; then
+    # the engine started here ran the build niced; its containers would be too (a starved
+    # dashboard is no measure of the demo's start-up), so it runs them at normal priority
+    log "restarting the dockerd started here at normal priority for the container"
+    stop_dockerd || fail "dockerd did not stop"
+    start_dockerd 0
+fi
 PORT=$(python3 -c "
 import socket
 while True:
@@ -361,8 +376,10 @@ for _ in $(seq 1 180); do
     running || died "the container exited before its healthcheck passed"
     sleep 0.5
 done
-probe=$("$DOCKER" inspect -f '{{range .State.Health.Log}}{{.Output}}{{end}}' "$CONTAINER" | sed '/^$/d' | tail -1)
-[ "$health" = healthy ] || died "HEALTHCHECK: $health ($probe)"
+probe=$("$DOCKER" inspect -f '{{range .State.Health.Log}}{{if eq .ExitCode 0}}{{.Output}}{{end}}{{end}}' "$CONTAINER" \
+    | sed '/^$/d' | tail -1)
+[ "$health" = healthy ] || died "HEALTHCHECK: $health ($("$DOCKER" inspect -f \
+    '{{range .State.Health.Log}}{{.Output}}{{end}}' "$CONTAINER" | sed '/^$/d' | tail -1))"
 case $probe in *"127.0.0.1:$PORT/"*) ;; *) died "the HEALTHCHECK probed something else: $probe" ;; esac
 report "HEALTHCHECK healthy $(since "$T_RUN") s after docker run, on port $PORT: $probe"
 
