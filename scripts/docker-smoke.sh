@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # Build the demo image for real and check that it works; .ci/run runs this after the tests.
 #
-#   bash scripts/docker-smoke.sh    # as root on Debian (apt-get); 5-16 min cold, 2.5-5 warm (docs/docker.md)
+#   bash scripts/docker-smoke.sh    # as root on Debian (apt-get); 5-16 min cold, 2.5-6.5 warm (docs/docker.md)
 #
 #  1. Engine: Debian's docker.io (its client, which builds with BuildKit); if no engine answers,
 #     dockerd is started here (host networking only; niced for the build, then restarted at
