@@ -204,13 +204,16 @@ def rollout_episodes(controller: EnvController, env: gym.Env, *, episodes: int, 
 
     Returns:
         One :class:`~sacclf_core.telemetry.EpisodeRecord` per episode (``step`` counts steps over
-        the whole evaluation).
+        the whole evaluation). Each episode starts from the learned model the env's filter had
+        when the evaluation began (the episodes are independent).
     """
     check_int("episodes", episodes, low=1, high=1_000_000)
     acc = EpisodeAccumulator()
     out: list[EpisodeRecord] = []
     step = 0
+    start = _model_state(env)
     for i in range(episodes):
+        _restore_model(env, start)
         obs, _ = env.reset(seed=seed + i)
         acc.reset()
         terminated = truncated = False
@@ -222,6 +225,20 @@ def rollout_episodes(controller: EnvController, env: gym.Env, *, episodes: int, 
                 on_step()
         out.append(acc.finish(episode=i, step=step, terminated=terminated))
     return out
+
+
+def _model_state(env: gym.Env) -> np.ndarray | None:
+    """A copy of the learned mismatch model the env's filter starts an evaluation with (None: no filter)."""
+    flt = getattr(env, "filter", None)
+    model = getattr(flt, "mismatch", None)
+    return None if model is None else model.M.copy()
+
+
+def _restore_model(env: gym.Env, state: np.ndarray | None) -> None:
+    """Every evaluation episode starts from the evaluation's starting model (its filter learns on within
+    the episode), so that the episodes are independent and side-by-side rollouts give the same records."""
+    if state is not None:
+        env.filter.mismatch.M[:] = state  # type: ignore[attr-defined]
 
 
 #: The most episodes :func:`rollout_lockstep` steps together (more run in groups of this size).
@@ -247,8 +264,11 @@ def rollout_lockstep(controller: PolicyController, make_env: Callable[[], gym.En
     accs = [EpisodeAccumulator() for _ in envs]
     out: list[EpisodeRecord] = []
     step = 0
+    start = _model_state(envs[0])
     for first in range(0, episodes, len(envs)):
         group = list(range(min(len(envs), episodes - first)))
+        for j in group:
+            _restore_model(envs[j], start)
         obs = [envs[j].reset(seed=seed + first + j)[0] for j in group]
         ended = [False] * len(group)
         for acc in accs:

@@ -270,11 +270,7 @@ def test_the_readme_is_the_front_door() -> None:
 #: Long docstrings whose move into the manual is still to come, with the safety layer's own
 #: rework (its maintainers' part). The list may only shrink: a module that is short now fails the
 #: test below until it leaves the list.
-PENDING_DOCSTRINGS = {
-    "sacclf_core/safety/adaptive.py", "sacclf_core/safety/affine.py", "sacclf_core/safety/compiled.py",
-    "sacclf_core/safety/condition.py", "sacclf_core/safety/filter.py", "sacclf_core/safety/guard.py",
-    "sacclf_core/safety/kernel.py",
-}
+PENDING_DOCSTRINGS: set[str] = set()
 
 
 def test_module_docstrings_are_short() -> None:

@@ -1,21 +1,8 @@
-r"""The adaptation law of the CLF decay rate :math:`\eta(t)`.
-
-The filter predicts, with the nominal model, what V will be after the step it commands; the
-plant then shows what V really became. Their mismatch per unit time,
-
-.. math::  m_k = \frac{V(e(x_{k+1})) - V(e(\hat x_{k+1}))}{\Delta t},
-
-with :math:`\hat x_{k+1}` the nominal RK4 prediction from :math:`x_k` under the held command,
-is positive when the unknown dynamics push V up (destabilise) and negative when they help. The
-gain follows the first-order law
-
-.. math::  \dot k_\eta = \omega_\eta \left( \frac{m}{\eta_0 V + \epsilon} - k_\eta \right),
-           \qquad \eta = \eta_0 (1 + k_\eta),
-
-discretised exactly for a target held over the step, and clamped to
-``[k_eta_min, k_eta_max]`` so that :math:`\eta \in [\eta_0(1 + k_{\eta,min}),
-\eta_0(1 + k_{\eta,max})]` stays positive. A destabilising bias therefore raises :math:`\eta`
-(the paper's intent; its printed sign of :math:`\delta` would lower it).
+r"""The adaptation law of the CLF decay rate eta(t): eta = eta0 (1 + k_eta), where k_eta follows the
+mismatch between the V the plant reached and the V the filter predicted (first-order, at rate
+omega_eta, clamped so that eta stays positive). A destabilising bias raises eta (decision 3 of
+docs/ARCHITECTURE.md). The law with its maths: docs/design-notes.md#sacclf_core.safety.adaptive
+and the manual's page on the safety filter.
 """
 
 from __future__ import annotations

@@ -1,18 +1,8 @@
-r"""The continuous CLF condition's QP, affine in u, and its two solvers.
-
-.. math::
-
-    (u^\star, \varepsilon^\star) = \arg\min_{u \in [u_{lo}, u_{hi}],\ \varepsilon \ge 0}
-        \|u - u^{RL}\|_2^2 + \beta \|u - u_{prev}\|_2^2 + K_\varepsilon \varepsilon
-    \quad \text{s.t.} \quad a^\top u + b \le \varepsilon,
-
-with :math:`a = L_g V(x)`, :math:`b = L_f V(x) + \eta V(e)`; completing the square, it is
-:math:`(1+\beta)\|u - \bar u\|^2 + K_\varepsilon \max(0, a^\top u + b)` with
-:math:`\bar u = (u^{RL} + \beta u_{prev}) / (1 + \beta)`.
-
-:func:`solve_exact` walks the breakpoints of the piecewise-linear dual (O(m log m), never fails;
-docs/ARCHITECTURE.md decision 1). :func:`solve_proxsuite` poses the same projection for proxsuite
-so that it converges; it agrees with the exact solver whenever the penalty is exact.
+r"""The continuous CLF condition's QP, affine in u, and its two solvers: :func:`solve_exact`, the
+closed form of the lexicographic solution at the paper's K_eps (decision 1 of
+docs/ARCHITECTURE.md), and :func:`solve_proxsuite`, the same QP posed for proxsuite (the
+cross-check backend). The QP and how the exact solve walks its breakpoints:
+docs/design-notes.md#sacclf_core.safety.affine.
 """
 
 from __future__ import annotations

@@ -1,21 +1,9 @@
-"""The filter's side of the compiled kernel: one filter's constants, its calls and the warm-up.
-
-:class:`FilterKernel` packs what a :class:`~sacclf_core.safety.filter.CLFQPFilter` holds fixed
-(the model and its parameters, P, dt, the box and its rounding margins, the chord's tolerance and
-difference steps) into the constants array of :mod:`sacclf_core.safety.kernel` once, and calls
-the kernel for one step (:meth:`FilterKernel.one`), a batch (:meth:`FilterKernel.rows`), the
-condition as a quadratic in u (:meth:`FilterKernel.condition_model`, what the constraint features
-of the observation are made of), or an unfiltered measurement (:meth:`FilterKernel.measure`, the
-monitor's). :func:`kernel_for` builds one when the system has a compiled model and numba is
-present, else returns None (the Python path).
-
-Warm-up: numba compiles the kernel on its first call, which takes tens of seconds, and writes it
-to its on-disk cache next to ``kernel.py`` (``__pycache__``, keyed by that file's modification
-time and size, so a fresh checkout or an edit of the file compiles once more); a later process
-loads it from there in under a second. :func:`kernel_for` makes every entry point's first call
-with a dummy step at the system's desired state (:meth:`FilterKernel.warm_up`), so the cost
-lands when the first filter of a process is built, never in a first training step
-(``benchmarks/results/filter.md`` gives the measured build time).
+"""The filter's side of the compiled kernel: :class:`FilterKernel` packs one filter's fixed constants
+(the model and its parameters, P, dt, the box and its margins, the chord's tolerance and
+difference steps) into the array :mod:`sacclf_core.safety.kernel` reads, and calls the kernel for
+one step, a batch, the condition as a quadratic in u, a measurement and the learned model's fit;
+:func:`kernel_for` builds and warms one up (compiled, or loaded from numba's cache) when a system
+has a compiled model. Layout and warm-up: docs/design-notes.md#sacclf_core.safety.compiled.
 """
 
 from __future__ import annotations

@@ -1,29 +1,10 @@
-r"""The two CLF conditions of the filter as objects that build and solve their constraint.
-
-:class:`ContinuousCondition` (the paper's QP) constrains the derivative at the start of the step,
-:math:`L_f V + L_g V u + \eta V \le \varepsilon`, an affine constraint solved by
-:mod:`sacclf_core.safety.affine`.
-
-:class:`SampledCondition` (the default) constrains what the held command does over the step,
-
-.. math::  q(u) = \frac{V(e(\hat x_{k+1}(u))) - e^{-\eta \Delta t} V(e(x_k))}{\Delta t} \le \varepsilon ,
-
-in V/s like the continuous one, to which it tends as :math:`\Delta t \to 0`. Its predictor is
-the nominal one-step RK4 map (``predictor="rk4"``, linearised in u and re-evaluated at each
-solution, a chord iteration whose fixed point is exact at u) or the Euler step
-(``predictor="euler"``, affine in u at once). With the affine prediction
-:math:`e_0 + G u` the condition is the convex quadratic solved by
-:mod:`sacclf_core.safety.sampled`. Why the sampled condition is the default is decision 7 of
-docs/ARCHITECTURE.md; its measured violation rates and cost are in
-``benchmarks/results/sampled.md`` and ``benchmarks/results/train.md``.
-
-With the learned model (:mod:`sacclf_core.safety.mismatch`) both take a
-:class:`~sacclf_core.safety.mismatch.Correction`: the prediction of e(x_next) gains a + B u (the
-continuous condition L_f V and L_g V their rates), and the condition is tightened by its margin
-(:func:`~sacclf_core.safety.mismatch.robust_target`), so that each stays a constraint of its family.
-
-Both objects are stateless apart from constants of the plant and the box; the filter
-(:class:`~sacclf_core.safety.filter.CLFQPFilter`) holds the parameters, eta(t) and u_prev.
+r"""The two CLF conditions of the filter as objects that build and solve their constraint:
+:class:`ContinuousCondition` (the paper's, Vdot <= -eta V at the start of the step, affine in u)
+and :class:`SampledCondition` (the default: V's decrease over the held step at the nominal RK4
+prediction, linearised in u and solved by a chord iteration whose fixed point is exact). With the
+learned model both take a :class:`~sacclf_core.safety.mismatch.Correction` and stay in their QP
+family. The maths: the manual's page on the safety filter; the reasons for the default (decision
+7 of docs/ARCHITECTURE.md) and the rest: docs/design-notes.md#sacclf_core.safety.condition.
 """
 
 from __future__ import annotations

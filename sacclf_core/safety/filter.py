@@ -1,24 +1,15 @@
-r"""The CLF-QP safety filter: the stateful shell around the two CLF conditions.
-
-:class:`CLFQPFilter` holds what changes during a run (the live :class:`FilterParams`, eta(t)'s
-gain ``k_eta``, ``u_prev`` for the beta smoothing, the fallback counts) and, each step, forms
-u_bar, lets the condition the parameters select (:mod:`sacclf_core.safety.condition`) build and
-solve its QP, applies the fallbacks of :mod:`sacclf_core.safety.guard`, and in :meth:`observe`
-adapts eta(t) and measures the violation (:func:`sacclf_core.safety.report.violates`).
-Decisions 1, 3 and 7 of docs/ARCHITECTURE.md say why the QP is solved exactly, how eta(t) moves
-and why the sampled condition is the default.
-
-Example:
+r"""The CLF-QP safety filter: :class:`CLFQPFilter`, the stateful shell around the two CLF conditions.
+It holds what changes during a run (the live :class:`FilterParams`, eta(t)'s gain, u_prev, the
+learned mismatch model, the fallback counts), forms each step's QP, applies the fallbacks, and in
+:meth:`~CLFQPFilter.observe` fits the learned model, adapts eta(t) and measures the violation.
+The compiled kernel does the step for the built-in systems; this Python path is its reference
+(more: docs/design-notes.md#sacclf_core.safety.filter). Example:
     >>> import numpy as np
     >>> from sacclf_core import make_system, design_clf, CLFQPFilter, FilterParams
     >>> sys = make_system("nct")
     >>> flt = CLFQPFilter(sys, design_clf(sys), FilterParams(eta0=0.1, condition="continuous"))
     >>> res = flt.filter(np.array([1.0, -0.5]), np.array([10.0]))
     >>> bool(res.vdot_pred <= -res.eta * res.V + 1e-9)
-    True
-    >>> flt.params = FilterParams(eta0=0.1, condition="sampled")
-    >>> res = flt.filter(np.array([1.0, -0.5]), np.array([10.0]))
-    >>> bool(res.v_next_pred <= np.exp(-res.eta * flt.dt) * res.V + 1e-9)
     True
 """
 

@@ -1,46 +1,10 @@
-r"""What the safety filter does with bad input and failing solvers.
-
-The promise: :meth:`~sacclf_core.safety.filter.CLFQPFilter.filter` returns a finite command
-inside the actuator box and a finite, non-negative slack for every finite state, or raises a
-named error. It never returns NaN. Each case below either raises or takes a documented fallback;
-a fallback is reported in ``FilterResult.fallback`` (and ``info["filter"]["fallback"]``), counted
-in ``CLFQPFilter.fallbacks`` and written to the run's ``events.jsonl`` by the runner
-(:func:`record_fallback`).
-
-===========================================  =================================================
-input or fault                               what the filter does
-===========================================  =================================================
-state ``x`` with NaN or inf                  raises :class:`NonFiniteError` (no command can be
-                                             certified for a plant state that is not a number)
-V or its Lie derivatives not finite at a     raises :class:`NonFiniteError`
-finite ``x`` (overflow far from the target)
-proposed command with NaN or inf entries     raises :class:`NonFiniteError` by default; with
-                                             ``nonfinite_proposal="fallback"`` (the training
-                                             wrappers' setting) fallback ``"nonfinite_proposal"``:
-                                             each such entry is replaced by the last applied
-                                             command's (``u_prev``, inside the box), then
-                                             filtered as usual
-filter parameters NaN, inf or out of range   refused by ``FilterParams``
-                                             (:class:`~sacclf_core.errors.ConfigError`); a
-                                             running filter keeps its parameters
-L_gV near zero (near-singular gradient)      no fallback needed: the exact solvers handle
-                                             ``a = 0`` and tiny ``a``; the slack takes what the
-                                             box cannot give
-CLF condition infeasible on the whole box    no fallback needed: the least-violation point (a
-                                             box corner or face) with slack = the violation
-the configured backend (``proxsuite``)       fallback ``"backend_failed"``: the exact solver of
-raises, stops at its iteration limit (its    the same condition
-bound on time), or returns a point that is
-not finite or not in the box
-the sampled condition's exact solve fails    fallback ``"sampled_failed"``: the continuous
-(non-finite prediction, active set not       condition's closed form (which needs only finite
-finishing)                                   L_fV, L_gV)
-every solve above gave no usable point       fallback ``"safe_command"``: the box corner that
-                                             decreases the linearised V fastest, ``u_i = lo_i``
-                                             where ``(L_gV)_i > 0``, ``hi_i`` where it is ``< 0``
-===========================================  =================================================
-
-This module holds the checks; :mod:`sacclf_core.safety.filter` applies them in that order.
+r"""What the safety filter does with bad input and failing solvers: the input checks and the
+fallbacks, applied by :mod:`sacclf_core.safety.filter` in a fixed order. The promise: ``filter()``
+returns a finite command inside the box and a finite, non-negative slack for every finite state,
+or raises a named error; a fallback (``"nonfinite_proposal"``, ``"backend_failed"``,
+``"sampled_failed"``, ``"safe_command"``) is reported in ``FilterResult.fallback``, counted, and
+written to the run's ``events.jsonl``. The table of every case and what the filter does:
+docs/design-notes.md#sacclf_core.safety.guard and the manual's reliability page.
 """
 
 from __future__ import annotations

@@ -1,40 +1,12 @@
-r"""The filter's whole step compiled with numba, for the systems that give a compiled model.
-
-One call of :func:`filter_one` (or one row of :func:`filter_rows`) does what
-:meth:`~sacclf_core.safety.filter.CLFQPFilter.filter` does in Python between its input checks and
-its result: the linearisation (V, L_fV, L_gV, e, de/dx), u_bar, and the solve of the selected
-condition with the exact backend,
-
-* ``"continuous"``: the breakpoint walk of :func:`sacclf_core.safety.affine.solve_exact`;
-* ``"sampled"`` with the RK4 predictor: the clipped proposal's check, the forward-difference
-  sensitivity G, the chord iteration with the exact dual solve of
-  :func:`sacclf_core.safety.sampled.solve_sampled_exact` (Jacobi eigenbasis, secular-equation
-  root, safeguarded Newton on the bracket, active-set box QP) and the settle step of
-  :meth:`~sacclf_core.safety.condition.SampledCondition._settle`,
-
-followed by the box check of :func:`sacclf_core.safety.guard.check_into_box`. The other entry
-points are ``CLFQPFilter.condition_model`` (:func:`condition_model`, what the observation's
-constraint features are made of) and ``CLFQPFilter.measure`` (:func:`measure`, the monitor's
-view). Each function
-mirrors the Python one it names, statement for statement and in the same order of operations,
-so that the two agree to rounding (``tests/test_kernel.py`` holds them to 1e-9). The Python path
-stays the reference: a row whose status is not ``OK`` (a solver failure, a value the kernel does
-not trust, see :data:`LARGE`) is done again in Python, which raises or takes its fallback
-exactly as before.
-
-The plant's nominal model is one of the compiled models below, chosen by the ``kind`` code of
-:meth:`~sacclf_core.systems.base.ControlAffineSystem.compiled_model`: ``NCT`` and ``SATELLITE``.
-A system without one (every user system) uses the Python path.
-
-Everything numba compiles is in this one module on purpose: numba's on-disk cache keys a
-compiled function by the source file that defines it, so a kernel that called compiled code of
-another file could run that code stale after the other file changed.
-
-Layout of the constants ``C`` (float64, built by :mod:`sacclf_core.safety.compiled`):
-``[kind, n, m, k, dt, utol, n_params, 0, lo (m), hi (m), lo_ok (m), hi_ok (m), fd steps (m),
-P (k*k, row-major), params]``; of each output row (:data:`OUT_FIELDS`): ``[status, iterations,
-clipped, slack, multiplier, V, L_fV, vdot at u, vdot at u_rl, v_next_pred, eta, u (m),
-x_pred (n)]``.
+r"""The filter's whole step compiled with numba, for the systems that give a compiled model: the
+linearisation, the learned correction and its margin, both conditions' exact solves with the
+chord iteration, the box check, one row (:func:`filter_one`) or a batch (:func:`filter_rows`), the
+condition as a quadratic in u, the monitor's measurement and the learned model's update. Each
+function mirrors the Python one it names, so that the two agree to rounding (tests/test_kernel.py
+holds them to 1e-9); a row the kernel does not trust goes back to the Python path. Everything
+numba compiles for the step is in this one file, because numba's cache keys a function by its
+source file. The layouts of the constants and of an output row:
+docs/design-notes.md#sacclf_core.safety.kernel.
 """
 
 from __future__ import annotations
