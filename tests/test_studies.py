@@ -309,7 +309,10 @@ def absolute_paths(text: str, *dirs: Path) -> list[str]:
     """The absolute paths ``text`` cites: link targets and code spans that start with "/", and
     any of ``dirs`` (as given and resolved) written out."""
     found = re.findall(r"\]\((/[^)]*)\)", text) + re.findall(r"`(/[^`\s]*)`", text)
-    return found + [str(p) for d in dirs for p in {d, d.resolve()} if str(p) in text]
+    # a directory written out from its root: not the tail of a relative path ("../../check/x"
+    # holds "/check/x" too, which failed a clone checked out at /check/...)
+    return found + [str(p) for d in dirs for p in {d, d.resolve()}
+                    if re.search(rf"(?<![\w.]){re.escape(str(p))}", text)]
 
 
 def test_the_page_cites_relative_paths_wherever_the_checkout_is(tmp_path: Path) -> None:
@@ -330,6 +333,9 @@ def test_the_page_cites_relative_paths_wherever_the_checkout_is(tmp_path: Path) 
     assert "`../../../tmp.checkout/benchmarks/summaries`" in text  # the old check saw "/tmp" here
     assert not absolute_paths(text, tmp_path, refs)
     assert absolute_paths(f"see [x]({refs}/0.json)", tmp_path) == [f"{refs}/0.json", str(tmp_path)]
+    # a checkout at /check/work/main, cited from /tmp: the relative path's tail is no absolute path
+    assert not absolute_paths("`../../../../check/work/main/benchmarks`", Path("/check/work/main/benchmarks"))
+    assert absolute_paths("see /check/work/main/benchmarks", Path("/check/work/main/benchmarks"))
 
 
 def test_page_is_written_from_the_quick_summaries(quick_out: tuple[Path, dict], tmp_path: Path) -> None:

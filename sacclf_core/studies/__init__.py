@@ -270,6 +270,8 @@ def render_study(study: Study, keys: dict[tuple[str, str], list[str]], out_dir: 
                                                    rows=rows))
     plain = {lab for lab, (_, role) in study.roles.items() if role == "plain SAC"}  # beside each configuration
     for config in CONFIGS if study.roles else ():
+        if not _of_config(study, trained, {config}):  # plain SAC alone is no configuration's figure
+            continue
         mine = _of_config(study, trained, {config}, also=plain)
         if mine:
             res.figures.append(figures.learning_curves(
