@@ -127,7 +127,8 @@ def test_user_systems_in_chromium(module: str, tmp_path: Path) -> None:
                 assert _node(page, "/satellite")["visible"] is False
                 assert page.evaluate("() => window.__viserSceneTree.getState()['/phase/x1'].message.props.text") \
                     == "swing angle"
-                page.wait_for_function("() => Object.keys((window.__viserTestpoints||{}).uplots||{}).length == 7",
+                # the seven charts of a built-in system and the state x(t) chart
+                page.wait_for_function("() => Object.keys((window.__viserTestpoints||{}).uplots||{}).length == 8",
                                        timeout=60_000)
                 assert wait_until(lambda: _charts(page)[V_TITLE]["n"] > 5, 90)
                 state = _charts(page)[STATE_TITLE]
