@@ -13,7 +13,9 @@ strict constant setting under bias (Table 2: NCT 0.1, the satellite 0.3), omega_
 K_eps 1e8. Beside the trained runs: LQR (the nominal model's design, unfiltered) and the filter
 alone on a zero reference, with each model, on the same start states. The bound rows need no
 training: uniformly random proposals (the hardest proposer) through the filter with the nominal
-model and ``filter.mismatch_bound`` a true bound of the preset's one-step error.
+model and ``filter.mismatch_bound`` a true bound of the preset's one-step error. Other sizes of bias
+than the presets': trained on the user systems of ``examples/biased.py`` (half and twice the presets'
+size, the combined preset), and untrained, every preset at 0.5, 2 and 3 times its size.
 
 Usage::
 
@@ -35,6 +37,8 @@ from typing import Any
 import numpy as np
 
 HERE = Path(__file__).resolve().parent
+if str(HERE.parent) not in sys.path:  # examples/biased.py: the plants with other sizes of bias
+    sys.path.append(str(HERE.parent))
 RESULTS = HERE / "results"
 DEFAULT_OUT = HERE.parent / "docs" / "results" / "paper5"
 
@@ -46,6 +50,14 @@ STRICT = {"nct": 0.1, "satellite": 0.3}
 NOMINAL_ETA0 = 0.1
 #: the random-proposal (bound) rollouts: episodes per seed, seeds
 BOUND_EPISODES, BOUND_SEEDS = 4, 5
+#: other sizes of bias, trained: the user systems of examples/biased.py (scale x the presets'
+#: deviation), under the combined preset ``both``, with the learned model, SIZE_SEEDS seeds each
+SIZED = {"nct": (("examples.biased:NCTHalfBias", 0.5), ("examples.biased:NCTDoubleBias", 2.0)),
+         "satellite": (("examples.biased:SatelliteHalfBias", 0.5), ("examples.biased:SatelliteDoubleBias", 2.0))}
+SIZE_SEEDS = 3
+#: other sizes of bias, untrained: every preset at these scales, random and LQR proposals
+SCALES = (0.5, 2.0, 3.0)
+SCALE_SEEDS, SCALE_EPISODES = 3, 4
 
 
 def plants(env: str) -> tuple[str, ...]:
@@ -90,6 +102,21 @@ def plan(seeds: int, envs: tuple[str, ...]) -> tuple[list, dict]:
                                          name=f"{env}/{plant}/{what}")
                     tasks.append(task)
                     keys[(env, plant, what)] = [task.key]
+        for path, _ in SIZED[env]:  # other sizes of the combined bias: trained with the learned model
+            ov = overrides(env, "both")
+            for seed in range(min(seeds, SIZE_SEEDS)):
+                spec = RunSpec("mismatch", path, "both, learned", seed, ov, config="ours")
+                task = train_task(resolve(spec, prof).to_dict(), eval_episodes=prof.final_eval_episodes,
+                                  name=f"{path}/both/learned/seed{seed}", order=(seed, ENVS.index(env)))
+                tasks.append(task)
+                keys.setdefault((path, "both", "learned"), []).append(task.key)
+            for model in MODELS:
+                cfg = resolve(RunSpec("mismatch", path, "baseline", 0, ov, config=CONFIG_OF[model]), prof).to_dict()
+                for ctrl in ("lqr", "clf-qp") if model == "learned" else ("clf-qp",):
+                    what = ctrl if ctrl == "lqr" else f"clf-qp {model}"
+                    task = baseline_task(cfg, ctrl, eval_episodes=prof.final_eval_episodes, name=f"{path}/both/{what}")
+                    tasks.append(task)
+                    keys[(path, "both", what)] = [task.key]
     return tasks, keys
 
 
@@ -121,36 +148,72 @@ def true_bound(env: str, plant: str, dt: float = 0.05, samples: int = 20_000) ->
     return 1.1 * float(np.max(one_step_errors(plant_sys, nominal, np.array(X), U, dt)))
 
 
-def random_rollouts(env: str, plant: str, params: Any, seed: int, episodes: int) -> dict[str, Any]:
-    """Uniformly random proposals through the filter on the plant: every step's violation, slack and model."""
+def random_rollouts(env: str, plant: str, params: Any, seed: int, episodes: int, *, sizes: dict | None = None,
+                    proposer: str = "random", skip: int = 0) -> dict[str, Any]:
+    """Proposals through the filter on the plant (uniformly random on the box, or LQR's): every step's
+    violation, slack and model; ``sizes``: the plant's bias parameters (the presets' by default);
+    ``late_*``: the counts after the first ``skip`` steps."""
     from sacclf_core import CLFQPFilter, design_clf, make_system
     from sacclf_core.envs import ControlEnv
 
-    system = make_system(env, bias=plant)
+    system = make_system(env, bias=plant, **(sizes or {}))
     nominal = make_system(env)
-    flt = CLFQPFilter(system, design_clf(system), params)
+    clf = design_clf(system)
+    flt = CLFQPFilter(system, clf, params)
     base = ControlEnv(system, dt=0.05, horizon=system.default_horizon)
     rng = np.random.default_rng(seed)
-    steps = viol = slack = unexcused = 0
+    steps = viol = slack = unexcused = late_steps = late_viol = 0
     worst = 0.0
     for ep in range(episodes):
         _, info = base.reset(seed=10_000 * seed + ep)
         flt.reset()
         x, done = info["x"], False
         while not done:
-            res = flt.filter(x, rng.uniform(system.action_low, system.action_high))
+            u_rl = rng.uniform(system.action_low, system.action_high) if proposer == "random" else \
+                np.clip(-clf.K @ system.error(x), system.action_low, system.action_high)
+            res = flt.filter(x, u_rl)
             _, _, terminated, truncated, info = base.step(base.normalized_action(res.u))
             ob = flt.observe(info["x"])
-            err = one_step_errors(system, nominal, x[None, :], res.u[None, :], base.dt)[0]
             if params.mismatch_bound:
+                err = one_step_errors(system, nominal, x[None, :], res.u[None, :], base.dt)[0]
                 worst = max(worst, err / params.mismatch_bound)
             steps += 1
             viol += ob.violated
             slack += res.slack > 0.0
             unexcused += ob.violated and not res.slack > 0.0
+            if steps > skip:
+                late_steps += 1
+                late_viol += ob.violated
             x, done = info["x"], terminated or truncated
     return {"steps": steps, "violations": viol, "slack_steps": slack, "violations_without_slack": unexcused,
-            "worst_error_over_bound": worst}
+            "worst_error_over_bound": worst, "late_steps": late_steps, "late_violations": late_viol}
+
+
+def scale_rows(envs: tuple[str, ...]) -> list[dict[str, Any]]:
+    """Every bias preset at :data:`SCALES` times its size, with the learned and the nominal model, no
+    training: random proposals (exploration, the hardest proposer) and LQR's, :data:`SCALE_SEEDS` seeds
+    of :data:`SCALE_EPISODES` episodes; violations overall and after the first 1,000 steps."""
+    from examples import biased as sized
+    from sacclf_core import FilterParams
+
+    rows = []
+    for env in envs:
+        sizes_of = sized.nct_sizes if env == "nct" else sized.satellite_sizes
+        for plant in plants(env):
+            if plant == "none":
+                continue
+            for scale in SCALES:
+                for proposer in ("random", "lqr"):
+                    for model in MODELS:
+                        params = FilterParams(eta0=eta0_of(env, plant), model=model)
+                        got = [random_rollouts(env, plant, params, s, SCALE_EPISODES, sizes=sizes_of(scale),
+                                               proposer=proposer, skip=400) for s in range(SCALE_SEEDS)]
+                        row = {k: sum(g[k] for g in got) for k in ("steps", "violations", "slack_steps",
+                                                                     "late_steps", "late_violations")}
+                        row.update(env=env, plant=plant, scale=scale, proposer=proposer, model=model,
+                                   late_max=max(g["late_violations"] / max(g["late_steps"], 1) for g in got))
+                        rows.append(row)
+    return rows
 
 
 def bound_rows(envs: tuple[str, ...]) -> list[dict[str, Any]]:
@@ -177,6 +240,106 @@ def bound_rows(envs: tuple[str, ...]) -> list[dict[str, Any]]:
     return rows
 
 
+# ----------------------------------------------------------------------------- the margin: box bound or cone
+def margin_at(model: Any, x: np.ndarray, V: float, u: np.ndarray, kappa: float) -> float:
+    """The learned margin at the command ``u`` itself, kappa sigma(V) s(x) sqrt(1 + |L^-1 psi(x, u)|^2):
+    the second-order cone that the filter bounds over the box instead (``kernel._mm_correct``)."""
+    from scipy.linalg import solve_triangular
+
+    from sacclf_core.safety import kernel
+
+    phi0, Phi1 = model.features(x)
+    o = kernel.MM_HEAD + len(model.rows) + model.k * model.p
+    L = model.M[o:o + model.p * model.p].reshape(model.p, model.p)
+    y = solve_triangular(L, phi0 + Phi1 @ u, lower=True)
+    return kappa * math.sqrt(model.sigma(V) ** 2 * (V + kernel.MM_V0) * (1.0 + float(y @ y)))
+
+
+def cone_filter(plant: Any, clf: Any, params: Any) -> Any:
+    """A filter (Python path) whose learned margin is the exact cone, met at a fixed point: solve with
+    the margin at the last command until the command moves by less than the chord's tolerance (at most
+    8 solves). A measurement of what the box bound costs, not a part of the library."""
+    import dataclasses
+
+    from sacclf_core import CLFQPFilter
+
+    class ConeFilter(CLFQPFilter):
+        _fixed: Any = None
+
+        def correction_at(self, lin, p):
+            return self._fixed if self._fixed is not None else super().correction_at(lin, p)
+
+        def step_python(self, x, u_rl, replaced, p, u_prev, k_eta):
+            lin = self._linearise(x)
+            base = super().correction_at(lin, p)
+            if base is None or base.kind != "learned":
+                return super().step_python(x, u_rl, replaced, p, u_prev, k_eta)
+            u = np.clip(u_rl, self._lo, self._hi)
+            n = 0
+            try:
+                while n < 8:
+                    n += 1
+                    self._fixed = dataclasses.replace(base, margin=margin_at(self.mismatch, x, lin.V, u, p.kappa))
+                    got = super().step_python(x, u_rl, replaced, p, u_prev, k_eta)
+                    moved = float(np.max(np.abs(got[0].u - u)))
+                    u = got[0].u
+                    if moved <= self.sampled._utol:
+                        break
+            finally:
+                self._fixed = None
+            self.solves.append(n)
+            return got
+
+    flt = ConeFilter(plant, clf, params, compiled=False)
+    flt.solves: list[int] = []
+    return flt
+
+
+def cone_rows(envs: tuple[str, ...], episodes: int = 3) -> list[dict[str, Any]]:
+    """The filter alone (zero proposal) and LQR's commands through it, on every biased plant, with the
+    learned margin bounded over the box (the filter's, by its Python path and compiled) and as the
+    exact cone: the cost J, violations, slack and the time per call."""
+    from sacclf_core import CLFQPFilter, FilterParams, design_clf, make_system
+    from sacclf_core.envs import ControlEnv
+
+    rows = []
+    for env in envs:
+        for plant_name in plants(env):
+            if plant_name == "none":
+                continue
+            plant = make_system(env, bias=plant_name)
+            clf = design_clf(plant)
+            params = FilterParams(eta0=eta0_of(env, plant_name))
+            for proposer in ("zero", "lqr"):
+                for margin in ("box", "box (compiled)", "cone"):
+                    flt = cone_filter(plant, clf, params) if margin == "cone" else \
+                        CLFQPFilter(plant, clf, params, compiled=margin != "box")
+                    base = ControlEnv(plant, dt=0.05, horizon=plant.default_horizon)
+                    J = steps = viol = slack = 0
+                    t_total = 0.0
+                    for ep in range(episodes):
+                        _, info = base.reset(seed=ep)
+                        flt.reset()
+                        x, done = info["x"], False
+                        while not done:
+                            u_rl = np.zeros(plant.m) if proposer == "zero" else -clf.K @ plant.error(x)
+                            t0 = time.thread_time()
+                            res = flt.filter(x, np.clip(u_rl, plant.action_low, plant.action_high))
+                            t_total += time.thread_time() - t0
+                            _, _, terminated, truncated, info = base.step(base.normalized_action(res.u))
+                            ob = flt.observe(info["x"])
+                            J += info["state_cost"]
+                            steps += 1
+                            viol += ob.violated
+                            slack += res.slack > 0.0
+                            x, done = info["x"], terminated or truncated
+                    rows.append({"env": env, "plant": plant_name, "proposer": proposer, "margin": margin,
+                                 "J": J / episodes, "steps": steps, "violations": viol, "slack_steps": slack,
+                                 "us": 1e6 * t_total / steps,
+                                 "solves": float(np.mean(flt.solves)) if margin == "cone" else 1.0})
+    return rows
+
+
 # ----------------------------------------------------------------------------- reduction
 def _final_j(s: dict[str, Any]) -> float:
     return float(s["final"]["mean"]["cost_J"])
@@ -188,35 +351,44 @@ def _ms(values: list[float], digits: int = 3) -> str:
 
 
 def reduce(out: Path, keys: dict, envs: tuple[str, ...]) -> list[dict[str, Any]]:
-    from sacclf_core.studies.executor import load_summary
+    """One row per system, plant and model that has summaries."""
+    return [r for env in envs for plant in plants(env) for model in MODELS
+            if (r := _row(out, keys, env, plant, model)) is not None]
 
+
+def sized_rows(out: Path, keys: dict, envs: tuple[str, ...]) -> list[dict[str, Any]]:
+    """The trained rows of the other sizes of bias (:data:`SIZED`), each with its scale."""
     rows = []
     for env in envs:
-        for plant in plants(env):
-            base = {w: load_summary(out, keys[(env, plant, w)][0]) for w in ("lqr", "clf-qp learned",
-                                                                             "clf-qp nominal")}
-            for model in MODELS:
-                sums = [s for k in keys[(env, plant, model)] if (s := load_summary(out, k)) is not None]
-                if not sums:
-                    continue
-                c = [s["counts"] for s in sums]
-                late_steps = [x["steps"] - x["early_steps"] for x in c]
-                row = {
-                    "env": env, "plant": plant, "model": model, "seeds": len(sums),
-                    "early": [x["early_violations"] / max(x["early_steps"], 1) for x in c],
-                    "late": [(x["violations"] - x["early_violations"]) / max(n, 1) for x, n in zip(c, late_steps,
-                                                                                                   strict=True)],
-                    "slack": [x["slack_steps"] / max(x["steps"], 1) for x in c],
-                    "learned_share": [x.get("learned_steps", 0) / max(x["steps"], 1) for x in c],
-                    "J": [_final_j(s) for s in sums],
-                    "J_lqr": _final_j(base["lqr"]) if base["lqr"] else math.nan,
-                    "J_alone": _final_j(b) if (b := base[f"clf-qp {model}"]) else math.nan,
-                    "alone_viol": (float(b["final"]["mean"]["violation_rate"]) if b else math.nan),
-                    "eta0": sums[0]["config"]["filter"]["eta0"],
-                    "prediction": [s["counts"].get("prediction") for s in sums],
-                }
-                rows.append(row)
+        for path, scale in SIZED[env]:
+            if (r := _row(out, keys, path, "both", "learned")) is not None:
+                rows.append({**r, "system": env, "scale": scale})
     return rows
+
+
+def _row(out: Path, keys: dict, env: str, plant: str, model: str) -> dict[str, Any] | None:
+    from sacclf_core.studies.executor import load_summary
+
+    sums = [s for k in keys.get((env, plant, model), ()) if (s := load_summary(out, k)) is not None]
+    if not sums:
+        return None
+    base = {w: load_summary(out, keys[(env, plant, w)][0]) if (env, plant, w) in keys else None
+            for w in ("lqr", "clf-qp learned", "clf-qp nominal")}
+    c = [s["counts"] for s in sums]
+    late_steps = [x["steps"] - x["early_steps"] for x in c]
+    return {
+        "env": env, "plant": plant, "model": model, "seeds": len(sums),
+        "early": [x["early_violations"] / max(x["early_steps"], 1) for x in c],
+        "late": [(x["violations"] - x["early_violations"]) / max(n, 1) for x, n in zip(c, late_steps, strict=True)],
+        "slack": [x["slack_steps"] / max(x["steps"], 1) for x in c],
+        "learned_share": [x.get("learned_steps", 0) / max(x["steps"], 1) for x in c],
+        "J": [_final_j(s) for s in sums],
+        "J_lqr": _final_j(base["lqr"]) if base["lqr"] else math.nan,
+        "J_alone": _final_j(b) if (b := base[f"clf-qp {model}"]) else math.nan,
+        "alone_viol": (float(b["final"]["mean"]["violation_rate"]) if b else math.nan),
+        "eta0": sums[0]["config"]["filter"]["eta0"],
+        "prediction": [s["counts"].get("prediction") for s in sums],
+    }
 
 
 def _pct(values: list[float]) -> str:
@@ -225,7 +397,8 @@ def _pct(values: list[float]) -> str:
 
 
 def render(rows: list[dict[str, Any]], bounds: list[dict[str, Any]], out_md: Path, argv: list[str],
-           out: Path, log: list[dict[str, Any]]) -> None:
+           out: Path, log: list[dict[str, Any]], cones: list[dict[str, Any]] = (),
+           sized: list[dict[str, Any]] = (), scales: list[dict[str, Any]] = ()) -> None:
     cmd = f"python benchmarks/mismatch_bench.py {shlex.join(a for a in argv if a != '--render-only')}".rstrip()
     lines = [
         "# Safe on the real plant: the learned mismatch model",
@@ -288,6 +461,56 @@ def render(rows: list[dict[str, Any]], bounds: list[dict[str, Any]], out_md: Pat
         bound, worst = ("", "") if b["bound"] is None else (f"{b['bound']:.3g}", f"{b['worst']:.3f}")
         lines.append(f"| {b['env']} | {b['plant']} | {b['filter']} | {bound} | {b['steps']} | {b['violations']} | "
                      f"{b['violations_without_slack']} | {b['slack_steps']} | {worst} |")
+    if cones:
+        lines += ["", "## The margin: bounded over the box, or the exact cone", "",
+                  "The learned margin depends on the command through the parameter uncertainty w(x, u), which "
+                  "makes the exact condition a second-order cone. The filter bounds w over the box (the condition "
+                  "stays in the exact solver's family, compiled); *cone* meets the exact margin at a fixed point "
+                  "instead (the solve repeated with the margin at its last command until the command moves by less "
+                  "than the chord's tolerance, at most 8 solves; `cone_filter` in this script, on the Python path, "
+                  "not a part of the library). No training: the filter alone (a zero proposal, which explores "
+                  "nothing) and LQR's commands through it, 3 episodes per plant, the model learning from no data as "
+                  "it goes. J: the state cost per episode. Time: the calling thread's CPU time per filter() call. "
+                  "For the filter alone a lower J means a more conservative filter (it pushes harder than the "
+                  "condition needs), not a better one.", "",
+                  "| system | plant | proposer | margin | J | violations | slack steps | us per call | solves per "
+                  "call |", "|---|---|---|---|---:|---:|---:|---:|---:|"]
+        for c in cones:
+            lines.append(f"| {c['env']} | {c['plant']} | {c['proposer']} | {c['margin']} | {c['J']:.4g} | "
+                         f"{c['violations']} of {c['steps']} | {c['slack_steps']} | {c['us']:.0f} | "
+                         f"{c['solves']:.2f} |")
+    if sized or scales:
+        lines += ["", "## Other sizes of bias", "",
+                  "The presets fix one size of mismatch each. *Trained*: SAC-CLF with the defaults on the plants of "
+                  "`examples/biased.py` (user systems reached by their import path: the built-in plant with "
+                  "*scale* times the presets' deviation from the model, under the combined preset `both`; NCT "
+                  "0.5: actuator gain 0.85, drift 0.25; 2: gain 0.4, drift 1.0; the satellite 0.5: inertia x (1.15, "
+                  "0.95, 1.1), torque (0.01, -0.01, 0.005) N m; 2: x (1.6, 0.8, 1.4), (0.04, -0.04, 0.02) N m), "
+                  f"{SIZE_SEEDS} seeds a row, as above.", "",
+                  "| system | scale | seeds | violations, steps 1-1,000 | violations, steps 1,001-5,000 | "
+                  "slack steps | final J | LQR J | filter alone: J, violations |",
+                  "|---|---:|---:|---:|---:|---:|---:|---:|---:|"]
+        for r in sized:
+            lines.append(f"| {r['system']} | {r['scale']:g} | {r['seeds']} | {_pct(r['early'])} | {_pct(r['late'])} | "
+                         f"{_pct(r['slack'])} | {_ms(r['J'])} | {r['J_lqr']:.3g} | {r['J_alone']:.3g}, "
+                         f"{100 * r['alone_viol']:.1f} % |")
+        lines += ["", f"*Untrained*: every preset at {', '.join(f'{s:g}' for s in SCALES)} times its size, no "
+                  f"training: uniformly random proposals on the box (exploration, the hardest proposer) and LQR's "
+                  f"commands through the filter, {SCALE_SEEDS} seeds of {SCALE_EPISODES} episodes, the model learning "
+                  "from no data as it goes; *late*: the steps after each seed's first 400.", "",
+                  "| system | plant | scale | proposer | learned: violations | learned: late (max over seeds) | "
+                  "learned: slack steps | nominal: violations | nominal: late |",
+                  "|---|---|---:|---|---:|---:|---:|---:|---:|"]
+        by = {(c["env"], c["plant"], c["scale"], c["proposer"], c["model"]): c for c in scales}
+        for (env, plant, scale, proposer, model), c in by.items():
+            if model != "learned":
+                continue
+            n = by.get((env, plant, scale, proposer, "nominal"))
+            nom = ("", "") if n is None else (f"{100 * n['violations'] / n['steps']:.2f} %",
+                                              f"{100 * n['late_violations'] / max(n['late_steps'], 1):.2f} %")
+            lines.append(f"| {env} | {plant} | {scale:g} | {proposer} | {100 * c['violations'] / c['steps']:.2f} % | "
+                         f"{100 * c['late_violations'] / max(c['late_steps'], 1):.2f} % ({100 * c['late_max']:.2f}) | "
+                         f"{100 * c['slack_steps'] / c['steps']:.2f} % | {nom[0]} | {nom[1]} |")
     if log:
         lines += ["", "## Runs", ""]
         lines += [f"- {e['start']}-{e['end']} UTC: {e['ran']} runs ({e['skipped']} found done), {e['workers']} "
@@ -362,15 +585,18 @@ def main(argv: list[str] | None = None) -> int:
                      "workers": a.workers, "load": [load0, os.getloadavg()[0]]}
             with log_path.open("a") as f:
                 f.write(json.dumps(entry) + "\n")
-    bounds_path = a.out / "mismatch_bounds.json"
-    if a.render_only and bounds_path.is_file():
-        bounds = json.loads(bounds_path.read_text())
-    else:
-        bounds = bound_rows(envs)
-        bounds_path.write_text(json.dumps(bounds, indent=1))
+    extra = {}
+    for name, fn in (("bounds", bound_rows), ("cones", cone_rows), ("scales", scale_rows)):  # no training
+        path = a.out / f"mismatch_{name}.json"
+        if a.render_only and path.is_file():
+            extra[name] = json.loads(path.read_text())
+        else:
+            extra[name] = fn(envs)
+            path.write_text(json.dumps(extra[name], indent=1))
     log = [json.loads(line) for line in log_path.read_text().splitlines()] if log_path.exists() else []
     a.results.parent.mkdir(parents=True, exist_ok=True)
-    render(reduce(a.out, keys, envs), bounds, a.results, argv, a.out, log)
+    render(reduce(a.out, keys, envs), extra["bounds"], a.results, argv, a.out, log, extra["cones"],
+           sized_rows(a.out, keys, envs), extra["scales"])
     print(a.results.read_text())
     return 0
 
