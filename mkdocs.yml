@@ -82,6 +82,7 @@ nav:
       - "Investigation: learning through the filter": investigations/sacclf_learning.md
   - Sweeps beyond one machine: sweeps.md
   - Measurements:
+      - "Safe on the real plant: the learned mismatch model": benchmarks/results/mismatch.md
       - Filter solvers: benchmarks/results/filter.md
       - Sampled vs continuous condition: benchmarks/results/sampled.md
       - Training speed: benchmarks/results/train.md

@@ -9,7 +9,7 @@ cd "$(dirname "$0")/.."
 export NO_MKDOCS_2_WARNING=1  # Material's notice about MkDocs 2, not a warning about this site
 screenshots() {
     echo "docs: taking the dashboard screenshots (the browser tests)"
-    .venv/bin/python -m pytest -q -p no:cacheprovider tests/test_dashboard_browser.py tests/test_dashboard_user_system.py
+    .venv/bin/python -m pytest -q -p no:cacheprovider tests/test_dashboard_browser.py tests/test_dashboard_user_system.py tests/test_dashboard_model.py
 }
 if [ "${1:-build}" = serve ]; then
     [ -f docs/images/screenshots/manifest.json ] || screenshots
