@@ -66,6 +66,12 @@ def plants(env: str) -> tuple[str, ...]:
     return tuple(system_class(env, what="env").bias_presets)
 
 
+def make_horizon(env: str) -> int:
+    from sacclf_core.systems import system_class
+
+    return int(system_class(env, what="env").default_horizon)
+
+
 def eta0_of(env: str, plant: str) -> float:
     return NOMINAL_ETA0 if plant == "none" else STRICT[env]
 
@@ -498,19 +504,28 @@ def render(rows: list[dict[str, Any]], bounds: list[dict[str, Any]], out_md: Pat
                   f"training: uniformly random proposals on the box (exploration, the hardest proposer) and LQR's "
                   f"commands through the filter, {SCALE_SEEDS} seeds of {SCALE_EPISODES} episodes, the model learning "
                   "from no data as it goes; *late*: the steps after each seed's first 400.", "",
-                  "| system | plant | scale | proposer | learned: violations | learned: late (max over seeds) | "
-                  "learned: slack steps | nominal: violations | nominal: late |",
-                  "|---|---|---:|---|---:|---:|---:|---:|---:|"]
+                  "| system | plant | scale | proposer | learned: steps | learned: violations | learned: late (max "
+                  "over seeds) | learned: slack steps | nominal: steps | nominal: violations | nominal: late |",
+                  "|---|---|---:|---|---:|---:|---:|---:|---:|---:|---:|"]
         by = {(c["env"], c["plant"], c["scale"], c["proposer"], c["model"]): c for c in scales}
+
+        def late(c: dict[str, Any]) -> str:
+            return "–" if not c["late_steps"] else f"{100 * c['late_violations'] / c['late_steps']:.2f} %"
+
         for (env, plant, scale, proposer, model), c in by.items():
             if model != "learned":
                 continue
             n = by.get((env, plant, scale, proposer, "nominal"))
-            nom = ("", "") if n is None else (f"{100 * n['violations'] / n['steps']:.2f} %",
-                                              f"{100 * n['late_violations'] / max(n['late_steps'], 1):.2f} %")
-            lines.append(f"| {env} | {plant} | {scale:g} | {proposer} | {100 * c['violations'] / c['steps']:.2f} % | "
-                         f"{100 * c['late_violations'] / max(c['late_steps'], 1):.2f} % ({100 * c['late_max']:.2f}) | "
-                         f"{100 * c['slack_steps'] / c['steps']:.2f} % | {nom[0]} | {nom[1]} |")
+            nom = ("", "", "") if n is None else (f"{n['steps']}", f"{100 * n['violations'] / n['steps']:.2f} %",
+                                                  late(n))
+            lines.append(f"| {env} | {plant} | {scale:g} | {proposer} | {c['steps']} | "
+                         f"{100 * c['violations'] / c['steps']:.2f} % | {late(c)} ({100 * c['late_max']:.2f}) | "
+                         f"{100 * c['slack_steps'] / c['steps']:.2f} % | {nom[0]} | {nom[1]} | {nom[2]} |")
+        full = {env: SCALE_SEEDS * SCALE_EPISODES * make_horizon(env)
+                for env in dict.fromkeys(c["env"] for c in scales)}
+        lines += ["", "*Steps*: of " + ", ".join(f"{v:,} ({k})" for k, v in full.items()) + "; fewer where episodes "
+                  "diverged (left the system's region). *–*: no step after the first 400 (every episode diverged "
+                  "before)."]
     if log:
         lines += ["", "## Runs", ""]
         lines += [f"- {e['start']}-{e['end']} UTC: {e['ran']} runs ({e['skipped']} found done), {e['workers']} "
