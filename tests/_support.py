@@ -68,3 +68,19 @@ def read_dashboard_url(proc: subprocess.Popen[str], lines: list[str], timeout: f
         if m:
             return m.group(1)
     raise AssertionError("the dashboard printed no URL:\n" + "".join(lines))
+
+
+def unlock(page: object, passcode_box: object, code: str) -> None:
+    """Unlock a dashboard tab in chromium: the passcode typed into ``passcode_box``, then the Unlock
+    button's click, once the button is there and enabled.
+
+    The click is dispatched to the button itself (its ``click`` event, which the page's handler
+    receives as from a mouse). Playwright's ``click()`` first waits for the button to stand still
+    over two animation frames, and on a loaded machine the live status rows above it reflow at
+    every update, so it timed out (30 s) there while the button stood ready."""
+    from playwright import sync_api
+
+    passcode_box.fill(code)  # type: ignore[attr-defined]
+    button = page.get_by_role("button", name="Unlock")  # type: ignore[attr-defined]
+    sync_api.expect(button).to_be_enabled(timeout=90_000)
+    button.dispatch_event("click")

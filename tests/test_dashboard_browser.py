@@ -26,7 +26,7 @@ from pathlib import Path
 
 import pytest
 from _screens import docs_screenshot
-from _support import free_port
+from _support import free_port, unlock
 from playwright import sync_api
 
 from app.access import AccessPolicy
@@ -156,8 +156,7 @@ def test_dashboard_in_chromium(dashboard: tuple[Dashboard, str], tmp_path: Path)
             page = browser.new_page(viewport={"width": 1600, "height": 1100})
             page.goto(url)
             # this tab unlocks with the operator passcode
-            _input(page, "passcode").fill(CODE)
-            page.get_by_role("button", name="Unlock").click()
+            unlock(page, _input(page, "passcode"), CODE)
             sync_api.expect(page.get_by_text("unlocked: this tab may change the run")).to_be_visible(timeout=30_000)
 
             boxes = {name: _number_box(page, name) for name in ("eta0", "omega_eta", "beta")}

@@ -13,12 +13,13 @@ steps before the model acted stop once it acts. It saves the manual's screenshot
 from __future__ import annotations
 
 import json
+import time
 from pathlib import Path
 
 import numpy as np
 import pytest
 from _screens import docs_screenshot
-from _support import free_port
+from _support import free_port, unlock
 from playwright import sync_api
 from test_dashboard_browser import CHROMIUM, CHROMIUM_ARGS, CODE, _charts, _input
 
@@ -65,8 +66,7 @@ def test_ticking_model_bias_shows_the_learned_model_take_over(dashboard: tuple[D
         try:
             page = browser.new_page(viewport={"width": 1600, "height": 1100})
             page.goto(url)
-            _input(page, "passcode").fill(CODE)
-            page.get_by_role("button", name="Unlock").click()
+            unlock(page, _input(page, "passcode"), CODE)
             sync_api.expect(page.get_by_text("unlocked: this tab may change the run")).to_be_visible(timeout=30_000)
             assert wait_for(lambda: worker.status() is not None and worker.status().step > 20, 120)
             first = Path(worker.status().out_dir).name
@@ -97,6 +97,16 @@ def test_ticking_model_bias_shows_the_learned_model_take_over(dashboard: tuple[D
             chart_box = page.locator(".u-title", has_text=MODEL).locator("xpath=ancestor::div[contains(@class,"
                                                                            " 'uplot')][1]")
             chart_box.scroll_into_view_if_needed()
-            docs_screenshot(chart_box, "filter-model")
+            box = None
+            for _ in range(50):  # the live chart is re-created as data arrives: its box, once it is there
+                try:
+                    box = chart_box.bounding_box(timeout=5_000)
+                except sync_api.Error:
+                    box = None
+                if box and box["width"] > 300:
+                    break
+                time.sleep(0.1)
+            assert box and box["width"] > 300, box
+            docs_screenshot(page, "filter-model", clip=box)
         finally:
             browser.close()

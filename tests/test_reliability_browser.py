@@ -12,7 +12,7 @@ import re
 from pathlib import Path
 
 import pytest
-from _support import free_port
+from _support import free_port, unlock
 from playwright import sync_api
 
 from app.access import AccessPolicy
@@ -66,11 +66,9 @@ def test_only_the_tab_with_the_passcode_changes_the_run(tmp_path: Path) -> None:
                 assert worker.filter_params().eta0 == 0.1
 
                 code = _input(page, "passcode", "")
-                code.fill("wrong-guess")
-                page.get_by_role("button", name="Unlock").click()
+                unlock(page, code, "wrong-guess")
                 sync_api.expect(page.get_by_text("wrong passcode")).to_be_visible(timeout=20_000)
-                code.fill(CODE)
-                page.get_by_role("button", name="Unlock").click()
+                unlock(page, code, CODE)
                 sync_api.expect(page.get_by_text("unlocked: this tab may change the run")).to_be_visible(
                     timeout=20_000)
                 eta0.fill("0.42")
