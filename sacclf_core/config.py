@@ -307,6 +307,11 @@ class SacConfig(_Config):
             them at once, so each update follows ``n_envs`` new transitions. [1, 64]; above 1
             it needs the filter, a new run (no resume yet), no kick, and ``total_steps`` a
             multiple of it.
+        fast_update: each gradient step by the fused update
+            (:mod:`sacclf_core.training.fast_update`: batched twin critics, fused Adam and Polyak
+            steps, no per-step logging), the same mathematics as SB3's ``SAC.train`` to float
+            rounding, for SAC-CLF and plain SAC alike; false (the default, with which the committed
+            results were produced): SB3's own ``train``. true/false.
     """
 
     learning_rate: float = 1e-3
@@ -323,6 +328,7 @@ class SacConfig(_Config):
     torch_threads: int = 1
     device: str = "cpu"
     n_envs: int = 1
+    fast_update: bool = False
 
     def __post_init__(self) -> None:
         _set(self, "learning_rate", check_real("sac.learning_rate", self.learning_rate, low=0.0, high=1.0,
@@ -354,6 +360,8 @@ class SacConfig(_Config):
         if not isinstance(self.device, str) or not re.fullmatch(r"cpu|auto|mps|cuda(:\d+)?", self.device):
             raise ConfigError(f"sac.device must be 'cpu', 'cuda', 'cuda:<n>', 'mps' or 'auto', got {self.device!r}")
         _set(self, "n_envs", check_int("sac.n_envs", self.n_envs, low=1, high=64))
+        if not isinstance(self.fast_update, bool):
+            raise ConfigError(f"sac.fast_update must be true or false, got {self.fast_update!r}")
 
 
 def _is_positive(text: str) -> bool:
@@ -551,6 +559,7 @@ NEUTRAL_LATE_FIELDS: dict[tuple[str, str], Any] = {
     ("learn", "select_every"): 0,
     ("learn", "select_episodes"): 5,
     ("sac", "n_envs"): 1,  # one environment, the only setting before the field existed
+    ("sac", "fast_update"): False,  # SB3's own update, the only one before the field existed
     ("filter", "model"): "nominal",  # the nominal model, the only one before the learned model existed
     ("filter", "mismatch_bound"): None,
 }

@@ -220,6 +220,22 @@ def test_stop_mid_episode_and_resume_is_the_same_run(
     assert [r for r in resumed if start < r["step"] <= N] == [r for r in tel if start < r["step"] <= N]
 
 
+@pytest.mark.parametrize(("env", "use_filter"), [("satellite", True), ("nct", False)],
+                         ids=["satellite-filter", "nct-nofilter"])
+def test_stop_mid_episode_and_resume_is_the_same_run_with_the_fused_update(
+        env: str, use_filter: bool, straight: Straight, tmp_path: Path) -> None:
+    """``sac.fast_update``: the fused update keeps no state of its own, so a resumed run is still the
+    run (the satellite with the filter-aware critics and kept projections; plain SAC)."""
+    extra = ("sac.fast_update=true",)
+    ref = straight(env, use_filter, *extra)
+    k = next(e for e in episode_ends(ref) if e > 60) + 23
+    stop_at(config(env, use_filter, *extra), tmp_path / "run", k)
+    assert json.loads((tmp_path / "run" / "config.json").read_text())["sac"]["fast_update"] is True
+    resume(tmp_path / "run")
+    assert_same_run(ref, tmp_path / "run")
+    assert differs(straight(env, use_filter), ref)  # the fused update ran: SB3's rounds otherwise
+
+
 def test_stop_inside_a_train_freq_rollout_and_resume_is_the_same_run(straight: Straight, tmp_path: Path) -> None:
     extra = ("sac.train_freq=4", "sac.gradient_steps=2")
     ref = straight("nct", True, *extra)

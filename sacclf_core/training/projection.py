@@ -399,16 +399,23 @@ class ProjectedCritic(ContinuousCritic):
     def project(self, obs: th.Tensor, actions: th.Tensor) -> th.Tensor:
         return project(obs[..., -constraint_size(self.m):], actions)
 
-    def forward(self, obs: th.Tensor, actions: th.Tensor) -> tuple[th.Tensor, ...]:
+    def q_input(self, obs: th.Tensor, actions: th.Tensor) -> tuple[th.Tensor, th.Tensor | None]:
+        """The actions the Q-networks evaluate for ``actions`` and the penalty taken off each Q
+        (None: no penalty): the projections and ``penalty`` times their gap, or the actions
+        themselves where the replay holds only applied actions (see :attr:`replay_feasible`).
+
+        :meth:`forward` is ``q_input`` then SB3's critic; the fused update
+        (:mod:`sacclf_core.training.fast_update`) calls it before its batched twin critic."""
         if self.replay_feasible and th.is_grad_enabled() and not actions.requires_grad:
-            return super().forward(obs, actions)
+            return actions, None
         kept = self.replay.projection_of(actions) if self.replay is not None else None
         applied, gap = kept if kept is not None else project_with_gap(obs[..., -constraint_size(self.m):], actions)
+        return applied, (None if self.penalty == 0.0 else self.penalty * gap)
+
+    def forward(self, obs: th.Tensor, actions: th.Tensor) -> tuple[th.Tensor, ...]:
+        applied, penalty = self.q_input(obs, actions)
         qs = super().forward(obs, applied)
-        if self.penalty == 0.0:
-            return qs
-        penalty = self.penalty * gap
-        return tuple(q - penalty for q in qs)
+        return qs if penalty is None else tuple(q - penalty for q in qs)
 
     def q1_forward(self, obs: th.Tensor, actions: th.Tensor) -> th.Tensor:
         return self.forward(obs, actions)[0]

@@ -206,7 +206,8 @@ class Runner:
             kwargs["policy_kwargs"].update(proposal_penalty=cfg.learn.proposal_penalty,
                                            constraint_input=cfg.learn.constraint_input)
         return SACCLF(policy, self.vec_env, store_action=cfg.store_action, seed=cfg.seed, verbose=0,
-                      reward_scale=cfg.learn.reward_scale, proposal_penalty=cfg.learn.proposal_penalty, **kwargs)
+                      reward_scale=cfg.learn.reward_scale, proposal_penalty=cfg.learn.proposal_penalty,
+                      fast_update=cfg.sac.fast_update, **kwargs)
 
     def _warmup_sampler(self) -> Any:
         """The SACCLF warm-up sampler of ``learn.warmup`` (None: SB3's uniform draws)."""

@@ -5,7 +5,8 @@ explores. ``store_action`` chooses the filter's applied action (``"applied"``, t
 Algorithm 1), the policy's proposal (``"proposed"``, SB3's) or both, the proposal priced by
 ``c ||a_proposed - a_applied||`` (``"both"``); rewards are stored times ``reward_scale``, and a
 ``warmup_sampler`` draws the warm-up actions on the feasible set. Why each choice:
-docs/design-notes.md#sacclf_core.training.sacclf.
+docs/design-notes.md#sacclf_core.training.sacclf. With ``fast_update`` the gradient steps run
+through :class:`~sacclf_core.training.fast_update.FusedUpdate` (SB3's mathematics, less overhead).
 """
 
 from __future__ import annotations
@@ -34,6 +35,8 @@ class SACCLF(SAC):
         reward_scale: factor on every stored reward. (0, 1e6].
         proposal_penalty: c of the second transition of ``store_action="both"``. [0, 1e6].
         warmup_sampler: draws the warm-up actions; None keeps SB3's uniform draws.
+        fast_update: train with :class:`~sacclf_core.training.fast_update.FusedUpdate` (the same
+            update as SB3's ``SAC.train``, fused); False: SB3's ``train``. Saved with the model.
         **kwargs: as for :class:`stable_baselines3.SAC`; ``seed`` also seeds :attr:`warmup_rng`.
 
     The environment must report ``info["filter"]["action_applied"]`` in [-1, 1]^m, as
@@ -48,8 +51,13 @@ class SACCLF(SAC):
         reward_scale: float = 1.0,
         proposal_penalty: float = 0.0,
         warmup_sampler: WarmupSampler | None = None,
+        fast_update: bool = False,
         **kwargs: Any,
     ) -> None:
+        if not isinstance(fast_update, bool):
+            raise TypeError(f"fast_update must be True or False, got {fast_update!r}")
+        self.fast_update = fast_update
+        self._fused: Any = None
         self.store_action = check_choice("store_action", store_action, STORE_ACTIONS)
         self.reward_scale = check_real("reward_scale", reward_scale, low=0.0, high=1e6, low_open=True)
         self.proposal_penalty = check_real("proposal_penalty", proposal_penalty, low=0.0, high=1e6)
@@ -88,7 +96,21 @@ class SACCLF(SAC):
         self._link_replay()
 
     def _excluded_save_params(self) -> list[str]:
-        return [*super()._excluded_save_params(), "warmup_sampler"]
+        return [*super()._excluded_save_params(), "warmup_sampler", "_fused"]
+
+    def train(self, gradient_steps: int, batch_size: int = 64) -> None:
+        """SB3's ``SAC.train``; with :attr:`fast_update` the same steps by
+        :class:`~sacclf_core.training.fast_update.FusedUpdate` (built on first use, rebuilt when the
+        networks are replaced, e.g. by a load)."""
+        if not getattr(self, "fast_update", False):
+            super().train(gradient_steps, batch_size)
+            return
+        from sacclf_core.training.fast_update import FusedUpdate
+
+        fused = getattr(self, "_fused", None)
+        if fused is None or not fused.matches(self):
+            fused = self._fused = FusedUpdate(self)
+        fused.train(gradient_steps, batch_size)
 
     def _sample_action(self, learning_starts: int, action_noise: Any = None, n_envs: int = 1):
         action, buffer_action = super()._sample_action(learning_starts, action_noise, n_envs)

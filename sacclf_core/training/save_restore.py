@@ -34,6 +34,7 @@ def load_model(runner: RunState) -> SACCLF:
     ckpt = runner._resumed_from
     assert ckpt is not None  # checked by check_run_dir
     model = SACCLF.load(ckpt / "model.zip", env=runner.vec_env, device=runner.config.sac.device)
+    model.fast_update = runner.config.sac.fast_update  # the run's setting (a checkpoint may predate the field)
     state = json.loads((ckpt / "runner.json").read_text())
     buffer = ckpt / "replay_buffer.pkl"
     if buffer.is_file():
