@@ -21,6 +21,12 @@ A second table times the environment alone (random actions, no learning): each f
 against the monitoring wrapper plain SAC runs with, to show what the filter itself costs per
 step (best of ``--env-repeats`` repeats, the three wrappers alternated).
 
+A third table times one gradient step alone: SB3's ``SAC.train`` against the fused update of
+``sac.fast_update`` (:mod:`sacclf_core.training.fast_update`), on the same model with a filled
+replay buffer, in alternating blocks timed by the thread's CPU clock, for plain SAC and SAC-CLF
+(with its filter-aware critics where they are the default). The machine's load average is written
+with it.
+
 Usage::
 
     python benchmarks/train_bench.py                 # ~10 min on 2 idle cores
@@ -32,6 +38,7 @@ from __future__ import annotations
 
 import argparse
 import logging
+import os
 import platform
 import re
 import statistics
@@ -48,6 +55,7 @@ from _report import publish
 
 DEFAULT_OUT = Path(__file__).resolve().parent / "results" / "train.md"
 AWARE_OFF = "SAC-CLF sampled - filter-aware update"
+FUSED = "SAC-CLF sampled, fused update"
 
 
 #: variant name -> (use_filter, filter.condition, more overrides)
@@ -57,8 +65,11 @@ VARIANTS: dict[str, tuple[bool, str | None, tuple[str, ...]]] = {
     "SAC-CLF continuous": (True, "continuous", ()),
     # what the filter-aware update costs, where it is on by default (several inputs)
     AWARE_OFF: (True, "sampled", ("learn.filter_aware=false",)),
+    FUSED: (True, "sampled", ("sac.fast_update=true",)),  # the default with the fused gradient step
     "SAC again": (False, None, ()),  # a second plain SAC run: the measurement's own spread (A/A control)
 }
+#: the update table times SB3's and the fused gradient step on these variants' models
+UPDATE_VARIANTS = ("SAC", "SAC-CLF sampled")
 #: the env-only table times the wrappers, once each
 WRAPPERS = ("SAC", "SAC-CLF sampled", "SAC-CLF continuous")
 #: a paused runner is held when its step counter stays put this long (its hold loop polls every 50 ms)
@@ -141,6 +152,34 @@ def interleaved_speeds(env: str, *, steps: int, learning_starts: int, chunk: int
     return rounds
 
 
+def update_times(env: str, variant: str, *, fill: int, rounds: int, block: int, seed: int,
+                 root: Path) -> dict[str, list[tuple[float, float]]]:
+    """Per gradient step, (thread CPU s, wall s) of each block of ``block`` single-step ``train``
+    calls, for SB3's update and the fused one, alternated on one model (its buffer filled by a
+    ``fill``-step run through the runner, no update taken before); ``rounds`` blocks of each."""
+    from sacclf_core.config import RunConfig
+    from sacclf_core.training import Runner
+
+    cfg = RunConfig.for_env(env).with_overrides([
+        f"total_steps={fill}", f"sac.learning_starts={fill + 1}", f"seed={seed}", "final_eval=false",
+        "checkpoint_interval=0", "eval_interval=0", "learn.select_every=0", *_overrides(variant)])
+    runner = Runner(cfg, root / f"update-{env}-{re.sub(r'[^0-9A-Za-z=]+', '-', variant)}")
+    runner.run()
+    model, batch = runner.model, cfg.sac.batch_size
+    out: dict[str, list[tuple[float, float]]] = {"sb3": [], "fused": []}
+    for fast in (False, True):  # warm both paths (the fused one builds itself on first use)
+        model.fast_update = fast
+        model.train(2, batch)
+    for r in range(rounds):
+        for name in (("sb3", "fused") if r % 2 == 0 else ("fused", "sb3")):
+            model.fast_update = name == "fused"
+            c0, t0 = time.thread_time(), time.perf_counter()
+            for _ in range(block):
+                model.train(1, batch)
+            out[name].append(((time.thread_time() - c0) / block, (time.perf_counter() - t0) / block))
+    return out
+
+
 def env_speed(env: str, variant: str, *, steps: int, seed: int) -> float:
     """Env steps per CPU second of the wrapped environment alone, random actions, no learning."""
     from sacclf_core.config import RunConfig
@@ -167,12 +206,22 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--chunk", type=int, default=50, help="steps a variant trains before the next one (default 50)")
     ap.add_argument("--env-steps", type=int, default=2000, help="steps of the env-only timing (default 2000)")
     ap.add_argument("--env-repeats", type=int, default=3, help="repeats of the env-only timing, best kept (default 3)")
+    ap.add_argument("--update-rounds", type=int, default=20,
+                    help="blocks of gradient steps per update variant in the update table (default 20)")
+    ap.add_argument("--update-block", type=int, default=25, help="gradient steps per block (default 25)")
+    ap.add_argument("--update-fill", type=int, default=1000,
+                    help="transitions collected before the update table's steps (default 1000)")
     ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--quick", action="store_true", help="smoke run: 600 steps, 1 env-only repeat")
+    ap.add_argument("--quick", action="store_true",
+                    help="smoke run: 600 steps, 1 env-only repeat, 2 update blocks of 5 steps")
     ap.add_argument("--out", type=Path, default=DEFAULT_OUT)
     args = ap.parse_args(argv)
     if args.quick:
         args.steps, args.learning_starts, args.env_steps, args.env_repeats = 600, 100, 1000, 1
+        args.update_rounds, args.update_block, args.update_fill = 2, 5, 300
+    for name in ("update_rounds", "update_block", "update_fill"):
+        if getattr(args, name) < 1:
+            ap.error(f"--{name.replace('_', '-')} must be at least 1, got {getattr(args, name)}")
     if not hasattr(time, "pthread_getcpuclockid"):
         print("error: this benchmark times each training thread with time.pthread_getcpuclockid (Linux, BSD)",
               file=sys.stderr)
@@ -184,6 +233,8 @@ def main(argv: list[str] | None = None) -> int:
     from sacclf_core.config import SacConfig
 
     t_start = time.perf_counter()
+    load_start = os.getloadavg()
+    update_rows: list[dict[str, Any]] = []
     train_rows: list[dict[str, Any]] = []
     env_rows: list[dict[str, Any]] = []
     with tempfile.TemporaryDirectory(prefix="sacclf-train-bench-") as tmp:
@@ -205,6 +256,12 @@ def main(argv: list[str] | None = None) -> int:
                 for v in WRAPPERS[r % len(WRAPPERS):] + WRAPPERS[:r % len(WRAPPERS)]:
                     e[v].append(env_speed(env, v, steps=args.env_steps, seed=args.seed))
             env_rows.append({"env": env, "speed": {v: max(e[v]) for v in WRAPPERS}})
+            for v in UPDATE_VARIANTS:
+                t = update_times(env, v, fill=args.update_fill, rounds=args.update_rounds, block=args.update_block,
+                                 seed=args.seed, root=Path(tmp))
+                update_rows.append({"env": env, "variant": v, "times": t, "load": os.getloadavg()})
+                print(f"{env} {v}: SB3 {1e3 * statistics.median(c for c, _ in t['sb3']):.2f} ms, fused "
+                      f"{1e3 * statistics.median(c for c, _ in t['fused']):.2f} ms per step (CPU)", file=sys.stderr)
     elapsed = time.perf_counter() - t_start
     sac = SacConfig()
     lines = [
@@ -221,7 +278,8 @@ def main(argv: list[str] | None = None) -> int:
         "rotating order; chunks that start in the warm-up are left out. \"SAC again\" is a second plain SAC "
         "run, identical to the first: its ratio is the measurement's own spread. "
         f"\"{AWARE_OFF}\" is the default without the filter-aware update (projection in the actor loss and "
-        "critic target, the condition in the observation), timed where that update is on by default.",
+        "critic target, the condition in the observation), timed where that update is on by default. "
+        f"\"{FUSED}\" is the default with `sac.fast_update=true` (the last table times its gradient step alone).",
         "",
         "Speed is env steps per CPU second of the run's training thread (its own CPU clock): on a machine "
         "shared with other jobs the wall-clock rate mostly measures the neighbours, the CPU rate measures the "
@@ -256,6 +314,37 @@ def main(argv: list[str] | None = None) -> int:
         c_c = (1 / sp["SAC-CLF continuous"] - 1 / sp["SAC"]) * 1e3
         lines.append(f"| {row['env']} | {sp['SAC']:.0f} | {sp['SAC-CLF sampled']:.0f} | "
                      f"{sp['SAC-CLF continuous']:.0f} | {c_s:.3f} | {c_c:.3f} |")
+    load_end = os.getloadavg()
+    lines += [
+        "",
+        "## One gradient step: SB3's update vs the fused update",
+        "",
+        f"Time per gradient step of `SAC.train` (SB3's) and of the fused update (`sac.fast_update=true`, "
+        f"`sacclf_core/training/fast_update.py`) on one model per row, its replay buffer filled by "
+        f"{args.update_fill} steps through `Runner`, batch {sac.batch_size}, net {list(sac.net_arch)}: "
+        f"{args.update_rounds} blocks of {args.update_block} single-step `train` calls each, the two "
+        "alternated (order swapped every round), timed by the thread's CPU clock (and the wall clock). "
+        "The ratio is fused / SB3: the median of the per-block-pair ratios, the middle half of them, "
+        "and the ratio of the medians. The two agree to float rounding (`tests/test_fast_update.py`).",
+        "",
+        f"Load average (1, 5, 15 min) at the start of the benchmark: {', '.join(f'{x:.1f}' for x in load_start)}; "
+        f"at its end: {', '.join(f'{x:.1f}' for x in load_end)} (2 cores; above 2, other jobs took CPU "
+        "time and cache, which slows both sides; the CPU clock does not count the time the thread waited).",
+        "",
+        "| env | variant | SB3 ms/step (CPU) | fused ms/step (CPU) | fused / SB3, median of pairs | "
+        "middle half | ratio of medians | wall SB3 / fused ms | load (1 min) |",
+        "| --- | --- | ---: | ---: | ---: | --- | ---: | --- | ---: |",
+    ]
+    for row in update_rows:
+        t = row["times"]
+        cs, cf = [c for c, _ in t["sb3"]], [c for c, _ in t["fused"]]
+        pairs = [f / b for f, b in zip(cf, cs, strict=True)]
+        q1, _, q3 = statistics.quantiles(pairs, n=4) if len(pairs) >= 2 else (pairs[0],) * 3
+        ws, wf = statistics.median(w for _, w in t["sb3"]), statistics.median(w for _, w in t["fused"])
+        lines.append(f"| {row['env']} | {row['variant']} | {1e3 * statistics.median(cs):.2f} | "
+                     f"{1e3 * statistics.median(cf):.2f} | {statistics.median(pairs):.3f} | {q1:.3f}-{q3:.3f} | "
+                     f"{statistics.median(cf) / statistics.median(cs):.3f} | {1e3 * ws:.1f} / {1e3 * wf:.1f} | "
+                     f"{row['load'][0]:.1f} |")
     lines.append("")
     publish(args.out, lines)
     return 0
