@@ -11,6 +11,7 @@ docs/design-notes.md#sacclf_core.training.fast_update.
 from __future__ import annotations
 
 import contextlib
+import math
 from collections.abc import Iterator
 from typing import Any
 
@@ -21,7 +22,8 @@ from torch import nn
 LOG_STD_MIN, LOG_STD_MAX = -20.0, 2.0
 #: SB3's epsilon in the tanh correction of the log-probability (SquashedDiagGaussianDistribution)
 SQUASH_EPS = 1e-6
-_HALF_LOG_2PI = 0.5 * float(th.log(th.tensor(2.0 * th.pi, dtype=th.float64)))
+#: the constant of torch's Normal.log_prob, as it computes it
+_LOG_SQRT_2PI = math.log(math.sqrt(2 * math.pi))
 
 
 class UnsupportedModel(ValueError):
@@ -59,9 +61,6 @@ class TwinCritic:
         self.layers = layers
         self.n = len(nets)
         self.q_input = getattr(critic, "q_input", None)  # a filter-aware critic's projection and penalty
-
-    def parameters(self) -> list[th.Tensor]:
-        return list(self.critic.parameters())
 
     def __call__(self, obs: th.Tensor, actions: th.Tensor) -> th.Tensor:
         """Q of every network, stacked (n, B, 1): what ``th.stack(critic(obs, actions))`` gives."""
@@ -219,7 +218,7 @@ class FusedUpdate:
         log_std = th.clamp(actor.log_std(latent), LOG_STD_MIN, LOG_STD_MAX)
         std = th.ones_like(mean) * log_std.exp()
         gaussian = mean + th.empty(mean.shape, dtype=mean.dtype, device=mean.device).normal_() * std
-        log_prob = (-((gaussian - mean) ** 2) / (2 * std**2) - std.log() - _HALF_LOG_2PI).sum(dim=1)
+        log_prob = (-((gaussian - mean) ** 2) / (2 * std**2) - std.log() - _LOG_SQRT_2PI).sum(dim=1)
         action = th.tanh(gaussian)
         log_prob = log_prob - th.sum(th.log(1 - action**2 + SQUASH_EPS), dim=1)
         return action, log_prob.reshape(-1, 1)
