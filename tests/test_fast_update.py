@@ -25,10 +25,12 @@ from sacclf_core.training.replay import ProjectedReplayBuffer
 FILL = 300  # transitions in the replay buffer before the updates (learning_starts is past them)
 BATCH = 64
 #: (env, use_filter, extra): plain SAC; SAC-CLF with filter-aware critics and kept projections
-#: (store_action=both); filter-aware critics on a replay of applied actions only
+#: (store_action=both; a uniform warm-up, so that the filter corrects actions and the replay holds
+#: proposals off the feasible set, with their penalties); filter-aware critics on a replay of
+#: applied actions only (the defaults' feasible warm-up)
 CASES = {
     "plain-sac": ("nct", False, ()),
-    "sacclf-aware": ("satellite", True, ()),
+    "sacclf-aware": ("satellite", True, ("learn.warmup=uniform",)),
     "sacclf-aware-applied": ("satellite", True, ("store_action=applied",)),
 }
 #: the agreement measured (float32 rounding: other summation orders in baddbmm and fused Adam)
@@ -52,6 +54,8 @@ def models(tmp_path_factory: pytest.TempPathFactory) -> dict[str, SACCLF]:
     aware = out["sacclf-aware"]
     assert isinstance(aware.policy, FilterAwarePolicy) and isinstance(aware.critic, ProjectedCritic)
     assert isinstance(aware.replay_buffer, ProjectedReplayBuffer) and not aware.critic.replay_feasible
+    gaps = aware.replay_buffer.kept[:aware.replay_buffer.pos, :, -1]
+    assert (gaps > 1e-3).mean() > 0.1  # the critic loss projects replayed proposals, not only feasible actions
     assert out["sacclf-aware-applied"].critic.replay_feasible
     assert type(out["plain-sac"].critic) is not ProjectedCritic
     return out
