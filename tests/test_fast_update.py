@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import copy
 import json
+import re
 from pathlib import Path
 from typing import Any
 
@@ -18,7 +19,7 @@ import torch as th
 from sacclf_core.config import RunConfig
 from sacclf_core.errors import ConfigError
 from sacclf_core.training import SACCLF, Runner
-from sacclf_core.training.fast_update import FusedAdam, FusedUpdate, UnsupportedModel
+from sacclf_core.training.fast_update import FusedAdam, FusedUpdate, UnsupportedModelError
 from sacclf_core.training.projection import FilterAwarePolicy, ProjectedCritic
 from sacclf_core.training.replay import ProjectedReplayBuffer
 
@@ -226,20 +227,20 @@ def test_what_the_fused_update_does_not_reproduce_is_refused_by_name(models: dic
     opt = model.critic.optimizer
     try:
         model.critic.optimizer = th.optim.SGD(model.critic.parameters(), lr=0.1)
-        with pytest.raises(UnsupportedModel, match="the critic's optimiser is a SGD"):
+        with pytest.raises(UnsupportedModelError, match="the critic's optimiser is a SGD"):
             FusedUpdate(model)
     finally:
         model.critic.optimizer = opt
     model.use_sde = True
     try:
-        with pytest.raises(UnsupportedModel, match="gSDE"):
+        with pytest.raises(UnsupportedModelError, match="gSDE"):
             FusedUpdate(model)
     finally:
         model.use_sde = False
 
 
 def test_bad_settings_are_refused_by_name() -> None:
-    with pytest.raises(ConfigError, match="sac.fast_update must be true or false, got 'yes'"):
+    with pytest.raises(ConfigError, match=re.escape("sac.fast_update must be true or false, got 'yes'")):
         RunConfig().with_overrides(["sac.fast_update=yes"])
     with pytest.raises(TypeError, match="fast_update must be True or False, got 1"):
         SACCLF("MlpPolicy", "Pendulum-v1", fast_update=1)

@@ -26,7 +26,7 @@ SQUASH_EPS = 1e-6
 _LOG_SQRT_2PI = math.log(math.sqrt(2 * math.pi))
 
 
-class UnsupportedModel(ValueError):
+class UnsupportedModelError(ValueError):
     """The model has a part the fused update does not reproduce (the message names it)."""
 
 
@@ -41,22 +41,23 @@ class TwinCritic:
     def __init__(self, critic: nn.Module, where: str) -> None:
         nets = list(critic.q_networks)
         if not nets:
-            raise UnsupportedModel(f"{where} has no Q-networks")
+            raise UnsupportedModelError(f"{where} has no Q-networks")
         layers: list[tuple[str, Any]] = []
         for i, first in enumerate(nets[0]):
             mods = [net[i] if len(net) > i else None for net in nets]
             if any(type(m) is not type(first) for m in mods) or any(len(n) != len(nets[0]) for n in nets):
-                raise UnsupportedModel(f"{where}'s Q-networks differ in layer {i}")
+                raise UnsupportedModelError(f"{where}'s Q-networks differ in layer {i}")
             if isinstance(first, nn.Linear):
                 if first.bias is None:
-                    raise UnsupportedModel(f"{where}'s layer {i} is a Linear without bias")
+                    raise UnsupportedModelError(f"{where}'s layer {i} is a Linear without bias")
                 layers.append(("linear", [(m.weight, m.bias) for m in mods]))
             elif next(first.parameters(), None) is None and next(first.buffers(), None) is None \
                     and isinstance(first, _ELEMENTWISE):
                 layers.append(("act", first))
             else:
-                raise UnsupportedModel(f"{where}'s layer {i} is a {type(first).__name__}, which the fused "
-                                       f"update does not batch (Linear layers and {', '.join(t.__name__ for t in _ELEMENTWISE)})")
+                allowed = ", ".join(t.__name__ for t in _ELEMENTWISE)
+                raise UnsupportedModelError(f"{where}'s layer {i} is a {type(first).__name__}, which the fused "
+                                            f"update does not batch (Linear layers and {allowed})")
         self.critic = critic
         self.layers = layers
         self.n = len(nets)
@@ -152,11 +153,11 @@ def _set_grads(params: list[th.Tensor], grads: tuple[th.Tensor, ...]) -> None:
 
 def _check_adam(optimizer: Any, name: str) -> None:
     if type(optimizer) is not th.optim.Adam:
-        raise UnsupportedModel(f"the fused update steps Adam; {name} is a {type(optimizer).__name__}")
+        raise UnsupportedModelError(f"the fused update steps Adam; {name} is a {type(optimizer).__name__}")
     for g in optimizer.param_groups:
         if g.get("amsgrad") or g.get("differentiable") or g.get("maximize") or g.get("capturable") \
                 or g.get("decoupled_weight_decay") or isinstance(g.get("lr"), th.Tensor):
-            raise UnsupportedModel(f"{name}: the fused update steps plain Adam (no amsgrad, maximize, "
+            raise UnsupportedModelError(f"{name}: the fused update steps plain Adam (no amsgrad, maximize, "
                                    f"capturable, differentiable or tensor learning rate)")
 
 
@@ -168,15 +169,15 @@ class FusedUpdate:
             critics, Adam optimisers and no gSDE.
 
     Raises:
-        UnsupportedModel: a part of ``model`` the fused update does not reproduce, named.
+        UnsupportedModelError: a part of ``model`` the fused update does not reproduce, named.
     """
 
     def __init__(self, model: Any) -> None:
         if model.use_sde:
-            raise UnsupportedModel("the fused update does not support gSDE (use_sde=True)")
+            raise UnsupportedModelError("the fused update does not support gSDE (use_sde=True)")
         actor = model.actor
         if not hasattr(actor, "latent_pi") or not isinstance(actor.log_std, nn.Linear):
-            raise UnsupportedModel(f"the fused update needs SB3's SAC actor, got {type(actor).__name__}")
+            raise UnsupportedModelError(f"the fused update needs SB3's SAC actor, got {type(actor).__name__}")
         _check_adam(actor.optimizer, "the actor's optimiser")
         _check_adam(model.critic.optimizer, "the critic's optimiser")
         if model.ent_coef_optimizer is not None:
@@ -191,7 +192,7 @@ class FusedUpdate:
         self.polyak_src = list(model.critic.parameters())
         self.polyak_dst = list(model.critic_target.parameters())
         if len(self.polyak_src) != len(self.polyak_dst):
-            raise UnsupportedModel("the critic and the target critic have different parameters")
+            raise UnsupportedModelError("the critic and the target critic have different parameters")
         self.stats_src, self.stats_dst = list(model.batch_norm_stats), list(model.batch_norm_stats_target)
         self.adam_actor, self.adam_critic = FusedAdam(actor.optimizer), FusedAdam(model.critic.optimizer)
         self.adam_alpha = FusedAdam(model.ent_coef_optimizer) if model.ent_coef_optimizer is not None else None
@@ -295,4 +296,4 @@ class FusedUpdate:
                          ent_coef_loss.detach().reshape(())])
 
 
-__all__ = ["FusedUpdate", "TwinCritic", "UnsupportedModel"]
+__all__ = ["FusedUpdate", "TwinCritic", "UnsupportedModelError"]
