@@ -5,8 +5,9 @@ ghost.
 :func:`reference_costs` computes the reference lines once per run (saturated LQR, the filter alone,
 NCT's optimum J*); :class:`Ghost` flies the plant with saturated LQR beside the training one;
 :func:`nice_axis` picks y-axis ticks on the server. The curve is the state cost J on the satellite
-and the total cost on NCT, so that J/J* is the studies' optimality gap. More:
-docs/design-notes.md#app.learning.
+and the total cost J_total on every other system (NCT: J_total / J* is the studies' optimality gap),
+named and defined as everywhere else (:mod:`sacclf_core.costs`), on the shared start states.
+More: docs/design-notes.md#app.learning.
 """
 
 from __future__ import annotations
@@ -23,33 +24,39 @@ import numpy as np
 log = logging.getLogger(__name__)
 
 #: the metric the learning curve draws, per environment (see the module docstring).
-METRIC_LABEL = {"satellite": "cost J = ∫ (|q_v|² + |ω|²) dt", "nct": "total cost J = ∫ (x'x + u²) dt"}
+METRIC_LABEL = {"satellite": "state cost J = ∫ (|q_v|² + |ω|²) dt", "nct": "total cost J_total = ∫ (x'x + u²) dt"}
 
 
 def metric_label(env: str) -> str:
     """The learning curve's y label for ``env``: any system but the satellite draws the total cost."""
-    return METRIC_LABEL.get(env, "total cost J = ∫ (r_e(x) + u'Ru) dt")
+    return METRIC_LABEL.get(env, "total cost J_total = ∫ (r_e(x) + u'Ru) dt")
+
+
+def metric_name(env: str) -> str:
+    """The short name of the learning curve's metric: ``J`` (state cost) or ``J_total``."""
+    return "J" if env == "satellite" else "J_total"
 
 
 def curve_metric(env: str, record: Any) -> float:
-    """The learning-curve value of an evaluation (dict) or an episode record (``EpisodeRecord``)."""
+    """The learning-curve value of an evaluation (dict) or an episode record (``EpisodeRecord``):
+    its state cost J on the satellite, its total cost J_total (-return) elsewhere."""
+    from sacclf_core.costs import total_cost
+
     get = record.get if isinstance(record, dict) else lambda k, d=None: getattr(record, k, d)
-    value = get("cost_J") if env == "satellite" else -float(get("return_", math.nan))
+    if env != "satellite":
+        return total_cost({k: get(k) for k in ("J_total", "return_")})
     try:
-        v = float(value)
+        v = float(get("cost_J"))
     except (TypeError, ValueError):
         return math.nan
     return v if math.isfinite(v) else math.nan
 
 
 def eval_seed(config: Any) -> int:
-    """Seed of the start states of the runner's periodic evaluations (episode i: ``seed + i``)."""
-    from sacclf_core.training import evaluate
+    """Seed of the start states of the runner's evaluations (episode i: ``seed + i``): the shared ones."""
+    from sacclf_core.training.evaluate import SHARED_EVAL_SEED
 
-    shared = getattr(evaluate, "SHARED_EVAL_SEED", None)
-    if shared is not None and "seed" in evaluate.evaluate_policy.__code__.co_varnames:
-        return int(shared)
-    return int(config.seed + evaluate.EVAL_SEED_OFFSET)
+    return int(SHARED_EVAL_SEED)
 
 
 # --------------------------------------------------------------------------------- run files
@@ -348,4 +355,4 @@ def _tick_label(p: float, step: float) -> str:
 
 
 __all__ = ["METRIC_LABEL", "Ghost", "Marker", "RunFiles", "curve_metric", "eval_seed", "list_runs", "marker_of_event",
-           "metric_label", "nice_axis", "reference_costs", "run_env", "write_references"]
+           "metric_label", "metric_name", "nice_axis", "reference_costs", "run_env", "write_references"]

@@ -1,8 +1,11 @@
 """Closed-loop rollouts of a controller on an environment, and their cost.
 
 :func:`rollout` drives a :class:`~sacclf_core.envs.ControlEnv` with any controller (physical units
-in and out) for a fixed time and returns the whole trajectory (:class:`Rollout`); its cost J is the
-sum of the environment's per-step integrals, the cost a learning agent is rewarded with.
+in and out) for a fixed time and returns the whole trajectory (:class:`Rollout`);
+:func:`rollout_env` records one episode of an environment controller on the run's own environment
+(filtered or monitored, as the evaluations build it). Its costs, the sums of the environment's
+per-step integrals, are named as everywhere else (:mod:`sacclf_core.costs`): J the state cost,
+J_total the state plus the control cost, the cost a learning agent is rewarded with.
 
 Example:
     >>> from sacclf_core import make_system, design_clf
@@ -72,13 +75,13 @@ class Rollout:
     eta0: float = math.nan
 
     @property
-    def J_state(self) -> float:
-        """Accumulated state cost, integral of r_e(x) dt."""
+    def J(self) -> float:
+        """The state cost J, integral of r_e(x) dt (:mod:`sacclf_core.costs`)."""
         return float(np.sum(self.state_cost))
 
     @property
-    def J(self) -> float:
-        """Accumulated total cost, integral of r_e(x) + u'Ru dt."""
+    def J_total(self) -> float:
+        """The total cost J_total, integral of r_e(x) + u'Ru dt: state plus control cost."""
         return float(np.sum(self.state_cost) + np.sum(self.control_cost))
 
     @property
@@ -222,6 +225,44 @@ def rollout_episodes(controller: EnvController, env: gym.Env, *, episodes: int, 
                 on_step()
         out.append(acc.finish(episode=i, step=step, terminated=terminated))
     return out
+
+
+def rollout_env(controller: EnvController, env: gym.Env, *, seed: int | None, clf: QuadraticCLF,
+                name: str, x0: np.ndarray | None = None) -> Rollout:
+    """One episode of ``controller`` on ``env``, recorded whole as a :class:`Rollout`.
+
+    ``env`` is the run's environment as the evaluations build it
+    (:func:`sacclf_core.training.build.build_env`: the filter wrapper or the monitor), so the
+    episode's J and J_total are those of :func:`rollout_episodes` on the same start state,
+    ``env.reset(seed=seed)`` (or ``x0``). The episode ends when the plant diverges or the
+    environment's horizon is reached. ``eta`` and ``slack`` are NaN without the filter.
+    """
+    from sacclf_core.safety.wrapper import CLFFilterWrapper
+
+    options = None if x0 is None else {"x0": np.asarray(x0, dtype=np.float64)}
+    obs, info = env.reset(seed=seed, options=options)
+    filtered = isinstance(env, CLFFilterWrapper)
+    xs, es = [np.asarray(info["x"], dtype=np.float64)], [np.asarray(info["e"], dtype=np.float64)]
+    us, urls, eta, slack, sc, cc = [], [], [], [], [], []
+    terminated = truncated = False
+    while not (terminated or truncated):
+        obs, _, terminated, truncated, info = env.step(controller(obs, env))
+        report = _report(info)
+        us.append(np.asarray(info["u"], dtype=np.float64))
+        urls.append(np.asarray(report.u_rl, dtype=np.float64))
+        eta.append(float(report.eta) if filtered else math.nan)
+        slack.append(float(report.slack) if filtered else math.nan)
+        sc.append(float(info["state_cost"]))
+        cc.append(float(info["control_cost"]))
+        xs.append(np.asarray(info["x"], dtype=np.float64) if not terminated else np.full(len(xs[0]), np.nan))
+        es.append(np.asarray(info["e"], dtype=np.float64))  # NaN after a divergence (ControlEnv)
+    base = env.unwrapped
+    V = np.array([float(e @ clf.P @ e) if np.all(np.isfinite(e)) else math.nan for e in es])
+    return Rollout(env=base.system.name, controller=name, dt=base.dt, t=base.dt * np.arange(len(xs)),
+                   x=np.asarray(xs), e=np.asarray(es), u=np.asarray(us), u_rl=np.asarray(urls), V=V,
+                   eta=np.asarray(eta), slack=np.asarray(slack), state_cost=np.asarray(sc),
+                   control_cost=np.asarray(cc), terminated=bool(terminated),
+                   eta0=float(env.filter.params.eta0) if filtered else math.nan)
 
 
 #: The most episodes :func:`rollout_lockstep` steps together (more run in groups of this size).
@@ -387,7 +428,8 @@ def state_feedback_controller(controller: Controller) -> EnvController:
 
 
 def summarize(records: list[EpisodeRecord]) -> dict[str, float]:
-    """Mean of every metric over ``records`` (NaN-aware), plus ``episodes`` and ``cost_J_std``."""
+    """Mean of every metric over ``records`` (NaN-aware), plus ``episodes``, ``cost_J_std`` and the
+    total cost ``J_total`` = -``return_`` (:mod:`sacclf_core.costs`)."""
     if not records:
         return {"episodes": 0}
     out: dict[str, float] = {"episodes": len(records)}
@@ -397,6 +439,8 @@ def summarize(records: list[EpisodeRecord]) -> dict[str, float]:
         vals = np.array([float(getattr(r, name)) for r in records])
         out[name] = float(np.nanmean(vals)) if np.any(np.isfinite(vals)) else math.nan
     out["cost_J_std"] = float(np.std([r.cost_J for r in records]))
+    total = np.array([-float(r.return_) for r in records])  # J_total = -return (sacclf_core.costs)
+    out["J_total"] = float(np.nanmean(total)) if np.any(np.isfinite(total)) else math.nan
     return out
 
 

@@ -35,9 +35,9 @@ def test_every_baseline_costs_at_least_the_known_optimum_on_nct(name) -> None:
     x0 = np.array([1.0, -1.5])
     ro = rollout("nct", ctrl, seconds=20.0, x0=x0)
     assert not ro.terminated and ro.steps == 400
-    cost = ro.J
+    cost = ro.J_total
     assert cost >= 0.99 * NCT.optimal_value(x0)
-    assert ro.J_state <= cost
+    assert cost >= ro.J
     assert cost == pytest.approx(float(np.sum(ro.state_cost + ro.control_cost)))
     assert ro.V[-1] < 0.1 * ro.V[0]
 
@@ -47,7 +47,7 @@ def test_lqr_is_near_optimal_close_to_the_origin() -> None:
     sys = make_system("nct")
     x0 = np.array([0.05, -0.05])
     ro = rollout("nct", LQRController(sys, design_clf(sys)), seconds=20.0, x0=x0)
-    cost = ro.J
+    cost = ro.J_total
     assert cost == pytest.approx(NCT.optimal_value(x0), rel=0.02)
 
 
@@ -60,7 +60,7 @@ def test_the_optimal_controller_passes_the_paper_filter_untouched_at_the_optimal
         ro = rollout("nct", make_controller("optimal", sys, design_clf(sys), params), seconds=20.0, x0=np.array(x0))
         np.testing.assert_array_equal(ro.u, ro.u_rl)
         np.testing.assert_allclose(ro.u[:, 0], [-(np.cos(2 * x[0]) + 2) * x[1] for x in ro.x[:-1]])
-        assert pytest.approx(NCT.optimal_value(np.array(x0)), rel=0.02) == ro.J
+        assert pytest.approx(NCT.optimal_value(np.array(x0)), rel=0.02) == ro.J_total
 
 
 def test_optimal_is_refused_for_a_system_without_a_known_optimum() -> None:
@@ -103,7 +103,8 @@ def test_simulate_prints_the_cost_and_saves_the_figure(tmp_path, capsys) -> None
                "--omega-eta", "1", "--plot", str(out)])
     text = capsys.readouterr().out
     assert rc == 0
-    assert "J_state = " in text and "J       = " in text and "eta: " in text
+    assert "5 episodes from the shared start states reset(seed=7000000 + i)" in text
+    assert "J       = " in text and "J_total = " in text and "return  = " in text and "eta: " in text
     assert out.stat().st_size > 20_000 and out.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
 
 

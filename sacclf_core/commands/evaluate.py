@@ -14,10 +14,14 @@ def register(subparsers: Any) -> None:
     p = subparsers.add_parser(
         "evaluate", help="evaluate a run's policy (with and without the filter) against LQR",
         description="Load RUN_DIR's latest checkpoint and roll out the deterministic policy with the CLF-QP filter, "
-                    "without it, and the LQR baseline, from the same initial states. Writes RUN_DIR/evaluation.json.",
+                    "without it, saturated LQR and the filter alone, from the shared start states (episode i from "
+                    "reset(seed=7000000 + i), as training's final evaluation, simulate, the dashboard and the "
+                    "studies). Prints the mean state cost J, total cost J_total (state + control) and return "
+                    "(-J_total) per controller, with a legend. Writes RUN_DIR/evaluation.json.",
     )
     p.add_argument("run_dir", type=Path, metavar="RUN_DIR", help="the run directory (its config.json and checkpoints)")
-    p.add_argument("--episodes", type=_positive_int, default=10, help="episodes per controller (default 10)")
+    p.add_argument("--episodes", type=_positive_int, default=None,
+                   help="episodes per controller (default: the run's eval_episodes, as its final evaluation)")
     p.add_argument("--checkpoint", type=Path, help="a checkpoint directory instead of the latest")
     p.add_argument("--json", action="store_true", help="print the results as JSON")
     p.set_defaults(run=run)
@@ -33,8 +37,10 @@ def run(args: argparse.Namespace) -> int:
     if args.json:
         print(json.dumps(out, indent=2))
     else:
-        print(f"{out['run_dir']} at step {out['step']} ({out['checkpoint']}), {out['episodes']} episodes each:")
-        print_evaluation(out["results"])
+        sel = out["selection"]
+        policy = "" if not sel or sel.get("step") is None else f", the policy selected at step {sel['step']:,}"
+        print(f"{out['run_dir']} at step {out['step']:,} ({out['checkpoint']}{policy}):")
+        print_evaluation(out["results"], seed=out["seed"])
     return 0
 
 

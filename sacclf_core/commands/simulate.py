@@ -1,21 +1,34 @@
-"""``sacclf simulate``: run a baseline controller in closed loop, print its cost, plot it.
+"""``sacclf simulate``: run a baseline controller, or a trained run's policy, in closed loop; print
+its costs, plot it.
+
+The episodes are the evaluations' (:mod:`sacclf_core.costs`): the run's environment as
+:func:`~sacclf_core.training.build.build_env` builds it, episode i from the shared start state
+``reset(seed=7000000 + i)``, so the J, J_total and return printed here are those of training's final
+table, ``sacclf evaluate``, the dashboard's reference lines and the studies on the same starts.
 
 Examples::
 
-    sacclf simulate --env satellite --controller lqr --seconds 30 --plot out.png
+    sacclf simulate --env satellite --controller lqr --plot out.png
     sacclf simulate --env nct --controller clf-qp --eta0 0.5 --plot nct.png
     sacclf simulate --env nct --controller random-filtered --bias both --omega-eta 1 --plot adapt.png
-    sacclf simulate --env nct --controller optimal --seconds 10
+    sacclf simulate --env nct --controller optimal --seconds 10 --episodes 1
+    sacclf simulate --run runs/nct --plot policy.png      # the run's (selected) policy through its filter
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
+import json
 import math
 from pathlib import Path
 from typing import Any
 
+from sacclf_core.commands.train import _positive_int
 from sacclf_core.errors import ConfigError
+
+#: the controllers; "policy" is a trained run's deterministic policy (``--run``)
+CHOICES = ("lqr", "clf-qp", "random-filtered", "optimal", "policy")
 
 
 def _float(text: str) -> float:
@@ -27,68 +40,216 @@ def _float(text: str) -> float:
 
 def register(subparsers: Any) -> None:
     p = subparsers.add_parser(
-        "simulate", help="run LQR / CLF-QP / random-filtered / optimal in closed loop and plot it",
-        description="Simulate a baseline controller on the true plant (with the chosen bias), print the cost J "
-                    "and optionally save a figure of the states, V(e), eta(t) and the commands.",
+        "simulate", help="run LQR / CLF-QP / random-filtered / optimal, or a run's policy, in closed loop and plot it",
+        description="Simulate a baseline controller, or a trained run's policy (--run), on the true plant (with the "
+                    "chosen bias) from the shared start states (episode i from reset(seed=7000000 + i), as "
+                    "training's final evaluation, evaluate, the dashboard and the studies), print the mean state "
+                    "cost J, total cost J_total (state + control) and return (-J_total) over the episodes, and "
+                    "optionally save a figure of the first episode's states, V(e), eta(t) and commands.",
     )
-    p.add_argument("--env", default="satellite", metavar="SYSTEM",
-                   help="system: nct, satellite or a user's System subclass as module:Class (default satellite)")
-    p.add_argument("--controller", choices=["lqr", "clf-qp", "random-filtered", "optimal"], default="lqr",
-                   help="lqr: u = sat(-K e); clf-qp: the filter on u_rl = 0; random-filtered: uniform random "
-                        "proposals through the filter; optimal: the system's known optimal controller (NCT: "
-                        "u* = -(cos 2x1 + 2) x2) through the filter (default lqr)")
-    p.add_argument("--seconds", type=_float, default=30.0, help="simulated time in s (default 30)")
-    p.add_argument("--seed", type=int, default=0, help="seed of the initial state and random proposals (default 0)")
-    p.add_argument("--x0", type=_float, nargs="+", metavar="X", help="initial physical state instead of a random one")
-    p.add_argument("--bias", default="none", help="true-model bias preset of the plant (default none)")
-    p.add_argument("--clf", choices=["lqr", "unit"], default="lqr", help="CLF design (default lqr)")
-    p.add_argument("--eta0", type=_float, default=0.1, help="CLF decay rate eta0 in 1/s (default 0.1)")
-    p.add_argument("--omega-eta", type=_float, default=0.0, help="eta adaptation speed in 1/s (default 0)")
-    p.add_argument("--beta", type=_float, default=0.0, help="vibration-dampening weight (default 0)")
-    p.add_argument("--k-eps", type=_float, default=1e8, help="slack penalty K_eps (default 1e8)")
-    p.add_argument("--backend", choices=["exact", "proxsuite"], default="exact", help="QP solver (default exact)")
+    p.add_argument("--env", default=None, metavar="SYSTEM",
+                   help="system: nct, satellite or a user's System subclass as module:Class (default satellite, "
+                        "or the run's with --run)")
+    p.add_argument("--run", dest="run_dir", type=Path, metavar="RUN_DIR",
+                   help="a run directory: its configuration, its latest checkpoint's filter and, with --controller "
+                        "policy (the default then), its policy (the selected one where the run selected)")
+    p.add_argument("--controller", choices=CHOICES, default=None,
+                   help="lqr: u = sat(-K e), no filter; clf-qp: the filter on u_rl = 0; random-filtered: uniform "
+                        "random proposals through the filter; optimal: the system's known optimal controller (NCT: "
+                        "u* = -(cos 2x1 + 2) x2) through the filter; policy: the --run's deterministic policy "
+                        "(default lqr, or policy with --run)")
+    p.add_argument("--episodes", type=_positive_int, default=None,
+                   help="episodes, from the shared start states (default: the configuration's eval_episodes, as "
+                        "many as a run's final evaluation; 1 with --x0)")
+    p.add_argument("--seconds", type=_float, default=None,
+                   help="simulated time per episode in s (default: the episode's length, horizon x dt)")
+    p.add_argument("--seed", type=int, default=None,
+                   help="episode i starts from reset(seed=SEED + i); also the random proposals' seed "
+                        "(default 7000000, the shared start states)")
+    p.add_argument("--x0", type=_float, nargs="+", metavar="X", help="one episode from this physical state")
+    p.add_argument("--bias", default=None, help="true-model bias preset of the plant (default none, or the run's)")
+    p.add_argument("--clf", choices=["lqr", "unit"], default=None, help="CLF design (default lqr, or the run's)")
+    p.add_argument("--eta0", type=_float, default=None, help="CLF decay rate eta0 in 1/s (default 0.1, or the run's)")
+    p.add_argument("--omega-eta", type=_float, default=None, help="eta adaptation speed in 1/s (default 0)")
+    p.add_argument("--beta", type=_float, default=None, help="vibration-dampening weight (default 0)")
+    p.add_argument("--k-eps", type=_float, default=None, help="slack penalty K_eps (default 1e8)")
+    p.add_argument("--backend", choices=["exact", "proxsuite"], default=None, help="QP solver (default exact)")
     p.add_argument("--condition", choices=["continuous", "sampled"], default=None,
                    help="CLF condition: continuous (the paper's Vdot <= -eta V) or sampled (decrease over the held "
-                        "step); default the FilterParams default")
-    p.add_argument("--plot", type=Path, metavar="PNG", help="save the figure here")
+                        "step); default the FilterParams default, or the run's")
+    p.add_argument("--json", action="store_true", help="print the results as JSON")
+    p.add_argument("--plot", type=Path, metavar="PNG", help="save the figure of the first episode here")
     p.set_defaults(run=run)
 
 
-def run(args: argparse.Namespace) -> int:
+@dataclasses.dataclass
+class _Setup:
+    """What the episodes run: the configuration, plant, CLF, filter parameters and the controller."""
+
+    config: Any
+    system: Any
+    clf: Any
+    params: Any
+    controller: str
+    act: Any  # EnvController
+    proposer: Any  # a baseline to reset before each episode, or None
+    use_filter: bool
+    constraint_obs: bool = False
+    mismatch: Any = None
+
+
+_FILTER_FLAGS = {"eta0": "eta0", "omega_eta": "omega_eta", "beta": "beta", "k_eps": "k_eps", "backend": "backend",
+                 "condition": "condition"}
+
+
+def _setup(args: argparse.Namespace) -> _Setup:
+    from sacclf_core.config import RunConfig
+    from sacclf_core.training.build import build_clf, build_system, observes_constraint
+
+    loaded = None
+    if args.run_dir is not None:
+        from sacclf_core.training.evaluate import load_run
+
+        loaded = load_run(args.run_dir)
+        config = loaded.config
+        if args.env is not None and args.env != config.env.name:
+            raise ConfigError(f"--env {args.env} disagrees with the run's env.name={config.env.name!r}; drop --env")
+    else:
+        config = RunConfig.for_env(args.env or "satellite")
+    controller = args.controller or ("policy" if loaded is not None else "lqr")
+    if controller == "policy" and loaded is None:
+        raise ConfigError("--controller policy needs --run RUN_DIR (the run whose policy to simulate)")
+    env_cfg = config.env if args.bias is None else dataclasses.replace(config.env, bias=args.bias)
+    clf_cfg = config.clf if args.clf is None else dataclasses.replace(config.clf, method=args.clf)
+    config = dataclasses.replace(config, env=env_cfg, clf=clf_cfg)
+    changes = {field: getattr(args, flag) for flag, field in _FILTER_FLAGS.items() if getattr(args, flag) is not None}
+    params = (loaded.params if loaded is not None else config.filter).replace(**changes)
+    system = build_system(config.env)
+    clf = loaded.clf if loaded is not None and args.clf is None and args.bias is None else build_clf(system, config.clf)
+    if controller == "policy":
+        from sacclf_core.evaluation import policy_controller
+
+        return _Setup(config, system, clf, params, controller, policy_controller(loaded.model), None,
+                      use_filter=config.use_filter, constraint_obs=observes_constraint(config),
+                      mismatch=loaded.mismatch)
+    from sacclf_core import baselines
+    from sacclf_core.evaluation import state_feedback_controller
+
+    seed = _seed(args)
+    proposers = {"lqr": lambda: baselines.LQRController(system, clf),
+                 "clf-qp": lambda: baselines.ZeroController(system),
+                 "optimal": lambda: baselines.OptimalController(system),
+                 "random-filtered": lambda: baselines.RandomController(system, seed)}
+    proposer = proposers[controller]()
+    return _Setup(config, system, clf, params, controller, state_feedback_controller(proposer), proposer,
+                  use_filter=controller != "lqr")
+
+
+def _seed(args: argparse.Namespace) -> int:
+    from sacclf_core.training.evaluate import SHARED_EVAL_SEED
+
+    return SHARED_EVAL_SEED if args.seed is None else int(args.seed)
+
+
+def _rollouts(args: argparse.Namespace, st: _Setup) -> tuple[list[Any], int]:
+    """The episodes (:class:`~sacclf_core.evaluation.Rollout`) on the environment an evaluation
+    builds, and the number of steps an episode may take."""
     import numpy as np
 
-    from sacclf_core.baselines import make_controller
-    from sacclf_core.clf import design_clf
-    from sacclf_core.config import FilterParams
-    from sacclf_core.envs import ControlEnv
-    from sacclf_core.evaluation import rollout
+    from sacclf_core.evaluation import rollout_env
+    from sacclf_core.training.build import build_env
 
-    extra = {} if args.condition is None else {"condition": args.condition}
-    params = FilterParams(eta0=args.eta0, omega_eta=args.omega_eta, beta=args.beta, k_eps=args.k_eps,
-                          backend=args.backend, **extra)
-    env = ControlEnv(args.env, bias=args.bias)
-    system = env.system
-    clf = design_clf(system, args.clf)
+    env_cfg = st.config.env
+    if args.seconds is not None:
+        if not (math.isfinite(args.seconds) and args.seconds > 0):
+            raise ConfigError(f"--seconds must be a positive number of seconds, got {args.seconds:g}")
+        env_cfg = dataclasses.replace(env_cfg, horizon=max(1, round(args.seconds / env_cfg.dt)))
     x0 = None if args.x0 is None else np.asarray(args.x0, dtype=np.float64)
-    if x0 is not None and x0.shape != (system.n,):
-        raise ConfigError(f"--x0 needs {system.n} numbers for {args.env}, got {x0.size}")
-    controller = make_controller(args.controller, system, clf, params, dt=env.dt, seed=args.seed)
-    ro = rollout(env, controller, seconds=args.seconds, seed=args.seed, clf=clf, x0=x0)
-    filtered = args.controller != "lqr"
-    print(f"{args.env} / {args.controller} / bias {args.bias}: {ro.steps} steps of {ro.dt:g} s"
-          + (" (diverged)" if ro.terminated else ""))
-    print(f"  J_state = {ro.J_state:.6g}   (integral of the state cost r_e(x))")
-    print(f"  J       = {ro.J:.6g}   (integral of r_e(x) + u'Ru)")
-    print(f"  V(e): {ro.V[0]:.4g} -> {ro.V[-1]:.4g}")
-    if filtered:
-        print(f"  eta: {np.min(ro.eta):.4g} .. {np.max(ro.eta):.4g} 1/s;   steps with slack > 0: "
-              f"{int(np.sum(ro.slack > 0))} of {ro.steps}")
+    if x0 is not None and x0.shape != (st.system.n,):
+        raise ConfigError(f"--x0 needs {st.system.n} numbers for {st.config.env.name}, got {x0.size}")
+    episodes = 1 if x0 is not None else (args.episodes or st.config.eval_episodes)
+    seed = _seed(args)
+    out = []
+    env = None
+    for i in range(episodes):
+        # as the evaluations run them (training.evaluate.evaluate_controller): a policy's episodes side
+        # by side, each on an environment of its own; a baseline's one after the other on one environment
+        if env is None or st.proposer is None:
+            env = build_env(st.system, st.clf, env_cfg, st.params, use_filter=st.use_filter,
+                            constraint_obs=st.constraint_obs, mismatch=st.mismatch)
+        if st.proposer is not None:
+            st.proposer.reset()
+        out.append(rollout_env(st.act, env, seed=seed + i, clf=st.clf, name=st.controller, x0=x0))
+    return out, int(env_cfg.horizon)
+
+
+def episode_costs(ro: Any) -> dict[str, float]:
+    """J, J_total and the return of one episode, summed step by step as the episode records sum them."""
+    J = ret = 0.0
+    for sc, cc in zip(ro.state_cost.tolist(), ro.control_cost.tolist(), strict=True):
+        J += sc
+        cost = sc + cc  # the environment's reward is -(state cost + control cost)
+        ret += -cost if math.isfinite(cost) else -1e6
+    return {"cost_J": J, "J_total": -ret, "return_": ret}
+
+
+def summary(rollouts: list[Any]) -> dict[str, Any]:
+    """Means over the episodes (NaN-aware, as :func:`~sacclf_core.evaluation.summarize`) and the episodes' own."""
+    import numpy as np
+
+    per = [episode_costs(ro) for ro in rollouts]
+    keys = ("cost_J", "J_total", "return_")
+    mean = {}
+    for k in keys:
+        vals = np.array([p[k] for p in per])
+        mean[k] = float(np.nanmean(vals)) if np.any(np.isfinite(vals)) else math.nan
+    return {**mean, "episodes": len(rollouts), "diverged": sum(ro.terminated for ro in rollouts),
+            "per_episode": {k: [p[k] for p in per] for k in keys}}
+
+
+def run(args: argparse.Namespace) -> int:
+    st = _setup(args)
+    rollouts, horizon = _rollouts(args, st)
+    res = summary(rollouts)
+    seed = _seed(args)
+    env, bias = st.config.env.name, st.config.env.bias
+    if args.json:
+        run_dir = None if args.run_dir is None else str(args.run_dir)
+        print(json.dumps({"env": env, "controller": st.controller, "bias": bias, "run": run_dir,
+                          "seed": None if args.x0 else seed, "x0": args.x0, "dt": st.config.env.dt, "horizon": horizon,
+                          "params": st.params.to_dict() if st.use_filter else None, "results": res}, indent=2))
+    else:
+        _print(args, st, rollouts, res, horizon=horizon, seed=seed)
     if args.plot is not None:
-        filt = (f", {params.condition} CLF condition, eta0 = {args.eta0:g} 1/s, omega_eta = {args.omega_eta:g} 1/s, "
-                f"beta = {args.beta:g}") if filtered else ""
-        save_plot(ro, args.plot, title=f"{args.env}: {args.controller}, bias {args.bias}{filt}", system=system)
-        print(f"  figure: {args.plot}")
+        filt = (f", {st.params.condition} CLF condition, eta0 = {st.params.eta0:g} 1/s, omega_eta = "
+                f"{st.params.omega_eta:g} 1/s, beta = {st.params.beta:g}") if st.use_filter else ""
+        first = f"x0 = {args.x0}" if args.x0 else f"episode 1 of {len(rollouts)}, reset(seed={seed})"
+        save_plot(rollouts[0], args.plot, title=f"{env}: {st.controller}, bias {bias}{filt} ({first})",
+                  system=st.system)
+        if not args.json:
+            print(f"  figure of the first episode: {args.plot}")
     return 0
+
+
+def _print(args: argparse.Namespace, st: _Setup, rollouts: list[Any], res: dict[str, Any], *, horizon: int,
+           seed: int) -> None:
+    import numpy as np
+
+    from sacclf_core import costs
+
+    env = st.config.env.name
+    where = f"1 episode from x0 = {args.x0}" if args.x0 else costs.starts(len(rollouts), seed)
+    print(f"{env} / {st.controller} / bias {st.config.env.bias}: {where}, at most {horizon} steps of "
+          f"{st.config.env.dt:g} s each")
+    width = max(len(name) for _, name, _ in costs.COSTS)
+    for key, name, text in costs.COSTS:
+        print(f"  {name:<{width}} = {res[key]:<12.6g} {text}")
+    print(f"  mean over the episodes; diverged: {res['diverged']} of {res['episodes']}")
+    ro = rollouts[0]
+    print(f"  first episode: {ro.steps} steps, V(e) {ro.V[0]:.4g} -> {ro.V[-1]:.4g}")
+    if st.use_filter:
+        print(f"  eta: {np.nanmin(ro.eta):.4g} .. {np.nanmax(ro.eta):.4g} 1/s;   steps with slack > 0: "
+              f"{int(np.sum(ro.slack > 0))} of {ro.steps}")
 
 
 _LABELS = {

@@ -13,6 +13,7 @@ Ctrl-C (SIGINT) or SIGTERM writes a checkpoint and exits with status 0.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import math
 import sys
@@ -150,22 +151,26 @@ def _drive(runner: Any, *, quiet: bool) -> int:
         handlers = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
     runner.start()
     bar = None
+    logs = contextlib.nullcontext()
     if not quiet:
         from tqdm import tqdm
+        from tqdm.contrib.logging import logging_redirect_tqdm
 
         st = runner.status()
         bar = tqdm(total=st.total_steps, initial=st.step, unit="step", dynamic_ncols=True, file=sys.stderr,
                    desc="SAC-CLF" if st.use_filter else "SAC")
+        logs = logging_redirect_tqdm()  # a log line (the selected policy, ...) above the bar, not inside it
     stopping = False
     try:
-        while not runner.join(timeout=0.2):
-            if received and not stopping:
-                stopping = True
-                print(f"\n{signal.Signals(received[0]).name}: stopping after this step and writing a checkpoint ...",
-                      file=sys.stderr, flush=True)
-                runner.stop()
-            if bar is not None:
-                _update(bar, runner.status())
+        with logs:
+            while not runner.join(timeout=0.2):
+                if received and not stopping:
+                    stopping = True
+                    _write(bar, f"{signal.Signals(received[0]).name}: stopping after this step and writing a "
+                                f"checkpoint ...")
+                    runner.stop()
+                if bar is not None:
+                    _update(bar, runner.status())
     finally:
         for s, handler in handlers.items():
             signal.signal(s, handler)
@@ -186,11 +191,19 @@ def _drive(runner: Any, *, quiet: bool) -> int:
     return 0
 
 
+def _write(bar: Any, text: str) -> None:
+    """A line on stderr, above the progress bar when there is one."""
+    if bar is not None:
+        bar.write(text, file=sys.stderr)
+    else:
+        print(text, file=sys.stderr, flush=True)
+
+
 def _update(bar: Any, st: Any) -> None:
     bar.n = st.step
     cost = "-" if math.isnan(st.last_cost) else f"{st.last_cost:.3g}"
-    bar.set_postfix_str(f"last cost {cost}, CLF violations {st.violation_rate:.1%}, slack {st.slack_rate:.1%}",
-                        refresh=False)
+    bar.set_postfix_str(f"last episode's J {cost}, CLF violations {st.violation_rate:.1%}, "
+                        f"slack {st.slack_rate:.1%}", refresh=False)
     bar.refresh()
 
 
@@ -201,22 +214,52 @@ def _print_summary(runner: Any) -> None:
     print(f"run {s.out_dir}: {s.steps} steps, {s.episodes} episodes in {s.wall_time:.0f} s "
           f"({s.steps_per_s:.0f} steps/s); training violation rate {s.violation_rate:.2%}, "
           f"slack rate {s.slack_rate:.2%}")
-    print_evaluation(s.evaluation)
+    sel = s.selection
+    if sel is not None and sel.get("step") is not None:
+        print(f"final policy: the one of step {sel['step']:,}, selected for its mean return {sel['score']:.4g} over "
+              f"{sel['evaluations']} evaluation(s) on the selection's own start states (learn.select_every)")
+    print_evaluation(s.evaluation, title="final evaluation")
 
 
-def print_evaluation(results: dict[str, dict[str, float]]) -> None:
-    """A small table of the evaluation metrics, one row per controller."""
+#: the evaluation table's columns: (metric key, column name, format); the costs' names are sacclf_core.costs'
+COLUMNS = (("cost_J", "J", "{:.4g}"), ("J_total", "J_total", "{:.4g}"), ("return_", "return", "{:.4g}"),
+           ("violation_rate", "violations", "{:.2%}"), ("slack_rate", "slack", "{:.2%}"),
+           ("intervention_rate", "filter on", "{:.2%}"), ("smoothness", "mean |du|", "{:.3g}"),
+           ("length", "steps", "{:.0f}"))
+#: the rows' names: the controllers of :func:`sacclf_core.training.evaluate.evaluate_run`
+ROWS = {"policy_filtered": "policy + filter", "policy_unfiltered": "policy alone", "lqr": "saturated LQR",
+        "clf_qp": "filter alone"}
+LEGEND = (
+    "  violations, slack, filter on: shares of the steps whose measured V broke the CLF decay rate, where",
+    "    the QP needed slack, and where the filter's CLF constraint was active",
+    "  mean |du|: mean change of the command per step (physical units); steps: mean episode length",
+    "  rows: the deterministic policy through the filter and without it, the CLF design's LQR gain saturated",
+    "    to the box with no filter, and the filter on the equilibrium command (u_RL = 0 without a trim input)",
+)
+
+
+def print_evaluation(results: dict[str, dict[str, float]], *, title: str = "evaluation",
+                     seed: int | None = None) -> None:
+    """The evaluation table: one row per controller, the number of episodes and their start states
+    above it, and a legend of the columns below it (the costs' names: :mod:`sacclf_core.costs`)."""
+    from sacclf_core import costs
+    from sacclf_core.training.evaluate import SHARED_EVAL_SEED
+
     if not results:
         return
-    cols = [("cost_J", "{:.4g}"), ("return_", "{:.4g}"), ("violation_rate", "{:.2%}"), ("slack_rate", "{:.2%}"),
-            ("intervention_rate", "{:.2%}"), ("smoothness", "{:.3g}"), ("length", "{:.0f}")]
-    print(f"{'controller':<18}" + "".join(f"{c:>18}" for c, _ in cols))
-    for name, m in results.items():
+    episodes = int(next(iter(results.values())).get("episodes") or 0)
+    print(f"{title}: mean over {costs.starts(episodes, SHARED_EVAL_SEED if seed is None else seed)}, "
+          f"for each controller")
+    widths = [max(len(name), 8) + 2 for _, name, _ in COLUMNS]
+    print(f"{'controller':<16}" + "".join(f"{name:>{w}}" for (_, name, _), w in zip(COLUMNS, widths, strict=True)))
+    for key, m in results.items():
         cells = []
-        for c, fmt in cols:
-            v = m.get(c, float("nan"))
-            cells.append(f"{'nan' if v is None or (isinstance(v, float) and math.isnan(v)) else fmt.format(v):>18}")
-        print(f"{name:<18}" + "".join(cells))
+        for (c, _, fmt), w in zip(COLUMNS, widths, strict=True):
+            v = costs.total_cost(m) if c == "J_total" else m.get(c, float("nan"))
+            cells.append(f"{'nan' if v is None or (isinstance(v, float) and math.isnan(v)) else fmt.format(v):>{w}}")
+        print(f"{ROWS.get(key, key):<16}" + "".join(cells))
+    for line in (*costs.legend(), *LEGEND):
+        print(line)
 
 
-__all__ = ["print_evaluation", "register", "resolve_config", "run"]
+__all__ = ["COLUMNS", "ROWS", "print_evaluation", "register", "resolve_config", "run"]

@@ -3,14 +3,18 @@
 The rollouts and metrics are :func:`sacclf_core.evaluation.rollout_episodes` and
 :func:`sacclf_core.evaluation.summarize` (the same per-episode metrics training logs).
 
-Every controller sees the same initial states (``reset(seed=base_seed + i)``), so their metrics
-compare episode by episode.
+Every controller sees the same initial states: by default the shared ones,
+``reset(seed=SHARED_EVAL_SEED + i)``, which the periodic evaluations during training, the final
+evaluation, ``sacclf evaluate``, ``sacclf simulate``, the dashboard's reference lines and the
+studies all use, so their metrics compare episode by episode (the costs' names:
+:mod:`sacclf_core.costs`).
 """
 
 from __future__ import annotations
 
 import json
 from collections.abc import Callable
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -34,11 +38,13 @@ from sacclf_core.telemetry import EpisodeRecord
 from sacclf_core.training.build import build_env, observes_constraint
 from sacclf_core.validation import check_int
 
-#: Offset of evaluation seeds from the run seed (keeps them apart from training episodes).
+#: Offset from the run seed of the start states that runs' final evaluations used before they took
+#: the shared ones (``reset(seed=seed + EVAL_SEED_OFFSET + i)``); kept apart from training episodes.
 EVAL_SEED_OFFSET = 1_000_000
-#: Seed of the start states every run shares: the periodic evaluations during training and the
-#: studies' final evaluation start episode i from ``reset(seed=SHARED_EVAL_SEED + i)``, so that
-#: runs of different seeds and variants, and the baselines, are compared on the same states.
+#: Seed of the start states every run shares: the periodic evaluations during training, the final
+#: evaluation, ``sacclf evaluate`` and ``simulate``, the dashboard's reference lines and the
+#: studies start episode i from ``reset(seed=SHARED_EVAL_SEED + i)``, so that runs of different
+#: seeds and variants, and the baselines, are compared on the same states.
 SHARED_EVAL_SEED = 7_000_000
 
 
@@ -101,12 +107,12 @@ def evaluate_policy(
 ) -> list[EpisodeRecord]:
     """Deterministic rollouts of ``model`` on the run's environment, with or without the filter.
 
-    Episode i starts from ``reset(seed=seed + i)``; default ``seed``: the run's seed plus
-    :data:`EVAL_SEED_OFFSET`. The rollouts use a filter of their own with ``params`` (default: the
+    Episode i starts from ``reset(seed=seed + i)``; default ``seed``: :data:`SHARED_EVAL_SEED`
+    (the shared start states). The rollouts use a filter of their own with ``params`` (default: the
     run's configured ones) whose learned model starts from ``mismatch`` (the training filter's);
     ``on_step`` is called after every step (see :func:`evaluate_controller`).
     """
-    seed = config.seed + EVAL_SEED_OFFSET if seed is None else seed
+    seed = SHARED_EVAL_SEED if seed is None else seed
     return evaluate_controller(policy_controller(model), system, clf, config.env, params or config.filter,
                             use_filter=use_filter, episodes=episodes, seed=seed,
                             constraint_obs=observes_constraint(config), on_step=on_step, mismatch=mismatch)
@@ -127,11 +133,11 @@ def evaluate_run(
 
     Returns:
         ``{"policy_filtered": ..., "policy_unfiltered": ..., "lqr": ..., "clf_qp": ...}``, each
-        the :func:`summarize` of ``episodes`` episodes from the same initial states; ``clf_qp``
-        is the filter on a zero proposal.
+        the :func:`summarize` of ``episodes`` episodes from the shared start states
+        (:data:`SHARED_EVAL_SEED`); ``clf_qp`` is the filter on a zero proposal.
     """
     params = params or config.filter
-    seed = config.seed + EVAL_SEED_OFFSET
+    seed = SHARED_EVAL_SEED
     return {
         "policy_filtered": summarize(evaluate_policy(model, system, clf, config, episodes=episodes,
                                                      use_filter=True, params=params, mismatch=mismatch)),
@@ -144,15 +150,36 @@ def evaluate_run(
     }
 
 
-def evaluate_run_dir(run_dir: str | Path, *, episodes: int, checkpoint: str | Path | None = None) -> dict[str, Any]:
-    """Load a run directory's latest (or the given) checkpoint and run :func:`evaluate_run` on it.
+@dataclass(frozen=True)
+class LoadedRun:
+    """A run directory's checkpoint, ready to evaluate: what :func:`load_run` returns.
 
-    A checkpoint with a policy selection (:mod:`sacclf_core.training.selection`) is evaluated with
-    its selected policy, as the run's own final evaluation is.
+    Attributes:
+        run_dir, checkpoint: the run directory and the checkpoint directory loaded.
+        config: the run's :class:`RunConfig`.
+        model: the SAC(-CLF) model, its actor the selected policy where the run selected one.
+        selection: the selected policy's step and score, or None.
+        system, clf: the run's plant and CLF.
+        params: the filter parameters the checkpoint's filter held (else the configured ones).
+        mismatch: the checkpoint filter's learned model, or None.
+    """
 
-    Returns:
-        ``{"run_dir", "checkpoint", "step", "episodes", "selection", "results": {controller: metrics}}``;
-        ``selection`` is the selected policy's step and score, or None.
+    run_dir: Path
+    checkpoint: Path
+    config: RunConfig
+    model: Any
+    selection: dict[str, Any] | None
+    system: ControlAffineSystem
+    clf: QuadraticCLF
+    params: FilterParams
+    mismatch: MismatchModel | None
+
+
+def load_run(run_dir: str | Path, checkpoint: str | Path | None = None) -> LoadedRun:
+    """Load a run directory's latest (or the given) checkpoint, with its selected policy and filter state.
+
+    A checkpoint with a policy selection (:mod:`sacclf_core.training.selection`) gives its selected
+    policy, as the run's own final evaluation uses.
 
     Raises:
         ConfigError: not a run directory, or no checkpoint.
@@ -168,7 +195,6 @@ def evaluate_run_dir(run_dir: str | Path, *, episodes: int, checkpoint: str | Pa
     if ckpt is None or not (ckpt / "model.zip").is_file():
         where = ckpt or "checkpoints/latest.json"
         raise ConfigError(f"no checkpoint with a model.zip in {run_dir} (looked for {where})")
-    check_int("episodes", episodes, low=1, high=100_000)
     model = SACCLF.load(ckpt / "model.zip", device=config.sac.device)
     selected = apply_checkpoint_selection(model.actor, ckpt)
     system = build_system(config.env)
@@ -184,10 +210,33 @@ def evaluate_run_dir(run_dir: str | Path, *, episodes: int, checkpoint: str | Pa
             holder = CLFQPFilter(system, clf, params, dt=config.env.dt, compiled=False)
             holder.mismatch.load_state_dict(state["mismatch"])
             mismatch = holder.mismatch
-    results = evaluate_run(model, system, clf, config, episodes=episodes, params=params, mismatch=mismatch)
-    return {"run_dir": str(run_dir), "checkpoint": str(ckpt), "step": int(model.num_timesteps),
-            "episodes": episodes, "params": params.to_dict(), "selection": selected, "results": results}
+    return LoadedRun(run_dir=run_dir, checkpoint=ckpt, config=config, model=model, selection=selected,
+                     system=system, clf=clf, params=params, mismatch=mismatch)
 
 
-__all__ = ["EVAL_SEED_OFFSET", "SHARED_EVAL_SEED", "evaluate_controller", "evaluate_policy", "evaluate_run",
-           "evaluate_run_dir", "lqr_controller", "policy_controller", "summarize"]
+def evaluate_run_dir(run_dir: str | Path, *, episodes: int | None = None,
+                     checkpoint: str | Path | None = None) -> dict[str, Any]:
+    """Load a run directory's latest (or the given) checkpoint (:func:`load_run`) and run
+    :func:`evaluate_run` on it, on ``episodes`` of the shared start states (default: the run's
+    ``eval_episodes``, as many as its own final evaluation).
+
+    Returns:
+        ``{"run_dir", "checkpoint", "step", "episodes", "seed", "params", "selection",
+        "results": {controller: metrics}}``; ``seed``: episode i started from
+        ``reset(seed=seed + i)``; ``selection`` is the selected policy's step and score, or None.
+
+    Raises:
+        ConfigError: not a run directory, or no checkpoint.
+    """
+    run = load_run(run_dir, checkpoint)
+    episodes = run.config.eval_episodes if episodes is None else episodes
+    check_int("episodes", episodes, low=1, high=100_000)
+    results = evaluate_run(run.model, run.system, run.clf, run.config, episodes=episodes, params=run.params,
+                           mismatch=run.mismatch)
+    return {"run_dir": str(run.run_dir), "checkpoint": str(run.checkpoint), "step": int(run.model.num_timesteps),
+            "episodes": episodes, "seed": SHARED_EVAL_SEED, "params": run.params.to_dict(),
+            "selection": run.selection, "results": results}
+
+
+__all__ = ["EVAL_SEED_OFFSET", "SHARED_EVAL_SEED", "LoadedRun", "evaluate_controller", "evaluate_policy",
+           "evaluate_run", "evaluate_run_dir", "load_run", "lqr_controller", "policy_controller", "summarize"]

@@ -26,7 +26,8 @@ import torch
 log = logging.getLogger(__name__)
 
 #: Seed of the selection's start states (episode i from ``reset(seed=SELECT_SEED + i)``); apart
-#: from the shared evaluation starts (7,000,000 + i) and the run-seeded ones (seed + 1,000,000 + i).
+#: from the shared evaluation starts (7,000,000 + i) and the run-seeded ones earlier final evaluations
+#: used (seed + 1,000,000 + i).
 SELECT_SEED = 8_000_000
 #: File of a checkpoint that holds the selection.
 SELECTION_FILE = "selection.pt"
