@@ -18,6 +18,8 @@ import numpy as np
 import viser
 import viser.uplot as uplot
 
+from app.curve import curve_axis, for_log, learning_chart
+
 AXIS_COLORS = ("#d62728", "#2ca02c", "#1f77b4")  # x, y, z (satellite); the NCT input uses the first
 
 
@@ -182,7 +184,7 @@ TITLES = {
     "V": "CLF value V(e) this episode",
     "eta": "Constraint rate η(t) this episode",
     "u": "Commands: proposed by SAC (dashed) vs applied after the filter (solid)",
-    "cost": "Episode cost J over episodes (lower is better)",
+    "cost": "Training episodes' state cost J (lower is better)",
     "filter": "Safety filter activity this episode",
     "model": "Filter model: V's change per step (÷ V), measured vs predicted; the correction and the margin",
     "state": "State x(t) this episode",
@@ -252,7 +254,7 @@ class LivePlots:
         fills them from left to right. With ``state_labels`` (a system the scene has no 3-D model
         for) a seventh chart shows the state x(t) over the episode, one line per label.
         """
-        from app.learning import metric_label
+        from app.learning import metric_label, metric_name
 
         for h in self.handles.values():
             h.remove()
@@ -268,7 +270,8 @@ class LivePlots:
         nct = env == "nct"
         with container:
             learn_series = [_series("step", "#000"),
-                            {**_series("policy J (eval)", "#8c564b", width=2.5), "points": {"show": True, "size": 6},
+                            {**_series(f"policy {metric_name(env)} (eval)", "#8c564b", width=2.5),
+                             "points": {"show": True, "size": 6},
                              "spanGaps": True},
                             {**_series("training episodes", "rgba(140,86,75,0.28)", width=1), "spanGaps": True},
                             _series("saturated LQR", "#2ca02c", dash=[8, 4]),
@@ -276,7 +279,8 @@ class LivePlots:
                             {**_series("other run", "#7f7f7f", width=1.5, dash=[2, 3]), "spanGaps": True}]
             if nct:
                 learn_series += [_series("optimum J*", "#000", dash=[2, 2]),
-                                 {**_series("J/J* (eval)", "#17becf", width=1.5, scale="ratio"), "spanGaps": True}]
+                                 {**_series("J_total/J* (eval)", "#17becf", width=1.5, scale="ratio"),
+                                  "spanGaps": True}]
             self.handles["learn"] = gui.add_uplot(
                 tuple([np.zeros(1)] + [np.full(1, np.nan)] * (len(learn_series) - 1)), tuple(learn_series),
                 title=TITLES["learn"], scales={**x_t, "ratio": {"auto": True}},
@@ -315,10 +319,10 @@ class LivePlots:
             )
             self.handles["cost"] = gui.add_uplot(
                 (*empty2, np.full(1, np.nan)),
-                (_series("episode", "#000"), _series("cost J", "#8c564b", width=2),
+                (_series("episode", "#000"), _series("state cost J", "#8c564b", width=2),
                  _series("CLF violation rate", "#e377c2", scale="rate")),
                 title=TITLES["cost"], scales={**x_t, "rate": {"range": (0.0, 1.0)}},
-                axes=(_axis("episode"), _axis("cost J")), **common,
+                axes=(_axis("episode"), _axis("state cost J")), **common,
             )
             self.handles["filter"] = gui.add_uplot(
                 (np.zeros(1), np.full(1, np.nan), np.full(1, np.nan), np.full(1, np.nan)),
@@ -340,24 +344,26 @@ class LivePlots:
             )
         self._y_labels = {"learn": metric_label(env), "state": "state x", "V": "V(e)", "eta": "η [1/s]",
                           "u": f"u [{u_unit}]",
-                          "cost": "cost J", "filter": "0 / 1", "model": "ΔV / V per step"}
+                          "cost": "state cost J", "filter": "0 / 1", "model": "ΔV / V per step"}
 
     # ------------------------------------------------------------------ axes
     def _set_layout(self, name: str, y: tuple[Any, ...], right: tuple[Any, ...] | None, markers: tuple[Any, ...],
-                    scales: dict[str, Any], x_max: float | None = None) -> None:
-        """Re-send a chart's axes and scales if its x range, ticks or markers changed.
+                    scales: dict[str, Any], x_max: float | None = None, y_label: str | None = None) -> None:
+        """Re-send a chart's axes and scales if its x range, ticks, markers, y label or y scale changed.
 
         The x range is set here too (per-episode charts: the episode's length; others: a round
         number above the data), because viser keeps a rebuilt chart's x range relative to the old
-        one's, which drifts when the axes change.
+        one's, which drifts when the axes change. ``scales`` may hold the ``y`` scale (a log one).
         """
         x_max = self._episode_s if x_max is None else x_max
+        y_label = self._y_labels[name] if y_label is None else y_label
+        log = scales.get("y", {}).get("distr") == 3
         old = self._layout.get(name)
-        if old is not None and old[1:] == (right, markers, x_max) and _fits(old[0], y):
+        if old is not None and old[1:] == (right, markers, x_max, y_label, log) and _fits(old[0], y):
             return
-        self._layout[name] = (y, right, markers, x_max)
+        self._layout[name] = (y, right, markers, x_max, y_label, log)
         x_label = {"learn": "training steps", "cost": "episode"}.get(name, "time in episode [s]")
-        axes: list[Any] = [_axis(x_label), _y_axis(self._y_labels[name], y)]
+        axes: list[Any] = [_axis(x_label), _y_axis(y_label, y)]
         if right is not None:
             label, ticks, scale = right
             axes.append(_y_axis(label, ticks, scale=scale, side=1, grid=False))
@@ -419,15 +425,17 @@ class LivePlots:
             self._sent["history"] = (history.version, mversion)
             ep = np.asarray(history.episode, dtype=np.float32)
             cost = np.asarray(history.cost, dtype=np.float32)
-            self.handles["cost"].data = (ep, cost, np.asarray(history.violation_rate, dtype=np.float32))
             ends = np.asarray(history.step, dtype=np.float64)
             cost_markers = []
             for mk in markers:
                 i = int(np.searchsorted(ends, mk.step))  # the episode the step fell in
                 cost_markers.append((float(ep[i]) if i < len(ep) else float(ep[-1]) + 1.0, mk.kind, mk.label))
             rate_ticks = ((0.0, 1.0), (0.0, 0.25, 0.5, 0.75, 1.0), ("0%", "25%", "50%", "75%", "100%"))
-            self._set_layout("cost", nice_axis(cost, ticks=5), ("viol. rate", rate_ticks, "rate"), tuple(cost_markers),
-                             {"rate": {"range": (0.0, 1.0)}}, x_max=_round_up(float(ep[-1]) + 1.0))
+            axis = curve_axis((), cost, fit_episodes=True)  # diverged episodes cut off (app.curve)
+            self.handles["cost"].data = (ep, for_log(cost, axis), np.asarray(history.violation_rate, dtype=np.float32))
+            self._set_layout("cost", axis.ticks, ("viol. rate", rate_ticks, "rate"), tuple(cost_markers),
+                             {"rate": {"range": (0.0, 1.0)}, "y": axis.scale()}, x_max=_round_up(float(ep[-1]) + 1.0),
+                             y_label=axis.label(self._y_labels["cost"]))
         if learning is not None and self.handles:
             key = (learning.version, history.version)
             if self._sent.get("learn") != key and (learning.eval_steps or history.episode or learning.overlay_steps):
@@ -453,50 +461,15 @@ class LivePlots:
                          ("÷ √V", nice_axis(right if right.size else np.zeros(1), ticks=3), "size"), ep_markers, {})
 
     def _push_learning(self, lv: LearningView, history: EpisodeHistory) -> None:
-        from app.learning import curve_metric, nice_axis
-
-        ep_steps = np.asarray(history.step, dtype=np.float64)
-        ep_values = np.asarray([curve_metric(lv.env, {"cost_J": c, "return_": r})
-                                for c, r in zip(history.cost, history.return_, strict=True)], dtype=np.float64)
-        parts = {"eval": (np.asarray(lv.eval_steps, dtype=np.float64), np.asarray(lv.eval_values, dtype=np.float64)),
-                 "train": (ep_steps, ep_values),
-                 "other": (np.asarray(lv.overlay_steps, dtype=np.float64),
-                           np.asarray(lv.overlay_values, dtype=np.float64))}
-        x = np.unique(np.concatenate([np.zeros(1)] + [s for s, _ in parts.values()]))
-        cols = {}
-        for name, (steps, values) in parts.items():
-            col = np.full(len(x), np.nan)
-            if len(steps):
-                col[np.searchsorted(x, steps)] = values
-            cols[name] = col
-        refs = lv.refs or {}
-
-        def flat(key: str) -> np.ndarray:
-            v = refs.get(key)
-            return np.full(len(x), float(v) if v is not None else np.nan)
-
-        data = [x, cols["eval"], cols["train"], flat("lqr"), flat("filter_alone"), cols["other"]]
-        right = None
-        scales: dict[str, Any] = {}
-        if lv.env == "nct":
-            j_star = refs.get("J_star")
-            ratio = cols["eval"] / j_star if j_star else np.full(len(x), np.nan)
-            data += [flat("J_star"), ratio]
-            ratio_ticks = nice_axis(ratio, ticks=4)
-            right = ("J/J*", ratio_ticks, "ratio")
-            scales["ratio"] = {"range": ratio_ticks[0]}
-        self.handles["learn"].data = tuple(np.asarray(c, dtype=np.float32) for c in data)
-        train = ep_values[np.isfinite(ep_values)]
-        span = [cols["eval"], cols["other"], data[3][:1], data[4][:1]]
-        if lv.env == "nct":
-            span.append(data[6][:1])
-        if len(train) and not np.isfinite(cols["eval"]).any():  # until the first evaluation
-            span.append(np.array([np.percentile(train, 90)]))  # (then the early episodes may run off the top)
+        chart = learning_chart(lv, history)  # the series and the y axis (app.curve)
+        self.handles["learn"].data = tuple(np.asarray(c, dtype=np.float32) for c in chart.data)
+        axis, right, scales = chart.axis, chart.right, chart.scales
+        x = chart.data[0]
         marks = tuple((float(mk.step), mk.kind, mk.label) for mk in lv.markers)
         if lv.overlay_label != self._overlay_label:
             self._overlay_label = lv.overlay_label
             series = list(self.handles["learn"].series)
             series[5] = {**series[5], "label": f"run {lv.overlay_label}" if lv.overlay_label else "other run (none)"}
             self.handles["learn"].series = tuple(series)
-        self._set_layout("learn", nice_axis(np.concatenate(span), ticks=5), right, marks, scales,
-                         x_max=_round_up(float(x[-1])))
+        self._set_layout("learn", axis.ticks, right, marks, scales, x_max=_round_up(float(x[-1])),
+                         y_label=axis.label(self._y_labels["learn"]))
