@@ -95,7 +95,8 @@ class Dashboard:
         server: the viser server to draw on.
         worker: the training worker (its runs are started here).
         config: the run configuration; the GUI's settings and sliders start from it.
-        runs_dir: where run directories are created (``dashboard-<env>-<time>``).
+        runs_dir: where run directories are created (``dashboard-<env>-<time>-<n>``, the env's name
+            without a colon: :func:`~sacclf_core.training.record.run_name`).
         update_hz: scene update rate, Hz (the satellite pose is pushed on every tick with new data).
         plot_every: push the charts every n-th scene tick.
         status_every: refresh the status panel every n-th scene tick.
@@ -213,9 +214,12 @@ class Dashboard:
                 return None
 
     def _new_run_dir(self) -> Path:
+        """``dashboard-<system>-<UTC time>-<n>``, new; the system's name without a colon (:func:`run_name`)."""
+        from sacclf_core.training.record import run_name
+
         stamp = datetime.now(UTC).strftime("%Y%m%d-%H%M%S")
         while True:
-            path = self.runs_dir / f"dashboard-{self.settings['env']}-{stamp}-{next(self._counter)}"
+            path = self.runs_dir / f"dashboard-{run_name(self.settings['env'])}-{stamp}-{next(self._counter)}"
             if not path.exists():
                 return path
 
@@ -657,8 +661,10 @@ class Dashboard:
         env = self.learning.env
         target: Path | None = None
         if choice == COMPARE_AUTO:
+            from sacclf_core.training.record import run_name
+
             for d in list_runs(self.runs_dir, exclude=current):
-                if d.name.startswith(f"dashboard-{env}-") or run_env(d) == env:
+                if d.name.startswith((f"dashboard-{run_name(env)}-", f"dashboard-{env}-")) or run_env(d) == env:
                     target = d
                     break
         elif choice != COMPARE_NONE:

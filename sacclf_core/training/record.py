@@ -21,6 +21,7 @@ import json
 import logging
 import math
 import os
+import re
 import shutil
 import threading
 import time
@@ -33,6 +34,21 @@ from sacclf_core.telemetry import EpisodeRecord, StepRecord
 log = logging.getLogger(__name__)
 
 KEEP_CHECKPOINTS = 3
+
+_UNSAFE = re.compile(r"[^A-Za-z0-9._-]+")
+
+
+def run_name(env: str) -> str:
+    """``env`` as it may stand in a run directory's name: readable, and safe for rsync, scp and
+    Windows. The import path of a user's system, ``pkg.mod:Class``, becomes ``pkg.mod.Class``; any
+    other character outside letters, digits, ``.``, ``_`` and ``-`` becomes ``-``.
+
+    Example:
+        >>> run_name("examples.pvtol:PVTOL"), run_name("nct")
+        ('examples.pvtol.PVTOL', 'nct')
+    """
+    name = _UNSAFE.sub("-", str(env).replace(":", ".")).strip(".-")
+    return name or "system"
 
 
 def write_json_atomic(path: Path, data: Any) -> None:
