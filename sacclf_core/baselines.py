@@ -45,7 +45,9 @@ class Controller(Protocol):
 
 
 class LQRController:
-    """u = sat(-K e(x)): the LQR gain of the CLF design, saturated to the actuator box.
+    """u = sat(u_eq - K e(x)): the LQR gain of the CLF design about the equilibrium command,
+    saturated to the actuator box (and, for a system with input limits beyond it, moved to the
+    closest command that meets them: :meth:`~sacclf_core.systems.base.ControlAffineSystem.saturate`).
 
     Args:
         system: the plant's nominal model (error state and actuator box).
@@ -61,22 +63,27 @@ class LQRController:
         self.K = np.asarray(clf.K, dtype=np.float64)
         self._lo = np.asarray(system.action_low, dtype=np.float64)
         self._hi = np.asarray(system.action_high, dtype=np.float64)
+        self._u_eq = system.equilibrium_input() if system.has_trim() else None
+        self._limited = system.has_input_constraints()
 
     def __call__(self, x: np.ndarray) -> np.ndarray:
-        e = self.system.error(np.asarray(x, dtype=np.float64))
-        return np.clip(-self.K @ e, self._lo, self._hi)
+        x = np.asarray(x, dtype=np.float64)
+        e = self.system.error(x)
+        u = -self.K @ e if self._u_eq is None else self._u_eq - self.K @ e
+        return self.system.saturate(x, u) if self._limited else np.clip(u, self._lo, self._hi)
 
     def reset(self) -> None:
         """Stateless: nothing to reset."""
 
 
 class ZeroController:
-    """u = 0: the zero reference the CLF-QP baseline filters."""
+    """u = u_eq: the zero reference the CLF-QP baseline filters, the equilibrium command (0 unless
+    the system declares a trim input: no deviation from it)."""
 
     name = "zero"
 
     def __init__(self, system: ControlAffineSystem) -> None:
-        self._u = np.zeros(system.m)
+        self._u = np.array(system.equilibrium_input(), dtype=np.float64)
 
     def __call__(self, x: np.ndarray) -> np.ndarray:
         return self._u.copy()
@@ -177,7 +184,8 @@ def make_controller(
     """Build a baseline by name.
 
     Args:
-        name: ``"lqr"``, ``"clf-qp"`` (the filter on a zero reference), ``"random-filtered"``
+        name: ``"lqr"``, ``"clf-qp"`` (the filter on a zero reference: the equilibrium command
+            u_eq, zero for the built-in systems), ``"random-filtered"``
             (uniform random proposals through the filter) or ``"optimal"`` (the system's known optimal
             controller through the filter; NCT only among the built-in systems).
         system: the nominal model.

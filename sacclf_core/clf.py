@@ -1,6 +1,8 @@
 r"""Quadratic control Lyapunov functions designed from the linearised nominal model.
 
-For the error dynamics :math:`\dot e = A e + B u` at the desired state the LQR design solves the
+For the error dynamics :math:`\dot e = A e + B (u - u_{eq})` at the desired state and its
+equilibrium command (:meth:`~sacclf_core.systems.base.ControlAffineSystem.linearize`; u_eq = 0
+unless the system declares one) the LQR design solves the
 Riccati equation :math:`A^\top P + P A - P B R^{-1} B^\top P + Q = 0`; the CLF is :math:`V(e) =
 e^\top P e`. The ``"unit"`` design takes :math:`P = I` (the paper's baseline). A linearisation no
 CLF can be designed for is refused (:func:`~sacclf_core.systems.base.check_stabilisable`).
@@ -27,7 +29,7 @@ class QuadraticCLF:
 
     Attributes:
         P: (k, k) symmetric positive definite matrix.
-        K: (m, k) LQR gain (u = -K e); for the unit design the LQR gain of the same (A, B, Q, R).
+        K: (m, k) LQR gain (u = u_eq - K e); for the unit design the LQR gain of the same (A, B, Q, R).
         method: ``"lqr"`` or ``"unit"``.
         Q: (k, k) state weight used for the design.
         R: (m, m) input weight used for the design.
@@ -72,7 +74,8 @@ def design_clf(
     """Design a quadratic CLF for ``system``.
 
     Args:
-        system: the nominal model; it is linearised at its desired state.
+        system: the nominal model; it is linearised at its desired state and equilibrium command
+            (x_d, u_eq), so that the LQR law is u = u_eq - K e.
         method: ``"lqr"`` (P solves the Riccati equation) or ``"unit"`` (P = I).
         Q: (k, k) state weight, or a scalar meaning ``Q * I``; default the system's paper preset.
         R: (m, m) input weight, or a scalar meaning ``R * I``; default the system's paper preset.

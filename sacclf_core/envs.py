@@ -3,7 +3,8 @@
 ``sacclf/NCT-v0`` and ``sacclf/Satellite-v0`` (registered on ``import sacclf_core``) integrate the
 true plant (nominal model plus the chosen bias) with RK4 under a zero-order hold of ``dt``; the
 reward is minus the running cost integrated over the step, so the episode's ``-reward`` sums to
-the cost J. Actions are ``[-1, 1]^m``, observations ``[x, e]``. Spaces, ``reset`` options and
+the cost J (its control term on u - u_eq for a system with a trim input). Actions are
+``[-1, 1]^m``, mapped linearly onto the physical box, observations ``[x, e]``. Spaces, ``reset`` options and
 ``info``: docs/design-notes.md#sacclf_core.envs.
 
 Example:
@@ -82,6 +83,9 @@ class ControlEnv(gym.Env):
         self._low = np.asarray(system.action_low, dtype=np.float64)
         self._high = np.asarray(system.action_high, dtype=np.float64)
         self._R = np.asarray(system.cost_R, dtype=np.float64)
+        #: what the control cost is measured from (u_eq), or None: the cost is u' R u
+        self._u_ref = system.control_reference()
+        self._limited = system.has_input_constraints()
         self.state = system.x_desired
         self.steps = 0
 
@@ -106,10 +110,15 @@ class ControlEnv(gym.Env):
         return self.step_physical(u)
 
     def step_physical(self, u: np.ndarray):
-        """Step with a command in physical units (clipped to the actuator box)."""
+        """Step with a command in physical units: clipped to the actuator box and, for a system with
+        input limits beyond it, moved to the closest command that meets them (what the actuator
+        applies, :meth:`~sacclf_core.systems.base.ControlAffineSystem.saturate`)."""
         u = np.clip(np.asarray(u, dtype=np.float64), self._low, self._high)
+        if self._limited:
+            u = self.system.saturate(self.state, u)
         x_next, state_cost = self._integrate(self.state, u)
-        control_cost = float(u @ self._R @ u) * self.dt
+        du = u if self._u_ref is None else u - self._u_ref
+        control_cost = float(du @ self._R @ du) * self.dt
         self.state = x_next
         self.steps += 1
         terminated = self.system.is_diverged(x_next)

@@ -210,7 +210,8 @@ def test_a_broken_initial_distribution_and_actuator_box_are_refused() -> None:
     class NoZero(_Base):
         action_low, action_high = (0.5,), (1.0,)
 
-    _refused(NoZero, r"system 'nozero': the actuator box \[\[0.5\], \[1.0\]\] must contain u = 0")
+    _refused(NoZero, r"system 'nozero': the actuator box \[\[0.5\], \[1.0\]\] must contain the equilibrium "
+                     r"command u_eq = \[0.0\] \(the command at x_d\)")
 
 
 def test_refusals_come_before_training(tmp_path: Path) -> None:

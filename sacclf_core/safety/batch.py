@@ -72,7 +72,7 @@ def _rows_in(flt: CLFQPFilter, X: object, U_rl: object, u_prev: object | None,
     N = X.shape[0]
     U = _matrix("U_rl", U_rl, N, m)
     if u_prev is None:
-        U_prev = np.tile(np.clip(np.zeros(m), flt._lo, flt._hi), (N, 1))
+        U_prev = np.tile(np.clip(flt.system.equilibrium_input(), flt._lo, flt._hi), (N, 1))
     else:
         U_prev = _matrix("u_prev", u_prev, N, m)
     if k_eta is None:
@@ -107,7 +107,7 @@ def filter_batch(flt: CLFQPFilter, X: object, U_rl: object, *, u_prev: object | 
         X: (N, n) states.
         U_rl: (N, m) proposed commands, physical units.
         u_prev: (N, m) each row's last applied command; default the value ``reset()`` gives,
-            zero clipped into the box.
+            the equilibrium command u_eq (zero for the built-in systems) clipped into the box.
         k_eta: (N,) each row's adaptation gain, or one value for all; default 0.
 
     Raises:

@@ -28,6 +28,7 @@ Both objects are stateless apart from constants of the plant and the box; the fi
 
 from __future__ import annotations
 
+import functools
 import math
 import time
 from collections.abc import Callable
@@ -37,9 +38,12 @@ import numpy as np
 
 from sacclf_core.safety.affine import QPSolution
 from sacclf_core.safety.mismatch import Correction, robust_target
+from sacclf_core.safety.polytope import BACKEND as POLYTOPE
+from sacclf_core.safety.polytope import solve_polytope, solve_polytope_affine
 from sacclf_core.safety.qp import SAMPLED_SOLVERS, SOLVERS
 from sacclf_core.safety.sampled import QuadraticConstraint
 from sacclf_core.systems.base import ControlAffineSystem
+from sacclf_core.systems.inputs import InputLimits
 
 #: The sampled condition with the ``"rk4"`` predictor re-linearises the nominal step at the last
 #: solution until the command moves by less than SAMPLED_UTOL times the box width, at most
@@ -59,6 +63,8 @@ class Linearisation:
         Lg: (m,) L_gV(x).
         e: (k,) the error e(x).
         Je: (k, n) its Jacobian de/dx(x).
+        limits: the input limits beyond the box at x, or None (the box only): with limits both
+            conditions are solved by :func:`~sacclf_core.safety.polytope.solve_polytope`.
     """
 
     x: np.ndarray
@@ -67,6 +73,7 @@ class Linearisation:
     Lg: np.ndarray
     e: np.ndarray
     Je: np.ndarray
+    limits: InputLimits | None = None
 
     @classmethod
     def at(cls, system: ControlAffineSystem, P2: np.ndarray, x: np.ndarray) -> Linearisation:
@@ -75,7 +82,8 @@ class Linearisation:
         grad_e = P2 @ e
         V = 0.5 * float(grad_e @ e)
         grad_x = grad_e @ Je
-        return cls(x=x, V=V, Lf=float(grad_x @ system.f(x)), Lg=grad_x @ system.g(x), e=e, Je=Je)
+        limits = system.input_limits(x) if system.has_input_constraints() else None
+        return cls(x=x, V=V, Lf=float(grad_x @ system.f(x)), Lg=grad_x @ system.g(x), e=e, Je=Je, limits=limits)
 
     def corrected(self, corr: Correction | None, P2: np.ndarray, dt: float) -> tuple[float, np.ndarray, float]:
         """(L_fV, L_gV, tightening) of the continuous condition under ``corr``: the correction's
@@ -140,9 +148,13 @@ class ContinuousCondition:
 
     def solve(self, lin: Linearisation, eta: float, u_bar: np.ndarray, weight: float, *, backend: str,
               k_eps: float, corr: Correction | None = None) -> ConditionSolve:
-        """The QP on ``backend``; raises what the solver raises."""
+        """The QP on ``backend`` (the polytope solver for a state with input limits); raises what the solver raises."""
         Lf, Lg, tight = self._terms(lin, corr)
-        sol = SOLVERS[backend](u_bar, Lg, Lf + eta * lin.V + tight, self.lo, self.hi, weight=weight, k_eps=k_eps)
+        if lin.limits is not None:
+            sol = solve_polytope_affine(u_bar, Lg, Lf + eta * lin.V + tight, self.lo, self.hi, limits=lin.limits,
+                                        weight=weight, k_eps=k_eps)
+        else:
+            sol = SOLVERS[backend](u_bar, Lg, Lf + eta * lin.V + tight, self.lo, self.hi, weight=weight, k_eps=k_eps)
         return ConditionSolve(sol)
 
     def feasible_mask(self, lin: Linearisation, eta: float, U: np.ndarray,
@@ -300,7 +312,7 @@ class SampledCondition:
         if corr is not None:
             e0, G = e0 + corr.a, G + corr.B
         con = self.affine_constraint(e0, G, lin.V, eta, target=self.target(eta, lin.V, corr))
-        sol = SAMPLED_SOLVERS[backend](u_bar, con, self.lo, self.hi, weight=weight, k_eps=k_eps)
+        sol = _solver(backend, lin.limits)(u_bar, con, self.lo, self.hi, weight=weight, k_eps=k_eps)
         x_pred = sys.step(x, sol.u, dt, nominal=True)
         e_pred = lin.e + Je @ (x_pred - x)
         if corr is not None:
@@ -322,17 +334,20 @@ class SampledCondition:
             def err(x_new: np.ndarray, u: np.ndarray) -> np.ndarray:  # ... plus the correction at u
                 return e_x + Je @ (x_new - x) + (a_c + B_c @ u)
 
-        solve = SAMPLED_SOLVERS[backend]
+        limits = lin.limits
+        solve = _solver(backend, limits)
         target = self.target(eta, V, corr)
         u_ref = np.array([min(max(v, a), b) for v, a, b in zip(u_bar.tolist(), self._lo_l, self._hi_l, strict=True)])
+        if limits is not None:  # the proposal's projection on the admissible commands (the solution at lambda = 0)
+            u_ref = limits.project(u_ref if limits.admits(u_ref) else u_bar)
         x_pred = sys.step(x, u_ref, dt, nominal=True)
         e_pred = err(x_pred, u_ref)
         v_ref = float(e_pred @ P @ e_pred)
         if v_ref <= target:
             # The clipped proposal already meets the condition: it is the solution (lambda = 0),
             # whatever the sensitivity, so skip the linearisation.
-            sol = QPSolution(u_ref, 0.0, 0.0, "exact" if backend == "exact" else "proxsuite", 0.0)
-            return ConditionSolve(sol, v_ref, x_pred, 1)
+            name = POLYTOPE if limits is not None else "exact" if backend == "exact" else "proxsuite"
+            return ConditionSolve(QPSolution(u_ref, 0.0, 0.0, name, 0.0), v_ref, x_pred, 1)
         tol = self._utol
         G = self.predict_jacobian(x, u_ref, Je, x_pred)
         if corr is not None:
@@ -351,13 +366,13 @@ class SampledCondition:
             if max(abs(a - b) for a, b in zip(u_l, u_ref.tolist(), strict=True)) <= tol:
                 break
             if 0.0 < sol.multiplier < k_eps:
-                settled = self._settle(x, sol.u, u_l, x_pred, e_pred, PG, target, tol, err)
+                settled = self._settle(x, sol.u, u_l, x_pred, e_pred, PG, target, tol, err, limits)
                 if settled is not None:
                     x_pred, e_pred = settled.x_pred, settled.e_pred
                     if settled.moved:
                         sol = QPSolution(settled.u, sol.slack, sol.multiplier, sol.backend, sol.solve_time)
                     break
-            if backend == "exact" and sol.multiplier > 0.0:
+            if (backend == "exact" or limits is not None) and sol.multiplier > 0.0:
                 hint = {"lam0": sol.multiplier}  # the next problem's multiplier is close
             u_ref = sol.u
         return ConditionSolve(sol, float(e_pred @ P @ e_pred), x_pred, iterations)
@@ -365,6 +380,7 @@ class SampledCondition:
     def _settle(
         self, x: np.ndarray, u: np.ndarray, u_l: list[float], x_pred: np.ndarray, e_pred: np.ndarray, PG: np.ndarray,
         target: float, tol: float, err: Callable[[np.ndarray, np.ndarray], np.ndarray],
+        limits: InputLimits | None = None,
     ) -> _Settled | None:
         """End the chord iteration at ``u`` if the next solve would move it by less than ``tol``.
 
@@ -390,11 +406,20 @@ class SampledCondition:
         step = (1.0 + 1e-3) * excess / g2
         u_s = np.array([min(max(v - step * g, a), b) for v, g, a, b in zip(u_l, grad, self._lo_l, self._hi_l,
                                                                             strict=True)])
+        if limits is not None and not limits.admits(u_s):  # the step left the input limits: iterate on
+            return None
         x_s = self.system.step(x, u_s, self.dt, nominal=True)
         e_s = err(x_s, u_s)
         if float(e_s @ self.P @ e_s) > target:
             return None
         return _Settled(u_s, x_s, e_s, moved=True)
+
+
+def _solver(backend: str, limits: InputLimits | None) -> Callable[..., QPSolution]:
+    """The sampled condition's solver: ``backend``'s, or the polytope solver for a state with input limits."""
+    if limits is None:
+        return SAMPLED_SOLVERS[backend]
+    return functools.partial(solve_polytope, limits=limits)
 
 
 __all__ = [

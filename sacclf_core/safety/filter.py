@@ -99,7 +99,7 @@ class CLFQPFilter(ConditionQueries):
 
     The filter is used once per control step: :meth:`filter` with the state and the proposed
     command, then :meth:`observe` with the state the plant reached. :meth:`reset` starts an
-    episode (``u_prev`` and ``k_eta`` back to zero). :attr:`continuous` and :attr:`sampled` are
+    episode (``u_prev`` back to u_eq, ``k_eta`` to zero). :attr:`continuous` and :attr:`sampled` are
     the two conditions (:mod:`sacclf_core.safety.condition`); ``params.condition`` picks one.
 
     With ``compiled=True`` (the default) and a system that has a compiled model
@@ -148,7 +148,7 @@ class CLFQPFilter(ConditionQueries):
         #: while ``params.model == "learned"``, across episodes (:meth:`reset` keeps it)
         self.mismatch = MismatchModel(system, clf.P, self.dt, self._lo, self._hi, self.sampled._fd_steps)
         self.k_eta = 0.0
-        self.u_prev = np.clip(np.zeros(system.m), self._lo, self._hi)
+        self.u_prev = np.clip(system.equilibrium_input(), self._lo, self._hi)
         # (x, u, V, eta, nominal prediction of the next state under u or None, V at the filter's own
         # prediction or NaN, the correction's offset a + B u or None) of the last filter()
         self._last: tuple[np.ndarray, np.ndarray, float, float, np.ndarray | None, float,
@@ -181,10 +181,10 @@ class CLFQPFilter(ConditionQueries):
 
     # ----------------------------------------------------------------- episode state
     def reset(self) -> None:
-        """Start a new episode: u_prev = 0 (clipped into the box), k_eta = 0."""
+        """Start a new episode: u_prev = u_eq (the equilibrium command, 0 unless declared), k_eta = 0."""
         with self._lock:
             self.k_eta = 0.0
-            self.u_prev = np.clip(np.zeros(self.system.m), self._lo, self._hi)
+            self.u_prev = np.clip(self.system.equilibrium_input(), self._lo, self._hi)
             self._last = None
 
     def state_dict(self) -> dict[str, object]:
@@ -393,15 +393,16 @@ class CLFQPFilter(ConditionQueries):
     def _solve(self, lin: Linearisation, eta: float, u_bar: np.ndarray, weight: float, p: FilterParams,
                corr: Correction | None = None) -> _Guarded:
         """The QP with the fallbacks of :mod:`sacclf_core.safety.guard`; the command is inside the box."""
-        lo, hi, reason = self._lo, self._hi, ""
+        lo, hi, reason, limits = self._lo, self._hi, "", lin.limits
         kind: str | None = None
-        backends = [p.backend] if p.backend == "exact" else [p.backend, "exact"]
+        # with input limits the polytope solver takes either backend's place (safety/polytope.py)
+        backends = [p.backend] if p.backend == "exact" or limits is not None else [p.backend, "exact"]
         if p.condition == "sampled":
             for backend in backends:
                 try:
                     res = self.sampled.solve(lin, eta, u_bar, weight, backend=backend, predictor=p.predictor,
                                              k_eps=p.k_eps, corr=corr)
-                    checked = check_into_box(res.solution, lo, hi, self._margins)
+                    checked = check_into_box(res.solution, lo, hi, self._margins, limits)
                     # a command moved into the box by rounding: observe() predicts again
                     x_pred = None if checked.clipped else res.x_pred
                     return _Guarded(ConditionSolve(checked.solution, res.v_next_pred, x_pred, res.iterations),
@@ -413,14 +414,14 @@ class CLFQPFilter(ConditionQueries):
         for backend in backends:
             try:
                 res = self.continuous.solve(lin, eta, u_bar, weight, backend=backend, k_eps=p.k_eps, corr=corr)
-                return _Guarded(ConditionSolve(check_into_box(res.solution, lo, hi, self._margins).solution), kind,
-                                reason)
+                checked = check_into_box(res.solution, lo, hi, self._margins, limits)
+                return _Guarded(ConditionSolve(checked.solution), kind, reason)
             except (SolverError, OverflowError, ValueError, ZeroDivisionError) as e:
                 reason += f"{backend}: {type(e).__name__}: {e}; "
                 kind = "backend_failed"
         Lf, Lg, tight = lin.corrected(corr, self._P2, self.dt)
-        return _Guarded(ConditionSolve(safe_command(Lg, Lf + eta * lin.V + tight, u_bar, lo, hi)), "safe_command",
-                        reason)
+        return _Guarded(ConditionSolve(safe_command(Lg, Lf + eta * lin.V + tight, u_bar, lo, hi, limits)),
+                        "safe_command", reason)
 
     def _fit(self, x: np.ndarray, u: np.ndarray, x_next: np.ndarray, x_pred: np.ndarray, V: float,
              memory: float) -> float:

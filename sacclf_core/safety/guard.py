@@ -38,7 +38,15 @@ finishing)                                   L_fV, L_gV)
 every solve above gave no usable point       fallback ``"safe_command"``: the box corner that
                                              decreases the linearised V fastest, ``u_i = lo_i``
                                              where ``(L_gV)_i > 0``, ``hi_i`` where it is ``< 0``
+                                             (with input limits: the vertex of box and rows
+                                             that does)
 ===========================================  =================================================
+
+A system with input limits beyond the box (``input_constraints(x)``) has its commands checked
+against them too: a solver's command that breaks a row by more than ``ROW_RTOL`` of its scale
+is refused like one outside the box (the next fallback), so that every command returned meets
+the box and the rows. A state where no command meets them raises :class:`SolverError` from the
+last fallback (the system's limits are empty there; ``check_system`` tests a start state).
 
 This module holds the checks; :mod:`sacclf_core.safety.filter` applies them in that order.
 """
@@ -56,6 +64,8 @@ import numpy as np
 
 from sacclf_core.errors import FilterError, SolverError
 from sacclf_core.safety.affine import QPSolution
+from sacclf_core.safety.polytope import safe_command_limited
+from sacclf_core.systems.inputs import InputLimits
 
 #: fallback kinds, in the order the filter may take them.
 FALLBACKS = ("nonfinite_proposal", "backend_failed", "sampled_failed", "safe_command")
@@ -120,18 +130,31 @@ class BoxCheck:
 
 
 def check_into_box(sol: QPSolution, lo: np.ndarray, hi: np.ndarray,
-                   margins: tuple[list[float], list[float], list[float], list[float]] | None = None) -> BoxCheck:
+                   margins: tuple[list[float], list[float], list[float], list[float]] | None = None,
+                   limits: InputLimits | None = None) -> BoxCheck:
     """``sol``, clipped exactly into the box if it lay within rounding of it, if it is usable.
 
     Args:
         sol: a solver's answer.
         lo, hi: (m,) box.
         margins: :func:`box_margins` of the box (computed here when omitted).
+        limits: the input limits beyond the box at the state, which ``u`` must meet too (None: the box only).
 
     Raises:
-        SolverError: ``u``, the slack or the multiplier is not finite, the slack is negative, or
-            ``u`` lies outside the box by more than ``BOX_RTOL`` of its width.
+        SolverError: ``u``, the slack or the multiplier is not finite, the slack is negative,
+            ``u`` lies outside the box by more than ``BOX_RTOL`` of its width, or (clipped into
+            the box) it breaks an input limit by more than ``ROW_RTOL`` of its scale.
     """
+    checked = _check_into_box(sol, lo, hi, margins)
+    if limits is not None and not limits.admits(checked.solution.u):
+        raise SolverError(f"{sol.backend} returned a command that breaks the input limits by "
+                          f"{float(np.max(limits.excess(checked.solution.u))):.3g}: {checked.solution.u.tolist()}")
+    return checked
+
+
+def _check_into_box(sol: QPSolution, lo: np.ndarray, hi: np.ndarray,
+                    margins: tuple[list[float], list[float], list[float], list[float]] | None) -> BoxCheck:
+    """:func:`check_into_box` for the box alone."""
     lo_ok, hi_ok, lo_l, hi_l = margins if margins is not None else box_margins(lo, hi)
     u = sol.u
     ul = u.tolist() if isinstance(u, np.ndarray) and u.ndim == 1 else None
@@ -155,19 +178,28 @@ def check_solution(sol: QPSolution, lo: np.ndarray, hi: np.ndarray,
     return check_into_box(sol, lo, hi, margins).solution
 
 
-def safe_command(a: np.ndarray, b: float, u_bar: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> QPSolution:
-    """The box corner that minimises a'u (coordinates with a_i = 0 stay at clip(u_bar)).
+def safe_command(a: np.ndarray, b: float, u_bar: np.ndarray, lo: np.ndarray, hi: np.ndarray,
+                 limits: InputLimits | None = None) -> QPSolution:
+    """The box corner that minimises a'u (coordinates with a_i = 0 stay at clip(u_bar)); with input
+    limits, the admissible command that minimises a'u (a vertex of box and rows:
+    :func:`~sacclf_core.safety.polytope.safe_command_limited`).
 
     Args:
         a: (m,) finite L_gV.
         b: finite L_fV + eta V.
         u_bar: (m,) finite point to stay near where a_i = 0.
         lo, hi: (m,) box.
+        limits: the input limits beyond the box at the state, or None.
 
     Returns:
         A solution with backend ``"safe_command"``; its slack is ``max(0, a'u + b)``, capped at
         the largest float so that it stays finite.
+
+    Raises:
+        SolverError: (with input limits) no command meets them at this state.
     """
+    if limits is not None:
+        return safe_command_limited(a, b, u_bar, limits)
     u = np.where(a > 0, lo, np.where(a < 0, hi, np.clip(u_bar, lo, hi)))
     with np.errstate(all="ignore"):
         c = float(b + np.sum(a * u))

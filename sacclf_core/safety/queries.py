@@ -87,15 +87,19 @@ class ConditionQueries:
         set is then an ellipsoid, which near the target can be a tiny part of the box), ``tries``
         uniform draws on that ellipsoid that fall in the box. The draws the model accepts are
         checked with the exact condition (:meth:`feasible_mask`) in their random order; the first
-        that meets it is returned, or None when none does.
+        that meets it is returned, or None when none does. For a system with input limits beyond
+        the box only the draws that meet them count (:meth:`InputLimits.admits_rows`).
         """
         m, tries = self.system.m, int(tries)
         con = self.condition_model(x, 0.5 * (self._lo + self._hi))
+        limits = self.system.input_limits(np.asarray(x, dtype=np.float64)) if self.system.has_input_constraints() \
+            else None
 
         def accepted(U: np.ndarray) -> np.ndarray:
             with np.errstate(over="ignore", invalid="ignore"):
                 q = np.einsum("ij,jk,ik->i", U, con.H, U) + 2.0 * (U @ con.h) + con.c
-            return U[q <= 0.0]
+            keep = q <= 0.0
+            return U[keep if limits is None else keep & limits.admits_rows(U)]
 
         U = accepted(rng.uniform(self._lo, self._hi, size=(tries, m)))
         if not len(U):

@@ -23,6 +23,7 @@ from sacclf_core.systems.satellite import Satellite
 from sacclf_core.systems.user import (
     REGISTRY,
     System,
+    SystemCheck,
     check_system,
     gym_id,
     is_import_path,
@@ -60,5 +61,5 @@ def make_system(name: str, **overrides: Any) -> ControlAffineSystem:
     return system
 
 
-__all__ = ["NCT", "SYSTEMS", "ControlAffineSystem", "Linearization", "Satellite", "System", "check_system",
-           "gym_id", "is_import_path", "make_system", "register_system", "rk4", "system_class"]
+__all__ = ["NCT", "SYSTEMS", "ControlAffineSystem", "Linearization", "Satellite", "System", "SystemCheck",
+           "check_system", "gym_id", "is_import_path", "make_system", "register_system", "rk4", "system_class"]

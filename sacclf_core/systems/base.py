@@ -1,17 +1,16 @@
 """Control-affine systems: the one source of truth for the physics.
 
-A system describes the nominal model the controller knows,
-
-.. math::  \\dot x = f(x) + g(x) u,
-
-and the true plant the environment integrates,
+A system describes the nominal model the controller knows, :math:`\\dot x = f(x) + g(x) u`, and
+the true plant the environment integrates,
 
 .. math::  \\dot x = f(x) + g(x) u + d(x, u),
 
 where the bias :math:`d` is unknown to the filter (zero unless a bias preset is switched on).
 The controller works on an error state :math:`e(x)` of dimension ``k`` (``k = n`` for NCT; the
 vector part of the quaternion and the rates for the satellite), with Jacobian
-:math:`\\partial e / \\partial x` used for the Lie derivatives of the CLF.
+:math:`\\partial e / \\partial x` used for the Lie derivatives of the CLF. The equilibrium command
+:math:`u_{eq}` holds x_d (zero for the built-in systems); the commands lie in the actuator box and
+in the input limits :math:`A(x) u \\le b(x)` a system may declare (:mod:`sacclf_core.systems.inputs`).
 """
 
 from __future__ import annotations
@@ -20,10 +19,12 @@ import math
 from abc import ABC, abstractmethod
 from collections.abc import Callable
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
 from sacclf_core.errors import ClfDesignError, ConfigError
+from sacclf_core.systems.inputs import InputLimits
 
 
 @dataclass(frozen=True)
@@ -76,9 +77,10 @@ class CompiledModel:
     params: tuple[float, ...] = ()
 
 
-#: the methods a compiled model stands in for: a subclass that overrides one of them is not the model
+#: the methods a compiled model stands in for: a subclass that overrides one of them is not the model (nor
+#: one that declares a trim input or input limits, which the compiled kernel does not take)
 COMPILED_METHODS = ("f", "g", "nominal_floats", "nominal_dynamics", "error", "error_jacobian", "normalize_floats",
-                    "nominal_step_floats", "step", "mismatch_features")
+                    "nominal_step_floats", "step", "mismatch_features", "u_eq", "input_constraints")
 
 
 class ControlAffineSystem(ABC):
@@ -94,7 +96,7 @@ class ControlAffineSystem(ABC):
         x_desired: (n,) the state to stabilise.
         bias_presets: names accepted by ``bias=``; ``"none"`` is always one.
         lqr_Q, lqr_R: the paper's LQR weights for this system.
-        cost_R: (m, m) control weight of the running cost r = r_e(x) + u' R u.
+        cost_R: (m, m) control weight of the running cost r = r_e(x) + (u - u_eq)' R (u - u_eq).
         kick_states: indices of the state entries a kick (:meth:`kick_state`) jumps; ``None``
             jumps every entry.
         kick_max: largest kick norm the dashboard and the runner accept, in ``kick_unit``.
@@ -102,9 +104,16 @@ class ControlAffineSystem(ABC):
             that the learned mismatch model (:mod:`sacclf_core.safety.mismatch`) fits beside its
             own (a constant, the error, the command's nominal effect): what the plant's mismatch
             is known to depend on.
+        u_eq: the equilibrium (trim) command that holds x_d, f(x_d) + g(x_d) u_eq = 0: None (the
+            default: 0), m numbers, or a method ``u_eq(x_d) -> (m,)``; read through
+            :meth:`equilibrium_input`.
+        cost_about_trim: the running cost's control term is (u - u_eq)' R (u - u_eq) (True, the
+            default) or u' R u (False).
     """
 
     mismatch_features: Callable[[np.ndarray], np.ndarray] | None = None
+    u_eq: Any = None
+    cost_about_trim: bool = True
     name: str
     n: int
     m: int
@@ -157,6 +166,93 @@ class ControlAffineSystem(ABC):
             xdot = xdot + self.bias(x, u)
         return xdot
 
+    # ----------------------------------------------------------------- trim input and input limits
+    def equilibrium_input(self) -> np.ndarray:
+        """u_eq, (m,) float64, read-only: the command that holds x_d (zero unless :attr:`u_eq` is set).
+
+        Raises:
+            ConfigError: :attr:`u_eq` (or what the method ``u_eq(x_d)`` returns) is not m finite numbers.
+        """
+        cached = self.__dict__.get("_u_eq")
+        if cached is not None:
+            return cached
+        value = self.u_eq
+        if value is None:
+            u = np.zeros(self.m)
+        else:
+            if callable(value):
+                try:
+                    value = value(self.x_desired)
+                except Exception as e:
+                    raise ConfigError(f"system {self.name!r}: u_eq(x_d) raised {type(e).__name__}: {e}") from e
+            try:
+                u = np.array(value, dtype=np.float64).reshape(-1)
+            except (TypeError, ValueError):
+                raise ConfigError(f"system {self.name!r}: u_eq must be {self.m} real numbers, got {value!r}") from None
+            if u.shape != (self.m,) or not np.all(np.isfinite(u)):
+                raise ConfigError(f"system {self.name!r}: u_eq must be {self.m} finite numbers, got {u.tolist()}")
+        u.flags.writeable = False
+        self.__dict__["_u_eq"] = u
+        return u
+
+    def has_trim(self) -> bool:
+        """Whether the equilibrium command is not zero."""
+        return bool(np.any(self.equilibrium_input()))
+
+    def control_reference(self) -> np.ndarray | None:
+        """What the running cost's control term is measured from: u_eq (:attr:`cost_about_trim`
+        and a nonzero u_eq), else None (the cost is u' R u)."""
+        return self.equilibrium_input() if self.cost_about_trim and self.has_trim() else None
+
+    def input_constraints(self, x: np.ndarray) -> tuple[Any, Any] | None:
+        """Linear input limits beyond the box at state x, ``(A, b)`` with A (r, m) and b (r,):
+        the admissible commands are those of the box with A u <= b. None (the default): the box only.
+
+        A system that overrides this is filtered by the polytope solver of
+        :mod:`sacclf_core.safety.polytope` instead of the exact box solvers (docs/safety-filter.md).
+        """
+        return None
+
+    def has_input_constraints(self) -> bool:
+        """Whether this system declares input limits beyond the box (overrides :meth:`input_constraints`)."""
+        return type(self).input_constraints is not ControlAffineSystem.input_constraints
+
+    def input_limits(self, x: np.ndarray) -> InputLimits | None:
+        """The admissible commands at x as :class:`~sacclf_core.systems.inputs.InputLimits`, or None
+        for a system with the box only.
+
+        Raises:
+            ConfigError: ``input_constraints(x)`` is not an (r, m) matrix and r finite bounds.
+        """
+        got = self.input_constraints(x) if self.has_input_constraints() else None
+        if got is None:
+            return None
+        try:
+            A, b = got
+            A = np.array(A, dtype=np.float64, ndmin=2)
+            b = np.array(b, dtype=np.float64).reshape(-1)
+        except (TypeError, ValueError):
+            raise ConfigError(f"system {self.name!r}: input_constraints(x) must return (A, b) of real numbers, "
+                              f"got {got!r}") from None
+        if A.ndim != 2 or A.shape[1] != self.m or b.shape != (A.shape[0],):
+            raise ConfigError(f"system {self.name!r}: input_constraints(x) must return A of shape (r, {self.m}) and "
+                              f"b of shape (r,), got shapes {A.shape} and {b.shape}")
+        if not (np.all(np.isfinite(A)) and np.all(np.isfinite(b))):
+            raise ConfigError(f"system {self.name!r}: input_constraints(x) is not finite at x = "
+                              f"{np.round(np.asarray(x, dtype=np.float64), 6).tolist()}")
+        lo = np.asarray(self.action_low, dtype=np.float64)
+        hi = np.asarray(self.action_high, dtype=np.float64)
+        return InputLimits(lo, hi, A, b)
+
+    def saturate(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
+        """The admissible command an actuator applies for ``u`` at x: clipped to the box, and for a
+        system with input limits the closest command of box and rows (:meth:`InputLimits.project`)."""
+        lo = np.asarray(self.action_low, dtype=np.float64)
+        hi = np.asarray(self.action_high, dtype=np.float64)
+        u = np.clip(np.asarray(u, dtype=np.float64), lo, hi)
+        limits = self.input_limits(x) if self.has_input_constraints() else None
+        return u if limits is None else limits.project(u)
+
     def compiled_model(self) -> CompiledModel | None:
         """The compiled form of this system's nominal model, or None (the default) for none.
 
@@ -206,21 +302,23 @@ class ControlAffineSystem(ABC):
         return self.normalize_state(x)
 
     def linearize(self, *, h: float = 1e-6) -> Linearization:
-        """Linearise the nominal error dynamics at the desired state by central differences.
+        """Linearise the nominal error dynamics at the desired state and the trim input by central differences.
 
         The error dynamics are :math:`\\dot e = (\\partial e/\\partial x)(f + g u)`; ``A`` is
-        their derivative with respect to ``e`` (taken through :meth:`state_from_error`) and
-        :math:`B = (\\partial e/\\partial x)\\, g(x_d)`.
+        their derivative with respect to ``e`` at :math:`u = u_{eq}` (taken through
+        :meth:`state_from_error`) and :math:`B = (\\partial e/\\partial x)\\, g(x_d)`.
         """
         xd = self.x_desired
         k = self.k
+        u_eq = self.equilibrium_input()
+        drift = (lambda x: self.f(x) + self.g(x) @ u_eq) if self.has_trim() else self.f
         A = np.zeros((k, k))
         for j in range(k):
             de = np.zeros(k)
             de[j] = h
             xp, xm = self.state_from_error(de), self.state_from_error(-de)
-            edot_p = self.error_jacobian(xp) @ self.f(xp)
-            edot_m = self.error_jacobian(xm) @ self.f(xm)
+            edot_p = self.error_jacobian(xp) @ drift(xp)
+            edot_m = self.error_jacobian(xm) @ drift(xm)
             A[:, j] = (edot_p - edot_m) / (2 * h)
         B = self.error_jacobian(xd) @ self.g(xd)
         return Linearization(A=A, B=B)

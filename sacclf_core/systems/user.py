@@ -1,5 +1,5 @@
-"""Bring your own system: a short base class, the registry of systems from outside the package,
-and the checks that refuse an unusable model before anything is trained on it.
+"""Bring your own system: a short base class, and the registry of systems from outside the package,
+each checked (:func:`~sacclf_core.systems.checks.check_system`) before anything is trained on it.
 
 A user's plant is a subclass of :class:`System` that gives ``f(x)``, ``g(x)``, the actuator box, the
 desired state and an initial-state distribution; everything else has a default. It is named by its
@@ -20,8 +20,9 @@ from typing import Any, ClassVar
 
 import numpy as np
 
-from sacclf_core.errors import ClfDesignError, ConfigError
-from sacclf_core.systems.base import ControlAffineSystem, check_stabilisable
+from sacclf_core.errors import ConfigError
+from sacclf_core.systems.base import ControlAffineSystem
+from sacclf_core.systems.checks import SystemCheck, check_system
 
 
 class System(ControlAffineSystem):
@@ -36,7 +37,11 @@ class System(ControlAffineSystem):
     ``state_labels`` [``x1 .. xn``], ``action_labels`` [``u1 .. um``], ``lqr_Q``, ``lqr_R``,
     ``cost_Q``, ``cost_R`` [identity matrices], ``divergence_bound`` [20.0, on ``|x - x_d|``],
     ``default_dt`` [0.05 s], ``default_horizon`` [200 steps], ``kick_max`` [1.0, state units],
-    ``bias_presets`` [``("none",)``; a system with presets overrides :meth:`bias`].
+    ``bias_presets`` [``("none",)``; a system with presets overrides :meth:`bias`], ``u_eq``
+    [zero: the equilibrium command, m numbers or a method ``u_eq(self, x_d)``], ``cost_about_trim``
+    [True: the control cost is on u - u_eq]. Input limits beyond the box: a method
+    ``input_constraints(self, x)`` returning ``(A, b)``, the commands with A u <= b
+    (:mod:`sacclf_core.systems.inputs`).
     """
 
     desired_state: ClassVar[Sequence[float]]
@@ -80,9 +85,11 @@ class System(ControlAffineSystem):
         if not np.all(self.action_low < self.action_high):
             raise ConfigError(f"system {self.name!r}: action_low must be below action_high on every input, got "
                               f"{self.action_low.tolist()} and {self.action_high.tolist()}")
-        if not np.all((self.action_low <= 0.0) & (self.action_high >= 0.0)):
+        u_eq = self.equilibrium_input()
+        if not np.all((self.action_low <= u_eq) & (self.action_high >= u_eq)):
             raise ConfigError(f"system {self.name!r}: the actuator box [{self.action_low.tolist()}, "
-                              f"{self.action_high.tolist()}] must contain u = 0 (the command at x_d)")
+                              f"{self.action_high.tolist()}] must contain the equilibrium command u_eq = "
+                              f"{u_eq.tolist()} (the command at x_d)")
         self.lqr_Q = _matrix(self, "lqr_Q", self.lqr_Q, n)
         self.lqr_R = _matrix(self, "lqr_R", self.lqr_R, m)
         self.cost_Q = _matrix(self, "cost_Q", self.cost_Q, n)
@@ -321,76 +328,5 @@ def _register_gym_id(name: str) -> None:
                      disable_env_checker=False)
 
 
-# ===================================================================== checks
-#: largest |f(x_d)| (entrywise) accepted as an equilibrium, relative to 1 + |f| at the start states.
-EQUILIBRIUM_TOL = 1e-6
-
-
-def check_system(system: ControlAffineSystem, *, label: str | None = None) -> None:
-    """Refuse a system the CLF, the filter and training cannot use, before anything runs on it.
-
-    Checks, in order: the shapes of ``f``, ``g``, ``error`` and ``error_jacobian`` at x_d and at
-    a sampled initial state; finite values there; ``x_d`` an equilibrium of the uncontrolled
-    model (``f(x_d) = 0``, since the controller's command at x_d is 0) with ``e(x_d) = 0``; the
-    initial state's shape; a stabilisable linearisation ``(A, B)`` at x_d.
-
-    Raises:
-        ConfigError: the message names the system, the function and the fault.
-    """
-    who = f"system {label or system.name!r} ({_qualified(type(system))})"
-    n, m, k = system.n, system.m, system.k
-
-    def call(fun: str, *args: Any) -> np.ndarray:
-        try:
-            out = getattr(system, fun)(*args)
-        except Exception as e:
-            raise ConfigError(f"{who}: {fun}() raised {type(e).__name__}: {e}") from e
-        try:
-            return np.asarray(out, dtype=np.float64)
-        except (TypeError, ValueError):
-            raise ConfigError(f"{who}: {fun}() must return real numbers, got {out!r}") from None
-
-    def expect(fun: str, arr: np.ndarray, shape: tuple[int, ...], where: str) -> None:
-        if arr.shape != shape:
-            raise ConfigError(f"{who}: {fun}(x) must have shape {shape} (n = {n} states, m = {m} inputs), got "
-                              f"shape {arr.shape} at {where}")
-        if not np.all(np.isfinite(arr)):
-            raise ConfigError(f"{who}: {fun}(x) is not finite at {where}: {np.round(arr, 6).tolist()}")
-
-    xd = np.asarray(system.x_desired, dtype=np.float64)
-    if xd.shape != (n,) or not np.all(np.isfinite(xd)):
-        raise ConfigError(f"{who}: x_desired must be {n} finite numbers, got {xd.tolist()}")
-    x0 = call("sample_initial_state", np.random.default_rng(0))
-    if x0.shape != (n,) or not np.all(np.isfinite(x0)):
-        raise ConfigError(f"{who}: sample_initial_state(rng) must return {n} finite numbers, got shape "
-                          f"{x0.shape}: {np.round(x0, 6).tolist()}")
-    for where, x in ((f"x_d = {np.round(xd, 6).tolist()}", xd), (f"a sampled initial state {np.round(x0, 4).tolist()}",
-                                                                  x0)):
-        expect("f", call("f", x), (n,), where)
-        expect("g", call("g", x), (n, m), where)
-        expect("error", call("error", x), (k,), where)
-        expect("error_jacobian", call("error_jacobian", x), (k, n), where)
-    f_d = call("f", xd)
-    scale = 1.0 + float(np.max(np.abs(call("f", x0))))
-    if float(np.max(np.abs(f_d))) > EQUILIBRIUM_TOL * scale:
-        raise ConfigError(f"{who}: x_d = {np.round(xd, 6).tolist()} is not an equilibrium of f: f(x_d) = "
-                          f"{np.round(f_d, 6).tolist()}, must be 0 (the command at x_d is u = 0; shift the "
-                          f"trim input into f)")
-    e_d = call("error", xd)
-    if float(np.max(np.abs(e_d))) > 1e-9:
-        raise ConfigError(f"{who}: error(x_d) must be 0, got {np.round(e_d, 9).tolist()}")
-    try:
-        lin = system.linearize()
-    except Exception as e:
-        raise ConfigError(f"{who}: linearize() at x_d failed: {type(e).__name__}: {e}") from e
-    if not (np.all(np.isfinite(lin.A)) and np.all(np.isfinite(lin.B))):
-        raise ConfigError(f"{who}: linearize() at x_d is not finite: A = {lin.A.tolist()}, B = {lin.B.tolist()}")
-    try:
-        check_stabilisable(lin.A, lin.B)
-    except ClfDesignError as e:
-        raise ConfigError(f"{who}: linearize() at x_d is not stabilisable, no CLF can be designed: {e} "
-                          f"(A = {np.round(lin.A, 4).tolist()}, B = {np.round(lin.B, 4).tolist()})") from None
-
-
-__all__ = ["ENV_IDS", "REGISTRY", "System", "check_system", "gym_id", "is_import_path", "register_system",
-           "system_class"]
+__all__ = ["ENV_IDS", "REGISTRY", "System", "SystemCheck", "check_system", "gym_id", "is_import_path",
+           "register_system", "system_class"]
