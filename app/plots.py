@@ -275,7 +275,7 @@ class LivePlots:
                              "spanGaps": True},
                             {**_series("training episodes", "rgba(140,86,75,0.28)", width=1), "spanGaps": True},
                             _series("saturated LQR", "#2ca02c", dash=[8, 4]),
-                            _series("filter alone (u_RL = 0)", "#d62728", dash=[8, 4]),
+                            _series("filter alone (u_RL = u_eq)", "#d62728", dash=[8, 4]),
                             {**_series("other run", "#7f7f7f", width=1.5, dash=[2, 3]), "spanGaps": True}]
             if nct:
                 learn_series += [_series("optimum J*", "#000", dash=[2, 2]),
