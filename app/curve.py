@@ -24,6 +24,8 @@ import numpy as np
 LOG_SPREAD = 20.0
 #: training episodes above this multiple of their median are cut off (not fitted)
 OUTLIER_FACTOR = 5.0
+#: a log axis reaches this factor beyond its data at both ends
+LOG_PAD = 1.3
 
 
 @dataclass(frozen=True)
@@ -43,11 +45,13 @@ class CurveAxis:
             out.update(distr=3, log=10)
         return out
 
-    def label(self, base: str) -> str:
-        """``base`` with what the axis does to the data."""
-        notes = [note for note, on in (("log scale", self.log), ("diverged episodes cut off at the top", self.clipped))
-                 if on]
-        return base if not notes else f"{base} ({', '.join(notes)})"
+    def label(self, base: str, name: str) -> str:
+        """The y label: ``base``, or on a log axis the metric's ``name`` and that the axis is logarithmic."""
+        return f"{name}, log scale" if self.log else base
+
+    def episodes_label(self, base: str) -> str:
+        """The training episodes' series label ``base``, saying when diverged ones are cut off."""
+        return f"{base} (diverged: above the top)" if self.clipped else base
 
 
 def _finite(values: Any) -> np.ndarray:
@@ -66,12 +70,14 @@ def typical(values: Any, factor: float = OUTLIER_FACTOR) -> np.ndarray:
 
 def log_axis(values: Any) -> tuple[tuple[float, float], tuple[float, ...], tuple[str, ...]]:
     """Log-scale ticks for positive ``values``: 1, 2, 5 times powers of ten over up to 2 decades, 1
-    and 3 over up to 4, powers of ten beyond; the range is the ticks just outside the data."""
+    and 3 over up to 4, powers of ten beyond; the range is the ticks just outside the data widened
+    by :data:`LOG_PAD`."""
     v = _finite(values)
     v = v[v > 0]
     if not v.size:
         v = np.ones(1)
-    lo_e, hi_e = math.floor(math.log10(v.min())), math.ceil(math.log10(v.max()))
+    vmin, vmax = float(v.min()) / LOG_PAD, float(v.max()) * LOG_PAD  # no line on the chart's edge
+    lo_e, hi_e = math.floor(math.log10(vmin)), math.ceil(math.log10(vmax))
     hi_e = max(hi_e, lo_e + 1)
     decades = hi_e - lo_e
     mults = (1.0, 2.0, 5.0) if decades <= 2 else (1.0, 3.0) if decades <= 4 else (1.0,)
@@ -80,8 +86,8 @@ def log_axis(values: Any) -> tuple[tuple[float, float], tuple[float, ...], tuple
     cand = sorted({float(f"{m * 10.0 ** e:.12g}") for e in range(lo_e, hi_e + 1) if (e - lo_e) % every == 0
                    for m in mults})
     eps = 1e-9
-    lo = max((c for c in cand if c <= v.min() * (1 + eps)), default=cand[0])
-    hi = min((c for c in cand if c >= v.max() * (1 - eps)), default=cand[-1])
+    lo = max((c for c in cand if c <= vmin * (1 + eps)), default=cand[0])
+    hi = min((c for c in cand if c >= vmax * (1 - eps)), default=cand[-1])
     pos = tuple(c for c in cand if lo <= c <= hi)
     if len(pos) < 3:  # keep three labels at least
         pos = tuple(cand[max(0, cand.index(lo) - 1):cand.index(hi) + 2])

@@ -24,12 +24,13 @@ import numpy as np
 log = logging.getLogger(__name__)
 
 #: the metric the learning curve draws, per environment (see the module docstring).
-METRIC_LABEL = {"satellite": "state cost J = ∫ (|q_v|² + |ω|²) dt", "nct": "total cost J_total = ∫ (x'x + u²) dt"}
+METRIC_LABEL = {"satellite": "state cost J = ∫ (|q_v|² + |ω|²) dt", "nct": "J_total = ∫ (x'x + u²) dt"}
 
 
 def metric_label(env: str) -> str:
-    """The learning curve's y label for ``env``: any system but the satellite draws the total cost."""
-    return METRIC_LABEL.get(env, "total cost J_total = ∫ (r_e(x) + u'Ru) dt")
+    """The learning curve's y label for ``env``: any system but the satellite draws the total cost
+    J_total (state + control; :mod:`sacclf_core.costs`)."""
+    return METRIC_LABEL.get(env, "J_total = ∫ (r_e(x) + u'Ru) dt")
 
 
 def metric_name(env: str) -> str:

@@ -262,7 +262,6 @@ class LivePlots:
         self._m, self._u_unit, self._env = m, u_unit, env
         self._episode_s = float(episode_s)
         self._n_state = 0 if state_labels is None else len(state_labels)
-        self._overlay_label: str | None = None
         gui = self.server.gui
         empty2 = (np.zeros(1), np.full(1, np.nan))
         common = {"height": 200}
@@ -375,6 +374,15 @@ class LivePlots:
         h.scales = {"x": {"time": False, "range": (0.0, x_max)}, "y": {"range": y[0]}, **scales}
         h.axes = tuple(axes)
 
+    def _relabel(self, name: str, labels: dict[int, str]) -> None:
+        """Give chart ``name``'s series these labels (by index), re-sending the series only on a change."""
+        series = list(self.handles[name].series)
+        if all(series[i].get("label") == label for i, label in labels.items()):
+            return
+        for i, label in labels.items():
+            series[i] = {**series[i], "label": label}
+        self.handles[name].series = tuple(series)
+
     @staticmethod
     def _episode_markers(markers: list[Any], steps: np.ndarray, t: np.ndarray) -> tuple[Any, ...]:
         """Markers inside the current episode, at their episode time."""
@@ -432,10 +440,11 @@ class LivePlots:
                 cost_markers.append((float(ep[i]) if i < len(ep) else float(ep[-1]) + 1.0, mk.kind, mk.label))
             rate_ticks = ((0.0, 1.0), (0.0, 0.25, 0.5, 0.75, 1.0), ("0%", "25%", "50%", "75%", "100%"))
             axis = curve_axis((), cost, fit_episodes=True)  # diverged episodes cut off (app.curve)
+            self._relabel("cost", {1: axis.episodes_label("state cost J")})
             self.handles["cost"].data = (ep, for_log(cost, axis), np.asarray(history.violation_rate, dtype=np.float32))
             self._set_layout("cost", axis.ticks, ("viol. rate", rate_ticks, "rate"), tuple(cost_markers),
                              {"rate": {"range": (0.0, 1.0)}, "y": axis.scale()}, x_max=_round_up(float(ep[-1]) + 1.0),
-                             y_label=axis.label(self._y_labels["cost"]))
+                             y_label=axis.label(self._y_labels["cost"], "state cost J"))
         if learning is not None and self.handles:
             key = (learning.version, history.version)
             if self._sent.get("learn") != key and (learning.eval_steps or history.episode or learning.overlay_steps):
@@ -461,15 +470,14 @@ class LivePlots:
                          ("÷ √V", nice_axis(right if right.size else np.zeros(1), ticks=3), "size"), ep_markers, {})
 
     def _push_learning(self, lv: LearningView, history: EpisodeHistory) -> None:
+        from app.learning import metric_name
+
         chart = learning_chart(lv, history)  # the series and the y axis (app.curve)
         self.handles["learn"].data = tuple(np.asarray(c, dtype=np.float32) for c in chart.data)
         axis, right, scales = chart.axis, chart.right, chart.scales
         x = chart.data[0]
         marks = tuple((float(mk.step), mk.kind, mk.label) for mk in lv.markers)
-        if lv.overlay_label != self._overlay_label:
-            self._overlay_label = lv.overlay_label
-            series = list(self.handles["learn"].series)
-            series[5] = {**series[5], "label": f"run {lv.overlay_label}" if lv.overlay_label else "other run (none)"}
-            self.handles["learn"].series = tuple(series)
+        self._relabel("learn", {2: axis.episodes_label("training episodes"),
+                                5: f"run {lv.overlay_label}" if lv.overlay_label else "other run (none)"})
         self._set_layout("learn", axis.ticks, right, marks, scales, x_max=_round_up(float(x[-1])),
-                         y_label=axis.label(self._y_labels["learn"]))
+                         y_label=axis.label(self._y_labels["learn"], metric_name(lv.env)))

@@ -42,7 +42,8 @@ def test_diverged_episodes_are_cut_off_and_the_lines_fill_the_axis() -> None:
     lo, hi = axis.ticks[0]
     assert 60.0 <= hi <= 100.0  # the filter-alone line fits, the 10,000s do not stretch the axis
     assert _share((lo, hi), 25.0, False) > 0.2  # LQR well off the bottom
-    assert "diverged episodes cut off at the top" in axis.label("total cost J_total")
+    assert axis.episodes_label("training episodes") == "training episodes (diverged: above the top)"
+    assert axis.label("J_total = ...", "J_total") == "J_total = ..."
     assert chart.scales["y"] == {"range": (lo, hi)}
 
 
@@ -58,7 +59,7 @@ def test_lines_spread_over_decades_take_a_log_axis() -> None:
     for v in (25.0, 251.9, 6000.0):
         assert 0.0 <= _share((lo, hi), v, True) <= 1.0
     assert _share((lo, hi), 251.9, True) - _share((lo, hi), 25.0, True) > 0.2  # apart, not flattened
-    assert "log scale" in axis.label("J_total")
+    assert axis.label("J_total = ∫ (r_e(x) + u'Ru) dt", "J_total") == "J_total, log scale"
 
 
 def test_before_the_first_evaluation_the_typical_episodes_decide_the_axis() -> None:
@@ -73,7 +74,7 @@ def test_a_healthy_run_keeps_its_linear_axis_over_every_line() -> None:
     axis = curve_axis([0.9, 0.6, 0.55, 0.54, 1.73], [2.1, 1.4, 1.1, 0.8, 0.7], fit_episodes=False)
     assert not axis.log and not axis.clipped
     assert axis.ticks[0][0] == 0.0 and axis.ticks[0][1] >= 1.73
-    assert axis.label("state cost J") == "state cost J"
+    assert axis.episodes_label("state cost J") == "state cost J"
 
 
 @pytest.mark.parametrize("values", [[25.0, 6000.0], [0.003, 0.5], [1.0, 1e9], [12.0, 13.0]])
@@ -98,10 +99,11 @@ def test_the_charts_get_the_axis_on_a_real_server() -> None:
                           refs={"lqr": 251.9, "filter_alone": 6000.0}, version=1)
         plots.update(EpisodeTrace(), history, lv)
         learn = plots.handles["learn"]
-        assert learn.scales["y"]["distr"] == 3 and "log scale" in learn.axes[1]["label"]
+        assert learn.scales["y"]["distr"] == 3 and learn.axes[1]["label"] == "J_total, log scale"
+        assert learn.series[2]["label"] == "training episodes (diverged: above the top)"
         assert np.isfinite(np.asarray(learn.data[3])).all()  # the LQR line is drawn
         cost = plots.handles["cost"]
-        assert "diverged episodes cut off at the top" in cost.axes[1]["label"]
-        assert cost.scales["y"]["range"][1] < 1000.0
+        assert cost.series[1]["label"] == "state cost J (diverged: above the top)"
+        assert cost.scales["y"]["range"][1] < 1000.0 and "distr" not in cost.scales["y"]
     finally:
         server.stop()
