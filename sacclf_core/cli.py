@@ -1,4 +1,4 @@
-"""The ``sacclf`` command line: ``sacclf simulate | train | evaluate | study | sweep | bench``.
+"""The ``sacclf`` command line: ``sacclf simulate | check | train | evaluate | study | sweep | bench``.
 
 Each subcommand lives in its own module under :mod:`sacclf_core.commands` with two functions,
 ``register(subparsers)`` and ``run(args) -> int``; heavy imports (torch, stable-baselines3)
@@ -19,6 +19,7 @@ from sacclf_core.errors import SacClfError
 #: subcommand name -> module; the order is the order of ``sacclf --help``.
 COMMANDS = {
     "simulate": "sacclf_core.commands.simulate",
+    "check": "sacclf_core.commands.check",
     "train": "sacclf_core.commands.train",
     "evaluate": "sacclf_core.commands.evaluate",
     "study": "sacclf_core.commands.study",

@@ -11,6 +11,7 @@ Layout of a run directory::
     checkpoints/step_<S>/ model.zip (SB3), filter.json (k_eta, u_prev, params), runner.json, replay_buffer.pkl,
                           resume_state.pkl (random streams, SB3 counters, the pending step; see resume_state)
     checkpoints/latest.json   which checkpoint is the newest complete one
+    certificate.json      the certified region at the run's (last) start (sacclf_core.certify; SAC-CLF runs)
     summary.json          final evaluation and counters
 """
 
@@ -28,12 +29,19 @@ import time
 from pathlib import Path
 from typing import Any
 
-from sacclf_core.errors import ConfigError
+import numpy as np
+
+from sacclf_core.certify import certify, start_states
+from sacclf_core.errors import ConfigError, SacClfError
 from sacclf_core.telemetry import EpisodeRecord, StepRecord
 
 log = logging.getLogger(__name__)
 
 KEEP_CHECKPOINTS = 3
+#: the certificate a run computes at its start (:func:`record_certificate`): whether the start
+#: states lie in the certified region, on a budget (the level it certifies stays sound; ``sacclf
+#: check`` searches further, and for the eta0 that holds every start)
+START_CERTIFICATE = {"starts": 200, "resolution": 1 / 32, "max_cells": 300, "samples": 0, "eta_search": False}
 
 _UNSAFE = re.compile(r"[^A-Za-z0-9._-]+")
 
@@ -276,3 +284,33 @@ def prune_checkpoints(ckpt_root: Path, keep_dir: Path) -> None:
     for p in dirs:
         if p != keep_dir:
             (p / "replay_buffer.pkl").unlink(missing_ok=True)
+
+
+def record_certificate(runner: Any) -> dict[str, Any]:
+    """Certify the region of a SAC-CLF run at its start, up to its start states' largest V
+    (:data:`START_CERTIFICATE`), write ``certificate.json``, and log a warning when start states
+    lie outside it. Returns the start event's ``certificate`` entry (empty for plain SAC); a
+    certificate that cannot be computed is logged, never raised.
+    """
+    cfg = runner.config
+    if not cfg.use_filter:
+        return {}
+    try:
+        system, clf = runner.system, runner.clf
+        starts = int(START_CERTIFICATE["starts"])
+        v_max = max(clf.V(system.error(x)) for x in start_states(system, starts))
+        cert = certify(system, clf, runner.filter.params, dt=runner.filter.dt, c_limit=max(v_max, 1e-12),
+                       **START_CERTIFICATE)  # type: ignore[arg-type]
+    except (SacClfError, ValueError, ArithmeticError, np.linalg.LinAlgError) as e:
+        log.warning("the certified region was not computed: %s: %s", type(e).__name__, e)
+        return {"certificate": {"error": f"{type(e).__name__}: {e}"}}
+    write_json_atomic(runner.out_dir / "certificate.json", cert.to_dict())
+    if not cert.all_inside:
+        budget = " (the search stopped at its budget: sacclf check searches further)" \
+            if cert.stopped_by in ("max_cells", "resolution") else ""
+        log.warning("%.1f%% of the start states lie outside the certified region V(e) <= %.4g of the %s condition "
+                    "at eta0 = %g%s: the filter's guarantee does not cover them without slack; "
+                    "sacclf check --env %s prints the eta0 that holds every start and what to change",
+                    100.0 * (1.0 - cert.share_inside), cert.c_star, cert.condition, cert.eta0, budget, cfg.env.name)
+    return {"certificate": {k: cert.to_dict()[k] for k in ("condition", "eta0", "c_star", "c_limit", "share_inside",
+                                                           "stopped_by", "time_s")}}

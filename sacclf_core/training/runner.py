@@ -37,6 +37,7 @@ from sacclf_core.training.record import (
     load_config_dict,
     prepare_run_dir,
     read_episodes_csv,
+    record_certificate,
     truncate_after,
     write_json_atomic,
 )
@@ -407,12 +408,12 @@ class Runner:
 
     def _run(self) -> RunSummary:
         cfg = self.config
-        self._t_start = time.monotonic()
         self._train_ident = threading.get_ident()
         self.record.event("resume_run" if self._resumed_from else "start", self._step,
                           total_steps=cfg.total_steps, use_filter=cfg.use_filter, store_action=cfg.store_action,
                           checkpoint=str(self._resumed_from) if self._resumed_from else None,
-                          **save_restore.resume_event_data(self))
+                          **save_restore.resume_event_data(self), **record_certificate(self))
+        self._t_start = time.monotonic()  # after the certificate: the run's time is training's
         try:
             remaining = cfg.total_steps - self.model.num_timesteps
             if remaining > 0 and not self._stop.is_set():
