@@ -6,11 +6,16 @@ from __future__ import annotations
 
 import json
 import math
+import os
+import signal
+import subprocess
+import sys
+import urllib.request
 from pathlib import Path
 
 import numpy as np
 import pytest
-from _support import TINY
+from _support import TINY, free_port, read_dashboard_url, wait_until
 
 from examples.pvtol import ARM, CONE, DAMPING, F2_MAX, GRAVITY, INERTIA, MASS, PVTOL
 from sacclf_core import design_clf
@@ -18,6 +23,7 @@ from sacclf_core.cli import main
 from sacclf_core.systems import check_system
 
 HOVER = np.array([0.0, MASS * GRAVITY])
+ROOT = Path(__file__).resolve().parent.parent
 
 
 def _update(t: float, x: np.ndarray, u: np.ndarray, params: dict) -> np.ndarray:
@@ -85,3 +91,35 @@ def test_a_short_training_run_from_the_command_line_keeps_the_thrust_limits(tmp_
     assert all(plant.input_limits(np.array(s["x"])).admits(np.array(s["u"])) for s in steps)
     # physical thrusts: F2 carries the weight near hover (no shifted units in the record)
     assert 0.5 * MASS * GRAVITY < float(np.median(U[:, 1])) < 1.5 * MASS * GRAVITY
+
+
+def test_the_dashboard_serves_the_pvtol_and_trains_it(tmp_path: Path) -> None:
+    """``python -m app --env examples.pvtol:PVTOL``: the page is served, the run trains through its
+    first episode with no fallback, and Ctrl-C stops it with a checkpoint and status 0."""
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(ROOT), os.environ.get("PYTHONPATH", "")]),
+           "OMP_NUM_THREADS": "1"}
+    runs = tmp_path / "runs"
+    proc = subprocess.Popen([sys.executable, "-m", "app", "--env", "examples.pvtol:PVTOL", "--port", str(free_port()),
+                             "--runs-dir", str(runs), "--steps", "2000"], cwd=tmp_path, env=env, text=True,
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, start_new_session=True)
+    lines: list[str] = []
+    try:
+        url = read_dashboard_url(proc, lines, timeout=240)
+        with urllib.request.urlopen(url, timeout=30) as page:
+            assert page.status == 200 and b"<html" in page.read(2000).lower()
+
+        def episodes() -> int:
+            csvs = list(runs.glob("*/episodes.csv"))
+            return len(csvs[0].read_text().splitlines()) - 1 if csvs else 0
+
+        assert wait_until(lambda: episodes() >= 1, timeout=300, period=1.0), "".join(lines)
+    finally:
+        proc.send_signal(signal.SIGINT)
+        out, _ = proc.communicate(timeout=180)
+    assert proc.returncode == 0, "".join(lines) + out
+    (run,) = runs.iterdir()
+    assert json.loads((run / "config.json").read_text())["env"]["name"] == "examples.pvtol:PVTOL"
+    events = [json.loads(line) for line in (run / "events.jsonl").read_text().splitlines()]
+    assert [e for e in events if e["event"] == "checkpoint"]
+    assert not [e for e in events if e["event"] in ("filter_fallback", "error")]
+

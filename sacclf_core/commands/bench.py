@@ -1,4 +1,4 @@
-"""``sacclf bench filter|train|train_vec|dashboard|sweep|sampled|learning|eval|mismatch``: run a benchmark script.
+"""``sacclf bench filter|train|train_vec|dashboard|sweep|sampled|learning|eval|mismatch|polytope``: run a benchmark.
 
 The scripts live in ``benchmarks/`` at the top of the repository (beside ``sacclf_core/``); each
 writes its table to ``benchmarks/results/<name>.md``. Options after the benchmark's name go to
@@ -32,6 +32,7 @@ BENCHMARKS: dict[str, str] = {
     "learning": "learning_bench.py",
     "eval": "eval_bench.py",
     "mismatch": "mismatch_bench.py",
+    "polytope": "polytope_bench.py",
 }
 
 
@@ -45,8 +46,8 @@ def benchmarks_dir() -> Path:
 def register(subparsers: Any) -> None:
     p = subparsers.add_parser(
         "bench",
-        help="run a benchmark (filter, train, train_vec, dashboard, sweep, sampled, learning, eval, mismatch) and "
-             "write benchmarks/results/<name>.md",
+        help="run a benchmark (filter, train, train_vec, dashboard, sweep, sampled, learning, eval, mismatch, "
+             "polytope) and write benchmarks/results/<name>.md",
         description="Run one of the benchmark scripts under benchmarks/; options after the name go to the script.",
     )
     p.add_argument("name", choices=sorted(BENCHMARKS), help="which benchmark")

@@ -27,7 +27,8 @@ POLYTOPE_NOTE = (
     "the compiled kernel; every command it returns meets the box and the rows (to 1e-9 of their scale). Measured "
     "on examples/pvtol.py: {cost} (docs/safety-filter.md#input-limits-beyond-the-box)")
 #: the measured cost per filter step that :data:`POLYTOPE_NOTE` quotes
-POLYTOPE_COST = "about 1 ms per filter step, 3x the box-only Python path"
+POLYTOPE_COST = ("1.8 ms per sampled filter step with random proposals, 2x the box-only Python path's 0.9 ms; "
+                 "0.5 ms with LQR's, 1.35x")
 
 
 @dataclass(frozen=True)

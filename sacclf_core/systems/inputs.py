@@ -186,70 +186,76 @@ def _enumerated_qp(limits: InputLimits, P: np.ndarray, q: np.ndarray) -> np.ndar
     return out
 
 
-def _enumerate_rows(P, q, C, d, tol, out):  # pragma: no cover - numba
-    """:func:`_enumerated_qp`'s search in plain loops: every set of k <= m of the R constraints (in
-    lexicographic order), its KKT system [P C_S'; C_S 0] solved by Gaussian elimination with partial
-    pivoting (a pivot below 1e-12 of the system's largest entry: dependent rows, skipped), the
-    feasible candidate of least objective into ``out``. Returns whether there was one."""
-    m, R = q.shape[0], C.shape[0]
-    n_max = 2 * m
-    K = np.empty((n_max, n_max + 1))
-    idx = np.empty(m, dtype=np.int64)
-    u = np.empty(m)
-    best = np.inf
-    found = False
-    big = 0.0
+def _kkt_rows(P, q, C, d, idx, k, K):  # pragma: no cover - numba
+    """Write the KKT system [P C_S'; C_S 0 | -q; d_S] of the constraints ``idx[:k]`` into ``K``;
+    return its largest entry (the scale of :func:`_eliminate_rows`' pivot test)."""
+    m = q.shape[0]
+    n = m + k
+    scale = 0.0
+    for i in range(n):
+        for j in range(n + 1):
+            K[i, j] = 0.0
     for i in range(m):
         for j in range(m):
-            big = max(big, abs(P[i, j]))
+            K[i, j] = P[i, j]
+            scale = max(scale, abs(P[i, j]))
+        K[i, n] = -q[i]
+    for a in range(k):
+        for j in range(m):
+            K[m + a, j] = C[idx[a], j]
+            K[j, m + a] = C[idx[a], j]
+            scale = max(scale, abs(C[idx[a], j]))
+        K[m + a, n] = d[idx[a]]
+    return scale
+
+
+def _eliminate_rows(K, n, scale):  # pragma: no cover - numba
+    """Solve the n x n system in ``K`` (its last column the right-hand side, overwritten by the
+    solution) by Gaussian elimination with partial pivoting; False when a pivot is below 1e-12 of
+    ``scale`` (dependent constraints: no unique point)."""
+    for c in range(n):
+        p = c
+        for r in range(c + 1, n):
+            if abs(K[r, c]) > abs(K[p, c]):
+                p = r
+        if abs(K[p, c]) <= 1e-12 * scale:
+            return False
+        if p != c:
+            for j in range(n + 1):
+                K[c, j], K[p, j] = K[p, j], K[c, j]
+        for r in range(c + 1, n):
+            f = K[r, c] / K[c, c]
+            for j in range(c, n + 1):
+                K[r, j] -= f * K[c, j]
+    for c in range(n - 1, -1, -1):
+        s = K[c, n]
+        for j in range(c + 1, n):
+            s -= K[c, j] * K[j, n]
+        K[c, n] = s / K[c, c]
+    return True
+
+
+def _enumerate_rows(P, q, C, d, tol, out):  # pragma: no cover - numba
+    """:func:`_enumerated_qp`'s search in plain loops: every set of k <= m of the R constraints (in
+    lexicographic order), its KKT system solved (:func:`_kkt_rows`, :func:`_eliminate_rows`; sets
+    of dependent constraints skipped), the feasible candidate of least objective into ``out``.
+    Returns whether there was one."""
+    m, R = q.shape[0], C.shape[0]
+    K = np.empty((2 * m, 2 * m + 1))
+    idx = np.empty(m, dtype=np.int64)
+    best = np.inf
+    found = False
     for k in range(m + 1):
         for i in range(k):
             idx[i] = i
         while True:
             n = m + k
-            for i in range(n):
-                for j in range(n + 1):
-                    K[i, j] = 0.0
-            for i in range(m):
-                for j in range(m):
-                    K[i, j] = P[i, j]
-                K[i, n] = -q[i]
-            scale = big
-            for a in range(k):
-                for j in range(m):
-                    K[m + a, j] = C[idx[a], j]
-                    K[j, m + a] = C[idx[a], j]
-                    scale = max(scale, abs(C[idx[a], j]))
-                K[m + a, n] = d[idx[a]]
-            ok = True
-            for c in range(n):  # elimination with partial pivoting
-                p = c
-                for r in range(c + 1, n):
-                    if abs(K[r, c]) > abs(K[p, c]):
-                        p = r
-                if abs(K[p, c]) <= 1e-12 * scale:
-                    ok = False
-                    break
-                if p != c:
-                    for j in range(n + 1):
-                        K[c, j], K[p, j] = K[p, j], K[c, j]
-                for r in range(c + 1, n):
-                    f = K[r, c] / K[c, c]
-                    for j in range(c, n + 1):
-                        K[r, j] -= f * K[c, j]
-            if ok:
-                for c in range(n - 1, -1, -1):  # back substitution
-                    s = K[c, n]
-                    for j in range(c + 1, n):
-                        s -= K[c, j] * K[j, n]
-                    K[c, n] = s / K[c, c]
-                for i in range(m):
-                    u[i] = K[i, n]
+            if _eliminate(K, n, _kkt(P, q, C, d, idx, k, K)):
                 feasible = True
                 for r in range(R):
                     s = -d[r]
                     for j in range(m):
-                        s += C[r, j] * u[j]
+                        s += C[r, j] * K[j, n]
                     if s > tol[r]:
                         feasible = False
                         break
@@ -258,13 +264,13 @@ def _enumerate_rows(P, q, C, d, tol, out):  # pragma: no cover - numba
                     for i in range(m):
                         s = q[i]
                         for j in range(m):
-                            s += 0.5 * P[i, j] * u[j]
-                        obj += u[i] * s
+                            s += 0.5 * P[i, j] * K[j, n]
+                        obj += K[i, n] * s
                     if obj < best:
                         best = obj
                         found = True
                         for i in range(m):
-                            out[i] = u[i]
+                            out[i] = K[i, n]
             if k == 0:  # the next set of k indices, or the next k
                 break
             i = k - 1
@@ -281,9 +287,11 @@ def _enumerate_rows(P, q, C, d, tol, out):  # pragma: no cover - numba
 try:
     import numba
 
+    _kkt = numba.njit(cache=True, nogil=True)(_kkt_rows)
+    _eliminate = numba.njit(cache=True, nogil=True)(_eliminate_rows)
     _enumerate = numba.njit(cache=True, nogil=True)(_enumerate_rows)
 except ImportError:  # pragma: no cover - numba is a dependency; plain Python keeps a broken install usable
-    _enumerate = _enumerate_rows
+    _kkt, _eliminate, _enumerate = _kkt_rows, _eliminate_rows, _enumerate_rows
 
 
 def _proxsuite_qp(limits: InputLimits, P: np.ndarray, q: np.ndarray, tol: float = 1e-12) -> np.ndarray:

@@ -4,7 +4,8 @@ With ``learn.filter_aware`` the observation ends with the filter's CLF condition
 the normalised action, and the critics of :class:`FilterAwarePolicy` evaluate :math:`Q(s, \Pi_s(a))
 - c_p \lVert a - \Pi_s(a) \rVert` at the action's projection on it (:func:`project`, a numba kernel
 with a numpy reference; the backward pass is the implicit derivative). The environment's exact
-filter stays the safety guarantee. The maths: docs/design-notes.md#sacclf_core.training.projection.
+filter stays the safety guarantee (the projection knows the box, not a system's input limits beyond
+it, which that filter applies). The maths: docs/design-notes.md#sacclf_core.training.projection.
 """
 
 from __future__ import annotations
