@@ -140,6 +140,8 @@ class RunFiles:
     kicks: list[dict[str, Any]] = field(default_factory=list)
     eval_cpu_seconds: float = 0.0
     eval_seconds: float = 0.0
+    #: episodes of the latest evaluation (from the shared start states), None before the first
+    eval_episodes: int | None = None
     version: int = 0
 
     def __post_init__(self) -> None:
@@ -156,6 +158,7 @@ class RunFiles:
             self.eval_steps.append(float(rec["step"]))
             self.eval_values.append(curve_metric(self.env, rec))
             self.eval_cpu_seconds += float(rec.get("eval_cpu_seconds") or 0.0)
+            self.eval_episodes = int(rec["episodes"]) if rec.get("episodes") else self.eval_episodes
             self.eval_seconds += float(rec.get("eval_seconds") or 0.0)
             changed = True
         if events:
@@ -170,12 +173,62 @@ class RunFiles:
             self.version += 1
         return changed
 
+    def certificate(self) -> dict[str, Any] | None:
+        """The run's ``certificate.json`` (:mod:`sacclf_core.certify`, written at a SAC-CLF run's
+        start), if the run wrote one with a finite level ``c_star``."""
+        try:
+            cert = json.loads((self.run_dir / "certificate.json").read_text())
+            level = float(cert["c_star"])
+        except (OSError, json.JSONDecodeError, TypeError, ValueError, KeyError):
+            return None
+        return cert if isinstance(cert, dict) and math.isfinite(level) else None
+
+    def certified_level(self) -> float | None:
+        """The certified level c* of the run's ``certificate.json``, if the run wrote one."""
+        cert = self.certificate()
+        return None if cert is None else float(cert["c_star"])
+
     def references(self) -> dict[str, Any] | None:
         """The run's ``references.json`` (written by :func:`write_references`), if any."""
         try:
             return json.loads((self.run_dir / "references.json").read_text())
         except (OSError, json.JSONDecodeError):
             return None
+
+
+def learning_rows(env: str, values: list[float], files: RunFiles, refs: dict[str, Any] | None,
+                  below: tuple[int, float] | None) -> list[tuple[str, str]]:
+    """The status panel's rows about the learning curve: the evaluations (how many, of how many
+    episodes each, the last value, their time), the reference lines and when the curve first fell
+    below the filter-alone line; every number in the curve's metric (J or J_total), named."""
+    name = metric_name(env)
+    n = len(values)
+    each = f" of {files.eval_episodes} episodes" if files.eval_episodes else ""
+    rows = [("evaluations", "none yet" if n == 0 else f"{n}{each}, last {name} {values[-1]:.3g}"
+             + (f" ({files.eval_seconds:.1f} s in all)" if files.eval_seconds else ""))]
+    if refs:
+        text = f"{name}: LQR {refs['lqr']:.3g}, filter alone {refs['filter_alone']:.3g}"
+        if refs.get("J_star") is not None:
+            text += f", J* {refs['J_star']:.3g}"
+        rows.append(("references", text + (f" ({refs['episodes']} episodes)" if refs.get("episodes") else "")))
+    rows.append(("below filter alone", "not yet" if below is None else f"step {below[0]:,}, {below[1]:.0f} s in"))
+    return rows
+
+
+def certificate_row(cert: dict[str, Any] | None) -> tuple[str, str] | None:
+    """The status panel's "certified region" row of a run's certificate: the level c*, the
+    condition and eta0 it holds for, and the share of the start states inside (None: no certificate)."""
+    if not cert:
+        return None
+    try:
+        level, share, starts = float(cert["c_star"]), float(cert["share_inside"]), int(cert["starts"])
+    except (KeyError, TypeError, ValueError):
+        return None
+    text = (f"V(e) ≤ c* = {level:.3g} ({cert.get('condition', '?')}, eta0 {cert.get('eta0', '?')}): "
+            f"{share:.0%} of {starts} starts inside")
+    if share < 1.0:
+        text += " — the rest need slack (sacclf check)"
+    return ("certified region", text)
 
 
 def run_env(run_dir: Path) -> str | None:
@@ -355,5 +408,6 @@ def _tick_label(p: float, step: float) -> str:
     return f"{p:.{decimals}f}"
 
 
-__all__ = ["METRIC_LABEL", "Ghost", "Marker", "RunFiles", "curve_metric", "eval_seed", "list_runs", "marker_of_event",
-           "metric_label", "metric_name", "nice_axis", "reference_costs", "run_env", "write_references"]
+__all__ = ["METRIC_LABEL", "Ghost", "Marker", "RunFiles", "certificate_row", "curve_metric", "eval_seed",
+           "learning_rows", "list_runs", "marker_of_event", "metric_label", "metric_name", "nice_axis",
+           "reference_costs", "run_env", "write_references"]

@@ -1,8 +1,9 @@
 """The 3-D scene: the satellite at the training environment's attitude, or a phase plane.
 
 The satellite view draws the bus, panels and body axes at the latest attitude over the faint target
-frame (geometry from ``static/satellite.json``); NCT and any other two-state system get the phase
-plane with the episode's trajectory and the CLF level set; larger systems have no scene. The
+frame (geometry from ``static/satellite.json``); NCT and every other system get the phase plane,
+seen from above, with the episode's trajectory and the CLF level set: NCT in its two states, any
+other system in two of its states with the level set's shadow (:mod:`app.plane`). The
 optional ghost is the plant flown by saturated LQR (:class:`app.learning.Ghost`). Quaternions are
 stored scalar last and converted for viser by :func:`to_wxyz`. More: docs/design-notes.md#app.scene.
 """
@@ -26,11 +27,16 @@ SATELLITE_NODE = "/satellite"
 GHOST_NODE = "/ghost/satellite"
 TRAJECTORY_NODE = "/phase/trajectory"
 GHOST_TRAJECTORY_NODE = "/phase/ghost_trajectory"
+#: the certified region's outline on the phase plane (dashed)
+REGION_NODE = "/phase/region"
 #: where the ghost satellite sits, scene units: above the training one as the default camera sees it
 GHOST_OFFSET = (-0.8, 1.05, 2.7)
 #: the default camera (position, look-at), and the one that frames both satellites when the ghost is on
 CAMERA = ((3.2, -4.2, 2.6), (0.0, 0.0, 0.0))
 CAMERA_WITH_GHOST = ((4.0, -5.2, 5.2), (-0.4, 0.5, 1.35))
+#: the phase plane's camera: from above, far enough that the axes and their labels fit a 330 px wide
+#: canvas (the middle of a 1280 px window between the two panels)
+PLANE_CAMERA = ((0.0, -0.6, 12.5), (0.0, 0.0, 0.0))
 _PHASE_SCALE = 1.0  # scene units per state unit on the phase plane
 
 
@@ -107,7 +113,8 @@ class Scene:
         self.view = "satellite"
         self._center = np.zeros(2)
         self._scale = np.ones(2)
-        self._P = np.eye(2)
+        self._states = (0, 1)
+        self._P: np.ndarray | None = np.eye(2)
         self._v0 = float("nan")
         self.ghost_on = False
         scene = server.scene
@@ -150,45 +157,65 @@ class Scene:
     def _build_phase_plane(self, scene: viser.SceneApi) -> None:
         self.phase = scene.add_frame("/phase", show_axes=False, visible=False)
         axes = np.array([[[-3, 0, 0], [3, 0, 0]], [[0, -3, 0], [0, 3, 0]]], dtype=np.float32) * _PHASE_SCALE
-        scene.add_line_segments("/phase/axes", axes, (150, 150, 150), thickness=0.01)
+        px = {"thickness_units": "screen"}  # seen from above at any distance: line widths in pixels
+        scene.add_line_segments("/phase/axes", axes, (150, 150, 150), thickness=1.5, **px)
         self._axis_labels(("x1", "x2"))
         self.no_model = scene.add_label("/no_model", "", position=(0.0, 0.0, 0.0), visible=False)
         self.level_set = scene.add_line_segments("/phase/level_set", polyline_segments(ellipse_points(np.eye(2), 1.0)),
-                                                 (230, 120, 30), thickness=0.02)
+                                                 (230, 120, 30), thickness=2.5, **px)
         self.level_label = scene.add_label("/phase/level_label", "V(e) = V0", position=(1.0, 0.0, 0.0))
+        self.caption = scene.add_label("/phase/caption", "", position=(0.0, 3.4 * _PHASE_SCALE, 0.0),
+                                       anchor="bottom-center")
+        self.region = scene.add_line_segments(REGION_NODE, polyline_segments(ellipse_points(np.eye(2), 1.0))[::2],
+                                              (120, 60, 170), thickness=2.0, visible=False, **px)
+        self.region_label = scene.add_label(f"{REGION_NODE}_label", "certified V(e) ≤ c*", position=(0.0, 0.0, 0.0),
+                                            anchor="bottom-center", visible=False)
         self.trajectory = scene.add_line_segments(TRAJECTORY_NODE, polyline_segments(np.zeros((2, 2))),
-                                                  (30, 90, 200), thickness=0.025)
-        self.state_marker = scene.add_icosphere("/phase/state", radius=0.06, color=(200, 30, 30))
+                                                  (30, 90, 200), thickness=3.0, **px)
+        self.state_marker = scene.add_icosphere("/phase/state", radius=0.09, color=(200, 30, 30))
         self.ghost_trajectory = scene.add_line_segments(GHOST_TRAJECTORY_NODE, polyline_segments(np.zeros((2, 2))),
-                                                        (40, 160, 60), thickness=0.018, visible=False)
-        self.ghost_marker = scene.add_icosphere("/phase/ghost_state", radius=0.05, color=(40, 160, 60), visible=False)
+                                                        (40, 160, 60), thickness=2.5, visible=False, **px)
+        self.ghost_marker = scene.add_icosphere("/phase/ghost_state", radius=0.075, color=(40, 160, 60),
+                                                visible=False)
         self.ghost_label = scene.add_label("/phase/ghost_state/label", "LQR ghost", position=(0.08, 0.08, 0.0),
                                            visible=False)
 
     def _axis_labels(self, labels: tuple[str, str]) -> None:
-        """(Re)draw the phase plane's axis labels (viser labels cannot change their text)."""
+        """(Re)draw the phase plane's axis labels (viser labels cannot change their text): the
+        horizontal one above the axis's right end, the vertical one beside its top, inside the plane."""
         scene = self.server.scene
-        scene.add_label("/phase/x1", labels[0], position=(3.1 * _PHASE_SCALE, 0.0, 0.0))
-        scene.add_label("/phase/x2", labels[1], position=(0.0, 3.1 * _PHASE_SCALE, 0.0))
+        scene.add_label("/phase/x1", labels[0], position=(3.0 * _PHASE_SCALE, 0.08, 0.0), anchor="bottom-right")
+        scene.add_label("/phase/x2", labels[1], position=(0.08, 3.0 * _PHASE_SCALE, 0.0), anchor="top-left")
 
     def _plane(self, x: np.ndarray) -> np.ndarray:
         """Phase-plane coordinates (scene units) of states ``x`` (..., n)."""
-        return (np.asarray(x, dtype=np.float64)[..., :2] - self._center) * self._scale * _PHASE_SCALE
+        x = np.asarray(x, dtype=np.float64)[..., list(self._states)]
+        return (x - self._center) * self._scale * _PHASE_SCALE
+
+    def _frame(self, camera: tuple[tuple[float, float, float], tuple[float, float, float]]) -> None:
+        """Point the initial camera, and every connected tab's, at ``(position, look_at)``."""
+        position, look_at = camera
+        self.server.initial_camera.position, self.server.initial_camera.look_at = position, look_at
+        for client in self.server.get_clients().values():
+            client.camera.position, client.camera.look_at = position, look_at
 
     # ------------------------------------------------------------------ updates
     def show_env(self, env: str, P: np.ndarray | None = None, *, view: str | None = None,
                  labels: tuple[str, str] = ("x1", "x2"), center: Any = None, scale: Any = None,
-                 note: str = "") -> None:
+                 note: str = "", states: tuple[int, int] = (0, 1), caption: str = "") -> None:
         """Show the view of ``env``.
 
         Args:
             env: the system's name.
-            P: the CLF matrix (2, 2) of a phase-plane view.
+            P: the (2, 2) matrix of a phase-plane view's level set ``y' P y = V0`` (the CLF's, or its
+                shadow on the plane: :mod:`app.plane`); None: no level set.
             view: ``"satellite"``, ``"phase"`` or ``"none"``; default the satellite's for
                 ``"satellite"``, else the phase plane.
             labels: the phase plane's axis labels.
             center, scale: the phase plane shows ``(x - center) * scale`` (default 0 and 1).
             note: the text shown instead of a scene when ``view="none"``.
+            states: the indices of the two states the phase plane shows.
+            caption: the phase plane's caption, above it.
         """
         self.env = env
         self.view = view or ("satellite" if env == "satellite" else "phase")
@@ -202,13 +229,32 @@ class Scene:
         if self.view == "phase":
             self._center = np.zeros(2) if center is None else np.asarray(center, dtype=np.float64)[:2]
             self._scale = np.ones(2) if scale is None else np.asarray(scale, dtype=np.float64)[:2]
+            self._states = (int(states[0]), int(states[1]))
             self._axis_labels(labels)
-            if P is not None:
-                self._P = np.asarray(P, dtype=np.float64)
+            self._P = None if P is None else np.asarray(P, dtype=np.float64)
+            self.level_set.visible = self.level_label.visible = self._P is not None
+            self.show_region(None)
+            self.caption = self.server.scene.add_label("/phase/caption", caption,
+                                                       position=(0.0, 3.4 * _PHASE_SCALE, 0.0), anchor="bottom-center")
+            self._frame(PLANE_CAMERA)
         self._v0 = float("nan")
         if sat:
             self.server.scene.set_up_direction("+z")
+            self._frame(CAMERA_WITH_GHOST if self.ghost_on else CAMERA)
         self.set_ghost(self.ghost_on)
+
+    def show_region(self, level: float | None) -> None:
+        """Draw the certified region {V(e) <= level} (:mod:`sacclf_core.certify`'s c*) on the phase
+        plane as a dashed outline, in the same frame as the level set (its shadow on the plane of
+        two of more states), or hide it (None, or no phase plane or level set)."""
+        on = (level is not None and math.isfinite(level) and level > 0 and self.view == "phase"
+              and self._P is not None)
+        self.region.visible = self.region_label.visible = on
+        if on:
+            pts = ellipse_points(self._P, float(level), n=97) * self._scale * _PHASE_SCALE
+            self.region.points = polyline_segments(pts, z=0.005)[::2]
+            top = pts[int(np.argmax(pts[:, 1]))]
+            self.region_label.position = (float(top[0]), float(top[1]) + 0.05, 0.0)
 
     def set_ghost(self, on: bool) -> None:
         """Show or hide the ghost of the current view."""
@@ -217,10 +263,7 @@ class Scene:
         sat = self.view == "satellite"
         self.ghost_root.visible = self.ghost_on and sat
         if changed and sat:  # frame both satellites (or the training one alone again)
-            position, look_at = CAMERA_WITH_GHOST if self.ghost_on else CAMERA
-            self.server.initial_camera.position, self.server.initial_camera.look_at = position, look_at
-            for client in self.server.get_clients().values():
-                client.camera.position, client.camera.look_at = position, look_at
+            self._frame(CAMERA_WITH_GHOST if self.ghost_on else CAMERA)
         for node in (self.ghost_trajectory, self.ghost_marker, self.ghost_label):
             node.visible = self.ghost_on and self.view == "phase"
 
@@ -253,7 +296,7 @@ class Scene:
             self.trajectory.points = polyline_segments(self._plane(episode_x), z=0.01)
         p = self._plane(x_latest)
         self.state_marker.position = (float(p[0]), float(p[1]), 0.02)
-        if v0 is not None and math.isfinite(v0) and v0 != self._v0:
+        if v0 is not None and math.isfinite(v0) and v0 != self._v0 and self._P is not None:
             self._v0 = v0
             pts = ellipse_points(self._P, v0) * self._scale * _PHASE_SCALE  # e = x - center on the plane
             self.level_set.points = polyline_segments(pts)

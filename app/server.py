@@ -34,7 +34,17 @@ from app.controls import (
     kick_label,
     kick_spec,
 )
-from app.learning import Ghost, RunFiles, list_runs, reference_costs, run_env, write_references
+from app.learning import (
+    Ghost,
+    RunFiles,
+    certificate_row,
+    learning_rows,
+    list_runs,
+    reference_costs,
+    run_env,
+    write_references,
+)
+from app.plane import plane_view
 from app.plots import EpisodeHistory, EpisodeTrace, LearningView, LivePlots
 from app.scene import Scene
 from app.worker import ACTIVE_STATES, Worker, WorkerError
@@ -71,16 +81,6 @@ def apply_settings(config: RunConfig, *, env: str, clf: str, bias: bool, params:
     on = BIAS_ON if BIAS_ON in presets else (presets[0] if presets else "none")
     env_cfg = dataclasses.replace(env_cfg, bias=on if bias else "none")
     return dataclasses.replace(config, env=env_cfg, clf=dataclasses.replace(config.clf, method=clf), filter=params)
-
-
-def phase_frame(system: Any, samples: int = 256) -> tuple[np.ndarray, np.ndarray]:
-    """Centre and per-axis scale of a two-state system's phase plane: x_d, and scene units per
-    state unit such that the farthest of ``samples`` initial states is 2 units from the centre."""
-    rng = np.random.default_rng(0)
-    center = np.asarray(system.x_desired, dtype=np.float64)[:2]
-    x0 = np.array([system.sample_initial_state(rng)[:2] for _ in range(samples)])
-    spread = np.max(np.abs(x0 - center), axis=0)
-    return center, 2.0 / np.where(spread > 1e-9, spread, 1.0)
 
 
 def make_server(host: str = "127.0.0.1", port: int = 8080) -> viser.ViserServer:
@@ -159,6 +159,7 @@ class Dashboard:
         self.gate: Any = None
         self.learning = LearningView(env=config.env.name)
         self._files: RunFiles | None = None
+        self._certificate: dict[str, Any] | None = None
         self._overlay: RunFiles | None = None
         self._ghost: Ghost | None = None
         self._ghost_episode: int | None = None
@@ -296,19 +297,16 @@ class Dashboard:
                                             or (f"x{i + 1}" for i in range(system.n)))
         if env == "satellite":
             self.scene.show_env(env)
-        elif system.n == 2 and system.k == 2:  # a phase plane: NCT, or another two-state system
+        else:  # a phase plane: NCT's, or any other system's in two of its states (app.plane)
             from sacclf_core import design_clf
 
             P = design_clf(system, self.settings["clf"]).P
             if builtin:
                 self.scene.show_env(env, P)
             else:
-                assert labels is not None
-                center, scale = phase_frame(system)
-                self.scene.show_env(env, P, labels=(labels[0], labels[1]), center=center, scale=scale)
-        else:
-            self.scene.show_env(env, view="none", note=f"no 3-D model of {system.name} ({system.n} states): "
-                                                          f"its state x(t) is charted under Live plots")
+                plane = plane_view(system, P, labels)
+                self.scene.show_env(env, plane.P, labels=plane.labels, center=plane.center, scale=plane.scale,
+                                    states=plane.states, caption=plane.caption)
         self.plots.configure(system.m, U_UNITS.get(env, "–"), self.plot_tab, env,
                              episode_s=self.config.env.horizon * self.config.env.dt if self.config.env.name == env
                              else system.default_horizon * system.default_dt, state_labels=labels)
@@ -319,6 +317,8 @@ class Dashboard:
         self.view["kick_size"] = spec.default
         slider.value = spec.default
         self._shown_env = env
+        if self._certificate is not None and self._files is not None and self._files.env == env:
+            self.scene.show_region(float(self._certificate["c_star"]))  # the view was drawn anew: its region too
 
     # ------------------------------------------------------------------ user actions (thread pool)
     def on_param(self, name: str, value: float, client: viser.ClientHandle | None) -> None:
@@ -589,6 +589,10 @@ class Dashboard:
         assert files is not None
         n_kicks = len(files.kicks)
         changed = files.poll()
+        if self._certificate is None:  # the run's certified region, once its certificate.json is there
+            self._certificate = files.certificate()
+            if self._certificate is not None:  # drawn on a phase plane (NCT's, a user's plant's); read out for all
+                self.scene.show_region(float(self._certificate["c_star"]))
         if self._overlay is not None and self._overlay.poll(events=False):
             self._copy_overlay()
             changed = True
@@ -609,6 +613,8 @@ class Dashboard:
         except SacClfError:
             config = self.config
         self._files = RunFiles(out_dir, config.env.name)
+        self._certificate = None  # the run's certificate.json, once it is there
+        self.scene.show_region(None)
         self.learning = LearningView(env=config.env.name)
         self.below_filter_alone = None
         self._run_t0 = time.monotonic()
@@ -644,7 +650,7 @@ class Dashboard:
         for step, value in zip(lv.eval_steps, lv.eval_values, strict=True):
             if value < refs["filter_alone"]:
                 self.below_filter_alone = (int(step), time.monotonic() - self._run_t0)
-                log.info("learning curve below the filter-alone line at step %d (J %.4g < %.4g), %.0f s after the "
+                log.info("learning curve below the filter-alone line at step %d (%.4g < %.4g), %.0f s after the "
                          "run started", step, value, refs["filter_alone"], self.below_filter_alone[1])
                 return
 
@@ -690,18 +696,9 @@ class Dashboard:
         lv, files = self.learning, self._files
         if files is None:
             return []
-        n = len(lv.eval_values)
-        rows = [("evaluations", "none yet" if n == 0 else f"{n}, last J {lv.eval_values[-1]:.3g}"
-                 + (f" ({files.eval_seconds:.1f} s in all)" if files.eval_seconds else ""))]
-        refs = lv.refs
-        if refs:
-            text = f"LQR {refs['lqr']:.3g}, filter alone {refs['filter_alone']:.3g}"
-            if refs.get("J_star") is not None:
-                text += f", J* {refs['J_star']:.3g}"
-            rows.append(("references", text))
-        below = self.below_filter_alone
-        rows.append(("below filter alone", "not yet" if below is None else f"step {below[0]:,}, {below[1]:.0f} s in"))
-        return rows
+        rows = learning_rows(lv.env, lv.eval_values, files, lv.refs, self.below_filter_alone)
+        region = certificate_row(self._certificate)
+        return rows if region is None else [*rows, region]
 
     def scene_rate(self) -> float:
         """Scene pushes per second over the last two seconds."""
