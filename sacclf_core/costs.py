@@ -1,21 +1,15 @@
-"""The costs of an episode, named once: what ``sacclf train``, ``evaluate``, ``simulate``, the
-dashboard and the studies call them and how they are defined.
+"""The costs of an episode, named once for ``sacclf train``, ``evaluate``, ``simulate``, the
+dashboard and the studies: from the plant's per-step integrals (:class:`~sacclf_core.envs.ControlEnv`),
 
-Per episode, from the plant's per-step integrals (:class:`~sacclf_core.envs.ControlEnv`):
-
-* **J**, the *state cost*: the integral of r_e(x) dt over the episode (the paper's cost); key
-  ``cost_J`` in the episode records (:class:`~sacclf_core.telemetry.EpisodeRecord`), the run's
-  ``episodes.csv``, ``evaluations.jsonl`` and the studies' summaries.
-* **J_total**, the *total cost*: the state cost plus the control cost, the integral of
-  r_e(x) + u'Ru dt (the control cost on the command's deviation from the equilibrium command where
-  the system declares one); key ``J_total``.
+* **J**, the *state cost*: the integral of r_e(x) dt (the paper's cost); key ``cost_J``;
+* **J_total**, the *total cost*: state plus control cost, the integral of r_e(x) + u'Ru dt (the
+  control cost on u - u_eq where the system declares a trim input); key ``J_total``;
 * **return**: the sum of the rewards, -J_total; key ``return_``. A step whose cost is not finite
-  (the plant blew up within it) is rewarded -1e6 instead, and a record's J_total, read as -return,
-  counts it as 1e6.
+  is rewarded -1e6, and a record's J_total, read as -return, counts it as 1e6.
 
-A table reports the mean over its episodes. Every evaluation starts episode i from
-``reset(seed=SHARED_EVAL_SEED + i)`` (:data:`sacclf_core.training.evaluate.SHARED_EVAL_SEED`), the
-studies' start states, unless told otherwise.
+A table gives the mean over its episodes, episode i from ``reset(seed=SHARED_EVAL_SEED + i)``
+(:data:`sacclf_core.training.evaluate.SHARED_EVAL_SEED`, the studies' start states) unless told
+otherwise. More: docs/getting-started.md#a-first-training-run.
 """
 
 from __future__ import annotations

@@ -1,11 +1,7 @@
 """Closed-loop rollouts of a controller on an environment, and their cost.
 
-:func:`rollout` drives a :class:`~sacclf_core.envs.ControlEnv` with any controller (physical units
-in and out) for a fixed time and returns the whole trajectory (:class:`Rollout`);
-:func:`rollout_env` records one episode of an environment controller on the run's own environment
-(filtered or monitored, as the evaluations build it). Its costs, the sums of the environment's
-per-step integrals, are named as everywhere else (:mod:`sacclf_core.costs`): J the state cost,
-J_total the state plus the control cost, the cost a learning agent is rewarded with.
+:func:`rollout` (any physical controller, a fixed time) and :func:`rollout_env` (one episode on a
+run's environment) return the trajectory (:class:`Rollout`), with J and J_total (:mod:`sacclf_core.costs`).
 
 Example:
     >>> from sacclf_core import make_system, design_clf

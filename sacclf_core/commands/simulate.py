@@ -1,10 +1,8 @@
-"""``sacclf simulate``: run a baseline controller, or a trained run's policy, in closed loop; print
-its costs, plot it.
+"""``sacclf simulate``: a baseline controller, or a run's policy, in closed loop: its costs and a plot.
 
-The episodes are the evaluations' (:mod:`sacclf_core.costs`): the run's environment as
-:func:`~sacclf_core.training.build.build_env` builds it, episode i from the shared start state
-``reset(seed=7000000 + i)``, so the J, J_total and return printed here are those of training's final
-table, ``sacclf evaluate``, the dashboard's reference lines and the studies on the same starts.
+The episodes are the evaluations' (:mod:`sacclf_core.costs`): on the environment
+:func:`~sacclf_core.training.build.build_env` builds, episode i from ``reset(seed=7000000 + i)``, so
+J, J_total and the return are those of training's final table, ``evaluate`` and the studies.
 
 Examples::
 
