@@ -105,7 +105,8 @@ def test_a_trim_input_is_accepted_checked_and_linearised_at() -> None:
         name = "two-numbers"
         u_eq = (1.0, 2.0)
 
-    with pytest.raises(ConfigError, match=r"u_eq must be 1 finite numbers, got \[1.0, 2.0\]"):
+    with pytest.raises(ConfigError, match=r"u_eq must be finite and have one entry per input \(m = 1\), got "
+                                          r"\[1.0, 2.0\]"):
         TwoNumbers()
 
 

@@ -45,8 +45,12 @@ class _PolytopeInner(_Inner):
         self.d_tol = (ACTIVE_RTOL / 1e-12) * tol  # the constraints' tol is 1e-12 of their scale
         self.eye = np.eye(u_bar.shape[0])
         self.solves = 0
+        self._at_zero: tuple[list[float], float, float] | None = None  # the search starts there twice
 
     def __call__(self, lam: float) -> tuple[list[float], float, float]:
+        if lam == 0.0 and self._at_zero is not None:
+            self.last = list(self._at_zero[0])
+            return list(self._at_zero[0]), self._at_zero[1], self._at_zero[2]
         w, eye = self.w, self.eye
         if lam == 0.0:
             u = self.limits.project(self.u_bar_a)
@@ -70,7 +74,10 @@ class _PolytopeInner(_Inner):
             zg = Z.T @ g
             dq = -2.0 * float(zg @ np.linalg.solve(Z.T @ M @ Z, zg))
         self.last = ul
-        return ul, self.value(ul), dq
+        out = ul, self.value(ul), dq
+        if lam == 0.0:
+            self._at_zero = (list(ul), out[1], dq)
+        return out
 
 
 def solve_polytope(

@@ -190,7 +190,8 @@ class ControlAffineSystem(ABC):
             except (TypeError, ValueError):
                 raise ConfigError(f"system {self.name!r}: u_eq must be {self.m} real numbers, got {value!r}") from None
             if u.shape != (self.m,) or not np.all(np.isfinite(u)):
-                raise ConfigError(f"system {self.name!r}: u_eq must be {self.m} finite numbers, got {u.tolist()}")
+                raise ConfigError(f"system {self.name!r}: u_eq must be finite and have one entry per input "
+                                  f"(m = {self.m}), got {u.tolist()}")
         u.flags.writeable = False
         self.__dict__["_u_eq"] = u
         return u
