@@ -60,3 +60,13 @@ class PVTOL(System):
     def sample_initial_state(self, rng: np.random.Generator) -> np.ndarray:
         """Up to 1 m off the hover point, 0.1 rad of pitch, slow."""
         return rng.uniform([-1.0, -1.0, -0.1, -0.2, -0.2, -0.2], [1.0, 1.0, 0.1, 0.2, 0.2, 0.2])
+
+
+class PVTOLControlWeights(PVTOL):
+    """The PVTOL with python-control's own LQR weights for its CLF, Q = diag(100, 10, 2 pi / 5, 0, 0, 0)
+    and R = diag(0.1, 1): a CLF whose decrease at eta0 needs more thrust than the limits give at
+    some start states (``sacclf check --env examples.pvtol:PVTOLControlWeights`` says which share)."""
+
+    name = "pvtol-control-weights"
+    lqr_Q = np.diag([100.0, 10.0, 2.0 * math.pi / 5.0, 0.0, 0.0, 0.0])
+    lqr_R = np.diag([0.1, 1.0])

@@ -1,19 +1,17 @@
 r"""The certified region: the largest sublevel set {V(e) <= c*} on which some command in the actuator
 box meets the filter's CLF condition at eta0 without slack, and what it says about the start states.
 
-:func:`certify` bounds the condition on cells of polar coordinates around x_d by branch and bound
-(:mod:`sacclf_core.region`), beside a fast sampled estimate of the same level, and reports the
-share of the system's start states inside the region, the worst start, and the largest eta0 at
-which the region holds every start. :func:`certify_config` does it for a run's configuration
-(``sacclf check``, the start of a training run). The method, its guarantee and what to do when
-starts lie outside: docs/safety-filter.md (the certified region) and docs/troubleshooting.md.
+:func:`certify` bounds the condition on polar cells around x_d by branch and bound
+(:mod:`sacclf_core.region`), beside a sampled estimate, and reports the share of the start states
+inside, the worst start and the largest eta0 that holds every start; :func:`certify_config` does it
+for a run's configuration (``sacclf check``, a training run's start). Method, guarantee, what to
+change: docs/safety-filter.md#the-certified-region.
 
 Example:
     >>> from sacclf_core import make_system, design_clf, FilterParams
     >>> from sacclf_core.certify import certify
     >>> nct = make_system("nct")
-    >>> cert = certify(nct, design_clf(nct), FilterParams(eta0=0.1), starts=50, resolution=1 / 32)
-    >>> cert.share_inside
+    >>> certify(nct, design_clf(nct), FilterParams(eta0=0.1), starts=50, resolution=1 / 32).share_inside
     1.0
 """
 
@@ -92,6 +90,10 @@ class Certificate:
         starts: how many start states were drawn (:func:`start_states`: episode i's start under
             ``reset(seed=seed + i)``, by default the shared start states of the evaluations).
         share_inside: the share of them with V <= c_star.
+        c_infeasible: the least V of a state found (by the estimate or the search) where no command
+            tried meets the condition (inf when none was found): no sublevel set beyond it is feasible.
+        share_beyond: the share of the start states with V > c_infeasible: outside the region
+            whatever the search's budget (their sublevel set holds that state).
         worst_start: the start of the largest V.
         eta0_all_starts: the largest eta0 (certified) at which the region holds every start's
             sublevel set, None when no eta0 > 0 does; eta0_all_starts_estimate: its sampled estimate.
@@ -117,6 +119,8 @@ class Certificate:
     eta_time_s: float
     starts: int
     share_inside: float
+    c_infeasible: float
+    share_beyond: float
     worst_start: StartReport
     eta0_all_starts: float | None
     eta0_all_starts_estimate: float | None
@@ -136,6 +140,10 @@ class Certificate:
         if self.all_inside:
             return []
         out = []
+        if self.stopped_by == "max_cells" and self.share_beyond < 1.0 - self.share_inside:
+            out.append(f"the search stopped at its budget of {self.resolution['max_cells']:,} cells: a larger "
+                       f"--max-cells may certify more of the {1.0 - self.share_inside - self.share_beyond:.0%} of "
+                       f"the starts not known to be outside")
         if self.eta0_all_starts is not None and self.eta0_all_starts < self.eta0:
             out.append(f"lower the decay rate: at eta0 <= {self.eta0_all_starts:.3g} 1/s the region holds every start "
                        f"(--set filter.eta0={_floor(self.eta0_all_starts)})")
@@ -165,6 +173,8 @@ class Certificate:
             f"  sampled estimate      V(e) <= {self.c_estimate:.4g} ({res['samples']:,} states, "
             f"{self.estimate_time_s:.2f} s)",
             f"  start states inside   {self.share_inside:.1%} of {self.starts:,}",
+            f"  start states beyond   {self.share_beyond:.1%} have V above {self.c_infeasible:.4g}, a state where no "
+            f"command tried meets the condition: outside whatever the budget",
             f"  worst start           x0 = {[round(v, 4) for v in worst.x]}, V = {worst.V:.4g} "
             f"({'inside' if worst.inside else 'outside'}; condition there {worst.margin:.3g} V/s)",
             f"  eta0 for every start  {eta} certified (estimate {eta_est}; {self.eta_time_s:.2f} s)",
@@ -278,13 +288,17 @@ def certify(
     eta_time = time.perf_counter() - t0
 
     search = level.search
+    found = [p[1] for p in estimate.points if p[2] > cond.tau]
+    found += [c.centre.V for c in search.infeasible if c.centre is not None]
+    c_infeasible = float(min(found)) if found else math.inf
     res = {"finest": resolution, "radius": rho_max, "kappa": KAPPA, "cells": search.cells,
            "evaluations": search.evaluations, "max_cells": max_cells, "samples": estimate.count}
     return Certificate(
         system=system.name, condition=condition, eta0=float(params.eta0), dt=dt, c_star=c_star, c_limit=c_limit,
         stopped_by=search.reason, c_estimate=estimate.level, method=METHOD.format(kappa=KAPPA - 1.0), resolution=res,
         time_s=cert_time, cpu_s=cert_cpu, estimate_time_s=estimate_time, eta_time_s=eta_time, starts=starts,
-        share_inside=float(np.mean(c_star >= V0)), worst_start=_worst(cond, X0, V0, c_star),
+        share_inside=float(np.mean(c_star >= V0)), c_infeasible=c_infeasible,
+        share_beyond=float(np.mean(c_infeasible < V0)), worst_start=_worst(cond, X0, V0, c_star),
         eta0_all_starts=eta_cert, eta0_all_starts_estimate=eta_est,
         disagreements=_disagreements(cond, search.stopped, search.infeasible, estimate, c_star),
     )

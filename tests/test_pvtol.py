@@ -123,3 +123,26 @@ def test_the_dashboard_serves_the_pvtol_and_trains_it(tmp_path: Path) -> None:
     assert [e for e in events if e["event"] == "checkpoint"]
     assert not [e for e in events if e["event"] in ("filter_fallback", "error")]
 
+
+
+def test_check_on_python_controls_weights_says_which_share_is_outside_and_what_to_change(
+        capsys: pytest.CaptureFixture) -> None:
+    """``sacclf check`` on the PVTOL with python-control's LQR weights (PVTOLControlWeights): most
+    of its start states lie beyond a state where no admissible thrust meets the condition, against
+    one in a hundred with the example's own weights; it says so, exits 1, and names what to change."""
+    budget = ["--starts", "100", "--samples", "200", "--max-cells", "50"]
+    found = {}
+    for name in ("PVTOL", "PVTOLControlWeights"):
+        status = main(["check", "--env", f"examples.pvtol:{name}", *budget, "--json"])
+        out, err = capsys.readouterr()
+        found[name] = (status, json.loads(out), err)
+    status, bad, err = found["PVTOLControlWeights"]
+    assert status == 1 and "of the start states lie outside the certified region" in err
+    assert bad["share_inside"] < 1.0 and bad["share_beyond"] >= 0.5
+    assert bad["c_infeasible"] < bad["worst_start"]["V"]
+    assert bad["share_beyond"] > 10 * found["PVTOL"][1]["share_beyond"]
+    advice = " ".join(bad["advice"])
+    assert "lqr_Q, lqr_R" in advice and "widen the actuator box" in advice
+    status = main(["check", "--env", "examples.pvtol:PVTOLControlWeights", *budget])  # the same, as text
+    out, _ = capsys.readouterr()
+    assert status == 1 and f"start states beyond   {bad['share_beyond']:.1%}" in out and "to change" in out

@@ -72,7 +72,10 @@ def register(subparsers: Any) -> None:
 def run(args: argparse.Namespace) -> int:
     from sacclf_core.certify import certify_config
     from sacclf_core.commands.train import resolve_config
+    from sacclf_core.errors import ConfigError
 
+    if args.env is None and args.config is None:
+        raise ConfigError("--env is required (nct, satellite or module:Class) unless --config is given")
     cfg = resolve_config(argparse.Namespace(config=args.config, env=args.env, preset=args.preset, steps=None,
                                             seed=None, no_filter=False, overrides=args.overrides))
     configured = cfg.filter.condition

@@ -11,8 +11,7 @@ Layout of a run directory::
     checkpoints/step_<S>/ model.zip (SB3), filter.json (k_eta, u_prev, params), runner.json, replay_buffer.pkl,
                           resume_state.pkl (random streams, SB3 counters, the pending step; see resume_state)
     checkpoints/latest.json   which checkpoint is the newest complete one
-    certificate.json      the certified region at the run's (last) start (sacclf_core.certify; SAC-CLF runs)
-    summary.json          final evaluation and counters
+    certificate.json, summary.json   the certified region at the (last) start (SAC-CLF runs); the final evaluation
 """
 
 from __future__ import annotations
