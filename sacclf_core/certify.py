@@ -3,9 +3,8 @@ box meets the filter's CLF condition at eta0 without slack, and what it says abo
 
 :func:`certify` bounds the condition on polar cells around x_d by branch and bound
 (:mod:`sacclf_core.region`), beside a sampled estimate, and reports the share of the start states
-inside, the worst start and the largest eta0 that holds every start; :func:`certify_config` does it
-for a run's configuration (``sacclf check``, a training run's start). Method, guarantee, what to
-change: docs/safety-filter.md#the-certified-region.
+inside, the worst start and the largest eta0 that holds every start; :func:`certify_config` for a
+run's configuration (``sacclf check``). More: docs/safety-filter.md#the-certified-region.
 
 Example:
     >>> from sacclf_core import make_system, design_clf, FilterParams

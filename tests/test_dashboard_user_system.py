@@ -164,9 +164,9 @@ def test_user_systems_in_chromium(module: str, tmp_path: Path) -> None:
                 assert _node(page, "/satellite")["visible"] is False
                 assert page.evaluate("() => window.__viserSceneTree.getState()['/phase/x1'].message.props.text") \
                     == "swing angle"
-                charts = len(dash.plots.handles)  # the live plots with the state chart: 8
-                page.wait_for_function("(n) => Object.keys((window.__viserTestpoints||{}).uplots||{}).length == n",
-                                       arg=charts, timeout=60_000)
+                # the seven charts of a built-in system and the state x(t) chart
+                page.wait_for_function("() => Object.keys((window.__viserTestpoints||{}).uplots||{}).length == 8",
+                                       timeout=60_000)
                 assert wait_until(lambda: _charts(page)[V_TITLE]["n"] > 5, 90)
                 state = _charts(page)[STATE_TITLE]
                 assert len(state["data"]) == 3  # t and the two states
