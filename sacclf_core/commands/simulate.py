@@ -154,7 +154,7 @@ def _rollouts(args: argparse.Namespace, st: _Setup) -> tuple[list[Any], int]:
     builds, and the number of steps an episode may take."""
     import numpy as np
 
-    from sacclf_core.evaluation import rollout_env
+    from sacclf_core.evaluation import _model_state, _restore_model, rollout_env
     from sacclf_core.training.build import build_env
 
     env_cfg = st.config.env
@@ -168,13 +168,16 @@ def _rollouts(args: argparse.Namespace, st: _Setup) -> tuple[list[Any], int]:
     episodes = 1 if x0 is not None else (args.episodes or st.config.eval_episodes)
     seed = _seed(args)
     out = []
-    env = None
+    env = start = None
     for i in range(episodes):
         # as the evaluations run them (training.evaluate.evaluate_controller): a policy's episodes side
-        # by side, each on an environment of its own; a baseline's one after the other on one environment
+        # by side, each on an environment of its own; a baseline's one after the other on one environment;
+        # every episode from the learned model the first started with
         if env is None or st.proposer is None:
             env = build_env(st.system, st.clf, env_cfg, st.params, use_filter=st.use_filter,
                             constraint_obs=st.constraint_obs, mismatch=st.mismatch)
+            start = _model_state(env) if start is None else start
+        _restore_model(env, start)
         if st.proposer is not None:
             st.proposer.reset()
         out.append(rollout_env(st.act, env, seed=seed + i, clf=st.clf, name=st.controller, x0=x0))
