@@ -146,7 +146,11 @@ class Certificate:
         if self.eta0_all_starts is not None and self.eta0_all_starts < self.eta0:
             out.append(f"lower the decay rate: at eta0 <= {self.eta0_all_starts:.3g} 1/s the region holds every start "
                        f"(--set filter.eta0={_floor(self.eta0_all_starts)})")
-        else:
+        elif self.eta0_all_starts is None and self.eta0_all_starts_estimate is not None and \
+                self.stopped_by == "max_cells":
+            out.append(f"no eta0 was certified to hold every start within the budget; the estimate says eta0 <= "
+                       f"{self.eta0_all_starts_estimate:.3g} 1/s may: raise --max-cells to certify it")
+        elif self.eta0_all_starts is None:
             out.append("no eta0 > 0 makes the region hold every start: the box cannot make V decrease at the worst "
                        "start")
         out.append("or shrink the start region (sample_initial_state), widen the actuator box, or redesign the CLF "
