@@ -168,8 +168,9 @@ class Scene:
                                        anchor="bottom-center")
         self.region = scene.add_line_segments(REGION_NODE, polyline_segments(ellipse_points(np.eye(2), 1.0))[::2],
                                               (120, 60, 170), thickness=2.0, visible=False, **px)
+        # below the ellipse: the caption stands above the plane
         self.region_label = scene.add_label(f"{REGION_NODE}_label", "certified V(e) ≤ c*", position=(0.0, 0.0, 0.0),
-                                            anchor="bottom-center", visible=False)
+                                            anchor="top-center", visible=False)
         self.trajectory = scene.add_line_segments(TRAJECTORY_NODE, polyline_segments(np.zeros((2, 2))),
                                                   (30, 90, 200), thickness=3.0, **px)
         self.state_marker = scene.add_icosphere("/phase/state", radius=0.09, color=(200, 30, 30))
@@ -253,8 +254,8 @@ class Scene:
         if on:
             pts = ellipse_points(self._P, float(level), n=97) * self._scale * _PHASE_SCALE
             self.region.points = polyline_segments(pts, z=0.005)[::2]
-            top = pts[int(np.argmax(pts[:, 1]))]
-            self.region_label.position = (float(top[0]), float(top[1]) + 0.05, 0.0)
+            low = pts[int(np.argmin(pts[:, 1]))]
+            self.region_label.position = (float(low[0]), float(low[1]) - 0.05, 0.0)
 
     def set_ghost(self, on: bool) -> None:
         """Show or hide the ghost of the current view."""
