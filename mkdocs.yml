@@ -85,6 +85,8 @@ nav:
       - "Safe on the real plant: the learned mismatch model": benchmarks/results/mismatch.md
       - Filter solvers: benchmarks/results/filter.md
       - Sampled vs continuous condition: benchmarks/results/sampled.md
+      - "Where the CLF holds: the certified region": benchmarks/results/certify.md
+      - "Input limits: the polytope solver": benchmarks/results/polytope.md
       - Training speed: benchmarks/results/train.md
       - Training defaults: benchmarks/results/train_defaults.md
       - Several environments: benchmarks/results/train_vec.md
