@@ -227,7 +227,7 @@ def certificate_row(cert: dict[str, Any] | None) -> tuple[str, str] | None:
     text = (f"V(e) ≤ c* = {level:.3g} ({cert.get('condition', '?')}, eta0 {cert.get('eta0', '?')}): "
             f"{share:.0%} of {starts} starts inside")
     if share < 1.0:
-        text += " — the rest need slack (sacclf check)"
+        text += " — the rest not certified (sacclf check searches further)"
     return ("certified region", text)
 
 

@@ -144,7 +144,7 @@ def test_the_status_panel_reads_out_the_certified_region() -> None:
     assert text == "V(e) ≤ c* = 5.89 (sampled, eta0 0.1): 100% of 200 starts inside"
     _, text = certificate_row({"c_star": 0.5, "condition": "continuous", "eta0": 0.3, "share_inside": 0.875,
                                "starts": 200})
-    assert "88% of 200 starts inside" in text and "need slack" in text
+    assert "88% of 200 starts inside" in text and "the rest not certified" in text
 
 
 def test_nct_phase_plane_draws_its_certified_ellipse() -> None:
