@@ -94,9 +94,10 @@ def test_ticking_model_bias_shows_the_learned_model_take_over(dashboard: tuple[D
             violated = _series(charts[FILTER], 2)
             before, after = np.nansum(violated[:start]), np.nansum(violated[start:])
             assert before >= 3 and after <= 1, (before, after)  # the violations stop as the model acts
-            chart_box = page.locator(".u-title", has_text=MODEL).locator("xpath=ancestor::div[contains(@class,"
-                                                                           " 'uplot')][1]")
-            chart_box.scroll_into_view_if_needed()
-            docs_screenshot(chart_box, "filter-model")
+            # the chart is re-drawn as its data and axes arrive, faster than an element screenshot waits for it to
+            # stand still on a loaded machine: scroll it into the middle of the plot panel and take the page
+            page.evaluate("(t) => [...document.querySelectorAll('.u-title')].find(e => e.textContent.includes(t))"
+                          ".closest('.uplot').scrollIntoView({block: 'center'})", MODEL)
+            docs_screenshot(page, "filter-model")
         finally:
             browser.close()
