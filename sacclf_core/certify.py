@@ -249,27 +249,16 @@ def certify(
         samples: states of the sampled estimate. [0, 1e8].
         eta_tolerance: the eta0 search stops when its certified and estimated values are this
             close, 1/s. (0, 100].
-        eta_search: search for the eta0 that holds every start (False: ``eta0_all_starts`` is
-            None, and its estimate is the sampled one alone).
-        seed: the first start state's seed (default the shared start states'); the estimate's
-            states are drawn from this seed too.
+        eta_search: search for the eta0 that holds every start (False: the sampled estimate alone).
+        seed: the first start state's seed (default the shared ones'), also the estimate's.
 
     Raises:
         ConfigError: a system, CLF or parameter that cannot be certified (the message says which).
     """
     params, condition, dt = _checked(system, clf, params, condition, dt)
-    starts = check_int("starts", starts, low=1, high=1_000_000)
-    resolution = check_real("resolution", resolution, low=1e-6, high=0.5)
-    max_cells = check_int("max_cells", max_cells, low=1, high=100_000_000)
-    samples = check_int("samples", samples, low=0, high=100_000_000)
-    eta_tolerance = check_real("eta_tolerance", eta_tolerance, low=0.0, high=100.0, low_open=True)
-    X0 = start_states(system, starts, seed)
-    V0 = np.array([clf.V(system.error(x)) for x in X0])
-    if not np.all(np.isfinite(V0)):
-        raise ConfigError(f"system {system.name!r}: V is not finite at a start state")
-    if c_limit is None:
-        c_limit = LIMIT_FACTOR * float(np.max(V0)) if float(np.max(V0)) > 0.0 else 1.0
-    c_limit = check_real("c_limit", c_limit, low=0.0, low_open=True)
+    starts, resolution, max_cells, samples, eta_tolerance = _options(starts, resolution, max_cells, samples,
+                                                                     eta_tolerance)
+    X0, V0, c_limit = _starts(system, clf, starts, seed, c_limit)
     cond = ScaledCondition(system, clf, dt, condition, params.eta0)
     rho_max = math.sqrt(c_limit)
 
@@ -305,6 +294,28 @@ def certify(
         eta0_all_starts=eta_cert, eta0_all_starts_estimate=eta_est,
         disagreements=_disagreements(cond, search.stopped, search.infeasible, estimate, c_star),
     )
+
+
+def _options(starts: int, resolution: float, max_cells: int, samples: int,
+             eta_tolerance: float) -> tuple[int, float, int, int, float]:
+    """The search options of :func:`certify`, checked against their ranges."""
+    return (check_int("starts", starts, low=1, high=1_000_000),
+            check_real("resolution", resolution, low=1e-6, high=0.5),
+            check_int("max_cells", max_cells, low=1, high=100_000_000),
+            check_int("samples", samples, low=0, high=100_000_000),
+            check_real("eta_tolerance", eta_tolerance, low=0.0, high=100.0, low_open=True))
+
+
+def _starts(system: ControlAffineSystem, clf: QuadraticCLF, starts: int, seed: int,
+            c_limit: float | None) -> tuple[np.ndarray, np.ndarray, float]:
+    """The start states, their V and the search's outer level (default ``LIMIT_FACTOR`` x their largest V)."""
+    X0 = start_states(system, starts, seed)
+    V0 = np.array([clf.V(system.error(x)) for x in X0])
+    if not np.all(np.isfinite(V0)):
+        raise ConfigError(f"system {system.name!r}: V is not finite at a start state")
+    if c_limit is None:
+        c_limit = LIMIT_FACTOR * float(np.max(V0)) if float(np.max(V0)) > 0.0 else 1.0
+    return X0, V0, check_real("c_limit", c_limit, low=0.0, low_open=True)
 
 
 def _checked(system: Any, clf: Any, params: Any, condition: str | None,
