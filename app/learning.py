@@ -5,8 +5,9 @@ ghost.
 :func:`reference_costs` computes the reference lines once per run (saturated LQR, the filter alone,
 NCT's optimum J*); :class:`Ghost` flies the plant with saturated LQR beside the training one;
 :func:`nice_axis` picks y-axis ticks on the server. The curve is the state cost J on the satellite
-and the total cost on NCT, so that J/J* is the studies' optimality gap. More:
-docs/design-notes.md#app.learning.
+and the total cost J_total on every other system (NCT: J_total / J* is the studies' optimality gap),
+named and defined as everywhere else (:mod:`sacclf_core.costs`), on the shared start states.
+More: docs/design-notes.md#app.learning.
 """
 
 from __future__ import annotations
@@ -23,33 +24,40 @@ import numpy as np
 log = logging.getLogger(__name__)
 
 #: the metric the learning curve draws, per environment (see the module docstring).
-METRIC_LABEL = {"satellite": "cost J = ∫ (|q_v|² + |ω|²) dt", "nct": "total cost J = ∫ (x'x + u²) dt"}
+METRIC_LABEL = {"satellite": "state cost J = ∫ (|q_v|² + |ω|²) dt", "nct": "J_total = ∫ (x'x + u²) dt"}
 
 
 def metric_label(env: str) -> str:
-    """The learning curve's y label for ``env``: any system but the satellite draws the total cost."""
-    return METRIC_LABEL.get(env, "total cost J = ∫ (r_e(x) + u'Ru) dt")
+    """The learning curve's y label for ``env``: any system but the satellite draws the total cost
+    J_total (state + control; :mod:`sacclf_core.costs`)."""
+    return METRIC_LABEL.get(env, "J_total = ∫ (r_e(x) + u'Ru) dt")
+
+
+def metric_name(env: str) -> str:
+    """The short name of the learning curve's metric: ``J`` (state cost) or ``J_total``."""
+    return "J" if env == "satellite" else "J_total"
 
 
 def curve_metric(env: str, record: Any) -> float:
-    """The learning-curve value of an evaluation (dict) or an episode record (``EpisodeRecord``)."""
+    """The learning-curve value of an evaluation (dict) or an episode record (``EpisodeRecord``):
+    its state cost J on the satellite, its total cost J_total (-return) elsewhere."""
+    from sacclf_core.costs import total_cost
+
     get = record.get if isinstance(record, dict) else lambda k, d=None: getattr(record, k, d)
-    value = get("cost_J") if env == "satellite" else -float(get("return_", math.nan))
+    if env != "satellite":
+        return total_cost({k: get(k) for k in ("J_total", "return_")})
     try:
-        v = float(value)
+        v = float(get("cost_J"))
     except (TypeError, ValueError):
         return math.nan
     return v if math.isfinite(v) else math.nan
 
 
 def eval_seed(config: Any) -> int:
-    """Seed of the start states of the runner's periodic evaluations (episode i: ``seed + i``)."""
-    from sacclf_core.training import evaluate
+    """Seed of the start states of the runner's evaluations (episode i: ``seed + i``): the shared ones."""
+    from sacclf_core.training.evaluate import SHARED_EVAL_SEED
 
-    shared = getattr(evaluate, "SHARED_EVAL_SEED", None)
-    if shared is not None and "seed" in evaluate.evaluate_policy.__code__.co_varnames:
-        return int(shared)
-    return int(config.seed + evaluate.EVAL_SEED_OFFSET)
+    return int(SHARED_EVAL_SEED)
 
 
 # --------------------------------------------------------------------------------- run files
@@ -132,6 +140,8 @@ class RunFiles:
     kicks: list[dict[str, Any]] = field(default_factory=list)
     eval_cpu_seconds: float = 0.0
     eval_seconds: float = 0.0
+    #: episodes of the latest evaluation (from the shared start states), None before the first
+    eval_episodes: int | None = None
     version: int = 0
 
     def __post_init__(self) -> None:
@@ -148,6 +158,7 @@ class RunFiles:
             self.eval_steps.append(float(rec["step"]))
             self.eval_values.append(curve_metric(self.env, rec))
             self.eval_cpu_seconds += float(rec.get("eval_cpu_seconds") or 0.0)
+            self.eval_episodes = int(rec["episodes"]) if rec.get("episodes") else self.eval_episodes
             self.eval_seconds += float(rec.get("eval_seconds") or 0.0)
             changed = True
         if events:
@@ -162,12 +173,62 @@ class RunFiles:
             self.version += 1
         return changed
 
+    def certificate(self) -> dict[str, Any] | None:
+        """The run's ``certificate.json`` (:mod:`sacclf_core.certify`, written at a SAC-CLF run's
+        start), if the run wrote one with a finite level ``c_star``."""
+        try:
+            cert = json.loads((self.run_dir / "certificate.json").read_text())
+            level = float(cert["c_star"])
+        except (OSError, json.JSONDecodeError, TypeError, ValueError, KeyError):
+            return None
+        return cert if isinstance(cert, dict) and math.isfinite(level) else None
+
+    def certified_level(self) -> float | None:
+        """The certified level c* of the run's ``certificate.json``, if the run wrote one."""
+        cert = self.certificate()
+        return None if cert is None else float(cert["c_star"])
+
     def references(self) -> dict[str, Any] | None:
         """The run's ``references.json`` (written by :func:`write_references`), if any."""
         try:
             return json.loads((self.run_dir / "references.json").read_text())
         except (OSError, json.JSONDecodeError):
             return None
+
+
+def learning_rows(env: str, values: list[float], files: RunFiles, refs: dict[str, Any] | None,
+                  below: tuple[int, float] | None) -> list[tuple[str, str]]:
+    """The status panel's rows about the learning curve: the evaluations (how many, of how many
+    episodes each, the last value, their time), the reference lines and when the curve first fell
+    below the filter-alone line; every number in the curve's metric (J or J_total), named."""
+    name = metric_name(env)
+    n = len(values)
+    each = f" of {files.eval_episodes} episodes" if files.eval_episodes else ""
+    rows = [("evaluations", "none yet" if n == 0 else f"{n}{each}, last {name} {values[-1]:.3g}"
+             + (f" ({files.eval_seconds:.1f} s in all)" if files.eval_seconds else ""))]
+    if refs:
+        text = f"{name}: LQR {refs['lqr']:.3g}, filter alone {refs['filter_alone']:.3g}"
+        if refs.get("J_star") is not None:
+            text += f", J* {refs['J_star']:.3g}"
+        rows.append(("references", text + (f" ({refs['episodes']} episodes)" if refs.get("episodes") else "")))
+    rows.append(("below filter alone", "not yet" if below is None else f"step {below[0]:,}, {below[1]:.0f} s in"))
+    return rows
+
+
+def certificate_row(cert: dict[str, Any] | None) -> tuple[str, str] | None:
+    """The status panel's "certified region" row of a run's certificate: the level c*, the
+    condition and eta0 it holds for, and the share of the start states inside (None: no certificate)."""
+    if not cert:
+        return None
+    try:
+        level, share, starts = float(cert["c_star"]), float(cert["share_inside"]), int(cert["starts"])
+    except (KeyError, TypeError, ValueError):
+        return None
+    text = (f"V(e) ≤ c* = {level:.3g} ({cert.get('condition', '?')}, eta0 {cert.get('eta0', '?')}): "
+            f"{share:.0%} of {starts} starts inside")
+    if share < 1.0:
+        text += " — the rest not certified (sacclf check searches further)"
+    return ("certified region", text)
 
 
 def run_env(run_dir: Path) -> str | None:
@@ -347,5 +408,6 @@ def _tick_label(p: float, step: float) -> str:
     return f"{p:.{decimals}f}"
 
 
-__all__ = ["METRIC_LABEL", "Ghost", "Marker", "RunFiles", "curve_metric", "eval_seed", "list_runs", "marker_of_event",
-           "metric_label", "nice_axis", "reference_costs", "run_env", "write_references"]
+__all__ = ["METRIC_LABEL", "Ghost", "Marker", "RunFiles", "certificate_row", "curve_metric", "eval_seed",
+           "learning_rows", "list_runs", "marker_of_event", "metric_label", "metric_name", "nice_axis",
+           "reference_costs", "run_env", "write_references"]

@@ -13,7 +13,6 @@ steps before the model acted stop once it acts. It saves the manual's screenshot
 from __future__ import annotations
 
 import json
-import time
 from pathlib import Path
 
 import numpy as np
@@ -94,19 +93,10 @@ def test_ticking_model_bias_shows_the_learned_model_take_over(dashboard: tuple[D
             violated = _series(charts[FILTER], 2)
             before, after = np.nansum(violated[:start]), np.nansum(violated[start:])
             assert before >= 3 and after <= 1, (before, after)  # the violations stop as the model acts
-            chart_box = page.locator(".u-title", has_text=MODEL).locator("xpath=ancestor::div[contains(@class,"
-                                                                           " 'uplot')][1]")
-            chart_box.scroll_into_view_if_needed()
-            box = None
-            for _ in range(50):  # the live chart is re-created as data arrives: its box, once it is there
-                try:
-                    box = chart_box.bounding_box(timeout=5_000)
-                except sync_api.Error:
-                    box = None
-                if box and box["width"] > 300:
-                    break
-                time.sleep(0.1)
-            assert box and box["width"] > 300, box
-            docs_screenshot(page, "filter-model", clip=box)
+            # the chart is re-drawn as its data and axes arrive, faster than an element screenshot waits for it to
+            # stand still on a loaded machine: scroll it into the middle of the plot panel and take the page
+            page.evaluate("(t) => [...document.querySelectorAll('.u-title')].find(e => e.textContent.includes(t))"
+                          ".closest('.uplot').scrollIntoView({block: 'center'})", MODEL)
+            docs_screenshot(page, "filter-model")
         finally:
             browser.close()

@@ -3,7 +3,8 @@ fallbacks, applied by :mod:`sacclf_core.safety.filter` in a fixed order. The pro
 returns a finite command inside the box and a finite, non-negative slack for every finite state,
 or raises a named error; a fallback (``"nonfinite_proposal"``, ``"backend_failed"``,
 ``"sampled_failed"``, ``"safe_command"``) is reported in ``FilterResult.fallback``, counted, and
-written to the run's ``events.jsonl``. The table of every case and what the filter does:
+written to the run's ``events.jsonl``. With input limits beyond the box every command is checked
+against the rows too. The table of every case and what the filter does:
 docs/design-notes.md#sacclf_core.safety.guard and the manual's reliability page.
 """
 
@@ -20,6 +21,8 @@ import numpy as np
 
 from sacclf_core.errors import FilterError, SolverError
 from sacclf_core.safety.affine import QPSolution
+from sacclf_core.safety.polytope import safe_command_limited
+from sacclf_core.systems.inputs import InputLimits
 
 #: fallback kinds, in the order the filter may take them.
 FALLBACKS = ("nonfinite_proposal", "backend_failed", "sampled_failed", "safe_command")
@@ -84,18 +87,31 @@ class BoxCheck:
 
 
 def check_into_box(sol: QPSolution, lo: np.ndarray, hi: np.ndarray,
-                   margins: tuple[list[float], list[float], list[float], list[float]] | None = None) -> BoxCheck:
+                   margins: tuple[list[float], list[float], list[float], list[float]] | None = None,
+                   limits: InputLimits | None = None) -> BoxCheck:
     """``sol``, clipped exactly into the box if it lay within rounding of it, if it is usable.
 
     Args:
         sol: a solver's answer.
         lo, hi: (m,) box.
         margins: :func:`box_margins` of the box (computed here when omitted).
+        limits: the input limits beyond the box at the state, which ``u`` must meet too (None: the box only).
 
     Raises:
-        SolverError: ``u``, the slack or the multiplier is not finite, the slack is negative, or
-            ``u`` lies outside the box by more than ``BOX_RTOL`` of its width.
+        SolverError: ``u``, the slack or the multiplier is not finite, the slack is negative,
+            ``u`` lies outside the box by more than ``BOX_RTOL`` of its width, or (clipped into
+            the box) it breaks an input limit by more than ``ROW_RTOL`` of its scale.
     """
+    checked = _check_into_box(sol, lo, hi, margins)
+    if limits is not None and not limits.admits(checked.solution.u):
+        raise SolverError(f"{sol.backend} returned a command that breaks the input limits by "
+                          f"{float(np.max(limits.excess(checked.solution.u))):.3g}: {checked.solution.u.tolist()}")
+    return checked
+
+
+def _check_into_box(sol: QPSolution, lo: np.ndarray, hi: np.ndarray,
+                    margins: tuple[list[float], list[float], list[float], list[float]] | None) -> BoxCheck:
+    """:func:`check_into_box` for the box alone."""
     lo_ok, hi_ok, lo_l, hi_l = margins if margins is not None else box_margins(lo, hi)
     u = sol.u
     ul = u.tolist() if isinstance(u, np.ndarray) and u.ndim == 1 else None
@@ -119,19 +135,28 @@ def check_solution(sol: QPSolution, lo: np.ndarray, hi: np.ndarray,
     return check_into_box(sol, lo, hi, margins).solution
 
 
-def safe_command(a: np.ndarray, b: float, u_bar: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> QPSolution:
-    """The box corner that minimises a'u (coordinates with a_i = 0 stay at clip(u_bar)).
+def safe_command(a: np.ndarray, b: float, u_bar: np.ndarray, lo: np.ndarray, hi: np.ndarray,
+                 limits: InputLimits | None = None) -> QPSolution:
+    """The box corner that minimises a'u (coordinates with a_i = 0 stay at clip(u_bar)); with input
+    limits, the admissible command that minimises a'u (a vertex of box and rows:
+    :func:`~sacclf_core.safety.polytope.safe_command_limited`).
 
     Args:
         a: (m,) finite L_gV.
         b: finite L_fV + eta V.
         u_bar: (m,) finite point to stay near where a_i = 0.
         lo, hi: (m,) box.
+        limits: the input limits beyond the box at the state, or None.
 
     Returns:
         A solution with backend ``"safe_command"``; its slack is ``max(0, a'u + b)``, capped at
         the largest float so that it stays finite.
+
+    Raises:
+        SolverError: (with input limits) no command meets them at this state.
     """
+    if limits is not None:
+        return safe_command_limited(a, b, u_bar, limits)
     u = np.where(a > 0, lo, np.where(a < 0, hi, np.clip(u_bar, lo, hi)))
     with np.errstate(all="ignore"):
         c = float(b + np.sum(a * u))
