@@ -14,24 +14,20 @@ from app.scene import PLANE_CAMERA, Scene
 from app.server import make_server
 from sacclf_core import design_clf
 from sacclf_core.errors import ConfigError
-from sacclf_core.systems import System, make_system
+from sacclf_core.systems import make_system
 
 
-class Chain(System):
-    """Three integrators in a row, the last one driven, around x_d = (1, 0, 0)."""
+def _user_plants() -> dict:
+    """The browser test's plants of a user (its module's source, ``MODULE``), defined here."""
+    from test_dashboard_user_system import MODULE
 
-    desired_state = (1.0, 0.0, 0.0)
-    action_low, action_high = (-2.0,), (2.0,)
-    state_labels = ("position", "velocity", "acceleration")
+    space: dict = {}
+    exec(compile(MODULE, "dashplants", "exec"), space)
+    return space
 
-    def f(self, x):
-        return [x[1], x[2], -x[2]]
 
-    def g(self, x):
-        return [[0.0], [0.0], [1.0]]
-
-    def sample_initial_state(self, rng):
-        return np.array([1.0, 0.0, 0.0]) + rng.uniform(-0.5, 0.5, size=3)
+#: three integrators in a row, the last one driven, around x_d = (1, 0, 0)
+Chain = _user_plants()["Chain"]
 
 
 class ChainOnItsRates(Chain):
