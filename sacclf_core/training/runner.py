@@ -79,15 +79,8 @@ class Runner:
         >>> summary = runner.run()                                                  # doctest: +SKIP
     """
 
-    def __init__(
-        self,
-        config: RunConfig | None,
-        out_dir: str | Path,
-        *,
-        telemetry: Telemetry | None = None,
-        resume: bool = False,
-        overwrite: bool = False,
-    ) -> None:
+    def __init__(self, config: RunConfig | None, out_dir: str | Path, *, telemetry: Telemetry | None = None,
+                 resume: bool = False, overwrite: bool = False) -> None:
         self.out_dir = Path(out_dir)
         check_run_dir(self.out_dir, resume=resume, overwrite=overwrite)
         self._overwrite = overwrite
