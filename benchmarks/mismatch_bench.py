@@ -66,7 +66,7 @@ def plants(env: str) -> tuple[str, ...]:
     return tuple(system_class(env, what="env").bias_presets)
 
 
-def make_horizon(env: str) -> int:
+def horizon_of(env: str) -> int:
     from sacclf_core.systems import system_class
 
     return int(system_class(env, what="env").default_horizon)
@@ -163,7 +163,7 @@ def random_rollouts(env: str, plant: str, params: Any, seed: int, episodes: int,
     from sacclf_core.envs import ControlEnv
 
     system = make_system(env, bias=plant, **(sizes or {}))
-    nominal = make_system(env)
+    nominal = make_system(env) if params.mismatch_bound else None  # for the bound's check only
     clf = design_clf(system)
     flt = CLFQPFilter(system, clf, params)
     base = ControlEnv(system, dt=0.05, horizon=system.default_horizon)
@@ -379,7 +379,7 @@ def _row(out: Path, keys: dict, env: str, plant: str, model: str) -> dict[str, A
     if not sums:
         return None
     base = {w: load_summary(out, keys[(env, plant, w)][0]) if (env, plant, w) in keys else None
-            for w in ("lqr", "clf-qp learned", "clf-qp nominal")}
+            for w in ("lqr", f"clf-qp {model}")}  # the baselines this row shows
     c = [s["counts"] for s in sums]
     late_steps = [x["steps"] - x["early_steps"] for x in c]
     return {
@@ -521,7 +521,7 @@ def render(rows: list[dict[str, Any]], bounds: list[dict[str, Any]], out_md: Pat
             lines.append(f"| {env} | {plant} | {scale:g} | {proposer} | {c['steps']} | "
                          f"{100 * c['violations'] / c['steps']:.2f} % | {late(c)} ({100 * c['late_max']:.2f}) | "
                          f"{100 * c['slack_steps'] / c['steps']:.2f} % | {nom[0]} | {nom[1]} | {nom[2]} |")
-        full = {env: SCALE_SEEDS * SCALE_EPISODES * make_horizon(env)
+        full = {env: SCALE_SEEDS * SCALE_EPISODES * horizon_of(env)
                 for env in dict.fromkeys(c["env"] for c in scales)}
         lines += ["", "*Steps*: of " + ", ".join(f"{v:,} ({k})" for k, v in full.items()) + "; fewer where episodes "
                   "diverged (left the system's region). *–*: no step after the first 400 (every episode diverged "

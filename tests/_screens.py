@@ -26,14 +26,12 @@ def _commit() -> str | None:
         return None
 
 
-def docs_screenshot(target: Any, name: str, path: Path | None = None, clip: dict | None = None) -> Path:
+def docs_screenshot(target: Any, name: str, path: Path | None = None) -> Path:
     """Save a screenshot of ``target`` (a Playwright page or locator) as ``<name>.png`` for the
-    manual (or at ``path``), and record the commit it was taken at. ``clip``: a page's region
-    (x, y, width, height), for an element the page may replace while it is being taken (a live
-    chart is re-created as its data changes, and a locator's screenshot then finds it detached)."""
+    manual (or at ``path``), and record the commit it was taken at."""
     out = path or SCREENSHOTS / f"{name}.png"
     out.parent.mkdir(parents=True, exist_ok=True)
-    target.screenshot(path=str(out), **({} if clip is None else {"clip": clip}))
+    target.screenshot(path=str(out))
     if path is None:
         manifest = SCREENSHOTS / "manifest.json"
         try:

@@ -272,12 +272,11 @@ def render_study(study: Study, keys: dict[tuple[str, str], list[str]], out_dir: 
     for config in CONFIGS if study.roles else ():
         if not _of_config(study, trained, {config}):  # plain SAC alone is no configuration's figure
             continue
-        mine = _of_config(study, trained, {config}, also=plain)
-        if mine:
-            res.figures.append(figures.learning_curves(
-                mine, d / f"{study.name}_{config}_curves.png", title=f"{study.title}: {config} configuration",
-                rows=rows, baselines=_of_config(study, base, {config, ""}) if safety else None,
-                levels=_lqr_levels(trained, base) if safety else None))
+        res.figures.append(figures.learning_curves(
+            _of_config(study, trained, {config}, also=plain), d / f"{study.name}_{config}_curves.png",
+            title=f"{study.title}: {config} configuration", rows=rows,
+            baselines=_of_config(study, base, {config, ""}) if safety else None,
+            levels=_lqr_levels(trained, base) if safety else None))
     if study.name == "smoothing":
         res.figures.append(figures.command_traces(trained, d / "smoothing_traces.png",
                                                   title="Applied commands of the final policies (first evaluation "

@@ -303,7 +303,8 @@ def record_certificate(runner: Any) -> dict[str, Any]:
     except (SacClfError, ValueError, ArithmeticError, np.linalg.LinAlgError) as e:
         log.warning("the certified region was not computed: %s: %s", type(e).__name__, e)
         return {"certificate": {"error": f"{type(e).__name__}: {e}"}}
-    write_json_atomic(runner.out_dir / "certificate.json", cert.to_dict())
+    record = cert.to_dict()
+    write_json_atomic(runner.out_dir / "certificate.json", record)
     if not cert.all_inside:
         budget = " (the search stopped at its budget: sacclf check searches further)" \
             if cert.stopped_by in ("max_cells", "resolution") else ""
@@ -311,5 +312,5 @@ def record_certificate(runner: Any) -> dict[str, Any]:
                     "at eta0 = %g%s: the filter's guarantee does not cover them without slack; "
                     "sacclf check --env %s prints the eta0 that holds every start and what to change",
                     100.0 * (1.0 - cert.share_inside), cert.c_star, cert.condition, cert.eta0, budget, cfg.env.name)
-    return {"certificate": {k: cert.to_dict()[k] for k in ("condition", "eta0", "c_star", "c_limit", "share_inside",
+    return {"certificate": {k: record[k] for k in ("condition", "eta0", "c_star", "c_limit", "share_inside",
                                                            "stopped_by", "time_s")}}
