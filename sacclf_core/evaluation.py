@@ -436,10 +436,12 @@ def policy_controller(model: Any) -> EnvController:
 
 
 def state_feedback_controller(controller: Controller) -> EnvController:
-    """A physical state-feedback :class:`~sacclf_core.baselines.Controller` (e.g. LQR) as an env controller."""
+    """A physical state-feedback :class:`~sacclf_core.baselines.Controller` (e.g. LQR) as an env
+    controller; its ``controller`` attribute is ``controller`` (the compiled evaluation reads LQR's gain)."""
     def act(obs: np.ndarray, env: gym.Env) -> np.ndarray:
         base = env.unwrapped
         return base.normalized_action(controller(base.state))
+    act.controller = controller  # type: ignore[attr-defined]
     return act
 
 

@@ -1,7 +1,8 @@
 """Compile the numba kernels into numba's on-disk cache now: ``python -m sacclf_core.precompile``.
 
 The kernels are those a default run of a built-in system calls (an episode of each environment,
-filtered and monitored, and a few steps of the filter's Python path compile them) and the
+filtered and monitored, a few steps of the filter's Python path and an evaluation the kernel runs
+whole, :mod:`sacclf_core.training.fast_eval`, compile them) and the
 filter-aware update's projection (its float32 variant, the one SB3's networks use): 45-90 s on a
 2-core machine; a process that finds them in the cache loads them in a few seconds.
 ``scripts/setup.sh`` runs this after installing, and the Docker image at build time (into
@@ -20,9 +21,12 @@ def precompile() -> float:
     returns the seconds taken."""
     import numpy as np
 
+    from sacclf_core.baselines import LQRController
     from sacclf_core.config import RunConfig
+    from sacclf_core.evaluation import state_feedback_controller
     from sacclf_core.safety.filter import CLFQPFilter
     from sacclf_core.training.build import build_clf, build_env, build_system, observes_constraint
+    from sacclf_core.training.evaluate import evaluate_controller
     from sacclf_core.training.projection import warm_up
 
     t0 = time.perf_counter()
@@ -48,6 +52,9 @@ def precompile() -> float:
             u = flt.filter(x, rng.uniform(system.action_low, system.action_high)).u
             x = system.step(x, u, config.env.dt)
             flt.observe(x)
+        # the evaluations' kernel (one specialisation for every plant, policy and filter setting)
+        evaluate_controller(state_feedback_controller(LQRController(system, clf)), system, clf, config.env,
+                            config.filter, use_filter=True, episodes=1, seed=0)
     warm_up()
     return time.perf_counter() - t0
 

@@ -43,7 +43,7 @@ def test_side_by_side_episodes_give_the_one_by_one_records(tmp_path: Path, monke
     runner = _trained(env, tmp_path)
     monkeypatch.setattr(evaluation, "LOCKSTEP_WIDTH", 3)  # 7 episodes: groups of 3, 3 and 1
     together = evaluate_policy(runner.model, runner.system, runner.clf, runner.config, episodes=7,
-                               use_filter=use_filter, params=runner.filter.params, seed=123)
+                               use_filter=use_filter, params=runner.filter.params, seed=123, compiled=False)
     alone = _one_by_one(runner, use_filter=use_filter, episodes=7, seed=123)
     assert _numbers(together) == _numbers(alone)
     assert [r.episode for r in together] == list(range(7))
@@ -58,7 +58,7 @@ def test_episodes_of_different_lengths_end_on_their_own_steps(tmp_path: Path) ->
         runner.model.actor.mu.weight.zero_()
         runner.model.actor.mu.weight[0, 0] = 3.0
     together = evaluate_policy(runner.model, runner.system, runner.clf, runner.config, episodes=7,
-                               use_filter=False, seed=0)
+                               use_filter=False, seed=0, compiled=False)
     lengths = [r.length for r in together]
     assert any(r.terminated for r in together) and not all(r.terminated for r in together)
     assert len(set(lengths)) > 2

@@ -1278,6 +1278,12 @@ def condition_model(C, x, u0, k_eta, eta0, sampled, M, learn, kappa, bound_p, ou
     """``CLFQPFilter.condition_model``: q(u) = u'Hu + 2h'u + c at ``x``, the sampled condition's built
     at ``u0`` (``SampledCondition.constraint``), into out = [status, c, h (m), H (m*m, row-major)]."""
     W, P = workspace(C)
+    _condition_into(C, P, W, x, u0, k_eta, eta0, sampled, M, learn, kappa, bound_p, out)
+
+
+@_jit
+def _condition_into(C, P, W, x, u0, k_eta, eta0, sampled, M, learn, kappa, bound_p, out):
+    """:func:`condition_model` with the workspace given."""
     kind, m, k = int(C[0]), int(C[2]), int(C[3])
     dt, n_par = C[4], int(C[6])
     o = HEAD + 5 * m
@@ -1331,6 +1337,12 @@ def condition_model(C, x, u0, k_eta, eta0, sampled, M, learn, kappa, bound_p, ou
 def measure(C, x, u, k_eta, eta0, sampled, M, learn, kappa, bound_p, out):
     """``CLFQPFilter.measure`` (RK4 predictor): out = [status, V, vdot at u, q(u), v_next_pred]."""
     W, P = workspace(C)
+    _measure_into(C, P, W, x, u, k_eta, eta0, sampled, M, learn, kappa, bound_p, out)
+
+
+@_jit
+def _measure_into(C, P, W, x, u, k_eta, eta0, sampled, M, learn, kappa, bound_p, out):
+    """:func:`measure` with the workspace given."""
     kind, m, k = int(C[0]), int(C[2]), int(C[3])
     dt, n_par = C[4], int(C[6])
     o = HEAD + 5 * m
@@ -1373,6 +1385,12 @@ def mismatch_observe(C, M, x, u, x_next, x_pred, lam, prior):
     ``x_pred`` the nominal prediction (NaN: predicted here). Returns |nu|_P^2 / s^2, or NaN where a
     value is not finite or beyond :data:`LARGE` (nothing fitted)."""
     W, P = workspace(C)
+    return _observe_into(C, P, W, M, x, u, x_next, x_pred, lam, prior)
+
+
+@_jit
+def _observe_into(C, P, W, M, x, u, x_next, x_pred, lam, prior):
+    """:func:`mismatch_observe` with the workspace given."""
     kind, n, m, k = int(C[0]), int(C[1]), int(C[2]), int(C[3])
     dt, n_par = C[4], int(C[6])
     o = HEAD + 5 * m
@@ -1404,3 +1422,372 @@ def mismatch_observe(C, M, x, u, x_next, x_pred, lam, prior):
             s += Phi1[c, j] * u[j]
         psi[c] = s
     return _mm_update(M, psi, rho, V, lam, prior, P, Sp[0], Sp[1], Sp[2])
+
+
+# ----------------------------------------------------------------------------- a whole evaluation
+#: entries of the true plant's parameters ``tp`` (``ControlEnv`` integrates ``true_dynamics``):
+#: NCT [biased, weak actuator, actuator gain, drift, drift coefficient]; the satellite [biased,
+#: torque, its disturbance (3), inertia, the true inertia (3)]; a flag is 1.0 where the bias has the term
+PLANT_SIZE = {NCT: 5, SATELLITE: 9}
+#: the episode row of :func:`rollout`: its status, then the sums ``EpisodeAccumulator`` keeps
+EPISODE_FIELDS = ("status", "length", "cost_J", "return_", "violations", "slack_sum", "slack_steps",
+                  "interventions", "du_sum", "eta_min", "eta_max", "final_V", "terminated")
+N_EPISODE = len(EPISODE_FIELDS)
+#: ``rollout``'s float settings, in order
+ROLLOUT_FLOATS = ("eta0", "beta", "k_eps", "kappa", "bound_p", "omega_eta", "eps", "k_eta_min", "k_eta_max",
+                  "lam", "prior", "rtol", "atol")
+#: ``rollout``'s integer settings, in order: the filter or the monitor, the sampled condition, the
+#: learned model may act, it fits the steps, the canonical observation, the condition's features in
+#: it, the horizon, RK4 substeps, the observation entries the actor drops at its end, and the
+#: policy: the MLP actor (0) or the state feedback u = sat(-K e(x)) (1)
+ROLLOUT_INTS = ("filtered", "sampled", "learn", "fit", "canonical", "features", "horizon", "substeps", "drop",
+                "linear")
+#: the actor's activations (:func:`_actor`)
+ACT_NONE, ACT_RELU, ACT_TANH = 0, 1, 2
+
+
+@_jit_nz
+def _plant_rhs(kind, mp, tp, x, u, out):
+    """``true_dynamics``: the model's f + g u plus the plant's bias d(x, u), in its operations' order."""
+    _rhs(kind, mp, x, u, out)
+    if tp[0] == 0.0:
+        return
+    if kind == NCT:
+        d1 = 0.0
+        if tp[1] != 0.0:
+            d1 += (tp[2] - 1.0) * ((math.cos(2.0 * x[0]) + 2.0) * u[0])
+        if tp[3] != 0.0:
+            d1 += tp[4] * x[1]
+        out[1] += d1
+        return
+    wx, wy, wz = x[4], x[5], x[6]
+    J0, J1, J2 = mp[0], mp[1], mp[2]
+    T0, T1, T2 = u[0], u[1], u[2]
+    if tp[1] != 0.0:
+        T0, T1, T2 = T0 + tp[2], T1 + tp[3], T2 + tp[4]
+    A0, A1, A2 = (tp[6], tp[7], tp[8]) if tp[5] != 0.0 else (J0, J1, J2)
+    a0, a1, a2 = A0 * wx, A1 * wy, A2 * wz
+    h0, h1, h2 = J0 * wx, J1 * wy, J2 * wz
+    out[4] += (T0 - (wy * a2 - wz * a1)) / A0 - (u[0] - (wy * h2 - wz * h1)) * (1.0 / J0)
+    out[5] += (T1 - (wz * a0 - wx * a2)) / A1 - (u[1] - (wz * h0 - wx * h2)) * (1.0 / J1)
+    out[6] += (T2 - (wx * a1 - wy * a0)) / A2 - (u[2] - (wx * h1 - wy * h0)) * (1.0 / J2)
+
+
+@_jit_nz
+def _state_cost(kind, x):
+    """The systems' ``state_cost``, r_e(x)."""
+    if kind == NCT:
+        return x[0] * x[0] + x[1] * x[1]
+    return x[0] * x[0] + x[1] * x[1] + x[2] * x[2] + x[4] * x[4] + x[5] * x[5] + x[6] * x[6]
+
+
+@_jit_nz
+def _diverged(kind, x):
+    """The systems' ``is_diverged``."""
+    big = 0.0
+    for i in range(x.shape[0]):
+        if not math.isfinite(x[i]):
+            return True
+        if kind == NCT or i >= 4:
+            big = max(big, abs(x[i]))
+    return big > 20.0
+
+
+@_jit_nz
+def _plant_step(kind, mp, tp, x, u, dt, substeps, S):
+    """``ControlEnv._integrate``: RK4 on the true plant with the state cost's integral, x in place;
+    returns the cost. S (5, n) scratch."""
+    n = x.shape[0]
+    k1, k2, k3, k4, y = S[0], S[1], S[2], S[3], S[4]
+    h = dt / substeps
+    h2, h6 = 0.5 * h, h / 6.0
+    c = 0.0
+    for _ in range(substeps):
+        _plant_rhs(kind, mp, tp, x, u, k1)
+        r1 = _state_cost(kind, x)
+        for i in range(n):
+            y[i] = x[i] + h2 * k1[i]
+        _plant_rhs(kind, mp, tp, y, u, k2)
+        r2 = _state_cost(kind, y)
+        for i in range(n):
+            y[i] = x[i] + h2 * k2[i]
+        _plant_rhs(kind, mp, tp, y, u, k3)
+        r3 = _state_cost(kind, y)
+        for i in range(n):
+            y[i] = x[i] + h * k3[i]
+        _plant_rhs(kind, mp, tp, y, u, k4)
+        r4 = _state_cost(kind, y)
+        for i in range(n):
+            x[i] = x[i] + h6 * (k1[i] + 2.0 * k2[i] + 2.0 * k3[i] + k4[i])
+        c += h6 * (r1 + 2.0 * r2 + 2.0 * r3 + r4)
+        _normalize(kind, x)
+    return c
+
+
+@_jit_nz
+def _observation(kind, x, canonical, e, Je, obs):
+    """``ControlEnv._obs``: [x (its canonical form), e(x)], clipped to +-100, as float32 into obs."""
+    n, k = x.shape[0], e.shape[0]
+    finite = True
+    for i in range(n):
+        finite = finite and math.isfinite(x[i])
+    if finite:
+        _error(kind, x, e, Je)
+    else:
+        e[:] = 0.0
+    flip = canonical and finite and kind == SATELLITE and x[3] < 0.0
+    for i in range(n + k):
+        v = (-x[i] if flip and i < 4 else x[i]) if i < n else e[i - n]
+        if math.isnan(v):
+            v = 0.0
+        obs[i] = np.float32(min(max(v, -100.0), 100.0))
+
+
+@_jit
+def _features(C, P, W, x, center, D, k_eta, eta0, sampled, M, learn, kappa, bound_p, cm, obs, start):
+    """``constraint_features``: the condition at x as a quadratic in the normalised action, scaled to
+    unit coefficients, into obs[start:] (float32). Returns the status (PYTHON: the Python path's)."""
+    m = center.shape[0]
+    size = m * (m + 1) // 2 + m + 1
+    for i in range(size):
+        obs[start + i] = np.float32(0.0)
+    for i in range(x.shape[0]):
+        if not math.isfinite(x[i]):
+            obs[start + size - 1] = np.float32(1.0)
+            return OK
+    _condition_into(C, P, W, x, center, k_eta, eta0, sampled, M, learn, kappa, bound_p, cm)
+    if cm[0] != OK:
+        return PYTHON
+    h, H = cm[2:2 + m], cm[2 + m:2 + m + m * m]
+    c, ss, hh = 0.0, 0.0, 0.0
+    o = start
+    for i in range(m):
+        hc = 0.0
+        for j in range(m):
+            hc += H[i * m + j] * center[j]
+        hi = D[i] * (hc + h[i])
+        c += center[i] * (hc + 2.0 * h[i])
+        hh += hi * hi
+        obs[start + size - 1 - m + i] = np.float32(hi)
+        for j in range(m):
+            Hs = H[i * m + j] * (D[i] * D[j])
+            ss += Hs * Hs
+            if j >= i:
+                obs[o] = np.float32(Hs)
+                o += 1
+    c += cm[1]  # center' (H center + 2 h) + c0
+    scale = math.sqrt(ss + 4.0 * hh + c * c)
+    if not (scale > 1e-300 and math.isfinite(scale)):
+        for i in range(size):
+            obs[start + i] = np.float32(0.0)
+        obs[start + size - 1] = np.float32(1.0 if c > 0.0 else -1.0)
+        return OK
+    obs[start + size - 1] = np.float32(c)
+    s32 = np.float32(scale)
+    for i in range(size):
+        obs[start + i] = obs[start + i] / s32
+    return OK
+
+
+@_jit_nz
+def _actor(NW, LT, obs, n_in, A, B):
+    """The deterministic SAC actor, tanh of its MLP's mean, in float32: layer l of LT is [inputs,
+    outputs, weights' offset in NW (transposed: (in, out), row-major), bias offset, activation].
+    Output j sums its inputs in their order; the loop over outputs is innermost, which vectorises."""
+    for i in range(n_in):
+        A[i] = obs[i]
+    src, dst = A, B
+    zero = np.float32(0.0)
+    for layer in range(LT.shape[0]):
+        d_in, d_out, ow, ob, act = LT[layer, 0], LT[layer, 1], LT[layer, 2], LT[layer, 3], LT[layer, 4]
+        for j in range(d_out):
+            dst[j] = zero
+        for i in range(d_in):
+            xi = src[i]
+            row = ow + i * d_out
+            for j in range(d_out):
+                dst[j] += xi * NW[row + j]
+        for j in range(d_out):
+            s = dst[j] + NW[ob + j]
+            if act == ACT_RELU:
+                s = s if s > zero or math.isnan(s) else zero
+            elif act == ACT_TANH:
+                s = np.tanh(s)
+            dst[j] = s
+        src, dst = dst, src
+    return src
+
+
+@_jit_nz
+def _proposal(kind, linear, K, NW, LT, obs, n_in, A, B, a_low, a_high, lo, hi, x, e, Je, u_rl):
+    """The policy's proposal in physical units into u_rl: the state feedback's normalised action
+    (``state_feedback_controller``) or the actor's through SB3's unscale_action (float32), then the
+    wrapper's clip and scale."""
+    k, m = e.shape[0], u_rl.shape[0]
+    if linear:
+        _error(kind, x, e, Je)
+        for j in range(m):
+            s = 0.0
+            for i in range(k):
+                s += -K[j, i] * e[i]
+            u_rl[j] = min(max(2.0 * (min(max(s, lo[j]), hi[j]) - lo[j]) / (hi[j] - lo[j]) - 1.0, -1.0), 1.0)
+    else:
+        a = _actor(NW, LT, obs, n_in, A, B)
+        for j in range(m):
+            u_rl[j] = float(a_low[j] + np.float32(0.5) * (a[j] + np.float32(1.0)) * (a_high[j] - a_low[j]))
+    for j in range(m):
+        aj = min(max(u_rl[j], -1.0), 1.0)
+        u_rl[j] = lo[j] + (aj + 1.0) * 0.5 * (hi[j] - lo[j])
+
+
+@_jit_nz
+def _applied(lo, hi, u, u_app):
+    """The command the plant gets for the filter's u: ``normalized_action``, the env's scale and clip."""
+    for j in range(u.shape[0]):
+        aj = min(max(2.0 * (u[j] - lo[j]) / (hi[j] - lo[j]) - 1.0, -1.0), 1.0)
+        u_app[j] = min(max(lo[j] + (aj + 1.0) * 0.5 * (hi[j] - lo[j]), lo[j]), hi[j])
+
+
+@_jit_nz
+def _control_cost(u, u_ref, R, dt):
+    """(u - u_ref)' R (u - u_ref) dt, summed as numpy's ``du @ R @ du``."""
+    m = u.shape[0]
+    c = 0.0
+    for j in range(m):
+        s = 0.0
+        for i in range(m):
+            s += (u[i] - u_ref[i]) * R[i, j]
+        c += s * (u[j] - u_ref[j])
+    return c * dt
+
+
+@_jit
+def _learn_after(C, P, W, kind, mp, dt, out, x0, u, x, V, k_eta, sampled, fit, M, F, xp, e, e_x, Je):
+    """``CLFQPFilter.observe`` after a filtered step x0 -> x under u (``out`` the filter's row): the
+    learned model's fit and k_eta's law; returns V(x) and the new k_eta."""
+    n, m, k = x.shape[0], u.shape[0], e.shape[0]
+    eta0, omega, eps, k_min, k_max, lam, prior = F[0], F[5], F[6], F[7], F[8], F[9], F[10]
+    clipped, v_next, corr = out[2] != 0.0, out[9], out[12]
+    _error(kind, x, e, Je)
+    V_next = _quad(P, e)
+    if clipped or not sampled:
+        _step(kind, mp, x0, u, dt, xp, W[0][0:5])
+    else:
+        for i in range(n):
+            xp[i] = out[N_OUT + m + i]
+    _error(kind, xp, e, Je)
+    V_model = _quad(P, e)
+    if corr == 1.0:
+        if clipped or not sampled or not math.isfinite(v_next):
+            _error(kind, x0, e_x, Je)
+            _err_near(e_x, Je, x0, xp, e)
+            for i in range(k):
+                e[i] += out[N_OUT + m + n + i]
+            V_model = _quad(P, e)
+        else:
+            V_model = v_next
+    if fit:
+        _observe_into(C, P, W, M, x0, u, x, xp, lam, prior)
+    if omega > 0.0:
+        target = (V_next - V_model) / dt / (eta0 * V + eps)
+        if math.isfinite(target):
+            k_eta = k_eta + (1.0 - math.exp(-omega * dt)) * (target - k_eta)
+    return V_next, min(max(k_eta, k_min), k_max)
+
+
+@_jit_nz
+def _tally(row, steps, state_cost, cost, violated, slack, intervened, eta, V_next, u, u_last):
+    """``EpisodeAccumulator.add``: one step into the episode row."""
+    row[1] += 1.0
+    row[2] += state_cost
+    row[3] += -cost if math.isfinite(cost) else -1e6
+    row[4] += 1.0 if violated else 0.0
+    row[5] += slack
+    row[6] += 1.0 if slack > 0.0 else 0.0
+    row[7] += 1.0 if intervened else 0.0
+    if steps > 1:
+        for j in range(u.shape[0]):
+            row[8] += abs(u[j] - u_last[j])
+    u_last[:] = u
+    row[9], row[10], row[11] = min(row[9], eta), max(row[10], eta), V_next
+
+
+@_jit
+def rollout(C, M0, X0, tp, F, I, u_prev0, u_ref, R, center, D, NW, LT, a_low, a_high, K, OUT):
+    """Every episode of an evaluation from start states X0 (E, n), a deterministic MLP actor (NW,
+    LT, :func:`_actor`) or the state feedback u = sat(-K e(x)) (K (m, k); ``LQRController`` and,
+    with K = 0, ``ZeroController``) acting through the filter (``I[0]``) or under the monitor, as
+    ``rollout_episodes`` steps ``CLFFilterWrapper`` / ``CLFMonitorWrapper`` on a ``ControlEnv``:
+    the episode row of each into OUT (E, :data:`N_EPISODE`). Each episode starts from the learned
+    model M0 (copied) and u_prev0, k_eta 0. An episode whose step the kernel hands back (status
+    PYTHON) stops there, for the caller to run it on the Python path. F, I: :data:`ROLLOUT_FLOATS`,
+    :data:`ROLLOUT_INTS`."""
+    W, P = workspace(C)
+    kind, n, m, k = int(C[0]), int(C[1]), int(C[2]), int(C[3])
+    dt, n_par = C[4], int(C[6])
+    mp = C[HEAD + 5 * m + k * k:HEAD + 5 * m + k * k + n_par]
+    lo, hi = C[HEAD:HEAD + m], C[HEAD + m:HEAD + 2 * m]
+    eta0, beta, k_eps, kappa, bound_p, rtol, atol = F[0], F[1], F[2], F[3], F[4], F[11], F[12]
+    filtered, sampled, learn, fit = I[0] != 0, I[1] != 0, I[2] != 0, I[3] != 0
+    canonical, features, horizon, substeps, drop, linear = I[4] != 0, I[5] != 0, I[6], I[7], I[8], I[9] != 0
+    n_obs = n + k + (m * (m + 1) // 2 + m + 1 if features else 0)
+    width = max(n_obs, np.max(LT[:, 1]))
+    obs, A, B = np.empty(n_obs, np.float32), np.empty(width, np.float32), np.empty(width, np.float32)
+    out, cm, meas = np.empty(N_OUT + m + n + k), np.empty(2 + m + m * m), np.empty(5)
+    x, x0, xp, e, e_x, Je = np.empty(n), np.empty(n), np.empty(n), np.empty(k), np.empty(k), np.empty((k, n))
+    u_rl, u_prev, u_rep, u_app, u_last = np.empty(m), np.empty(m), np.empty(m), np.empty(m), np.empty(m)
+    S, M = np.empty((5, n)), np.empty_like(M0)
+    for ep in range(X0.shape[0]):
+        row = OUT[ep]
+        row[:] = 0.0
+        row[9], row[10], row[11] = math.inf, -math.inf, math.nan
+        M[:] = M0
+        x[:] = X0[ep]
+        u_prev[:] = u_prev0
+        k_eta, status, steps = 0.0, OK, 0
+        while status == OK:
+            if not linear:
+                _observation(kind, x, canonical, e, Je, obs)
+            if features:
+                status = _features(C, P, W, x, center, D, k_eta, eta0, sampled, M, learn, kappa, bound_p, cm, obs,
+                                   n + k)
+                if status != OK:
+                    break
+            _proposal(kind, linear, K, NW, LT, obs, n_obs - drop, A, B, a_low, a_high, lo, hi, x, e, Je, u_rl)
+            if filtered:  # CLFFilterWrapper.step
+                _row(C, P, W, x, u_rl, u_prev, k_eta, eta0, beta, k_eps, sampled, M, learn, kappa, bound_p, out)
+                if out[0] != OK:
+                    status = PYTHON
+                    break
+                slack, intervened, V, eta = out[3], out[4] > 0.0, out[5], out[10]
+                u_rep[:] = out[N_OUT:N_OUT + m]
+                u_prev[:] = u_rep
+                _applied(lo, hi, u_rep, u_app)
+            else:  # CLFMonitorWrapper.step
+                _measure_into(C, P, W, x, u_rl, k_eta, eta0, sampled, M, learn, kappa, bound_p, meas)
+                if meas[0] != OK:
+                    status = PYTHON
+                    break
+                V, slack, eta, intervened = meas[1], max(0.0, meas[3]), eta0 * (1.0 + k_eta), False
+                u_rep[:] = u_rl
+                for j in range(m):
+                    u_app[j] = min(max(u_rl[j], lo[j]), hi[j])
+            x0[:] = x
+            state_cost = _plant_step(kind, mp, tp, x, u_app, dt, substeps, S)
+            cost = state_cost + _control_cost(u_app, u_ref, R, dt)
+            steps += 1
+            terminated = _diverged(kind, x)
+            V_next, violated = math.nan, True
+            if not terminated:
+                if filtered:
+                    V_next, k_eta = _learn_after(C, P, W, kind, mp, dt, out, x0, u_rep, x, V, k_eta, sampled, fit, M,
+                                                 F, xp, e, e_x, Je)
+                else:
+                    _error(kind, x, e, Je)
+                    V_next = _quad(P, e)
+                violated = V_next > V * math.exp(-eta * dt) + rtol * V + atol
+            _tally(row, steps, state_cost, cost, violated, slack, intervened, eta, V_next, u_rep, u_last)
+            if terminated or steps >= horizon:
+                row[12] = 1.0 if terminated else 0.0
+                break
+        row[0] = status

@@ -36,6 +36,7 @@ from sacclf_core.safety.mismatch import MismatchModel
 from sacclf_core.systems import ControlAffineSystem
 from sacclf_core.telemetry import EpisodeRecord
 from sacclf_core.training.build import build_env, observes_constraint
+from sacclf_core.training.fast_eval import compiled_rollout
 from sacclf_core.validation import check_int
 
 #: Offset from the run seed of the start states that runs' final evaluations used before they took
@@ -61,6 +62,7 @@ def evaluate_controller(
     constraint_obs: bool = False,
     on_step: Callable[[], None] | None = None,
     mismatch: MismatchModel | None = None,
+    compiled: bool = True,
 ) -> list[EpisodeRecord]:
     """Build the run's environment (filtered or monitored) and roll ``controller`` out on it.
 
@@ -69,11 +71,16 @@ def evaluate_controller(
     environments of their own (:func:`~sacclf_core.evaluation.rollout_lockstep`: the same records,
     one policy forward per step). ``on_step``: called after every step, on this thread (see
     :func:`~sacclf_core.evaluation.rollout_episodes`). Each environment's learned model starts as a
-    copy of ``mismatch`` (None: with no data).
+    copy of ``mismatch`` (None: with no data). With ``compiled`` (default), an evaluation the kernel
+    can run (:mod:`sacclf_core.training.fast_eval`: a built-in plant, an MLP actor or LQR) runs there
+    in one call, its records those of the Python path up to the actor's float32 rounding.
     """
     def make_env() -> Any:
         return build_env(system, clf, env_cfg, params, use_filter=use_filter, constraint_obs=constraint_obs,
                          mismatch=mismatch)
+    if compiled and (records := compiled_rollout(controller, make_env, episodes=episodes, seed=seed,
+                                                 on_step=on_step)) is not None:
+        return records
     if isinstance(controller, PolicyController) and episodes > 1:
         return rollout_lockstep(controller, make_env, episodes=episodes, seed=seed, on_step=on_step)
     return rollout_episodes(controller, make_env(), episodes=episodes, seed=seed, on_step=on_step)
@@ -104,18 +111,20 @@ def evaluate_policy(
     seed: int | None = None,
     on_step: Callable[[], None] | None = None,
     mismatch: MismatchModel | None = None,
+    compiled: bool = True,
 ) -> list[EpisodeRecord]:
     """Deterministic rollouts of ``model`` on the run's environment, with or without the filter.
 
     Episode i starts from ``reset(seed=seed + i)``; default ``seed``: :data:`SHARED_EVAL_SEED`
     (the shared start states). The rollouts use a filter of their own with ``params`` (default: the
     run's configured ones) whose learned model starts from ``mismatch`` (the training filter's);
-    ``on_step`` is called after every step (see :func:`evaluate_controller`).
+    ``on_step`` and ``compiled``: see :func:`evaluate_controller`.
     """
     seed = SHARED_EVAL_SEED if seed is None else seed
     return evaluate_controller(policy_controller(model), system, clf, config.env, params or config.filter,
                             use_filter=use_filter, episodes=episodes, seed=seed,
-                            constraint_obs=observes_constraint(config), on_step=on_step, mismatch=mismatch)
+                            constraint_obs=observes_constraint(config), on_step=on_step, mismatch=mismatch,
+                            compiled=compiled)
 
 
 def evaluate_run(
