@@ -1,16 +1,19 @@
-"""Evaluating a policy: its episodes one after the other against side by side (one forward per step).
+"""Evaluating a policy three ways: episodes one after the other, side by side, and in one compiled call.
 
 A run evaluates its deterministic policy for the learning curve (``eval_episodes``, every
 ``eval_interval`` steps), for policy selection (``learn.select_episodes`` = 20, every 500 steps)
-and at the end. :func:`sacclf_core.evaluation.rollout_lockstep` steps the episodes together, so
-the policy runs one forward per step for all of them; :func:`sacclf_core.evaluation.rollout_episodes`
-runs them one after the other, one forward per episode and step. Both give the same records, and
-this benchmark checks that on every repeat.
+and at the end. :func:`sacclf_core.evaluation.rollout_episodes` runs the episodes one after the
+other, one forward per episode and step; :func:`sacclf_core.evaluation.rollout_lockstep` steps
+them together, one forward per step for all (the same records: checked on every repeat);
+:func:`sacclf_core.training.fast_eval.compiled_rollout` runs the whole evaluation in the kernel
+(what a run uses for the built-in plants; its records agree to the actor's float32 rounding: the
+largest relative difference over every record's metrics is reported).
 
 For each system the benchmark trains a default SAC-CLF run briefly (so that the actor is a
-trained one of the default size), then times a 20-episode evaluation, through the filter and
-without it, both ways, interleaved (one way, then the other, ``--repeats`` times), with the
-process's CPU clock. The ratio is the median over repeats of the per-repeat ratio.
+trained one of the default size and the filter's learned model has data), then times a
+20-episode evaluation, through the filter and without it, the three ways, interleaved
+(``--repeats`` times), with the process's CPU clock. The ratios are medians over repeats of the
+per-repeat ratios to one by one.
 
 Usage::
 
@@ -40,12 +43,27 @@ def _numbers(records: list) -> list[dict]:
     return [{k: v for k, v in r.to_dict().items() if k != "solve_time_mean"} for r in records]
 
 
+def _largest_difference(a: list, b: list) -> float:
+    """The largest relative difference between two evaluations' records (timing aside)."""
+    worst = 0.0
+    for x, y in zip(_numbers(a), _numbers(b), strict=True):
+        for k, v in x.items():
+            w = y[k]
+            if isinstance(v, float) and isinstance(w, float):
+                worst = max(worst, abs(v - w) / max(abs(v), 1e-12))
+            elif v != w:
+                return float("inf")
+    return worst
+
+
 def measure(env: str, *, episodes: int, repeats: int, train_steps: int, root: Path) -> list[tuple]:
-    """Rows (env, filtered, one-by-one CPU s, side-by-side CPU s, median ratio, steps) for one system."""
+    """Rows (env, filtered, CPU s one by one, side by side and compiled, their median ratios to one by
+    one, steps, the compiled records' largest relative difference) for one system."""
     from sacclf_core.config import RunConfig
     from sacclf_core.evaluation import policy_controller, rollout_episodes, rollout_lockstep
     from sacclf_core.training import Runner
     from sacclf_core.training.build import build_env, observes_constraint
+    from sacclf_core.training.fast_eval import compiled_rollout
     from sacclf_core.training.selection import SELECT_SEED
 
     runner = Runner(RunConfig.for_env(env).with_overrides(
@@ -56,21 +74,30 @@ def measure(env: str, *, episodes: int, repeats: int, train_steps: int, root: Pa
     for use_filter in (True, False):
         def make_env(use_filter: bool = use_filter):
             return build_env(runner.system, runner.clf, runner.config.env, runner.filter.params,
-                             use_filter=use_filter, constraint_obs=observes_constraint(runner.config))
-        alone, together, ratios = [], [], []
+                             use_filter=use_filter, constraint_obs=observes_constraint(runner.config),
+                             mismatch=runner.filter.mismatch if use_filter else None)
+        compiled_rollout(act, make_env, episodes=1, seed=SELECT_SEED)  # load the kernel from numba's cache
+        alone, together, kernel, r_together, r_kernel, worst = [], [], [], [], [], 0.0
         for _ in range(repeats):
             c0 = time.process_time()
             a = rollout_episodes(act, make_env(), episodes=episodes, seed=SELECT_SEED)
             c1 = time.process_time()
             b = rollout_lockstep(act, make_env, episodes=episodes, seed=SELECT_SEED)
             c2 = time.process_time()
+            c = compiled_rollout(act, make_env, episodes=episodes, seed=SELECT_SEED)
+            c3 = time.process_time()
             if _numbers(a) != _numbers(b):
                 raise AssertionError(f"{env}: side-by-side records differ from one-by-one ones")
+            if c is None:
+                raise AssertionError(f"{env}: the kernel did not run the default run's evaluation")
+            worst = max(worst, _largest_difference(c, a))
             alone.append(c1 - c0)
             together.append(c2 - c1)
-            ratios.append((c2 - c1) / (c1 - c0))
-        rows.append((env, use_filter, statistics.median(alone), statistics.median(together),
-                     statistics.median(ratios), a[-1].step))
+            kernel.append(c3 - c2)
+            r_together.append((c2 - c1) / (c1 - c0))
+            r_kernel.append((c3 - c2) / (c1 - c0))
+        rows.append((env, use_filter, statistics.median(alone), statistics.median(together), statistics.median(kernel),
+                     statistics.median(r_together), statistics.median(r_kernel), a[-1].step, worst))
     return rows
 
 
@@ -96,22 +123,26 @@ def main(argv: list[str] | None = None) -> int:
             rows += measure(env, episodes=args.episodes, repeats=args.repeats, train_steps=args.train_steps,
                             root=Path(tmp))
     lines = [
-        "# Evaluating a policy: episodes one after the other against side by side",
+        "# Evaluating a policy: one after the other, side by side, and in one compiled call",
         "",
         "Written by `benchmarks/eval_bench.py`; every number below was measured in this one run.",
         "",
         f"Machine: {platform.processor() or platform.machine()}, {SacConfig().torch_threads} torch thread(s), "
         f"Python {platform.python_version()}, torch {torch.__version__}; load average at the start {load}. "
         f"Each system: a default SAC-CLF run trained {args.train_steps} steps, then {args.episodes} evaluation "
-        f"episodes from the selection's start states, timed {args.repeats} times each way, interleaved, with "
-        "the process's CPU clock (medians). Every repeat checked that both ways give the same records.",
+        f"episodes from the selection's start states (the filter's learned model starting from the run's), "
+        f"timed {args.repeats} times each way, interleaved, with the process's CPU clock (medians). Every "
+        "repeat checked that one by one and side by side give the same records; *compiled, largest "
+        "difference* is the largest relative difference of a compiled record's metric from the one-by-one "
+        "record's, over every repeat.",
         "",
-        "| env | through | env steps | one by one, CPU s | side by side, CPU s | side by side / one by one |",
-        "| --- | --- | ---: | ---: | ---: | ---: |",
+        "| env | through | env steps | one by one, CPU s | side by side, CPU s | compiled, CPU s | side by side "
+        "/ one by one | compiled / one by one | compiled, largest difference |",
+        "| --- | --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: |",
     ]
-    for env, use_filter, alone, together, ratio, steps in rows:
+    for env, use_filter, alone, together, kernel, r_together, r_kernel, steps, worst in rows:
         lines.append(f"| {env} | {'filter' if use_filter else 'monitor'} | {steps} | {alone:.2f} | {together:.2f} "
-                     f"| {ratio:.2f}x |")
+                     f"| {kernel:.3f} | {r_together:.2f}x | {r_kernel:.3f}x | {worst:.1e} |")
     lines += ["", f"Wall time {time.perf_counter() - t_start:.0f} s.", ""]
     publish(args.out, lines)
     return 0
