@@ -134,3 +134,28 @@ def test_the_evaluation_controller_acts_exactly_as_predict(tmp_path: Path, env: 
     np.testing.assert_array_equal(act(np.stack(obs), runner.env),
                                   model.predict(np.stack(obs), deterministic=True)[0].astype(np.float64))
     np.testing.assert_array_equal(act.rows(np.stack(obs)), np.stack([act(o, runner.env) for o in obs]))
+
+
+def test_an_extra_callback_sees_each_step_after_the_selection_and_held_is_the_choice_so_far(tmp_path: Path) -> None:
+    from stable_baselines3.common.callbacks import BaseCallback
+
+    runner = Runner(_config("learn.select_every=30"), tmp_path / "run")
+    seen: list[tuple[int, int, dict, dict]] = []
+
+    class Watch(BaseCallback):
+        def _on_step(self) -> bool:
+            seen.append((self.num_timesteps, len(runner.selection.history), runner.selection.held(runner.model.actor),
+                         {k: v.clone() for k, v in runner.model.actor.state_dict().items()}))
+            return True
+
+    runner.extra_callbacks.append(Watch())
+    runner.run()
+    assert [s for s, *_ in seen] == list(range(1, 121))
+    actors = {s: actor for s, _, _, actor in seen}
+    for step, evaluations, held, actor in seen:
+        assert evaluations == step // 30  # the selection's evaluation of this step came first
+        if not evaluations:
+            assert _same(held, actor)  # nothing chosen yet: the current actor
+        else:
+            best = max(runner.selection.history[:evaluations], key=lambda h: h[1])[0]
+            assert _same(held, actors[best])

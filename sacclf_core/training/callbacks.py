@@ -2,9 +2,10 @@
 
 :func:`run_loop` composes them, in this order, after every environment step SB3 takes:
 :class:`ResumeRestore`, :class:`StepRecorder`, :class:`LiveControls`, :class:`PeriodicEvaluation`,
-:class:`PolicySelectionEvaluation`, :class:`Checkpoints`, :class:`PauseAndStop`. They share the
-runner's state (:class:`~sacclf_core.training.run_state.RunState`), which the runner's control
-methods change from other threads. What each does, and how an evaluation applies live filter
+:class:`PolicySelectionEvaluation`, :class:`Checkpoints`, :class:`PauseAndStop`, then the runner's
+``extra_callbacks`` (none unless a caller adds them). They share the runner's state
+(:class:`~sacclf_core.training.run_state.RunState`), which the runner's control methods change
+from other threads. What each does, and how an evaluation applies live filter
 parameters between its steps: docs/design-notes.md#sacclf_core.training.callbacks.
 """
 
@@ -283,10 +284,10 @@ class RunLoop(CallbackList):
 
 
 def run_loop(runner: RunState) -> RunLoop:
-    """Every callback of a run, in the order of the module's list."""
+    """Every callback of a run, in the order of the module's list, then the runner's ``extra_callbacks``."""
     jobs = (ResumeRestore, StepRecorder, LiveControls, PeriodicEvaluation, PolicySelectionEvaluation, Checkpoints,
             PauseAndStop)
-    return RunLoop(runner, [job(runner) for job in jobs])
+    return RunLoop(runner, [job(runner) for job in jobs] + list(runner.extra_callbacks))
 
 
 __all__ = [

@@ -38,6 +38,7 @@ class RunState(Protocol):
     record: RunRecord | None
     selection: PolicySelection
     n_envs: int
+    extra_callbacks: list[Any]
 
     _lock: threading.Lock
     _run_event: threading.Event

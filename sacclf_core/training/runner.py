@@ -136,6 +136,8 @@ class Runner:
         self._open_lock = threading.Lock()
         #: the run record; opened, with the run directory, when the run starts (see :meth:`_open`)
         self.record: RunRecord | None = None
+        #: SB3 callbacks a caller adds, run after the run loop's own every step (e.g. a benchmark's snapshots)
+        self.extra_callbacks: list[Any] = []
 
         self.model = self._load_model() if resume else self._new_model()
         self.model.warmup_sampler = self._warmup_sampler()  # not saved with the model: it holds the env

@@ -85,6 +85,12 @@ class PolicySelection:
     def has_choice(self) -> bool:
         return self._chosen() is not None
 
+    def held(self, actor: torch.nn.Module) -> dict[str, torch.Tensor]:
+        """A copy of the weights the run's final policy would have if the run ended now without a
+        last evaluation: the chosen ones, else ``actor``'s (no evaluation yet)."""
+        chosen = self._chosen()
+        return copy.deepcopy(chosen[2] if chosen is not None else actor.state_dict())
+
     def apply(self, actor: torch.nn.Module) -> dict[str, torch.Tensor]:
         """Load the chosen weights into ``actor``; returns the weights it had (the last ones)."""
         chosen = self._chosen()
