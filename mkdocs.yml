@@ -89,6 +89,7 @@ nav:
       - "Input limits: the polytope solver": benchmarks/results/polytope.md
       - Training speed: benchmarks/results/train.md
       - Training defaults: benchmarks/results/train_defaults.md
+      - Time to quality: benchmarks/results/time_to_quality.md
       - Several environments: benchmarks/results/train_vec.md
       - Evaluation: benchmarks/results/eval.md
       - Learning through the filter: benchmarks/results/learning.md
