@@ -23,7 +23,7 @@ writes the page from them.
 Usage::
 
     python benchmarks/time_to_quality.py                 # 5 seeds; ~1.5-2 h on 2 idle cores
-    python benchmarks/time_to_quality.py --quick         # smoke run, ~1 min
+    python benchmarks/time_to_quality.py --quick         # smoke run, ~2 min (results in the temp directory)
     python benchmarks/time_to_quality.py --render-only   # the page from the stored results
     sacclf bench time_to_quality
 """
@@ -64,6 +64,8 @@ VARIANTS: dict[str, tuple[str, tuple[str, ...] | None]] = {
     "sacclf-sb3": ("SAC-CLF, SB3's update", ("sac.fast_update=false",)),
     "sb3": ("stock SB3 SAC", None),
 }
+#: where ``--quick`` keeps its results and page unless told
+QUICK_DIR = Path(tempfile.gettempdir()) / "sacclf-time-to-quality-quick"
 #: what ``--quick`` runs with: a few hundred steps, updates and a selection within them
 QUICK_SET = ("sac.learning_starts=100", "learn.select_every=200", "learn.select_episodes=2")
 
@@ -451,7 +453,7 @@ def dashboard_section(results: list[dict[str, Any]]) -> list[str]:
                  f"{alone['step']:,}" if alone else "-", f"{r['load_start'][0]:.1f}"]
         lines.append("| " + " | ".join(cells) + " |")
     times = [r["below_lqr"]["t"] if r["below_lqr"] else math.inf for r in results]
-    lines += ["", f"Median over {len(results)} seed(s): {med_range(times, '.1f')} s from Start.", ""]
+    lines += ["", f"Start to below LQR, s, median (range) over {len(results)} seed(s): {med_range(times, '.1f')}.", ""]
     return lines
 
 
@@ -550,8 +552,11 @@ def parse(argv: list[str]) -> argparse.Namespace:
     p.add_argument("--dashboard-steps", type=int, default=10_000, help="training steps the demo is watched for at most")
     p.add_argument("--dashboard-eval-every", type=int, default=None,
                    help="the dashboard's --eval-every (default: its own, 2,000)")
-    p.add_argument("--out", type=Path, default=DEFAULT_OUT, help="where each run's result is kept")
-    p.add_argument("--results", type=Path, default=DEFAULT_PAGE, help="the page to write")
+    p.add_argument("--out", type=Path, default=None,
+                   help=f"where each run's result is kept (default {DEFAULT_OUT.relative_to(HERE.parent)}; "
+                        f"with --quick {QUICK_DIR})")
+    p.add_argument("--results", type=Path, default=None,
+                   help=f"the page to write (default {DEFAULT_PAGE.relative_to(HERE.parent)}; with --quick in --out)")
     p.add_argument("--quick", action="store_true", help="a smoke run: 1 seed, 400 steps, tiny evaluations")
     p.add_argument("--render-only", action="store_true")
     p.add_argument("--child", help=argparse.SUPPRESS)
@@ -562,6 +567,9 @@ def parse(argv: list[str]) -> argparse.Namespace:
         a.dashboard_steps, a.dashboard_eval_every = 400, 100
         a.base = [*QUICK_SET, *a.base]
         steps = dict.fromkeys(ENVS, 400)
+        a.out = a.out or QUICK_DIR  # a smoke run leaves the committed results alone
+        a.results = a.results or a.out / "time_to_quality.md"
+    a.out, a.results = a.out or DEFAULT_OUT, a.results or DEFAULT_PAGE
     for item in a.steps:
         env, _, n = item.partition("=")
         steps[env] = int(n)
