@@ -745,7 +745,7 @@ def _sampled(kind, mp, P, dt, utol, fd, x, e_x, Je, V, eta, ub, w, k_eps, lo, hi
     ``learned``: the prediction corrected by a + B u; ``margin``: the condition's tightening."""
     k = Je.shape[0]
     m = ub.shape[0]
-    Sn, Sk, Sm, Smm, Si, Snm, Skm, _, _, _, _, _, _ = W
+    Sn, Sk, Sm, Smm, Si, Snm, Skm, _, _, _, _, _, _, _ = W
     S = Sn[0:5]
     target = _robust(math.exp(-eta * dt) * V, margin)
     u_ref, e_pred, e0 = Sm[16], Sk[1], Sk[2]
@@ -816,7 +816,7 @@ def _linearise(kind, mp, P, x, e, Je, Lg, W):
     is beyond :data:`LARGE` or not finite)."""
     k, n = Je.shape
     m = Lg.shape[0]
-    Sn, Sk, Sm, _, _, Snm, _, _, _, _, _, _, _ = W
+    Sn, Sk, Sm, _, _, Snm, _, _, _, _, _, _, _, _ = W
     f, g, zero, grad_e, grad_x = Sn[7], Snm[0], Sm[15], Sk[4], Sn[8]
     zero[:] = 0.0
     _error(kind, x, e, Je)
@@ -1093,7 +1093,8 @@ def workspace(C):
     """The scratch arrays of :func:`_row` for the constants C, allocated once per call or batch:
     (S_n (10, n), S_k (6, k), S_m (24, m), S_mm (6, m, m), S_i (2, m) int, S_nm (2, n, m),
     S_km (2, k, m), de/dx (k, n), breakpoints (2m + 1), the learned model's S_p (4, 1 + 2k),
-    Phi1 (1 + 2k, m), B (k, m) and S_g (2, m)) and P (k, k). Each function takes fixed rows of them."""
+    Phi1 (1 + 2k, m), B (k, m), S_g (2, m) and the learned correction's last result (:func:`_model`,
+    empty)) and P (k, k). Each function takes fixed rows of them."""
     n, m, k = int(C[1]), int(C[2]), int(C[3])
     o = HEAD + 5 * m
     P = np.empty((k, k))
@@ -1103,26 +1104,64 @@ def workspace(C):
     pm = 1 + 2 * k
     return (np.empty((10, n)), np.empty((6, k)), np.empty((24, m)), np.empty((6, m, m)), np.zeros((2, m), np.int64),
             np.empty((2, n, m)), np.empty((2, k, m)), np.empty((k, n)), np.empty(2 * m + 1), np.empty((4, pm)),
-            np.empty((pm, m)), np.empty((k, m)), np.empty((2, m))), P
+            np.empty((pm, m)), np.empty((k, m)), np.empty((2, m)), np.zeros(MODEL_KEY + n + k + k * m)), P
+
+
+#: the entries of the learned correction's last result (workspace W[13]) before its x: whether it
+#: holds one, learn, kappa, bound_p, the model's three counters (M[5:8]; every update changes
+#: M[7]), the margin and the kind; then x (n), a (k) and B (k, m)
+MODEL_KEY = 9
+
+
+@_jit_nz
+def _model_cached(Z, M, x, learn, kappa, bound_p):
+    """Whether Z holds the correction of the model M (at the same counters) at exactly x."""
+    if Z[0] != 1.0 or Z[1] != (1.0 if learn else 0.0) or Z[2] != kappa or Z[3] != bound_p:
+        return False
+    if Z[4] != M[5] or Z[5] != M[6] or Z[6] != M[7]:
+        return False
+    same = True
+    for i in range(x.shape[0]):
+        same = same and Z[MODEL_KEY + i] == x[i]
+    return same
 
 
 @_jit_nz
 def _model(C, M, W, x, e, Je, V, learn, kappa, bound_p):
     """The learned correction and the margin at x (e and de/dx from :func:`_linearise`): a into
     S_k[5], B into W[11]; returns (status, margin, kind) with kind as
-    ``_mm_correct``'s. PYTHON: M is not of the built-in feature family for these constants."""
-    k, m = int(C[3]), int(C[2])
+    ``_mm_correct``'s. PYTHON: M is not of the built-in feature family for these constants.
+
+    The result is kept in W[13], and a second call at the same x with the same model (its update
+    counter unchanged) and settings copies it: a rollout step asks at its state for the condition's
+    features and then for the filter's step (:func:`rollout`)."""
+    k, m, n = int(C[3]), int(C[2]), x.shape[0]
     if int(M[1]) != k or int(M[2]) != m or int(M[4]) != 0 or int(M[0]) != 1 + k + int(M[3]):
         return PYTHON, 0.0, 0
-    Sp, Phi1, cB, Sg = W[9], W[10], W[11], W[12]
+    Sp, Phi1, cB, Sg, Z = W[9], W[10], W[11], W[12], W[13]
+    ca = W[1][5]
+    o = MODEL_KEY + n
+    if _model_cached(Z, M, x, learn, kappa, bound_p):
+        for i in range(k):
+            ca[i] = Z[o + i]
+            for j in range(m):
+                cB[i, j] = Z[o + k + i * m + j]
+        return OK, Z[7], int(Z[8])
     umax = Sg[0]
-    o = HEAD
     for j in range(m):
-        a_lo, a_hi = abs(C[o + j]), abs(C[o + m + j])
+        a_lo, a_hi = abs(C[HEAD + j]), abs(C[HEAD + m + j])
         umax[j] = a_hi if a_hi > a_lo else a_lo
     rows = M[MM_HEAD:MM_HEAD + int(M[3])]
     _features_at(C, x, e, Je, rows, Sp[0], Phi1, W)
-    margin, kind = _mm_correct(M, Sp[0], Phi1, V, umax, learn, kappa, bound_p, W[1][5], cB, Sp[1], Sp[2])
+    margin, kind = _mm_correct(M, Sp[0], Phi1, V, umax, learn, kappa, bound_p, ca, cB, Sp[1], Sp[2])
+    Z[0], Z[1], Z[2], Z[3] = 1.0, 1.0 if learn else 0.0, kappa, bound_p
+    Z[4], Z[5], Z[6], Z[7], Z[8] = M[5], M[6], M[7], margin, kind
+    for i in range(n):
+        Z[MODEL_KEY + i] = x[i]
+    for i in range(k):
+        Z[o + i] = ca[i]
+        for j in range(m):
+            Z[o + k + i * m + j] = cB[i, j]
     return OK, margin, kind
 
 
@@ -1288,7 +1327,7 @@ def _condition_into(C, P, W, x, u0, k_eta, eta0, sampled, M, learn, kappa, bound
     dt, n_par = C[4], int(C[6])
     o = HEAD + 5 * m
     mp, fd = C[o + k * k:o + k * k + n_par], C[HEAD + 4 * m:HEAD + 5 * m]
-    Sn, Sk, Sm, _, _, Snm, Skm, Je, _, _, _, _, _ = W
+    Sn, Sk, Sm, _, _, Snm, Skm, Je, _, _, _, _, _, _ = W
     e, Lg = Sk[0], Sm[13]
     V, Lf, big = _linearise(kind, mp, P, x, e, Je, Lg, W)
     out[:] = 0.0
@@ -1347,7 +1386,7 @@ def _measure_into(C, P, W, x, u, k_eta, eta0, sampled, M, learn, kappa, bound_p,
     dt, n_par = C[4], int(C[6])
     o = HEAD + 5 * m
     mp = C[o + k * k:o + k * k + n_par]
-    Sn, Sk, Sm, _, _, _, _, Je, _, _, _, _, _ = W
+    Sn, Sk, Sm, _, _, _, _, Je, _, _, _, _, _, _ = W
     e, Lg = Sk[0], Sm[13]
     V, Lf, big = _linearise(kind, mp, P, x, e, Je, Lg, W)
     out[:] = 0.0
@@ -1395,7 +1434,7 @@ def _observe_into(C, P, W, M, x, u, x_next, x_pred, lam, prior):
     dt, n_par = C[4], int(C[6])
     o = HEAD + 5 * m
     mp = C[o + k * k:o + k * k + n_par]
-    Sn, Sk, Sm, _, _, _, _, Je, _, Sp, Phi1, _, _ = W
+    Sn, Sk, Sm, _, _, _, _, Je, _, Sp, Phi1, _, _, _ = W
     e, Lg = Sk[0], Sm[13]
     V, _, big = _linearise(kind, mp, P, x, e, Je, Lg, W)
     if big or _beyond(u) or _beyond(x_next) or int(M[4]) != 0 or int(M[0]) != 1 + k + int(M[3]):
@@ -1742,6 +1781,7 @@ def rollout(C, M0, X0, tp, F, I, u_prev0, u_ref, R, center, D, NW, LT, a_low, a_
         row[:] = 0.0
         row[9], row[10], row[11] = math.inf, -math.inf, math.nan
         M[:] = M0
+        W[13][0] = 0.0  # the correction kept from the last episode's model
         x[:] = X0[ep]
         u_prev[:] = u_prev0
         k_eta, status, steps = 0.0, OK, 0
