@@ -1533,6 +1533,13 @@ def _diverged(kind, x):
 
 
 @_jit_nz
+def _stage(x, h, k, y):
+    """y = x + h k, an RK4 stage's point."""
+    for i in range(x.shape[0]):
+        y[i] = x[i] + h * k[i]
+
+
+@_jit_nz
 def _plant_step(kind, mp, tp, x, u, dt, substeps, S):
     """``ControlEnv._integrate``: RK4 on the true plant with the state cost's integral, x in place;
     returns the cost. S (5, n) scratch."""
@@ -1544,16 +1551,13 @@ def _plant_step(kind, mp, tp, x, u, dt, substeps, S):
     for _ in range(substeps):
         _plant_rhs(kind, mp, tp, x, u, k1)
         r1 = _state_cost(kind, x)
-        for i in range(n):
-            y[i] = x[i] + h2 * k1[i]
+        _stage(x, h2, k1, y)
         _plant_rhs(kind, mp, tp, y, u, k2)
         r2 = _state_cost(kind, y)
-        for i in range(n):
-            y[i] = x[i] + h2 * k2[i]
+        _stage(x, h2, k2, y)
         _plant_rhs(kind, mp, tp, y, u, k3)
         r3 = _state_cost(kind, y)
-        for i in range(n):
-            y[i] = x[i] + h * k3[i]
+        _stage(x, h, k3, y)
         _plant_rhs(kind, mp, tp, y, u, k4)
         r4 = _state_cost(kind, y)
         for i in range(n):
