@@ -1,23 +1,13 @@
 """A policy's evaluation as one compiled call: every episode, step by step, in the kernel.
 
-A run evaluates its deterministic policy many times: policy selection every ``learn.select_every``
-steps (20 episodes), the learning curve every ``eval_interval`` steps, and the final table. For a
-built-in plant (:class:`~sacclf_core.systems.NCT`, :class:`~sacclf_core.systems.Satellite` and
-subclasses that change only their parameters), an SB3 SAC actor that is an MLP, and a filter the
-kernel steps, :func:`compiled_rollout` runs the whole evaluation in
-:func:`sacclf_core.safety.kernel.rollout`: the actor's forward pass in float32, SB3's action
-scaling, the filter's step (the same compiled step ``CLFQPFilter.filter`` takes) or the monitor's
-measurement, the plant's RK4 step with its state cost, the learned model's fit, k_eta's law, V,
-the violation check and the episode's sums, with no Python in between.
-
-The records are those of :func:`~sacclf_core.evaluation.rollout_episodes` up to the actor's
-rounding: torch's matrix products sum in another order than the kernel's, so an action differs by
-float32 rounding (about 1e-7) and a trajectory by what that grows into over its steps
-(``tests/test_fast_eval.py`` holds the two paths to 1e-4 relative in every record's metrics, and
-equal counts). An episode the kernel hands back (a value the Python path has to check or sanitise)
-runs again on the Python path, whole, so every record is one path's. Anything else (a user's
-plant, another actor, the Python-only filter settings) returns None and the caller steps its
-environments in Python (:func:`~sacclf_core.evaluation.rollout_lockstep`).
+:func:`compiled_rollout` hands an evaluation on a built-in plant (NCT, the satellite and
+subclasses that change only their parameters), by an SB3 MLP actor, LQR or the filter alone,
+through a filter the kernel steps, to :func:`sacclf_core.safety.kernel.rollout`: the actor in
+float32, the filter's compiled step or the monitor's measurement, the plant's RK4 step, the learned
+model's fit, k_eta's law and the episode's sums, with no Python between steps. Its records are the
+Python path's up to the actor's float32 rounding (``tests/test_fast_eval.py``); an episode the
+kernel hands back reruns on the Python path, and anything else returns None for the caller's
+Python path. Why and how it stays equal: docs/design-notes.md#sacclf_core.training.fast_eval.
 """
 
 from __future__ import annotations
