@@ -183,26 +183,34 @@ def test_the_comparison_sees_a_different_update(models: dict[str, SACCLF]) -> No
     assert d["weight"] > 2 * WEIGHT_TOL and d["grad"] <= GRAD_TOL, d
 
 
-def test_fused_adam_is_adam_with_strided_gradients() -> None:
-    """The kernel reads tensors as contiguous; the update hands it contiguous gradients (a strided
-    one, like the stacked critics' transpose, paired the wrong elements)."""
-    from sacclf_core.training.fast_update import _set_grads
-
+def test_fused_adam_is_adam_on_the_flat_gradients(models: dict[str, SACCLF]) -> None:
+    """The kernel reads tensors as contiguous (a strided gradient, like a stacked weight's
+    transpose, paired the wrong elements): the update's gradients are contiguous views of one flat
+    tensor per network, and on such a gradient FusedAdam steps as Adam does."""
     th.manual_seed(0)
     p = th.nn.Parameter(th.randn(8, 5))
     q = th.nn.Parameter(p.detach().clone())
     ref, opt = th.optim.Adam([p], lr=1e-2), th.optim.Adam([q], lr=1e-2)
     fused = FusedAdam(opt)
     for _ in range(4):
-        g = th.randn(5, 8).t()  # strided
-        assert not g.is_contiguous()
-        p.grad = g.clone()
+        g = th.randn(5, 8).t()
+        p.grad, q.grad = g.clone(), g.contiguous()
         ref.step()
-        _set_grads([q], (g,))
         fused.step()
         assert th.allclose(p, q, rtol=0, atol=1e-7)
     assert fused._state is opt.state  # after the first step, the kernel runs on Adam's own state
     assert opt.state[q]["step"].item() == 4.0 and "fused" not in {k for k, v in opt.param_groups[0].items() if v}
+    model = models["plain-sac"]
+    start = _state(model)
+    try:
+        updates(model, True, 1)
+        for net in (model._fused.actor_net, model._fused.critic_net):
+            for param, grad in zip(net.flat.params, net.flat.grads, strict=True):
+                assert param.grad is grad and grad.is_contiguous()
+                assert grad.untyped_storage().data_ptr() == net.flat.grad.untyped_storage().data_ptr()
+    finally:
+        _restore(model, start)
+        model.fast_update = False
 
 
 def test_the_fused_update_puts_the_policy_in_training_mode(models: dict[str, SACCLF]) -> None:

@@ -18,74 +18,14 @@ from typing import Any
 import torch as th
 from torch import nn
 
+from sacclf_core.training.fused_nets import FlatParameters, StackedMLP, UnsupportedModelError
+
 #: SB3's bounds on the actor's log standard deviation (stable_baselines3.sac.policies)
 LOG_STD_MIN, LOG_STD_MAX = -20.0, 2.0
 #: SB3's epsilon in the tanh correction of the log-probability (SquashedDiagGaussianDistribution)
 SQUASH_EPS = 1e-6
 #: the constant of torch's Normal.log_prob, as it computes it
 _LOG_SQRT_2PI = math.log(math.sqrt(2 * math.pi))
-
-
-class UnsupportedModelError(ValueError):
-    """The model has a part the fused update does not reproduce (the message names it)."""
-
-
-class TwinCritic:
-    """A :class:`~stable_baselines3.common.policies.ContinuousCritic`'s Q-networks evaluated as one
-    batched network: (n_critics, B, 1) in one pass per layer.
-
-    Each Q-network is SB3's ``nn.Sequential`` of ``nn.Linear`` layers and parameter-free
-    activations; layer k of every network is one ``baddbmm`` on the stacked weights. The stack is
-    made in the graph, so the gradients land on the networks' own parameters."""
-
-    def __init__(self, critic: nn.Module, where: str) -> None:
-        nets = list(critic.q_networks)
-        if not nets:
-            raise UnsupportedModelError(f"{where} has no Q-networks")
-        layers: list[tuple[str, Any]] = []
-        for i, first in enumerate(nets[0]):
-            mods = [net[i] if len(net) > i else None for net in nets]
-            if any(type(m) is not type(first) for m in mods) or any(len(n) != len(nets[0]) for n in nets):
-                raise UnsupportedModelError(f"{where}'s Q-networks differ in layer {i}")
-            if isinstance(first, nn.Linear):
-                if first.bias is None:
-                    raise UnsupportedModelError(f"{where}'s layer {i} is a Linear without bias")
-                layers.append(("linear", [(m.weight, m.bias) for m in mods]))
-            elif next(first.parameters(), None) is None and next(first.buffers(), None) is None \
-                    and isinstance(first, _ELEMENTWISE):
-                layers.append(("act", first))
-            else:
-                allowed = ", ".join(t.__name__ for t in _ELEMENTWISE)
-                raise UnsupportedModelError(f"{where}'s layer {i} is a {type(first).__name__}, which the fused "
-                                            f"update does not batch (Linear layers and {allowed})")
-        self.critic = critic
-        self.layers = layers
-        self.n = len(nets)
-        self.q_input = getattr(critic, "q_input", None)  # a filter-aware critic's projection and penalty
-
-    def __call__(self, obs: th.Tensor, actions: th.Tensor) -> th.Tensor:
-        """Q of every network, stacked (n, B, 1): what ``th.stack(critic(obs, actions))`` gives."""
-        critic = self.critic
-        penalty = None
-        if self.q_input is not None:
-            actions, penalty = self.q_input(obs, actions)
-        with th.set_grad_enabled(th.is_grad_enabled() and not critic.share_features_extractor):
-            features = critic.extract_features(obs, critic.features_extractor)
-        h = th.cat([features, actions], dim=1)
-        first = True
-        for kind, item in self.layers:
-            if kind == "act":
-                h = item(h)
-                continue
-            w = th.stack([p[0] for p in item]).transpose(1, 2)
-            b = th.stack([p[1] for p in item]).unsqueeze(1)
-            h = th.baddbmm(b, h.expand(self.n, *h.shape) if first else h, w)
-            first = False
-        return h if penalty is None else h - penalty
-
-
-#: activations applied elementwise, which act on the stacked networks as on each one
-_ELEMENTWISE = (nn.ReLU, nn.Tanh, nn.ELU, nn.LeakyReLU, nn.SiLU, nn.GELU, nn.Sigmoid, nn.Softplus, nn.Identity)
 
 
 @contextlib.contextmanager
@@ -105,15 +45,22 @@ class FusedAdam:
     """An SB3 Adam optimiser's step by ``torch._fused_adam_`` on the optimiser's own state.
 
     What ``optimizer.step()`` with ``fused=True`` does (the step counters, then one kernel per
-    parameter group), without its per-call bookkeeping. The first step, before Adam has state,
-    and any step while hooks are registered go through ``optimizer.step()`` itself (fused). The
-    state's tensors are looked up again whenever the optimiser's state is replaced (a load)."""
+    parameter group), without its per-call bookkeeping. With ``flat``, the parameters' flat
+    tensor (:class:`~sacclf_core.training.fused_nets.FlatParameters`), the state is laid out
+    alike: each parameter's ``exp_avg`` and ``exp_avg_sq`` become views of one tensor each and its
+    ``step`` a view of one counter per parameter (the same entries, dtypes and numbers, so SB3's
+    own step and the saved state are unchanged), and the step is two operations: the counters,
+    then one kernel over the flat tensors. The first step, before Adam has state, and any step
+    while hooks are registered go through ``optimizer.step()`` itself (fused). The state's
+    tensors are looked up again whenever the optimiser's state is replaced (a load)."""
 
-    def __init__(self, optimizer: th.optim.Optimizer) -> None:
+    def __init__(self, optimizer: th.optim.Optimizer, flat: FlatParameters | None = None) -> None:
         self.optimizer = optimizer
+        self.flat = flat
         self._state: Any = None
-        self._groups: list[tuple[dict[str, Any], list[th.Tensor], list[th.Tensor], list[th.Tensor],
-                                 list[th.Tensor]]] = []
+        #: per parameter group: the group, its parameters, their gradients (None: read each step),
+        #: exp_avg, exp_avg_sq, the counters to advance (a list, or one tensor) and the kernel's steps
+        self._groups: list[tuple[Any, ...]] = []
 
     def _lookup(self) -> bool:
         opt = self.optimizer
@@ -123,10 +70,32 @@ class FusedAdam:
             states = [opt.state.get(p) for p in params]
             if any(not st for st in states):
                 return False
-            groups.append((g, params, [st["exp_avg"] for st in states], [st["exp_avg_sq"] for st in states],
-                           [st["step"] for st in states]))
+            steps = [st["step"] for st in states]
+            groups.append((g, params, None, [st["exp_avg"] for st in states], [st["exp_avg_sq"] for st in states],
+                           steps, steps))
         self._state, self._groups = opt.state, groups
+        if self.flat is not None:
+            self._flatten_state()
         return True
+
+    def _flatten_state(self) -> None:
+        """The state of a one-group optimiser over exactly :attr:`flat`'s parameters, whose steps
+        agree, moved into flat tensors (otherwise left as it is)."""
+        opt, flat = self.optimizer, self.flat
+        assert flat is not None
+        group = self._groups[0]
+        states = [opt.state[p] for p in flat.params]
+        if len(self._groups) != 1 or {id(p) for p in group[1]} != {id(p) for p in flat.params} \
+                or len({st["step"].item() for st in states}) != 1 \
+                or any(st["exp_avg"].dtype != flat.data.dtype for st in states):
+            return
+        avg, avg_sq = th.empty_like(flat.data), th.empty_like(flat.data)
+        counters = th.stack([st["step"] for st in states])
+        for st, view, view_sq, counter in zip(states, flat.views(avg), flat.views(avg_sq), counters.unbind(),
+                                              strict=True):
+            st["exp_avg"], st["exp_avg_sq"] = view.copy_(st["exp_avg"]), view_sq.copy_(st["exp_avg_sq"])
+            st["step"] = counter
+        self._groups = [(group[0], [flat.data], [flat.grad], [avg], [avg_sq], counters, [counters[0]])]
 
     def step(self) -> None:
         opt = self.optimizer
@@ -136,19 +105,18 @@ class FusedAdam:
             with _fused(opt):
                 opt.step()
             return
-        for g, params, exp_avgs, exp_avg_sqs, steps in self._groups:
+        for g, params, grads, exp_avgs, exp_avg_sqs, counters, steps in self._groups:
             beta1, beta2 = g["betas"]
-            th._foreach_add_(steps, 1)
-            th._fused_adam_(params, [p.grad for p in params], exp_avgs, exp_avg_sqs, [], steps, amsgrad=False,
-                            lr=g["lr"], beta1=beta1, beta2=beta2, weight_decay=g["weight_decay"], eps=g["eps"],
-                            maximize=False, grad_scale=None, found_inf=None)
-
-
-def _set_grads(params: list[th.Tensor], grads: tuple[th.Tensor, ...]) -> None:
-    """``p.grad = g``, contiguous: the gradient of a stacked, transposed weight can be a strided
-    view, which the fused Adam kernel on CPU would read in the wrong order."""
-    for p, g in zip(params, grads, strict=True):
-        p.grad = g if g.is_contiguous() else g.contiguous()
+            if isinstance(counters, th.Tensor):
+                counters.add_(1)
+            elif len(counters) == 1:
+                counters[0].add_(1)
+            else:
+                th._foreach_add_(counters, 1)
+            th._fused_adam_(params, [p.grad for p in params] if grads is None else grads, exp_avgs, exp_avg_sqs, [],
+                            steps, amsgrad=False, lr=g["lr"], beta1=beta1, beta2=beta2,
+                            weight_decay=g["weight_decay"], eps=g["eps"], maximize=False, grad_scale=None,
+                            found_inf=None)
 
 
 def _check_adam(optimizer: Any, name: str) -> None:
@@ -166,7 +134,9 @@ class FusedUpdate:
 
     Args:
         model: a :class:`stable_baselines3.SAC` (or subclass) set up with SB3's MLP actor and
-            critics, Adam optimisers and no gSDE.
+            critics (ReLU, Tanh or no activations; feature extractors without parameters), Adam
+            optimisers and no gSDE. Its networks' parameters are moved into flat tensors
+            (:class:`~sacclf_core.training.fused_nets.FlatParameters`; the same objects and numbers).
 
     Raises:
         UnsupportedModelError: a part of ``model`` the fused update does not reproduce, named.
@@ -184,17 +154,25 @@ class FusedUpdate:
             _check_adam(model.ent_coef_optimizer, "the entropy coefficient's optimiser")
         self.model = model
         self.actor = actor
-        self.critic = TwinCritic(model.critic, "the critic")
-        self.critic_target = TwinCritic(model.critic_target, "the target critic")
-        self.actor_params = [p for p in actor.parameters() if p.requires_grad]
-        self.critic_params = [p for p in model.critic.parameters() if p.requires_grad]
-        # SB3's polyak_update pairs critic.parameters() with critic_target.parameters(), in order
-        self.polyak_src = list(model.critic.parameters())
-        self.polyak_dst = list(model.critic_target.parameters())
-        if len(self.polyak_src) != len(self.polyak_dst):
+        self.actor_net = StackedMLP([actor.latent_pi], "the actor", heads=(actor.mu, actor.log_std))
+        self.critic_net = StackedMLP(list(model.critic.q_networks), "the critic")
+        self.target_net = StackedMLP(list(model.critic_target.q_networks), "the target critic", grads=False)
+        for name, module, net in (("the actor", actor, self.actor_net), ("the critic", model.critic, self.critic_net),
+                                  ("the target critic", model.critic_target, self.target_net)):
+            if {id(p) for p in module.parameters()} != {id(p) for p in net.flat.params}:
+                raise UnsupportedModelError(f"{name} has parameters outside its MLPs (a feature extractor's?)")
+        # SB3's polyak_update pairs critic.parameters() with critic_target.parameters(), in order:
+        # the same places in the two flat tensors
+        src, dst = self.critic_net.flat, self.target_net.flat
+        if [p.data_ptr() - src.data.data_ptr() for p in model.critic.parameters()] != \
+                [p.data_ptr() - dst.data.data_ptr() for p in model.critic_target.parameters()]:
             raise UnsupportedModelError("the critic and the target critic have different parameters")
+        self.m = int(actor.mu.out_features)
+        self.critic, self.critic_target = model.critic, model.critic_target
+        self.q_input = getattr(model.critic, "q_input", None)  # a filter-aware critic's projection and penalty
         self.stats_src, self.stats_dst = list(model.batch_norm_stats), list(model.batch_norm_stats_target)
-        self.adam_actor, self.adam_critic = FusedAdam(actor.optimizer), FusedAdam(model.critic.optimizer)
+        self.adam_actor = FusedAdam(actor.optimizer, self.actor_net.flat)
+        self.adam_critic = FusedAdam(model.critic.optimizer, self.critic_net.flat)
         self.adam_alpha = FusedAdam(model.ent_coef_optimizer) if model.ent_coef_optimizer is not None else None
         #: the policy's modules and their modes after ``set_training_mode(True)`` (the target critics
         #: stay in eval mode): the call, which walks every module, is made only when a mode differs
@@ -203,26 +181,12 @@ class FusedUpdate:
 
     def matches(self, model: Any) -> bool:
         """Whether this update still drives ``model``'s current networks and optimisers."""
-        return (self.model is model and self.actor is model.actor and self.critic.critic is model.critic
-                and self.critic_target.critic is model.critic_target
+        return (self.model is model and self.actor is model.actor
                 and self.adam_actor.optimizer is model.actor.optimizer
                 and self.adam_critic.optimizer is model.critic.optimizer
-                and getattr(self.adam_alpha, "optimizer", None) is model.ent_coef_optimizer)
-
-    def sample_action(self, obs: th.Tensor) -> tuple[th.Tensor, th.Tensor]:
-        """``actor.action_log_prob(obs)``: a squashed Gaussian draw and its log-probability (B, 1),
-        the same operations (and the same random draw) as SB3's distribution classes."""
-        actor = self.actor
-        features = actor.extract_features(obs, actor.features_extractor)
-        latent = actor.latent_pi(features)
-        mean = actor.mu(latent)
-        log_std = th.clamp(actor.log_std(latent), LOG_STD_MIN, LOG_STD_MAX)
-        std = th.ones_like(mean) * log_std.exp()
-        gaussian = mean + th.empty(mean.shape, dtype=mean.dtype, device=mean.device).normal_() * std
-        log_prob = (-((gaussian - mean) ** 2) / (2 * std**2) - std.log() - _LOG_SQRT_2PI).sum(dim=1)
-        action = th.tanh(gaussian)
-        log_prob = log_prob - th.sum(th.log(1 - action**2 + SQUASH_EPS), dim=1)
-        return action, log_prob.reshape(-1, 1)
+                and getattr(self.adam_alpha, "optimizer", None) is model.ent_coef_optimizer
+                and self.critic is model.critic and self.critic_target is model.critic_target
+                and all(net.flat.intact() for net in (self.actor_net, self.critic_net, self.target_net)))
 
     def train(self, gradient_steps: int, batch_size: int) -> None:
         """``gradient_steps`` SAC updates on minibatches of ``batch_size``, as ``SAC.train`` does them."""
@@ -235,10 +199,13 @@ class FusedUpdate:
             optimizers.append(m.ent_coef_optimizer)
         m._update_learning_rate(optimizers)
         learn_alpha = m.ent_coef_optimizer is not None and m.log_ent_coef is not None
+        self.actor_net.flat.attach_grads()
+        self.critic_net.flat.attach_grads()
         logs: list[th.Tensor] = []
-        for gradient_step in range(gradient_steps):
-            logs.append(self.step(m.replay_buffer.sample(batch_size, env=m._vec_normalize_env), learn_alpha,
-                                  gradient_step % m.target_update_interval == 0))
+        with th.no_grad():
+            for gradient_step in range(gradient_steps):
+                logs.append(self.step(m.replay_buffer.sample(batch_size, env=m._vec_normalize_env), learn_alpha,
+                                      gradient_step % m.target_update_interval == 0))
         m._n_updates += gradient_steps
         # one conversion per call: ent_coef, actor loss, critic loss, ent_coef loss (means over the steps)
         means = th.stack(logs).double().mean(0).tolist()
@@ -249,16 +216,41 @@ class FusedUpdate:
         if learn_alpha:
             m.logger.record("train/ent_coef_loss", means[3])
 
+    def sample_actions(self, obs: th.Tensor, next_obs: th.Tensor) -> dict[str, th.Tensor]:
+        """``actor.action_log_prob`` at ``obs`` and at ``next_obs``, in one pass of the actor over
+        both (it does not change between SB3's two calls): the squashed Gaussian draws, in SB3's
+        order and shapes, and the log-probabilities (2B, 1); what the actor's backward pass needs."""
+        actor = self.actor
+        x = th.cat([actor.extract_features(obs, actor.features_extractor),
+                    actor.extract_features(next_obs, actor.features_extractor)])
+        hs = self.actor_net.forward(x)
+        mean, log_std_raw = hs[-2:]
+        log_std = th.clamp(log_std_raw, LOG_STD_MIN, LOG_STD_MAX)
+        std = log_std.exp()
+        noise = th.empty(mean.shape, dtype=mean.dtype, device=mean.device)
+        half = len(obs)
+        noise[:half].normal_()  # SB3's first draw, at the observations, then its second
+        noise[half:].normal_()
+        gaussian = mean + noise * std
+        log_prob = (-((gaussian - mean) ** 2) / (2 * std**2) - std.log() - _LOG_SQRT_2PI).sum(dim=1)
+        action = th.tanh(gaussian)
+        one_minus = 1 - action**2 + SQUASH_EPS
+        log_prob = log_prob - th.sum(th.log(one_minus), dim=1)
+        return {"hs": hs, "action": action, "log_prob": log_prob.reshape(-1, 1), "noise": noise, "std": std,
+                "clamped": log_std != log_std_raw, "one_minus": one_minus}
+
     def step(self, data: Any, learn_alpha: bool, update_target: bool) -> th.Tensor:
         """One gradient step on the minibatch ``data``; returns (ent_coef, actor loss, critic loss,
         ent_coef loss) as one tensor, for the log."""
         m = self.model
         discounts = data.discounts if getattr(data, "discounts", None) is not None else m.gamma
-        actions_pi, log_prob = self.sample_action(data.observations)
+        pi = self.sample_actions(data.observations, data.next_observations)
+        b = len(data.observations)
+        log_prob, next_log_prob = pi["log_prob"][:b], pi["log_prob"][b:]
         if learn_alpha:
             log_alpha = m.log_ent_coef
             ent_coef = th.exp(log_alpha.detach())
-            shifted = log_prob.detach() + m.target_entropy
+            shifted = log_prob + m.target_entropy
             ent_coef_loss = -(log_alpha.detach() * shifted).mean()
             # d/d(log alpha) of SB3's -(log_alpha * (log_prob + H).detach()).mean()
             log_alpha.grad = -shifted.mean().reshape(log_alpha.shape)
@@ -267,33 +259,74 @@ class FusedUpdate:
             ent_coef = m.ent_coef_tensor
             ent_coef_loss = th.zeros((), dtype=log_prob.dtype)
 
-        with th.no_grad():
-            next_actions, next_log_prob = self.sample_action(data.next_observations)
-            next_q = th.min(self.critic_target(data.next_observations, next_actions), dim=0).values
-            next_q = next_q - ent_coef * next_log_prob
-            target_q = data.rewards + (1 - data.dones) * discounts * next_q
+        next_q = th.min(self._q(self.target_net, self.critic_target, data.next_observations, pi["action"][b:])[0],
+                        dim=0).values
+        target_q = data.rewards + (1 - data.dones) * discounts * (next_q - ent_coef * next_log_prob)
 
-        current_q = self.critic(data.observations, data.actions)
-        critic_loss = 0.5 * ((current_q - target_q) ** 2).mean(dim=(1, 2)).sum()
-        grads = th.autograd.grad(critic_loss, self.critic_params)
-        _set_grads(self.critic_params, grads)
+        with th.enable_grad():  # the filter-aware critic's q_input tells the critic loss's call by it
+            q, hs, _ = self._q(self.critic_net, self.critic, data.observations, data.actions)
+        diff = q - target_q
+        critic_loss = 0.5 * (diff**2).mean(dim=(1, 2)).sum()
+        self.critic_net.backward(diff * (1.0 / b), hs)  # d/dq of 0.5 * sum of the critics' MSE
         self.adam_critic.step()
 
-        min_q_pi = th.min(self.critic(data.observations, actions_pi), dim=0).values
-        actor_loss = (ent_coef * log_prob - min_q_pi).mean()
-        grads = th.autograd.grad(actor_loss, self.actor_params)
-        _set_grads(self.actor_params, grads)
+        actor_loss = self._actor_step(data.observations, pi, log_prob, ent_coef)
         self.adam_actor.step()
 
         if update_target:
-            with th.no_grad():
-                th._foreach_mul_(self.polyak_dst, 1.0 - m.tau)
-                th._foreach_add_(self.polyak_dst, self.polyak_src, alpha=m.tau)
-                if self.stats_dst:  # SB3's polyak_update(..., 1.0): running statistics copied
-                    th._foreach_mul_(self.stats_dst, 0.0)
-                    th._foreach_add_(self.stats_dst, self.stats_src, alpha=1.0)
-        return th.stack([ent_coef.detach().reshape(()), actor_loss.detach(), critic_loss.detach(),
-                         ent_coef_loss.detach().reshape(())])
+            src, dst = self.critic_net.flat.data, self.target_net.flat.data
+            dst.mul_(1.0 - m.tau)  # SB3's polyak_update, on the flat tensors
+            dst.add_(src, alpha=m.tau)
+            if self.stats_dst:  # SB3's polyak_update(..., 1.0): running statistics copied
+                th._foreach_mul_(self.stats_dst, 0.0)
+                th._foreach_add_(self.stats_dst, self.stats_src, alpha=1.0)
+        return th.stack([ent_coef.reshape(()), actor_loss, critic_loss, ent_coef_loss.reshape(())])
+
+    @staticmethod
+    def _q(net: StackedMLP, critic: nn.Module, obs: th.Tensor,
+           actions: th.Tensor) -> tuple[th.Tensor, list[th.Tensor], tuple[th.Tensor, th.Tensor | None]]:
+        """``critic``'s Q at (obs, actions) by ``net``, stacked (n, B, 1) as ``th.stack(critic(obs,
+        actions))``, the layers' outputs, and the actions the networks took and the penalty subtracted
+        (a filter-aware critic's ``q_input``, which can carry gradients to ``actions``)."""
+        penalty = None
+        if hasattr(critic, "q_input"):
+            actions, penalty = critic.q_input(obs, actions)
+        with th.no_grad():
+            hs = net.forward(th.cat([critic.extract_features(obs, critic.features_extractor), actions.detach()],
+                                    dim=1))
+        q = hs[-1] if penalty is None else hs[-1] - penalty.detach()
+        return q, hs, (actions, penalty)
+
+    def _actor_step(self, obs: th.Tensor, pi: dict[str, th.Tensor], log_prob: th.Tensor,
+                    ent_coef: th.Tensor) -> th.Tensor:
+        """The actor loss against the updated critics, its gradient written to the actor's."""
+        b, m = len(obs), self.m
+        action = pi["action"][:b]
+        with th.enable_grad():
+            leaf = action.detach().requires_grad_(self.q_input is not None)
+            q, hs, (applied, penalty) = self._q(self.critic_net, self.critic, obs, leaf)
+        min_q = th.min(q, dim=0)
+        actor_loss = (ent_coef * log_prob - min_q.values).mean()
+        # d(actor loss)/dQ: -1/B at the critic that gave each row's minimum (torch.min's backward)
+        grad_q = th.zeros_like(q).scatter_(0, min_q.indices.unsqueeze(0), -1.0 / b)
+        grad_applied = self.critic_net.backward(grad_q, hs, params=False, inputs=slice(hs[0].shape[1] - m, None))
+        grad_action = grad_applied
+        if self.q_input is not None:  # back through the projection and the penalty (1/B per row: -sum of dQ)
+            outs = [(applied, grad_applied)] + ([(penalty, th.full_like(penalty, 1.0 / b))] if penalty is not None
+                                                else [])
+            outs = [(o, g) for o, g in outs if o.grad_fn is not None]
+            if outs:
+                through = th.autograd.grad([o for o, _ in outs], leaf, [g for _, g in outs], allow_unused=True)[0]
+                if through is not None:
+                    grad_action = through + grad_applied if applied is leaf else through
+        # the squashed Gaussian's backward, for the draws at the observations (rows :B):
+        # d(actor loss)/d(log pi) = alpha/B; the reparametrised Gaussian term does not depend on
+        # the parameters; -log std and the tanh correction -sum log(1 - tanh^2 + eps) do
+        alpha_b = ent_coef * (1.0 / b)
+        grad_u = th.ops.aten.tanh_backward(grad_action + alpha_b * 2 * action / pi["one_minus"][:b], action)
+        grad_log_std = (grad_u * pi["noise"][:b] * pi["std"][:b] - alpha_b).masked_fill_(pi["clamped"][:b], 0.0)
+        self.actor_net.backward(th.cat([grad_u, grad_log_std], dim=1), pi["hs"], rows=slice(0, b))
+        return actor_loss
 
 
-__all__ = ["FusedUpdate", "TwinCritic", "UnsupportedModelError"]
+__all__ = ["FusedAdam", "FusedUpdate", "UnsupportedModelError"]
