@@ -16,6 +16,8 @@ from collections.abc import Iterator
 from typing import Any
 
 import torch as th
+from gymnasium import spaces
+from stable_baselines3.common.torch_layers import FlattenExtractor
 from torch import nn
 
 from sacclf_core.training.fused_nets import FlatParameters, StackedMLP, UnsupportedModelError
@@ -119,6 +121,15 @@ class FusedAdam:
                             found_inf=None)
 
 
+def _features(module: Any, obs: th.Tensor) -> th.Tensor:
+    """``module.extract_features(obs, module.features_extractor)``: for SB3's flattening of a
+    float32 Box observation batch, which leaves it as it is, the batch itself."""
+    if type(module.features_extractor) is FlattenExtractor and obs.dim() == 2 and obs.dtype == th.float32 \
+            and isinstance(module.observation_space, spaces.Box):
+        return obs
+    return module.extract_features(obs, module.features_extractor)
+
+
 def _check_adam(optimizer: Any, name: str) -> None:
     if type(optimizer) is not th.optim.Adam:
         raise UnsupportedModelError(f"the fused update steps Adam; {name} is a {type(optimizer).__name__}")
@@ -170,6 +181,8 @@ class FusedUpdate:
         self.m = int(actor.mu.out_features)
         self.critic, self.critic_target = model.critic, model.critic_target
         self.q_input = getattr(model.critic, "q_input", None)  # a filter-aware critic's projection and penalty
+        if self.q_input is not None and not hasattr(model.critic, "q_input_vjp"):
+            raise UnsupportedModelError(f"the critic {type(model.critic).__name__} has q_input without q_input_vjp")
         self.stats_src, self.stats_dst = list(model.batch_norm_stats), list(model.batch_norm_stats_target)
         self.adam_actor = FusedAdam(actor.optimizer, self.actor_net.flat)
         self.adam_critic = FusedAdam(model.critic.optimizer, self.critic_net.flat)
@@ -221,8 +234,7 @@ class FusedUpdate:
         both (it does not change between SB3's two calls): the squashed Gaussian draws, in SB3's
         order and shapes, and the log-probabilities (2B, 1); what the actor's backward pass needs."""
         actor = self.actor
-        x = th.cat([actor.extract_features(obs, actor.features_extractor),
-                    actor.extract_features(next_obs, actor.features_extractor)])
+        x = th.cat([_features(actor, obs), _features(actor, next_obs)])
         hs = self.actor_net.forward(x)
         mean, log_std_raw = hs[-2:]
         log_std = th.clamp(log_std_raw, LOG_STD_MIN, LOG_STD_MAX)
@@ -249,7 +261,7 @@ class FusedUpdate:
         log_prob, next_log_prob = pi["log_prob"][:b], pi["log_prob"][b:]
         if learn_alpha:
             log_alpha = m.log_ent_coef
-            ent_coef = th.exp(log_alpha.detach())
+            ent_coef = log_alpha.detach().exp()
             shifted = log_prob + m.target_entropy
             ent_coef_loss = -(log_alpha.detach() * shifted).mean()
             # d/d(log alpha) of SB3's -(log_alpha * (log_prob + H).detach()).mean()
@@ -263,8 +275,11 @@ class FusedUpdate:
                         dim=0).values
         target_q = data.rewards + (1 - data.dones) * discounts * (next_q - ent_coef * next_log_prob)
 
-        with th.enable_grad():  # the filter-aware critic's q_input tells the critic loss's call by it
-            q, hs, _ = self._q(self.critic_net, self.critic, data.observations, data.actions)
+        applied, penalty = data.actions, None
+        if self.q_input is not None:
+            with th.enable_grad():  # the filter-aware critic's q_input tells the critic loss's call by it
+                applied, penalty = self.q_input(data.observations, data.actions)
+        q, hs = self._q(self.critic_net, self.critic, data.observations, applied, penalty, projected=True)
         diff = q - target_q
         critic_loss = 0.5 * (diff**2).mean(dim=(1, 2)).sum()
         self.critic_net.backward(diff * (1.0 / b), hs)  # d/dq of 0.5 * sum of the critics' MSE
@@ -283,42 +298,32 @@ class FusedUpdate:
         return th.stack([ent_coef.reshape(()), actor_loss, critic_loss, ent_coef_loss.reshape(())])
 
     @staticmethod
-    def _q(net: StackedMLP, critic: nn.Module, obs: th.Tensor,
-           actions: th.Tensor) -> tuple[th.Tensor, list[th.Tensor], tuple[th.Tensor, th.Tensor | None]]:
+    def _q(net: StackedMLP, critic: nn.Module, obs: th.Tensor, actions: th.Tensor,
+           penalty: th.Tensor | None = None, projected: bool = False) -> tuple[th.Tensor, list[th.Tensor]]:
         """``critic``'s Q at (obs, actions) by ``net``, stacked (n, B, 1) as ``th.stack(critic(obs,
-        actions))``, the layers' outputs, and the actions the networks took and the penalty subtracted
-        (a filter-aware critic's ``q_input``, which can carry gradients to ``actions``)."""
-        penalty = None
-        if hasattr(critic, "q_input"):
+        actions))``, and the layers' outputs. A filter-aware critic's ``q_input`` gives the actions
+        the networks take and the penalty subtracted, unless they are given (``projected``)."""
+        if not projected and hasattr(critic, "q_input"):
             actions, penalty = critic.q_input(obs, actions)
-        with th.no_grad():
-            hs = net.forward(th.cat([critic.extract_features(obs, critic.features_extractor), actions.detach()],
-                                    dim=1))
-        q = hs[-1] if penalty is None else hs[-1] - penalty.detach()
-        return q, hs, (actions, penalty)
+        hs = net.forward(th.cat([_features(critic, obs), actions], dim=1))
+        return (hs[-1] if penalty is None else hs[-1] - penalty), hs
 
     def _actor_step(self, obs: th.Tensor, pi: dict[str, th.Tensor], log_prob: th.Tensor,
                     ent_coef: th.Tensor) -> th.Tensor:
         """The actor loss against the updated critics, its gradient written to the actor's."""
         b, m = len(obs), self.m
         action = pi["action"][:b]
-        with th.enable_grad():
-            leaf = action.detach().requires_grad_(self.q_input is not None)
-            q, hs, (applied, penalty) = self._q(self.critic_net, self.critic, obs, leaf)
+        applied, penalty, vjp = action, None, None
+        if self.q_input is not None:  # the projection, and its backward pass without autograd
+            applied, penalty, vjp = self.critic.q_input_vjp(obs, action)
+        q, hs = self._q(self.critic_net, self.critic, obs, applied, penalty, projected=True)
         min_q = th.min(q, dim=0)
         actor_loss = (ent_coef * log_prob - min_q.values).mean()
         # d(actor loss)/dQ: -1/B at the critic that gave each row's minimum (torch.min's backward)
         grad_q = th.zeros_like(q).scatter_(0, min_q.indices.unsqueeze(0), -1.0 / b)
-        grad_applied = self.critic_net.backward(grad_q, hs, params=False, inputs=slice(hs[0].shape[1] - m, None))
-        grad_action = grad_applied
-        if self.q_input is not None:  # back through the projection and the penalty (1/B per row: -sum of dQ)
-            outs = [(applied, grad_applied)] + ([(penalty, th.full_like(penalty, 1.0 / b))] if penalty is not None
-                                                else [])
-            outs = [(o, g) for o, g in outs if o.grad_fn is not None]
-            if outs:
-                through = th.autograd.grad([o for o, _ in outs], leaf, [g for _, g in outs], allow_unused=True)[0]
-                if through is not None:
-                    grad_action = through + grad_applied if applied is leaf else through
+        grad_action = self.critic_net.backward(grad_q, hs, params=False, inputs=slice(hs[0].shape[1] - m, None))
+        if vjp is not None:  # back through the projection and the penalty (1/B per row: -sum of dQ)
+            grad_action = vjp(grad_action, None if penalty is None else th.full_like(penalty, 1.0 / b))
         # the squashed Gaussian's backward, for the draws at the observations (rows :B):
         # d(actor loss)/d(log pi) = alpha/B; the reparametrised Gaussian term does not depend on
         # the parameters; -log std and the tanh correction -sum log(1 - tanh^2 + eps) do

@@ -153,6 +153,8 @@ class StackedMLP:
         self.biases = [self._shaped(2 * i + 1, None) for i in range(len(layers))]
         self.weight_grads = [self._shaped(2 * i, grad) for i in range(len(layers))] if grads else []
         self.bias_grads = [self._shaped(2 * i + 1, grad) for i in range(len(layers))] if grads else []
+        self.weights_t = [w.transpose(-2, -1) for w in self.weights]  # the forward pass's operands
+        self._inputs: dict[tuple[Any, ...], th.Tensor] = {}  # the input columns' weights, transposed
 
     def _shaped(self, group: int, of: th.Tensor | None) -> th.Tensor:
         """A layer's weights (n, out, in) or biases (n, 1, out), for one network (out, in), (1, out)."""
@@ -177,16 +179,16 @@ class StackedMLP:
         h = x.expand(self.n, *x.shape) if self.n > 1 else x
         lead = (self.n,) if self.n > 1 else ()
         last = len(self.weights) - 1
-        for i, (w, b, (act, _)) in enumerate(zip(self.weights, self.biases, self.acts, strict=True)):
+        for i, (w, b, (act, _)) in enumerate(zip(self.weights_t, self.biases, self.acts, strict=True)):
             if i == last and self.head_sizes:
                 start = 0
                 for k, size in enumerate(self.head_sizes):
                     out = self._buffer(("head", k), (len(x), size), x)
-                    hs.append(th.addmm(b[:, start:start + size], h, w[start:start + size].t(), out=out))
+                    hs.append(th.addmm(b[:, start:start + size], h, w[:, start:start + size], out=out))
                     start += size
                 return hs
-            out = self._buffer(("h", i), (*lead, len(x), w.shape[-2]), x)
-            h = th.baddbmm(b, h, w.transpose(1, 2), out=out) if self.n > 1 else th.addmm(b, h, w.t(), out=out)
+            out = self._buffer(("h", i), (*lead, len(x), w.shape[-1]), x)
+            h = th.baddbmm(b, h, w, out=out) if self.n > 1 else th.addmm(b, h, w, out=out)
             if act is not None:
                 act(h)
             hs.append(h)
@@ -221,7 +223,10 @@ class StackedMLP:
                 else:
                     grad = th.bmm(grad, w, out=out) if n > 1 else th.mm(grad, w, out=out)
             elif inputs is not None:  # (W' grad')' for the few columns: the faster product on CPU
-                w = w[..., inputs].transpose(-2, -1)
+                key = (inputs.start, inputs.stop, inputs.step)
+                if key not in self._inputs:
+                    self._inputs[key] = w[..., inputs].transpose(-2, -1)
+                w = self._inputs[key]
                 return (th.bmm(w, grad.transpose(1, 2)).sum(0) if n > 1 else th.mm(w, grad.t())).t()
         return None
 

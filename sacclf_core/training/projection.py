@@ -413,6 +413,17 @@ class ProjectedCritic(ContinuousCritic):
         applied, gap = kept if kept is not None else project_with_gap(obs[..., -constraint_size(self.m):], actions)
         return applied, (None if self.penalty == 0.0 else self.penalty * gap)
 
+    def q_input_vjp(self, obs: th.Tensor, actions: th.Tensor) -> tuple[th.Tensor, th.Tensor | None, Any]:
+        """:meth:`q_input` for actions that carry a gradient (the actor loss's), without autograd:
+        the projections, the penalty and ``vjp(grad_applied, grad_penalty or None)``, the actions'
+        gradient, the numbers of :class:`_Projection`'s backward pass (the fused update's)."""
+        applied, gap, saved = _solve_tensors(obs[..., -constraint_size(self.m):], actions, PROJECTION_STEPS + 1)
+
+        def vjp(grad: th.Tensor, grad_penalty: th.Tensor | None) -> th.Tensor:
+            grad_gap = th.zeros_like(gap) if grad_penalty is None else grad_penalty * self.penalty
+            return th.from_numpy(_vjp(grad.cpu().numpy(), grad_gap.cpu().numpy(), saved)).to(actions)
+        return applied, (None if self.penalty == 0.0 else self.penalty * gap), vjp
+
     def forward(self, obs: th.Tensor, actions: th.Tensor) -> tuple[th.Tensor, ...]:
         applied, penalty = self.q_input(obs, actions)
         qs = super().forward(obs, applied)
