@@ -187,9 +187,10 @@ class FusedUpdate:
         self.adam_actor = FusedAdam(actor.optimizer, self.actor_net.flat)
         self.adam_critic = FusedAdam(model.critic.optimizer, self.critic_net.flat)
         self.adam_alpha = FusedAdam(model.ent_coef_optimizer) if model.ent_coef_optimizer is not None else None
-        #: the policy's modules and their modes after ``set_training_mode(True)`` (the target critics
-        #: stay in eval mode): the call, which walks every module, is made only when a mode differs
-        self.modules = list(model.policy.modules())
+        #: the policy's top modules and their modes after ``set_training_mode(True)`` (the target
+        #: critics stay in eval mode): the call, which walks every module, is made only when a mode
+        #: differs (SB3 and the evaluations switch the whole policy)
+        self.modules = [model.policy, actor, model.critic, model.critic_target]
         self.training_flags: list[bool] | None = None
 
     def matches(self, model: Any) -> bool:
@@ -240,7 +241,7 @@ class FusedUpdate:
         log_std = th.clamp(log_std_raw, LOG_STD_MIN, LOG_STD_MAX)
         std = log_std.exp()
         noise = th.empty(mean.shape, dtype=mean.dtype, device=mean.device)
-        half = len(obs)
+        half = obs.shape[0]
         noise[:half].normal_()  # SB3's first draw, at the observations, then its second
         noise[half:].normal_()
         gaussian = mean + noise * std
@@ -257,7 +258,7 @@ class FusedUpdate:
         m = self.model
         discounts = data.discounts if getattr(data, "discounts", None) is not None else m.gamma
         pi = self.sample_actions(data.observations, data.next_observations)
-        b = len(data.observations)
+        b = data.observations.shape[0]
         log_prob, next_log_prob = pi["log_prob"][:b], pi["log_prob"][b:]
         if learn_alpha:
             log_alpha = m.log_ent_coef
@@ -311,7 +312,7 @@ class FusedUpdate:
     def _actor_step(self, obs: th.Tensor, pi: dict[str, th.Tensor], log_prob: th.Tensor,
                     ent_coef: th.Tensor) -> th.Tensor:
         """The actor loss against the updated critics, its gradient written to the actor's."""
-        b, m = len(obs), self.m
+        b, m = obs.shape[0], self.m
         action = pi["action"][:b]
         applied, penalty, vjp = action, None, None
         if self.q_input is not None:  # the projection, and its backward pass without autograd

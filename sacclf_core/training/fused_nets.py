@@ -87,8 +87,9 @@ class FlatParameters:
         return out
 
     def intact(self) -> bool:
-        """Whether every parameter's data is still its view (not replaced, e.g. by ``.to``)."""
-        return all(p.data_ptr() == q for p, q in zip(self.params, self.ptrs, strict=True))
+        """Whether the parameters' data are still the views (not replaced, e.g. by ``.to``, which
+        replaces them all: the first and the last are checked)."""
+        return self.params[0].data_ptr() == self.ptrs[0] and self.params[-1].data_ptr() == self.ptrs[-1]
 
     def attach_grads(self) -> None:
         """Each parameter's ``.grad`` its view of :attr:`grad` (SB3's ``zero_grad`` drops them)."""
@@ -163,12 +164,12 @@ class StackedMLP:
             return t.view(1, -1) if t.dim() == 1 else t
         return t.view(self.n, -1, *t.shape[1:]) if t.dim() > 1 else t.view(self.n, 1, -1)
 
-    def _buffer(self, key: tuple[Any, ...], shape: tuple[int, ...], like: th.Tensor) -> th.Tensor:
-        """A tensor kept for ``key`` and reused while its shape stays (fresh large tensors cost
-        page faults each step: the allocator returns them to the system)."""
+    def _buffer(self, key: tuple[Any, ...], shape: Any) -> th.Tensor:
+        """A tensor kept for ``key`` (which determines its ``shape``), reused from step to step
+        (fresh large tensors cost page faults: the allocator returns them to the system)."""
         buf = self._buffers.get(key)
-        if buf is None or buf.shape != shape or buf.dtype != like.dtype:
-            buf = self._buffers[key] = th.empty(shape, dtype=like.dtype, device=like.device)
+        if buf is None:
+            buf = self._buffers[key] = th.empty(shape, dtype=self.flat.data.dtype, device=self.flat.data.device)
         return buf
 
     def forward(self, x: th.Tensor) -> list[th.Tensor]:
@@ -178,16 +179,16 @@ class StackedMLP:
         hs = [x]
         h = x.expand(self.n, *x.shape) if self.n > 1 else x
         lead = (self.n,) if self.n > 1 else ()
-        last = len(self.weights) - 1
+        last, rows = len(self.weights) - 1, x.shape[0]
         for i, (w, b, (act, _)) in enumerate(zip(self.weights_t, self.biases, self.acts, strict=True)):
             if i == last and self.head_sizes:
                 start = 0
                 for k, size in enumerate(self.head_sizes):
-                    out = self._buffer(("head", k), (len(x), size), x)
+                    out = self._buffer(("head", k, rows), (rows, size))
                     hs.append(th.addmm(b[:, start:start + size], h, w[:, start:start + size], out=out))
                     start += size
                 return hs
-            out = self._buffer(("h", i), (*lead, len(x), w.shape[-1]), x)
+            out = self._buffer(("h", i, rows), (*lead, rows, w.shape[-1]))
             h = th.baddbmm(b, h, w, out=out) if self.n > 1 else th.addmm(b, h, w, out=out)
             if act is not None:
                 act(h)
@@ -200,14 +201,14 @@ class StackedMLP:
         parameters' gradients written to :attr:`flat`'s (``params``), and the gradient with
         respect to the input's columns ``inputs`` returned (summed over the networks). ``rows``:
         ``grad`` is for those rows of the forward pass's batch only."""
-        n = self.n
+        n, size = self.n, grad.shape[-2]
         for i in range(len(self.weights) - 1, -1, -1):
             h_out, h_in = hs[min(i + 1, len(hs) - 1)], hs[i]
             if rows is not None:
                 h_out, h_in = h_out[..., rows, :], h_in[rows]
             backward = self.acts[i][1]
             if backward is not None:
-                grad = backward(grad, h_out, self._buffer(("g", i), h_out.shape, grad))
+                grad = backward(grad, h_out, self._buffer(("g", i, size), h_out.shape))
             if params:
                 if n > 1:
                     x = h_in.expand(n, *h_in.shape) if i == 0 else h_in
@@ -217,7 +218,7 @@ class StackedMLP:
                 th.sum(grad, dim=-2, keepdim=True, out=self.bias_grads[i])
             w = self.weights[i]
             if i > 0:
-                out = self._buffer(("g", i - 1), h_in.shape, grad)
+                out = self._buffer(("g", i - 1, size), h_in.shape)
                 if w.shape[-2] == 1:  # one output (a Q-value): the product is an outer one
                     grad = th.mul(grad, w, out=out)
                 else:
