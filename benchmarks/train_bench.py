@@ -31,6 +31,7 @@ Usage::
 
     python benchmarks/train_bench.py                 # ~10 min on 2 idle cores
     python benchmarks/train_bench.py --quick         # smoke run
+    python benchmarks/train_bench.py --update-only   # the gradient-step table alone, printed (~2 min)
     sacclf bench train
 """
 
@@ -214,7 +215,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--quick", action="store_true",
                     help="smoke run: 600 steps, 1 env-only repeat, 2 update blocks of 5 steps")
-    ap.add_argument("--out", type=Path, default=DEFAULT_OUT)
+    ap.add_argument("--update-only", action="store_true",
+                    help="only the gradient-step table, printed (written only to an --out given)")
+    ap.add_argument("--out", type=Path, default=None, help=f"the results file (default {DEFAULT_OUT})")
     args = ap.parse_args(argv)
     if args.quick:
         args.steps, args.learning_starts, args.env_steps, args.env_repeats = 600, 100, 1000, 1
@@ -239,6 +242,10 @@ def main(argv: list[str] | None = None) -> int:
     env_rows: list[dict[str, Any]] = []
     with tempfile.TemporaryDirectory(prefix="sacclf-train-bench-") as tmp:
         for env in ("nct", "satellite"):
+            for v in UPDATE_VARIANTS if args.update_only else ():
+                update_rows.append(_update_row(env, v, args, Path(tmp)))
+            if args.update_only:
+                continue
             rounds = interleaved_speeds(env, steps=args.steps, learning_starts=args.learning_starts,
                                         chunk=args.chunk, seed=args.seed, root=Path(tmp))
             names = list(rounds)
@@ -257,12 +264,17 @@ def main(argv: list[str] | None = None) -> int:
                     e[v].append(env_speed(env, v, steps=args.env_steps, seed=args.seed))
             env_rows.append({"env": env, "speed": {v: max(e[v]) for v in WRAPPERS}})
             for v in UPDATE_VARIANTS:
-                t = update_times(env, v, fill=args.update_fill, rounds=args.update_rounds, block=args.update_block,
-                                 seed=args.seed, root=Path(tmp))
-                update_rows.append({"env": env, "variant": v, "times": t, "load": os.getloadavg()})
-                print(f"{env} {v}: SB3 {1e3 * statistics.median(c for c, _ in t['sb3']):.2f} ms, fused "
-                      f"{1e3 * statistics.median(c for c, _ in t['fused']):.2f} ms per step (CPU)", file=sys.stderr)
+                update_rows.append(_update_row(env, v, args, Path(tmp)))
     elapsed = time.perf_counter() - t_start
+    if args.update_only:
+        lines = [f"Machine: {platform.processor() or platform.machine()}, {torch.get_num_threads()} torch thread(s), "
+                 f"Python {platform.python_version()}, torch {torch.__version__}. Wall time {elapsed:.0f} s.", "",
+                 *_update_table(update_rows, args, load_start, os.getloadavg())]
+        if args.out is None:
+            print("\n".join(lines))
+        else:
+            publish(args.out, lines)
+        return 0
     sac = SacConfig()
     lines = [
         "# Training speed: SAC-CLF vs plain SAC",
@@ -314,9 +326,27 @@ def main(argv: list[str] | None = None) -> int:
         c_c = (1 / sp["SAC-CLF continuous"] - 1 / sp["SAC"]) * 1e3
         lines.append(f"| {row['env']} | {sp['SAC']:.0f} | {sp['SAC-CLF sampled']:.0f} | "
                      f"{sp['SAC-CLF continuous']:.0f} | {c_s:.3f} | {c_c:.3f} |")
-    load_end = os.getloadavg()
-    lines += [
-        "",
+    lines += ["", *_update_table(update_rows, args, load_start, os.getloadavg())]
+    publish(args.out or DEFAULT_OUT, lines)
+    return 0
+
+
+def _update_row(env: str, variant: str, args: argparse.Namespace, root: Path) -> dict[str, Any]:
+    """One row of the gradient-step table: :func:`update_times` and the load average after it."""
+    t = update_times(env, variant, fill=args.update_fill, rounds=args.update_rounds, block=args.update_block,
+                     seed=args.seed, root=root)
+    print(f"{env} {variant}: SB3 {1e3 * statistics.median(c for c, _ in t['sb3']):.2f} ms, fused "
+          f"{1e3 * statistics.median(c for c, _ in t['fused']):.2f} ms per step (CPU)", file=sys.stderr)
+    return {"env": env, "variant": variant, "times": t, "load": os.getloadavg()}
+
+
+def _update_table(update_rows: list[dict[str, Any]], args: argparse.Namespace, load_start: tuple[float, ...],
+                  load_end: tuple[float, ...]) -> list[str]:
+    """The gradient-step table's section of the report."""
+    from sacclf_core.config import SacConfig
+
+    sac = SacConfig()
+    lines = [
         "## One gradient step: SB3's update vs the fused update",
         "",
         f"Time per gradient step of `SAC.train` (SB3's) and of the fused update (`sac.fast_update=true`, "
@@ -346,8 +376,7 @@ def main(argv: list[str] | None = None) -> int:
                      f"{statistics.median(cf) / statistics.median(cs):.3f} | {1e3 * ws:.1f} / {1e3 * wf:.1f} | "
                      f"{row['load'][0]:.1f} |")
     lines.append("")
-    publish(args.out, lines)
-    return 0
+    return lines
 
 
 if __name__ == "__main__":
