@@ -183,6 +183,10 @@ class FusedUpdate:
         self.q_input = getattr(model.critic, "q_input", None)  # a filter-aware critic's projection and penalty
         if self.q_input is not None and not hasattr(model.critic, "q_input_vjp"):
             raise UnsupportedModelError(f"the critic {type(model.critic).__name__} has q_input without q_input_vjp")
+        #: the target critic projects as the critic does (its q_input without gradients is the
+        #: projection): the actor loss's and the target's actions are projected in one call
+        self.joint_projection = self.q_input is not None and type(model.critic_target) is type(model.critic) \
+            and (model.critic_target.penalty, model.critic_target.m) == (model.critic.penalty, model.critic.m)
         self.stats_src, self.stats_dst = list(model.batch_norm_stats), list(model.batch_norm_stats_target)
         self.adam_actor = FusedAdam(actor.optimizer, self.actor_net.flat)
         self.adam_critic = FusedAdam(model.critic.optimizer, self.critic_net.flat)
@@ -272,8 +276,14 @@ class FusedUpdate:
             ent_coef = m.ent_coef_tensor
             ent_coef_loss = th.zeros((), dtype=log_prob.dtype)
 
-        next_q = th.min(self._q(self.target_net, self.critic_target, data.next_observations, pi["action"][b:])[0],
-                        dim=0).values
+        proj = None
+        if self.joint_projection:  # (the projection draws nothing and reads no weights: done once here)
+            proj = self.critic.q_input_vjp(th.cat([data.observations, data.next_observations]), pi["action"])
+            applied, penalty = proj[0][b:], None if proj[1] is None else proj[1][b:]
+            q_next = self._q(self.target_net, self.critic_target, data.next_observations, applied, penalty, True)[0]
+        else:
+            q_next = self._q(self.target_net, self.critic_target, data.next_observations, pi["action"][b:])[0]
+        next_q = th.min(q_next, dim=0).values
         target_q = data.rewards + (1 - data.dones) * discounts * (next_q - ent_coef * next_log_prob)
 
         applied, penalty = data.actions, None
@@ -286,7 +296,7 @@ class FusedUpdate:
         self.critic_net.backward(diff * (1.0 / b), hs)  # d/dq of 0.5 * sum of the critics' MSE
         self.adam_critic.step()
 
-        actor_loss = self._actor_step(data.observations, pi, log_prob, ent_coef)
+        actor_loss = self._actor_step(data.observations, pi, log_prob, ent_coef, proj)
         self.adam_actor.step()
 
         if update_target:
@@ -309,13 +319,16 @@ class FusedUpdate:
         hs = net.forward(th.cat([_features(critic, obs), actions], dim=1))
         return (hs[-1] if penalty is None else hs[-1] - penalty), hs
 
-    def _actor_step(self, obs: th.Tensor, pi: dict[str, th.Tensor], log_prob: th.Tensor,
-                    ent_coef: th.Tensor) -> th.Tensor:
-        """The actor loss against the updated critics, its gradient written to the actor's."""
+    def _actor_step(self, obs: th.Tensor, pi: dict[str, th.Tensor], log_prob: th.Tensor, ent_coef: th.Tensor,
+                    proj: tuple[th.Tensor, th.Tensor | None, Any] | None) -> th.Tensor:
+        """The actor loss against the updated critics, its gradient written to the actor's
+        (``proj``: the critic's ``q_input_vjp`` of the actions, if made already)."""
         b, m = obs.shape[0], self.m
         action = pi["action"][:b]
         applied, penalty, vjp = action, None, None
-        if self.q_input is not None:  # the projection, and its backward pass without autograd
+        if proj is not None:
+            applied, penalty, vjp = proj[0][:b], None if proj[1] is None else proj[1][:b], proj[2]
+        elif self.q_input is not None:  # the projection, and its backward pass without autograd
             applied, penalty, vjp = self.critic.q_input_vjp(obs, action)
         q, hs = self._q(self.critic_net, self.critic, obs, applied, penalty, projected=True)
         min_q = th.min(q, dim=0)

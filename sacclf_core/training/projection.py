@@ -415,13 +415,16 @@ class ProjectedCritic(ContinuousCritic):
 
     def q_input_vjp(self, obs: th.Tensor, actions: th.Tensor) -> tuple[th.Tensor, th.Tensor | None, Any]:
         """:meth:`q_input` for actions that carry a gradient (the actor loss's), without autograd:
-        the projections, the penalty and ``vjp(grad_applied, grad_penalty or None)``, the actions'
-        gradient, the numbers of :class:`_Projection`'s backward pass (the fused update's)."""
+        the projections, the penalty and ``vjp(grad_applied, grad_penalty or None)``, the gradient
+        of the first ``len(grad_applied)`` actions, the numbers of :class:`_Projection`'s backward
+        pass (the fused update's; rows without a gradient, e.g. the target's, may follow)."""
         applied, gap, saved = _solve_tensors(obs[..., -constraint_size(self.m):], actions, PROJECTION_STEPS + 1)
 
         def vjp(grad: th.Tensor, grad_penalty: th.Tensor | None) -> th.Tensor:
-            grad_gap = th.zeros_like(gap) if grad_penalty is None else grad_penalty * self.penalty
-            return th.from_numpy(_vjp(grad.cpu().numpy(), grad_gap.cpu().numpy(), saved)).to(actions)
+            rows = grad.shape[0]
+            grad_gap = th.zeros_like(gap[:rows]) if grad_penalty is None else grad_penalty * self.penalty
+            return th.from_numpy(_vjp(grad.cpu().numpy(), grad_gap.cpu().numpy(),
+                                      tuple(a[:rows] for a in saved))).to(actions)
         return applied, (None if self.penalty == 0.0 else self.penalty * gap), vjp
 
     def forward(self, obs: th.Tensor, actions: th.Tensor) -> tuple[th.Tensor, ...]:
