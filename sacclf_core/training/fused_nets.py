@@ -155,7 +155,6 @@ class StackedMLP:
         self.weight_grads = [self._shaped(2 * i, grad) for i in range(len(layers))] if grads else []
         self.bias_grads = [self._shaped(2 * i + 1, grad) for i in range(len(layers))] if grads else []
         self.weights_t = [w.transpose(-2, -1) for w in self.weights]  # the forward pass's operands
-        self._inputs: dict[tuple[Any, ...], th.Tensor] = {}  # the input columns' weights, transposed
 
     def _shaped(self, group: int, of: th.Tensor | None) -> th.Tensor:
         """A layer's weights (n, out, in) or biases (n, 1, out), for one network (out, in), (1, out)."""
@@ -223,12 +222,8 @@ class StackedMLP:
                     grad = th.mul(grad, w, out=out)
                 else:
                     grad = th.bmm(grad, w, out=out) if n > 1 else th.mm(grad, w, out=out)
-            elif inputs is not None:  # (W' grad')' for the few columns: the faster product on CPU
-                key = (inputs.start, inputs.stop, inputs.step)
-                if key not in self._inputs:
-                    self._inputs[key] = w[..., inputs].transpose(-2, -1)
-                w = self._inputs[key]
-                return (th.bmm(w, grad.transpose(1, 2)).sum(0) if n > 1 else th.mm(w, grad.t())).t()
+            elif inputs is not None:  # all the columns, then the few: the faster product on CPU
+                return th.bmm(grad, w)[..., inputs].sum(0) if n > 1 else th.mm(grad, w)[..., inputs]
         return None
 
 
