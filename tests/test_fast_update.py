@@ -247,6 +247,16 @@ def test_what_the_fused_update_does_not_reproduce_is_refused_by_name(models: dic
         model.use_sde = False
 
 
+def test_an_activation_without_a_written_backward_is_refused_before_anything_moves() -> None:
+    from stable_baselines3 import SAC
+
+    model = SAC("MlpPolicy", "Pendulum-v1", policy_kwargs={"activation_fn": th.nn.ELU, "net_arch": [8, 8]})
+    ptrs = [p.data_ptr() for p in model.policy.parameters()]
+    with pytest.raises(UnsupportedModelError, match="the actor's layer 1 is a ELU"):
+        FusedUpdate(model)
+    assert [p.data_ptr() for p in model.policy.parameters()] == ptrs  # no parameter moved into a flat tensor
+
+
 def test_bad_settings_are_refused_by_name() -> None:
     with pytest.raises(ConfigError, match=re.escape("sac.fast_update must be true or false, got 'yes'")):
         RunConfig().with_overrides(["sac.fast_update=yes"])

@@ -1,11 +1,13 @@
 """SAC's gradient step with stable-baselines3's mathematics and less of its overhead (``sac.fast_update``).
 
 :class:`FusedUpdate` takes SB3's ``SAC.train`` steps in SB3's order, random draws included, with
-the twin critics as one batched network, the temperature's gradient written down, the actor's
-gradient for the actor alone, the three Adam steps by the fused CPU kernel on SB3's optimiser
-state, a ``torch._foreach`` Polyak update and the losses logged once per call. The numbers agree
-with SB3's to float rounding (``tests/test_fast_update.py``). Why it stays equivalent:
-docs/design-notes.md#sacclf_core.training.fast_update.
+the networks' backward passes written out (:mod:`sacclf_core.training.fused_nets`: no autograd
+graph; the twin critics as one batched network, the actor on both minibatches in one pass), the
+temperature's and the squashed Gaussian's gradients written down, the filter-aware critic's
+projections in one call with their backward pass, Adam as one fused kernel per network on SB3's
+optimiser state laid out flat, a two-operation Polyak update and the losses logged once per call.
+The numbers agree with SB3's to float rounding (``tests/test_fast_update.py``). Why it stays
+equivalent: docs/design-notes.md#sacclf_core.training.fast_update.
 """
 
 from __future__ import annotations
@@ -165,13 +167,17 @@ class FusedUpdate:
             _check_adam(model.ent_coef_optimizer, "the entropy coefficient's optimiser")
         self.model = model
         self.actor = actor
+        nets = {"the actor": (actor, [actor.latent_pi, actor.mu, actor.log_std]),
+                "the critic": (model.critic, list(model.critic.q_networks)),
+                "the target critic": (model.critic_target, list(model.critic_target.q_networks))}
+        for name, (module, parts) in nets.items():  # checked before any parameter is moved
+            if {id(p) for p in module.parameters()} != {id(p) for part in parts for p in part.parameters()}:
+                raise UnsupportedModelError(f"{name} has parameters outside its MLPs (a feature extractor's?)")
+            for part in parts[:1] if name == "the actor" else parts:
+                StackedMLP.check(part, name)
         self.actor_net = StackedMLP([actor.latent_pi], "the actor", heads=(actor.mu, actor.log_std))
         self.critic_net = StackedMLP(list(model.critic.q_networks), "the critic")
         self.target_net = StackedMLP(list(model.critic_target.q_networks), "the target critic", grads=False)
-        for name, module, net in (("the actor", actor, self.actor_net), ("the critic", model.critic, self.critic_net),
-                                  ("the target critic", model.critic_target, self.target_net)):
-            if {id(p) for p in module.parameters()} != {id(p) for p in net.flat.params}:
-                raise UnsupportedModelError(f"{name} has parameters outside its MLPs (a feature extractor's?)")
         # SB3's polyak_update pairs critic.parameters() with critic_target.parameters(), in order:
         # the same places in the two flat tensors
         src, dst = self.critic_net.flat, self.target_net.flat

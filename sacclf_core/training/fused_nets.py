@@ -127,6 +127,11 @@ class StackedMLP:
     layer by layer: the weights, then the biases, each stacked over the networks (so two
     instances on networks of one shape lay them out alike); ``grads``: with gradient buffers."""
 
+    @staticmethod
+    def check(net: Any, where: str) -> None:
+        """Raise UnsupportedModelError, naming the layer, if ``net`` is not such an MLP."""
+        _layers(net, where)
+
     def __init__(self, nets: list[Any], where: str, heads: tuple[nn.Linear, ...] = (), grads: bool = True) -> None:
         per_net = [_layers(net, where) for net in nets]
         shapes = [[(lin.weight.shape, act) for lin, act in layers] for layers in per_net]
