@@ -194,6 +194,9 @@ class FusedUpdate:
         self.joint_projection = self.q_input is not None and type(model.critic_target) is type(model.critic) \
             and (model.critic_target.penalty, model.critic_target.m) == (model.critic.penalty, model.critic.m)
         self.stats_src, self.stats_dst = list(model.batch_norm_stats), list(model.batch_norm_stats_target)
+        #: SB3's constants of the log-density as 0-dim tensors (a Python number is wrapped per use)
+        self.constants = [th.tensor(x, dtype=self.actor_net.flat.data.dtype)
+                          for x in (2.0, _LOG_SQRT_2PI, 1.0, SQUASH_EPS)]
         self.adam_actor = FusedAdam(actor.optimizer, self.actor_net.flat)
         self.adam_critic = FusedAdam(model.critic.optimizer, self.critic_net.flat)
         self.adam_alpha = FusedAdam(model.ent_coef_optimizer) if model.ent_coef_optimizer is not None else None
@@ -240,35 +243,35 @@ class FusedUpdate:
         if learn_alpha:
             m.logger.record("train/ent_coef_loss", means[3])
 
-    def sample_actions(self, obs: th.Tensor, next_obs: th.Tensor) -> dict[str, th.Tensor]:
-        """``actor.action_log_prob`` at ``obs`` and at ``next_obs``, in one pass of the actor over
-        both (it does not change between SB3's two calls): the squashed Gaussian draws, in SB3's
-        order and shapes, and the log-probabilities (2B, 1); what the actor's backward pass needs."""
-        actor = self.actor
-        x = th.cat([_features(actor, obs), _features(actor, next_obs)])
-        hs = self.actor_net.forward(x)
+    def sample_actions(self, both: th.Tensor, half: int) -> dict[str, th.Tensor]:
+        """``actor.action_log_prob`` at the observations and at the next observations, the rows of
+        ``both`` before and after ``half``, in one pass of the actor (it does not change between
+        SB3's two calls): the squashed Gaussian draws, in SB3's order and shapes, and the
+        log-probabilities (2B, 1), by SB3's operations (some in place, on 0-dim constants: the
+        same numbers); what the actor's backward pass needs."""
+        two, log_sqrt_2pi, one, eps = self.constants
+        hs = self.actor_net.forward(_features(self.actor, both))
         mean, log_std_raw = hs[-2:]
         log_std = th.clamp(log_std_raw, LOG_STD_MIN, LOG_STD_MAX)
         std = log_std.exp()
         noise = th.empty(mean.shape, dtype=mean.dtype, device=mean.device)
-        half = obs.shape[0]
         noise[:half].normal_()  # SB3's first draw, at the observations, then its second
         noise[half:].normal_()
         gaussian = mean + noise * std
-        log_prob = (-((gaussian - mean) ** 2) / (2 * std**2) - std.log() - _LOG_SQRT_2PI).sum(dim=1)
+        log_prob = (gaussian - mean).pow_(2).neg_().div_(std.pow(2).mul_(two)).sub_(std.log()).sub_(log_sqrt_2pi)
         action = th.tanh(gaussian)
-        one_minus = 1 - action**2 + SQUASH_EPS
-        log_prob = log_prob - th.sum(th.log(one_minus), dim=1)
+        one_minus = th.rsub(action.pow(2), one).add_(eps)  # 1 - tanh^2 + eps
+        log_prob = log_prob.sum(dim=1).sub_(th.log(one_minus).sum(dim=1))
         return {"hs": hs, "action": action, "log_prob": log_prob.reshape(-1, 1), "noise": noise, "std": std,
-                "clamped": log_std != log_std_raw, "one_minus": one_minus}
+                "clamped": log_std != log_std_raw, "one_minus": one_minus, "both": both}
 
     def step(self, data: Any, learn_alpha: bool, update_target: bool) -> th.Tensor:
         """One gradient step on the minibatch ``data``; returns (ent_coef, actor loss, critic loss,
         ent_coef loss) as one tensor, for the log."""
         m = self.model
         discounts = data.discounts if getattr(data, "discounts", None) is not None else m.gamma
-        pi = self.sample_actions(data.observations, data.next_observations)
         b = data.observations.shape[0]
+        pi = self.sample_actions(th.cat([data.observations, data.next_observations]), b)
         log_prob, next_log_prob = pi["log_prob"][:b], pi["log_prob"][b:]
         if learn_alpha:
             log_alpha = m.log_ent_coef
@@ -284,13 +287,14 @@ class FusedUpdate:
 
         proj = None
         if self.joint_projection:  # (the projection draws nothing and reads no weights: done once here)
-            proj = self.critic.q_input_vjp(th.cat([data.observations, data.next_observations]), pi["action"])
+            proj = self.critic.q_input_vjp(pi["both"], pi["action"])
             applied, penalty = proj[0][b:], None if proj[1] is None else proj[1][b:]
             q_next = self._q(self.target_net, self.critic_target, data.next_observations, applied, penalty, True)[0]
         else:
             q_next = self._q(self.target_net, self.critic_target, data.next_observations, pi["action"][b:])[0]
         next_q = th.min(q_next, dim=0).values
-        target_q = data.rewards + (1 - data.dones) * discounts * (next_q - ent_coef * next_log_prob)
+        target_q = data.rewards + th.rsub(data.dones, self.constants[2]).mul_(discounts).mul_(
+            next_q - ent_coef * next_log_prob)  # r + (1 - done) * gamma * (min Q' - alpha log pi')
 
         applied, penalty = data.actions, None
         if self.q_input is not None:
@@ -348,8 +352,8 @@ class FusedUpdate:
         # d(actor loss)/d(log pi) = alpha/B; the reparametrised Gaussian term does not depend on
         # the parameters; -log std and the tanh correction -sum log(1 - tanh^2 + eps) do
         alpha_b = ent_coef * (1.0 / b)
-        grad_u = th.ops.aten.tanh_backward(grad_action + alpha_b * 2 * action / pi["one_minus"][:b], action)
-        grad_log_std = (grad_u * pi["noise"][:b] * pi["std"][:b] - alpha_b).masked_fill_(pi["clamped"][:b], 0.0)
+        grad_u = th.ops.aten.tanh_backward((alpha_b * 2 * action).div_(pi["one_minus"][:b]).add_(grad_action), action)
+        grad_log_std = (grad_u * pi["noise"][:b]).mul_(pi["std"][:b]).sub_(alpha_b).masked_fill_(pi["clamped"][:b], 0.0)
         self.actor_net.backward(th.cat([grad_u, grad_log_std], dim=1), pi["hs"], rows=slice(0, b))
         return actor_loss
 
