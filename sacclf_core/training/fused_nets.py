@@ -13,6 +13,7 @@ gives the parameters' gradients, the input's, or both. Used by
 
 from __future__ import annotations
 
+import itertools
 from typing import Any
 
 import torch as th
@@ -160,6 +161,8 @@ class StackedMLP:
         self.weight_grads = [self._shaped(2 * i, grad) for i in range(len(layers))] if grads else []
         self.bias_grads = [self._shaped(2 * i + 1, grad) for i in range(len(layers))] if grads else []
         self.weights_t = [w.transpose(-2, -1) for w in self.weights]  # the forward pass's operands
+        starts = [sum(self.head_sizes[:k]) for k in range(len(self.head_sizes) + 1)]
+        self.heads = [(self.biases[-1][:, a:b], self.weights_t[-1][:, a:b]) for a, b in itertools.pairwise(starts)]
 
     def _shaped(self, group: int, of: th.Tensor | None) -> th.Tensor:
         """A layer's weights (n, out, in) or biases (n, 1, out), for one network (out, in), (1, out)."""
@@ -185,12 +188,9 @@ class StackedMLP:
         lead = (self.n,) if self.n > 1 else ()
         last, rows = len(self.weights) - 1, x.shape[0]
         for i, (w, b, (act, _)) in enumerate(zip(self.weights_t, self.biases, self.acts, strict=True)):
-            if i == last and self.head_sizes:
-                start = 0
-                for k, size in enumerate(self.head_sizes):
-                    out = self._buffer(("head", k, rows), (rows, size))
-                    hs.append(th.addmm(b[:, start:start + size], h, w[:, start:start + size], out=out))
-                    start += size
+            if i == last and self.heads:
+                for k, (head_b, head_w) in enumerate(self.heads):
+                    hs.append(th.addmm(head_b, h, head_w, out=self._buffer(("head", k, rows), (rows, head_w.shape[1]))))
                 return hs
             out = self._buffer(("h", i, rows), (*lead, rows, w.shape[-1]))
             h = th.baddbmm(b, h, w, out=out) if self.n > 1 else th.addmm(b, h, w, out=out)

@@ -418,13 +418,14 @@ class ProjectedCritic(ContinuousCritic):
         the projections, the penalty and ``vjp(grad_applied, grad_penalty or None)``, the gradient
         of the first ``len(grad_applied)`` actions, the numbers of :class:`_Projection`'s backward
         pass (the fused update's; rows without a gradient, e.g. the target's, may follow)."""
-        applied, gap, saved = _solve_tensors(obs[..., -constraint_size(self.m):], actions, PROJECTION_STEPS + 1)
+        np_of = (lambda t: t.numpy()) if actions.device.type == "cpu" else (lambda t: t.cpu().numpy())
+        out, gap_np, *saved = _solve(np_of(obs[..., -constraint_size(self.m):]), np_of(actions), PROJECTION_STEPS + 1)
+        applied, gap = th.from_numpy(out).to(actions.device), th.from_numpy(gap_np).to(actions.device)
 
         def vjp(grad: th.Tensor, grad_penalty: th.Tensor | None) -> th.Tensor:
             rows = grad.shape[0]
-            grad_gap = th.zeros_like(gap[:rows]) if grad_penalty is None else grad_penalty * self.penalty
-            return th.from_numpy(_vjp(grad.cpu().numpy(), grad_gap.cpu().numpy(),
-                                      tuple(a[:rows] for a in saved))).to(actions)
+            grad_gap = np.zeros((rows, 1)) if grad_penalty is None else np_of(grad_penalty * self.penalty)
+            return th.from_numpy(_vjp(np_of(grad), grad_gap, tuple(a[:rows] for a in saved))).to(actions)
         return applied, (None if self.penalty == 0.0 else self.penalty * gap), vjp
 
     def forward(self, obs: th.Tensor, actions: th.Tensor) -> tuple[th.Tensor, ...]:
