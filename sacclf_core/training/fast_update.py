@@ -270,8 +270,11 @@ class FusedUpdate:
         ent_coef loss) as one tensor, for the log."""
         m = self.model
         discounts = data.discounts if getattr(data, "discounts", None) is not None else m.gamma
-        b = data.observations.shape[0]
-        pi = self.sample_actions(th.cat([data.observations, data.next_observations]), b)
+        obs = data.observations
+        b = obs.shape[0]
+        both = th.cat([obs, data.next_observations],
+                      out=self.actor_net.buffer(("both", b, obs.dtype), (2 * b, *obs.shape[1:]), obs.dtype))
+        pi = self.sample_actions(both, b)
         log_prob, next_log_prob = pi["log_prob"][:b], pi["log_prob"][b:]
         if learn_alpha:
             log_alpha = m.log_ent_coef
@@ -326,7 +329,9 @@ class FusedUpdate:
         the networks take and the penalty subtracted, unless they are given (``projected``)."""
         if not projected and hasattr(critic, "q_input"):
             actions, penalty = critic.q_input(obs, actions)
-        hs = net.forward(th.cat([_features(critic, obs), actions], dim=1))
+        x = th.cat([_features(critic, obs), actions], dim=1,
+                   out=net.buffer(("input", obs.shape[0]), (obs.shape[0], net.weights[0].shape[-1])))
+        hs = net.forward(x)
         return (hs[-1] if penalty is None else hs[-1] - penalty), hs
 
     def _actor_step(self, obs: th.Tensor, pi: dict[str, th.Tensor], log_prob: th.Tensor, ent_coef: th.Tensor,
@@ -354,7 +359,7 @@ class FusedUpdate:
         alpha_b = ent_coef * (1.0 / b)
         grad_u = th.ops.aten.tanh_backward((alpha_b * 2 * action).div_(pi["one_minus"][:b]).add_(grad_action), action)
         grad_log_std = (grad_u * pi["noise"][:b]).mul_(pi["std"][:b]).sub_(alpha_b).masked_fill_(pi["clamped"][:b], 0.0)
-        self.actor_net.backward(th.cat([grad_u, grad_log_std], dim=1), pi["hs"], rows=slice(0, b))
+        self.actor_net.backward(th.cat([grad_u, grad_log_std], dim=1), pi["hs"], rows=b)
         return actor_loss
 
 

@@ -155,6 +155,7 @@ class StackedMLP:
         self.flat = FlatParameters(groups, grads=grads)
         self.acts = [ACTIVATIONS[act] if act is not None else (None, None) for _, act in layers]
         self._buffers: dict[tuple[Any, ...], th.Tensor] = {}
+        self._views: dict[Any, tuple[th.Tensor, th.Tensor]] = {}
         grad = self.flat.grad
         self.weights = [self._shaped(2 * i, None) for i in range(len(layers))]
         self.biases = [self._shaped(2 * i + 1, None) for i in range(len(layers))]
@@ -171,58 +172,69 @@ class StackedMLP:
             return t.view(1, -1) if t.dim() == 1 else t
         return t.view(self.n, -1, *t.shape[1:]) if t.dim() > 1 else t.view(self.n, 1, -1)
 
-    def _buffer(self, key: tuple[Any, ...], shape: Any) -> th.Tensor:
-        """A tensor kept for ``key`` (which determines its ``shape``), reused from step to step
-        (fresh large tensors cost page faults: the allocator returns them to the system)."""
+    def buffer(self, key: tuple[Any, ...], shape: Any, dtype: th.dtype | None = None) -> th.Tensor:
+        """A tensor kept for ``key`` (which determines its ``shape`` and ``dtype``, by default the
+        parameters'), reused from step to step (fresh large tensors cost page faults: the
+        allocator returns them to the system)."""
         buf = self._buffers.get(key)
         if buf is None:
-            buf = self._buffers[key] = th.empty(shape, dtype=self.flat.data.dtype, device=self.flat.data.device)
+            flat = self.flat.data
+            buf = self._buffers[key] = th.empty(shape, dtype=dtype or flat.dtype, device=flat.device)
         return buf
+
+    def _view(self, key: Any, base: th.Tensor, make: Any) -> th.Tensor:
+        """``make(base)``, a view, kept while ``base`` is the same tensor (a buffer: each step's)."""
+        kept = self._views.get(key)
+        if kept is None or kept[0] is not base:
+            kept = self._views[key] = (base, make(base))
+        return kept[1]
 
     def forward(self, x: th.Tensor) -> list[th.Tensor]:
         """The input and every layer's output, after its activation (the last is the output; with
         heads, the last entries are the heads' outputs, one each). The outputs are this network's
-        buffers, overwritten by its next pass on as many rows."""
-        hs = [x]
-        h = x.expand(self.n, *x.shape) if self.n > 1 else x
-        lead = (self.n,) if self.n > 1 else ()
+        buffers, overwritten by its next pass on as many rows (so is an input in :meth:`buffer`)."""
+        n, hs = self.n, [x]
+        h = self._view("x", x, lambda t: t.expand(n, *t.shape)) if n > 1 else x
+        lead = (n,) if n > 1 else ()
         last, rows = len(self.weights) - 1, x.shape[0]
         for i, (w, b, (act, _)) in enumerate(zip(self.weights_t, self.biases, self.acts, strict=True)):
             if i == last and self.heads:
                 for k, (head_b, head_w) in enumerate(self.heads):
-                    hs.append(th.addmm(head_b, h, head_w, out=self._buffer(("head", k, rows), (rows, head_w.shape[1]))))
+                    hs.append(th.addmm(head_b, h, head_w, out=self.buffer(("head", k, rows), (rows, head_w.shape[1]))))
                 return hs
-            out = self._buffer(("h", i, rows), (*lead, rows, w.shape[-1]))
-            h = th.baddbmm(b, h, w, out=out) if self.n > 1 else th.addmm(b, h, w, out=out)
+            out = self.buffer(("h", i, rows), (*lead, rows, w.shape[-1]))
+            h = th.baddbmm(b, h, w, out=out) if n > 1 else th.addmm(b, h, w, out=out)
             if act is not None:
                 act(h)
             hs.append(h)
         return hs
 
     def backward(self, grad: th.Tensor, hs: list[th.Tensor], *, params: bool = True,
-                 inputs: slice | None = None, rows: slice | None = None) -> th.Tensor | None:
+                 inputs: slice | None = None, rows: int | None = None) -> th.Tensor | None:
         """Back from ``grad``, the gradient at the output of :meth:`forward`'s ``hs``: the
         parameters' gradients written to :attr:`flat`'s (``params``), and the gradient with
         respect to the input's columns ``inputs`` returned (summed over the networks). ``rows``:
-        ``grad`` is for those rows of the forward pass's batch only."""
+        ``grad`` is for the first ``rows`` rows of the forward pass's batch only."""
         n, size = self.n, grad.shape[-2]
         for i in range(len(self.weights) - 1, -1, -1):
             h_out, h_in = hs[min(i + 1, len(hs) - 1)], hs[i]
             if rows is not None:
-                h_out, h_in = h_out[..., rows, :], h_in[rows]
+                h_out = self._view(("rows out", i, rows), h_out, lambda t: t[..., :rows, :])
+                h_in = self._view(("rows in", i, rows), h_in, lambda t: t[:rows])
             backward = self.acts[i][1]
             if backward is not None:
-                grad = backward(grad, h_out, self._buffer(("g", i, size), h_out.shape))
+                grad = backward(grad, h_out, self.buffer(("g", i, size), h_out.shape))
             if params:
+                grad_t = self._view(("t", i), grad, lambda t: t.transpose(-2, -1))
                 if n > 1:
-                    x = h_in.expand(n, *h_in.shape) if i == 0 else h_in
-                    th.bmm(grad.transpose(1, 2), x, out=self.weight_grads[i])
+                    x = self._view(("x", i), h_in, lambda t: t.expand(n, *t.shape)) if i == 0 else h_in
+                    th.bmm(grad_t, x, out=self.weight_grads[i])
                 else:
-                    th.mm(grad.t(), h_in, out=self.weight_grads[i])
+                    th.mm(grad_t, h_in, out=self.weight_grads[i])
                 th.sum(grad, dim=-2, keepdim=True, out=self.bias_grads[i])
             w = self.weights[i]
             if i > 0:
-                out = self._buffer(("g", i - 1, size), h_in.shape)
+                out = self.buffer(("g", i - 1, size), h_in.shape)
                 if w.shape[-2] == 1:  # one output (a Q-value): the product is an outer one
                     grad = th.mul(grad, w, out=out)
                 else:
