@@ -1,5 +1,5 @@
 """``sacclf bench NAME``: run a benchmark (filter, train, train_vec, dashboard, sweep, sampled, learning,
-eval, mismatch, polytope, certify).
+eval, mismatch, polytope, certify, startup).
 
 The scripts live in ``benchmarks/`` at the top of the repository (beside ``sacclf_core/``); each
 writes its table to ``benchmarks/results/<name>.md``. Options after the benchmark's name go to
@@ -35,6 +35,7 @@ BENCHMARKS: dict[str, str] = {
     "mismatch": "mismatch_bench.py",
     "polytope": "polytope_bench.py",
     "certify": "certify_bench.py",
+    "startup": "startup_bench.py",
 }
 
 
@@ -49,7 +50,7 @@ def register(subparsers: Any) -> None:
     p = subparsers.add_parser(
         "bench",
         help="run a benchmark (filter, train, train_vec, dashboard, sweep, sampled, learning, eval, mismatch, "
-             "polytope, certify) and write benchmarks/results/<name>.md",
+             "polytope, certify, startup) and write benchmarks/results/<name>.md",
         description="Run one of the benchmark scripts under benchmarks/; options after the name go to the script.",
     )
     p.add_argument("name", choices=sorted(BENCHMARKS), help="which benchmark")

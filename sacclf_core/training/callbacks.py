@@ -57,6 +57,7 @@ class StepRecorder(RunnerCallback):
         r._ep_ids, r._next_ep = [r._episodes + i for i in range(n)], r._episodes + n
         self._model = r.filter.model_in_use()
         r.record.event("filter_model", r._step, model=self._model, samples=r.filter.mismatch.samples)
+        self._first = True
 
     def _on_step(self) -> bool:
         r, loc = self.runner, self.locals
@@ -71,6 +72,9 @@ class StepRecorder(RunnerCallback):
         if (model := r.filter.model_in_use()) != self._model:  # e.g. the learned model has its data
             self._model = model
             r.record.event("filter_model", last, model=model, samples=r.filter.mismatch.samples)
+        if self._first:  # the run's start, timed (sacclf_core.training.startup)
+            self._first = False
+            r._startup.first_step(r.record, last)
         return True
 
     def _record(self, i: int, step: int, info: dict, done: bool, reward: float) -> None:

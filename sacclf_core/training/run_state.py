@@ -21,6 +21,7 @@ from sacclf_core.telemetry import EpisodeAccumulator, Telemetry
 from sacclf_core.training.record import RunRecord
 from sacclf_core.training.sacclf import SACCLF
 from sacclf_core.training.selection import PolicySelection
+from sacclf_core.training.startup import Startup
 
 
 class RunState(Protocol):
@@ -60,6 +61,7 @@ class RunState(Protocol):
     _rollout_offset: tuple[int, int]
     _train_freq: tuple[int, str] | None
     _last_checkpoint: Path | None
+    _startup: Startup
 
     def _apply_pending(self) -> None: ...
 

@@ -43,6 +43,7 @@ from sacclf_core.training.record import (
 )
 from sacclf_core.training.sacclf import SACCLF
 from sacclf_core.training.selection import PolicySelection
+from sacclf_core.training.startup import Startup
 from sacclf_core.training.status import RunStatus, RunSummary
 from sacclf_core.training.vec_env import refuse_kick, run_vec_env
 
@@ -81,6 +82,7 @@ class Runner:
 
     def __init__(self, config: RunConfig | None, out_dir: str | Path, *, telemetry: Telemetry | None = None,
                  resume: bool = False, overwrite: bool = False) -> None:
+        self._startup = Startup()  # the run's start, timed from here (sacclf_core.training.startup)
         self.out_dir = Path(out_dir)
         check_run_dir(self.out_dir, resume=resume, overwrite=overwrite)
         self._overwrite = overwrite
@@ -139,6 +141,7 @@ class Runner:
 
         self.model = self._load_model() if resume else self._new_model()
         self.model.warmup_sampler = self._warmup_sampler()  # not saved with the model: it holds the env
+        self._startup.mark("built")
 
     @classmethod
     def from_checkpoint(cls, out_dir: str | Path, *, config: RunConfig | None = None,
@@ -383,6 +386,7 @@ class Runner:
 
     # ------------------------------------------------------------------ the loop
     def _open_or_fail(self) -> None:
+        self._startup.mark("start")
         try:
             self._open()
         except BaseException as e:
@@ -408,6 +412,7 @@ class Runner:
                           checkpoint=str(self._resumed_from) if self._resumed_from else None,
                           **save_restore.resume_event_data(self), **record_certificate(self))
         self._t_start = time.monotonic()  # after the certificate: the run's time is training's
+        self._startup.mark("training")
         try:
             remaining = cfg.total_steps - self.model.num_timesteps
             if remaining > 0 and not self._stop.is_set():
