@@ -91,16 +91,7 @@ def design_clf(
     Qm = _weight("Q", system.lqr_Q if Q is None else Q, system.k, definite=False)
     Rm = _weight("R", system.lqr_R if R is None else R, system.m, definite=True)
     check_stabilisable(A, B)
-    # imported here: python-control brings scipy.signal and matplotlib (over a second of CPU), which
-    # `import sacclf_core` (a sweep's driver, the command line) does not need
-    import control
-
-    try:
-        K, S, _ = control.lqr(A, B, Qm, Rm)
-    except Exception as e:  # python-control raises several types for a failed Riccati solve
-        raise ClfDesignError(f"the Riccati equation has no stabilising solution: {e}") from e
-    K = np.asarray(K, dtype=np.float64)
-    S = np.asarray(S, dtype=np.float64)
+    K, S = _lqr(A, B, Qm, Rm)
     S = 0.5 * (S + S.T)
     P = S if method == "lqr" else np.eye(system.k)
     eig = np.linalg.eigvalsh(P)
@@ -108,6 +99,28 @@ def design_clf(
         raise ClfDesignError(f"P must be positive definite; its smallest eigenvalue is {eig.min():.3g}")
     P.flags.writeable = False
     return QuadraticCLF(P=P, K=K, method=method, Q=Qm, R=Rm, A=A, B=B)
+
+
+def _lqr(A: np.ndarray, B: np.ndarray, Q: np.ndarray, R: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(K, S) of the continuous-time LQR: S solves the Riccati equation, K = R^-1 B' S.
+
+    What python-control's ``lqr(A, B, Q, R)`` computes without slycot (the same scipy calls and
+    its symmetry check on Q and R), without importing python-control: that brings scipy.signal and
+    matplotlib, over a second of a run's start. scipy.linalg is imported here, on the first design.
+    """
+    from scipy.linalg import solve_continuous_are
+
+    for name, M in (("Q", Q), ("R", R)):
+        eps = np.finfo(M.dtype).eps
+        if not np.all(eps > M - M.T):  # python-control's check: one-sided, to machine precision
+            raise ClfDesignError(f"the Riccati equation has no stabilising solution: {name} must be a symmetric "
+                                 f"matrix")
+    try:
+        S = solve_continuous_are(A, B, Q, R)
+        K = np.linalg.solve(R, B.T @ S)
+    except Exception as e:  # scipy raises several types for a failed Riccati solve
+        raise ClfDesignError(f"the Riccati equation has no stabilising solution: {e}") from e
+    return np.asarray(K, dtype=np.float64), np.asarray(S, dtype=np.float64)
 
 
 def _weight(name: str, value: np.ndarray | float, size: int, *, definite: bool) -> np.ndarray:

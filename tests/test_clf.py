@@ -1,6 +1,10 @@
-"""CLF design: the paper's presets and the Riccati residual."""
+"""CLF design: the paper's presets, the Riccati residual, python-control's LQR without python-control."""
 
 from __future__ import annotations
+
+import json
+import subprocess
+import sys
 
 import numpy as np
 import pytest
@@ -52,6 +56,30 @@ def test_lqr_gain_stabilises_the_linearisation(system) -> None:
     assert np.linalg.eigvals(clf.A - clf.B @ clf.K).real.max() < 0
     # K = R^-1 B' P: the gain and P come from the same Riccati solution
     np.testing.assert_allclose(clf.K, np.linalg.solve(clf.R, clf.B.T @ clf.P), atol=1e-9)
+
+
+@pytest.mark.parametrize("weights", [{}, {"Q": 2.0, "R": 0.5}, {"Q": 10.0, "R": 3.0}])
+def test_the_design_is_python_controls_lqr_to_the_bit(system, weights) -> None:
+    import control
+
+    clf = design_clf(system, **weights)
+    K, S, _ = control.lqr(clf.A, clf.B, clf.Q, clf.R)
+    np.testing.assert_array_equal(clf.K, K)
+    np.testing.assert_array_equal(clf.P, 0.5 * (S + S.T))
+
+
+def test_weights_python_control_calls_asymmetric_are_refused_as_it_refused_them() -> None:
+    Q = np.diag([1.0, 2.0])
+    Q[0, 1] = 1e-13  # within design_clf's own tolerance, not within python-control's
+    with pytest.raises(ClfDesignError, match="no stabilising solution: Q must be a symmetric matrix"):
+        design_clf(make_system("nct"), Q=Q)
+
+
+def test_a_design_imports_neither_python_control_nor_matplotlib() -> None:
+    code = ("import json, sys\nfrom sacclf_core import design_clf, make_system\ndesign_clf(make_system('satellite'))\n"
+            "print(json.dumps([m for m in ('control', 'matplotlib', 'scipy.signal') if m in sys.modules]))")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True, timeout=120)
+    assert json.loads(out.stdout.strip().splitlines()[-1]) == []
 
 
 def test_unstabilisable_system_is_refused() -> None:

@@ -183,7 +183,7 @@ _preloaded = False
 
 def preload_worker() -> None:
     """Import what a training run needs (torch and its optimisers, stable-baselines3,
-    python-control, the run code) and load the compiled filter step, so that a worker pays for
+    scipy.linalg, the run code) and load the compiled filter step, so that a worker pays for
     them as it starts, beside the other workers, rather than inside its first run. Nothing is
     drawn from any random generator; a failure is logged and left for the run itself to report.
     Only the first call in a process does anything."""
@@ -192,7 +192,7 @@ def preload_worker() -> None:
         return
     _preloaded = True
     try:
-        import control  # noqa: F401  (the CLF design's LQR)
+        import scipy.linalg  # noqa: F401  (the CLF design's Riccati equation)
         import torch
 
         from sacclf_core import CLFQPFilter, design_clf, evaluation, make_system  # noqa: F401
