@@ -294,6 +294,9 @@ def test_a_training_run_keeps_the_certificate_and_warns_when_starts_lie_outside(
     cert = json.loads((tmp_path / "run" / "certificate.json").read_text())
     assert cert["condition"] == "continuous" and cert["eta0"] == 0.3
     assert cert["c_star"] <= scalar_continuous_level(0.3) * (1.0 + 1e-9) and cert["share_inside"] < 1.0
-    start = json.loads((tmp_path / "run" / "events.jsonl").read_text().splitlines()[0])
-    assert start["event"] == "start" and start["certificate"]["c_star"] == cert["c_star"]
+    events = [json.loads(x) for x in (tmp_path / "run" / "events.jsonl").read_text().splitlines()]
+    kinds = [e["event"] for e in events]
+    assert kinds.index("start") < kinds.index("certificate") < kinds.index("end")  # computed beside training
+    entry = events[kinds.index("certificate")]
+    assert entry["step"] == 0 and entry["certificate"]["c_star"] == cert["c_star"]
     assert any("lie outside the certified region" in r.getMessage() for r in caplog.records)

@@ -1,4 +1,5 @@
-"""A run's start: the ``first_step`` event (the time to the first step, by phase) in ``events.jsonl``."""
+"""A run's start: the certificate computed beside training, as it was before it (``certificate.json``
+and a ``certificate`` event), and the ``first_step`` event (the time to the first step, by phase)."""
 
 from __future__ import annotations
 
@@ -8,11 +9,17 @@ import sys
 import time
 from pathlib import Path
 
+import pytest
 from _support import TINY
 
+from sacclf_core.certify import certify, start_states
 from sacclf_core.config import RunConfig
-from sacclf_core.training import Runner
+from sacclf_core.training import Runner, startup
+from sacclf_core.training.record import START_CERTIFICATE
 from sacclf_core.training.startup import PHASES
+
+#: what differs between two computations of one certificate: the clocks
+TIMES = ("time_s", "cpu_s", "estimate_time_s", "eta_time_s")
 
 ROOT = Path(__file__).resolve().parent.parent
 
@@ -24,6 +31,53 @@ def tiny_config(steps: int, *extra: str) -> RunConfig:
 
 def _events(run: Path) -> list[dict]:
     return [json.loads(line) for line in (run / "events.jsonl").read_text().splitlines()]
+
+
+def _untimed(cert: dict) -> dict:
+    return {k: v for k, v in cert.items() if k not in TIMES}
+
+
+def test_the_certificate_computed_beside_training_is_the_one_computed_alone(tmp_path: Path) -> None:
+    run = tmp_path / "run"
+    runner = Runner(tiny_config(60), run)
+    runner.start()
+    runner.set_filter_params(eta0=0.7)  # during the certificate: reaches training, not the start's certificate
+    assert runner.join(120)
+    system, clf, flt = runner.system, runner.clf, runner.filter
+    v_max = max(clf.V(system.error(x)) for x in start_states(system, int(START_CERTIFICATE["starts"])))
+    alone = certify(system, clf, flt.params.replace(eta0=0.1), dt=flt.dt, c_limit=v_max, **START_CERTIFICATE)
+    kept = json.loads((run / "certificate.json").read_text())
+    assert kept["eta0"] == 0.1 and flt.params.eta0 == 0.7
+    assert _untimed(kept) == _untimed(json.loads(json.dumps(alone.to_dict())))
+    events = _events(run)
+    (entry,) = [e for e in events if e["event"] == "certificate"]
+    assert entry["step"] == 0  # the start's certificate
+    assert entry["certificate"] == {k: kept[k] for k in ("condition", "eta0", "c_star", "c_limit", "share_inside",
+                                                           "stopped_by", "time_s")}
+
+
+def test_a_run_that_ends_first_waits_for_its_certificate(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    def slow(runner: object) -> dict:  # done only after the run's first step (and likely after its last)
+        deadline = time.monotonic() + 120.0
+        while '"first_step"' not in (run / "events.jsonl").read_text() and time.monotonic() < deadline:
+            time.sleep(0.01)
+        time.sleep(0.5)
+        return real(runner)
+
+    real = startup.record_certificate
+    monkeypatch.setattr(startup, "record_certificate", slow)
+    run = tmp_path / "run"
+    Runner(tiny_config(5), run).run()
+    kinds = [e["event"] for e in _events(run)]
+    assert kinds.index("first_step") < kinds.index("certificate") < kinds.index("end") == len(kinds) - 1
+    assert (run / "certificate.json").is_file()
+
+
+def test_plain_sac_has_no_certificate(tmp_path: Path) -> None:
+    run = tmp_path / "run"
+    Runner(tiny_config(5, "use_filter=false"), run).run()
+    assert "certificate" not in [e["event"] for e in _events(run)]
+    assert not (run / "certificate.json").exists()
 
 
 def test_a_run_and_its_resumed_segment_each_record_their_first_step(tmp_path: Path) -> None:

@@ -5,7 +5,7 @@ Layout of a run directory::
     config.json           the resolved RunConfig
     episodes.csv          one EpisodeRecord per training episode
     steps.jsonl           every ``trace_decimate``-th StepRecord
-    events.jsonl          start, parameter changes (step, old, new), pauses, resumes, checkpoints, errors
+    events.jsonl          start, first step, certificate, parameter changes, pauses, resumes, checkpoints, errors
     evaluations.jsonl     periodic evaluations during training
     tb/part<N>/           TensorBoard scalars and progress.csv of each (resumed) segment
     checkpoints/step_<S>/ model.zip (SB3), filter.json (k_eta, u_prev, params), runner.json, replay_buffer.pkl,
@@ -288,8 +288,9 @@ def prune_checkpoints(ckpt_root: Path, keep_dir: Path) -> None:
 def record_certificate(runner: Any) -> dict[str, Any]:
     """Certify the region of a SAC-CLF run at its start, up to its start states' largest V
     (:data:`START_CERTIFICATE`), write ``certificate.json``, and log a warning when start states
-    lie outside it. Returns the start event's ``certificate`` entry (empty for plain SAC); a
-    certificate that cannot be computed is logged, never raised.
+    lie outside it. Returns the ``certificate`` event's data (empty for plain SAC); a certificate
+    that cannot be computed is logged, never raised. The runner calls it on a thread of its own,
+    beside training (:meth:`~sacclf_core.training.startup.Startup.certify`).
     """
     cfg = runner.config
     if not cfg.use_filter:

@@ -37,7 +37,6 @@ from sacclf_core.training.record import (
     load_config_dict,
     prepare_run_dir,
     read_episodes_csv,
-    record_certificate,
     truncate_after,
     write_json_atomic,
 )
@@ -410,8 +409,9 @@ class Runner:
         self.record.event("resume_run" if self._resumed_from else "start", self._step,
                           total_steps=cfg.total_steps, use_filter=cfg.use_filter, store_action=cfg.store_action,
                           checkpoint=str(self._resumed_from) if self._resumed_from else None,
-                          **save_restore.resume_event_data(self), **record_certificate(self))
-        self._t_start = time.monotonic()  # after the certificate: the run's time is training's
+                          **save_restore.resume_event_data(self))
+        self._startup.certify(self, self._step)  # beside training: a certificate event when done (startup.py)
+        self._t_start = time.monotonic()
         self._startup.mark("training")
         try:
             remaining = cfg.total_steps - self.model.num_timesteps
@@ -457,6 +457,7 @@ class Runner:
         )
         self._summary = summary
         write_json_atomic(self.out_dir / "summary.json", {"config": self.config.to_dict(), **summary.to_dict()})
+        self._startup.wait_certificate()  # its event and certificate.json come before the end
         self.record.event("end", self._step, state=state, stopped=stopped, fallbacks=self.filter.fallbacks.as_dict())
         self.record.flush()
         self.model.logger.close()
