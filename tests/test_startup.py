@@ -105,3 +105,26 @@ def test_the_process_age_is_counted_from_the_process_start() -> None:
     wall = time.time() - t0
     age = float(out.stdout.strip())
     assert 0.0 < age <= wall + 0.02  # clock ticks are 1/100 s
+
+
+def test_torch_dynamo_is_imported_by_the_first_gradient_step_not_by_building_the_run(tmp_path: Path) -> None:
+    code = f"""
+import json, sys, torch
+from sacclf_core.config import RunConfig
+from sacclf_core.training import Runner
+from sacclf_core.training.sacclf import _DYNAMO_DISABLE, dynamo_imported_later
+
+fn = torch.optim.Optimizer.add_param_group.__wrapped__
+with dynamo_imported_later():
+    torch.optim.Adam([torch.zeros(1, requires_grad=True)])
+out = {{"adam": "torch._dynamo" in sys.modules, "left": hasattr(fn, _DYNAMO_DISABLE)}}
+cfg = RunConfig.for_env("nct").with_overrides({[f"total_steps={50}", "final_eval=false", *TINY]!r})
+runner = Runner(cfg, {str(tmp_path / "run")!r})
+out["built"] = "torch._dynamo" in sys.modules
+runner.run()
+out["trained"] = "torch._dynamo" in sys.modules and runner.model._n_updates > 0
+print(json.dumps(out))
+"""
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True, cwd=ROOT)
+    assert json.loads(proc.stdout.strip().splitlines()[-1]) == {"adam": False, "left": False, "built": False,
+                                                                "trained": True}

@@ -11,7 +11,9 @@ through :class:`~sacclf_core.training.fast_update.FusedUpdate` (SB3's mathematic
 
 from __future__ import annotations
 
-from collections.abc import Callable
+import contextlib
+import sys
+from collections.abc import Callable, Iterator
 from typing import Any
 
 import numpy as np
@@ -24,6 +26,36 @@ from sacclf_core.validation import check_choice, check_real
 #: ``sampler(env_index, rng)`` -> a normalised warm-up action for that environment, or None for
 #: a uniform draw.
 WarmupSampler = Callable[[int, np.random.Generator], "np.ndarray | None"]
+
+
+@contextlib.contextmanager
+def dynamo_imported_later() -> Iterator[None]:
+    """Within: torch's ``Optimizer.add_param_group`` runs without importing ``torch._dynamo``.
+
+    torch wraps the method so that its first call imports ``torch._dynamo`` (about a second of a
+    run's start, three on a loaded machine) to mark it as not traced by ``torch.compile``; nothing
+    is compiled here, so the method is called as it is written, the same code on the same
+    arguments. The first gradient step imports ``torch._dynamo`` instead (``Optimizer.step`` does),
+    after SB3's warm-up: the import is moved past the first training step, not saved. Outside the
+    block, and once ``torch._dynamo`` is imported, torch's wrapper is back as it was; a torch whose
+    wrapper differs is left alone.
+    """
+    import torch
+
+    fn = getattr(torch.optim.Optimizer.add_param_group, "__wrapped__", None)
+    if "torch._dynamo" in sys.modules or fn is None or hasattr(fn, _DYNAMO_DISABLE):
+        yield
+        return
+    setattr(fn, _DYNAMO_DISABLE, fn)  # torch's wrapper calls this attribute instead of importing dynamo
+    try:
+        yield
+    finally:
+        if getattr(fn, _DYNAMO_DISABLE, None) is fn:
+            delattr(fn, _DYNAMO_DISABLE)
+
+
+#: the attribute torch's ``_disable_dynamo`` wrapper keeps the wrapped function's disabled form in
+_DYNAMO_DISABLE = "__dynamo_disable"
 
 
 class SACCLF(SAC):
@@ -76,7 +108,8 @@ class SACCLF(SAC):
         if self.replay_buffer_class is None and isinstance(self.policy_class, type) \
                 and issubclass(self.policy_class, FilterAwarePolicy) and self.store_action != "applied":
             self.replay_buffer_class = ProjectedReplayBuffer  # its critic loss projects replay actions
-        super()._setup_model()
+        with dynamo_imported_later():
+            super()._setup_model()
         for critic in (self.critic, self.critic_target):
             if hasattr(critic, "replay_feasible"):  # a filter-aware critic (sacclf_core.training.projection)
                 critic.replay_feasible = self.store_action == "applied"
