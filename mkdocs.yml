@@ -91,6 +91,7 @@ nav:
       - Training defaults: benchmarks/results/train_defaults.md
       - Several environments: benchmarks/results/train_vec.md
       - Evaluation: benchmarks/results/eval.md
+      - "Start-up: to the first training step": benchmarks/results/startup.md
       - Learning through the filter: benchmarks/results/learning.md
       - "Learning: NCT at 5,000 steps": benchmarks/results/learning_nct5k.md
       - Dashboard overhead: benchmarks/results/dashboard.md

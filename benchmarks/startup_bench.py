@@ -3,24 +3,26 @@
 Every run writes a ``first_step`` event in its ``events.jsonl`` after its first environment step
 (:mod:`sacclf_core.training.startup`): its time, the seconds since the process started, and the
 phases before it. This benchmark starts ``sacclf train --env <system>`` (defaults, a short run) in
-a fresh process ``--repeats`` times per system and reads the event; the total is from just before
-the process is spawned to the event's time (both wall clocks). The certificate's column is what it
-cost before the first step (in the ``start`` event when training waits for it, else 0) and, apart,
-what it took beside training (its ``certificate`` event). Then, in a fresh process, a dashboard
-(a real viser server, the thread worker, ``--no-start``) is sent the Start button's command
-(``Dashboard.on_command("start")``) twice, stopping the run between: the first Start of the
-process, and a later one. Medians over the repeats.
+a fresh process ``--repeats`` times per system, after one untimed run each, and reads the event;
+the total is from just before the process is spawned to the event's time (both wall clocks). The
+certificate's columns: what it held back the first step (in the ``start`` event when training
+waited for it, else 0) and what it took beside training (its ``certificate`` event). Then, in a
+fresh process, a dashboard (a real viser server, the thread worker, ``--no-start``) is sent the
+Start button's command (``Dashboard.on_command("start")``) twice, the run stopped between: the
+process's first Start, and a later one. Medians over the repeats.
 
 Usage::
 
-    python benchmarks/startup_bench.py            # ~3 min on 2 idle cores
-    python benchmarks/startup_bench.py --quick    # smoke run
+    python benchmarks/startup_bench.py                    # ~3 min on 2 idle cores
+    python benchmarks/startup_bench.py --before ../old    # and an earlier checkout's code, alternating
+    python benchmarks/startup_bench.py --quick            # smoke run
     sacclf bench startup
 """
 
 from __future__ import annotations
 
 import argparse
+import itertools
 import json
 import os
 import platform
@@ -58,11 +60,17 @@ def _certificate_times(events: list[dict]) -> tuple[float, float]:
     return float(before or 0.0), float(beside or 0.0)
 
 
-def train_once(env: str, run: Path) -> dict[str, float]:
-    """One ``sacclf train --env env`` in a fresh process: the seconds to its first step and its phases."""
+def _environ(tree: Path) -> dict[str, str]:
+    """This process's environment with ``tree`` first on the module path (its sacclf_core and app)."""
+    return {**os.environ, "PYTHONPATH": os.pathsep.join([str(tree), os.environ.get("PYTHONPATH", "")])}
+
+
+def train_once(env: str, run: Path, tree: Path = ROOT) -> dict[str, float]:
+    """One ``sacclf train --env env`` of the code in ``tree`` in a fresh process: the seconds to its
+    first step and its phases."""
     cmd = [sys.executable, "-m", "sacclf_core.cli", "train", "--env", env, "--steps", str(STEPS), "--out", str(run),
            "--quiet", "--set", "final_eval=false"]
-    environ = {**os.environ, "PYTHONPATH": os.pathsep.join([str(ROOT), os.environ.get("PYTHONPATH", "")])}
+    environ = _environ(tree)
     t0 = time.time()
     proc = subprocess.run(cmd, capture_output=True, text=True, env=environ, cwd=run.parent)
     t_exit = time.time() - t0
@@ -77,7 +85,7 @@ def train_once(env: str, run: Path) -> dict[str, float]:
     before, beside = _certificate_times(events)
     imports, build = phases["imports"], phases["build"]
     return {"total": total, "imports": imports, "build": build, "certificate": before,
-            "rest": total - imports - build - before, "beside": beside, "exit": t_exit}
+            "rest": total - imports - build - before, "beside": beside, "exit": t_exit, "cpu": first["cpu_s"]}
 
 
 def dashboard_child(out: Path, runs: Path, starts: int) -> None:
@@ -116,12 +124,12 @@ def dashboard_child(out: Path, runs: Path, starts: int) -> None:
     out.write_text(json.dumps(rows))
 
 
-def dashboard_once(root: Path, starts: int) -> list[dict[str, float]]:
-    """:func:`dashboard_child` in a fresh process."""
+def dashboard_once(root: Path, starts: int, tree: Path = ROOT) -> list[dict[str, float]]:
+    """:func:`dashboard_child` in a fresh process, on the code in ``tree``."""
+    root.mkdir(parents=True)
     out, runs = root / "dashboard.json", root / "dashboard-runs"
-    environ = {**os.environ, "PYTHONPATH": os.pathsep.join([str(ROOT), os.environ.get("PYTHONPATH", "")])}
     proc = subprocess.run([sys.executable, __file__, "--dashboard-child", str(out), "--runs", str(runs),
-                           "--starts", str(starts)], capture_output=True, text=True, env=environ, cwd=root)
+                           "--starts", str(starts)], capture_output=True, text=True, env=_environ(tree), cwd=root)
     if proc.returncode != 0:
         raise RuntimeError(f"the dashboard measurement failed:\n{proc.stderr[-2000:]}")
     return json.loads(out.read_text())
@@ -135,6 +143,9 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--repeats", type=int, default=5, help="fresh processes per system (and dashboards)")
     ap.add_argument("--quick", action="store_true", help="smoke run: 1 repeat")
+    ap.add_argument("--before", type=Path, metavar="TREE",
+                    help="also measure the code in TREE (a checkout of an earlier commit with the first_step event), "
+                         "alternating with this one")
     ap.add_argument("--out", type=Path, default=DEFAULT_OUT)
     ap.add_argument("--dashboard-child", type=Path, help=argparse.SUPPRESS)
     ap.add_argument("--runs", type=Path, help=argparse.SUPPRESS)
@@ -145,24 +156,27 @@ def main(argv: list[str] | None = None) -> int:
         return 0
     if args.quick:
         args.repeats = 1
+    trees = {"before": args.before.resolve(), "after": ROOT} if args.before else {"this checkout": ROOT}
     t_start = time.perf_counter()
     load = ", ".join(f"{x:.2f}" for x in os.getloadavg())
-    train: dict[str, list[dict[str, float]]] = {"satellite": [], "nct": []}
-    dash: list[list[dict[str, float]]] = []
+    train: dict[tuple[str, str], list[dict[str, float]]] = {(t, e): [] for t in trees for e in ("satellite", "nct")}
+    dash: dict[str, list[list[dict[str, float]]]] = {t: [] for t in trees}
     with tempfile.TemporaryDirectory(prefix="sacclf-startup-bench-") as tmp:
         root = Path(tmp)
-        for i in range(args.repeats):  # the systems interleaved, so that a change of load hits both
-            for env in train:
-                train[env].append(train_once(env, root / f"{env}-{i}"))
-            (root / f"dash-{i}").mkdir()
-            dash.append(dashboard_once(root / f"dash-{i}", 2))
+        for t, env in train:  # untimed: numba's cache, the bytecode and the files read, as a second run finds them
+            train_once(env, root / f"{t}-{env}-warm-up", trees[t])
+        for i in range(args.repeats):  # trees and systems interleaved, so that a change of load hits all
+            for t, env in train:
+                train[t, env].append(train_once(env, root / f"{t}-{env}-{i}", trees[t]))
+            for t in trees:
+                dash[t].append(dashboard_once(root / f"{t}-dash-{i}", 2, trees[t]))
     load_end = ", ".join(f"{x:.2f}" for x in os.getloadavg())
     publish(args.out, report(train, dash, args, load, load_end, time.perf_counter() - t_start))
     return 0
 
 
-def report(train: dict[str, list[dict[str, float]]], dash: list[list[dict[str, float]]], args: argparse.Namespace,
-           load: str, load_end: str, wall: float) -> list[str]:
+def report(train: dict[tuple[str, str], list[dict[str, float]]], dash: dict[str, list[list[dict[str, float]]]],
+           args: argparse.Namespace, load: str, load_end: str, wall: float) -> list[str]:
     """The results file's lines."""
     import torch
 
@@ -178,12 +192,15 @@ def report(train: dict[str, list[dict[str, float]]], dash: list[list[dict[str, f
         f"`sacclf train --env <system> --steps {STEPS} --set final_eval=false` (the defaults otherwise), from "
         "just before the process is spawned to the run's `first_step` event:",
         "",
-        "| system | to the first step | interpreter and imports | building the run | certificate, before the "
-        "first step | the rest | certificate, beside training | process exit |",
-        "| --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: |",
+        "| code | system | to the first step | (fastest-slowest) | CPU s by then | interpreter and imports | "
+        "building the run | certificate, before the first step | the rest | certificate, beside training | "
+        "process exit |",
+        "| --- | --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: |",
     ]
-    for env, rows in train.items():
-        lines.append(f"| {env} | **{_median(rows, 'total'):.2f}** | {_median(rows, 'imports'):.2f} | "
+    for (t, env), rows in train.items():
+        spread = f"{min(r['total'] for r in rows):.2f}-{max(r['total'] for r in rows):.2f}"
+        lines.append(f"| {t} | {env} | **{_median(rows, 'total'):.2f}** | {spread} | {_median(rows, 'cpu'):.2f} | "
+                     f"{_median(rows, 'imports'):.2f} | "
                      f"{_median(rows, 'build'):.2f} | {_median(rows, 'certificate'):.2f} | {_median(rows, 'rest'):.2f} "
                      f"| {_median(rows, 'beside'):.2f} | {_median(rows, 'exit'):.2f} |")
     lines += [
@@ -191,26 +208,30 @@ def report(train: dict[str, list[dict[str, float]]], dash: list[list[dict[str, f
         "The dashboard (`sacclf-dashboard --no-start`, the default satellite run, the thread worker), from the "
         "Start command to the run's first step:",
         "",
-        "| Start | to the first step | imports | building the run | certificate, before the first step | the rest "
-        "| certificate, beside training |",
-        "| --- | ---: | ---: | ---: | ---: | ---: | ---: |",
+        "| code | Start | to the first step | imports | building the run | certificate, before the first step "
+        "| the rest | certificate, beside training |",
+        "| --- | --- | ---: | ---: | ---: | ---: | ---: | ---: |",
     ]
-    for k, name in enumerate(("the first of the process", "a later one")):
-        rows = [d[k] for d in dash if len(d) > k]
-        lines.append(f"| {name} | **{_median(rows, 'total'):.2f}** | {_median(rows, 'imports'):.2f} | "
+    for (t, runs), (k, name) in itertools.product(dash.items(), enumerate(("the first of the process", "a later one"))):
+        rows = [d[k] for d in runs if len(d) > k]
+        lines.append(f"| {t} | {name} | **{_median(rows, 'total'):.2f}** | {_median(rows, 'imports'):.2f} | "
                      f"{_median(rows, 'build'):.2f} | "
                      f"{_median(rows, 'certificate'):.2f} | {_median(rows, 'rest'):.2f} | "
                      f"{_median(rows, 'beside'):.2f} |")
     lines += [
         "",
-        "Interpreter and imports: the process's start to the runner's construction (the `first_step` event's "
+        "CPU s by then: the process's CPU time at its first step, all threads (the event's `cpu_s`), which "
+        "depends less on what else the machine runs than the wall clock. Interpreter and imports: the process's "
+        "start to the runner's construction (the `first_step` event's "
         "`phases.imports`). Building the run: the system, the CLF design, the filter and its numba kernels (from "
         "numba's cache), the SAC model (`phases.build`). The rest: spawning the process, the run directory and "
         "records, SB3's set-up and the first step itself. Process exit: the whole short run, for scale. On the "
         "dashboard, imports: from the Start command to the runner's construction (the worker's runner factory "
         "imports the training code, torch and SB3, on the process's first Start).",
         "",
-        f"Wall time {wall:.0f} s. Command: `python benchmarks/startup_bench.py` (`sacclf bench startup`).",
+        f"Wall time {wall:.0f} s. Command: `python benchmarks/startup_bench.py"
+        f"{' --before ' + str(args.before) if args.before else ''}` (`sacclf bench startup`)"
+        + (f"; before: the code in `{args.before}`, after: this checkout, alternating." if args.before else "."),
         "",
     ]
     return lines

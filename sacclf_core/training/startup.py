@@ -68,8 +68,9 @@ class Startup:
 
     def first_step(self, record: RunRecord, step: int) -> dict[str, Any] | None:
         """Write the ``first_step`` event (once per run, the first call): its ``since_process_start``
-        and ``since_runner`` in s, and ``phases`` (:data:`PHASES`, s; None where a mark is missing).
-        Returns the event, None on later calls."""
+        and ``since_runner`` in s, ``phases`` (:data:`PHASES`, s; None where a mark is missing) and
+        ``cpu_s``, the process's CPU time so far (all its threads). Returns the event, None on later
+        calls."""
         if self._first_step_done:
             return None
         self._first_step_done = True
@@ -78,7 +79,7 @@ class Startup:
         phases = {key: (m[b] - m[a] if a in m and b in m else None) for key, a, b in PHASES}
         start = m.get("process")
         return record.event("first_step", step, since_process_start=None if start is None else m["first_step"] - start,
-                            since_runner=m["first_step"] - m["runner"], phases=phases)
+                            since_runner=m["first_step"] - m["runner"], phases=phases, cpu_s=time.process_time())
 
     # ------------------------------------------------------------------ the certificate
     def certify(self, runner: Any, step: int) -> None:
