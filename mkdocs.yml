@@ -92,6 +92,7 @@ nav:
       - Time to quality: benchmarks/results/time_to_quality.md
       - Several environments: benchmarks/results/train_vec.md
       - Evaluation: benchmarks/results/eval.md
+      - "Start-up: to the first training step": benchmarks/results/startup.md
       - Learning through the filter: benchmarks/results/learning.md
       - "Learning: NCT at 5,000 steps": benchmarks/results/learning_nct5k.md
       - Dashboard overhead: benchmarks/results/dashboard.md

@@ -1,5 +1,5 @@
 """``sacclf bench NAME``: run a benchmark (filter, train, train_vec, dashboard, sweep, sampled, learning,
-eval, mismatch, polytope, certify, run, time_to_quality).
+eval, mismatch, polytope, certify, run, time_to_quality, startup).
 
 The scripts live in ``benchmarks/`` at the top of the repository (beside ``sacclf_core/``); each
 writes its table to ``benchmarks/results/<name>.md``. Options after the benchmark's name go to
@@ -37,6 +37,7 @@ BENCHMARKS: dict[str, str] = {
     "certify": "certify_bench.py",
     "run": "run_bench.py",
     "time_to_quality": "time_to_quality.py",
+    "startup": "startup_bench.py",
 }
 
 
@@ -51,7 +52,7 @@ def register(subparsers: Any) -> None:
     p = subparsers.add_parser(
         "bench",
         help="run a benchmark (filter, train, train_vec, dashboard, sweep, sampled, learning, eval, mismatch, "
-             "polytope, certify, run, time_to_quality) and write benchmarks/results/<name>.md",
+             "polytope, certify, run, time_to_quality, startup) and write benchmarks/results/<name>.md",
         description="Run one of the benchmark scripts under benchmarks/; options after the name go to the script.",
     )
     p.add_argument("name", choices=sorted(BENCHMARKS), help="which benchmark")

@@ -37,12 +37,12 @@ from sacclf_core.training.record import (
     load_config_dict,
     prepare_run_dir,
     read_episodes_csv,
-    record_certificate,
     truncate_after,
     write_json_atomic,
 )
 from sacclf_core.training.sacclf import SACCLF
 from sacclf_core.training.selection import PolicySelection
+from sacclf_core.training.startup import Startup
 from sacclf_core.training.status import RunStatus, RunSummary
 from sacclf_core.training.vec_env import refuse_kick, run_vec_env
 
@@ -81,6 +81,7 @@ class Runner:
 
     def __init__(self, config: RunConfig | None, out_dir: str | Path, *, telemetry: Telemetry | None = None,
                  resume: bool = False, overwrite: bool = False) -> None:
+        self._startup = Startup()  # the run's start, timed from here (sacclf_core.training.startup)
         self.out_dir = Path(out_dir)
         check_run_dir(self.out_dir, resume=resume, overwrite=overwrite)
         self._overwrite = overwrite
@@ -141,6 +142,7 @@ class Runner:
 
         self.model = self._load_model() if resume else self._new_model()
         self.model.warmup_sampler = self._warmup_sampler()  # not saved with the model: it holds the env
+        self._startup.mark("built")
 
     @classmethod
     def from_checkpoint(cls, out_dir: str | Path, *, config: RunConfig | None = None,
@@ -385,6 +387,7 @@ class Runner:
 
     # ------------------------------------------------------------------ the loop
     def _open_or_fail(self) -> None:
+        self._startup.mark("start")
         try:
             self._open()
         except BaseException as e:
@@ -408,8 +411,10 @@ class Runner:
         self.record.event("resume_run" if self._resumed_from else "start", self._step,
                           total_steps=cfg.total_steps, use_filter=cfg.use_filter, store_action=cfg.store_action,
                           checkpoint=str(self._resumed_from) if self._resumed_from else None,
-                          **save_restore.resume_event_data(self), **record_certificate(self))
-        self._t_start = time.monotonic()  # after the certificate: the run's time is training's
+                          **save_restore.resume_event_data(self))
+        self._startup.certify(self, self._step)  # beside training: a certificate event when done (startup.py)
+        self._t_start = time.monotonic()
+        self._startup.mark("training")
         try:
             remaining = cfg.total_steps - self.model.num_timesteps
             if remaining > 0 and not self._stop.is_set():
@@ -454,6 +459,7 @@ class Runner:
         )
         self._summary = summary
         write_json_atomic(self.out_dir / "summary.json", {"config": self.config.to_dict(), **summary.to_dict()})
+        self._startup.wait_certificate()  # its event and certificate.json come before the end
         self.record.event("end", self._step, state=state, stopped=stopped, fallbacks=self.filter.fallbacks.as_dict())
         self.record.flush()
         self.model.logger.close()
