@@ -86,10 +86,9 @@ class Runner:
         check_run_dir(self.out_dir, resume=resume, overwrite=overwrite)
         self._overwrite = overwrite
         stored = RunConfig.from_dict(load_config_dict(self.out_dir)) if resume else None
-        if config is None:
-            if stored is None:
-                raise ConfigError("config is required unless resume=True")
-            config = stored
+        if config is None and stored is None:
+            raise ConfigError("config is required unless resume=True")
+        config = stored if config is None else config
         if not isinstance(config, RunConfig):
             raise ConfigError(f"config must be a RunConfig, got {type(config).__name__}")
         self.config = config
@@ -365,12 +364,8 @@ class Runner:
                 rate = (s1 - s0) / (t1 - t0) if t1 > t0 else 0.0
             n = max(self._step, 1)
             return RunStatus(
-                state=self._state,
-                step=self._step,
-                total_steps=self.config.total_steps,
-                episodes=self._episodes,
-                steps_per_s=rate,
-                last_cost=self._last_cost,
+                state=self._state, step=self._step, total_steps=self.config.total_steps, episodes=self._episodes,
+                steps_per_s=rate, last_cost=self._last_cost,
                 violation_rate=self._violations / n if self._step else 0.0,
                 params=self._pending if self._pending is not None else self.filter.params,
                 error=self._error,
