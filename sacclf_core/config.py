@@ -310,8 +310,9 @@ class SacConfig(_Config):
         fast_update: each gradient step by the fused update
             (:mod:`sacclf_core.training.fast_update`: batched twin critics, fused Adam and Polyak
             steps, no per-step logging), the same mathematics as SB3's ``SAC.train`` to float
-            rounding, for SAC-CLF and plain SAC alike; false (the default, with which the committed
-            results were produced): SB3's own ``train``. true/false.
+            rounding, for SAC-CLF and plain SAC alike (the default); false: SB3's own ``train``,
+            with which the committed studies were produced (they keep it). A run configuration
+            written before the default changed, without the field, keeps false. true/false.
     """
 
     learning_rate: float = 1e-3
@@ -328,7 +329,7 @@ class SacConfig(_Config):
     torch_threads: int = 1
     device: str = "cpu"
     n_envs: int = 1
-    fast_update: bool = False
+    fast_update: bool = True
 
     def __post_init__(self) -> None:
         _set(self, "learning_rate", check_real("sac.learning_rate", self.learning_rate, low=0.0, high=1.0,
@@ -437,9 +438,13 @@ class RunConfig(_Config):
         """As :meth:`_Config.from_dict`; a complete configuration written before ``learn`` existed
         (a run's ``config.json``: ``sac`` and ``store_action`` but no ``learn``) gets
         :data:`LEGACY_LEARN` and the raw observation, the mechanisms of the time, so that it
-        resumes as it ran. A partial configuration gets its system's value (:meth:`for_env`) of
+        resumes as it ran, and one without ``sac.fast_update`` keeps SB3's update, the only one then.
+        A partial configuration gets its system's value (:meth:`for_env`) of
         each of :data:`SYSTEM_LEARN_FIELDS` it leaves out."""
         written_before = isinstance(data, dict) and "learn" not in data and "store_action" in data and "sac" in data
+        if isinstance(data, dict) and not prefix and "store_action" in data and isinstance(data.get("sac"), dict) \
+                and "fast_update" not in data["sac"]:  # a run's configuration from before the field: SB3's update
+            data = {**data, "sac": {**data["sac"], "fast_update": False}}
         if written_before and not prefix:
             data = {**data, "learn": LEGACY_LEARN.to_dict()}
             if isinstance(data.get("env"), dict) and "canonical_obs" not in data["env"]:

@@ -264,13 +264,23 @@ def test_bad_settings_are_refused_by_name() -> None:
         SACCLF("MlpPolicy", "Pendulum-v1", fast_update=1)
 
 
-def test_the_field_is_neutral_in_run_keys_until_switched_on() -> None:
+def test_the_field_is_neutral_in_run_keys_where_it_is_sb3s_update() -> None:
+    """On by default; SB3's update (false, the only one before the field) leaves the run key as it
+    was, so the studies, which keep it, keep their keys; a run configuration from before the field
+    resumes with SB3's update."""
     from sacclf_core.config import key_view
+    from sacclf_core.studies.spec import STUDY_RUN_SETTINGS
 
-    off, on = RunConfig(), RunConfig().with_overrides(["sac.fast_update=true"])
+    on, off = RunConfig(), RunConfig().with_overrides(["sac.fast_update=false"])
+    assert on.sac.fast_update is True and off.sac.fast_update is False
     assert "fast_update" not in key_view(off.to_dict())["sac"]
     assert key_view(on.to_dict())["sac"]["fast_update"] is True
-    assert on.sac.fast_update is True and off.sac.fast_update is False
+    assert "sac.fast_update=false" in STUDY_RUN_SETTINGS
+    old = on.to_dict()
+    del old["sac"]["fast_update"]
+    assert RunConfig.from_dict(old).sac.fast_update is False
+    partial = {"sac": {"batch_size": 128}}  # a user's partial configuration gets the default
+    assert RunConfig.from_dict(partial).sac.fast_update is True
 
 
 def test_a_run_with_the_fused_update_uses_it(tmp_path: Path) -> None:

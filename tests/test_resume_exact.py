@@ -233,7 +233,7 @@ def test_stop_mid_episode_and_resume_is_the_same_run_with_the_fused_update(
     assert json.loads((tmp_path / "run" / "config.json").read_text())["sac"]["fast_update"] is True
     resume(tmp_path / "run")
     assert_same_run(ref, tmp_path / "run")
-    assert differs(straight(env, use_filter), ref)  # the fused update ran: SB3's rounds otherwise
+    assert differs(straight(env, use_filter, "sac.fast_update=false"), ref)  # SB3's update rounds otherwise
 
 
 def test_stop_inside_a_train_freq_rollout_and_resume_is_the_same_run(straight: Straight, tmp_path: Path) -> None:

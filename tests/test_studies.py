@@ -63,14 +63,17 @@ def test_paper_tables_with_corrected_labels() -> None:
 
 
 def test_the_two_configurations_are_the_paper_preset_and_our_defaults() -> None:
-    """paper: RunConfig.preset('paper') (continuous condition, its SAC); ours: for_env (sampled, improvements)."""
+    """paper: RunConfig.preset('paper') (continuous condition, its SAC); ours: for_env (sampled, improvements);
+    both with SB3's own update, which the committed results were produced with."""
     from sacclf_core.config import RunConfig
 
     prof = get_profile("paper")
+    sb3 = ["sac.fast_update=false"]
     for env in ("nct", "satellite"):
         paper = resolve(_spec("clf-design", env, "LQR CLF (paper)"), prof)
         ours = resolve(_spec("clf-design", env, "LQR CLF (ours)"), prof)
-        want_paper, want_ours = RunConfig.preset("paper", env), RunConfig.for_env(env)
+        want_paper = RunConfig.preset("paper", env).with_overrides(sb3)
+        want_ours = RunConfig.for_env(env).with_overrides(sb3)
         assert paper.filter.condition == "continuous" and ours.filter.condition == "sampled"
         assert (paper.sac, paper.learn, paper.store_action) == (want_paper.sac, want_paper.learn,
                                                                   want_paper.store_action)
