@@ -43,12 +43,15 @@ def _numbers(records: list) -> list[dict]:
     return [{k: v for k, v in r.to_dict().items() if k != "solve_time_mean"} for r in records]
 
 
-def _largest_difference(a: list, b: list) -> float:
-    """The largest relative difference between two evaluations' records (timing aside)."""
+def _largest_difference(a: list, b: list, fields: tuple[str, ...] | None = None) -> float:
+    """The largest relative difference between two evaluations' records (timing aside; ``fields``:
+    those only)."""
     worst = 0.0
     for x, y in zip(_numbers(a), _numbers(b), strict=True):
         for k, v in x.items():
             w = y[k]
+            if fields is not None and k not in fields:
+                continue
             if isinstance(v, float) and isinstance(w, float):
                 worst = max(worst, abs(v - w) / max(abs(v), 1e-12))
             elif v != w:
@@ -56,9 +59,29 @@ def _largest_difference(a: list, b: list) -> float:
     return worst
 
 
+#: the cost metrics of a record
+COSTS = ("cost_J", "return_")
+
+
+class _Perturbed:
+    """A controller's actions, each entry times (1 + 1e-7 z), z standard normal, rounded to float32:
+    the Python path perturbed by the size of the actor's float32 rounding."""
+
+    def __init__(self, act: object, seed: int = 0) -> None:
+        import numpy as np
+
+        self._act, self._np, self._rng = act, np, np.random.default_rng(seed)
+
+    def __call__(self, obs: object, env: object) -> object:
+        np = self._np
+        a = np.asarray(self._act(obs, env), dtype=np.float32)
+        return (a * (1.0 + 1e-7 * self._rng.standard_normal(a.shape)).astype(np.float32)).astype(np.float64)
+
+
 def measure(env: str, *, episodes: int, repeats: int, train_steps: int, root: Path) -> list[tuple]:
     """Rows (env, filtered, CPU s one by one, side by side and compiled, their median ratios to one by
-    one, steps, the compiled records' largest relative difference) for one system."""
+    one, steps, the compiled records' largest relative difference in J and in any metric, and the
+    same for the one-by-one path with its actions perturbed by float32 rounding) for one system."""
     from sacclf_core.config import RunConfig
     from sacclf_core.evaluation import policy_controller, rollout_episodes, rollout_lockstep
     from sacclf_core.training import Runner
@@ -77,7 +100,7 @@ def measure(env: str, *, episodes: int, repeats: int, train_steps: int, root: Pa
                              use_filter=use_filter, constraint_obs=observes_constraint(runner.config),
                              mismatch=runner.filter.mismatch if use_filter else None)
         compiled_rollout(act, make_env, episodes=1, seed=SELECT_SEED)  # load the kernel from numba's cache
-        alone, together, kernel, r_together, r_kernel, worst = [], [], [], [], [], 0.0
+        alone, together, kernel, r_together, r_kernel, worst, worst_J = [], [], [], [], [], 0.0, 0.0
         for _ in range(repeats):
             c0 = time.process_time()
             a = rollout_episodes(act, make_env(), episodes=episodes, seed=SELECT_SEED)
@@ -90,14 +113,16 @@ def measure(env: str, *, episodes: int, repeats: int, train_steps: int, root: Pa
                 raise AssertionError(f"{env}: side-by-side records differ from one-by-one ones")
             if c is None:
                 raise AssertionError(f"{env}: the kernel did not run the default run's evaluation")
-            worst = max(worst, _largest_difference(c, a))
+            worst, worst_J = max(worst, _largest_difference(c, a)), max(worst_J, _largest_difference(c, a, COSTS))
             alone.append(c1 - c0)
             together.append(c2 - c1)
             kernel.append(c3 - c2)
             r_together.append((c2 - c1) / (c1 - c0))
             r_kernel.append((c3 - c2) / (c1 - c0))
+        noisy = rollout_episodes(_Perturbed(act), make_env(), episodes=episodes, seed=SELECT_SEED)
         rows.append((env, use_filter, statistics.median(alone), statistics.median(together), statistics.median(kernel),
-                     statistics.median(r_together), statistics.median(r_kernel), a[-1].step, worst))
+                     statistics.median(r_together), statistics.median(r_kernel), a[-1].step, worst_J, worst,
+                     _largest_difference(noisy, a, COSTS), _largest_difference(noisy, a)))
     return rows
 
 
@@ -132,17 +157,33 @@ def main(argv: list[str] | None = None) -> int:
         f"Each system: a default SAC-CLF run trained {args.train_steps} steps, then {args.episodes} evaluation "
         f"episodes from the selection's start states (the filter's learned model starting from the run's), "
         f"timed {args.repeats} times each way, interleaved, with the process's CPU clock (medians). Every "
-        "repeat checked that one by one and side by side give the same records; *compiled, largest "
-        "difference* is the largest relative difference of a compiled record's metric from the one-by-one "
-        "record's, over every repeat.",
+        "repeat checked that one by one and side by side give the same records.",
         "",
         "| env | through | env steps | one by one, CPU s | side by side, CPU s | compiled, CPU s | side by side "
-        "/ one by one | compiled / one by one | compiled, largest difference |",
-        "| --- | --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: |",
+        "/ one by one | compiled / one by one |",
+        "| --- | --- | ---: | ---: | ---: | ---: | ---: | ---: |",
     ]
-    for env, use_filter, alone, together, kernel, r_together, r_kernel, steps, worst in rows:
+    for env, use_filter, alone, together, kernel, r_together, r_kernel, steps, *_ in rows:
         lines.append(f"| {env} | {'filter' if use_filter else 'monitor'} | {steps} | {alone:.2f} | {together:.2f} "
-                     f"| {kernel:.3f} | {r_together:.2f}x | {r_kernel:.3f}x | {worst:.1e} |")
+                     f"| {kernel:.3f} | {r_together:.2f}x | {r_kernel:.3f}x |")
+    lines += [
+        "",
+        "How far the compiled records are from the one-by-one ones: the largest relative difference of a "
+        "record's J (`cost_J`, `return_`) and of any metric (the rates, smoothness, total variation, slack, "
+        "final V; timing aside), over the episodes and repeats; beside it the same for the one-by-one path "
+        "itself with every action perturbed by 1e-7 relative (float32 rounding, the size of the difference "
+        "between the kernel's and torch's actor), once. Where the two pairs of columns are alike, the "
+        "compiled path is as close to the Python path as the actor's rounding lets any two paths be: a "
+        "policy that chatters near the target turns a rounding difference into another sequence of "
+        "commands, which moves the total variation and smoothness far more than the cost.",
+        "",
+        "| env | through | compiled: J | compiled: any metric | Python, actions perturbed: J | Python, actions "
+        "perturbed: any metric |",
+        "| --- | --- | ---: | ---: | ---: | ---: |",
+    ]
+    for env, use_filter, *_, worst_J, worst, noisy_J, noisy in rows:
+        lines.append(f"| {env} | {'filter' if use_filter else 'monitor'} | {worst_J:.1e} | {worst:.1e} | "
+                     f"{noisy_J:.1e} | {noisy:.1e} |")
     lines += ["", f"Wall time {time.perf_counter() - t_start:.0f} s.", ""]
     publish(args.out, lines)
     return 0

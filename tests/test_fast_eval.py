@@ -21,8 +21,9 @@ from sacclf_core.training import Runner
 from sacclf_core.training.build import observes_constraint
 from sacclf_core.training.evaluate import evaluate_controller
 
-#: what the two paths may differ by in a record's sums and means (a policy's actions differ by
-#: float32 rounding, about 1e-7, which a trajectory carries on: measured up to 1.3e-5 on NCT)
+#: what the two paths may differ by in a record's sums and means on these short runs (a policy's
+#: actions differ by float32 rounding, about 1e-7, which a trajectory carries on: measured up to
+#: 1.3e-5 on NCT). A trained policy that chatters carries it further (benchmarks/results/eval.md).
 RTOL = 1e-4
 
 

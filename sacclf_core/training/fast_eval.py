@@ -5,9 +5,10 @@ subclasses that change only their parameters), by an SB3 MLP actor, LQR or the f
 through a filter the kernel steps, to :func:`sacclf_core.safety.kernel.rollout`: the actor in
 float32, the filter's compiled step or the monitor's measurement, the plant's RK4 step, the learned
 model's fit, k_eta's law and the episode's sums, with no Python between steps. Its records are the
-Python path's up to the actor's float32 rounding (``tests/test_fast_eval.py``); an episode the
-kernel hands back reruns on the Python path, and anything else returns None for the caller's
-Python path. Why and how it stays equal: docs/design-notes.md#sacclf_core.training.fast_eval.
+Python path's up to the actor's float32 rounding (``tests/test_fast_eval.py``,
+``benchmarks/results/eval.md``); an episode the kernel hands back reruns on the Python path, and
+anything else returns None for the caller's Python path. Why and how it stays equal:
+docs/design-notes.md#sacclf_core.training.fast_eval.
 """
 
 from __future__ import annotations
