@@ -267,7 +267,10 @@ def main(argv: list[str] | None = None) -> int:
                 update_rows.append(_update_row(env, v, args, Path(tmp)))
     elapsed = time.perf_counter() - t_start
     if args.update_only:
-        lines = [f"Machine: {platform.processor() or platform.machine()}, {torch.get_num_threads()} torch thread(s), "
+        lines = ["# One gradient step: SB3's update against the fused update", "",
+                 "Written by `python benchmarks/train_bench.py --update-only --out "
+                 "benchmarks/results/train_update.md`; every number below was measured in this one run.", "",
+                 f"Machine: {platform.processor() or platform.machine()}, {torch.get_num_threads()} torch thread(s), "
                  f"Python {platform.python_version()}, torch {torch.__version__}. Wall time {elapsed:.0f} s.", "",
                  *_update_table(update_rows, args, load_start, os.getloadavg())]
         if args.out is None:
