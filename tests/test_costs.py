@@ -81,8 +81,11 @@ def test_train_evaluate_simulate_dashboard_and_studies_agree(trained: tuple[Path
                        (["--env", "nct", "--controller", "lqr", "--seconds", "3", "--episodes", str(EPISODES)], "lqr")):
         sim = _simulate(capsys, *argv)
         assert sim["episodes"] == EPISODES, argv
+        # simulate steps the Python path, the run's evaluations the kernel (training/fast_eval.py): equal
+        # to the actor's float32 rounding for the policy, to float64 rounding for the baselines
+        rel = 1e-6 if name == "policy_filtered" else 1e-12
         for key in KEYS:
-            assert sim[key] == final[name][key], (argv, key)
+            assert sim[key] == pytest.approx(final[name][key], rel=rel), (argv, key)
         if name == "policy_filtered":
             policy = sim["per_episode"]
 
@@ -99,8 +102,8 @@ def test_train_evaluate_simulate_dashboard_and_studies_agree(trained: tuple[Path
     for key in ("cost_J", "J_total"):  # the first episode starts from the trained filter in both: equal
         assert studied["per_episode"][key][0] == policy[key][0], key
         # the studies run the later episodes on the same environment, whose learned model goes on from the
-        # episode before, the evaluations each on its own (side by side): equal to rounding
-        assert studied["mean"][key] == pytest.approx(final["policy_filtered"][key], rel=1e-9), key
+        # episode before, the evaluations each on its own (in the kernel): equal to the actor's rounding
+        assert studied["mean"][key] == pytest.approx(final["policy_filtered"][key], rel=1e-6), key
 
 
 def test_simulate_prints_the_costs_by_their_names(capsys: pytest.CaptureFixture[str]) -> None:

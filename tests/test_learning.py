@@ -166,15 +166,17 @@ def test_a_late_field_at_its_neutral_value_leaves_the_run_key_as_it_was() -> Non
     from sacclf_core.config import MODEL_FIELDS, NEUTRAL_LATE_FIELDS, key_view
     from sacclf_core.studies import train_task
 
-    # the default with every late field at its neutral value (selection and the learned model are on
-    # by default: off here); the learned model's settings act on nothing with the nominal model
-    cfg = RunConfig.for_env("satellite").with_overrides(["learn.select_every=0", "filter.model=nominal"]).to_dict()
+    # the default with every late field at its neutral value (selection, the learned model and the
+    # fused update are on by default: off here); the learned model's settings act on nothing with
+    # the nominal model
+    cfg = RunConfig.for_env("satellite").with_overrides(["learn.select_every=0", "filter.model=nominal",
+                                                          "sac.fast_update=false"]).to_dict()
     before = {s: {k: v for k, v in part.items() if (s, k) not in NEUTRAL_LATE_FIELDS
                   and not (s == "filter" and k in MODEL_FIELDS)} if isinstance(part, dict)
               else part for s, part in cfg.items()}  # as written before the late fields
     task = lambda c: train_task(c, eval_episodes=20, name="x", order=(0,))  # noqa: E731
     assert key_view(cfg) == before and task(cfg).key == task(before).key
-    learned = RunConfig.for_env("satellite").with_overrides(["learn.select_every=0"]).to_dict()
+    learned = RunConfig.for_env("satellite").with_overrides(["learn.select_every=0", "sac.fast_update=false"]).to_dict()
     assert task(learned).key != task(cfg).key  # the learned model is another run
     # ... whose settings are keyed, while plain SAC's monitor, which learns no model, is keyed as nominal
     assert task({**learned, "filter": {**learned["filter"], "kappa": 1.0}}).key != task(learned).key
@@ -184,7 +186,7 @@ def test_a_late_field_at_its_neutral_value_leaves_the_run_key_as_it_was() -> Non
     assert task(decayed).key != task(cfg).key
     # selection's episode count changes nothing while selection is off, and the run key says so
     other = RunConfig.for_env("satellite").with_overrides(["learn.select_every=0", "learn.select_episodes=7",
-                                                           "filter.model=nominal"])
+                                                           "filter.model=nominal", "sac.fast_update=false"])
     assert task(other.to_dict()).key == task(cfg).key
     on = [RunConfig.for_env("satellite").with_overrides([f"learn.select_episodes={n}"]).to_dict() for n in (5, 20)]
     assert len({task(on[0]).key, task(on[1]).key, task(cfg).key}) == 3

@@ -117,9 +117,10 @@ def test_live_filter_params_take_effect_on_the_next_step_and_are_logged(tmp_path
 @pytest.mark.parametrize("evaluation", ["selection", "curve"])
 def test_a_change_sent_during_an_evaluation_reaches_the_training_filter_before_it_ends(
         tmp_path: Path, monkeypatch: pytest.MonkeyPatch, evaluation: str) -> None:
-    """An evaluation holds the training thread for seconds (the selection's 20 episodes); a change
-    sent meanwhile takes effect between its steps, while the evaluation keeps the parameters it
-    started with."""
+    """An evaluation on the Python path (a user's plant) holds the training thread for seconds (the
+    selection's 20 episodes); a change sent meanwhile takes effect between its steps, while the
+    evaluation keeps the parameters it started with. (One the kernel runs whole takes milliseconds
+    and applies a change at its end.)"""
     from sacclf_core import evaluation as rollouts
 
     every = ["learn.select_every=100", "learn.select_episodes=3"] if evaluation == "selection" else \
@@ -148,6 +149,7 @@ def test_a_change_sent_during_an_evaluation_reaches_the_training_filter_before_i
 
     monkeypatch.setattr(rollouts.PolicyController, "rows", rows)
     monkeypatch.setattr("sacclf_core.training.evaluate.rollout_lockstep", lockstep)
+    monkeypatch.setattr("sacclf_core.training.evaluate.compiled_rollout", lambda *a, **k: None)  # the Python path
     runner.start()
     assert entered.wait(60), "the run did not reach its evaluation"
     step = runner.status().step

@@ -275,7 +275,7 @@ def _worker_state() -> dict[str, Any]:
     import torch
 
     return {"pid": os.getpid(), "torch_threads": torch.get_num_threads(), "omp": os.environ.get("OMP_NUM_THREADS"),
-            "preloaded": all(m in sys.modules for m in ("control", "torch._dynamo", "sacclf_core.studies.runs",
+            "preloaded": all(m in sys.modules for m in ("scipy.linalg", "torch._dynamo", "sacclf_core.studies.runs",
                                                         "sacclf_core.training.runner"))}
 
 
