@@ -88,6 +88,8 @@ nav:
       - "Where the CLF holds: the certified region": benchmarks/results/certify.md
       - "Input limits: the polytope solver": benchmarks/results/polytope.md
       - Training speed: benchmarks/results/train.md
+      - "A gradient step: SB3's and the fused update": benchmarks/results/train_update.md
+      - "A whole run against stock stable-baselines3": benchmarks/results/run_time.md
       - Training defaults: benchmarks/results/train_defaults.md
       - Time to quality: benchmarks/results/time_to_quality.md
       - Several environments: benchmarks/results/train_vec.md
