@@ -1662,6 +1662,19 @@ def _actor(NW, LT, obs, n_in, A, B):
 
 
 @_jit_nz
+def _normalised(u, lo, hi):
+    """``envs.unscale_action`` of one entry: the physical command u as a normalised action, clipped."""
+    return min(max(2.0 * (u - lo) / (hi - lo) - 1.0, -1.0), 1.0)
+
+
+@_jit_nz
+def _physical(a, lo, hi):
+    """``envs.scale_action`` of one entry, after the clip the wrapper and the env make: the
+    normalised action a in physical units."""
+    return lo + (min(max(a, -1.0), 1.0) + 1.0) * 0.5 * (hi - lo)
+
+
+@_jit_nz
 def _proposal(kind, linear, K, NW, LT, obs, n_in, A, B, a_low, a_high, lo, hi, x, e, Je, u_rl):
     """The policy's proposal in physical units into u_rl: the state feedback's normalised action
     (``state_feedback_controller``) or the actor's through SB3's unscale_action (float32), then the
@@ -1673,22 +1686,20 @@ def _proposal(kind, linear, K, NW, LT, obs, n_in, A, B, a_low, a_high, lo, hi, x
             s = 0.0
             for i in range(k):
                 s += -K[j, i] * e[i]
-            u_rl[j] = min(max(2.0 * (min(max(s, lo[j]), hi[j]) - lo[j]) / (hi[j] - lo[j]) - 1.0, -1.0), 1.0)
+            u_rl[j] = _normalised(min(max(s, lo[j]), hi[j]), lo[j], hi[j])
     else:
         a = _actor(NW, LT, obs, n_in, A, B)
         for j in range(m):
             u_rl[j] = float(a_low[j] + np.float32(0.5) * (a[j] + np.float32(1.0)) * (a_high[j] - a_low[j]))
     for j in range(m):
-        aj = min(max(u_rl[j], -1.0), 1.0)
-        u_rl[j] = lo[j] + (aj + 1.0) * 0.5 * (hi[j] - lo[j])
+        u_rl[j] = _physical(u_rl[j], lo[j], hi[j])
 
 
 @_jit_nz
 def _applied(lo, hi, u, u_app):
     """The command the plant gets for the filter's u: ``normalized_action``, the env's scale and clip."""
     for j in range(u.shape[0]):
-        aj = min(max(2.0 * (u[j] - lo[j]) / (hi[j] - lo[j]) - 1.0, -1.0), 1.0)
-        u_app[j] = min(max(lo[j] + (aj + 1.0) * 0.5 * (hi[j] - lo[j]), lo[j]), hi[j])
+        u_app[j] = min(max(_physical(_normalised(u[j], lo[j], hi[j]), lo[j], hi[j]), lo[j]), hi[j])
 
 
 @_jit_nz

@@ -317,9 +317,9 @@ def build_study(name: str, seeds: int, envs: tuple[str, ...] = ENVS) -> Study:
 # ------------------------------------------------------------------------- resolution
 #: Run-record settings every study run uses: one checkpoint at the end, no replay buffer on disk,
 #: every step in ``steps.jsonl`` (exact violation counts), and no runner-side final evaluation (the
-#: study evaluates every run and baseline from the same start states itself).
-#: what every study run sets; SB3's own update, with which the committed results were produced (the
-#: fused update, the default elsewhere, is the same mathematics to float rounding, so a different run)
+#: study evaluates every run and baseline from the same start states itself); and SB3's own update,
+#: with which the committed results were produced (the fused update, the default elsewhere, is the
+#: same mathematics to float rounding, so a different run).
 STUDY_RUN_SETTINGS = ("checkpoint_interval=0", "save_replay_buffer=false", "trace_decimate=1", "final_eval=false",
                       "sac.fast_update=false")
 

@@ -13,7 +13,6 @@ docs/design-notes.md#sacclf_core.training.fast_eval.
 
 from __future__ import annotations
 
-import math
 import time
 from collections.abc import Callable
 from dataclasses import replace
@@ -30,7 +29,7 @@ from sacclf_core.safety.wrapper import CLFFilterWrapper, feature_terms
 from sacclf_core.systems.base import ControlAffineSystem
 from sacclf_core.systems.nct import NCT
 from sacclf_core.systems.satellite import Satellite
-from sacclf_core.telemetry import EpisodeRecord
+from sacclf_core.telemetry import EpisodeAccumulator, EpisodeRecord
 
 #: what the plant's step is made of: a subclass that overrides one of them is not the kernel's plant
 PLANT_METHODS = ("true_dynamics", "bias", "state_cost", "is_diverged", "normalize_state", "canonical_state",
@@ -178,16 +177,14 @@ def _plan(controller: Any, env: Any) -> tuple[np.ndarray, np.ndarray, np.ndarray
 
 
 def _record(i: int, row: np.ndarray, m: int, per_step: float) -> EpisodeRecord:
-    _, length, cost_J, ret, violations, slack_sum, slack_steps, interventions, du_sum, eta_min, eta_max, final_V, \
-        terminated = row.tolist()
-    n = max(length, 1.0)
-    du_count = (length - 1.0) * m
-    return EpisodeRecord(
-        episode=i, step=0, cost_J=cost_J, return_=ret, length=int(length), violation_rate=violations / n,
-        slack_sum=slack_sum, intervention_rate=interventions / n,
-        smoothness=du_sum / du_count if du_count > 0 else 0.0, total_variation=du_sum,
-        eta_min=eta_min if length else math.nan, eta_max=eta_max if length else math.nan,
-        solve_time_mean=per_step, slack_rate=slack_steps / n, terminated=bool(terminated), final_V=final_V)
+    """The record of the kernel's episode row: its sums through ``EpisodeAccumulator.finish``."""
+    sums = dict(zip(_k.EPISODE_FIELDS, row.tolist(), strict=True))
+    terminated = bool(sums.pop("terminated"))
+    del sums["status"]
+    length = int(sums["length"])
+    acc = EpisodeAccumulator()
+    acc.load_state_dict({**sums, "length": length, "du_count": max(length - 1, 0) * m, "solve_time": per_step * length})
+    return acc.finish(episode=i, step=0, terminated=terminated)
 
 
 def _python_episode(controller: Any, make_env: Callable[[], Any], seed: int, i: int) -> EpisodeRecord:
